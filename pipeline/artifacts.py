@@ -1,0 +1,146 @@
+"""Saving and loading data objects for the stage cache.
+
+One folder per artefact: ``artifact.json`` says what type it is, the rest are
+fast, lossless files (``.mha`` for images, ``.npz`` for arrays). These are
+cache files, not user outputs (those are VTP/NRRD/STL, written by I/O stages).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import SimpleITK as sitk
+
+from pipeline.data import (
+    HeadModel,
+    LabelMap,
+    Landmark,
+    Landmarks,
+    Mesh,
+    Muscle,
+    SeriesInfo,
+    TetMesh,
+    Volume,
+)
+
+__all__ = ["load_artifact", "save_artifact"]
+
+
+def _save_mesh(m: Mesh, d: Path) -> None:
+    arrays = {"vertices_mm": m.vertices_mm, "faces": m.faces}
+    arrays.update({f"p_{k}": v for k, v in m.point_arrays.items()})
+    arrays.update({f"c_{k}": v for k, v in m.cell_arrays.items()})
+    np.savez(d / "mesh.npz", **arrays)
+    (d / "mesh.json").write_text(json.dumps({"name": m.name}))
+
+
+def _load_mesh(d: Path) -> Mesh:
+    with np.load(d / "mesh.npz") as z:
+        p = {k[2:]: z[k] for k in z.files if k.startswith("p_")}
+        c = {k[2:]: z[k] for k in z.files if k.startswith("c_")}
+        name = json.loads((d / "mesh.json").read_text())["name"]
+        return Mesh(z["vertices_mm"], z["faces"], p, c, name)
+
+
+def save_artifact(obj: Any, d: Path) -> None:
+    """Write ``obj`` into the (new, empty) folder ``d``."""
+    d.mkdir(parents=True, exist_ok=True)
+    if isinstance(obj, Volume):
+        kind = "Volume"
+        sitk.WriteImage(obj.image, str(d / "image.mha"), useCompression=False)
+        (d / "info.json").write_text(json.dumps(obj.info.to_dict()))
+    elif isinstance(obj, LabelMap):
+        kind = "LabelMap"
+        sitk.WriteImage(obj.image, str(d / "image.mha"), useCompression=False)
+        (d / "labels.json").write_text(
+            json.dumps({"labels": {str(k): v for k, v in obj.labels.items()}, "min_hu": obj.min_hu})
+        )
+    elif isinstance(obj, Mesh):
+        kind = "Mesh"
+        _save_mesh(obj, d)
+    elif isinstance(obj, TetMesh):
+        kind = "TetMesh"
+        np.savez(
+            d / "tet.npz",
+            nodes_mm=obj.nodes_mm,
+            tets=obj.tets,
+            region=obj.region,
+            **{f"t_{k}": v for k, v in obj.surface_tags.items()},
+        )
+    elif isinstance(obj, Landmarks):
+        kind = "Landmarks"
+        (d / "landmarks.json").write_text(json.dumps([asdict(p) for p in obj.points]))
+    elif isinstance(obj, HeadModel):
+        kind = "HeadModel"
+        save_artifact(obj.skin, d / "skin")
+        save_artifact(obj.skull, d / "skull")
+        meta = {
+            "route": obj.route,
+            "accuracy_class": obj.accuracy_class,
+            "landmarks": obj.landmarks,
+            "muscles": [asdict(m) for m in obj.muscles],
+            "missing": list(obj.missing),
+        }
+        (d / "model.json").write_text(json.dumps(meta))
+    elif isinstance(obj, dict) and all(isinstance(v, Mesh | Volume | LabelMap | Landmarks) for v in obj.values()):
+        kind = "dict"
+        keys = list(obj)
+        for i, k in enumerate(keys):
+            save_artifact(obj[k], d / f"item{i:03d}")
+        (d / "keys.json").write_text(json.dumps(keys))
+    else:
+        kind = "json"
+        (d / "value.json").write_text(json.dumps(obj))
+    (d / "artifact.json").write_text(json.dumps({"type": kind}))
+
+
+def load_artifact(d: Path) -> Any:
+    """Read back what :func:`save_artifact` wrote into ``d``."""
+    kind = json.loads((d / "artifact.json").read_text())["type"]
+    if kind == "Volume":
+        return Volume(
+            sitk.ReadImage(str(d / "image.mha")), SeriesInfo.from_dict(json.loads((d / "info.json").read_text()))
+        )
+    if kind == "LabelMap":
+        meta = json.loads((d / "labels.json").read_text())
+        labels = {int(k): v for k, v in meta["labels"].items()}
+        return LabelMap(sitk.ReadImage(str(d / "image.mha")), labels, meta["min_hu"])
+    if kind == "Mesh":
+        return _load_mesh(d)
+    if kind == "TetMesh":
+        with np.load(d / "tet.npz") as z:
+            tags = {k[2:]: z[k] for k in z.files if k.startswith("t_")}
+            return TetMesh(z["nodes_mm"], z["tets"], z["region"], tags)
+    if kind == "Landmarks":
+        pts = json.loads((d / "landmarks.json").read_text())
+        return Landmarks(tuple(Landmark(p["name"], tuple(p["position_mm"]), p["source"], p["confidence"]) for p in pts))
+    if kind == "HeadModel":
+        meta = json.loads((d / "model.json").read_text())
+        return HeadModel(
+            skin=load_artifact(d / "skin"),
+            skull=load_artifact(d / "skull"),
+            route=meta["route"],
+            accuracy_class=meta["accuracy_class"],
+            landmarks={k: (v[0], int(v[1])) for k, v in meta["landmarks"].items()},
+            muscles=tuple(
+                Muscle(
+                    **{
+                        **m,
+                        "origin_vertices": tuple(m["origin_vertices"]),
+                        "insertion_vertices": tuple(m["insertion_vertices"]),
+                    }
+                )
+                for m in meta["muscles"]
+            ),
+            missing=tuple(meta["missing"]),
+        )
+    if kind == "dict":
+        keys = json.loads((d / "keys.json").read_text())
+        return {k: load_artifact(d / f"item{i:03d}") for i, k in enumerate(keys)}
+    if kind == "json":
+        return json.loads((d / "value.json").read_text())
+    raise ValueError(f"unknown cached artefact type '{kind}' in {d}")

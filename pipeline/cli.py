@@ -1,0 +1,287 @@
+"""The ``headmodel`` command line.
+
+``headmodel run | plan | validate | schema | stages | phantom | cache``
+
+Every command that reads a run file accepts ``--set KEY=VALUE`` (repeatable)
+to override any key, e.g. ``--set inputs.ct=DIR --set output=runs/x
+--set stages.decimate.target_faces=20000``.
+
+Errors print one paragraph, no traceback, and exit non-zero (2 bad input or
+run file, 3 planning, 4 a stage failed, 1 internal error); the traceback goes
+to the run's log (or, for errors outside a run, to a file named in the
+message).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import tempfile
+import traceback
+from pathlib import Path
+from typing import Any
+
+from pipeline import __version__
+from pipeline.errors import HeadmodelError
+
+__all__ = ["main"]
+
+log = logging.getLogger("headmodel.cli")
+
+
+def _add_run_file(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run_file", help="YAML run file (e.g. configs/ct.yaml)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a run-file key (repeatable), e.g. --set inputs.ct=DIR",
+    )
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="headmodel",
+        description="Build patient-specific layered head models and simulate expressions and jaw surgery.",
+    )
+    ap.add_argument("--version", action="version", version=f"headmodel {__version__}")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("run", help="plan and execute a run file")
+    _add_run_file(p)
+    out = p.add_mutually_exclusive_group()
+    out.add_argument("--quiet", "-q", action="store_true", help="print nothing but errors")
+    out.add_argument("--json", action="store_true", help="print progress and result as JSON lines on stdout")
+    p.add_argument("--no-cache", action="store_true", help="recompute every stage (same as --set cache.enabled=false)")
+
+    p = sub.add_parser("plan", help="show the route and steps a run file would take")
+    _add_run_file(p)
+    p.add_argument("--json", action="store_true", help="print the plan as JSON")
+
+    p = sub.add_parser("validate", help="check a run file and report every problem")
+    _add_run_file(p)
+
+    p = sub.add_parser("schema", help="print or write the JSON schema of run files (for editors)")
+    p.add_argument("-o", "--output", type=Path, help="write to this file instead of stdout")
+
+    p = sub.add_parser("stages", help="list the registered stages and their parameters")
+    p.add_argument("--json", action="store_true")
+
+    p = sub.add_parser("phantom", help="generate the synthetic head phantom (CT as DICOM + NRRD, ground truth)")
+    p.add_argument("out", type=Path, help="output folder")
+    p.add_argument("--variant", default="normal", help="named preset (default: normal)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a phantom parameter, e.g. --set pixel_mm=1.0",
+    )
+
+    p = sub.add_parser("cache", help="show or clear the stage cache")
+    p.add_argument("action", choices=["info", "clear"])
+    p.add_argument("--dir", type=Path, help="cache folder (default: $HEADMODEL_CACHE or ~/.cache/headmodel)")
+    return ap
+
+
+def _setup_console_logging(quiet: bool) -> None:
+    from pipeline.toolkit_logs import install_toolkit_log_routing
+
+    install_toolkit_log_routing()
+    h = logging.StreamHandler(sys.stderr)
+    h.setLevel(logging.ERROR if quiet else logging.WARNING)
+    h.setFormatter(logging.Formatter("%(levelname)s: %(message)s"))
+    h.addFilter(lambda record: not getattr(record, "file_only", False))
+    logging.getLogger("headmodel").addHandler(h)
+    logging.getLogger("headmodel").propagate = True
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from pipeline.config import load_run_file
+    from pipeline.planner import make_plan
+    from pipeline.progress import Progress
+    from pipeline.runner import execute, failed_dir
+
+    overrides = list(args.overrides)
+    if args.no_cache:
+        overrides.append("cache.enabled=false")
+    config = load_run_file(args.run_file, overrides)
+    mode = "json" if args.json else ("quiet" if args.quiet else "auto")
+    progress = Progress(mode)
+    plan = make_plan(config)
+    try:
+        result = execute(config, plan=plan, progress=progress)
+    except HeadmodelError as exc:
+        out = Path(config.output).expanduser().resolve()
+        fd = failed_dir(out)
+        exc.log_path = fd / "log.txt" if (fd / "log.txt").exists() else None  # type: ignore[attr-defined]
+        raise
+    if args.json:
+        sys.stdout.write(
+            json.dumps(
+                {
+                    "event": "result",
+                    "output": str(result.output),
+                    "route": result.plan.route.name,
+                    "seconds": round(result.seconds, 3),
+                    "cached": result.cached_stages,
+                    "executed": result.executed_stages,
+                }
+            )
+            + "\n"
+        )
+    elif not args.quiet:
+        cached = len(result.cached_stages)
+        if cached:
+            print(f"({cached} of {len(result.provenance)} stages served from the cache)", file=sys.stderr)
+    return 0
+
+
+def _cmd_plan(args: argparse.Namespace) -> int:
+    from pipeline.config import load_run_file
+    from pipeline.planner import make_plan
+
+    config = load_run_file(args.run_file, args.overrides)
+    plan = make_plan(config)
+    if args.json:
+        print(json.dumps(plan.to_dict(), indent=2, default=str))
+    else:
+        print(plan.format())
+    return 0
+
+
+def _cmd_validate(args: argparse.Namespace) -> int:
+    from pipeline.config import load_run_file
+
+    config = load_run_file(args.run_file, args.overrides)
+    missing = [f"{k}: {p}" for k, p in config.inputs.present().items() if not p.exists()]
+    print(f"{args.run_file}: valid.")
+    if missing:
+        print("Note: these inputs do not exist (yet): " + "; ".join(missing))
+    return 0
+
+
+def _cmd_schema(args: argparse.Namespace) -> int:
+    from pipeline.config import run_schema
+
+    text = json.dumps(run_schema(), indent=2) + "\n"
+    if args.output:
+        tmp = args.output.with_suffix(args.output.suffix + ".tmp")
+        tmp.write_text(text)
+        os.replace(tmp, args.output)
+        print(f"wrote {args.output}")
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
+def _cmd_stages(args: argparse.Namespace) -> int:
+    from pipeline.stage import load_stages
+
+    specs = load_stages()
+    if args.json:
+        out = []
+        for s in specs.values():
+            d = s.describe()
+            d["params"] = s.params.model_json_schema()
+            out.append(d)
+        print(json.dumps(out, indent=2))
+        return 0
+    for name, s in sorted(specs.items(), key=lambda kv: (kv[1].domain, kv[0])):
+        route = f" [route {s.route}]" if s.route else ""
+        print(f"{s.domain}/{name} v{s.version}{route}: {s.summary}")
+        print(f"    consumes {', '.join(s.consumes.values()) or '-'} -> produces {', '.join(s.produces)}")
+        if s.backends:
+            print(f"    backends: {', '.join(b.name for b in s.backends)}")
+        for fname, f in s.params.model_fields.items():
+            print(f"    stages.{name}.{fname} = {f.default!r}  {f.description or ''}")
+    return 0
+
+
+def _cmd_phantom(args: argparse.Namespace) -> int:
+    from pipeline.config import parse_overrides
+    from sample_volumes.phantom import make_phantom, write_phantom
+    from sample_volumes.presets import preset_params
+
+    extra: dict[str, Any] = {".".join(k): v for k, v, _raw in parse_overrides(args.overrides)}
+    params = preset_params(args.variant, seed=args.seed, **extra)
+    print(f"generating phantom '{args.variant}' (seed {args.seed}) -> {args.out}", file=sys.stderr)
+    ph = make_phantom(params)
+    write_phantom(ph, args.out)
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0
+
+
+def _cmd_cache(args: argparse.Namespace) -> int:
+    from pipeline.runner import StageCache
+
+    cache = StageCache(args.dir)
+    if args.action == "info":
+        print(f"cache: {cache.root} ({cache.size_bytes() / 1e6:.1f} MB)")
+    else:
+        freed = cache.clear()
+        print(f"cleared {cache.root} ({freed / 1e6:.1f} MB)")
+    return 0
+
+
+COMMANDS = {
+    "run": _cmd_run,
+    "plan": _cmd_plan,
+    "validate": _cmd_validate,
+    "schema": _cmd_schema,
+    "stages": _cmd_stages,
+    "phantom": _cmd_phantom,
+    "cache": _cmd_cache,
+}
+
+
+def _error_log(text: str) -> Path:
+    fd, name = tempfile.mkstemp(prefix="headmodel-error-", suffix=".log")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    return Path(name)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``headmodel`` console script; returns the exit code."""
+    args = _parser().parse_args(argv)
+    quiet = bool(getattr(args, "quiet", False))
+    as_json = bool(getattr(args, "json", False))
+    _setup_console_logging(quiet)
+    try:
+        return COMMANDS[args.command](args)
+    except HeadmodelError as exc:
+        msg = exc.user_message()
+        lp = getattr(exc, "log_path", None)
+        if lp is not None:
+            msg += f"\nThe run's log (with details) is {lp}"
+        if as_json:
+            print(
+                json.dumps({"event": "error", "type": type(exc).__name__, "exit_code": exc.exit_code, "message": msg})
+            )
+        print(msg, file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:
+        path = _error_log(traceback.format_exc())
+        msg = (
+            f"Internal error: {type(exc).__name__}: {exc}. This is a bug in headmodel; "
+            f"please report it with the traceback in {path}."
+        )
+        if as_json:
+            print(json.dumps({"event": "error", "type": "InternalError", "exit_code": 1, "message": msg}))
+        print(msg, file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

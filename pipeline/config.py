@@ -1,0 +1,450 @@
+"""Pydantic models of the YAML run file.
+
+A run file says what data exists (``inputs``), where the run goes
+(``output``), which route to take (``route``: ``auto`` or a named route),
+per-stage parameters (``stages.<stage>.<param>``) and what to simulate
+(``simulate``). Unknown keys are errors everywhere; all problems are reported
+at once, each with its dotted path.
+
+Paths
+-----
+Relative paths **inside a run file** are relative to the run file's folder (a
+run file travels with its data); relative paths given with ``--set`` on the
+command line are relative to the current directory. ``~`` is expanded.
+
+The ``stages`` section is built from the stage registry: every registered
+stage contributes its ``Params`` model, so the schema always matches the code.
+"""
+
+from __future__ import annotations
+
+import difflib
+import functools
+import os
+import types
+import typing
+from pathlib import Path
+from typing import Annotated, Any, Literal, Union
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, model_validator
+
+from pipeline.errors import ConfigError, ConfigProblem
+
+__all__ = [
+    "ROUTE_NAMES",
+    "RunConfig",
+    "load_run_file",
+    "parse_overrides",
+    "problems_from_validation",
+    "run_config_model",
+    "validate_run_dict",
+]
+
+ROUTE_NAMES = ("ct", "scan_ceph", "ceph_photo", "photos")
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+# ---------------------------------------------------------------------- inputs
+
+
+class Cephalograms(Strict):
+    """Lateral and PA cephalograms with their 2D landmark files and geometry."""
+
+    lateral: Path | None = Field(None, description="Lateral cephalogram (DICOM, 16-bit PNG or TIFF).")
+    pa: Path | None = Field(None, description="Postero-anterior (frontal) cephalogram.")
+    lateral_landmarks: Path | None = Field(
+        None, description="2D landmarks on the lateral image (ISBI txt, labelme JSON, CSV)."
+    )
+    pa_landmarks: Path | None = Field(None, description="2D landmarks on the PA image.")
+    geometry: Path | None = Field(None, description="Sidecar JSON with pixel spacing and source distances.")
+
+
+class Photos(Strict):
+    """Frontal and profile face photographs with optional feature-point files."""
+
+    frontal: Path | None = Field(None, description="Frontal face photo.")
+    profile: Path | None = Field(None, description="Profile (side) face photo.")
+    frontal_points: Path | None = Field(None, description="Feature points on the frontal photo (CSV/JSON/.pts).")
+    profile_points: Path | None = Field(None, description="Feature points on the profile photo.")
+    mask: Path | None = Field(None, description="User skin mask for the profile photo.")
+
+
+class Inputs(Strict):
+    """What data exists for this subject. All optional; the planner picks the route."""
+
+    ct: Path | None = Field(None, description="Folder with a head CT DICOM series.")
+    scan: Path | None = Field(None, description="Surface scan of the face/head (PLY, OBJ, STL, VTP).")
+    cephalograms: Cephalograms = Field(default_factory=Cephalograms)
+    photos: Photos = Field(default_factory=Photos)
+    landmarks: Path | None = Field(
+        None, description="User landmarks (3D Slicer .mrk.json or CSV) overriding automatic ones, per landmark."
+    )
+
+    def present(self) -> dict[str, Path]:
+        """Input artefact name (without ``input.``) -> path, for the inputs given."""
+        out: dict[str, Path] = {}
+        for name, p in (
+            ("ct", self.ct),
+            ("scan", self.scan),
+            ("ceph_lateral", self.cephalograms.lateral),
+            ("ceph_pa", self.cephalograms.pa),
+            ("photo_frontal", self.photos.frontal),
+            ("photo_profile", self.photos.profile),
+            ("landmarks", self.landmarks),
+        ):
+            if p is not None:
+                out[name] = p
+        return out
+
+
+# -------------------------------------------------------------------- simulate
+
+Vec3 = tuple[float, float, float]
+Fraction = Annotated[float, Field(ge=0.0, le=1.0)]
+EXPRESSION_PRESETS = ("smile", "anger", "sadness", "surprise")
+
+
+class Jaw(Strict):
+    """Mandible motion in the head frame: rotation about the condylar axis and translation."""
+
+    opening_deg: float = Field(0.0, ge=-5.0, le=45.0, description="Rotation about the condylar axis (opening +).")
+    rotation_deg: Vec3 = Field((0.0, 0.0, 0.0), description="Extra rotation about head-frame x, y, z.")
+    translation_mm: Vec3 = Field((0.0, 0.0, 0.0), description="Translation along head-frame x, y, z.")
+
+
+class Expression(Strict):
+    """An expression to simulate: a preset and/or explicit muscle contraction rates."""
+
+    name: str | None = Field(None, description="Output folder suffix; defaults to the preset name.")
+    preset: Literal["smile", "anger", "sadness", "surprise"] | None = None
+    contractions: dict[str, Fraction] = Field(default_factory=dict, description="Muscle name -> C_r in 0..1.")
+    action_units: dict[str, Fraction] = Field(
+        default_factory=dict, description="FACS AU (e.g. AU12) -> intensity 0..1."
+    )
+    jaw: Jaw = Field(default_factory=Jaw)
+    duration_s: float = Field(2.0, gt=0, le=60)
+    fps: float = Field(30.0, gt=0, le=240)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _shorthand(cls, v: Any) -> Any:
+        # `expression: smile` is shorthand for `expression: {preset: smile}`
+        if isinstance(v, str):
+            return {"preset": v}
+        return v
+
+    @model_validator(mode="after")
+    def _something(self) -> Expression:
+        if self.preset is None and not self.contractions and not self.action_units and self.jaw == Jaw():
+            raise ValueError("give a preset, contractions, action_units or a jaw motion")
+        return self
+
+    def label(self) -> str:
+        return self.name or self.preset or "custom"
+
+
+class SegmentMove(Strict):
+    """A rigid move of one bone segment, in the head frame, about a pivot."""
+
+    segment: Literal["mandible", "mandible_distal", "chin", "maxilla"]
+    translation_mm: Vec3 = Field((0.0, 0.0, 0.0), description="x: left, y: posterior, z: superior (head frame).")
+    rotation_deg: Vec3 = (0.0, 0.0, 0.0)
+    pivot: Literal["condyles", "centroid", "incisors"] | Vec3 = "condyles"
+
+
+class Surgery(Strict):
+    """A surgical plan: named procedure with its moves, and the solver to predict the face."""
+
+    name: str = "plan"
+    procedure: Literal["mandibular_setback", "mandibular_advancement", "bsso", "genioplasty", "le_fort_1", "custom"] = (
+        "custom"
+    )
+    setback_mm: float | None = Field(None, description="Shorthand: move the mandible back by this much.")
+    moves: list[SegmentMove] = Field(default_factory=list)
+    solver: Literal["mass-spring", "fem"] = "fem"
+
+    @model_validator(mode="after")
+    def _has_move(self) -> Surgery:
+        if self.setback_mm is None and not self.moves:
+            raise ValueError("give setback_mm or at least one entry in moves")
+        return self
+
+
+class Simulate(Strict):
+    """What to simulate on the built model (run by later stages)."""
+
+    expression: Expression | None = None
+    surgery: Surgery | None = None
+
+
+class Cache(Strict):
+    """The content-addressed stage cache."""
+
+    enabled: bool = True
+    dir: Path | None = Field(None, description="Default: $HEADMODEL_CACHE or ~/.cache/headmodel.")
+
+
+class RunConfigBase(Strict):
+    """A headmodel run."""
+
+    inputs: Inputs = Field(default_factory=Inputs)
+    output: Path = Field(
+        Path("runs/run"),
+        description="Run folder, replaced atomically when the run succeeds; default runs/<run-file name> "
+        "under the current directory.",
+    )
+    route: Literal["auto", "ct", "scan_ceph", "ceph_photo", "photos"] = Field(
+        "auto", description="`auto` picks the most accurate route the inputs allow."
+    )
+    simulate: Simulate = Field(default_factory=Simulate)
+    cache: Cache = Field(default_factory=Cache)
+
+
+# The concrete model adds `stages` from the registry.
+RunConfig = RunConfigBase
+
+
+@functools.cache
+def run_config_model() -> type[RunConfigBase]:
+    """The run-file model with a ``stages`` section built from the registry."""
+    from pipeline.stage import load_stages
+
+    specs = load_stages()
+    fields: dict[str, Any] = {
+        name: (spec.params, Field(default_factory=spec.params, description=spec.summary))
+        for name, spec in sorted(specs.items())
+    }
+    stages_model = create_model("Stages", __config__=ConfigDict(extra="forbid"), **fields)  # type: ignore[call-overload]
+    stages_model.__doc__ = "Per-stage parameters: stages.<stage>.<param>."
+    return create_model(  # type: ignore[call-overload, no-any-return]
+        "RunConfig",
+        __base__=RunConfigBase,
+        stages=(stages_model, Field(default_factory=stages_model)),
+    )
+
+
+# ---------------------------------------------------------------- error text
+
+
+def _short_message(err: dict[str, Any]) -> str:
+    t = err["type"]
+    ctx = err.get("ctx") or {}
+    inp = err.get("input")
+    if t == "greater_than":
+        return f"must be > {ctx['gt']}"
+    if t == "greater_than_equal":
+        return f"must be >= {ctx['ge']}"
+    if t == "less_than":
+        return f"must be < {ctx['lt']}"
+    if t == "less_than_equal":
+        return f"must be <= {ctx['le']}"
+    if t == "missing":
+        return "required key is missing"
+    if t == "literal_error":
+        return f"must be one of {ctx.get('expected')} (got {inp!r})"
+    if t in ("int_parsing", "int_type", "int_from_float"):
+        return f"must be an integer (got {inp!r})"
+    if t in ("float_parsing", "float_type"):
+        return f"must be a number (got {inp!r})"
+    if t in ("bool_parsing", "bool_type"):
+        return f"must be true or false (got {inp!r})"
+    if t == "model_type" or t == "dict_type":
+        return f"must be a mapping of keys (got {type(inp).__name__})"
+    if t == "value_error":
+        return str(ctx.get("error", err["msg"]))
+    msg = err["msg"]
+    return msg[0].lower() + msg[1:] if msg else t
+
+
+def _model_at(model: type[BaseModel] | None, loc: tuple[Any, ...]) -> type[BaseModel] | None:
+    """The pydantic model class that owns the last key of ``loc``."""
+    cur: Any = model
+    for key in loc[:-1]:
+        if cur is None or not (isinstance(cur, type) and issubclass(cur, BaseModel)):
+            return None
+        f = cur.model_fields.get(str(key))
+        if f is None:
+            return None
+        cur = _submodel(f.annotation)
+    return cur if isinstance(cur, type) and issubclass(cur, BaseModel) else None
+
+
+def problems_from_validation(
+    exc: ValidationError, prefix: str = "", model: type[BaseModel] | None = None
+) -> list[ConfigProblem]:
+    """Turn a pydantic ``ValidationError`` into dotted-path problems."""
+    out = []
+    for err in exc.errors():
+        # drop pydantic's union/function tags ("function-after[...]", "Expression") from the path
+        loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and ("[" in p or p[:1].isupper())))
+        path = ".".join(str(p) for p in ((prefix,) if prefix else ()) + loc)
+        msg = _short_message(err)
+        if err["type"] == "extra_forbidden":
+            owner = _model_at(model, loc)
+            msg = "unknown key"
+            if owner is not None:
+                near = difflib.get_close_matches(str(loc[-1]), list(owner.model_fields), n=1)
+                if near:
+                    msg += f" (did you mean '{near[0]}'?)"
+                else:
+                    msg += f" (allowed: {', '.join(owner.model_fields)})"
+        out.append(ConfigProblem(path, msg))
+    return out
+
+
+# ------------------------------------------------------------- path handling
+
+
+def _unwrap(ann: Any) -> list[Any]:
+    origin = typing.get_origin(ann)
+    if origin in (Union, types.UnionType):
+        return [a for a in typing.get_args(ann) if a is not type(None)]
+    if origin is Annotated:
+        return _unwrap(typing.get_args(ann)[0])
+    return [ann]
+
+
+def _submodel(ann: Any) -> type[BaseModel] | None:
+    for a in _unwrap(ann):
+        if isinstance(a, type) and issubclass(a, BaseModel):
+            return a
+    return None
+
+
+def _is_path(ann: Any) -> bool:
+    return any(a is Path for a in _unwrap(ann))
+
+
+def _resolve_paths(data: Any, model: type[BaseModel], base: Path) -> Any:
+    """Make relative path values absolute against ``base``, for path-typed fields only."""
+    if not isinstance(data, dict):
+        return data
+    out = dict(data)
+    for key, value in data.items():
+        f = model.model_fields.get(key)
+        if f is None or value is None:
+            continue
+        if _is_path(f.annotation) and isinstance(value, str | Path):
+            p = Path(os.path.expanduser(str(value)))
+            out[key] = os.path.abspath(p if p.is_absolute() else (base / p))
+        else:
+            sub = _submodel(f.annotation)
+            if sub is not None:
+                out[key] = _resolve_paths(value, sub, base)
+    return out
+
+
+def _field_at(model: type[BaseModel], keys: list[str]) -> Any:
+    cur: type[BaseModel] | None = model
+    ann: Any = None
+    for k in keys:
+        if cur is None:
+            return None
+        f = cur.model_fields.get(k)
+        if f is None:
+            return None
+        ann = f.annotation
+        cur = _submodel(ann)
+    return ann
+
+
+def parse_overrides(overrides: list[str]) -> list[tuple[list[str], Any, str]]:
+    """Parse ``key.path=value`` strings; values are YAML scalars/lists (``5``, ``true``, ``[a, b]``)."""
+    out = []
+    problems = []
+    for item in overrides:
+        if "=" not in item:
+            problems.append(ConfigProblem(item, "override must be KEY=VALUE, e.g. stages.decimate.target_faces=20000"))
+            continue
+        key, raw = item.split("=", 1)
+        keys = [k for k in key.strip().split(".") if k]
+        if not keys:
+            problems.append(ConfigProblem(item, "empty key"))
+            continue
+        try:
+            value = yaml.safe_load(raw) if raw.strip() else None
+        except yaml.YAMLError:
+            value = raw
+        out.append((keys, value, raw))
+    if problems:
+        raise ConfigError(problems, source="--set")
+    return out
+
+
+def _apply_override(data: dict[str, Any], keys: list[str], value: Any, model: type[BaseModel]) -> None:
+    ann = _field_at(model, keys)
+    if ann is not None and _is_path(ann) and isinstance(value, str | int | float):
+        p = Path(os.path.expanduser(str(value)))
+        value = os.path.abspath(p if p.is_absolute() else (Path.cwd() / p))
+    cur = data
+    for i, k in enumerate(keys[:-1]):
+        nxt = cur.get(k)
+        if not isinstance(nxt, dict):
+            # a string shorthand being refined: `expression: smile`, then
+            # --set simulate.expression.fps=10 keeps the preset
+            shorthand = isinstance(nxt, str) and i == len(keys) - 2
+            nxt = {"preset": nxt} if shorthand else {}
+            cur[k] = nxt
+        cur = nxt
+    cur[keys[-1]] = value
+
+
+def validate_run_dict(
+    data: Any, *, base_dir: Path, overrides: list[str] = (), source: str | None = None
+) -> RunConfigBase:  # type: ignore[assignment]
+    """Validate a run-file mapping (paths relative to ``base_dir``) plus CLI overrides."""
+    model = run_config_model()
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(
+            [ConfigProblem("", f"the run file must be a mapping of keys, not {type(data).__name__}")], source
+        )
+    data = _resolve_paths(data, model, base_dir)
+    if "output" not in data and source is not None:
+        # no output in the file: runs/<run-file name> under the current directory
+        data["output"] = os.path.abspath(Path("runs") / Path(source).stem)
+    for keys, value, _raw in parse_overrides(list(overrides)):
+        _apply_override(data, keys, value, model)
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(problems_from_validation(exc, model=model), source) from None
+
+
+def load_run_file(path: str | Path, overrides: list[str] = ()) -> RunConfigBase:  # type: ignore[assignment]
+    """Read and validate a YAML run file.
+
+    Raises
+    ------
+    ConfigError : the file is missing, not YAML, or has invalid keys (all listed).
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(
+            [ConfigProblem("", f"run file not found: {p} (give the path to a .yaml run file, e.g. configs/ct.yaml)")],
+            source=p,
+        )
+    try:
+        text = p.read_text(encoding="utf-8")
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise ConfigError([ConfigProblem("", f"not valid YAML: {where}{problem}")], source=p) from None
+    except UnicodeDecodeError:
+        raise ConfigError([ConfigProblem("", "not a text file (expected UTF-8 YAML)")], source=p) from None
+    return validate_run_dict(data, base_dir=p.resolve().parent, overrides=overrides, source=str(p))
+
+
+def run_schema() -> dict[str, Any]:
+    """The JSON schema of the run file, for editors (yaml-language-server)."""
+    schema = run_config_model().model_json_schema()
+    schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+    schema["title"] = "headmodel run file"
+    return schema

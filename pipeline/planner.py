@@ -1,0 +1,351 @@
+"""Choose a producer for every artefact a run needs, from the inputs present.
+
+Artefacts have ranked producers (``StageSpec.rank``, lower is more accurate).
+For the artefacts a run needs, the planner picks the most accurate producer
+whose inputs exist and whose backend is available, recursively, and records
+every rejected producer with its reason. Producers that define a route
+(``StageSpec.route``, e.g. the CT skin extractor) tie the plan to one of the
+routes of PAPER.md §1 / DESIGN.md; shared stages (``route=None``) serve all.
+
+Routes are tried from most to least accurate (or only the one the run file
+forces); the first that resolves is the plan. Each route's row in the table
+says what it needs, what is missing and why it was or was not chosen.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pipeline.config import RunConfigBase
+from pipeline.errors import PlanError
+from pipeline.stage import Params, StageSpec, load_stages
+
+__all__ = ["ROUTES", "Plan", "Route", "Step", "make_plan", "run_targets"]
+
+
+@dataclass(frozen=True)
+class Route:
+    """One row of the paper's Table 1."""
+
+    name: str
+    title: str
+    needs: tuple[str, ...]
+    optional: tuple[str, ...]
+    accuracy_class: str
+    skin_from: str
+    skull_from: str
+
+
+# Most accurate first (PAPER.md §1, DESIGN.md "Adaptive route selection").
+ROUTES: tuple[Route, ...] = (
+    Route("ct", "3D CT", ("ct",), ("landmarks",), "high", "CT surface", "CT surface"),
+    Route(
+        "scan_ceph",
+        "surface scan + cephalograms",
+        ("scan", "ceph_lateral"),
+        ("ceph_pa", "photo_frontal", "landmarks"),
+        "medium-high",
+        "scan surface",
+        "template fitted to 3D ceph landmarks",
+    ),
+    Route(
+        "ceph_photo",
+        "cephalograms + frontal photo",
+        ("ceph_lateral", "photo_frontal"),
+        ("ceph_pa", "landmarks"),
+        "medium",
+        "template fitted to ceph soft profile + photo points",
+        "template fitted to 3D ceph landmarks",
+    ),
+    Route(
+        "photos",
+        "frontal + profile photos",
+        ("photo_frontal", "photo_profile"),
+        ("landmarks",),
+        "low",
+        "template fitted to photo points",
+        "template placed by soft-tissue depths",
+    ),
+)
+
+INPUT_LABELS = {
+    "ct": "inputs.ct",
+    "scan": "inputs.scan",
+    "ceph_lateral": "inputs.cephalograms.lateral",
+    "ceph_pa": "inputs.cephalograms.pa",
+    "photo_frontal": "inputs.photos.frontal",
+    "photo_profile": "inputs.photos.profile",
+    "landmarks": "inputs.landmarks",
+}
+
+
+def route_by_name(name: str) -> Route:
+    for r in ROUTES:
+        if r.name == name:
+            return r
+    raise KeyError(name)
+
+
+@dataclass(frozen=True)
+class Step:
+    """One stage to run: which backend, which artefact feeds each argument."""
+
+    stage: str
+    backend: str | None
+    inputs: dict[str, str | None]
+    outputs: tuple[str, ...]
+    params: Params
+    sink: bool = False
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "stage": self.stage,
+            "backend": self.backend,
+            "inputs": self.inputs,
+            "outputs": list(self.outputs),
+            "params": self.params.model_dump(mode="json"),
+            "sink": self.sink,
+        }
+
+
+@dataclass(frozen=True)
+class Rejection:
+    artifact: str
+    stage: str
+    reason: str
+
+
+@dataclass
+class RouteRow:
+    route: Route
+    missing: list[str]
+    status: str
+    reason: str = ""
+
+
+@dataclass
+class Plan:
+    route: Route
+    steps: list[Step]
+    inputs: dict[str, Path]
+    targets: list[str]
+    rejected: list[Rejection] = field(default_factory=list)
+    table: list[RouteRow] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "route": self.route.name,
+            "route_title": self.route.title,
+            "accuracy_class": self.route.accuracy_class,
+            "targets": self.targets,
+            "inputs": {k: str(v) for k, v in self.inputs.items()},
+            "steps": [s.to_dict() for s in self.steps],
+            "rejected": [vars(r) for r in self.rejected],
+            "routes": [
+                {
+                    "route": row.route.name,
+                    "needs": [INPUT_LABELS[n] for n in row.route.needs],
+                    "missing": [INPUT_LABELS[n] for n in row.missing],
+                    "status": row.status,
+                    "reason": row.reason,
+                }
+                for row in self.table
+            ],
+        }
+
+    def format(self) -> str:
+        lines = [
+            f"Route: {self.route.name} ({self.route.title}), accuracy class {self.route.accuracy_class}",
+            f"  skin from {self.route.skin_from}; skull from {self.route.skull_from}",
+            "",
+            "Steps:",
+        ]
+        for i, s in enumerate(self.steps, 1):
+            via = f" [{s.backend}]" if s.backend else ""
+            ins = ", ".join(v for v in s.inputs.values() if v) or "-"
+            lines.append(f"  {i:2d}. {s.stage}{via}: {ins} -> {', '.join(s.outputs)}")
+        lines += ["", format_route_table(self.table)]
+        if self.rejected:
+            lines += ["", "Rejected producers:"]
+            lines += [f"  - {r.stage} for '{r.artifact}': {r.reason}" for r in self.rejected]
+        return "\n".join(lines)
+
+
+def format_route_table(rows: list[RouteRow]) -> str:
+    head = ("route", "accuracy", "needs", "missing", "status")
+    body = [
+        (
+            r.route.name,
+            r.route.accuracy_class,
+            " + ".join(INPUT_LABELS[n] for n in r.route.needs),
+            ", ".join(INPUT_LABELS[n] for n in r.missing) or "-",
+            r.status + (f": {r.reason}" if r.reason else ""),
+        )
+        for r in rows
+    ]
+    widths = [max(len(x) for x in col) for col in zip(head, *body, strict=False)]
+    fmt = "  ".join(f"{{:<{w}}}" for w in widths[:-1]) + "  {}"
+    out = ["Routes (most accurate first):", "  " + fmt.format(*head)]
+    out += ["  " + fmt.format(*row) for row in body]
+    return "\n".join(out)
+
+
+def run_targets(config: RunConfigBase) -> list[str]:
+    """The artefacts a run must produce, from its config."""
+    targets = ["written.model", "written.exports"]
+    if config.simulate.expression is not None:
+        targets.append("written.expression")
+    if config.simulate.surgery is not None:
+        targets.append("written.surgery")
+    return targets
+
+
+class _Resolver:
+    def __init__(self, specs: dict[str, StageSpec], route: Route, present: set[str], config: RunConfigBase):
+        self.specs = specs
+        self.route = route
+        self.present = present
+        self.config = config
+        self.chosen: dict[str, tuple[StageSpec, str | None] | None] = {}
+        self.failed: dict[str, str] = {}
+        self.rejected: list[Rejection] = []
+        self._busy: set[str] = set()
+
+    def params_of(self, spec: StageSpec) -> Params:
+        return getattr(self.config.stages, spec.name)  # type: ignore[attr-defined, no-any-return]
+
+    def pick_backend(self, spec: StageSpec) -> tuple[str | None, str | None]:
+        """(backend, None) or (None, reason)."""
+        if not spec.backends:
+            return None, None
+        wanted = getattr(self.params_of(spec), "backend", "auto")
+        if wanted != "auto":
+            b = spec.backend(wanted)
+            why = b.unavailable_reason()
+            return (None, f"backend '{wanted}' unavailable: {why}") if why else (wanted, None)
+        reasons = []
+        for b in spec.backends:
+            why = b.unavailable_reason()
+            if why is None:
+                return b.name, None
+            reasons.append(f"{b.name}: {why}")
+        return None, "no backend available (" + "; ".join(reasons) + ")"
+
+    def resolve(self, art: str) -> bool:
+        if art in self.chosen:
+            return True
+        if art in self.failed:
+            return False
+        if art.startswith("plan."):  # supplied by the runner (e.g. plan.route)
+            self.chosen[art] = None
+            return True
+        if art.startswith("input."):
+            name = art[len("input.") :]
+            if name in self.present:
+                self.chosen[art] = None
+                return True
+            self.failed[art] = f"{INPUT_LABELS.get(name, art)} not given"
+            return False
+        if art in self._busy:
+            self.failed[art] = "circular dependency"
+            return False
+        self._busy.add(art)
+        producers = sorted(
+            (s for s in self.specs.values() if art in s.produces and s.route in (None, self.route.name)),
+            key=lambda s: (s.rank, s.name),
+        )
+        ok = False
+        reasons = []
+        for spec in producers:
+            backend, why = self.pick_backend(spec)
+            if why is None:
+                for _arg, need, optional in spec.consumed_artifacts():
+                    if not self.resolve(need) and not optional:
+                        # keep the root cause, not the whole chain of stages above it
+                        why = self.failed.get(need, f"'{need}' unavailable")
+                        break
+            if why is None:
+                for a in spec.produces:
+                    self.chosen.setdefault(a, (spec, backend))
+                ok = True
+                break
+            self.rejected.append(Rejection(art, spec.name, why))
+            reasons.append(f"{spec.name}: {why}")
+        self._busy.discard(art)
+        if not ok:
+            if not producers:
+                self.failed[art] = f"no stage makes '{art}' for the {self.route.name} route in this version"
+            else:
+                self.failed[art] = "; ".join(dict.fromkeys(r.split(": ", 1)[1] for r in reasons))
+        return ok
+
+    def steps(self, targets: list[str]) -> list[Step]:
+        order: list[Step] = []
+        seen: set[str] = set()
+
+        def visit(art: str) -> None:
+            entry = self.chosen.get(art)
+            if entry is None:
+                return
+            spec, backend = entry
+            if spec.name in seen:
+                return
+            seen.add(spec.name)
+            inputs: dict[str, str | None] = {}
+            for arg, need, _opt in spec.consumed_artifacts():
+                visit(need)
+                inputs[arg] = need if need in self.chosen else None
+            order.append(Step(spec.name, backend, inputs, spec.produces, self.params_of(spec), spec.sink))
+
+        for t in targets:
+            visit(t)
+        return order
+
+
+def make_plan(config: RunConfigBase) -> Plan:
+    """Plan a run: the route, the ordered steps, the rejected producers, the route table.
+
+    Raises
+    ------
+    PlanError : no route (or not the forced one) can be built; the message
+        carries the table of what each route lacks.
+    """
+    specs = load_stages()
+    present_paths = config.inputs.present()
+    present = set(present_paths)
+    targets = run_targets(config)
+    rows: list[RouteRow] = []
+    chosen: tuple[Route, _Resolver] | None = None
+    for route in ROUTES:
+        missing = [n for n in route.needs if n not in present]
+        forced_out = config.route != "auto" and config.route != route.name
+        if missing:
+            rows.append(RouteRow(route, missing, "lacks input"))
+            continue
+        res = _Resolver(specs, route, present, config)
+        failed = [t for t in targets if not res.resolve(t)]
+        if failed:
+            why = "; ".join(dict.fromkeys(res.failed[t] for t in failed))
+            rows.append(RouteRow(route, [], "not possible", why))
+            continue
+        if forced_out:
+            rows.append(RouteRow(route, [], "possible", f"not chosen: run file forces route '{config.route}'"))
+        elif chosen is None:
+            chosen = (route, res)
+            rows.append(RouteRow(route, [], "CHOSEN"))
+        else:
+            rows.append(RouteRow(route, [], "possible", f"not chosen: '{chosen[0].name}' is more accurate"))
+    if chosen is None:
+        table = format_route_table(rows)
+        if config.route != "auto":
+            summary = f"the forced route '{config.route}' cannot be built from the inputs given."
+        elif not present:
+            summary = "the run file gives no inputs; add at least one route's inputs (see table)."
+        else:
+            summary = "no route can be built from the inputs given; each route lacks what the table says."
+        raise PlanError(summary, table)
+    route, res = chosen
+    steps = res.steps(targets)
+    return Plan(route, steps, {k: v for k, v in present_paths.items()}, targets, res.rejected, rows)

@@ -1,0 +1,90 @@
+"""Progress reporting for runs: a spinner on a terminal, plain lines otherwise,
+nothing with ``--quiet``, JSON lines with ``--json``.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+import time
+from typing import Any, Literal, TextIO
+
+__all__ = ["Progress"]
+
+Mode = Literal["auto", "tty", "plain", "quiet", "json"]
+_FRAMES = "⠋⠙⠹⠸⠼⠴⠦⠧⠇⠏"
+
+
+class Progress:
+    """Receives run events and shows them.
+
+    Parameters
+    ----------
+    mode : ``auto`` picks ``tty`` when ``stream`` is a terminal, else ``plain``.
+    stream : where human-readable progress goes (stderr by default, so that
+        ``--json`` output on stdout stays machine-readable).
+    """
+
+    def __init__(self, mode: Mode = "auto", stream: TextIO | None = None, json_stream: TextIO | None = None):
+        self.stream = stream or sys.stderr
+        self.json_stream = json_stream or sys.stdout
+        if mode == "auto":
+            mode = "tty" if getattr(self.stream, "isatty", lambda: False)() else "plain"
+        self.mode = mode
+        self._spin: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._label = ""
+        self._t0 = 0.0
+
+    def _emit_json(self, event: str, **data: Any) -> None:
+        self.json_stream.write(json.dumps({"event": event, **data}, default=str) + "\n")
+        self.json_stream.flush()
+
+    def _print(self, text: str) -> None:
+        self.stream.write(text + "\n")
+        self.stream.flush()
+
+    def _spinner(self) -> None:
+        i = 0
+        while not self._stop.wait(0.1):
+            el = time.perf_counter() - self._t0
+            self.stream.write(f"\r{_FRAMES[i % len(_FRAMES)]} {self._label} {el:5.1f} s")
+            self.stream.flush()
+            i += 1
+
+    # ----------------------------------------------------------------- events
+    def planned(self, route: str, n_steps: int, output: str) -> None:
+        if self.mode == "json":
+            self._emit_json("planned", route=route, steps=n_steps, output=output)
+        elif self.mode != "quiet":
+            self._print(f"headmodel: route '{route}', {n_steps} steps -> {output}")
+
+    def stage_start(self, index: int, total: int, stage: str) -> None:
+        self._label = f"[{index}/{total}] {stage}"
+        self._t0 = time.perf_counter()
+        if self.mode == "json":
+            self._emit_json("stage_start", index=index, total=total, stage=stage)
+        elif self.mode == "tty":
+            self._stop.clear()
+            self._spin = threading.Thread(target=self._spinner, daemon=True)
+            self._spin.start()
+
+    def stage_end(self, index: int, total: int, stage: str, seconds: float, cached: bool, ok: bool = True) -> None:
+        if self._spin is not None:
+            self._stop.set()
+            self._spin.join()
+            self._spin = None
+            self.stream.write("\r\033[K")
+        how = "cached" if cached else f"{seconds:.2f} s"
+        if self.mode == "json":
+            self._emit_json("stage_end", index=index, total=total, stage=stage, seconds=seconds, cached=cached, ok=ok)
+        elif self.mode != "quiet":
+            mark = "ok" if ok else "FAILED"
+            self._print(f"[{index}/{total}] {stage:<22} {mark} ({how})")
+
+    def finished(self, output: str, seconds: float, ok: bool, message: str = "") -> None:
+        if self.mode == "json":
+            self._emit_json("finished", ok=ok, output=output, seconds=seconds, message=message)
+        elif self.mode != "quiet" and ok:  # failures are printed by the CLI as one paragraph
+            self._print(f"headmodel: done in {seconds:.1f} s -> {output}")

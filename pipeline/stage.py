@@ -1,0 +1,261 @@
+"""The stage contract and the registry.
+
+A stage is a plain typed function plus a declaration (:class:`StageSpec`):
+
+* it takes data objects and a ``Params`` model and returns data objects;
+* it does no file I/O unless it is an I/O stage (``sink=True`` stages write
+  into the run folder they are given; source stages read a run input);
+* the declaration names the stage, its version, the artefacts it consumes and
+  produces, its parameters and its backends with availability checks.
+
+Users call stage functions directly, SimpleITK style, with keyword
+parameters::
+
+    from stages.ct.decimate import decimate
+    small = decimate(surfaces, target_faces=5000)
+
+Unknown or invalid keywords raise :class:`~pipeline.errors.ConfigError`
+naming them. The runner calls the same functions.
+
+Artefact names are plain strings (``ct_volume``, ``labels``, ``surfaces``).
+Run inputs are artefacts too, named ``input.<name>`` (``input.ct``), present
+when the run file gives them. A consumed artefact ending in ``?`` is optional:
+the stage receives ``None`` when no producer can make it.
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib
+import inspect
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from importlib.metadata import entry_points
+from typing import Any, TypeVar
+
+from pydantic import BaseModel, ConfigDict, ValidationError
+
+from pipeline.errors import ConfigError
+
+__all__ = [
+    "Backend",
+    "Params",
+    "StageSpec",
+    "get_stage",
+    "load_stages",
+    "registry",
+    "stage",
+]
+
+log = logging.getLogger("headmodel.pipeline")
+
+
+class Params(BaseModel):
+    """Base of every stage's parameters: unknown keys are errors, values frozen.
+
+    Field names carry units (``bone_min_hu``, ``target_edge_mm``); each field
+    has a description, which ``headmodel schema`` and the docs show.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+
+def _always() -> str | None:
+    return None
+
+
+def _no_version() -> str:
+    return ""
+
+
+@dataclass(frozen=True)
+class Backend:
+    """One implementation of a stage.
+
+    Parameters
+    ----------
+    name : e.g. ``fast-simplification``, ``vtk``, ``pymeshlab``.
+    check : returns ``None`` when usable, else the reason it is not
+        (``"pymeshlab is not installed: pip install pymeshlab"``).
+    version : returns the library version, for provenance.
+    """
+
+    name: str
+    check: Callable[[], str | None] = _always
+    version: Callable[[], str] = _no_version
+
+    def unavailable_reason(self) -> str | None:
+        try:
+            return self.check()
+        except Exception as exc:  # a broken import is "unavailable", with why
+            return f"{type(exc).__name__}: {exc}"
+
+
+def module_backend(name: str, module: str, hint: str = "") -> Backend:
+    """A backend that is available when ``module`` imports; version from ``__version__``."""
+
+    def check() -> str | None:
+        try:
+            importlib.import_module(module)
+        except ImportError as exc:
+            return f"{module} cannot be imported ({exc}){'; ' + hint if hint else ''}"
+        return None
+
+    def version() -> str:
+        try:
+            from importlib.metadata import version as v
+
+            return v(name)
+        except Exception:
+            mod = importlib.import_module(module)
+            return str(getattr(mod, "__version__", ""))
+
+    return Backend(name, check, version)
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """The declaration of a stage (see module docstring)."""
+
+    name: str
+    version: str
+    func: Callable[..., Any]
+    params: type[Params]
+    consumes: dict[str, str]
+    produces: tuple[str, ...]
+    backends: tuple[Backend, ...] = ()
+    rank: int = 0
+    route: str | None = None
+    sink: bool = False
+    domain: str = ""
+    summary: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def consumed_artifacts(self) -> list[tuple[str, str, bool]]:
+        """(argument, artefact, optional) triples."""
+        out = []
+        for arg, art in self.consumes.items():
+            opt = art.endswith("?")
+            out.append((arg, art.rstrip("?"), opt))
+        return out
+
+    def default_backend(self) -> str | None:
+        return self.backends[0].name if self.backends else None
+
+    def backend(self, name: str) -> Backend:
+        for b in self.backends:
+            if b.name == name:
+                return b
+        raise KeyError(name)
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "version": self.version,
+            "domain": self.domain,
+            "summary": self.summary,
+            "consumes": dict(self.consumes),
+            "produces": list(self.produces),
+            "backends": [b.name for b in self.backends],
+            "rank": self.rank,
+            "route": self.route,
+            "sink": self.sink,
+        }
+
+
+registry: dict[str, StageSpec] = {}
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def params_from_kwargs(spec: StageSpec, params: Params | None, kwargs: dict[str, Any]) -> Params:
+    """Build a stage's Params from an instance and/or keywords, with clear errors."""
+    base = params.model_dump() if params is not None else {}
+    base.update(kwargs)
+    try:
+        return spec.params.model_validate(base)
+    except ValidationError as exc:
+        from pipeline.config import problems_from_validation
+
+        raise ConfigError(problems_from_validation(exc, prefix=f"{spec.name}", model=spec.params)) from None
+
+
+def stage(
+    *,
+    name: str,
+    version: str,
+    params: type[Params],
+    consumes: dict[str, str],
+    produces: tuple[str, ...] | list[str],
+    backends: tuple[Backend, ...] | list[Backend] = (),
+    rank: int = 0,
+    route: str | None = None,
+    sink: bool = False,
+) -> Callable[[F], F]:
+    """Declare and register a stage function.
+
+    The decorated function keeps its signature; in addition it accepts its
+    parameters as keywords (``decimate(surfaces, target_faces=5000)``).
+    """
+
+    def deco(func: F) -> F:
+        sig = inspect.signature(func)
+        own = set(sig.parameters)
+        missing = [a for a in consumes if a not in own]
+        if missing or "params" not in own:
+            raise TypeError(f"stage '{name}': function must take {missing or ''} and 'params'")
+        module = func.__module__
+        domain = module.split(".")[1] if module.startswith("stages.") and module.count(".") >= 1 else ""
+        doc = inspect.getdoc(func) or ""
+        spec = StageSpec(
+            name=name,
+            version=version,
+            func=func,
+            params=params,
+            consumes=dict(consumes),
+            produces=tuple(produces),
+            backends=tuple(backends),
+            rank=rank,
+            route=route,
+            sink=sink,
+            domain=domain,
+            summary=doc.splitlines()[0] if doc else "",
+        )
+
+        @functools.wraps(func)
+        def wrapper(*args: Any, params: Params | None = None, **kwargs: Any) -> Any:
+            extra = {k: kwargs.pop(k) for k in list(kwargs) if k not in own}
+            if extra or params is None or not isinstance(params, spec.params):
+                params = params_from_kwargs(spec, params, extra)
+            return func(*args, params=params, **kwargs)
+
+        wrapper.spec = spec  # type: ignore[attr-defined]
+        if name in registry and registry[name].func.__module__ != module:
+            raise ValueError(f"stage name '{name}' registered twice ({registry[name].func.__module__}, {module})")
+        registry[name] = spec
+        return wrapper  # type: ignore[return-value]
+
+    return deco
+
+
+_loaded = False
+
+
+def load_stages() -> dict[str, StageSpec]:
+    """Import the built-in stages and any plugins (entry point group ``headmodel.stages``)."""
+    global _loaded
+    if not _loaded:
+        importlib.import_module("stages")
+        for ep in entry_points(group="headmodel.stages"):
+            try:
+                ep.load()
+            except Exception as exc:  # a broken plugin must not break the tool
+                log.warning("stage plugin %s failed to load: %s", ep.name, exc)
+        _loaded = True
+    return registry
+
+
+def get_stage(name: str) -> StageSpec:
+    load_stages()
+    return registry[name]

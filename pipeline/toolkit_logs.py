@@ -1,0 +1,113 @@
+"""Route VTK and ITK messages into Python logging, and turn VTK errors into exceptions.
+
+VTK and ITK report many problems only by printing to stderr (a missing DICOM
+slice, a filter that failed on empty input). Here both are redirected into the
+``headmodel.vtk`` and ``headmodel.itk`` loggers, so they land in the run's
+``log.txt`` and in the stage's provenance warnings, and :func:`vtk_errors_raise`
+turns VTK error events inside a block into a :class:`~pipeline.errors.ToolkitError`
+(as pyvista's ``VtkErrorCatcher`` does).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import threading
+from collections.abc import Iterator
+
+from pipeline.errors import ToolkitError
+
+__all__ = ["install_toolkit_log_routing", "vtk_errors_raise"]
+
+_vtk_log = logging.getLogger("headmodel.vtk")
+_itk_log = logging.getLogger("headmodel.itk")
+
+_installed = False
+_lock = threading.Lock()
+_keepalive: list[object] = []  # the toolkits hold raw pointers to these observers
+_error_sinks: list[list[str]] = []  # stacks of open vtk_errors_raise blocks
+
+
+def _clean(msg: str) -> str:
+    return " ".join(msg.split())
+
+
+class _VtkObserver:
+    def __init__(self, level: int):
+        self.CallDataType = "string0"  # tells VTK to pass the message text
+        self.level = level
+
+    def __call__(self, _obj: object, _event: str, message: str) -> None:
+        text = _clean(message)
+        _vtk_log.log(self.level, "%s", text)
+        if self.level >= logging.ERROR:
+            for sink in _error_sinks:
+                sink.append(text)
+
+
+def _install_vtk() -> None:
+    from vtkmodules.vtkCommonCore import vtkLogger, vtkOutputWindow, vtkStringOutputWindow
+
+    # loguru-based vtkLogger prints to stderr independently of the output window.
+    vtkLogger.SetStderrVerbosity(vtkLogger.VERBOSITY_OFF)
+    window = vtkStringOutputWindow()
+    vtkOutputWindow.SetInstance(window)
+    err = _VtkObserver(logging.ERROR)
+    warn = _VtkObserver(logging.WARNING)
+    window.AddObserver("ErrorEvent", err)
+    window.AddObserver("WarningEvent", warn)
+    _keepalive.extend([window, err, warn])
+
+
+def _install_itk() -> None:
+    import SimpleITK as sitk
+
+    class _ItkLogger(sitk.LoggerBase):
+        def DisplayText(self, t: str) -> None:  # noqa: N802 (ITK API name)
+            _itk_log.info("%s", _clean(t))
+
+        def DisplayErrorText(self, t: str) -> None:  # noqa: N802
+            _itk_log.error("%s", _clean(t))
+
+        def DisplayWarningText(self, t: str) -> None:  # noqa: N802
+            _itk_log.warning("%s", _clean(t))
+
+        def DisplayGenericOutputText(self, t: str) -> None:  # noqa: N802
+            _itk_log.info("%s", _clean(t))
+
+        def DisplayDebugText(self, t: str) -> None:  # noqa: N802
+            _itk_log.debug("%s", _clean(t))
+
+    logger = _ItkLogger()
+    logger.SetAsGlobalITKLogger()
+    _keepalive.append(logger)
+
+
+def install_toolkit_log_routing() -> None:
+    """Redirect VTK and ITK output into Python logging (idempotent, process-wide)."""
+    global _installed
+    with _lock:
+        if _installed:
+            return
+        _install_vtk()
+        _install_itk()
+        _installed = True
+
+
+@contextlib.contextmanager
+def vtk_errors_raise(what: str = "VTK") -> Iterator[None]:
+    """Raise :class:`ToolkitError` if VTK reports an error inside the block.
+
+    Parameters
+    ----------
+    what : a short description of the operation, used in the message.
+    """
+    install_toolkit_log_routing()
+    sink: list[str] = []
+    _error_sinks.append(sink)
+    try:
+        yield
+    finally:
+        _error_sinks.remove(sink)
+    if sink:
+        raise ToolkitError(f"VTK ({what})", sink)

@@ -1,0 +1,1 @@
+"""The synthetic anatomical head phantom (generator) and the bundled default phantom."""

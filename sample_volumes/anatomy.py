@@ -1,0 +1,303 @@
+"""The anatomy of the synthetic head phantom, as signed distance functions.
+
+Frame: the **head frame** in LPS millimetres — x to the patient's left, y
+posterior, z superior — with the origin half-way between the porions and the
+Frankfort horizontal (porions, orbitale) at z = 0. The face looks toward −y.
+
+Dimensions are those of an average adult (head length ≈ 195 mm, breadth
+≈ 150 mm, nasion–menton ≈ 125 mm) and soft-tissue depths follow published
+facial tissue-depth tables for adults (e.g. nasion ≈ 6 mm, soft pogonion
+≈ 11 mm, mid-cheek ≈ 20 mm; Stephan & Simpson 2008; De Greef et al. 2006).
+They are plausible, not a particular person.
+
+Every part is its own solid: cranium (vault shell with diploe, orbits,
+nasal aperture, zygomatic arches, mastoids, glenoid fossae, foramen
+magnum), maxilla (with alveolar ridge, palate and maxillary sinuses), upper
+and lower tooth crowns, mandible (condyles in the fossae with a joint gap,
+coronoid processes, rami, gonial angles, body, chin), air cavities, and the
+skin, built as an offset of the bones by a smooth soft-tissue depth field plus
+nose, lips, eyes and neck.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from sample_volumes.sdf import (
+    SDF,
+    Ellipsoid,
+    HalfSpace,
+    Intersection,
+    Offset,
+    Ribbon,
+    RoundCone,
+    Shell,
+    Subtraction,
+    Union,
+)
+
+__all__ = ["Anatomy", "AnatomyShape", "build_anatomy"]
+
+
+@dataclass(frozen=True)
+class AnatomyShape:
+    """Shape parameters of the anatomy (sizes in mm, factors unitless)."""
+
+    scale: float = 1.0
+    width: float = 1.0
+    height: float = 1.0
+    depth: float = 1.0
+    prognathism_mm: float = 0.0
+    asymmetry_mm: float = 0.0
+    soft_tissue_scale: float = 1.0
+    joint_gap_mm: float = 2.0
+    cortical_mm: float = 1.8
+
+
+class Warped(SDF):
+    """A child seen through a smooth space warp ``p -> p + u(p)`` (small displacements)."""
+
+    def __init__(self, child: SDF, warp: Callable[[np.ndarray], np.ndarray], pad: float):
+        self.child, self.warp = child, warp
+        self.lo, self.hi = child.lo - pad, child.hi + pad
+
+    def _eval(self, p: np.ndarray, pad: float = 0.0) -> np.ndarray:
+        return self.child.eval_bounded(p - self.warp(p), pad)
+
+
+class Scaled(SDF):
+    """A child scaled by factors ``f`` (x, y, z) about the origin; distances scaled by min(f)."""
+
+    def __init__(self, child: SDF, f: np.ndarray):
+        self.child, self.f = child, np.asarray(f, float)
+        self.lo, self.hi = child.lo * self.f, child.hi * self.f
+
+    def _eval(self, p: np.ndarray, pad: float = 0.0) -> np.ndarray:
+        return self.child.eval_bounded(p / self.f, pad / float(self.f.min())) * float(self.f.min())
+
+
+def _mirror(x: float, *rest: float) -> list[tuple[float, ...]]:
+    return [(x, *rest), (-x, *rest)]
+
+
+def _arch(x_half: float, y_front: float, y_back: float, z: float, n: int = 13) -> np.ndarray:
+    """Points (n, 3) of a parabolic dental/mandibular arch from right (−x) to left (+x)."""
+    x = np.linspace(-x_half, x_half, n)
+    a = (y_back - y_front) / x_half**2
+    return np.stack([x, y_front + a * x**2, np.full(n, z)], axis=1)
+
+
+@dataclass
+class Anatomy:
+    """The phantom's parts as SDFs in the head frame, plus named construction points."""
+
+    parts: dict[str, SDF]
+    points: dict[str, np.ndarray]
+    shape: AnatomyShape
+
+    def sdf(self, part: str) -> SDF:
+        return self.parts[part]
+
+
+def _mandible_warp(shape: AnatomyShape) -> Callable[[np.ndarray], np.ndarray]:
+    """Prognathism and asymmetry: the mandibular body moves, the condyles stay in their fossae."""
+    progn = shape.prognathism_mm
+    asym = shape.asymmetry_mm
+
+    def warp(p: np.ndarray) -> np.ndarray:
+        # weight 0 at the ramus (y > -15), 1 in front of the molars (y < -45)
+        w = np.clip((-15.0 - p[:, 1]) / 30.0, 0.0, 1.0)
+        w = w * w * (3 - 2 * w)  # smoothstep
+        u = np.zeros_like(p)
+        u[:, 1] = -progn * w
+        u[:, 0] = asym * w
+        return u
+
+    return warp
+
+
+def build_anatomy(shape: AnatomyShape = AnatomyShape()) -> Anatomy:
+    """Build the parts of the phantom for a shape (see module docstring)."""
+    pts: dict[str, np.ndarray] = {}
+
+    # ---------------------------------------------------------------- cranium
+    vault_outer = Ellipsoid((0, 10, 32), (70, 91, 90))
+    vault = Shell(vault_outer, 6.5)
+    # the vault stops at the skull base, which is higher in front than behind
+    base_cut = HalfSpace((0, -0.25, -1), 22.0)  # keeps z > -22 - 0.25*y ... tilted plane
+    vault = Intersection(vault, base_cut, k=2)
+    base_plate = Ellipsoid((0, 12, -24), (58, 70, 9))
+    foramen = RoundCone((0, 32, -45), (0, 32, -5), 15)
+    frontal_face = Ellipsoid((0, -60, 18), (58, 26, 24))  # brow and orbital rims block
+    orbits = Union([Ellipsoid(c, (18, 24, 17)) for c in _mirror(33, -66, 12)])
+    nasal_bones = RoundCone((0, -86, 24), (0, -92, 2), 5, 4)
+    zygoma = Union([Ellipsoid(c, (12, 12, 11)) for c in _mirror(50, -52, -8)], k=3)
+    arches = Union([RoundCone((s * 50, -48, -6), (s * 58, -8, -2), 4.5) for s in (1, -1)])
+    temporal = Union([Ellipsoid(c, (13, 20, 15)) for c in _mirror(54, 2, -4)])
+    mastoid = Union([RoundCone((s * 52, 12, -4), (s * 50, 16, -26), 8, 6) for s in (1, -1)])
+    condyle_c = [np.array((s * 50.0, -12.0, -9.0)) for s in (1, -1)]
+    condyle_r = np.array((10.0, 5.0, 6.0))
+    g = shape.joint_gap_mm
+    fossae = Union([Ellipsoid(c + (0, 0, 1.0), condyle_r + g) for c in condyle_c])
+    ear_canals = Union([RoundCone((s * 44, 0, -4), (s * 80, 0, -4), 4.0) for s in (1, -1)])
+    cranium = Union([vault, base_plate, frontal_face, nasal_bones, zygoma, arches, temporal, mastoid], k=6)
+    # the inside of the vault above the skull base is the brain: nothing else may fill it
+    brain = Intersection(Ellipsoid((0, 10, 32), (70 - 6.5, 91 - 6.5, 90 - 6.5)), HalfSpace((0, -0.25, -1), 8.0), k=3)
+    cranium = Subtraction(cranium, brain, k=2)
+    cranium = Subtraction(cranium, Union([orbits, foramen, fossae, ear_canals]), k=1.5)
+    nasal_cavity = Union(
+        [
+            Ellipsoid((0, -62, -12), (13, 30, 22)),  # behind the piriform aperture
+            Ellipsoid((0, -86, -8), (10, 12, 16)),  # the aperture itself, open to the face
+        ],
+        k=4,
+    )
+    cranium = Subtraction(cranium, nasal_cavity, k=1.5)
+
+    # ---------------------------------------------------------------- maxilla
+    maxilla_block = Ellipsoid((0, -62, -28), (36, 24, 19))
+    upper_arch = _arch(26, -76, -36, -40)
+    alveolar_up = Union([RoundCone(upper_arch[i], upper_arch[i + 1], 7) for i in range(len(upper_arch) - 1)], k=3)
+    palate = Ellipsoid((0, -50, -40), (24, 28, 4))
+    maxilla = Union([maxilla_block, alveolar_up, palate], k=5)
+    sinuses = Union([Ellipsoid(c, (12, 14, 12)) for c in _mirror(20, -60, -22)])
+    # the maxilla lies below the orbits and in front of the skull base
+    maxilla = Intersection(maxilla, HalfSpace((0, 0, 1), -4.0), k=2)
+    maxilla = Subtraction(maxilla, Union([sinuses, nasal_cavity, orbits], k=0), k=1.5)
+    maxilla = Subtraction(maxilla, cranium, k=0)
+
+    # ---------------------------------------------------------------- teeth
+    occlusal_z = -52.0
+    crown_r = np.array((4.2, 4.0, 5.5))
+
+    def crowns(arch: np.ndarray, zc: float) -> SDF:
+        return Union([Ellipsoid((p[0], p[1], zc), crown_r) for p in arch])
+
+    up_teeth_arch = _arch(25, -78, -38, 0.0, n=14)
+    teeth_upper = crowns(up_teeth_arch, occlusal_z + crown_r[2])
+    low_teeth_arch = _arch(23, -75, -37, 0.0, n=14)
+    teeth_lower_raw = crowns(low_teeth_arch, occlusal_z - crown_r[2])
+    maxilla = Subtraction(maxilla, teeth_upper, k=0)
+
+    # ---------------------------------------------------------------- mandible
+    body_top = _arch(44, -73, 2, -58, n=15)
+    body_bot = _arch(46, -78, 2, -94, n=15)
+    body_bot[:, 2] += np.abs(body_bot[:, 0]) / 46.0 * 12.0  # lower border rises toward the angle
+    body = Ribbon(body_top, body_bot, 5.5)
+    chin = Ellipsoid((0, -79, -86), (14, 6, 9))
+    rami = []
+    for s in (1, -1):
+        top = np.array([(s * 46, -33, -12), (s * 49, -14, -14)])
+        bot = np.array([(s * 44, -30, -62), (s * 46, -2, -80)])
+        ramus = Ribbon(top, bot, 4.0)
+        notch = Ellipsoid((s * 48, -23, -6), (10, 7, 8))
+        rami.append(Subtraction(ramus, notch, k=2))
+    condyles = [Ellipsoid(c, condyle_r) for c in condyle_c]
+    necks = [RoundCone(c - (0, 0, 4), c + (0, -2, -20), 5, 6) for c in condyle_c]
+    mandible_raw = Union([body, chin, *rami, *condyles, *necks], k=4)
+    mandible_raw = Subtraction(mandible_raw, teeth_lower_raw, k=0)
+    warp = _mandible_warp(shape)
+    pad = abs(shape.prognathism_mm) + abs(shape.asymmetry_mm) + 1
+    mandible = Warped(mandible_raw, warp, pad)
+    teeth_lower = Warped(teeth_lower_raw, warp, pad)
+
+    # ---------------------------------------------------------------- cavities
+    airway = Union(
+        [
+            RoundCone((0, -36, -10), (0, -10, -22), 9),  # nasopharynx, behind the nasal cavity
+            RoundCone((0, -10, -22), (0, 6, -70), 8),  # oro- and laryngopharynx
+            RoundCone((0, 6, -70), (0, 12, -220), 8),  # down the neck
+        ],
+        k=4,
+    )
+    oral = Ellipsoid((0, -52, -55), (20, 22, 2.5))
+    air = Union([nasal_cavity, sinuses, airway], k=0)
+    air = Subtraction(Union([air, oral]), Union([cranium, maxilla, mandible, teeth_upper, teeth_lower]), k=0)
+
+    # ---------------------------------------------------------------- skin
+    bone_envelope = Union(
+        [
+            vault_outer,
+            frontal_face,
+            Ellipsoid((0, -60, -25), (40, 26, 22)),  # mid-face
+            Union([Ellipsoid(c, (12, 12, 11)) for c in _mirror(50, -52, -8)]),
+            Warped(Union([body, chin, *rami]), warp, pad),
+            Union([Ellipsoid(c, (12, 12, 12)) for c in _mirror(33, -62, 12)]),  # eyeballs
+        ],
+        k=10,
+    )
+    # soft-tissue depth: a base depth plus smooth local bumps (unnormalised
+    # Gaussians, so the field has no plateaus or ridges between anchors)
+    base_depth = 6.0
+    bumps = np.array(
+        [
+            # (x, y, z, extra depth mm over the base, radius mm)
+            (33, -74, 12, -2.5, 12),  # eyelids over the eyeballs (~3.5 mm)
+            (-33, -74, 12, -2.5, 12),
+            (50, -62, -8, 2.0, 14),  # over the zygoma (~8 mm)
+            (-50, -62, -8, 2.0, 14),
+            (40, -64, -36, 14.0, 20),  # mid-cheek (~20 mm)
+            (-40, -64, -36, 14.0, 20),
+            (0, -86, -40, 7.0, 12),  # upper lip (~13 mm)
+            (0, -84, -60, 6.0, 12),  # lower lip (~12 mm)
+            (0, -84, -86, 5.0, 12),  # pogonion (~11 mm)
+            (46, -4, -70, 8.0, 18),  # masseter over the ramus (~14 mm)
+            (-46, -4, -70, 8.0, 18),
+            (60, 0, 25, 3.0, 25),  # temporalis (~9 mm)
+            (-60, 0, 25, 3.0, 25),
+        ],
+        dtype=float,
+    )
+    bump_c, bump_a, bump_r2 = bumps[:, :3], bumps[:, 3], bumps[:, 4] ** 2
+    st = shape.soft_tissue_scale
+
+    def depth(p: np.ndarray) -> np.ndarray:
+        q = p - warp(p) * (p[:, 2:3] < -50)  # the chin's soft tissue follows the chin
+        d2 = ((q[:, None, :] - bump_c[None, :, :]) ** 2).sum(-1)
+        return st * (base_depth + (np.exp(-d2 / bump_r2) * bump_a).sum(1))
+
+    # the field peaks at a bump centre; 10 % margin for bumps that overlap off-centre
+    max_depth = 1.1 * float(depth(bump_c).max()) + 1.0
+    soft = Offset(bone_envelope, depth, max_thickness=max_depth)
+    nose = Union(
+        [
+            RoundCone((0, -96, 16), (0, -113, -10), 5.5, 8.0),  # dorsum
+            Ellipsoid((0, -110, -14), (11, 10, 9)),  # tip
+            Ellipsoid((14, -100, -22), (7, 9, 7)),  # alae
+            Ellipsoid((-14, -100, -22), (7, 9, 7)),
+            RoundCone((0, -108, -20), (0, -96, -28), 4.0),  # columella
+        ],
+        k=5,
+    )
+    nostrils = Union([Ellipsoid((s * 6.5, -104, -25), (3.5, 5.5, 3.0)) for s in (1, -1)])
+    nose = Subtraction(nose, nostrils, k=1)
+    lips = Union(
+        [
+            Ellipsoid((0, -91, -42), (25, 10, 9)),
+            Ellipsoid((0, -90, -55), (24, 10, 8)),
+        ],
+        k=4,
+    )
+    neck = RoundCone((0, 18, -70), (0, 28, -240), 56, 58)
+    skin = Union([soft, nose, lips, neck], k=8)
+    mouth_slit = Ellipsoid((0, -100, -48.5), (23, 9, 0.9))
+    skin = Subtraction(skin, mouth_slit, k=0.5)
+    skin = Subtraction(skin, Union([RoundCone((s * 60, 0, -4), (s * 90, 0, -4), 3.5) for s in (1, -1)]), k=1)
+
+    parts: dict[str, SDF] = {
+        "skin": skin,
+        "cranium": cranium,
+        "maxilla": maxilla,
+        "mandible": mandible,
+        "teeth_upper": teeth_upper,
+        "teeth_lower": teeth_lower,
+        "air_cavity": air,
+    }
+    f = shape.scale * np.array([shape.width, shape.depth, shape.height])
+    if not np.allclose(f, 1.0):
+        parts = {k: Scaled(v, f) for k, v in parts.items()}
+    pts["condyle_L"], pts["condyle_R"] = condyle_c[0] * f, condyle_c[1] * f
+    return Anatomy(parts=parts, points=pts, shape=shape)

@@ -1,0 +1,119 @@
+"""Write a CT volume as a standard DICOM series (CT Image Storage, one file per slice).
+
+HU are stored as signed 16-bit values with RescaleIntercept −1024 and slope 1,
+as most scanners do; geometry goes into ImagePositionPatient,
+ImageOrientationPatient, PixelSpacing and SliceThickness. UIDs are derived
+deterministically from the seed and name (``2.25.<hash>`` form), so the same
+phantom gives byte-identical files. No patient identifiers are written unless
+a test asks for fake ones (``identity``) to check that nothing leaks them.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import SimpleITK as sitk
+
+__all__ = ["write_ct_series"]
+
+CT_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.2"
+
+
+def write_ct_series(
+    image: sitk.Image,
+    folder: str | Path,
+    *,
+    seed: int = 0,
+    name: str = "phantom",
+    series_description: str = "headmodel phantom",
+    identity: dict[str, str] | None = None,
+    patient_position: str = "HFS",
+    intercept: float = -1024.0,
+    slope: float = 1.0,
+    kernel: str = "SYNTHETIC",
+    gantry_tilt_deg: float | None = None,
+    series_number: int = 1,
+    uid_salt: str = "",
+) -> list[Path]:
+    """Write ``image`` (int16 HU) as slices ``folder/slice_NNNN.dcm``; returns the paths.
+
+    Parameters
+    ----------
+    identity : fake patient tags (PatientName, PatientID, PatientBirthDate...)
+        for de-identification tests; default none.
+    """
+    import pydicom
+    from pydicom.dataset import Dataset, FileMetaDataset
+    from pydicom.uid import ExplicitVRLittleEndian, generate_uid
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    arr = sitk.GetArrayFromImage(image)  # (z, y, x)
+    spacing = image.GetSpacing()
+    direction = np.array(image.GetDirection()).reshape(3, 3)
+    origin = np.array(image.GetOrigin())
+    row_dir, col_dir, normal = direction[:, 0], direction[:, 1], direction[:, 2]
+    salt = [str(seed), name, uid_salt]
+    study = generate_uid(entropy_srcs=[*salt, "study"])
+    series = generate_uid(entropy_srcs=[*salt, "series", str(series_number)])
+    frame = generate_uid(entropy_srcs=[*salt, "frame"])
+    paths = []
+    stored = np.rint((arr.astype(np.float64) - intercept) / slope)
+    if stored.min() < -32768 or stored.max() > 32767:
+        raise ValueError("HU out of the int16 range for this rescale")
+    stored = stored.astype(np.int16)
+    for k in range(arr.shape[0]):
+        sop = generate_uid(entropy_srcs=[*salt, "sop", str(series_number), str(k)])
+        meta = FileMetaDataset()
+        meta.MediaStorageSOPClassUID = CT_IMAGE_STORAGE
+        meta.MediaStorageSOPInstanceUID = sop
+        meta.TransferSyntaxUID = ExplicitVRLittleEndian
+        meta.ImplementationClassUID = generate_uid(entropy_srcs=["headmodel"])
+        ds = Dataset()
+        ds.file_meta = meta
+        ds.SOPClassUID = CT_IMAGE_STORAGE
+        ds.SOPInstanceUID = sop
+        ds.StudyInstanceUID = study
+        ds.SeriesInstanceUID = series
+        ds.FrameOfReferenceUID = frame
+        ds.Modality = "CT"
+        ds.Manufacturer = "headmodel"
+        ds.ManufacturerModelName = "synthetic phantom"
+        ds.SeriesDescription = series_description
+        ds.SeriesNumber = series_number
+        ds.InstanceNumber = k + 1
+        ds.ImageType = ["DERIVED", "SECONDARY", "AXIAL"]
+        ds.PatientName = ""
+        ds.PatientID = ""
+        ds.PatientIdentityRemoved = "YES"
+        for tag, value in (identity or {}).items():
+            setattr(ds, tag, value)
+        ds.PatientPosition = patient_position
+        ds.BodyPartExamined = "HEAD"
+        ds.ConvolutionKernel = kernel
+        ds.SliceThickness = f"{spacing[2]:.4g}"
+        pos = origin + normal * spacing[2] * k
+        ds.ImagePositionPatient = [f"{v:.6g}" for v in pos]
+        ds.ImageOrientationPatient = [f"{v:.6g}" for v in (*row_dir, *col_dir)]
+        ds.PixelSpacing = [f"{spacing[1]:.6g}", f"{spacing[0]:.6g}"]
+        ds.SliceLocation = f"{pos @ normal:.6g}"
+        if gantry_tilt_deg is not None:
+            ds.GantryDetectorTilt = f"{gantry_tilt_deg:.4g}"
+        ds.Rows, ds.Columns = arr.shape[1], arr.shape[2]
+        ds.SamplesPerPixel = 1
+        ds.PhotometricInterpretation = "MONOCHROME2"
+        ds.BitsAllocated = 16
+        ds.BitsStored = 16
+        ds.HighBit = 15
+        ds.PixelRepresentation = 1
+        ds.RescaleIntercept = f"{intercept:.6g}"
+        ds.RescaleSlope = f"{slope:.6g}"
+        ds.RescaleType = "HU"
+        ds.WindowCenter = "40"
+        ds.WindowWidth = "400"
+        ds.PixelData = stored[k].tobytes()
+        p = folder / f"slice_{k:04d}.dcm"
+        pydicom.dcmwrite(p, ds, enforce_file_format=True)
+        paths.append(p)
+    return paths

@@ -1,0 +1,40 @@
+"""Named phantom variants (``headmodel phantom OUT --variant NAME``)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pipeline.errors import ConfigError, ConfigProblem
+from sample_volumes.phantom import PhantomParams
+
+__all__ = ["PRESETS", "preset_params"]
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # the bundled default: the "normal" head at a grid small enough for the README run and CI
+    "normal": {},
+    "prognathic": {"prognathism_mm": 7.0},
+    "retrognathic": {"prognathism_mm": -5.0},
+    "asymmetric": {"asymmetry_mm": 4.0},
+    "thick-slices": {"slice_mm": 5.0},
+    "scaled-up": {"scale": 1.1},
+    "scaled-down": {"scale": 0.9},
+    "thick-soft-tissue": {"soft_tissue_scale": 1.3},
+    "rotated": {"pose_deg": (4.0, -3.0, 5.0)},
+}
+
+
+def preset_params(name: str, seed: int = 0, **overrides: Any) -> PhantomParams:
+    """Parameters of a named preset, with overrides (raises ConfigError on unknown names/keys)."""
+    if name not in PRESETS:
+        raise ConfigError(
+            [ConfigProblem("--variant", f"unknown phantom variant '{name}' (known: {', '.join(PRESETS)})")]
+        )
+    data = {"name": name, "seed": seed, **PRESETS[name], **overrides}
+    from pydantic import ValidationError
+
+    from pipeline.config import problems_from_validation
+
+    try:
+        return PhantomParams.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(problems_from_validation(exc, prefix="phantom", model=PhantomParams)) from None

@@ -1,0 +1,10 @@
+"""headmodel's processing stages, grouped by domain.
+
+Importing this package registers every built-in stage with
+:data:`pipeline.stage.registry` (the engine loads it through
+:func:`pipeline.stage.load_stages`, never directly).
+"""
+
+from stages.ct import decimate, segment, surface  # noqa: F401
+from stages.io import dicom, model_files  # noqa: F401
+from stages.model import assemble  # noqa: F401

@@ -1,0 +1,179 @@
+"""Iso-surfaces of segmented CT tissues (VTK flying edges) and their smoothing.
+
+Sub-voxel accuracy from a label mask
+------------------------------------
+Contouring a binary mask gives a staircase half a voxel off; contouring raw
+HU gives sub-voxel boundaries but also every table, noise island and airway.
+So each tissue is contoured on the HU values *constrained by its mask*: inside
+the mask the value is raised to at least the threshold, outside it is lowered
+to below it, and the iso-value sits between. Where the mask follows the
+threshold (almost everywhere) the surface is exactly the HU iso-surface with
+its partial-volume interpolation; where clean-up changed the mask (filled
+airway, removed table) the surface follows the mask.
+
+The volume is padded with air so every surface is closed, also where the
+head leaves the field of view.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import SimpleITK as sitk
+from pydantic import Field
+from vtkmodules.util import numpy_support as ns
+from vtkmodules.vtkCommonDataModel import vtkImageData
+from vtkmodules.vtkFiltersCore import vtkFlyingEdges3D, vtkWindowedSincPolyDataFilter
+
+from pipeline.data import LabelMap, Mesh, Volume
+from pipeline.stage import Params, stage
+from pipeline.toolkit_logs import vtk_errors_raise
+from stages.mesh.topology import flip_faces, keep_large_pieces, signed_volume_mm3
+
+log = logging.getLogger("headmodel.stages.ct.surface")
+
+BONE_LABELS = ("bone", "cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower")
+
+
+def index_to_lps(image: sitk.Image, ijk: np.ndarray) -> np.ndarray:
+    """Continuous voxel indices (N, 3) in (x, y, z) order -> LPS mm (N, 3)."""
+    origin = np.array(image.GetOrigin())
+    spacing = np.array(image.GetSpacing())
+    direction = np.array(image.GetDirection()).reshape(3, 3)
+    return origin + (ijk * spacing) @ direction.T
+
+
+def isosurface(hu_zyx: np.ndarray, mask_zyx: np.ndarray, threshold: int, image: sitk.Image, name: str) -> Mesh:
+    """The threshold iso-surface of ``hu_zyx`` constrained to ``mask_zyx`` (see module docstring).
+
+    Parameters
+    ----------
+    hu_zyx : (z, y, x) int16 HU.
+    mask_zyx : (z, y, x) bool, the tissue.
+    threshold : HU; voxels of the tissue have at least this value.
+    image : SimpleITK image giving the geometry of the grid.
+    name : the surface's name.
+
+    Returns
+    -------
+    Mesh : closed, outward-oriented triangles in LPS mm.
+    """
+    lo = np.int16(threshold - 1)
+    s = np.full(tuple(n + 2 for n in hu_zyx.shape), -1024, dtype=np.int16)
+    inner = s[1:-1, 1:-1, 1:-1]
+    np.copyto(inner, hu_zyx)
+    np.maximum(inner, np.int16(threshold), out=inner, where=mask_zyx)
+    np.minimum(inner, lo, out=inner, where=~mask_zyx)
+    vimg = vtkImageData()
+    nz, ny, nx = s.shape
+    vimg.SetDimensions(nx, ny, nz)
+    vimg.SetOrigin(-1.0, -1.0, -1.0)  # index space of the unpadded volume
+    vimg.SetSpacing(1.0, 1.0, 1.0)
+    arr = ns.numpy_to_vtk(s.ravel(), deep=False)
+    arr.SetName("hu")
+    vimg.GetPointData().SetScalars(arr)
+    fe = vtkFlyingEdges3D()
+    fe.SetInputData(vimg)
+    fe.SetValue(0, threshold - 0.5)
+    fe.ComputeNormalsOff()
+    fe.ComputeGradientsOff()
+    fe.ComputeScalarsOff()
+    with vtk_errors_raise(f"flying edges on {name}"):
+        fe.Update()
+    out = fe.GetOutput()
+    if out.GetNumberOfPoints() == 0:
+        return Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int32), name=name)
+    ijk = ns.vtk_to_numpy(out.GetPoints().GetData()).astype(np.float64)
+    faces = ns.vtk_to_numpy(out.GetPolys().GetConnectivityArray()).reshape(-1, 3)
+    mesh = Mesh(index_to_lps(image, ijk), faces, name=name)
+    # A region's enclosed volume is positive when faces point outward.
+    if signed_volume_mm3(mesh.vertices_mm, mesh.faces) < 0:
+        mesh = flip_faces(mesh)
+    return mesh
+
+
+class ExtractParams(Params):
+    """Which surfaces to extract and how much debris to drop."""
+
+    min_piece_faces: int = Field(
+        200, ge=0, description="Surface pieces with fewer faces are dropped (partial-volume debris)."
+    )
+    min_bone_piece_fraction: float = Field(
+        0.001, ge=0, le=1, description="Bone surface pieces smaller than this fraction of the largest are dropped."
+    )
+
+
+@stage(
+    name="extract_surfaces",
+    version="1",
+    params=ExtractParams,
+    consumes={"volume": "ct_volume", "labels": "labels"},
+    produces=("surfaces_raw",),
+    route="ct",
+)
+def extract_surfaces(volume: Volume, labels: LabelMap, params: ExtractParams) -> dict[str, Mesh]:
+    """Iso-surfaces of skin and skull from the CT, constrained to the label map.
+
+    Returns
+    -------
+    dict : ``skin`` and ``skull`` meshes (raw, full resolution), LPS mm.
+    """
+    hu = volume.array_zyx()
+    lab = labels.array_zyx()
+    skin_thr = labels.min_hu["soft_tissue"]
+    bone_thr = labels.min_hu["bone"]
+    bone_values = [v for v, n in labels.labels.items() if n in BONE_LABELS]
+    out: dict[str, Mesh] = {}
+    skin = isosurface(hu, lab > 0, skin_thr, volume.image, "skin")
+    skin, dropped = keep_large_pieces(skin, min_faces=params.min_piece_faces)
+    skin, dropped2 = keep_large_pieces(skin, min_fraction=0.5)  # the head is one closed envelope
+    log.info("skin: %d faces (%d debris pieces dropped)", skin.n_faces, dropped + dropped2)
+    out["skin"] = skin
+    bone_mask = np.isin(lab, bone_values)
+    skull = isosurface(hu, bone_mask, bone_thr, volume.image, "skull")
+    skull, dropped = keep_large_pieces(
+        skull, min_fraction=params.min_bone_piece_fraction, min_faces=params.min_piece_faces
+    )
+    log.info("skull: %d faces (%d debris pieces dropped)", skull.n_faces, dropped)
+    out["skull"] = skull
+    return out
+
+
+class SmoothParams(Params):
+    """Windowed-sinc smoothing (volume-preserving, Taubin's low-pass filter)."""
+
+    iterations: int = Field(20, ge=0, le=200, description="Number of windowed-sinc iterations (0 = off).")
+    passband: float = Field(
+        0.1, gt=0, lt=2, description="Pass band of the filter; lower smooths more (3D Slicer uses 0.01..0.1)."
+    )
+
+
+def smooth_mesh(mesh: Mesh, iterations: int, passband: float) -> Mesh:
+    """Windowed-sinc smoothing of one surface; topology is unchanged."""
+    if iterations == 0 or mesh.n_faces == 0:
+        return mesh
+    f = vtkWindowedSincPolyDataFilter()
+    f.SetInputData(mesh.to_vtk())
+    f.SetNumberOfIterations(iterations)
+    f.SetPassBand(passband)
+    f.NormalizeCoordinatesOn()  # makes the filter independent of the mesh's size and position
+    f.BoundarySmoothingOff()
+    f.FeatureEdgeSmoothingOff()
+    f.NonManifoldSmoothingOn()
+    with vtk_errors_raise(f"smoothing {mesh.name}"):
+        f.Update()
+    pts = ns.vtk_to_numpy(f.GetOutput().GetPoints().GetData()).astype(np.float64)
+    return Mesh(pts, mesh.faces, mesh.point_arrays, mesh.cell_arrays, mesh.name)
+
+
+@stage(
+    name="smooth_surfaces",
+    version="1",
+    params=SmoothParams,
+    consumes={"surfaces": "surfaces_raw"},
+    produces=("surfaces_smooth",),
+)
+def smooth_surfaces(surfaces: dict[str, Mesh], params: SmoothParams) -> dict[str, Mesh]:
+    """Smooth every surface with a windowed-sinc filter (vertices move, faces stay)."""
+    return {k: smooth_mesh(m, params.iterations, params.passband) for k, m in surfaces.items()}

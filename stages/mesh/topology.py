@@ -1,0 +1,182 @@
+"""Topology checks and small repairs for triangle meshes (numpy/scipy, vectorised).
+
+``mesh_report`` says whether a surface is closed (no boundary edges),
+manifold (every edge in exactly two faces, every vertex a single fan),
+consistently oriented (every directed edge used once) and outward-facing
+(positive enclosed volume). The runner records the report in ``run.json``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+from pipeline.data import Mesh
+
+__all__ = [
+    "MeshReport",
+    "component_labels",
+    "flip_faces",
+    "keep_large_pieces",
+    "mesh_report",
+    "signed_volume_mm3",
+]
+
+
+@dataclass(frozen=True)
+class MeshReport:
+    """Topology and size of a surface; ``ok`` = closed, manifold, oriented, outward."""
+
+    n_vertices: int
+    n_faces: int
+    n_components: int
+    boundary_edges: int
+    nonmanifold_edges: int
+    nonmanifold_vertices: int
+    misoriented_edges: int
+    unreferenced_vertices: int
+    degenerate_faces: int
+    volume_mm3: float
+    area_mm2: float
+    closed: bool
+    manifold: bool
+    outward: bool
+
+    @property
+    def ok(self) -> bool:
+        return self.closed and self.manifold and self.misoriented_edges == 0 and self.outward
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["ok"] = self.ok
+        return d
+
+
+def _edges(faces: np.ndarray) -> np.ndarray:
+    """(3M, 2) directed edges a->b of every face, in face order."""
+    return np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+
+
+def component_labels(faces: np.ndarray, n_vertices: int) -> tuple[int, np.ndarray]:
+    """Connected components over vertices joined by face edges: (count, label per vertex)."""
+    if len(faces) == 0:
+        return 0, np.zeros(n_vertices, np.int64)
+    e = _edges(faces)
+    g = sp.coo_matrix((np.ones(len(e), np.int8), (e[:, 0], e[:, 1])), shape=(n_vertices, n_vertices))
+    return connected_components(g, directed=False)  # type: ignore[no-any-return]
+
+
+def signed_volume_mm3(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Signed enclosed volume (mm³): positive when faces are counter-clockwise seen from outside."""
+    if len(faces) == 0:
+        return 0.0
+    a, b, c = (vertices[faces[:, i]] for i in range(3))
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
+def _nonmanifold_vertices(faces: np.ndarray, n_vertices: int) -> int:
+    """Vertices whose incident faces form more than one fan (edge-connected group)."""
+    m = len(faces)
+    if m == 0:
+        return 0
+    corner_vertex = faces.ravel()  # corner k = 3*f + i
+    # corners of the same vertex in two faces sharing an edge at that vertex are one fan
+    e = _edges(faces)
+    face_of = np.tile(np.arange(m), 3)
+    key = np.sort(e, axis=1)
+    order = np.lexsort((key[:, 1], key[:, 0]))
+    ks = key[order]
+    same = np.all(ks[1:] == ks[:-1], axis=1)
+    i1, i2 = order[:-1][same], order[1:][same]
+    f1, f2 = face_of[i1], face_of[i2]
+    rows, cols = [], []
+    for end in (0, 1):
+        v = ks[:-1][same][:, end]
+        c1 = 3 * f1 + np.argmax(faces[f1] == v[:, None], axis=1)
+        c2 = 3 * f2 + np.argmax(faces[f2] == v[:, None], axis=1)
+        rows.append(c1)
+        cols.append(c2)
+    r = np.concatenate(rows)
+    c = np.concatenate(cols)
+    g = sp.coo_matrix((np.ones(len(r), np.int8), (r, c)), shape=(3 * m, 3 * m))
+    _, fan = connected_components(g, directed=False)
+    fans_per_vertex = np.zeros(n_vertices, np.int64)
+    uniq = np.unique(np.stack([corner_vertex, fan], axis=1), axis=0)
+    np.add.at(fans_per_vertex, uniq[:, 0], 1)
+    return int(np.count_nonzero(fans_per_vertex > 1))
+
+
+def mesh_report(mesh: Mesh) -> MeshReport:
+    """Check topology and orientation of ``mesh`` (see module docstring)."""
+    v, f = mesh.vertices_mm, mesh.faces.astype(np.int64)
+    n = len(v)
+    ncomp, _ = component_labels(f, n)
+    e = _edges(f)
+    und = np.sort(e, axis=1)
+    _, counts = np.unique(und[:, 0] * n + und[:, 1], return_counts=True)
+    _, dcounts = np.unique(e[:, 0] * n + e[:, 1], return_counts=True)
+    a, b, c = (v[f[:, i]] for i in range(3)) if len(f) else (np.zeros((0, 3)),) * 3
+    cross = np.cross(b - a, c - a)
+    area2 = np.linalg.norm(cross, axis=1)
+    used = np.zeros(n, bool)
+    used[f.ravel()] = True
+    vol = signed_volume_mm3(v, f)
+    boundary = int(np.count_nonzero(counts == 1))
+    nm_edges = int(np.count_nonzero(counts > 2))
+    nm_verts = _nonmanifold_vertices(f, n)
+    return MeshReport(
+        n_vertices=n,
+        n_faces=len(f),
+        n_components=int(ncomp) - int(np.count_nonzero(~used)),
+        boundary_edges=boundary,
+        nonmanifold_edges=nm_edges,
+        nonmanifold_vertices=nm_verts,
+        misoriented_edges=int(np.count_nonzero(dcounts > 1)),
+        unreferenced_vertices=int(np.count_nonzero(~used)),
+        degenerate_faces=int(np.count_nonzero(area2 <= 1e-12)),
+        volume_mm3=vol,
+        area_mm2=float(area2.sum() / 2.0),
+        closed=boundary == 0 and len(f) > 0,
+        manifold=nm_edges == 0 and nm_verts == 0,
+        outward=vol > 0,
+    )
+
+
+def flip_faces(mesh: Mesh) -> Mesh:
+    """The same surface with every face's winding reversed."""
+    return Mesh(mesh.vertices_mm, mesh.faces[:, ::-1], mesh.point_arrays, mesh.cell_arrays, mesh.name)
+
+
+def compact(mesh: Mesh, keep_faces: np.ndarray) -> Mesh:
+    """Keep the faces selected by a boolean mask and drop vertices no face uses."""
+    f = mesh.faces[keep_faces]
+    used = np.zeros(mesh.n_vertices, bool)
+    used[f.ravel()] = True
+    remap = np.full(mesh.n_vertices, -1, np.int64)
+    remap[used] = np.arange(int(used.sum()))
+    parrays = {k: a[used] for k, a in mesh.point_arrays.items()}
+    carrays = {k: a[keep_faces] for k, a in mesh.cell_arrays.items()}
+    return Mesh(mesh.vertices_mm[used], remap[f], parrays, carrays, mesh.name)
+
+
+def keep_large_pieces(mesh: Mesh, min_fraction: float = 0.0, min_faces: int = 0) -> tuple[Mesh, int]:
+    """Drop connected pieces smaller than ``min_fraction`` of the largest or ``min_faces`` faces.
+
+    Returns the cleaned mesh and the number of pieces removed.
+    """
+    if mesh.n_faces == 0:
+        return mesh, 0
+    ncomp, lab = component_labels(mesh.faces, mesh.n_vertices)
+    face_comp = lab[mesh.faces[:, 0]]
+    sizes = np.bincount(face_comp, minlength=ncomp)
+    present = sizes > 0
+    limit = max(min_faces, min_fraction * sizes.max())
+    keep_comp = sizes >= limit
+    removed = int(np.count_nonzero(present & ~keep_comp))
+    if removed == 0:
+        return mesh, 0
+    return compact(mesh, keep_comp[face_comp]), removed

@@ -1,0 +1,1 @@
+"""Renders and the HTML report."""

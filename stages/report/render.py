@@ -1,0 +1,135 @@
+"""Off-screen VTK renders of meshes to PNG (EGL, no display needed).
+
+``render_meshes`` draws surfaces with colours and opacities from a named view
+of the head frame (LPS: the face looks toward −y, up is +z).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.data import Mesh
+from pipeline.toolkit_logs import vtk_errors_raise
+
+__all__ = ["VIEWS", "Layer", "render_meshes"]
+
+# camera direction (from the focal point toward the camera) and view-up, head frame
+VIEWS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
+    "front": ((0.0, -1.0, 0.0), (0.0, 0.0, 1.0)),
+    "left": ((1.0, 0.0, 0.0), (0.0, 0.0, 1.0)),  # the patient's left side
+    "right": ((-1.0, 0.0, 0.0), (0.0, 0.0, 1.0)),
+    "oblique": ((0.55, -0.8, 0.25), (0.0, 0.0, 1.0)),
+    "top": ((0.0, 0.0, 1.0), (0.0, -1.0, 0.0)),
+    "bottom": ((0.0, 0.0, -1.0), (0.0, -1.0, 0.0)),
+}
+
+COLORS = {
+    "skin": (0.93, 0.76, 0.65),
+    "cranium": (0.95, 0.93, 0.85),
+    "skull": (0.95, 0.93, 0.85),
+    "maxilla": (0.85, 0.90, 0.75),
+    "mandible": (0.75, 0.85, 0.95),
+    "teeth_upper": (1.0, 1.0, 1.0),
+    "teeth_lower": (1.0, 1.0, 0.9),
+    "air_cavity": (0.5, 0.7, 1.0),
+    "muscle": (0.8, 0.2, 0.2),
+}
+
+
+@dataclass(frozen=True)
+class Layer:
+    """One mesh to draw: colour (RGB 0..1) and opacity."""
+
+    mesh: Mesh
+    color: tuple[float, float, float] | None = None
+    opacity: float = 1.0
+
+
+def _setup_offscreen() -> None:
+    os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
+
+
+def render_meshes(
+    layers: Sequence[Layer | Mesh],
+    path: str | Path,
+    *,
+    view: str = "oblique",
+    size: tuple[int, int] = (800, 800),
+    background: tuple[float, float, float] = (1.0, 1.0, 1.0),
+    parallel: bool = True,
+    zoom: float = 1.0,
+) -> Path:
+    """Render meshes to a PNG file from a named view (see :data:`VIEWS`)."""
+    _setup_offscreen()
+    import vtkmodules.vtkRenderingOpenGL2  # noqa: F401  (registers the OpenGL backend)
+    from vtkmodules.vtkFiltersCore import vtkPolyDataNormals
+    from vtkmodules.vtkIOImage import vtkPNGWriter
+    from vtkmodules.vtkRenderingCore import (
+        vtkActor,
+        vtkPolyDataMapper,
+        vtkRenderer,
+        vtkRenderWindow,
+        vtkWindowToImageFilter,
+    )
+
+    ren = vtkRenderer()
+    ren.SetBackground(*background)
+    ren.SetUseDepthPeeling(True)
+    win = vtkRenderWindow()
+    win.SetOffScreenRendering(True)
+    win.SetSize(*size)
+    win.SetAlphaBitPlanes(True)
+    win.AddRenderer(ren)
+    bounds = []
+    for item in layers:
+        layer = item if isinstance(item, Layer) else Layer(item)
+        if layer.mesh.n_faces == 0:
+            continue
+        normals = vtkPolyDataNormals()
+        normals.SetInputData(layer.mesh.to_vtk())
+        normals.SplittingOff()
+        mapper = vtkPolyDataMapper()
+        mapper.SetInputConnection(normals.GetOutputPort())
+        mapper.ScalarVisibilityOff()
+        actor = vtkActor()
+        actor.SetMapper(mapper)
+        color = layer.color or COLORS.get(layer.mesh.name, (0.8, 0.8, 0.8))
+        actor.GetProperty().SetColor(*color)
+        actor.GetProperty().SetOpacity(layer.opacity)
+        actor.GetProperty().SetSpecular(0.2)
+        ren.AddActor(actor)
+        bounds.append((layer.mesh.vertices_mm.min(0), layer.mesh.vertices_mm.max(0)))
+    if not bounds:
+        raise ValueError("nothing to render: every mesh is empty")
+    lo = np.min([b[0] for b in bounds], axis=0)
+    hi = np.max([b[1] for b in bounds], axis=0)
+    centre = (lo + hi) / 2
+    radius = float(np.linalg.norm(hi - lo) / 2)
+    direction, up = VIEWS[view]
+    cam = ren.GetActiveCamera()
+    cam.SetFocalPoint(*centre)
+    cam.SetPosition(*(centre + np.asarray(direction) * radius * 4))
+    cam.SetViewUp(*up)
+    if parallel:
+        cam.ParallelProjectionOn()
+        cam.SetParallelScale(radius / zoom)
+    ren.ResetCameraClippingRange()
+    grab = vtkWindowToImageFilter()
+    grab.SetInput(win)
+    grab.SetInputBufferTypeToRGB()
+    writer = vtkPNGWriter()
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    writer.SetFileName(str(out))
+    writer.SetInputConnection(grab.GetOutputPort())
+    with vtk_errors_raise(f"rendering {out.name}"):
+        win.Render()
+        grab.Update()
+        writer.Write()
+    win.Finalize()
+    return out

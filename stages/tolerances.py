@@ -1,0 +1,40 @@
+"""Tolerances, defined once, with the reason for each value.
+
+Code and tests import from here; a tolerance is never a bare number in a test.
+Accuracy figures are in voxels where they scale with the scan, in mm where
+they are clinical.
+"""
+
+from __future__ import annotations
+
+# ---------------------------------------------------------------- geometry I/O
+
+#: DICOM writes positions and spacings as decimal strings of ≤ 16 characters
+#: (we write 6 significant digits): a read-back spacing or origin may differ by
+#: this much, relative.
+DICOM_DECIMAL_REL = 1e-5
+
+#: HU survive a DICOM round trip exactly: stored as integers with slope 1.
+DICOM_HU_ABS = 0
+
+# -------------------------------------------------------------- decimation
+
+#: "far fewer faces than the raw iso-surface" (issue 2): at least this factor.
+#: The bundled phantom's raw skin has ~150 k faces and the default target is
+#: 40 k, a factor of ~3.8; real 512² CTs reduce by 30-100×.
+MIN_DECIMATION_FACTOR = 3.0
+
+#: fast-simplification may stop a little above the target (MEASURED.md);
+#: accept this relative overshoot before retrying more aggressively.
+DECIMATION_TARGET_SLACK = 0.05
+
+# ----------------------------------------------------------------- accuracy
+
+#: Mean and 95th-percentile surface distance of CT surfaces to the phantom's
+#: exact surfaces, in voxels of the CT grid (issue 4 targets).
+SURFACE_MEAN_VOXELS = 0.3
+SURFACE_P95_VOXELS = 1.0
+
+#: Dice of labels against the phantom's label map (issue 4 targets).
+DICE_SOFT_TISSUE = 0.98
+DICE_BONE_PART = 0.90

@@ -1,0 +1,110 @@
+"""DICOM reading: geometry and HU of the bundled phantom, series choice, skipped files, refusals."""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pydicom
+import pytest
+import SimpleITK as sitk
+
+from pipeline.data import InputPath
+from pipeline.errors import InputError
+from sample_volumes.dicom_out import write_ct_series
+from stages.io.dicom import read_dicom
+from stages.tolerances import DICOM_DECIMAL_REL
+from tests.conftest import BUNDLED
+
+
+def _read(folder: Path, **kw):
+    return read_dicom(InputPath(folder, "ct"), **kw)
+
+
+def test_bundled_phantom_geometry_and_hu() -> None:
+    vol = _read(BUNDLED / "ct")
+    grid = json.loads((BUNDLED / "phantom.json").read_text())["grid"]
+    assert vol.image.GetSize() == tuple(grid["size_xyz"])
+    np.testing.assert_allclose(vol.spacing_mm, grid["spacing_mm"], rtol=DICOM_DECIMAL_REL)
+    np.testing.assert_allclose(vol.image.GetOrigin(), grid["origin_mm"], rtol=DICOM_DECIMAL_REL, atol=1e-4)
+    assert vol.image.GetDirection() == (1, 0, 0, 0, 1, 0, 0, 0, 1)
+    assert vol.image.GetPixelID() == sitk.sitkInt16
+    # HU = stored * slope + intercept, exactly, slice by slice
+    ds = pydicom.dcmread(BUNDLED / "ct" / "slice_0060.dcm")
+    hu = ds.pixel_array.astype(np.int32) * int(ds.RescaleSlope) + int(ds.RescaleIntercept)
+    np.testing.assert_array_equal(vol.array_zyx()[60], hu)
+    assert vol.info.modality == "CT" and vol.info.patient_position == "HFS"
+    assert vol.array_zyx().min() >= -1100 and vol.array_zyx().max() >= 2000  # air ... enamel
+
+
+def _small_series(tmp_path: Path, name: str, n: int = 6, **kw) -> Path:
+    arr = np.full((n, 16, 16), -1000, np.int16)
+    arr[:, 4:12, 4:12] = 40
+    img = sitk.GetImageFromArray(arr)
+    img.SetSpacing((1.0, 1.0, 2.0))
+    return Path(write_ct_series(img, tmp_path / name, **kw)[0]).parent
+
+
+def test_several_series_picks_the_ct_with_most_slices_and_logs_the_others(tmp_path: Path, caplog) -> None:
+    folder = tmp_path / "mixed"
+    a = _small_series(tmp_path, "a", n=4, series_number=1, series_description="short")
+    b = _small_series(tmp_path, "b", n=9, series_number=2, series_description="long")
+    folder.mkdir()
+    for src in (a, b):
+        for f in src.iterdir():
+            shutil.copy(f, folder / f"{src.name}_{f.name}")
+    with caplog.at_level(logging.INFO):
+        vol = _read(folder)
+    assert vol.image.GetSize()[2] == 9
+    assert "short" in caplog.text
+    vol = _read(folder, series="short")
+    assert vol.image.GetSize()[2] == 4
+    with pytest.raises(InputError, match="no series matches"):
+        _read(folder, series="nothing")
+
+
+def test_non_dicom_files_are_skipped_with_a_warning_naming_them(tmp_path: Path, caplog) -> None:
+    folder = _small_series(tmp_path, "s")
+    (folder / "README.txt").write_text("hello")
+    with caplog.at_level(logging.WARNING):
+        vol = _read(folder)
+    assert vol.image.GetSize()[2] == 6
+    assert "README.txt" in caplog.text and "not a DICOM file" in caplog.text
+
+
+def test_non_ct_modality_is_refused(tmp_path: Path) -> None:
+    folder = _small_series(tmp_path, "mr")
+    for f in folder.iterdir():
+        ds = pydicom.dcmread(f)
+        ds.Modality = "MR"
+        ds.save_as(f)
+    with pytest.raises(InputError, match="no CT series"):
+        _read(folder)
+
+
+def test_missing_slice_is_refused_naming_the_uneven_spacing(tmp_path: Path) -> None:
+    folder = _small_series(tmp_path, "gap", n=8)
+    (folder / "slice_0004.dcm").unlink()
+    with pytest.raises(InputError, match=r"spacing is uneven \(2.00 to 4.00 mm"):
+        _read(folder)
+
+
+def test_localizer_is_skipped(tmp_path: Path, caplog) -> None:
+    folder = _small_series(tmp_path, "loc", n=6)
+    ds = pydicom.dcmread(folder / "slice_0005.dcm")
+    ds.ImageType = ["ORIGINAL", "PRIMARY", "LOCALIZER"]
+    ds.save_as(folder / "slice_0005.dcm")
+    with caplog.at_level(logging.WARNING):
+        vol = _read(folder)
+    assert vol.image.GetSize()[2] == 5 and "localizer" in caplog.text
+
+
+@pytest.mark.real_data
+def test_ge_tilted_real_series_is_refused_with_both_problems(real_data: Path) -> None:
+    with pytest.raises(InputError) as ei:
+        _read(real_data / "ge_tilted_head_ct")
+    msg = ei.value.user_message()
+    assert "GantryDetectorTilt +18.5" in msg and "uneven" in msg

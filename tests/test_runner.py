@@ -1,0 +1,178 @@
+"""The runner on the bundled phantom: outputs, provenance, cache, atomic output, privacy."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from pipeline.config import load_run_file
+from pipeline.data import InputPath
+from pipeline.errors import InputError, StageError
+from pipeline.runner import StageCache, execute
+from pipeline.stage import get_stage, registry
+from stages.io.meshes import read_mesh
+from stages.mesh.topology import mesh_report
+from stages.tolerances import MIN_DECIMATION_FACTOR
+from tests.conftest import BUNDLED, CONFIGS
+
+
+def _config(out: Path, *extra: str):
+    return load_run_file(CONFIGS / "ct.yaml", [f"output={out}", *extra])
+
+
+def test_ct_run_writes_closed_manifold_decimated_meshes(ct_run) -> None:
+    out = ct_run.output
+    for name in ("skin", "skull"):
+        mesh = read_mesh(out / "model" / f"{name}.vtp")
+        rep = mesh_report(mesh)
+        assert rep.closed and rep.manifold and rep.outward and rep.misoriented_edges == 0, (name, rep)
+        assert rep.n_components == 1 if name == "skin" else rep.n_components >= 1
+        raw = next(p for p in ct_run.provenance if p["stage"] == "extract_surfaces")["summary"]["surfaces_raw"][name]
+        assert raw["faces"] >= MIN_DECIMATION_FACTOR * mesh.n_faces, (name, raw, mesh.n_faces)
+        stl = read_mesh(out / "exports" / f"{name}.stl")
+        assert stl.n_faces == mesh.n_faces
+    assert (out / "model" / "labels.nrrd").is_file()
+    index = json.loads((out / "model" / "model.json").read_text())
+    assert index["route"] == "ct" and index["accuracy_class"] == "high" and index["units"] == "mm"
+    assert index["meshes"]["skin"]["ok"] and index["meshes"]["skull"]["ok"]
+
+
+def test_run_json_has_config_plan_environment_and_per_stage_provenance(ct_run) -> None:
+    doc = json.loads((ct_run.output / "run.json").read_text())
+    assert doc["status"] == "ok"
+    assert doc["config"]["inputs"]["ct"].endswith("normal/ct")
+    assert doc["plan"]["route"] == "ct"
+    assert doc["environment"]["packages"]["SimpleITK"] and doc["environment"]["python"]
+    stages = {s["stage"]: s for s in doc["stages"]}
+    for s in stages.values():
+        for key in ("params", "inputs", "outputs", "backend", "wall_s", "peak_rss_mib", "warnings", "cache", "key"):
+            assert key in s, (s["stage"], key)
+    dec = stages["decimate"]
+    assert dec["backend"] == "fast-simplification" and dec["backend_version"]
+    assert dec["params"]["target_faces"] == 40000
+    assert dec["inputs"]["surfaces"]["hash"] == stages["smooth_surfaces"]["outputs"]["surfaces_smooth"]
+    assert stages["read_dicom"]["peak_rss_mib"] > 0
+    log = (ct_run.output / "log.txt").read_text()
+    assert "stage decimate" in log and "route ct" in log
+
+
+def test_second_identical_run_is_served_from_cache(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    cache = StageCache(tmp_path / "cache")
+    first = execute(_config(tmp_path / "a"), cache=cache)
+    assert first.cached_stages == []
+    second = execute(_config(tmp_path / "a"), cache=cache)
+    cacheable = [p["stage"] for p in second.provenance if p["cache"] != "off"]
+    assert second.cached_stages == cacheable and len(cacheable) == 6
+    assert "served from cache" in (tmp_path / "a" / "log.txt").read_text()
+    # the cached run rebuilds identical outputs
+    assert (tmp_path / "a" / "model" / "skin.vtp").read_bytes() == _bytes_of_first(first)
+
+
+def _bytes_of_first(result) -> bytes:
+    return (result.output / "model" / "skin.vtp").read_bytes()
+
+
+def test_changing_a_decimation_parameter_reruns_only_decimation_onward(tmp_path: Path) -> None:
+    cache = StageCache(tmp_path / "cache")
+    execute(_config(tmp_path / "a"), cache=cache)
+    again = execute(_config(tmp_path / "a", "stages.decimate.target_faces=20000"), cache=cache)
+    assert again.cached_stages == ["read_dicom", "segment_ct", "extract_surfaces", "smooth_surfaces"]
+    assert again.executed_stages == ["decimate", "assemble_model", "write_model", "export_meshes"]
+    skin = read_mesh(tmp_path / "a" / "model" / "skin.vtp")
+    assert abs(skin.n_faces - 20000) <= 0.05 * 20000
+    # and changing segmentation re-runs segmentation onward but not the reader
+    third = execute(_config(tmp_path / "a", "stages.segment_ct.bone_min_hu=300"), cache=cache)
+    assert third.cached_stages == ["read_dicom"]
+
+
+def test_failed_run_keeps_the_last_good_output_and_leaves_no_half_model(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    out = tmp_path / "run"
+    execute(_config(out))
+    good = (out / "model" / "skin.vtp").read_bytes()
+
+    spec = get_stage("write_model")
+
+    def exploding(model, labels, params, out_dir):
+        (out_dir / "model").mkdir(exist_ok=True)
+        (out_dir / "model" / "skin.vtp").write_bytes(b"half")
+        raise RuntimeError("disk on fire")
+
+    monkeypatch.setitem(registry, "write_model", type(spec)(**{**spec.__dict__, "func": exploding}))
+    with pytest.raises(StageError, match="disk on fire"):
+        execute(_config(out, "stages.decimate.target_faces=30000"))
+    assert (out / "model" / "skin.vtp").read_bytes() == good
+    failed = tmp_path / "run.failed"
+    assert sorted(p.name for p in failed.iterdir()) == ["log.txt", "run.json"]
+    assert "disk on fire" in (failed / "log.txt").read_text()
+    assert json.loads((failed / "run.json").read_text())["status"] == "failed"
+    leftovers = [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]
+    assert leftovers == []
+    # a later successful run clears the stale failure record
+    monkeypatch.undo()
+    execute(_config(out))
+    assert not failed.exists()
+
+
+def test_inputs_are_never_modified(tmp_path: Path) -> None:
+    before = InputPath(BUNDLED / "ct", "ct").content_hash()
+    mtimes = {p: p.stat().st_mtime_ns for p in (BUNDLED / "ct").iterdir()}
+    execute(_config(tmp_path / "r"))
+    assert InputPath(BUNDLED / "ct", "ct").content_hash() == before
+    assert {p: p.stat().st_mtime_ns for p in (BUNDLED / "ct").iterdir()} == mtimes
+
+
+def test_output_that_is_not_a_run_folder_is_refused(tmp_path: Path) -> None:
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "thesis.docx").write_text("precious")
+    with pytest.raises(InputError, match="not a headmodel run folder"):
+        execute(_config(out))
+    assert (out / "thesis.docx").read_text() == "precious"
+
+
+def test_input_inside_output_is_refused(tmp_path: Path) -> None:
+    import shutil
+
+    out = tmp_path / "run"
+    shutil.copytree(BUNDLED / "ct", out / "ct")
+    (out / "run.json").write_text("{}")
+    with pytest.raises(InputError, match="inside the output folder"):
+        execute(load_run_file(CONFIGS / "ct.yaml", [f"output={out}", f"inputs.ct={out / 'ct'}"]))
+
+
+def test_no_patient_identifier_reaches_outputs_or_logs(tmp_path: Path) -> None:
+    """A CT carrying (fake) identifiers: none of them appears in any file of the run or the cache."""
+    import SimpleITK as sitk
+
+    from sample_volumes.dicom_out import write_ct_series
+
+    img = sitk.ReadImage(str(BUNDLED / "ct.nrrd")) if (BUNDLED / "ct.nrrd").exists() else None
+    if img is None:
+        reader = sitk.ImageSeriesReader()
+        reader.SetFileNames(reader.GetGDCMSeriesFileNames(str(BUNDLED / "ct")))
+        reader.SetOutputPixelType(sitk.sitkInt16)
+        img = reader.Execute()
+    ident = {
+        "PatientName": "DOE^JANE^Q",
+        "PatientID": "MRN-99887766",
+        "PatientBirthDate": "19710203",
+        "AccessionNumber": "ACC-5544332",
+        "InstitutionName": "St Example Hospital",
+        "ReferringPhysicianName": "HOUSE^GREGORY",
+    }
+    write_ct_series(img, tmp_path / "dicom", identity=ident, series_description="HEAD", uid_salt="ident")
+    cache = StageCache(tmp_path / "cache")
+    out = tmp_path / "run"
+    execute(load_run_file(CONFIGS / "ct.yaml", [f"output={out}", f"inputs.ct={tmp_path / 'dicom'}"]), cache=cache)
+    # whole values only: 3-byte fragments occur by chance in binary mesh files
+    needles = [v.encode() for v in ident.values()] + [b"99887766", b"DOE^JANE"]
+    for root in (out, tmp_path / "cache"):
+        for f in root.rglob("*"):
+            if f.is_file():
+                data = f.read_bytes()
+                for n in needles:
+                    assert n not in data, (f, n)

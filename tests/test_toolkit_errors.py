@@ -1,0 +1,45 @@
+"""VTK errors become exceptions; VTK and ITK warnings go to logging, not stderr."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import pytest
+import SimpleITK as sitk
+
+from pipeline.errors import ToolkitError
+from pipeline.toolkit_logs import install_toolkit_log_routing, vtk_errors_raise
+from sample_volumes.dicom_out import write_ct_series
+
+
+def test_vtk_error_is_raised(tmp_path: Path) -> None:
+    from vtkmodules.vtkIOXML import vtkXMLPolyDataReader
+
+    r = vtkXMLPolyDataReader()
+    r.SetFileName(str(tmp_path / "missing.vtp"))
+    with pytest.raises(ToolkitError, match="Error opening file"), vtk_errors_raise("reading"):
+        r.Update()
+
+
+def test_vtk_and_itk_warnings_reach_logging_not_stderr(tmp_path: Path, capfd, caplog) -> None:
+    from vtkmodules.vtkIOXML import vtkXMLPolyDataReader
+
+    # a series with a missing slice: ITK only warns ("non uniform sampling")
+    img = sitk.GetImageFromArray(np.zeros((6, 8, 8), np.int16))
+    files = write_ct_series(img, tmp_path / "gap")
+    files[3].unlink()
+    del files[3]
+    install_toolkit_log_routing()
+    with caplog.at_level(logging.WARNING):
+        r = vtkXMLPolyDataReader()
+        r.SetFileName("/nonexistent/x.vtp")
+        r.Update()
+        reader = sitk.ImageSeriesReader()
+        reader.SetFileNames([str(f) for f in files])
+        reader.Execute()
+    err = capfd.readouterr().err
+    assert "vtkXMLPolyDataReader" not in err and "sampling" not in err.lower()
+    assert any(rec.name == "headmodel.vtk" for rec in caplog.records)
+    assert any(rec.name == "headmodel.itk" and "sampling" in rec.getMessage().lower() for rec in caplog.records)

@@ -1,0 +1,72 @@
+"""Mesh topology checks against analytic shapes (cubes, spheres) with known answers."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.data import Mesh
+from stages.mesh.topology import flip_faces, keep_large_pieces, mesh_report
+
+CUBE_V = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float)
+# 12 outward, counter-clockwise triangles of the unit cube (vertex i = 4x + 2y + z)
+CUBE_F = np.array(
+    [[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+     [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]]
+)  # fmt: skip
+
+
+def cube(offset=(0, 0, 0)) -> Mesh:
+    return Mesh(CUBE_V + offset, CUBE_F, name="cube")
+
+
+def test_closed_cube() -> None:
+    r = mesh_report(cube())
+    assert r.closed and r.manifold and r.outward and r.ok
+    assert r.n_components == 1 and r.boundary_edges == 0
+    assert np.isclose(r.volume_mm3, 1.0) and np.isclose(r.area_mm2, 6.0)
+
+
+def test_open_cube_has_boundary_edges() -> None:
+    m = Mesh(CUBE_V, CUBE_F[2:], name="open")
+    r = mesh_report(m)
+    assert not r.closed and r.boundary_edges == 4 and not r.ok
+
+
+def test_flipped_cube_points_inward() -> None:
+    r = mesh_report(flip_faces(cube()))
+    assert r.closed and not r.outward and np.isclose(r.volume_mm3, -1.0)
+
+
+def test_inconsistent_orientation_is_detected() -> None:
+    f = CUBE_F.copy()
+    f[0] = f[0][::-1]
+    r = mesh_report(Mesh(CUBE_V, f))
+    assert r.misoriented_edges > 0 and not r.ok
+
+
+def _welded(a: Mesh, b: Mesh) -> Mesh:
+    v = np.vstack([a.vertices_mm, b.vertices_mm])
+    uniq, inv = np.unique(np.round(v, 9), axis=0, return_inverse=True)
+    f = inv.ravel()[np.vstack([a.faces, b.faces + a.n_vertices])]
+    return Mesh(uniq, f)
+
+
+def test_two_cubes_sharing_an_edge_have_a_non_manifold_edge() -> None:
+    r = mesh_report(_welded(cube(), cube((1, 1, 0))))
+    assert r.closed and r.nonmanifold_edges == 1 and not r.manifold
+
+
+def test_two_cubes_sharing_a_corner_have_a_non_manifold_vertex() -> None:
+    r = mesh_report(_welded(cube(), cube((1, 1, 1))))
+    assert r.nonmanifold_edges == 0 and r.nonmanifold_vertices == 1 and not r.manifold
+
+
+def test_keep_large_pieces_drops_debris() -> None:
+    tet_v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float) * 0.1 + 5
+    tet_f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    both = Mesh(np.vstack([CUBE_V, tet_v]), np.vstack([CUBE_F, tet_f + 8]))
+    assert mesh_report(both).n_components == 2 and mesh_report(Mesh(tet_v, tet_f)).ok
+    kept, removed = keep_large_pieces(both, min_faces=5)
+    assert removed == 1 and kept.n_faces == 12 and kept.n_vertices == 8
+    kept, removed = keep_large_pieces(both, min_fraction=0.5)
+    assert removed == 1 and kept.n_faces == 12
