@@ -77,6 +77,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--variant", default="normal", help="named preset (default: normal)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
+        "--ct-only", action="store_true", help="write only the CT (DICOM, NRRD) and labels, no truth or modalities"
+    )
+    p.add_argument(
+        "--renders", action="store_true", help="also write renders/*.png (slice, parts, cephalograms, photos)"
+    )
+    p.add_argument(
         "--set",
         dest="overrides",
         action="append",
@@ -214,7 +220,12 @@ def _cmd_phantom(args: argparse.Namespace) -> int:
     params = preset_params(args.variant, seed=args.seed, **extra)
     print(f"generating phantom '{args.variant}' (seed {args.seed}) -> {args.out}", file=sys.stderr)
     ph = make_phantom(params)
-    write_phantom(ph, args.out)
+    write_phantom(ph, args.out, truth=not args.ct_only, modalities=not args.ct_only)
+    if args.renders:
+        from sample_volumes.renders import render_phantom_folder
+
+        for f in render_phantom_folder(args.out):
+            print(f"  {f}", file=sys.stderr)
     print(f"wrote {args.out}", file=sys.stderr)
     return 0
 

@@ -22,7 +22,7 @@ nose, lips, eyes and neck.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -97,6 +97,7 @@ class Anatomy:
     parts: dict[str, SDF]
     points: dict[str, np.ndarray]
     shape: AnatomyShape
+    features: dict[str, SDF] = field(default_factory=dict)  # sub-shapes of the skin (lips, nose, slits)
 
     def sdf(self, part: str) -> SDF:
         return self.parts[part]
@@ -127,15 +128,18 @@ def build_anatomy(shape: AnatomyShape = AnatomyShape()) -> Anatomy:
     vault_outer = Ellipsoid((0, 10, 32), (70, 91, 90))
     vault = Shell(vault_outer, 6.5)
     # the vault stops at the skull base, which is higher in front than behind
-    base_cut = HalfSpace((0, -0.25, -1), 22.0)  # keeps z > -22 - 0.25*y ... tilted plane
+    base_cut = HalfSpace((0, -0.25, -1), 22.0)
     vault = Intersection(vault, base_cut, k=2)
     base_plate = Ellipsoid((0, 12, -24), (58, 70, 9))
+    sphenoid = Ellipsoid((0, -22, -2), (16, 16, 16))  # sphenoid body, carries the sella turcica
+    sella_fossa = Ellipsoid((0, -22, 16), (7, 6, 5.5))
     foramen = RoundCone((0, 32, -45), (0, 32, -5), 15)
-    frontal_face = Ellipsoid((0, -60, 18), (58, 26, 24))  # brow and orbital rims block
-    orbits = Union([Ellipsoid(c, (18, 24, 17)) for c in _mirror(33, -66, 12)])
-    nasal_bones = RoundCone((0, -86, 24), (0, -92, 2), 5, 4)
-    zygoma = Union([Ellipsoid(c, (12, 12, 11)) for c in _mirror(50, -52, -8)], k=3)
-    arches = Union([RoundCone((s * 50, -48, -6), (s * 58, -8, -2), 4.5) for s in (1, -1)])
+    brow = Ellipsoid((0, -64, 32), (55, 24, 20))  # frontal bone over the orbits: glabella, supraorbital rims
+    orbits = Union([Ellipsoid(c, (17, 24, 16)) for c in _mirror(33, -66, 16)])
+    nasal_bones = RoundCone((0, -78, 19), (0, -93, 0), 4.5, 3.5)
+    zygoma = Union([Ellipsoid(c, (12, 12, 11)) for c in _mirror(50, -54, -6)], k=3)
+    orbit_floor = Union([Ellipsoid(c, (18, 14, 6)) for c in _mirror(33, -68, -4)])  # infraorbital rims
+    arches = Union([RoundCone((s * 50, -48, -4), (s * 58, -8, -1), 4.5) for s in (1, -1)])
     temporal = Union([Ellipsoid(c, (13, 20, 15)) for c in _mirror(54, 2, -4)])
     mastoid = Union([RoundCone((s * 52, 12, -4), (s * 50, 16, -26), 8, 6) for s in (1, -1)])
     condyle_c = [np.array((s * 50.0, -12.0, -9.0)) for s in (1, -1)]
@@ -143,27 +147,31 @@ def build_anatomy(shape: AnatomyShape = AnatomyShape()) -> Anatomy:
     g = shape.joint_gap_mm
     fossae = Union([Ellipsoid(c + (0, 0, 1.0), condyle_r + g) for c in condyle_c])
     ear_canals = Union([RoundCone((s * 44, 0, -4), (s * 80, 0, -4), 4.0) for s in (1, -1)])
-    cranium = Union([vault, base_plate, frontal_face, nasal_bones, zygoma, arches, temporal, mastoid], k=6)
+    cranium = Union(
+        [vault, base_plate, sphenoid, brow, nasal_bones, zygoma, orbit_floor, arches, temporal, mastoid], k=6
+    )
     # the inside of the vault above the skull base is the brain: nothing else may fill it
     brain = Intersection(Ellipsoid((0, 10, 32), (70 - 6.5, 91 - 6.5, 90 - 6.5)), HalfSpace((0, -0.25, -1), 8.0), k=3)
+    brain = Subtraction(brain, Ellipsoid((0, -22, -2), (16, 16, 16)), k=3)
     cranium = Subtraction(cranium, brain, k=2)
-    cranium = Subtraction(cranium, Union([orbits, foramen, fossae, ear_canals]), k=1.5)
+    cranium = Subtraction(cranium, Union([orbits, foramen, fossae, ear_canals, sella_fossa]), k=1.5)
     nasal_cavity = Union(
         [
-            Ellipsoid((0, -62, -12), (13, 30, 22)),  # behind the piriform aperture
-            Ellipsoid((0, -86, -8), (10, 12, 16)),  # the aperture itself, open to the face
+            Ellipsoid((0, -60, -12), (12, 28, 20)),  # behind the piriform aperture
+            Ellipsoid((0, -84, -10), (10, 12, 15)),  # the aperture itself, open to the face
         ],
         k=4,
     )
     cranium = Subtraction(cranium, nasal_cavity, k=1.5)
 
     # ---------------------------------------------------------------- maxilla
-    maxilla_block = Ellipsoid((0, -62, -28), (36, 24, 19))
-    upper_arch = _arch(26, -76, -36, -40)
+    maxilla_block = Ellipsoid((0, -58, -27), (36, 24, 18))
+    upper_arch = _arch(26, -77, -36, -40)
     alveolar_up = Union([RoundCone(upper_arch[i], upper_arch[i + 1], 7) for i in range(len(upper_arch) - 1)], k=3)
-    palate = Ellipsoid((0, -50, -40), (24, 28, 4))
-    maxilla = Union([maxilla_block, alveolar_up, palate], k=5)
-    sinuses = Union([Ellipsoid(c, (12, 14, 12)) for c in _mirror(20, -60, -22)])
+    palate = Ellipsoid((0, -50, -37), (22, 28, 4))
+    ans = RoundCone((0, -78, -28), (0, -89, -29), 3.0, 1.2)  # anterior nasal spine
+    maxilla = Union([maxilla_block, alveolar_up, palate, ans], k=4)
+    sinuses = Union([Ellipsoid(c, (12, 14, 12)) for c in _mirror(20, -58, -20)])
     # the maxilla lies below the orbits and in front of the skull base
     maxilla = Intersection(maxilla, HalfSpace((0, 0, 1), -4.0), k=2)
     maxilla = Subtraction(maxilla, Union([sinuses, nasal_cavity, orbits], k=0), k=1.5)
@@ -177,17 +185,21 @@ def build_anatomy(shape: AnatomyShape = AnatomyShape()) -> Anatomy:
         return Union([Ellipsoid((p[0], p[1], zc), crown_r) for p in arch])
 
     up_teeth_arch = _arch(25, -78, -38, 0.0, n=14)
-    teeth_upper = crowns(up_teeth_arch, occlusal_z + crown_r[2])
+    teeth_upper = crowns(up_teeth_arch, occlusal_z + crown_r[2] - 1.0)  # 1 mm overbite
     low_teeth_arch = _arch(23, -75, -37, 0.0, n=14)
     teeth_lower_raw = crowns(low_teeth_arch, occlusal_z - crown_r[2])
-    maxilla = Subtraction(maxilla, teeth_upper, k=0)
+    maxilla = Subtraction(
+        maxilla, teeth_upper, k=0.8
+    )  # rounded sockets: no crease sharper than the truth mesh can follow
 
     # ---------------------------------------------------------------- mandible
-    body_top = _arch(44, -73, 2, -58, n=15)
+    body_top = _arch(44, -75, 2, -58, n=15)
+    body_mid = _arch(45, -73, 2, -73, n=15)  # set back: the concavity of B point
     body_bot = _arch(46, -78, 2, -94, n=15)
+    body_mid[:, 2] += np.abs(body_mid[:, 0]) / 45.0 * 6.0
     body_bot[:, 2] += np.abs(body_bot[:, 0]) / 46.0 * 12.0  # lower border rises toward the angle
-    body = Ribbon(body_top, body_bot, 5.5)
-    chin = Ellipsoid((0, -79, -86), (14, 6, 9))
+    body = Union([Ribbon(body_top, body_mid, 5.5), Ribbon(body_mid, body_bot, 5.5)], k=2)
+    chin = Ellipsoid((0, -80, -86), (14, 7, 9))
     rami = []
     for s in (1, -1):
         top = np.array([(s * 46, -33, -12), (s * 49, -14, -14)])
@@ -198,11 +210,16 @@ def build_anatomy(shape: AnatomyShape = AnatomyShape()) -> Anatomy:
     condyles = [Ellipsoid(c, condyle_r) for c in condyle_c]
     necks = [RoundCone(c - (0, 0, 4), c + (0, -2, -20), 5, 6) for c in condyle_c]
     mandible_raw = Union([body, chin, *rami, *condyles, *necks], k=4)
-    mandible_raw = Subtraction(mandible_raw, teeth_lower_raw, k=0)
+    mandible_raw = Subtraction(mandible_raw, teeth_lower_raw, k=0.8)
     warp = _mandible_warp(shape)
     pad = abs(shape.prognathism_mm) + abs(shape.asymmetry_mm) + 1
     mandible = Warped(mandible_raw, warp, pad)
     teeth_lower = Warped(teeth_lower_raw, warp, pad)
+    # bones never interpenetrate: the cranium (temporal bone) and maxilla keep at least
+    # the joint gap from the mandible wherever their simple solids would overlap it
+    clearance = Offset(mandible, g)
+    cranium = Subtraction(cranium, clearance, k=1.0)
+    maxilla = Subtraction(maxilla, clearance, k=1.0)
 
     # ---------------------------------------------------------------- cavities
     airway = Union(
@@ -218,36 +235,53 @@ def build_anatomy(shape: AnatomyShape = AnatomyShape()) -> Anatomy:
     air = Subtraction(Union([air, oral]), Union([cranium, maxilla, mandible, teeth_upper, teeth_lower]), k=0)
 
     # ---------------------------------------------------------------- skin
+    # The skin is an offset of a smooth envelope of the skeleton (not of the bones
+    # themselves, whose ridges would show through) by a soft-tissue depth field,
+    # plus nose, lips and neck.
+    jaw_env = Union(
+        [RoundCone(body_top[i], body_top[i + 1], 7.0) for i in range(len(body_top) - 1)]
+        + [RoundCone(body_bot[i], body_bot[i + 1], 7.5) for i in range(len(body_bot) - 1)]
+        + [Ellipsoid((0, -79, -88), (16, 8, 12))]  # chin
+        + [RoundCone((s * 46, -6, -76), (s * 48, -14, -20), 9.0) for s in (1, -1)]
+        + [RoundCone((s * 44, -31, -64), (s * 46, -31, -12), 8.0) for s in (1, -1)],  # anterior rami
+        k=8,
+    )
     bone_envelope = Union(
         [
             vault_outer,
-            frontal_face,
-            Ellipsoid((0, -60, -25), (40, 26, 22)),  # mid-face
-            Union([Ellipsoid(c, (12, 12, 11)) for c in _mirror(50, -52, -8)]),
-            Warped(Union([body, chin, *rami]), warp, pad),
-            Union([Ellipsoid(c, (12, 12, 12)) for c in _mirror(33, -62, 12)]),  # eyeballs
+            brow,
+            Ellipsoid((0, -56, -22), (46, 28, 26)),  # mid-face: maxilla
+            zygoma,  # cheekbones
+            orbit_floor,  # infraorbital rims
+            Warped(jaw_env, warp, pad),
+            Warped(Ellipsoid((0, -50, -70), (36, 30, 20)), warp, pad),  # tongue and floor of the mouth
+            Union([Ellipsoid(c, (12, 12, 12)) for c in _mirror(33, -62, 16)]),  # eyeballs
         ],
-        k=10,
+        k=14,
     )
     # soft-tissue depth: a base depth plus smooth local bumps (unnormalised
     # Gaussians, so the field has no plateaus or ridges between anchors)
-    base_depth = 6.0
+    base_depth = 5.0
     bumps = np.array(
         [
             # (x, y, z, extra depth mm over the base, radius mm)
-            (33, -74, 12, -2.5, 12),  # eyelids over the eyeballs (~3.5 mm)
-            (-33, -74, 12, -2.5, 12),
-            (50, -62, -8, 2.0, 14),  # over the zygoma (~8 mm)
-            (-50, -62, -8, 2.0, 14),
-            (40, -64, -36, 14.0, 20),  # mid-cheek (~20 mm)
-            (-40, -64, -36, 14.0, 20),
-            (0, -86, -40, 7.0, 12),  # upper lip (~13 mm)
-            (0, -84, -60, 6.0, 12),  # lower lip (~12 mm)
-            (0, -84, -86, 5.0, 12),  # pogonion (~11 mm)
-            (46, -4, -70, 8.0, 18),  # masseter over the ramus (~14 mm)
-            (-46, -4, -70, 8.0, 18),
-            (60, 0, 25, 3.0, 25),  # temporalis (~9 mm)
-            (-60, 0, 25, 3.0, 25),
+            (33, -74, 16, -1.5, 12),  # eyelids over the eyeballs
+            (-33, -74, 16, -1.5, 12),
+            (45, -70, -5, 3.0, 14),  # infraorbital and zygoma (~6 mm)
+            (-45, -70, -5, 3.0, 14),
+            (62, -22, -2, 7.0, 14),  # over the zygomatic arch (~7 mm)
+            (-62, -22, -2, 7.0, 14),
+            (40, -70, -32, 12.0, 20),  # mid-cheek (~20 mm)
+            (-40, -70, -32, 12.0, 20),
+            (0, -88, -35, 2.0, 10),  # philtrum over A point (~11 mm)
+            (0, -90, -42, 3.0, 12),  # upper lip
+            (0, -88, -60, 3.0, 12),  # lower lip
+            (0, -86, -70, 2.5, 9),  # labiomental fold over B point (~11 mm)
+            (0, -86, -86, 7.0, 12),  # chin (~11 mm)
+            (46, -4, -70, 4.0, 18),  # masseter over the ramus
+            (-46, -4, -70, 4.0, 18),
+            (60, 0, 25, 2.0, 25),  # temporalis
+            (-60, 0, 25, 2.0, 25),
         ],
         dtype=float,
     )
@@ -264,27 +298,29 @@ def build_anatomy(shape: AnatomyShape = AnatomyShape()) -> Anatomy:
     soft = Offset(bone_envelope, depth, max_thickness=max_depth)
     nose = Union(
         [
-            RoundCone((0, -96, 16), (0, -113, -10), 5.5, 8.0),  # dorsum
-            Ellipsoid((0, -110, -14), (11, 10, 9)),  # tip
-            Ellipsoid((14, -100, -22), (7, 9, 7)),  # alae
-            Ellipsoid((-14, -100, -22), (7, 9, 7)),
-            RoundCone((0, -108, -20), (0, -96, -28), 4.0),  # columella
+            RoundCone((0, -91, 10), (0, -112, -10), 5.0, 8.0),  # dorsum from the soft nasion
+            Ellipsoid((0, -97, -6), (11, 12, 19)),  # side walls, from the cheeks to the dorsum
+            Ellipsoid((0, -109, -14), (11, 10, 9)),  # tip
+            Ellipsoid((14, -99, -21), (7, 9, 7)),  # alae
+            Ellipsoid((-14, -99, -21), (7, 9, 7)),
+            RoundCone((0, -107, -20), (0, -96, -28), 4.0),  # columella
         ],
         k=5,
     )
-    nostrils = Union([Ellipsoid((s * 6.5, -104, -25), (3.5, 5.5, 3.0)) for s in (1, -1)])
+    nostrils = Union([Ellipsoid((s * 6.0, -103, -25.5), (2.8, 4.5, 2.5)) for s in (1, -1)])
     nose = Subtraction(nose, nostrils, k=1)
-    lips = Union(
-        [
-            Ellipsoid((0, -91, -42), (25, 10, 9)),
-            Ellipsoid((0, -90, -55), (24, 10, 8)),
-        ],
-        k=4,
-    )
+    lips = Warped(
+        Union([Ellipsoid((0, -87.5, -56), (24, 9, 8))], k=0), lambda p: warp(p) * 0.9, pad
+    )  # the lower lip rides on the lower incisors
+    lips = Union([Ellipsoid((0, -88, -42), (25, 9, 9)), lips], k=4)
     neck = RoundCone((0, 18, -70), (0, 28, -240), 56, 58)
+    face_without_lips = Union([soft, nose, neck], k=8)
     skin = Union([soft, nose, lips, neck], k=8)
-    mouth_slit = Ellipsoid((0, -100, -48.5), (23, 9, 0.9))
-    skin = Subtraction(skin, mouth_slit, k=0.5)
+    mouth_slit = Ellipsoid((0, -95, -48.5), (30, 4.5, 1.4))
+    skin = Subtraction(skin, Warped(mouth_slit, lambda p: warp(p) * 0.5, pad), k=0.4)
+    # palpebral fissures: closed eyes, but with the lid line and its corners
+    eye_slits = Union([Ellipsoid(c, (14, 5, 0.6)) for c in _mirror(33, -80, 16)])
+    skin = Subtraction(skin, eye_slits, k=0.3)
     skin = Subtraction(skin, Union([RoundCone((s * 60, 0, -4), (s * 90, 0, -4), 3.5) for s in (1, -1)]), k=1)
 
     parts: dict[str, SDF] = {
@@ -300,4 +336,14 @@ def build_anatomy(shape: AnatomyShape = AnatomyShape()) -> Anatomy:
     if not np.allclose(f, 1.0):
         parts = {k: Scaled(v, f) for k, v in parts.items()}
     pts["condyle_L"], pts["condyle_R"] = condyle_c[0] * f, condyle_c[1] * f
-    return Anatomy(parts=parts, points=pts, shape=shape)
+    features = {
+        "lips": lips,
+        "face_without_lips": face_without_lips,
+        "nose": nose,
+        "nostrils": nostrils,
+        "mouth_slit": mouth_slit,
+        "eye_slits": eye_slits,
+    }
+    if not np.allclose(f, 1.0):
+        features = {k: Scaled(v, f) for k, v in features.items()}
+    return Anatomy(parts=parts, points=pts, shape=shape, features=features)

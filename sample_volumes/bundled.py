@@ -1,4 +1,4 @@
-"""The bundled default phantom: ``sample_volumes/normal/`` (DICOM series + ground truth).
+"""The bundled default phantom: ``sample_volumes/normal/`` (DICOM series, labels, landmarks).
 
 It is the ``normal`` variant at a grid small enough for the README run and CI
 (1.6 × 1.6 × 2.0 mm, 150 × 150 × 138 voxels). Regenerate it after changing the
@@ -27,12 +27,14 @@ def bundled_params():
 
 def regenerate(dest: Path = BUNDLED_DIR) -> Path:
     """Rebuild the bundled phantom into ``dest`` (atomically replaced)."""
-    ph = make_phantom(bundled_params())
-    tmp = Path(tempfile.mkdtemp(prefix=".normal-", dir=dest.parent))
-    write_phantom(ph, tmp, nrrd=False)
     import SimpleITK as sitk
 
+    ph = make_phantom(bundled_params())
+    tmp = Path(tempfile.mkdtemp(prefix=".normal-", dir=dest.parent))
+    write_phantom(ph, tmp, nrrd=False, truth=True, modalities=False)
     sitk.WriteImage(ph.label_image(), str(tmp / "labels.nrrd"), useCompression=True)
+    for f in (tmp / "truth").glob("*.vtp"):  # exact surfaces are big: tests rebuild them from the SDF
+        f.unlink()
     if dest.exists():
         shutil.rmtree(dest)
     tmp.rename(dest)

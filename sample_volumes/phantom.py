@@ -21,7 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from sample_volumes.anatomy import Anatomy, AnatomyShape, build_anatomy
 from sample_volumes.raster import HU, Raster, rasterize
-from sample_volumes.sdf import Grid, rotation_matrix
+from sample_volumes.sdf import SDF, Ellipsoid, Grid, RoundCone, Shell, Subtraction, Union, rotation_matrix
 
 __all__ = ["Phantom", "PhantomParams", "make_phantom", "write_phantom"]
 
@@ -49,7 +49,10 @@ class PhantomParams(BaseModel):
     z_to_mm: float = Field(134.0, description="highest slice, head frame z")
     noise_hu: float = Field(15.0, ge=0)
     pose_deg: tuple[float, float, float] = Field((0.0, 0.0, 0.0), description="head rotation about x, y, z")
-    supersample: int = Field(3, ge=1, le=5)
+    metal: bool = Field(False, description="dental metal (>= 3000 HU) on two molars, with streak artefacts")
+    streak_hu: float = Field(450.0, ge=0, description="amplitude of the metal streaks")
+    table: bool = Field(False, description="a CT head-rest (300 HU) under the occiput, 3 mm from the skin")
+    supersample: int = Field(2, ge=1, le=5, description="sub-samples per axis for partial volume (2: 8 per voxel)")
 
     def anatomy_shape(self) -> AnatomyShape:
         return AnatomyShape(
@@ -126,20 +129,88 @@ class Phantom:
         }
 
 
+def metal_fillings(anatomy: Anatomy) -> SDF:
+    """Amalgam fillings in the upper right and lower left first molars (occlusal, 2 mm deep)."""
+    f = anatomy.shape.scale * np.array([anatomy.shape.width, anatomy.shape.depth, anatomy.shape.height])
+    return Union(
+        [
+            Ellipsoid(np.array((-21.3, -49.4, -51.5)) * f, (2.6, 2.6, 2.0)),
+            Ellipsoid(np.array((19.5, -47.8, -52.5)) * f, (2.6, 2.6, 2.0)),
+        ]
+    )
+
+
+def head_rest(anatomy: Anatomy) -> SDF:
+    """A curved carbon-fibre head-rest under the back of the head (supine: +y), separate from the skin."""
+    r_in = 108.0 * anatomy.shape.scale
+    cradle = Shell(RoundCone((0, 0, -150), (0, 0, 140), r_in + 8.0), 8.0)
+    # keep only the posterior part of the cylinder shell
+    return Subtraction(cradle, Ellipsoid((0, -60, 0), (400, 140, 400)), k=0)
+
+
+def metal_streaks(raster: Raster, amplitude_hu: float) -> np.ndarray:
+    """Streak artefacts radiating in-plane from metal (a common CT look-alike, not a reconstruction).
+
+    In every slice with metal, HU change by ``amplitude · cos(12 θ) · exp(−r / 40 mm)`` around
+    the metal's centroid, inside the body; alternating bright and dark rays as filtered
+    back-projection of photon-starved rays gives them.
+    """
+    lab = raster.labels_zyx
+    out = np.zeros(lab.shape, np.float32)
+    g = raster.grid
+    ys = g.origin_mm[1] + np.arange(g.size_xyz[1]) * g.spacing_mm[1]
+    xs = g.origin_mm[0] + np.arange(g.size_xyz[0]) * g.spacing_mm[0]
+    Y, X = np.meshgrid(ys, xs, indexing="ij")
+    for k in np.nonzero((lab == 8).any(axis=(1, 2)))[0]:
+        m = lab[k] == 8
+        cy, cx = Y[m].mean(), X[m].mean()
+        r = np.hypot(Y - cy, X - cx)
+        th = np.arctan2(Y - cy, X - cx)
+        field = amplitude_hu * np.cos(12 * th) * np.exp(-r / 40.0)
+        body = (lab[k] > 0) & (lab[k] != 8)
+        out[k][body] = field[body]
+    return out
+
+
 def make_phantom(params: PhantomParams | None = None) -> Phantom:
     """Generate a phantom (deterministic for given parameters)."""
     params = params or PhantomParams()
     anatomy = build_anatomy(params.anatomy_shape())
     to_scan = params.head_rotation()
-    raster = rasterize(anatomy, params.grid(), to_head=to_scan, supersample=params.supersample)
+    extra: dict[str, SDF] = {}
+    if params.metal:
+        extra["metal"] = metal_fillings(anatomy)
+    if params.table:
+        extra["table"] = head_rest(anatomy)
+    raster = rasterize(anatomy, params.grid(), to_head=to_scan, supersample=params.supersample, extra_parts=extra)
+    hu = raster.hu_zyx
+    if params.metal:
+        hu = hu + metal_streaks(raster, params.streak_hu)
     rng = np.random.default_rng(params.seed)
-    noisy = raster.hu_zyx + rng.normal(0.0, params.noise_hu, raster.hu_zyx.shape).astype(np.float32)
+    noisy = hu + rng.normal(0.0, params.noise_hu, hu.shape).astype(np.float32)
     ct = np.clip(np.rint(noisy), -1024, 3071 + 1024).astype(np.int16)
     return Phantom(params, anatomy, raster, ct)
 
 
-def write_phantom(phantom: Phantom, out: str | Path, *, dicom: bool = True, nrrd: bool = True, **dicom_kw: Any) -> Path:
-    """Write ``out/ct/`` (DICOM series), ``out/ct.nrrd``, ``out/labels.nrrd``, ``out/phantom.json``."""
+def write_phantom(
+    phantom: Phantom,
+    out: str | Path,
+    *,
+    dicom: bool = True,
+    nrrd: bool = True,
+    truth: bool = True,
+    modalities: bool = True,
+    surface_step_mm: float = 1.0,
+    **dicom_kw: Any,
+) -> Path:
+    """Write a phantom folder (see ``sample_volumes/README.md`` for the layout).
+
+    ``ct/`` DICOM series, ``ct.nrrd``, ``labels.nrrd``, ``phantom.json``;
+    with ``truth``: ``truth/`` landmarks (.mrk.json, .csv, head frame), exact
+    part surfaces (VTP) and soft-tissue depths; with ``modalities``: ``ceph/``
+    (lateral and PA DRR + sidecars), ``photos/`` (frontal and profile + sidecars),
+    ``scan/`` (PLY surface scan + pose).
+    """
     from sample_volumes.dicom_out import write_ct_series
 
     out = Path(out)
@@ -149,5 +220,88 @@ def write_phantom(phantom: Phantom, out: str | Path, *, dicom: bool = True, nrrd
     if nrrd:
         sitk.WriteImage(phantom.ct_image(), str(out / "ct.nrrd"), useCompression=True)
         sitk.WriteImage(phantom.label_image(), str(out / "labels.nrrd"), useCompression=True)
-    (out / "phantom.json").write_text(json.dumps(phantom.to_dict(), indent=2))
+    doc = phantom.to_dict()
+    if truth or modalities:
+        doc["truth"] = write_truth(phantom, out, surface_step_mm=surface_step_mm, modalities=modalities)
+    (out / "phantom.json").write_text(json.dumps(doc, indent=2))
     return out
+
+
+def write_truth(phantom: Phantom, out: Path, surface_step_mm: float = 1.0, modalities: bool = True) -> dict[str, Any]:
+    """Ground truth and simulated modalities; returns what was written (for phantom.json)."""
+    from pipeline.data import Mesh
+    from sample_volumes.ceph import CephGeometry, drr, project_points, write_ceph
+    from sample_volumes.photos import Camera, frontal_feature_points, render_photo, skin_colors, write_photo
+    from sample_volumes.scan import ScanParams, simulate_scan, write_scan
+    from sample_volumes.surfaces import exact_surface
+    from sample_volumes.truth_landmarks import frame_of, phantom_landmarks, transform_landmarks
+    from stages.io.landmark_files import write_landmarks_csv, write_markups_json
+    from stages.io.meshes import write_mesh
+    from stages.mesh.topology import keep_large_pieces
+    from stages.model.landmarks import RULES
+
+    an = phantom.anatomy
+    R = phantom.params.head_rotation()
+    t = np.zeros(3)
+    tdir = out / "truth"
+    tdir.mkdir(exist_ok=True)
+    lms_head, missing = phantom_landmarks(an)
+    lms = transform_landmarks(lms_head, R, t)
+    extra = {
+        p.name: {"part": p.source, "on_surface": RULES[p.name].on_surface, "description": RULES[p.name].description}
+        for p in lms.points
+    }
+    write_markups_json(lms, tdir / "landmarks.mrk.json", {k: v["description"] for k, v in extra.items()})
+    write_landmarks_csv(lms, tdir / "landmarks.csv", extra)
+    write_landmarks_csv(lms_head, tdir / "landmarks_head_frame.csv", extra)
+    frame = frame_of(lms)
+    (tdir / "head_frame.json").write_text(
+        json.dumps({"frame": "Frankfort head frame in scanner LPS", **frame}, indent=2)
+    )
+    meshes_head = {}
+    for part in ("skin", "cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower", "air_cavity"):
+        m = exact_surface(an.parts[part], part, step_mm=surface_step_mm)
+        # sub-millimetre bridges sample into specks of a few faces: not anatomy
+        m, _ = keep_large_pieces(m, min_faces=50)
+        meshes_head[part] = m
+        write_mesh(Mesh(m.vertices_mm @ R.T + t, m.faces, name=part), tdir / f"{part}.vtp")
+    meshes = meshes_head
+    written: dict[str, Any] = {
+        "landmarks": len(lms.points),
+        "missing_landmarks": missing,
+        "surfaces": sorted(meshes),
+        "surface_step_mm": surface_step_mm,
+        "head_frame": frame,
+    }
+    if not modalities:
+        return written
+    # cephalograms from the simulated CT, held in the cephalostat by the head frame
+    cdir = out / "ceph"
+    cdir.mkdir(exist_ok=True)
+    img = phantom.ct_image()
+    names = [p.name for p in lms_head.points]
+    head_xyz = lms_head.as_array_mm()
+    for geom in (CephGeometry("lateral"), CephGeometry("pa", center_offset_mm=(0.0, -20.0))):
+        image = drr(geom, phantom.ct_hu_zyx, np.array(img.GetOrigin()), np.array(img.GetSpacing()), head_to_scan=R)
+        px = project_points(geom, head_xyz)
+        write_ceph(cdir / f"{geom.view}.png", image, geom, {n: tuple(p) for n, p in zip(names, px, strict=True)})
+    # photos of the skin
+    pdir = out / "photos"
+    pdir.mkdir(exist_ok=True)
+    skin_head = meshes_head["skin"]
+    colors = skin_colors(an, skin_head)
+    for cam in (Camera.frontal(), Camera.profile()):
+        image, _mask = render_photo(skin_head, cam, colors)
+        if cam.view == "frontal":
+            pts = frontal_feature_points(an, lms_head, skin_head, cam)
+        else:
+            prof = ("G'", "N'", "Prn", "Sn", "Ls", "Sto", "Li", "B'", "Pog'", "Me'", "Gn'")
+            pts = {n: tuple(float(v) for v in cam.project(np.array([lms_head[n].position_mm]))[0]) for n in prof}
+        write_photo(pdir / f"{cam.view}.png", image, cam, pts)
+    # surface scan
+    sdir = out / "scan"
+    sdir.mkdir(exist_ok=True)
+    scan, pose = simulate_scan(skin_head, an, ScanParams(seed=phantom.params.seed))
+    write_scan(sdir / "scan.ply", scan, pose)
+    written.update(ceph=["lateral", "pa"], photos=["frontal", "profile"], scan="scan/scan.ply")
+    return written

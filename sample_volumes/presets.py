@@ -20,6 +20,11 @@ PRESETS: dict[str, dict[str, Any]] = {
     "scaled-down": {"scale": 0.9},
     "thick-soft-tissue": {"soft_tissue_scale": 1.3},
     "rotated": {"pose_deg": (4.0, -3.0, 5.0)},
+    "metal": {"metal": True},
+    "table": {"table": True},
+    "no-vault": {"z_to_mm": 70.0},
+    "no-chin": {"z_from_mm": -80.0},
+    "low-dose": {"noise_hu": 60.0},
 }
 
 

@@ -34,7 +34,9 @@ LABEL_OF = {
     "skin": 1,
 }
 PRIORITY = list(LABEL_OF)
-LIPSCHITZ = 1.3  # blended and warped SDFs are not exact distances: margin on every bound
+# Blended, warped and variably offset SDFs are not exact distances: their values change
+# up to ~1.8 mm per mm (the soft-tissue depth field alone adds up to 0.8): margin on every bound.
+LIPSCHITZ = 2.0
 
 
 @dataclass(frozen=True)
@@ -49,6 +51,7 @@ class HU:
     cortical_jaw: float = 1300.0
     enamel: float = 2500.0
     metal: float = 3500.0
+    table: float = 300.0  # carbon-fibre head-rest: above the bone threshold on purpose
     # depth window (mm under the skin surface) of the subcutaneous fat layer
     fat_from_mm: float = 1.5
     fat_to_mm: float = 5.0
@@ -69,6 +72,8 @@ def _hu_at(d: dict[str, np.ndarray], cortical_mm: float, hu: HU) -> np.ndarray:
     out = np.full(n, hu.air, np.float32)
     skin = d["skin"]
     inside = skin < 0
+    if "table" in d:
+        out[(d["table"] < 0) & ~inside] = hu.table
     depth = -skin
     out[inside] = hu.soft
     out[inside & (depth > hu.fat_from_mm) & (depth < hu.fat_to_mm)] = hu.fat

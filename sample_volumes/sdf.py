@@ -233,8 +233,9 @@ class Union(SDF):
     def __init__(self, children: Sequence[SDF], k: float = 0.0):
         self.children = list(children)
         self.k = float(k)
-        self.lo = np.min([c.lo for c in self.children], axis=0)
-        self.hi = np.max([c.hi for c in self.children], axis=0)
+        # a smooth blend bulges up to k/4 beyond the plain union
+        self.lo = np.min([c.lo for c in self.children], axis=0) - self.k / 4
+        self.hi = np.max([c.hi for c in self.children], axis=0) + self.k / 4
 
     def _eval(self, p: np.ndarray, pad: float = 0.0) -> np.ndarray:
         r = pad + self.k
@@ -366,3 +367,37 @@ class Grid:
         x = self.origin_mm[0] + np.arange(nx) * self.spacing_mm[0]
         zz, yy, xx = np.meshgrid(z, y, x, indexing="ij")
         return np.stack([xx.ravel(), yy.ravel(), zz.ravel()], axis=1)
+
+
+def ray_hit(
+    sdf: SDF, origins: np.ndarray, directions: np.ndarray, max_mm: float = 100.0, step_mm: float = 0.1
+) -> np.ndarray:
+    """First sign change of the SDF along each ray (N, 3), by fixed steps then bisection; NaN rows if none.
+
+    Fixed steps (not sphere tracing) because blended SDFs are not exact
+    distances inside; ``step_mm`` bounds the thinnest feature a ray may skip.
+    """
+    o = np.asarray(origins, float).reshape(-1, 3)
+    d = np.asarray(directions, float).reshape(-1, 3)
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    n = len(o)
+    out = np.full((n, 3), np.nan)
+    t = np.arange(0.0, max_mm + step_mm, step_mm)
+    for i in range(n):
+        pts = o[i] + t[:, None] * d[i]
+        v = sdf(pts)
+        s = np.sign(v)
+        ch = np.nonzero(s[1:] != s[:-1])[0]
+        if not len(ch):
+            continue
+        a, b = t[ch[0]], t[ch[0] + 1]
+        va = v[ch[0]]
+        for _ in range(40):
+            m = 0.5 * (a + b)
+            vm = sdf((o[i] + m * d[i])[None])[0]
+            if np.sign(vm) == np.sign(va):
+                a, va = m, vm
+            else:
+                b = m
+        out[i] = o[i] + 0.5 * (a + b) * d[i]
+    return out

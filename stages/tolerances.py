@@ -38,3 +38,16 @@ SURFACE_P95_VOXELS = 1.0
 #: Dice of labels against the phantom's label map (issue 4 targets).
 DICE_SOFT_TISSUE = 0.98
 DICE_BONE_PART = 0.90
+
+# ----------------------------------------------------------------- phantom
+
+#: A ground-truth landmark must lie this close to its part's exported surface
+#: mesh (issue 3). The landmark itself is exactly on the analytic surface; the
+#: mesh interpolates the SDF on a 1 mm grid, which departs from it by < 0.1 mm
+#: on smooth parts and up to ~0.3 mm at the sharpest blends (slits, spines).
+LANDMARK_ON_SURFACE_MM = 0.5
+
+#: Corner landmarks (mouth and eye corners: the sharpest turn of a contour) are
+#: defined only to about this much along a blended (rounded) corner: the turning
+#: angle is measured over ±1 mm of a contour sampled every 0.1 mm.
+LANDMARK_CORNER_MM = 0.2

@@ -63,8 +63,11 @@ def render_meshes(
     background: tuple[float, float, float] = (1.0, 1.0, 1.0),
     parallel: bool = True,
     zoom: float = 1.0,
+    points_mm: np.ndarray | None = None,
+    point_radius_mm: float = 1.5,
+    point_color: tuple[float, float, float] = (0.85, 0.1, 0.1),
 ) -> Path:
-    """Render meshes to a PNG file from a named view (see :data:`VIEWS`)."""
+    """Render meshes (and optional marker spheres at ``points_mm`` (K, 3)) to a PNG from a named view."""
     _setup_offscreen()
     import vtkmodules.vtkRenderingOpenGL2  # noqa: F401  (registers the OpenGL backend)
     from vtkmodules.vtkFiltersCore import vtkPolyDataNormals
@@ -80,7 +83,10 @@ def render_meshes(
     ren = vtkRenderer()
     ren.SetBackground(*background)
     ren.SetUseDepthPeeling(True)
+    ren.SetMaximumNumberOfPeels(24)
+    ren.SetOcclusionRatio(0.0)
     win = vtkRenderWindow()
+    win.SetMultiSamples(0)  # depth peeling needs it off
     win.SetOffScreenRendering(True)
     win.SetSize(*size)
     win.SetAlphaBitPlanes(True)
@@ -104,6 +110,21 @@ def render_meshes(
         actor.GetProperty().SetSpecular(0.2)
         ren.AddActor(actor)
         bounds.append((layer.mesh.vertices_mm.min(0), layer.mesh.vertices_mm.max(0)))
+    if points_mm is not None and len(points_mm):
+        from vtkmodules.vtkFiltersSources import vtkSphereSource
+
+        for p in np.asarray(points_mm, float).reshape(-1, 3):
+            sph = vtkSphereSource()
+            sph.SetCenter(*p)
+            sph.SetRadius(point_radius_mm)
+            sph.SetThetaResolution(12)
+            sph.SetPhiResolution(12)
+            m = vtkPolyDataMapper()
+            m.SetInputConnection(sph.GetOutputPort())
+            a = vtkActor()
+            a.SetMapper(m)
+            a.GetProperty().SetColor(*point_color)
+            ren.AddActor(a)
     if not bounds:
         raise ValueError("nothing to render: every mesh is empty")
     lo = np.min([b[0] for b in bounds], axis=0)

@@ -1,0 +1,125 @@
+"""Landmark files: 3D Slicer markups JSON (``.mrk.json``) and CSV (``name,x_mm,y_mm,z_mm``), LPS mm.
+
+The markups file follows Slicer's schema v1.0.3 (a ``Fiducial`` node with one
+control point per landmark, label = landmark name), so it opens in 3D Slicer
+directly. CSV is the DESIGN.md layout with optional extra columns.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.data import Landmark, Landmarks
+from pipeline.errors import InputError
+
+__all__ = ["read_landmarks", "write_landmarks_csv", "write_markups_json"]
+
+MARKUPS_SCHEMA = (
+    "https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/Markups/Resources/Schema/"
+    "markups-schema-v1.0.3.json#"
+)
+
+
+def write_markups_json(landmarks: Landmarks, path: str | Path, descriptions: dict[str, str] | None = None) -> Path:
+    """Write a Slicer markups point list (LPS, mm)."""
+    descriptions = descriptions or {}
+    points = []
+    for i, lm in enumerate(landmarks.points, 1):
+        points.append(
+            {
+                "id": str(i),
+                "label": lm.name,
+                "description": descriptions.get(lm.name, lm.source),
+                "associatedNodeID": "",
+                "position": [float(v) for v in lm.position_mm],
+                "orientation": [-1.0, -0.0, -0.0, -0.0, -1.0, -0.0, 0.0, 0.0, 1.0],
+                "selected": True,
+                "locked": False,
+                "visibility": True,
+                "positionStatus": "defined",
+            }
+        )
+    doc = {
+        "@schema": MARKUPS_SCHEMA,
+        "markups": [
+            {
+                "type": "Fiducial",
+                "coordinateSystem": "LPS",
+                "coordinateUnits": "mm",
+                "locked": False,
+                "labelFormat": "%N-%d",
+                "controlPoints": points,
+                "measurements": [],
+                "display": {"visibility": True, "opacity": 1.0, "pointLabelsVisibility": True, "glyphScale": 2.0},
+            }
+        ],
+    }
+    p = Path(path)
+    p.write_text(json.dumps(doc, indent=2))
+    return p
+
+
+def write_landmarks_csv(
+    landmarks: Landmarks, path: str | Path, extra: dict[str, dict[str, object]] | None = None
+) -> Path:
+    """Write ``name,x_mm,y_mm,z_mm`` (+ extra columns per landmark name)."""
+    extra = extra or {}
+    cols = sorted({k for row in extra.values() for k in row})
+    p = Path(path)
+    with open(p, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["name", "x_mm", "y_mm", "z_mm", *cols])
+        for lm in landmarks.points:
+            row = extra.get(lm.name, {})
+            w.writerow([lm.name, *(f"{v:.4f}" for v in lm.position_mm), *(row.get(c, "") for c in cols)])
+    return p
+
+
+def read_landmarks(path: str | Path, source: str = "user") -> Landmarks:
+    """Read landmarks from a Slicer ``.mrk.json`` or a CSV with name and x, y, z columns.
+
+    Markups in RAS are converted to LPS. Raises :class:`InputError` with the file
+    named when it is missing, malformed or has no points.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(p, "the landmark file does not exist.", "Check inputs.landmarks.")
+    pts: list[Landmark] = []
+    if p.name.endswith(".json"):
+        try:
+            doc = json.loads(p.read_text())
+            for node in doc["markups"]:
+                ras = str(node.get("coordinateSystem", "LPS")).upper() == "RAS"
+                for cp in node.get("controlPoints", []):
+                    if cp.get("positionStatus", "defined") != "defined":
+                        continue
+                    x, y, z = (float(v) for v in cp["position"])
+                    if ras:
+                        x, y = -x, -y
+                    pts.append(Landmark(str(cp["label"]), (x, y, z), source, 1.0))
+        except (ValueError, KeyError, TypeError) as exc:
+            raise InputError(
+                p, f"not a valid 3D Slicer markups file ({exc}).", "Export it again from Slicer."
+            ) from None
+    else:
+        try:
+            with open(p, newline="") as f:
+                rows = list(csv.DictReader(f))
+            for r in rows:
+                keys = {k.strip().lower(): v for k, v in r.items() if k}
+                name = keys.get("name") or keys.get("label")
+                xs = [keys.get(a) or keys.get(a[0]) for a in ("x_mm", "y_mm", "z_mm")]
+                if name is None or any(v in (None, "") for v in xs):
+                    raise ValueError("needs columns name,x_mm,y_mm,z_mm")
+                pts.append(Landmark(name, tuple(float(v) for v in xs), source, 1.0))  # type: ignore[arg-type]
+        except (ValueError, csv.Error) as exc:
+            raise InputError(p, f"not a landmark CSV ({exc}).", "Use columns name,x_mm,y_mm,z_mm (LPS).") from None
+    if not pts:
+        raise InputError(p, "the file holds no landmarks.", "Add at least one point.")
+    if not np.isfinite(np.array([q.position_mm for q in pts])).all():
+        raise InputError(p, "some landmark coordinates are not finite.", "Fix the file.")
+    return Landmarks(tuple(pts))
