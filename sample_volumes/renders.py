@@ -53,6 +53,8 @@ def render_phantom_folder(folder: str | Path) -> list[Path]:
     # resample rows so pixels are square (slices may be thicker than pixels)
     rows = np.linspace(0, sag.shape[0] - 1, round(sag.shape[0] * sp[2] / sp[1]))
     sag = sag[np.rint(rows).astype(int)]
+    reps = max(1, 600 // sag.shape[1])  # enlarge small grids for viewing (nearest neighbour)
+    sag = np.repeat(np.repeat(sag, reps, axis=0), reps, axis=1)
     p = out / "ct_midsagittal.png"
     _save_gray(sag, p, -600, 1600)
     files.append(p)
@@ -62,7 +64,11 @@ def render_phantom_folder(folder: str | Path) -> list[Path]:
             k: read_mesh(truth / f"{k}.vtp", k)
             for k in ("cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower")
         }
-        lms = np.loadtxt(truth / "landmarks.csv", delimiter=",", skiprows=1, usecols=(1, 2, 3))
+        import csv
+
+        with open(truth / "landmarks.csv") as f:
+            rows = [r for r in csv.DictReader(f) if r["part"] != "skin"]  # bony landmarks on the skull
+        lms = np.array([[float(r["x_mm"]), float(r["y_mm"]), float(r["z_mm"])] for r in rows])
         for view in ("left", "front"):
             p = out / f"skull_parts_{view}.png"
             render_meshes(
@@ -72,7 +78,7 @@ def render_phantom_folder(folder: str | Path) -> list[Path]:
         skin = read_mesh(truth / "skin.vtp", "skin")
         from stages.mesh.topology import compact
 
-        head = skin.vertices_mm[skin.faces].mean(1)[:, 2] > lms[:, 2].min() - 25  # drop the long neck
+        head = skin.vertices_mm[skin.faces].mean(1)[:, 2] > lms[:, 2].min() - 35  # drop the long neck
         skin = compact(skin, head)
         p = out / "layers_oblique.png"
         render_meshes(
