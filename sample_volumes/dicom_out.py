@@ -35,6 +35,12 @@ def write_ct_series(
     gantry_tilt_deg: float | None = None,
     series_number: int = 1,
     uid_salt: str = "",
+    stored: str = "signed",
+    padding_value: int | None = None,
+    transfer_syntax: str = "explicit",
+    stack_vector_mm: tuple[float, float, float] | None = None,
+    modality: str = "CT",
+    image_type: tuple[str, ...] = ("DERIVED", "SECONDARY", "AXIAL"),
 ) -> list[Path]:
     """Write ``image`` (int16 HU) as slices ``folder/slice_NNNN.dcm``; returns the paths.
 
@@ -42,6 +48,12 @@ def write_ct_series(
     ----------
     identity : fake patient tags (PatientName, PatientID, PatientBirthDate...)
         for de-identification tests; default none.
+    stored : ``signed`` (int16) or ``unsigned`` (uint16, needs intercept <= -1024).
+    padding_value : a stored value written outside the body's field (PixelPaddingValue).
+    transfer_syntax : ``explicit`` (little endian), ``rle``, ``jpeg-lossless`` or ``jpeg2000``.
+    stack_vector_mm : offset between consecutive slices' ImagePositionPatient; default
+        the image's third axis times its spacing. A vector off the slice normal makes a
+        sheared (gantry-tilted) series.
     """
     import pydicom
     from pydicom.dataset import Dataset, FileMetaDataset
@@ -59,10 +71,14 @@ def write_ct_series(
     series = generate_uid(entropy_srcs=[*salt, "series", str(series_number)])
     frame = generate_uid(entropy_srcs=[*salt, "frame"])
     paths = []
-    stored = np.rint((arr.astype(np.float64) - intercept) / slope)
-    if stored.min() < -32768 or stored.max() > 32767:
-        raise ValueError("HU out of the int16 range for this rescale")
-    stored = stored.astype(np.int16)
+    values = np.rint((arr.astype(np.float64) - intercept) / slope)
+    lo, hi, dtype = (-32768, 32767, np.int16) if stored == "signed" else (0, 65535, np.uint16)
+    if values.min() < lo or values.max() > hi:
+        raise ValueError(f"HU out of the {stored} 16-bit range for this rescale")
+    stored_px = values.astype(dtype)
+    if padding_value is not None:
+        stored_px[arr <= -1000] = padding_value  # the scanner's "no data" outside the patient
+    step = np.asarray(stack_vector_mm, float) if stack_vector_mm is not None else normal * spacing[2]
     for k in range(arr.shape[0]):
         sop = generate_uid(entropy_srcs=[*salt, "sop", str(series_number), str(k)])
         meta = FileMetaDataset()
@@ -77,13 +93,13 @@ def write_ct_series(
         ds.StudyInstanceUID = study
         ds.SeriesInstanceUID = series
         ds.FrameOfReferenceUID = frame
-        ds.Modality = "CT"
+        ds.Modality = modality
         ds.Manufacturer = "headmodel"
         ds.ManufacturerModelName = "synthetic phantom"
         ds.SeriesDescription = series_description
         ds.SeriesNumber = series_number
         ds.InstanceNumber = k + 1
-        ds.ImageType = ["DERIVED", "SECONDARY", "AXIAL"]
+        ds.ImageType = list(image_type)
         ds.PatientName = ""
         ds.PatientID = ""
         ds.PatientIdentityRemoved = "YES"
@@ -93,7 +109,7 @@ def write_ct_series(
         ds.BodyPartExamined = "HEAD"
         ds.ConvolutionKernel = kernel
         ds.SliceThickness = f"{spacing[2]:.4g}"
-        pos = origin + normal * spacing[2] * k
+        pos = origin + step * k
         ds.ImagePositionPatient = [f"{v:.6g}" for v in pos]
         ds.ImageOrientationPatient = [f"{v:.6g}" for v in (*row_dir, *col_dir)]
         ds.PixelSpacing = [f"{spacing[1]:.6g}", f"{spacing[0]:.6g}"]
@@ -106,14 +122,50 @@ def write_ct_series(
         ds.BitsAllocated = 16
         ds.BitsStored = 16
         ds.HighBit = 15
-        ds.PixelRepresentation = 1
+        ds.PixelRepresentation = 1 if stored == "signed" else 0
+        if padding_value is not None:
+            ds.PixelPaddingValue = int(padding_value)
         ds.RescaleIntercept = f"{intercept:.6g}"
         ds.RescaleSlope = f"{slope:.6g}"
         ds.RescaleType = "HU"
         ds.WindowCenter = "40"
         ds.WindowWidth = "400"
-        ds.PixelData = stored[k].tobytes()
+        ds.PixelData = stored_px[k].tobytes()
         p = folder / f"slice_{k:04d}.dcm"
+        if transfer_syntax == "rle":
+            from pydicom.uid import RLELossless
+
+            ds.compress(RLELossless)
+        elif transfer_syntax in ("jpeg-lossless", "jpeg2000"):
+            _encapsulate_with_gdcm(ds, stored_px[k], transfer_syntax)
+        elif transfer_syntax != "explicit":
+            raise ValueError(f"unknown transfer syntax {transfer_syntax}")
         pydicom.dcmwrite(p, ds, enforce_file_format=True)
         paths.append(p)
     return paths
+
+
+def _encapsulate_with_gdcm(ds, pixels: np.ndarray, syntax: str) -> None:  # noqa: ANN001
+    """Compress one slice's pixels with GDCM (through SimpleITK) and put them into ``ds``.
+
+    pydicom encodes RLE itself but not JPEG; GDCM does both lossless JPEG
+    flavours, so its encapsulated stream is transplanted into our dataset.
+    """
+    import tempfile
+
+    import pydicom
+
+    compressor = {"jpeg-lossless": "JPEG", "jpeg2000": "JPEG2000"}[syntax]
+    img = sitk.GetImageFromArray(pixels)
+    with tempfile.TemporaryDirectory() as tmp:
+        f = Path(tmp) / "c.dcm"
+        w = sitk.ImageFileWriter()
+        w.SetFileName(str(f))
+        w.SetUseCompression(True)
+        w.SetCompressor(compressor)
+        w.Execute(img)
+        enc = pydicom.dcmread(f)
+    ds.file_meta.TransferSyntaxUID = enc.file_meta.TransferSyntaxUID
+    ds.PixelData = enc.PixelData
+    ds["PixelData"].is_undefined_length = True
+    ds["PixelData"].VR = "OB"

@@ -1,39 +1,70 @@
-"""Decimation of surfaces to target face counts.
+"""Decimation of surfaces to target face counts, uniform or adaptive per region (PAPER.md §7).
 
 Backends (``../shared/MEASURED.md``, 2.0 M -> 20 k faces, same 0.04 mm error):
 ``fast-simplification`` 3 s (default), ``pymeshlab`` quadric edge collapse
 30 s (best triangle quality), ``vtk`` vtkQuadricDecimation 23 s.
 fast-simplification can stop short of the target at low aggressiveness, so the
 face count is checked and the call repeated more aggressively if needed.
+
+Adaptive decimation (the paper samples "with a spacing chosen per facial
+region: dense at eyes and mouth, sparse on smooth cheeks"): faces are split
+into a *detail* region and a *smooth* region — by curvature by default, or by
+spheres around named landmarks (eyes, nose, lips, ears) when landmarks exist —
+each region is decimated separately with its border fixed, to face counts that
+give ``detail_density`` times more faces per area in the detail region, and
+the two are joined along the untouched border, so the result has no cracks and
+stays closed and manifold. The achieved density (faces/cm²) and the geometric
+error (distance to the undecimated surface) per region go into ``run.json``.
 """
 
 from __future__ import annotations
 
 import logging
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import Field
 
-from pipeline.data import Mesh
+from pipeline.data import Landmarks, Mesh
 from pipeline.errors import StageError
 from pipeline.stage import Params, module_backend, stage
 from pipeline.toolkit_logs import vtk_errors_raise
-from stages.mesh.topology import keep_large_pieces
+from stages.mesh.repair import repair_surface
+from stages.mesh.topology import compact, keep_large_pieces
 from stages.tolerances import DECIMATION_TARGET_SLACK
 
-__all__ = ["DecimateParams", "decimate", "decimate_mesh"]
+__all__ = ["DecimateParams", "decimate", "decimate_mesh", "region_masks"]
 
 log = logging.getLogger("headmodel.stages.ct.decimate")
 
+# landmark groups whose neighbourhoods are "detail" on the skin (radius mm)
+DETAIL_REGIONS: dict[str, tuple[tuple[str, ...], float]] = {
+    "eyes": (("En_L", "En_R", "Ex_L", "Ex_R"), 14.0),
+    "nose": (("Prn", "Al_L", "Al_R", "Sn", "N'"), 16.0),
+    "lips": (("Ch_L", "Ch_R", "Ls", "Li", "Sto"), 14.0),
+    "ears": (("Po_L", "Po_R"), 25.0),
+}
+
 
 class DecimateParams(Params):
-    """Target face counts and the decimation backend."""
+    """Target face counts, adaptivity and the decimation backend."""
 
     target_faces: int = Field(40000, gt=0, description="Faces per surface after decimation.")
     surface_target_faces: dict[str, int] = Field(
-        default_factory=lambda: {"skull": 60000},
-        description="Per-surface overrides of target_faces, by surface name (skin, skull, ...).",
+        default_factory=lambda: {"mandible": 20000, "maxilla": 12000, "teeth_upper": 6000, "teeth_lower": 6000},
+        description="Per-surface overrides of target_faces, by surface name (skin, cranium, mandible, ...).",
+    )
+    adaptive: Literal["off", "curvature", "landmarks"] = Field(
+        "curvature",
+        description="Denser where the surface has detail: by curvature, or around named landmarks (eyes, nose, "
+        "lips, ears) when the run has landmarks (else curvature).",
+    )
+    adaptive_surfaces: list[str] = Field(
+        default_factory=lambda: ["skin"], description="Surfaces decimated adaptively; the others uniformly."
+    )
+    detail_density: float = Field(4.0, ge=1.0, le=50.0, description="Face density ratio detail / smooth region.")
+    detail_fraction: float = Field(
+        0.25, gt=0, lt=1, description="With curvature: the share of the area (most curved first) that is detail."
     )
     backend: Literal["auto", "fast-simplification", "pymeshlab", "vtk"] = Field(
         "auto", description="`auto`: the first available of fast-simplification, pymeshlab, vtk."
@@ -46,73 +77,206 @@ class DecimateParams(Params):
         return self.surface_target_faces.get(name, self.target_faces)
 
 
-def _fast_simplification(mesh: Mesh, target: int, agg: float) -> Mesh:
+def _fast_simplification(mesh: Mesh, target: int, agg: float, preserve_border: bool = False) -> Mesh:
     import fast_simplification
 
     for a in (agg, min(10.0, agg + 2), 10.0):
         # the C++ binding needs writable, contiguous arrays (ours are frozen)
         pts, faces = fast_simplification.simplify(
-            np.array(mesh.vertices_mm), np.array(mesh.faces), target_count=target, agg=a
+            np.array(mesh.vertices_mm), np.array(mesh.faces), target_count=target, agg=a, preserve_border=preserve_border
         )
-        if len(faces) <= (1 + DECIMATION_TARGET_SLACK) * target:
+        if len(faces) <= (1 + DECIMATION_TARGET_SLACK) * target or preserve_border:
             break
-        log.info(
-            "%s: fast-simplification stopped at %d faces (target %d, agg %.1f); retrying",
-            mesh.name,
-            len(faces),
-            target,
-            a,
-        )
+        log.info("%s: fast-simplification stopped at %d faces (target %d, agg %.1f); retrying", mesh.name, len(faces), target, a)
     return Mesh(pts, faces, name=mesh.name)
 
 
-def _pymeshlab(mesh: Mesh, target: int) -> Mesh:
+def _pymeshlab(mesh: Mesh, target: int, preserve_border: bool = False) -> Mesh:
     import pymeshlab
 
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(mesh.vertices_mm, mesh.faces))
     ms.meshing_decimation_quadric_edge_collapse(
-        targetfacenum=target, preservenormal=True, preservetopology=True, planarquadric=True
+        targetfacenum=target, preservenormal=True, preservetopology=True, planarquadric=True, preserveboundary=preserve_border
     )
     m = ms.current_mesh()
     return Mesh(m.vertex_matrix(), m.face_matrix(), name=mesh.name)
 
 
-def _vtk(mesh: Mesh, target: int) -> Mesh:
+def _vtk(mesh: Mesh, target: int, preserve_border: bool = False) -> Mesh:
     from vtkmodules.vtkFiltersCore import vtkQuadricDecimation
 
     f = vtkQuadricDecimation()
     f.SetInputData(mesh.to_vtk())
     f.SetTargetReduction(1.0 - target / mesh.n_faces)
     f.VolumePreservationOn()
+    if preserve_border:
+        f.BoundaryConstraintOn() if hasattr(f, "BoundaryConstraintOn") else None
     with vtk_errors_raise(f"decimating {mesh.name}"):
         f.Update()
     return Mesh.from_vtk(f.GetOutput(), mesh.name)
 
 
-def decimate_mesh(mesh: Mesh, target: int, backend: str = "fast-simplification", agg: float = 7.0) -> Mesh:
+def decimate_mesh(
+    mesh: Mesh, target: int, backend: str = "fast-simplification", agg: float = 7.0, preserve_border: bool = False
+) -> Mesh:
     """Decimate one surface to about ``target`` faces (no-op when already smaller)."""
     if mesh.n_faces <= target:
         return mesh
     if backend == "fast-simplification":
-        out = _fast_simplification(mesh, target, agg)
+        out = _fast_simplification(mesh, target, agg, preserve_border)
     elif backend == "pymeshlab":
-        out = _pymeshlab(mesh, target)
+        out = _pymeshlab(mesh, target, preserve_border)
     elif backend == "vtk":
-        out = _vtk(mesh, target)
+        out = _vtk(mesh, target, preserve_border)
     else:
         raise StageError("decimate", backend, f"unknown backend '{backend}'")
-    # collapses can leave unreferenced vertices or slivers detached from the surface
-    out, _ = keep_large_pieces(out, min_faces=4)
+    if not preserve_border:
+        # collapses can leave slivers detached from the surface
+        out, _ = keep_large_pieces(out, min_faces=4)
+    return out
+
+
+def _face_areas(m: Mesh) -> np.ndarray:
+    v = m.vertices_mm
+    return 0.5 * np.linalg.norm(np.cross(v[m.faces[:, 1]] - v[m.faces[:, 0]], v[m.faces[:, 2]] - v[m.faces[:, 0]]), axis=1)
+
+
+def _vertex_curvature(m: Mesh, smoothing_passes: int = 30) -> np.ndarray:
+    """|mean curvature| per vertex (1/mm), from VTK, diffused over the surface.
+
+    ``smoothing_passes`` rounds of neighbour averaging (~ a few mm) turn the
+    per-vertex values into a field whose threshold gives compact regions (nose,
+    lips, eyes, ears), not a scatter of patches with long borders.
+    """
+    import scipy.sparse as sp
+    from vtkmodules.util import numpy_support as ns
+    from vtkmodules.vtkFiltersGeneral import vtkCurvatures
+
+    c = vtkCurvatures()
+    c.SetInputData(m.to_vtk())
+    c.SetCurvatureTypeToMean()
+    with vtk_errors_raise("curvature"):
+        c.Update()
+    k = np.abs(ns.vtk_to_numpy(c.GetOutput().GetPointData().GetArray("Mean_Curvature")).astype(float))
+    k = np.nan_to_num(k, nan=0.0, posinf=0.0)
+    k = np.minimum(k, np.percentile(k, 99))  # single spikes must not dominate the average
+    f = m.faces
+    rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2], f[:, 1], f[:, 2], f[:, 0]])
+    cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0], f[:, 0], f[:, 1], f[:, 2]])
+    A = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(m.n_vertices, m.n_vertices))
+    A = sp.diags(1.0 / np.maximum(np.asarray(A.sum(1)).ravel(), 1)) @ A
+    for _ in range(smoothing_passes):
+        k = 0.5 * k + 0.5 * (A @ k)
+    return k
+
+
+def _clean_regions(m: Mesh, detail: np.ndarray, min_fraction: float = 0.01) -> np.ndarray:
+    """Drop detail islands and fill smooth holes smaller than ``min_fraction`` of the area."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    f = m.faces
+    area = _face_areas(m)
+    # faces sharing an edge
+    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    fid = np.tile(np.arange(len(f)), 3)
+    key = e[:, 0] * m.n_vertices + e[:, 1]
+    order = np.argsort(key)
+    same = key[order][1:] == key[order][:-1]
+    a, b = fid[order][:-1][same], fid[order][1:][same]
+    out = detail.copy()
+    for flag in (True, False):
+        keep = (out[a] == flag) & (out[b] == flag)
+        g = sp.coo_matrix((np.ones(int(keep.sum())), (a[keep], b[keep])), shape=(len(f), len(f)))
+        _, lab = connected_components(g, directed=False)
+        sel = out == flag
+        comp_area = np.bincount(lab[sel], weights=area[sel], minlength=lab.max() + 1)
+        small = comp_area < min_fraction * area.sum()
+        out[sel & small[lab]] = not flag
+    return out
+
+
+def region_masks(mesh: Mesh, params: DecimateParams, landmarks: Landmarks | None) -> tuple[np.ndarray, str]:
+    """Boolean per face: True in the detail region; and how it was chosen."""
+    centres = mesh.vertices_mm[mesh.faces].mean(1)
+    if params.adaptive == "landmarks" and landmarks is not None:
+        names = set(landmarks.names())
+        detail = np.zeros(mesh.n_faces, bool)
+        used = []
+        for region, (group, radius) in DETAIL_REGIONS.items():
+            pts = [landmarks[n].position_mm for n in group if n in names]
+            if not pts:
+                continue
+            used.append(region)
+            for p in pts:
+                detail |= np.linalg.norm(centres - np.asarray(p), axis=1) < radius
+        if used:
+            return _clean_regions(mesh, detail), "landmarks: " + ", ".join(used)
+    k = _vertex_curvature(mesh)[mesh.faces].mean(1)
+    area = _face_areas(mesh)
+    order = np.argsort(-k)
+    cum = np.cumsum(area[order]) / area.sum()
+    detail = np.zeros(mesh.n_faces, bool)
+    detail[order[cum <= params.detail_fraction]] = True
+    detail = _clean_regions(mesh, detail)
+    return detail, f"curvature (most curved {params.detail_fraction:.0%} of the area)"
+
+
+def _weld(a: Mesh, b: Mesh, name: str) -> Mesh:
+    """Join two meshes that share an untouched border (identical vertex positions)."""
+    v = np.vstack([a.vertices_mm, b.vertices_mm])
+    f = np.vstack([a.faces, b.faces + a.n_vertices])
+    key = np.round(v, 6)
+    _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    return compact(Mesh(v[first], inv.ravel()[f], name=name), np.ones(len(f), bool))
+
+
+def adaptive_decimate(
+    mesh: Mesh, target: int, detail: np.ndarray, density: float, backend: str, agg: float
+) -> tuple[Mesh, dict[str, Any]]:
+    """Decimate the detail and smooth regions separately (borders fixed) and weld them."""
+    area = _face_areas(mesh)
+    a_d, a_s = area[detail].sum(), area[~detail].sum()
+    # faces split so that density_d = density * density_s and the total is the target
+    n_s = target * a_s / (a_s + density * a_d)
+    n_d = target - n_s
+    parts = []
+    for mask, n in ((detail, n_d), (~detail, n_s)):
+        sub = compact(Mesh(mesh.vertices_mm, mesh.faces, name=mesh.name), mask)
+        parts.append(decimate_mesh(sub, max(4, int(round(n))), backend, agg, preserve_border=True))
+    out = _weld(parts[0], parts[1], mesh.name)
+    # each side may have spanned the same two seam vertices with a new edge: repair those few spots
+    out = repair_surface(out)
+    return out, {"detail_area_cm2": a_d / 100, "smooth_area_cm2": a_s / 100, "detail_faces": parts[0].n_faces, "smooth_faces": parts[1].n_faces}
+
+
+def _region_error(dec: Mesh, ref: Mesh, detail_ref: np.ndarray) -> dict[str, float]:
+    """Distance of the decimated surface to the undecimated one, per region of the reference."""
+    from stages.mesh.distance import point_to_surface_mm
+
+    v = dec.vertices_mm
+    d = point_to_surface_mm(v, ref)
+    # a decimated vertex belongs to the region of the nearest reference face centre
+    from scipy.spatial import cKDTree
+
+    centres = ref.vertices_mm[ref.faces].mean(1)
+    _, idx = cKDTree(centres).query(v)
+    in_detail = detail_ref[idx]
+    out = {"mean_mm": float(d.mean()), "p95_mm": float(np.percentile(d, 95)), "max_mm": float(d.max())}
+    for tag, m in (("detail", in_detail), ("smooth", ~in_detail)):
+        if m.any():
+            out[f"{tag}_mean_mm"] = float(d[m].mean())
+            out[f"{tag}_p95_mm"] = float(np.percentile(d[m], 95))
     return out
 
 
 @stage(
     name="decimate",
-    version="1",
+    version="2",
     params=DecimateParams,
-    consumes={"surfaces": "surfaces_smooth"},
-    produces=("surfaces",),
+    consumes={"surfaces": "surfaces_smooth", "landmarks": "landmarks?"},
+    produces=("surfaces", "report.decimation"),
     backends=(
         module_backend("fast-simplification", "fast_simplification", "pip install fast-simplification"),
         module_backend("pymeshlab", "pymeshlab", "pip install pymeshlab"),
@@ -120,13 +284,37 @@ def decimate_mesh(mesh: Mesh, target: int, backend: str = "fast-simplification",
     ),
 )
 def decimate(
-    surfaces: dict[str, Mesh], params: DecimateParams, backend: str = "fast-simplification"
-) -> dict[str, Mesh]:
-    """Decimate every surface to its target face count (``target_faces``, per-surface overrides)."""
-    out = {}
+    surfaces: dict[str, Mesh],
+    params: DecimateParams,
+    landmarks: Landmarks | None = None,
+    backend: str = "fast-simplification",
+) -> tuple[dict[str, Mesh], dict[str, Any]]:
+    """Decimate every surface to its target face count, adaptively where configured.
+
+    Returns
+    -------
+    surfaces : name -> decimated mesh.
+    report : per surface: faces before/after, regions and their densities (faces/cm²),
+        geometric error to the undecimated surface (mm), per region when adaptive.
+    """
+    out: dict[str, Mesh] = {}
+    report: dict[str, Any] = {}
     for name, mesh in surfaces.items():
         target = params.target_for(name)
-        dec = decimate_mesh(mesh, target, backend, params.aggressiveness)
-        log.info("%s: %d -> %d faces (%s)", name, mesh.n_faces, dec.n_faces, backend)
+        entry: dict[str, Any] = {"faces_in": mesh.n_faces, "target": target}
+        if params.adaptive != "off" and name in params.adaptive_surfaces and mesh.n_faces > target:
+            detail, how = region_masks(mesh, params, landmarks)
+            dec, info = adaptive_decimate(mesh, target, detail, params.detail_density, backend, params.aggressiveness)
+            entry.update(info, regions=how)
+            entry["detail_density_faces_per_cm2"] = info["detail_faces"] / max(info["detail_area_cm2"], 1e-9)
+            entry["smooth_density_faces_per_cm2"] = info["smooth_faces"] / max(info["smooth_area_cm2"], 1e-9)
+            entry["error"] = _region_error(dec, mesh, detail)
+        else:
+            dec = decimate_mesh(mesh, target, backend, params.aggressiveness)
+            if dec is not mesh:
+                entry["error"] = _region_error(dec, mesh, np.zeros(mesh.n_faces, bool))
+        entry["faces_out"] = dec.n_faces
+        log.info("%s: %d -> %d faces (%s%s)", name, mesh.n_faces, dec.n_faces, backend, ", adaptive" if "regions" in entry else "")
         out[name] = dec
-    return out
+        report[name] = entry
+    return out, report

@@ -1,22 +1,46 @@
-"""Threshold segmentation of a head CT into soft tissue and bone (PAPER.md §7).
+"""Segmentation of a head CT into tissues and skull parts (PAPER.md §7).
 
-Defaults and where they come from
----------------------------------
-``bone_min_hu = 226``: the lower bound of the "Bone" CT preset of 3D Slicer's
-Segment Editor and of InVesalius' "Bone" threshold; it keeps thin cortical
-plates that partial volume lowers well below cortical HU (≥ 1200).
+Labels (``pipeline.data.TISSUE_LABELS``): 1 soft tissue, 2 cranium,
+3 maxilla, 4 mandible, 5 upper teeth, 6 lower teeth, 7 internal air, 8 metal.
 
-``skin_min_hu = -500``: half-way between air (−1000 HU) and skin/soft
-tissue (≈ 0–40 HU), i.e. the 50 % partial-volume point of the air/skin
-boundary; fat (≈ −100 HU) stays inside. InVesalius' "Skin" range (−718..−177)
-brackets it.
+Thresholds and where they come from
+-----------------------------------
+``bone_min_hu = 226``: the "Bone" preset of 3D Slicer's Segment Editor and of
+InVesalius; it keeps thin plates that partial volume lowers far below the HU
+of cortical bone (≥ 1200). It decides *what* is bone; surfaces are placed at
+the 50 % points (see ``stages/ct/surface.py``).
+``skin_min_hu = -500``: half-way between air (−1000) and skin (≈ 0–40), the
+50 % partial-volume point of the air/skin boundary; fat (≈ −100) stays inside.
+``enamel_min_hu = 2000``: enamel is 2500–3000 HU, cortical bone ≤ 1900.
+``metal_min_hu = 3000``: amalgam, titanium and gold read ≥ 3000 HU (and clip).
 
-Artefact removal at this stage: only the largest soft-tissue component is kept
-(drops the CT table and head-rest when they do not touch the head, and noise
-islands); internal air (airway, sinuses, mouth) is filled in 3D and slice by
-slice so that the skin is the outer envelope; bone pieces smaller than a
-fraction of the largest are dropped; small enclosed holes in bone (marrow)
-are filled, large ones (the brain cavity) are not.
+Adaptivity and artefacts
+------------------------
+* Noise: σ is estimated in the air around the head; above ``denoise_above_hu``
+  (a low-dose scan) the volume is smoothed (Gaussian, σ ≈ 0.6 voxel) before
+  thresholding, so that noise neither punches holes in the skin nor sprinkles
+  bone.
+* The CT table, head-rest and noise islands: only the largest body component
+  is kept; internal air (airway, sinuses, mouth) is filled in 3D and slice by
+  slice so that the skin is the outer envelope, and labelled 7.
+* Metal: voxels ≥ ``metal_min_hu`` are labelled 8; within
+  ``metal_streak_radius_mm`` of metal, in the slices that hold it, bone needs
+  ``metal_bone_min_hu`` (streaks of ±several hundred HU would otherwise make
+  bone of soft tissue); small marrow holes in bone are filled.
+
+Skull parts
+-----------
+Teeth are grown from enamel cores by a marker watershed on the gradient
+magnitude (their boundary with bone and soft tissue is where HU changes
+fastest). The mandible is found as the large bone piece below the skull once
+the joint spaces and the teeth contacts are opened (erosion of the bone mask,
+growing radius until it separates), and the parts are grown back to the full
+bone mask by a marker watershed on −HU, so the cut runs along the joint space
+(its lowest HU). Upper and lower teeth are split by which jaw they are grown
+from. The maxilla is cut from the rest of the skull geometrically: bone within
+the height of the upper alveolus up to the orbit floors, medial to the
+zygomas and anterior to the pterygoid plates, measured from the upper teeth
+(this is a first rule; a registered template refines it in the model stages).
 """
 
 from __future__ import annotations
@@ -33,21 +57,37 @@ from pipeline.stage import Params, stage
 
 log = logging.getLogger("headmodel.stages.ct.segment")
 
+SOFT, CRANIUM, MAXILLA, MANDIBLE, TEETH_UP, TEETH_LOW, AIR, METAL = 1, 2, 3, 4, 5, 6, 7, 8
+
 
 class SegmentParams(Params):
     """Thresholds (HU) and clean-up sizes for the CT segmentation."""
 
     skin_min_hu: int = Field(-500, ge=-1000, le=0, description="Voxels above this are body (air/skin 50 % point).")
     bone_min_hu: int = Field(226, ge=100, le=1500, description="Voxels at or above this are bone (3D Slicer preset).")
+    enamel_min_hu: int = Field(2100, ge=1200, le=4000, description="Cores of teeth (enamel) are at or above this.")
+    metal_min_hu: int = Field(3000, ge=2000, le=30000, description="Metal is at or above this.")
+    bone_surface_hu: int = Field(
+        700,
+        ge=226,
+        le=1500,
+        description="50 % point between soft tissue (~40) and cortical bone (~1350): bone surfaces lie here, "
+        "and rim voxels below it are not bone.",
+    )
+    metal_bone_min_hu: int = Field(
+        700, ge=226, le=2000, description="Bone threshold near metal, where streaks raise soft tissue."
+    )
+    metal_streak_radius_mm: float = Field(45.0, ge=0, description="In-plane reach of metal streaks.")
+    denoise_above_hu: float = Field(
+        35.0, ge=0, description="Smooth before thresholding when the noise in air exceeds this (HU, σ)."
+    )
     min_bone_piece_fraction: float = Field(
-        0.01,
-        ge=0,
-        le=1,
-        description="Bone pieces smaller than this fraction of the largest piece are dropped (noise, calcifications).",
+        0.002, ge=0, le=1, description="Bone pieces smaller than this fraction of the largest are dropped."
     )
     max_marrow_hole_mm3: float = Field(
         2000.0, ge=0, description="Enclosed non-bone holes inside bone up to this volume are filled."
     )
+    split_parts: bool = Field(True, description="Separate cranium, maxilla, mandible and teeth (else one 'bone' label).")
 
 
 def _largest_component(mask: sitk.Image) -> tuple[sitk.Image, int]:
@@ -107,15 +147,201 @@ def keep_pieces(mask: sitk.Image, min_fraction: float) -> tuple[sitk.Image, int,
     return out, len(keep), len(labels) - len(keep)
 
 
+def noise_sigma_hu(img: sitk.Image) -> float:
+    """Robust σ of the HU in clear air (below −900 HU), by the median absolute deviation."""
+    a = sitk.GetArrayViewFromImage(img)
+    sample = a[::2, ::4, ::4]
+    air = sample[sample < -900].astype(np.float64)
+    if air.size < 1000:
+        return 0.0
+    return float(1.4826 * np.median(np.abs(air - np.median(air))))
+
+
+def _np(img: sitk.Image) -> np.ndarray:
+    return sitk.GetArrayFromImage(img)
+
+
+def _img(a: np.ndarray, ref: sitk.Image) -> sitk.Image:
+    out = sitk.GetImageFromArray(a)
+    out.CopyInformation(ref)
+    return out
+
+
+def _voxel_radius(img: sitk.Image, mm: float) -> list[int]:
+    return [max(1, int(round(mm / s))) for s in img.GetSpacing()]
+
+
+def _metal_zone(metal: np.ndarray, img: sitk.Image, radius_mm: float) -> np.ndarray:
+    """Voxels within ``radius_mm`` in-plane of metal in the same slice (±1 slice): where streaks fall."""
+    from scipy.ndimage import distance_transform_edt
+
+    zone = np.zeros_like(metal)
+    sx, sy, _ = img.GetSpacing()
+    for k in np.nonzero(metal.any(axis=(1, 2)))[0]:
+        d = distance_transform_edt(~metal[k], sampling=(sy, sx))
+        for kk in range(max(0, k - 1), min(len(metal), k + 2)):
+            zone[kk] |= d <= radius_mm
+    return zone
+
+
+def _watershed(image: sitk.Image, markers: np.ndarray, mask: np.ndarray, ref: sitk.Image) -> np.ndarray:
+    """Marker watershed of ``image`` (basins = low values) restricted to ``mask``; returns labels."""
+    m = _img(markers.astype(np.uint16), ref)
+    ws = sitk.MorphologicalWatershedFromMarkers(image, m, markWatershedLine=False, fullyConnected=False)
+    lab = _np(ws)
+    lab[~mask] = 0
+    return lab
+
+
+def _teeth_mask(a: np.ndarray, bone: np.ndarray, p: SegmentParams) -> np.ndarray:
+    """Teeth by the 50 % rule: enamel cores (≥ the enamel/bone mid-point) plus their rim voxels that
+    reach the enamel/soft-tissue mid-point where they face soft tissue or air."""
+    from scipy.ndimage import binary_dilation, minimum_filter
+
+    enamel_bone_mid = p.enamel_min_hu  # enamel (~2500) / cortex (~1300) boundary: a little above its 1900 mid-point
+    core = (a >= enamel_bone_mid) & bone
+    if not core.any():
+        return core
+    rim = binary_dilation(core, iterations=1) & ~core & bone
+    faces_soft = minimum_filter(a, size=3) < p.bone_min_hu
+    rim &= faces_soft & (a >= 0.5 * (2500 + 40))
+    return core | rim
+
+
+def _split_arches(teeth: np.ndarray, a: np.ndarray, img: sitk.Image) -> tuple[np.ndarray, np.ndarray]:
+    """Upper and lower teeth, split by the occlusal plane fitted through the contacts.
+
+    In every (x, y) column that crosses two crowns, HU dips where they meet;
+    a plane z = c0 + c1 x + c2 y is fitted (least squares, twice with outliers
+    dropped) through those dips, and teeth voxels above it are upper.
+    """
+    zz, yy, xx = np.nonzero(teeth)
+    if len(zz) == 0:
+        return teeth, teeth
+    dips = []
+    cols = {}
+    for z, y, x in zip(zz, yy, xx, strict=True):
+        cols.setdefault((y, x), []).append(z)
+    for (y, x), zs in cols.items():
+        zs = sorted(zs)
+        if zs[-1] - zs[0] < 3:
+            continue
+        prof = a[zs[0] : zs[-1] + 1, y, x].astype(float)
+        inner = prof[1:-1]
+        if len(inner) == 0:
+            continue
+        k = int(np.argmin(inner)) + 1
+        if prof[k] < 0.9 * min(prof[:k].max(), prof[k + 1 :].max()):
+            dips.append((x, y, zs[0] + k))
+    if len(dips) >= 6:
+        d = np.array(dips, float)
+        A = np.column_stack([np.ones(len(d)), d[:, 0], d[:, 1]])
+        keep = np.ones(len(d), bool)
+        for _ in range(2):
+            c, *_ = np.linalg.lstsq(A[keep], d[keep, 2], rcond=None)
+            r = np.abs(A @ c - d[:, 2])
+            keep = r <= max(1.0, 2.5 * np.median(r[keep]))
+        z_plane = c[0] + c[1] * xx + c[2] * yy
+    else:
+        # no contacts: split at the widest gap in the teeth's height distribution
+        hist = np.bincount(zz - zz.min())
+        gaps = np.nonzero(hist == 0)[0]
+        z_plane = np.full(len(zz), zz.min() + (gaps[len(gaps) // 2] if len(gaps) else np.median(zz - zz.min())))
+    up = np.zeros_like(teeth)
+    low = np.zeros_like(teeth)
+    # index z grows with physical z only for a positive z direction; compare in physical terms
+    sign = np.sign(np.array(img.GetDirection()).reshape(3, 3)[2, 2]) or 1.0
+    above = (zz - z_plane) * sign > 0
+    up[zz[above], yy[above], xx[above]] = True
+    low[zz[~above], yy[~above], xx[~above]] = True
+    return up, low
+
+
+def _separate_mandible(
+    hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low: np.ndarray
+) -> tuple[np.ndarray, int]:
+    """Mandible mask: the large bone piece below the skull once thin bridges are opened.
+
+    The lower teeth seed the mandible and the upper teeth the skull, so the
+    alveolar bone of each jaw is grown from its own teeth. Returns the mask and
+    the erosion radius (voxels) that separated the jaw (0: none did).
+    """
+    from scipy.ndimage import binary_erosion, label
+
+    teeth = t_up | t_low
+    sk = bone & ~teeth
+    if not sk.any():
+        return np.zeros_like(bone), 0
+    zs = np.nonzero(sk.any(axis=(1, 2)))[0]
+    for r in (1, 2, 3):
+        er = binary_erosion(sk, iterations=r)
+        lab, n = label(er)
+        if n < 2:
+            continue
+        sizes = np.bincount(lab.ravel())[1:]
+        order = np.argsort(-sizes) + 1
+        skull = order[0]
+        cand = []
+        for c in order[1:6]:
+            if sizes[c - 1] < 0.02 * sizes[skull - 1]:
+                break
+            where = np.nonzero(lab == c)
+            width_mm = (where[2].max() - where[2].min()) * hu.GetSpacing()[0]
+            if width_mm > 50 and where[0].mean() <= np.percentile(zs, 50):
+                cand.append((sizes[c - 1], c))
+        if cand:
+            mand = max(cand)[1]
+            markers = np.zeros(sk.shape, np.uint16)
+            markers[(lab > 0) & (lab != mand)] = 1  # skull, and small pieces (hyoid, vertebrae) with it
+            markers[t_up] = 1
+            markers[lab == mand] = 2
+            markers[t_low] = 2
+            inv = sitk.InvertIntensity(sitk.Cast(hu, sitk.sitkFloat32), maximum=0)
+            ws = _watershed(inv, markers, sk | teeth, hu)
+            return (ws == 2) & sk, r
+    return np.zeros_like(bone), 0
+
+
+def _split_maxilla(skull: np.ndarray, teeth_up: np.ndarray, img: sitk.Image) -> np.ndarray:
+    """Maxilla: skull bone above the upper teeth up to the orbit floors, medial and anterior (see module docstring)."""
+    if not teeth_up.any():
+        return np.zeros_like(skull)
+    idx = np.argwhere(teeth_up)  # (z, y, x)
+    ijk = idx[:, ::-1].astype(float)
+    pts = np.array([img.TransformContinuousIndexToPhysicalPoint(tuple(v)) for v in ijk[:: max(1, len(ijk) // 4000)]])
+    z_occ = pts[:, 2].min()  # incisal/occlusal level of the upper crowns
+    x_c = np.median(pts[:, 0])
+    x_half = np.percentile(np.abs(pts[:, 0] - x_c), 99) + 8.0
+    y_back = pts[:, 1].max() + 10.0  # the tuberosity, just behind the last molar
+    zz, yy, xx = np.nonzero(skull)
+    P = _index_to_lps(img, np.stack([xx, yy, zz], 1))
+    # the maxilla rises ~37 mm above the occlusal plane at the front (nasal floor, sinus
+    # walls) and ~20 mm at the tuberosity; above lie the orbit floors and the skull base
+    y_front = pts[:, 1].min()
+    w = np.clip((P[:, 1] - y_front) / max(y_back - y_front, 1.0), 0.0, 1.0)
+    top = z_occ + 37.0 - 17.0 * w
+    sel = (P[:, 2] < top) & (P[:, 2] > z_occ - 5.0) & (np.abs(P[:, 0] - x_c) < x_half) & (P[:, 1] < y_back)
+    out = np.zeros_like(skull)
+    out[zz[sel], yy[sel], xx[sel]] = True
+    return out
+
+
+def _index_to_lps(img: sitk.Image, ijk_xyz: np.ndarray) -> np.ndarray:
+    origin = np.array(img.GetOrigin())
+    spacing = np.array(img.GetSpacing())
+    direction = np.array(img.GetDirection()).reshape(3, 3)
+    return origin + (ijk_xyz * spacing) @ direction.T
+
+
 @stage(
     name="segment_ct",
-    version="1",
+    version="2",
     params=SegmentParams,
     consumes={"volume": "ct_volume"},
     produces=("labels",),
 )
 def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
-    """Segment a head CT into soft tissue (label 1) and bone (label 9) by HU thresholds.
+    """Segment a head CT into soft tissue, internal air, metal and skull parts (see module docstring).
 
     Parameters
     ----------
@@ -124,16 +350,23 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
 
     Returns
     -------
-    LabelMap : on the CT grid; 0 background, 1 soft tissue (internal air
-        filled), 9 bone (largest pieces, marrow filled).
+    LabelMap : on the CT grid; ``min_hu`` records the thresholds used.
 
     Raises
     ------
-    InputError : nothing in the volume is above the skin threshold (not a
-        head CT, or not in HU).
+    InputError : nothing in the volume is above the skin threshold, or no
+        bone inside the head (not a head CT, or not in HU).
     """
     img = volume.image
-    body = sitk.BinaryThreshold(img, params.skin_min_hu + 1, 32767, 1, 0)
+    sigma = noise_sigma_hu(img)
+    work = img
+    if sigma > params.denoise_above_hu:
+        work = sitk.Cast(
+            sitk.SmoothingRecursiveGaussian(sitk.Cast(img, sitk.sitkFloat32), [0.6 * s for s in img.GetSpacing()]),
+            sitk.sitkInt16,
+        )
+        log.info("noise sigma %.0f HU in air: smoothing before thresholding", sigma)
+    body = sitk.BinaryThreshold(work, params.skin_min_hu + 1, 32767, 1, 0)
     if not np.any(sitk.GetArrayViewFromImage(body)):
         raise InputError(
             None,
@@ -143,21 +376,65 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
     body, n_body = _largest_component(body)
     if n_body > 1:
         log.info("soft tissue: kept the largest of %d pieces (table, head-rest, noise dropped)", n_body)
-    body = fill_body(body)
-    bone = sitk.And(sitk.BinaryThreshold(img, params.bone_min_hu, 32767, 1, 0), body)
-    if not np.any(sitk.GetArrayViewFromImage(bone)):
+    tissue = _np(body).astype(bool)
+    filled = _np(fill_body(body)).astype(bool)
+    a = _np(work)
+    metal = (a >= params.metal_min_hu) & filled
+    bone_thr = np.full(a.shape, params.bone_min_hu, np.int16)
+    if metal.any():
+        zone = _metal_zone(metal, img, params.metal_streak_radius_mm)
+        bone_thr[zone] = params.metal_bone_min_hu
+        log.info("metal: %d voxels; bone needs %d HU within %.0f mm of it", int(metal.sum()), params.metal_bone_min_hu, params.metal_streak_radius_mm)
+    bone = (a >= bone_thr) & filled & ~metal
+    # 50 % rule at the boundary: a rim voxel of the bone mask is bone only when it holds at
+    # least half bone (HU at least the soft/cortical mid-point); interior voxels (marrow,
+    # diploe) are bone whatever their HU
+    from scipy.ndimage import binary_erosion
+
+    rim = bone & ~binary_erosion(bone, iterations=1)
+    bone &= ~(rim & (a < params.bone_surface_hu))
+    if not bone.any():
         raise InputError(
             None,
             f"no bone (>= {params.bone_min_hu} HU) inside the head.",
             "Check that the series is a head CT in HU, or lower stages.segment_ct.bone_min_hu.",
         )
-    bone, kept, dropped = keep_pieces(bone, params.min_bone_piece_fraction)
+    bone_img, kept, dropped = keep_pieces(_img(bone.astype(np.uint8), img), params.min_bone_piece_fraction)
     log.info("bone: kept %d piece(s), dropped %d small piece(s)", kept, dropped)
-    bone = fill_small_holes(bone, params.max_marrow_hole_mm3)
-    labels = sitk.Add(sitk.Cast(body, sitk.sitkUInt8), sitk.Cast(bone, sitk.sitkUInt8) * 8)  # 1 body, 9 bone
-    labels.CopyInformation(img)
+    bone = _np(fill_small_holes(bone_img, params.max_marrow_hole_mm3)).astype(bool) & ~metal
+    labels = np.zeros(a.shape, np.uint8)
+    labels[filled] = SOFT
+    labels[filled & ~tissue & ~bone] = AIR
+    table = {0: TISSUE_LABELS[0], SOFT: TISSUE_LABELS[SOFT], AIR: TISSUE_LABELS[AIR]}
+    if params.split_parts:
+        teeth = _teeth_mask(a, bone, params)
+        t_up, t_low = _split_arches(teeth, a, img)
+        mand, radius = _separate_mandible(work, bone, t_up, t_low)
+        if not mand.any():
+            log.warning("the mandible could not be separated from the skull (no gap found): it stays in 'cranium'")
+        skull = bone & ~teeth & ~mand
+        maxilla = _split_maxilla(skull, t_up, img)
+        labels[skull] = CRANIUM
+        labels[maxilla] = MAXILLA
+        labels[mand] = MANDIBLE
+        labels[t_up] = TEETH_UP
+        labels[t_low] = TEETH_LOW
+        table.update({v: TISSUE_LABELS[v] for v in (CRANIUM, MAXILLA, MANDIBLE, TEETH_UP, TEETH_LOW)})
+        log.info("parts: mandible separated at erosion radius %d voxel(s)", radius)
+    else:
+        labels[bone] = 9
+        table[9] = TISSUE_LABELS[9]
+    if metal.any():
+        labels[metal] = METAL
+        table[METAL] = TISSUE_LABELS[METAL]
+    out = _img(labels, img)
     return LabelMap(
-        labels,
-        {0: TISSUE_LABELS[0], 1: TISSUE_LABELS[1], 9: TISSUE_LABELS[9]},
-        min_hu={"soft_tissue": params.skin_min_hu + 1, "bone": params.bone_min_hu},
+        out,
+        table,
+        min_hu={
+            "soft_tissue": params.skin_min_hu + 1,
+            "bone": params.bone_min_hu,
+            "bone_surface": params.bone_surface_hu,
+            "enamel": params.enamel_min_hu,
+        },
     )

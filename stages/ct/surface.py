@@ -33,7 +33,6 @@ from stages.mesh.topology import flip_faces, keep_large_pieces, signed_volume_mm
 
 log = logging.getLogger("headmodel.stages.ct.surface")
 
-BONE_LABELS = ("bone", "cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower")
 
 
 def index_to_lps(image: sitk.Image, ijk: np.ndarray) -> np.ndarray:
@@ -94,49 +93,66 @@ def isosurface(hu_zyx: np.ndarray, mask_zyx: np.ndarray, threshold: int, image: 
 
 
 class ExtractParams(Params):
-    """Which surfaces to extract and how much debris to drop."""
+    """Which surfaces to extract, their iso-values, and how much debris to drop."""
 
+    teeth_surface_hu: int = Field(
+        1270, ge=226, le=3000, description="50 % point between enamel (~2500) and soft tissue (~40)."
+    )
     min_piece_faces: int = Field(
         200, ge=0, description="Surface pieces with fewer faces are dropped (partial-volume debris)."
     )
     min_bone_piece_fraction: float = Field(
-        0.001, ge=0, le=1, description="Bone surface pieces smaller than this fraction of the largest are dropped."
+        0.01, ge=0, le=1, description="Pieces of a bone part smaller than this fraction of its largest are dropped."
     )
+
+
+PART_SURFACES = ("cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower", "bone")
 
 
 @stage(
     name="extract_surfaces",
-    version="1",
+    version="2",
     params=ExtractParams,
     consumes={"volume": "ct_volume", "labels": "labels"},
     produces=("surfaces_raw",),
     route="ct",
 )
 def extract_surfaces(volume: Volume, labels: LabelMap, params: ExtractParams) -> dict[str, Mesh]:
-    """Iso-surfaces of skin and skull from the CT, constrained to the label map.
+    """Iso-surfaces of the skin and of every skull part, each constrained to its label.
+
+    The skin lies at the air/skin 50 % point (``min_hu['soft_tissue']``), bone
+    parts at the soft/cortical 50 % point (``min_hu['bone_surface']``), teeth at
+    the soft/enamel one; where a part touches another part its surface follows
+    the label boundary.
 
     Returns
     -------
-    dict : ``skin`` and ``skull`` meshes (raw, full resolution), LPS mm.
+    dict : ``skin`` and one mesh per skull part present (``cranium``, ``maxilla``,
+        ``mandible``, ``teeth_upper``, ``teeth_lower``; ``skull`` when parts are
+        not separated), raw full-resolution surfaces in LPS mm.
     """
     hu = volume.array_zyx()
     lab = labels.array_zyx()
     skin_thr = labels.min_hu["soft_tissue"]
-    bone_thr = labels.min_hu["bone"]
-    bone_values = [v for v, n in labels.labels.items() if n in BONE_LABELS]
+    bone_thr = labels.min_hu.get("bone_surface", labels.min_hu["bone"])
     out: dict[str, Mesh] = {}
+    # the skin is the outer envelope of everything that is not background
     skin = isosurface(hu, lab > 0, skin_thr, volume.image, "skin")
     skin, dropped = keep_large_pieces(skin, min_faces=params.min_piece_faces)
     skin, dropped2 = keep_large_pieces(skin, min_fraction=0.5)  # the head is one closed envelope
     log.info("skin: %d faces (%d debris pieces dropped)", skin.n_faces, dropped + dropped2)
     out["skin"] = skin
-    bone_mask = np.isin(lab, bone_values)
-    skull = isosurface(hu, bone_mask, bone_thr, volume.image, "skull")
-    skull, dropped = keep_large_pieces(
-        skull, min_fraction=params.min_bone_piece_fraction, min_faces=params.min_piece_faces
-    )
-    log.info("skull: %d faces (%d debris pieces dropped)", skull.n_faces, dropped)
-    out["skull"] = skull
+    for value, name in sorted(labels.labels.items()):
+        if name not in PART_SURFACES:
+            continue
+        mask = lab == value
+        if not mask.any():
+            continue
+        thr = params.teeth_surface_hu if name.startswith("teeth") else bone_thr
+        mesh = isosurface(hu, mask, thr, volume.image, "skull" if name == "bone" else name)
+        mesh, dropped = keep_large_pieces(mesh, min_fraction=params.min_bone_piece_fraction, min_faces=params.min_piece_faces // 4)
+        log.info("%s: %d faces (%d debris pieces dropped)", name, mesh.n_faces, dropped)
+        out["skull" if name == "bone" else name] = mesh
     return out
 
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import SimpleITK as sitk
@@ -52,6 +52,9 @@ _HEADER_TAGS = [
     "PatientPosition",
     "InstanceNumber",
     "NumberOfFrames",
+    "BitsAllocated",
+    "PixelPaddingValue",
+    "PixelPaddingRangeLimit",
 ]
 
 
@@ -75,6 +78,17 @@ class ReadDicomParams(Params):
         le=5.0,
         description="Largest angle (deg) between slice stacking and slice normal still called untilted.",
     )
+    irregular: Literal["resample", "refuse"] = Field(
+        "resample",
+        description="Gantry tilt, uneven spacing or missing slices: resample onto a regular grid (with a warning) "
+        "or refuse the series.",
+    )
+    resample_spacing_mm: float | None = Field(
+        None, gt=0, description="Slice spacing of the regular grid when resampling; default: the median slice gap."
+    )
+    truncated: Literal["skip", "refuse"] = Field(
+        "skip", description="A truncated slice file: skip it with a warning (its gap is then resampled) or refuse."
+    )
 
 
 @dataclass(frozen=True)
@@ -93,6 +107,7 @@ class _Header:
     intercept: float
     tilt_deg: float
     frames: int
+    bits: int
     ds: Any
 
 
@@ -136,20 +151,37 @@ def _read_header(path: Path) -> _Header | str:
         intercept=float(ds.get("RescaleIntercept", 0) or 0),
         tilt_deg=float(ds.get("GantryDetectorTilt", 0) or 0),
         frames=int(ds.get("NumberOfFrames", 1) or 1),
+        bits=int(ds.get("BitsAllocated", 16) or 16),
         ds=ds,
     )
 
 
-def _scan_folder(folder: Path) -> tuple[list[_Header], list[tuple[Path, str]]]:
+_UNCOMPRESSED = {"1.2.840.10008.1.2", "1.2.840.10008.1.2.1", "1.2.840.10008.1.2.2"}
+
+
+def _truncated(h: _Header) -> bool:
+    """True when an uncompressed file is shorter than its own pixel data."""
+    tsyntax = str(getattr(getattr(h.ds, "file_meta", None), "TransferSyntaxUID", ""))
+    if tsyntax not in _UNCOMPRESSED:
+        return False  # compressed: GDCM will tell
+    need = h.rows * h.cols * max(1, h.bits // 8) * max(1, h.frames)
+    return h.path.stat().st_size < need
+
+
+def _scan_folder(folder: Path) -> tuple[list[_Header], list[tuple[Path, str]], list[_Header]]:
+    """(image headers, skipped files with reasons, truncated image headers)."""
     headers: list[_Header] = []
     skipped: list[tuple[Path, str]] = []
+    truncated: list[_Header] = []
     for f in InputPath(folder, "ct").files():
         h = _read_header(f)
         if isinstance(h, str):
             skipped.append((f, h))
+        elif _truncated(h):
+            truncated.append(h)
         else:
             headers.append(h)
-    return headers, skipped
+    return headers, skipped, truncated
 
 
 def _choose_series(folder: Path, headers: list[_Header], wanted: str | None) -> list[_Header]:
@@ -294,19 +326,25 @@ def read_dicom(ct: InputPath, params: ReadDicomParams) -> Volume:
     if not folder.exists():
         raise InputError(folder, "the CT folder does not exist.", "Check inputs.ct.")
     if not folder.is_dir():
-        raise InputError(
-            folder, "inputs.ct must be a folder of DICOM files, not a file.", "Give the folder that holds the series."
-        )
-    headers, skipped = _scan_folder(folder)
+        raise InputError(folder, "inputs.ct must be a folder of DICOM files, not a file.", "Give the folder that holds the series.")
+    headers, skipped, truncated = _scan_folder(folder)
     for f, why in skipped:
         log.warning("skipping %s: %s", f.relative_to(folder), why)
     if not headers:
-        n = len(skipped)
-        what = "is empty" if n == 0 else f"holds {n} file(s) but none is a DICOM image"
-        raise InputError(
-            folder, f"the CT folder {what}.", "Point inputs.ct at the folder that holds the CT series (.dcm files)."
-        )
+        n = len(skipped) + len(truncated)
+        what = "is empty" if n == 0 else f"holds {n} file(s) but none is a readable DICOM image"
+        raise InputError(folder, f"the CT folder {what}.", "Point inputs.ct at the folder that holds the CT series (.dcm files).")
     series = _choose_series(folder, headers, params.series)
+    uid = series[0].series_uid
+    bad = [h for h in truncated if h.series_uid == uid]
+    if bad and params.truncated == "refuse":
+        raise InputError(
+            bad[0].path,
+            f"{len(bad)} slice file(s) of the series are truncated (shorter than their pixel data).",
+            "Copy the series again from the source, or set stages.read_dicom.truncated=skip.",
+        )
+    for h in bad:
+        log.warning("skipping %s: truncated (shorter than its pixel data); its slice will be interpolated", h.path.name)
     hs, geo = _slice_geometry(folder, series, params)
     problems = []
     if geo["tilted"]:
@@ -319,36 +357,33 @@ def read_dicom(ct: InputPath, params: ReadDicomParams) -> Volume:
             f"the slice spacing is uneven ({geo['gap_min_mm']:.2f} to {geo['gap_max_mm']:.2f} mm between "
             f"slices; missing or variable slices)"
         )
-    if problems:
+    if problems and params.irregular == "refuse":
         raise InputError(
             folder,
             "this series cannot be read as one regular volume: " + "; and ".join(problems) + ".",
-            "This version refuses it rather than return a volume with a fake uniform spacing; "
-            "resample it first (e.g. dcm2niix, which undoes tilt and uneven spacing), then give the result "
-            "as a DICOM series.",
+            "Set stages.read_dicom.irregular=resample to resample it onto a regular grid, or resample it "
+            "yourself (e.g. dcm2niix) and give the result.",
         )
-    reader = sitk.ImageSeriesReader()
-    reader.SetFileNames([str(h.path) for h in hs])
-    reader.SetOutputPixelType(sitk.sitkInt16)
-    reader.MetaDataDictionaryArrayUpdateOff()  # keep tags (and identifiers) out of the image
-    reader.LoadPrivateTagsOff()
-    try:
-        img = reader.Execute()
-    except RuntimeError as exc:
-        first = str(exc).strip().splitlines()[-1] if str(exc).strip() else "unknown"
-        raise InputError(
-            folder,
-            f"GDCM could not decode the pixel data ({first}).",
-            "The file may be truncated or use an unsupported compression; re-export it uncompressed.",
-        ) from None
-    # The geometry is ours, from the checked headers, not GDCM's guess.
+    img = _read_pixels(folder, hs)
     h0 = hs[0]
+    notes: list[str] = []
+    img = _apply_padding(img, h0, notes)  # before any resampling blends padding into tissue
     assert h0.orientation is not None and h0.position is not None and h0.spacing is not None
     row, col = h0.orientation[:3], h0.orientation[3:]
     normal = geo["normal"]
-    img.SetSpacing((h0.spacing[1], h0.spacing[0], geo["gap_median_mm"]))  # DICOM PixelSpacing is (row, col)
-    img.SetOrigin(tuple(float(x) for x in h0.position))
-    img.SetDirection(tuple(float(x) for x in np.column_stack([row, col, normal]).ravel()))
+    if problems:
+        spacing = params.resample_spacing_mm or geo["gap_median_mm"]
+        img = _resample_regular(img, hs, row, col, normal, spacing)
+        msg = "; ".join(problems) + f": resampled onto a regular grid of {spacing:.3f} mm slices"
+        if geo["gap_max_mm"] > 1.5 * spacing:
+            msg += f" (largest gap {geo['gap_max_mm']:.2f} mm is interpolated)"
+        log.warning("%s", msg)
+        notes.append(msg)
+    else:
+        # the geometry is ours, from the checked headers, not GDCM's guess
+        img.SetSpacing((h0.spacing[1], h0.spacing[0], geo["gap_median_mm"]))  # DICOM PixelSpacing is (row, col)
+        img.SetOrigin(tuple(float(x) for x in h0.position))
+        img.SetDirection(tuple(float(x) for x in np.column_stack([row, col, normal]).ravel()))
     ds = h0.ds
     thickness = ds.get("SliceThickness")
     info = SeriesInfo(
@@ -361,14 +396,116 @@ def read_dicom(ct: InputPath, params: ReadDicomParams) -> Volume:
         series_description=h0.description,
         n_files=len(hs),
         gantry_tilt_deg=geo["tilt_tag_deg"],
+        notes=tuple(notes),
     )
+    a = sitk.GetArrayViewFromImage(img)
     log.info(
-        "read %d slices %dx%d, spacing %.3f x %.3f x %.3f mm, HU %d..%d",
+        "read %d slices %dx%d -> %s voxels, spacing %.3f x %.3f x %.3f mm, HU %d..%d",
         len(hs),
         h0.cols,
         h0.rows,
+        "x".join(str(n) for n in img.GetSize()),
         *img.GetSpacing(),
-        int(sitk.GetArrayViewFromImage(img).min()),
-        int(sitk.GetArrayViewFromImage(img).max()),
+        int(a.min()),
+        int(a.max()),
     )
     return Volume(img, info)
+
+
+def _read_pixels(folder: Path, hs: list[_Header]) -> sitk.Image:
+    """Pixels of the sorted slices, in HU (GDCM applies the rescale), int16."""
+    reader = sitk.ImageSeriesReader()
+    reader.SetFileNames([str(h.path) for h in hs])
+    reader.SetOutputPixelType(sitk.sitkInt16)
+    reader.MetaDataDictionaryArrayUpdateOff()  # keep tags (and identifiers) out of the image
+    reader.LoadPrivateTagsOff()
+    try:
+        return reader.Execute()
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()[-1] if str(exc).strip() else "unknown"
+        # find the file GDCM cannot decode, to name it
+        for h in hs:
+            try:
+                sitk.ReadImage(str(h.path))
+            except RuntimeError:
+                raise InputError(
+                    h.path,
+                    f"GDCM could not decode the pixel data ({first}).",
+                    "The file may be truncated or use an unsupported compression; re-export it uncompressed.",
+                ) from None
+        raise InputError(folder, f"GDCM could not read the series ({first}).", "Re-export the series.") from None
+
+
+def _resample_regular(
+    img: sitk.Image, hs: list[_Header], row: np.ndarray, col: np.ndarray, normal: np.ndarray, spacing_mm: float
+) -> sitk.Image:
+    """Resample sheared (gantry tilt) and/or unevenly spaced slices onto a regular grid.
+
+    The grid keeps the slices' own in-plane axes (row, col) and stacks along
+    their normal, every ``spacing_mm``; it is widened in-plane to hold every
+    slice after the shear. Each output slice interpolates linearly between the
+    two source slices around it, each shifted in-plane to its true position.
+    """
+    from scipy.ndimage import shift as nd_shift
+
+    src = sitk.GetArrayFromImage(img)  # (k, rows, cols), slices in hs order
+    h0 = hs[0]
+    assert h0.spacing is not None and h0.position is not None
+    dy, dx = h0.spacing  # PixelSpacing = (row spacing, column spacing)
+    pos = np.array([h.position for h in hs])
+    rel = pos - pos[0]
+    a = rel @ row / dx  # each slice's origin in output pixels, along the rows
+    b = rel @ col / dy
+    d = rel @ normal
+    amin, bmin = np.floor(a.min()), np.floor(b.min())
+    nx = src.shape[2] + int(np.ceil(a.max() - amin))
+    ny = src.shape[1] + int(np.ceil(b.max() - bmin))
+    nt = int(np.floor(d[-1] / spacing_mm + 1e-6)) + 1
+    out = np.full((nt, ny, nx), -1024, np.int16)
+    pad = np.full((ny, nx), -1024, np.float32)
+    cache: dict[int, np.ndarray] = {}
+
+    def placed(k: int) -> np.ndarray:
+        if k not in cache:
+            canvas = pad.copy()
+            canvas[: src.shape[1], : src.shape[2]] = src[k]
+            # move slice k from the canvas origin to its true place in the output grid
+            cache[k] = nd_shift(canvas, (b[k] - bmin, a[k] - amin), order=1, mode="constant", cval=-1024.0)
+            for old in [j for j in cache if j < k - 1]:
+                del cache[old]
+        return cache[k]
+
+    for t in range(nt):
+        dt = t * spacing_mm
+        k = int(np.clip(np.searchsorted(d, dt, side="right") - 1, 0, len(d) - 2))
+        w = float(np.clip((dt - d[k]) / (d[k + 1] - d[k]), 0.0, 1.0))
+        out[t] = np.rint((1 - w) * placed(k) + w * placed(k + 1)).astype(np.int16)
+    res = sitk.GetImageFromArray(out)
+    res.SetSpacing((dx, dy, spacing_mm))
+    res.SetOrigin(tuple(float(v) for v in pos[0] + amin * dx * row + bmin * dy * col))
+    res.SetDirection(tuple(float(v) for v in np.column_stack([row, col, normal]).ravel()))
+    return res
+
+
+def _apply_padding(img: sitk.Image, h0: _Header, notes: list[str]) -> sitk.Image:
+    """Voxels at the series' PixelPaddingValue (outside the scan field) become air (-1024 HU)."""
+    ds = h0.ds
+    pad = ds.get("PixelPaddingValue")
+    if pad is None:
+        return img
+    try:
+        pad_hu = float(pad) * h0.slope + h0.intercept
+        limit = ds.get("PixelPaddingRangeLimit")
+        lim_hu = float(limit) * h0.slope + h0.intercept if limit is not None else pad_hu
+    except (TypeError, ValueError):
+        return img
+    lo, hi = min(pad_hu, lim_hu), max(pad_hu, lim_hu)
+    a = sitk.GetArrayFromImage(img)
+    m = (a >= lo) & (a <= hi)
+    if m.any():
+        a[m] = -1024
+        out = sitk.GetImageFromArray(a)
+        out.CopyInformation(img)
+        notes.append(f"{int(m.sum())} padding voxels ({lo:.0f}..{hi:.0f} HU) set to air")
+        return out
+    return img

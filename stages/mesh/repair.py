@@ -1,0 +1,54 @@
+"""Topology repair of nearly clean surfaces (pymeshlab): non-manifold edges and vertices, small holes, orientation."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from pipeline.data import Mesh
+from stages.mesh.topology import flip_faces, mesh_report
+
+__all__ = ["repair_surface"]
+
+log = logging.getLogger("headmodel.stages.mesh.repair")
+
+
+def repair_surface(mesh: Mesh, max_hole_edges: int = 40) -> Mesh:
+    """Make a surface closed, manifold and coherently outward (a no-op when it already is).
+
+    Removes duplicate faces, splits non-manifold vertices, removes the faces that make
+    edges non-manifold, closes the holes this leaves (up to ``max_hole_edges`` edges),
+    re-orients faces coherently and outward. Meant for the few defects a decimation
+    seam or a collapse can leave, not for broken meshes.
+    """
+    if mesh_report(mesh).ok:
+        return mesh
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(np.array(mesh.vertices_mm), np.array(mesh.faces)))
+    ms.meshing_remove_duplicate_faces()
+    ms.meshing_remove_duplicate_vertices()
+    for _ in range(2):
+        ms.meshing_repair_non_manifold_edges(method=0)  # remove the faces of the smallest area
+        ms.meshing_repair_non_manifold_vertices()
+        ms.meshing_close_holes(maxholesize=max_hole_edges, newfaceselected=False)
+    ms.meshing_re_orient_faces_coherently()
+    ms.meshing_remove_unreferenced_vertices()
+    m = ms.current_mesh()
+    out = Mesh(m.vertex_matrix(), m.face_matrix(), name=mesh.name)
+    rep = mesh_report(out)
+    if rep.volume_mm3 < 0:
+        out = flip_faces(out)
+        rep = mesh_report(out)
+    log.info(
+        "%s repaired: closed=%s manifold=%s misoriented=%d (%d -> %d faces)",
+        mesh.name,
+        rep.closed,
+        rep.manifold,
+        rep.misoriented_edges,
+        mesh.n_faces,
+        out.n_faces,
+    )
+    return out
