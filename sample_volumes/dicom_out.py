@@ -145,7 +145,7 @@ def write_ct_series(
     return paths
 
 
-def _encapsulate_with_gdcm(ds, pixels: np.ndarray, syntax: str) -> None:  # noqa: ANN001
+def _encapsulate_with_gdcm(ds, pixels: np.ndarray, syntax: str) -> None:
     """Compress one slice's pixels with GDCM (through SimpleITK) and put them into ``ds``.
 
     pydicom encodes RLE itself but not JPEG; GDCM does both lossless JPEG

@@ -83,11 +83,21 @@ def _fast_simplification(mesh: Mesh, target: int, agg: float, preserve_border: b
     for a in (agg, min(10.0, agg + 2), 10.0):
         # the C++ binding needs writable, contiguous arrays (ours are frozen)
         pts, faces = fast_simplification.simplify(
-            np.array(mesh.vertices_mm), np.array(mesh.faces), target_count=target, agg=a, preserve_border=preserve_border
+            np.array(mesh.vertices_mm),
+            np.array(mesh.faces),
+            target_count=target,
+            agg=a,
+            preserve_border=preserve_border,
         )
         if len(faces) <= (1 + DECIMATION_TARGET_SLACK) * target or preserve_border:
             break
-        log.info("%s: fast-simplification stopped at %d faces (target %d, agg %.1f); retrying", mesh.name, len(faces), target, a)
+        log.info(
+            "%s: fast-simplification stopped at %d faces (target %d, agg %.1f); retrying",
+            mesh.name,
+            len(faces),
+            target,
+            a,
+        )
     return Mesh(pts, faces, name=mesh.name)
 
 
@@ -97,7 +107,11 @@ def _pymeshlab(mesh: Mesh, target: int, preserve_border: bool = False) -> Mesh:
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(mesh.vertices_mm, mesh.faces))
     ms.meshing_decimation_quadric_edge_collapse(
-        targetfacenum=target, preservenormal=True, preservetopology=True, planarquadric=True, preserveboundary=preserve_border
+        targetfacenum=target,
+        preservenormal=True,
+        preservetopology=True,
+        planarquadric=True,
+        preserveboundary=preserve_border,
     )
     m = ms.current_mesh()
     return Mesh(m.vertex_matrix(), m.face_matrix(), name=mesh.name)
@@ -139,7 +153,9 @@ def decimate_mesh(
 
 def _face_areas(m: Mesh) -> np.ndarray:
     v = m.vertices_mm
-    return 0.5 * np.linalg.norm(np.cross(v[m.faces[:, 1]] - v[m.faces[:, 0]], v[m.faces[:, 2]] - v[m.faces[:, 0]]), axis=1)
+    return 0.5 * np.linalg.norm(
+        np.cross(v[m.faces[:, 1]] - v[m.faces[:, 0]], v[m.faces[:, 2]] - v[m.faces[:, 0]]), axis=1
+    )
 
 
 def _vertex_curvature(m: Mesh, smoothing_passes: int = 30) -> np.ndarray:
@@ -244,11 +260,16 @@ def adaptive_decimate(
     parts = []
     for mask, n in ((detail, n_d), (~detail, n_s)):
         sub = compact(Mesh(mesh.vertices_mm, mesh.faces, name=mesh.name), mask)
-        parts.append(decimate_mesh(sub, max(4, int(round(n))), backend, agg, preserve_border=True))
+        parts.append(decimate_mesh(sub, max(4, round(n)), backend, agg, preserve_border=True))
     out = _weld(parts[0], parts[1], mesh.name)
     # each side may have spanned the same two seam vertices with a new edge: repair those few spots
     out = repair_surface(out)
-    return out, {"detail_area_cm2": a_d / 100, "smooth_area_cm2": a_s / 100, "detail_faces": parts[0].n_faces, "smooth_faces": parts[1].n_faces}
+    return out, {
+        "detail_area_cm2": a_d / 100,
+        "smooth_area_cm2": a_s / 100,
+        "detail_faces": parts[0].n_faces,
+        "smooth_faces": parts[1].n_faces,
+    }
 
 
 def _region_error(dec: Mesh, ref: Mesh, detail_ref: np.ndarray) -> dict[str, float]:
@@ -314,7 +335,14 @@ def decimate(
             if dec is not mesh:
                 entry["error"] = _region_error(dec, mesh, np.zeros(mesh.n_faces, bool))
         entry["faces_out"] = dec.n_faces
-        log.info("%s: %d -> %d faces (%s%s)", name, mesh.n_faces, dec.n_faces, backend, ", adaptive" if "regions" in entry else "")
+        log.info(
+            "%s: %d -> %d faces (%s%s)",
+            name,
+            mesh.n_faces,
+            dec.n_faces,
+            backend,
+            ", adaptive" if "regions" in entry else "",
+        )
         out[name] = dec
         report[name] = entry
     return out, report

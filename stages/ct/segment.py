@@ -87,7 +87,9 @@ class SegmentParams(Params):
     max_marrow_hole_mm3: float = Field(
         2000.0, ge=0, description="Enclosed non-bone holes inside bone up to this volume are filled."
     )
-    split_parts: bool = Field(True, description="Separate cranium, maxilla, mandible and teeth (else one 'bone' label).")
+    split_parts: bool = Field(
+        True, description="Separate cranium, maxilla, mandible and teeth (else one 'bone' label)."
+    )
 
 
 def _largest_component(mask: sitk.Image) -> tuple[sitk.Image, int]:
@@ -165,10 +167,6 @@ def _img(a: np.ndarray, ref: sitk.Image) -> sitk.Image:
     out = sitk.GetImageFromArray(a)
     out.CopyInformation(ref)
     return out
-
-
-def _voxel_radius(img: sitk.Image, mm: float) -> list[int]:
-    return [max(1, int(round(mm / s))) for s in img.GetSpacing()]
 
 
 def _metal_zone(metal: np.ndarray, img: sitk.Image, radius_mm: float) -> np.ndarray:
@@ -257,9 +255,7 @@ def _split_arches(teeth: np.ndarray, a: np.ndarray, img: sitk.Image) -> tuple[np
     return up, low
 
 
-def _separate_mandible(
-    hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low: np.ndarray
-) -> tuple[np.ndarray, int]:
+def _separate_mandible(hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low: np.ndarray) -> tuple[np.ndarray, int]:
     """Mandible mask: the large bone piece below the skull once thin bridges are opened.
 
     The lower teeth seed the mandible and the upper teeth the skull, so the
@@ -384,7 +380,12 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
     if metal.any():
         zone = _metal_zone(metal, img, params.metal_streak_radius_mm)
         bone_thr[zone] = params.metal_bone_min_hu
-        log.info("metal: %d voxels; bone needs %d HU within %.0f mm of it", int(metal.sum()), params.metal_bone_min_hu, params.metal_streak_radius_mm)
+        log.info(
+            "metal: %d voxels; bone needs %d HU within %.0f mm of it",
+            int(metal.sum()),
+            params.metal_bone_min_hu,
+            params.metal_streak_radius_mm,
+        )
     bone = (a >= bone_thr) & filled & ~metal
     # 50 % rule at the boundary: a rim voxel of the bone mask is bone only when it holds at
     # least half bone (HU at least the soft/cortical mid-point); interior voxels (marrow,

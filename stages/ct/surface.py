@@ -34,7 +34,6 @@ from stages.mesh.topology import flip_faces, keep_large_pieces, signed_volume_mm
 log = logging.getLogger("headmodel.stages.ct.surface")
 
 
-
 def index_to_lps(image: sitk.Image, ijk: np.ndarray) -> np.ndarray:
     """Continuous voxel indices (N, 3) in (x, y, z) order -> LPS mm (N, 3)."""
     origin = np.array(image.GetOrigin())
@@ -150,7 +149,9 @@ def extract_surfaces(volume: Volume, labels: LabelMap, params: ExtractParams) ->
             continue
         thr = params.teeth_surface_hu if name.startswith("teeth") else bone_thr
         mesh = isosurface(hu, mask, thr, volume.image, "skull" if name == "bone" else name)
-        mesh, dropped = keep_large_pieces(mesh, min_fraction=params.min_bone_piece_fraction, min_faces=params.min_piece_faces // 4)
+        mesh, dropped = keep_large_pieces(
+            mesh, min_fraction=params.min_bone_piece_fraction, min_faces=params.min_piece_faces // 4
+        )
         log.info("%s: %d faces (%d debris pieces dropped)", name, mesh.n_faces, dropped)
         out["skull" if name == "bone" else name] = mesh
     return out

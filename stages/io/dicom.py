@@ -326,14 +326,18 @@ def read_dicom(ct: InputPath, params: ReadDicomParams) -> Volume:
     if not folder.exists():
         raise InputError(folder, "the CT folder does not exist.", "Check inputs.ct.")
     if not folder.is_dir():
-        raise InputError(folder, "inputs.ct must be a folder of DICOM files, not a file.", "Give the folder that holds the series.")
+        raise InputError(
+            folder, "inputs.ct must be a folder of DICOM files, not a file.", "Give the folder that holds the series."
+        )
     headers, skipped, truncated = _scan_folder(folder)
     for f, why in skipped:
         log.warning("skipping %s: %s", f.relative_to(folder), why)
     if not headers:
         n = len(skipped) + len(truncated)
         what = "is empty" if n == 0 else f"holds {n} file(s) but none is a readable DICOM image"
-        raise InputError(folder, f"the CT folder {what}.", "Point inputs.ct at the folder that holds the CT series (.dcm files).")
+        raise InputError(
+            folder, f"the CT folder {what}.", "Point inputs.ct at the folder that holds the CT series (.dcm files)."
+        )
     series = _choose_series(folder, headers, params.series)
     uid = series[0].series_uid
     bad = [h for h in truncated if h.series_uid == uid]
