@@ -24,6 +24,7 @@ _itk_log = logging.getLogger("headmodel.itk")
 
 _installed = False
 _lock = threading.Lock()
+_sink_lock = threading.Lock()  # VTK may report from several worker threads at once
 _keepalive: list[object] = []  # the toolkits hold raw pointers to these observers
 _error_sinks: list[list[str]] = []  # stacks of open vtk_errors_raise blocks
 
@@ -41,16 +42,21 @@ class _VtkObserver:
         text = _clean(message)
         _vtk_log.log(self.level, "%s", text)
         if self.level >= logging.ERROR:
-            for sink in _error_sinks:
-                sink.append(text)
+            with _sink_lock:
+                for sink in _error_sinks:
+                    sink.append(text)
 
 
 def _install_vtk() -> None:
-    from vtkmodules.vtkCommonCore import vtkLogger, vtkOutputWindow, vtkStringOutputWindow
+    from vtkmodules.vtkCommonCore import vtkLogger, vtkOutputWindow
 
     # loguru-based vtkLogger prints to stderr independently of the output window.
     vtkLogger.SetStderrVerbosity(vtkLogger.VERBOSITY_OFF)
-    window = vtkStringOutputWindow()
+    # A plain window that displays nothing: its events carry the text to us. (A
+    # vtkStringOutputWindow would buffer every message in one unsynchronised stream,
+    # which filters running in parallel threads corrupt.)
+    window = vtkOutputWindow()
+    window.SetDisplayModeToNever()
     vtkOutputWindow.SetInstance(window)
     err = _VtkObserver(logging.ERROR)
     warn = _VtkObserver(logging.WARNING)
@@ -104,10 +110,12 @@ def vtk_errors_raise(what: str = "VTK") -> Iterator[None]:
     """
     install_toolkit_log_routing()
     sink: list[str] = []
-    _error_sinks.append(sink)
+    with _sink_lock:
+        _error_sinks.append(sink)
     try:
         yield
     finally:
-        _error_sinks.remove(sink)
+        with _sink_lock:
+            _error_sinks.remove(sink)
     if sink:
         raise ToolkitError(f"VTK ({what})", sink)

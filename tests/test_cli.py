@@ -67,7 +67,7 @@ def test_bad_ct_input_exits_2_with_a_clear_message(tmp_path: Path, case: str) ->
     assert str(target) in p.stderr
     assert {
         "empty": "is empty",
-        "not_dicom": "none is a DICOM image",
+        "not_dicom": "none is a readable DICOM image",
         "missing": "does not exist",
         "file": "not a file",
     }[case] in p.stderr
@@ -75,9 +75,12 @@ def test_bad_ct_input_exits_2_with_a_clear_message(tmp_path: Path, case: str) ->
 
 
 @pytest.mark.real_data
-def test_ge_tilted_series_is_refused_naming_tilt_and_uneven_spacing(tmp_path: Path, real_data: Path) -> None:
+def test_ge_tilted_series_is_refused_in_strict_mode_and_read_otherwise(tmp_path: Path, real_data: Path) -> None:
     ge = real_data / "ge_tilted_head_ct"
-    p = hm("run", str(CONFIGS / "ct.yaml"), "--set", f"inputs.ct={ge}", "--set", f"output={tmp_path / 'out'}", "-q")
+    p = hm(
+        "run", str(CONFIGS / "ct.yaml"), "--set", f"inputs.ct={ge}", "--set", f"output={tmp_path / 'out'}",
+        "--set", "stages.read_dicom.irregular=refuse", "-q",
+    )  # fmt: skip
     assert p.returncode == 2
     _no_traceback(p)
     assert "gantry is tilted" in p.stderr and "18.5" in p.stderr

@@ -85,11 +85,11 @@ def test_non_ct_modality_is_refused(tmp_path: Path) -> None:
         _read(folder)
 
 
-def test_missing_slice_is_refused_naming_the_uneven_spacing(tmp_path: Path) -> None:
+def test_missing_slice_is_refused_in_strict_mode_naming_the_uneven_spacing(tmp_path: Path) -> None:
     folder = _small_series(tmp_path, "gap", n=8)
     (folder / "slice_0004.dcm").unlink()
     with pytest.raises(InputError, match=r"spacing is uneven \(2.00 to 4.00 mm"):
-        _read(folder)
+        _read(folder, irregular="refuse")
 
 
 def test_localizer_is_skipped(tmp_path: Path, caplog) -> None:
@@ -103,8 +103,8 @@ def test_localizer_is_skipped(tmp_path: Path, caplog) -> None:
 
 
 @pytest.mark.real_data
-def test_ge_tilted_real_series_is_refused_with_both_problems(real_data: Path) -> None:
+def test_ge_tilted_real_series_is_refused_in_strict_mode_with_both_problems(real_data: Path) -> None:
     with pytest.raises(InputError) as ei:
-        _read(real_data / "ge_tilted_head_ct")
+        _read(real_data / "ge_tilted_head_ct", irregular="refuse")
     msg = ei.value.user_message()
     assert "GantryDetectorTilt +18.5" in msg and "uneven" in msg

@@ -22,21 +22,44 @@ def _config(out: Path, *extra: str):
     return load_run_file(CONFIGS / "ct.yaml", [f"output={out}", *extra])
 
 
+SURFACE_FILES = {
+    "skin": "skin.vtp",
+    "cranium": "skull_cranium.vtp",
+    "maxilla": "skull_maxilla.vtp",
+    "mandible": "skull_mandible.vtp",
+    "teeth_upper": "teeth_upper.vtp",
+    "teeth_lower": "teeth_lower.vtp",
+}
+
+
 def test_ct_run_writes_closed_manifold_decimated_meshes(ct_run) -> None:
     out = ct_run.output
-    for name in ("skin", "skull"):
-        mesh = read_mesh(out / "model" / f"{name}.vtp")
+    raw_all = next(p for p in ct_run.provenance if p["stage"] == "extract_surfaces")["summary"]["surfaces_raw"]
+    for name, fname in SURFACE_FILES.items():
+        mesh = read_mesh(out / "model" / fname)
         rep = mesh_report(mesh)
         assert rep.closed and rep.manifold and rep.outward and rep.misoriented_edges == 0, (name, rep)
-        assert rep.n_components == 1 if name == "skin" else rep.n_components >= 1
-        raw = next(p for p in ct_run.provenance if p["stage"] == "extract_surfaces")["summary"]["surfaces_raw"][name]
-        assert raw["faces"] >= MIN_DECIMATION_FACTOR * mesh.n_faces, (name, raw, mesh.n_faces)
-        stl = read_mesh(out / "exports" / f"{name}.stl")
+        if name in ("skin", "cranium", "mandible"):
+            assert rep.n_components == 1, name  # the mandible is its own closed surface
+        if name in ("skin", "cranium"):
+            assert raw_all[name]["faces"] >= MIN_DECIMATION_FACTOR * mesh.n_faces, (name, raw_all[name], mesh.n_faces)
+        stl = read_mesh(out / "exports" / fname.replace(".vtp", ".stl"))
         assert stl.n_faces == mesh.n_faces
     assert (out / "model" / "labels.nrrd").is_file()
     index = json.loads((out / "model" / "model.json").read_text())
     assert index["route"] == "ct" and index["accuracy_class"] == "high" and index["units"] == "mm"
-    assert index["meshes"]["skin"]["ok"] and index["meshes"]["skull"]["ok"]
+    assert all(m["ok"] for m in index["meshes"].values())
+    assert set(index["meshes"]) == set(SURFACE_FILES)
+
+
+def test_decimation_report_is_in_run_json(ct_run) -> None:
+    doc = json.loads((ct_run.output / "run.json").read_text())
+    rep = next(s for s in doc["stages"] if s["stage"] == "decimate")["summary"]["report.decimation"]
+    skin = rep["skin"]
+    assert skin["regions"].startswith("curvature")
+    ratio = skin["detail_density_faces_per_cm2"] / skin["smooth_density_faces_per_cm2"]
+    assert 3.0 < ratio < 5.0  # detail_density 4
+    assert skin["error"]["p95_mm"] < 0.5 and skin["error"]["detail_p95_mm"] < 0.5
 
 
 def test_run_json_has_config_plan_environment_and_per_stage_provenance(ct_run) -> None:

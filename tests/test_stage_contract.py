@@ -43,8 +43,8 @@ def test_stage_functions_take_keyword_params_and_reject_bad_ones() -> None:
     from stages.ct.decimate import decimate
 
     sphere = _sphere()
-    out = decimate({"s": sphere}, target_faces=200)
-    assert abs(out["s"].n_faces - 200) <= 20
+    out, report = decimate({"s": sphere}, target_faces=200)
+    assert abs(out["s"].n_faces - 200) <= 20 and report["s"]["faces_out"] == out["s"].n_faces
     with pytest.raises(ConfigError, match="target_faces"):
         decimate({"s": sphere}, target_faces=-1)
     with pytest.raises(ConfigError, match="unknown key"):
@@ -72,11 +72,11 @@ def test_ct_stages_are_deterministic_and_outputs_finite(tmp_path: Path) -> None:
         assert a["stage"] == b["stage"]
         if not a["stage"].startswith(("write_", "export_")):
             assert a["outputs"] == b["outputs"], a["stage"]
-    for name in ("skin.vtp", "skull.vtp"):
+    for name in ("skin.vtp", "skull_cranium.vtp", "skull_mandible.vtp"):
         assert (tmp_path / "0" / "model" / name).read_bytes() == (tmp_path / "1" / "model" / name).read_bytes()
     from stages.io.meshes import read_mesh
 
-    for name in ("skin", "skull"):
+    for name in ("skin", "skull_cranium", "teeth_upper"):
         m = read_mesh(tmp_path / "0" / "model" / f"{name}.vtp")
         assert np.isfinite(m.vertices_mm).all()
 

@@ -70,3 +70,18 @@ def test_keep_large_pieces_drops_debris() -> None:
     assert removed == 1 and kept.n_faces == 12 and kept.n_vertices == 8
     kept, removed = keep_large_pieces(both, min_fraction=0.5)
     assert removed == 1 and kept.n_faces == 12
+
+
+def test_close_small_holes_fans_a_missing_patch_with_the_right_orientation() -> None:
+    from stages.mesh.topology import close_small_holes
+
+    open_cube = Mesh(CUBE_V, CUBE_F[2:])  # the x = 0 face (two triangles) missing: a 4-edge hole
+    closed, n = close_small_holes(open_cube, max_edges=8)
+    r = mesh_report(closed)
+    assert n == 1 and r.closed and r.manifold and r.misoriented_edges == 0 and r.outward
+    assert np.isclose(r.volume_mm3, 1.0)
+    tri_hole = Mesh(CUBE_V, CUBE_F[1:])  # one triangle missing: a 3-edge hole
+    closed, n = close_small_holes(tri_hole)
+    assert n == 1 and mesh_report(closed).ok and closed.n_faces == 12
+    _, n = close_small_holes(open_cube, max_edges=3)
+    assert n == 0  # bigger holes than allowed stay open

@@ -29,6 +29,7 @@ from pipeline.data import Landmarks, Mesh
 from pipeline.errors import StageError
 from pipeline.stage import Params, module_backend, stage
 from pipeline.toolkit_logs import vtk_errors_raise
+from stages.concurrency import FAST_SIMPLIFICATION_LOCK, map_threads
 from stages.mesh.repair import repair_surface
 from stages.mesh.topology import compact, keep_large_pieces
 from stages.tolerances import DECIMATION_TARGET_SLACK
@@ -81,14 +82,15 @@ def _fast_simplification(mesh: Mesh, target: int, agg: float, preserve_border: b
     import fast_simplification
 
     for a in (agg, min(10.0, agg + 2), 10.0):
-        # the C++ binding needs writable, contiguous arrays (ours are frozen)
-        pts, faces = fast_simplification.simplify(
-            np.array(mesh.vertices_mm),
-            np.array(mesh.faces),
-            target_count=target,
-            agg=a,
-            preserve_border=preserve_border,
-        )
+        # the C++ binding needs writable, contiguous arrays (ours are frozen); it is not thread-safe
+        with FAST_SIMPLIFICATION_LOCK:
+            pts, faces = fast_simplification.simplify(
+                np.array(mesh.vertices_mm),
+                np.array(mesh.faces),
+                target_count=target,
+                agg=a,
+                preserve_border=preserve_border,
+            )
         if len(faces) <= (1 + DECIMATION_TARGET_SLACK) * target or preserve_border:
             break
         log.info(
@@ -261,9 +263,9 @@ def adaptive_decimate(
     for mask, n in ((detail, n_d), (~detail, n_s)):
         sub = compact(Mesh(mesh.vertices_mm, mesh.faces, name=mesh.name), mask)
         parts.append(decimate_mesh(sub, max(4, round(n)), backend, agg, preserve_border=True))
+    # each side may have spanned the same two seam vertices with a new edge: the caller repairs
+    # those few spots (repair_surface), in the main thread
     out = _weld(parts[0], parts[1], mesh.name)
-    # each side may have spanned the same two seam vertices with a new edge: repair those few spots
-    out = repair_surface(out)
     return out, {
         "detail_area_cm2": a_d / 100,
         "smooth_area_cm2": a_s / 100,
@@ -272,17 +274,19 @@ def adaptive_decimate(
     }
 
 
-def _region_error(dec: Mesh, ref: Mesh, detail_ref: np.ndarray) -> dict[str, float]:
-    """Distance of the decimated surface to the undecimated one, per region of the reference."""
+def _region_error(dec: Mesh, ref: Mesh, detail_ref: np.ndarray, n_samples: int = 20000) -> dict[str, float]:
+    """How far the undecimated surface lies from the decimated one (mm), overall and per region.
+
+    Measured from a sample of the reference's face centres to the decimated
+    mesh (whose locator is cheap to build), so its cost does not grow with the
+    raw surface's size.
+    """
     from stages.mesh.distance import point_to_surface_mm
 
-    v = dec.vertices_mm
-    d = point_to_surface_mm(v, ref)
-    # a decimated vertex belongs to the region of the nearest reference face centre
-    from scipy.spatial import cKDTree
-
-    centres = ref.vertices_mm[ref.faces].mean(1)
-    _, idx = cKDTree(centres).query(v)
+    rng = np.random.default_rng(0)
+    idx = rng.choice(ref.n_faces, size=min(n_samples, ref.n_faces), replace=False)
+    centres = ref.vertices_mm[ref.faces[idx]].mean(1)
+    d = point_to_surface_mm(centres, dec)
     in_detail = detail_ref[idx]
     out = {"mean_mm": float(d.mean()), "p95_mm": float(np.percentile(d, 95)), "max_mm": float(d.max())}
     for tag, m in (("detail", in_detail), ("smooth", ~in_detail)):
@@ -318,9 +322,9 @@ def decimate(
     report : per surface: faces before/after, regions and their densities (faces/cm²),
         geometric error to the undecimated surface (mm), per region when adaptive.
     """
-    out: dict[str, Mesh] = {}
-    report: dict[str, Any] = {}
-    for name, mesh in surfaces.items():
+
+    def one(name: str) -> tuple[Mesh, dict[str, Any]]:
+        mesh = surfaces[name]
         target = params.target_for(name)
         entry: dict[str, Any] = {"faces_in": mesh.n_faces, "target": target}
         if params.adaptive != "off" and name in params.adaptive_surfaces and mesh.n_faces > target:
@@ -334,11 +338,25 @@ def decimate(
             dec = decimate_mesh(mesh, target, backend, params.aggressiveness)
             if dec is not mesh:
                 entry["error"] = _region_error(dec, mesh, np.zeros(mesh.n_faces, bool))
+        return dec, entry
+
+    # the biggest surfaces first, so the threads finish together
+    names = sorted(surfaces, key=lambda k: -surfaces[k].n_faces)
+    results = dict(zip(names, map_threads(one, names), strict=True))
+    out: dict[str, Mesh] = {}
+    report: dict[str, Any] = {}
+    for name in surfaces:
+        dec, entry = results[name]
+        # collapses on thin structures can pinch a vertex or an edge, or leave a shred behind:
+        # drop shreds (< 0.2 % of the largest piece, and < 50 faces), mend what little is left.
+        # In this (main) thread: pymeshlab corrupts memory when called from worker threads.
+        dec, _ = keep_large_pieces(dec, min_fraction=0.002, min_faces=50)
+        dec = repair_surface(dec)
         entry["faces_out"] = dec.n_faces
         log.info(
             "%s: %d -> %d faces (%s%s)",
             name,
-            mesh.n_faces,
+            entry["faces_in"],
             dec.n_faces,
             backend,
             ", adaptive" if "regions" in entry else "",

@@ -54,6 +54,7 @@ from pydantic import Field
 from pipeline.data import TISSUE_LABELS, LabelMap, Volume
 from pipeline.errors import InputError
 from pipeline.stage import Params, stage
+from stages.ct.arrays import bounding_box
 
 log = logging.getLogger("headmodel.stages.ct.segment")
 
@@ -78,6 +79,12 @@ class SegmentParams(Params):
         700, ge=226, le=2000, description="Bone threshold near metal, where streaks raise soft tissue."
     )
     metal_streak_radius_mm: float = Field(45.0, ge=0, description="In-plane reach of metal streaks.")
+    bridge_cut_mm: float = Field(
+        3.0,
+        ge=0,
+        le=10,
+        description="Cut the body from anything joined to it by bridges thinner than ~2x this (0: off).",
+    )
     denoise_above_hu: float = Field(
         35.0, ge=0, description="Smooth before thresholding when the noise in air exceeds this (HU, σ)."
     )
@@ -99,54 +106,97 @@ def _largest_component(mask: sitk.Image) -> tuple[sitk.Image, int]:
     return sitk.Equal(rel, 1), n
 
 
-def _fill_slices(mask: sitk.Image) -> sitk.Image:
-    """2D hole filling of every axial slice (closes air open at the field-of-view edge in 3D)."""
-    size = mask.GetSize()
-    slices = [sitk.BinaryFillhole(mask[:, :, z], fullyConnected=False, foregroundValue=1) for z in range(size[2])]
-    out = sitk.JoinSeries(slices)
+def _cut_thin_bridges(mask: sitk.Image, cut_mm: float) -> sitk.Image:
+    """Remove what hangs on the body only by bridges thinner than ~2 × ``cut_mm`` (table, head-rest).
+
+    Partial volume fills narrow air gaps (a head-rest a few mm from the skin)
+    just enough to join them to the body. The mask is opened at ~1.5 mm
+    resolution: eroded by ``cut_mm``, the largest piece kept and grown back by
+    twice that, and the full-resolution mask is cut to it. Cheap at any grid size.
+    """
+    if cut_mm <= 0:
+        return mask
+    spacing = np.array(mask.GetSpacing())
+    f = [max(1, int(v)) for v in np.round(1.5 / spacing)]
+    small = sitk.BinaryThreshold(sitk.BinShrink(sitk.Cast(mask, sitk.sitkFloat32), f), 0.5, 2.0, 1, 0)
+    r = [max(1, int(v)) for v in np.round(cut_mm / np.array(small.GetSpacing()))]
+    er = sitk.BinaryErode(small, r)
+    if not np.any(sitk.GetArrayViewFromImage(er)):
+        return mask
+    cores = sitk.RelabelComponent(sitk.ConnectedComponent(er, True), sortByObjectSize=True)
+    c = sitk.GetArrayFromImage(cores)
+    if c.max() <= 1:
+        return mask  # nothing was hanging on a thin bridge
+    from scipy.ndimage import distance_transform_edt
+
+    sp = np.array(small.GetSpacing())[::-1]
+    d_head = distance_transform_edt(c != 1, sampling=sp)
+    d_other = distance_transform_edt(~(c > 1), sampling=sp)
+    # voxels nearer the head's core than any other piece's, within the eroded depth of it
+    allowed = (d_head <= 2.5 * cut_mm + sp.max()) & (d_head <= d_other)
+    allowed_img = sitk.GetImageFromArray(allowed.astype(np.uint8))
+    allowed_img.CopyInformation(small)
+    allowed_img = sitk.Resample(allowed_img, mask, sitk.Transform(), sitk.sitkNearestNeighbor, 0, sitk.sitkUInt8)
+    return sitk.And(sitk.Cast(mask, sitk.sitkUInt8), allowed_img)
+
+
+def fill_body(mask: sitk.Image) -> sitk.Image:
+    """Fill the internal air of a body mask (airway, sinuses, mouth), uint8 in and out.
+
+    The airway leaves the field of view at the neck, so a plain 3D hole filling
+    would not fill it: the first and last slices are closed (padded with body)
+    before a single 3D fill, then the padding is removed. Air open to the
+    outside elsewhere (nostrils, lip line, ear canals) stays outside, as it is.
+    """
+    pad = sitk.ConstantPad(sitk.Cast(mask, sitk.sitkUInt8), (0, 0, 1), (0, 0, 1), 1)
+    filled = sitk.BinaryFillhole(pad, fullyConnected=False, foregroundValue=1)
+    size = list(mask.GetSize())
+    out = sitk.RegionOfInterest(filled, size, [0, 0, 1])
     out.CopyInformation(mask)
     return out
 
 
-def fill_body(mask: sitk.Image) -> sitk.Image:
-    """Fill internal air of a body mask in 3D and slice by slice (uint8 in, uint8 out)."""
-    filled = sitk.BinaryFillhole(mask, fullyConnected=False, foregroundValue=1)
-    return _fill_slices(filled)
-
-
 def fill_small_holes(mask: sitk.Image, max_volume_mm3: float) -> sitk.Image:
-    """Fill enclosed holes of a mask up to ``max_volume_mm3`` each."""
+    """Fill enclosed holes of a mask up to ``max_volume_mm3`` each (marrow in bone).
+
+    Found on a 2 × 2 × 2 max-pooled copy (a block is bone if any voxel is), where
+    hole blocks are certainly hole voxels at full resolution; a hole's rim within
+    one block of the bone may stay unfilled, which the 50 % rim rule would undo anyway.
+    """
     if max_volume_mm3 <= 0:
         return mask
-    all_filled = sitk.BinaryFillhole(mask, fullyConnected=False, foregroundValue=1)
-    holes = sitk.And(all_filled, sitk.Not(mask))
+    small = sitk.BinShrink(sitk.Cast(mask, sitk.sitkFloat32), [2, 2, 2]) if min(mask.GetSize()) >= 8 else None
+    if small is None:
+        return mask
+    small = sitk.BinaryThreshold(small, 1e-6, 2.0, 1, 0)
+    all_filled = sitk.BinaryFillhole(small, fullyConnected=False, foregroundValue=1)
+    holes = sitk.And(all_filled, sitk.Not(small))
     cc = sitk.ConnectedComponent(holes, False)
     stats = sitk.LabelShapeStatisticsImageFilter()
     stats.Execute(cc)
-    voxel_mm3 = float(np.prod(mask.GetSpacing()))
-    small = [lab for lab in stats.GetLabels() if stats.GetNumberOfPixels(lab) * voxel_mm3 <= max_volume_mm3]
-    if not small:
+    voxel_mm3 = float(np.prod(small.GetSpacing()))
+    small_ones = [lab for lab in stats.GetLabels() if stats.GetNumberOfPixels(lab) * voxel_mm3 <= max_volume_mm3]
+    if not small_ones:
         return mask
     lut = np.zeros(int(max(stats.GetLabels())) + 1, np.uint8)
-    lut[small] = 1
-    fill = sitk.GetImageFromArray(lut[sitk.GetArrayViewFromImage(cc)])
-    fill.CopyInformation(mask)
-    return sitk.Or(mask, fill)
+    lut[small_ones] = 1
+    fill_small = sitk.GetImageFromArray(lut[sitk.GetArrayViewFromImage(cc)])
+    fill_small.CopyInformation(small)
+    fill = sitk.Resample(fill_small, mask, sitk.Transform(), sitk.sitkNearestNeighbor, 0, sitk.sitkUInt8)
+    return sitk.Or(sitk.Cast(mask, sitk.sitkUInt8), fill)
 
 
 def keep_pieces(mask: sitk.Image, min_fraction: float) -> tuple[sitk.Image, int, int]:
     """Keep connected pieces of at least ``min_fraction`` of the largest: (mask, kept, dropped)."""
-    cc = sitk.RelabelComponent(sitk.ConnectedComponent(mask, True), sortByObjectSize=True)
-    stats = sitk.LabelShapeStatisticsImageFilter()
-    stats.Execute(cc)
-    labels = stats.GetLabels()
-    if not labels:
+    relabel = sitk.RelabelComponentImageFilter()
+    relabel.SortByObjectSizeOn()
+    cc = relabel.Execute(sitk.ConnectedComponent(mask, True))
+    sizes = list(relabel.GetSizeOfObjectsInPixels())
+    if not sizes:
         return mask, 0, 0
-    sizes = {lab: stats.GetNumberOfPixels(lab) for lab in labels}
-    largest = max(sizes.values())
-    keep = [lab for lab, s in sizes.items() if s >= min_fraction * largest]
+    keep = [i + 1 for i, s in enumerate(sizes) if s >= min_fraction * sizes[0]]
     out = sitk.BinaryThreshold(cc, 1, max(keep), 1, 0)  # relabelled by size: kept ones are 1..k
-    return out, len(keep), len(labels) - len(keep)
+    return out, len(keep), len(sizes) - len(keep)
 
 
 def noise_sigma_hu(img: sitk.Image) -> float:
@@ -182,95 +232,116 @@ def _metal_zone(metal: np.ndarray, img: sitk.Image, radius_mm: float) -> np.ndar
     return zone
 
 
-def _watershed(image: sitk.Image, markers: np.ndarray, mask: np.ndarray, ref: sitk.Image) -> np.ndarray:
-    """Marker watershed of ``image`` (basins = low values) restricted to ``mask``; returns labels."""
-    m = _img(markers.astype(np.uint16), ref)
-    ws = sitk.MorphologicalWatershedFromMarkers(image, m, markWatershedLine=False, fullyConnected=False)
-    lab = _np(ws)
-    lab[~mask] = 0
-    return lab
-
-
 def _teeth_mask(a: np.ndarray, bone: np.ndarray, p: SegmentParams) -> np.ndarray:
-    """Teeth by the 50 % rule: enamel cores (≥ the enamel/bone mid-point) plus their rim voxels that
-    reach the enamel/soft-tissue mid-point where they face soft tissue or air."""
+    """Teeth by the 50 % rule: enamel cores (≥ ``enamel_min_hu``, near the enamel/cortex mid-point)
+    plus their rim voxels that reach the enamel/soft-tissue mid-point where they face soft tissue."""
     from scipy.ndimage import binary_dilation, minimum_filter
 
-    enamel_bone_mid = p.enamel_min_hu  # enamel (~2500) / cortex (~1300) boundary: a little above its 1900 mid-point
-    core = (a >= enamel_bone_mid) & bone
-    if not core.any():
-        return core
-    rim = binary_dilation(core, iterations=1) & ~core & bone
-    faces_soft = minimum_filter(a, size=3) < p.bone_min_hu
-    rim &= faces_soft & (a >= 0.5 * (2500 + 40))
-    return core | rim
+    out = np.zeros_like(bone)
+    box = bounding_box((a >= p.enamel_min_hu) & bone, margin=2)
+    if box is None:
+        return out
+    ab, bb = a[box], bone[box]
+    core = (ab >= p.enamel_min_hu) & bb
+    rim = binary_dilation(core, iterations=1) & ~core & bb
+    faces_soft = minimum_filter(ab, size=3) < p.bone_min_hu
+    rim &= faces_soft & (ab >= 0.5 * (2500 + 40))
+    out[box] = core | rim
+    return out
 
 
 def _split_arches(teeth: np.ndarray, a: np.ndarray, img: sitk.Image) -> tuple[np.ndarray, np.ndarray]:
     """Upper and lower teeth, split by the occlusal plane fitted through the contacts.
 
     In every (x, y) column that crosses two crowns, HU dips where they meet;
-    a plane z = c0 + c1 x + c2 y is fitted (least squares, twice with outliers
-    dropped) through those dips, and teeth voxels above it are upper.
+    a plane z = c0 + c1 x + c2 y (index space) is fitted by least squares, twice
+    with outliers dropped, through those dips, and teeth voxels above it are upper
+    (above = toward the patient's head, whatever the slice order).
     """
-    zz, yy, xx = np.nonzero(teeth)
-    if len(zz) == 0:
-        return teeth, teeth
-    dips = []
-    cols = {}
-    for z, y, x in zip(zz, yy, xx, strict=True):
-        cols.setdefault((y, x), []).append(z)
-    for (y, x), zs in cols.items():
-        zs = sorted(zs)
-        if zs[-1] - zs[0] < 3:
-            continue
-        prof = a[zs[0] : zs[-1] + 1, y, x].astype(float)
-        inner = prof[1:-1]
-        if len(inner) == 0:
-            continue
-        k = int(np.argmin(inner)) + 1
-        if prof[k] < 0.9 * min(prof[:k].max(), prof[k + 1 :].max()):
-            dips.append((x, y, zs[0] + k))
-    if len(dips) >= 6:
-        d = np.array(dips, float)
+    up = np.zeros_like(teeth)
+    low = np.zeros_like(teeth)
+    box = bounding_box(teeth, margin=1)
+    if box is None:
+        return up, low
+    t = teeth[box]
+    h = a[box].astype(np.float32)  # all voxels of the column: the gap between crowns too
+    has = t.any(axis=0)
+    z_lo = np.where(has, np.argmax(t, axis=0), 0)
+    z_hi = np.where(has, t.shape[0] - 1 - np.argmax(t[::-1], axis=0), 0)
+    nz = t.shape[0]
+    zidx = np.arange(nz)[:, None, None]
+    inner = (zidx > z_lo) & (zidx < z_hi)
+    hi_inner = np.where(inner, h, np.inf)
+    k = np.argmin(hi_inner, axis=0)
+    dip = np.take_along_axis(hi_inner, k[None], 0)[0]
+    ht = np.where(t, h, -np.inf)  # crown maxima on either side of the dip
+    below = np.where(zidx < k, ht, -np.inf).max(axis=0)
+    above = np.where(zidx > k, ht, -np.inf).max(axis=0)
+    ok = has & ((z_hi - z_lo) >= 3) & np.isfinite(dip) & (dip < 0.9 * np.minimum(below, above))
+    yy, xx = np.nonzero(ok)
+    zz_t, yy_t, xx_t = np.nonzero(t)
+    if len(yy) >= 6:
+        d = np.column_stack([xx, yy, k[ok]]).astype(float)
         A = np.column_stack([np.ones(len(d)), d[:, 0], d[:, 1]])
         keep = np.ones(len(d), bool)
         for _ in range(2):
             c, *_ = np.linalg.lstsq(A[keep], d[keep, 2], rcond=None)
             r = np.abs(A @ c - d[:, 2])
             keep = r <= max(1.0, 2.5 * np.median(r[keep]))
-        z_plane = c[0] + c[1] * xx + c[2] * yy
+        z_plane = c[0] + c[1] * xx_t + c[2] * yy_t
     else:
-        # no contacts: split at the widest gap in the teeth's height distribution
-        hist = np.bincount(zz - zz.min())
+        # no contacts: split at the middle of the widest gap in the teeth's height distribution
+        hist = np.bincount(zz_t)
         gaps = np.nonzero(hist == 0)[0]
-        z_plane = np.full(len(zz), zz.min() + (gaps[len(gaps) // 2] if len(gaps) else np.median(zz - zz.min())))
-    up = np.zeros_like(teeth)
-    low = np.zeros_like(teeth)
-    # index z grows with physical z only for a positive z direction; compare in physical terms
+        z_plane = np.full(len(zz_t), gaps[len(gaps) // 2] if len(gaps) else np.median(zz_t))
     sign = np.sign(np.array(img.GetDirection()).reshape(3, 3)[2, 2]) or 1.0
-    above = (zz - z_plane) * sign > 0
-    up[zz[above], yy[above], xx[above]] = True
-    low[zz[~above], yy[~above], xx[~above]] = True
+    is_up = (zz_t - z_plane) * sign > 0
+    z0, y0, x0 = box[0].start, box[1].start, box[2].start
+    up[zz_t[is_up] + z0, yy_t[is_up] + y0, xx_t[is_up] + x0] = True
+    low[zz_t[~is_up] + z0, yy_t[~is_up] + y0, xx_t[~is_up] + x0] = True
     return up, low
 
 
 def _separate_mandible(hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low: np.ndarray) -> tuple[np.ndarray, int]:
     """Mandible mask: the large bone piece below the skull once thin bridges are opened.
 
-    The lower teeth seed the mandible and the upper teeth the skull, so the
-    alveolar bone of each jaw is grown from its own teeth. Returns the mask and
-    the erosion radius (voxels) that separated the jaw (0: none did).
+    Works on the lower part of the skull (up to 65 mm above the teeth) at
+    ~1 mm: the bone mask (teeth removed) is eroded with a growing radius until a
+    piece wider than 50 mm separates below the skull; every bone voxel then goes
+    to the nearer of the two cores (the lower teeth count as mandible, the
+    upper as skull), so the cut runs through the middle of the joint space.
+    Returns the mask and the erosion radius in working voxels (0: none separated).
     """
-    from scipy.ndimage import binary_erosion, label
+    from scipy.ndimage import binary_erosion, distance_transform_edt, label
 
+    out = np.zeros_like(bone)
     teeth = t_up | t_low
     sk = bone & ~teeth
     if not sk.any():
-        return np.zeros_like(bone), 0
+        return out, 0
+    sign = np.sign(np.array(hu.GetDirection()).reshape(3, 3)[2, 2]) or 1.0
     zs = np.nonzero(sk.any(axis=(1, 2)))[0]
+    if teeth.any():
+        z_teeth = np.nonzero(teeth.any(axis=(1, 2)))[0]
+        reach = int(np.ceil(65.0 / hu.GetSpacing()[2]))
+        z_top = z_teeth.max() + reach if sign > 0 else z_teeth.min() - reach
+    else:
+        z_top = int(np.median(zs))
+    zsel = slice(0, min(len(sk), z_top + 1)) if sign > 0 else slice(max(0, z_top), len(sk))
+    box = bounding_box(sk[zsel], margin=3)
+    if box is None:
+        return out, 0
+    box = (slice(box[0].start + zsel.start, box[0].stop + zsel.start), box[1], box[2])
+    sub = sk[box]
+    f = [max(1, int(v)) for v in np.round(1.0 / np.array(hu.GetSpacing())[::-1])]  # (z, y, x) to ~1 mm
+    shape_s = tuple(-(-n // k) for n, k in zip(sub.shape, f, strict=True))
+    pad = [(0, s * k - n) for s, k, n in zip(shape_s, f, sub.shape, strict=True)]
+    small = np.pad(sub, pad).reshape(shape_s[0], f[0], shape_s[1], f[1], shape_s[2], f[2]).mean(axis=(1, 3, 5)) >= 0.5
+    lowt = np.pad(t_low[box], pad).reshape(shape_s[0], f[0], shape_s[1], f[1], shape_s[2], f[2]).any(axis=(1, 3, 5))
+    upt = np.pad(t_up[box], pad).reshape(shape_s[0], f[0], shape_s[1], f[1], shape_s[2], f[2]).any(axis=(1, 3, 5))
+    spacing_s = np.array(hu.GetSpacing())[::-1] * f
     for r in (1, 2, 3):
-        er = binary_erosion(sk, iterations=r)
+        er = binary_erosion(small, iterations=r)
         lab, n = label(er)
         if n < 2:
             continue
@@ -282,20 +353,26 @@ def _separate_mandible(hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low
             if sizes[c - 1] < 0.02 * sizes[skull - 1]:
                 break
             where = np.nonzero(lab == c)
-            width_mm = (where[2].max() - where[2].min()) * hu.GetSpacing()[0]
-            if width_mm > 50 and where[0].mean() <= np.percentile(zs, 50):
+            width_mm = (where[2].max() - where[2].min()) * spacing_s[2]
+            zc = where[0].mean() * sign
+            if width_mm > 50 and zc <= np.median(np.nonzero(er)[0]) * sign:
                 cand.append((sizes[c - 1], c))
-        if cand:
-            mand = max(cand)[1]
-            markers = np.zeros(sk.shape, np.uint16)
-            markers[(lab > 0) & (lab != mand)] = 1  # skull, and small pieces (hyoid, vertebrae) with it
-            markers[t_up] = 1
-            markers[lab == mand] = 2
-            markers[t_low] = 2
-            inv = sitk.InvertIntensity(sitk.Cast(hu, sitk.sitkFloat32), maximum=0)
-            ws = _watershed(inv, markers, sk | teeth, hu)
-            return (ws == 2) & sk, r
-    return np.zeros_like(bone), 0
+        if not cand:
+            continue
+        mand = max(cand)[1]
+        seeds = np.zeros(lab.shape, np.uint8)
+        seeds[(lab > 0) & (lab != mand)] = 1  # skull, and small pieces (hyoid, vertebrae) with it
+        seeds[upt] = 1
+        seeds[lab == mand] = 2
+        seeds[lowt] = 2
+        _, ind = distance_transform_edt(seeds == 0, sampling=spacing_s, return_indices=True)
+        nearest = seeds[tuple(ind)]
+        # back to full resolution: each voxel takes its working voxel's side
+        full = np.repeat(np.repeat(np.repeat(nearest == 2, f[0], 0), f[1], 1), f[2], 2)
+        full = full[: sub.shape[0], : sub.shape[1], : sub.shape[2]]
+        out[box] = full & sub
+        return out, r
+    return out, 0
 
 
 def _split_maxilla(skull: np.ndarray, teeth_up: np.ndarray, img: sitk.Image) -> np.ndarray:
@@ -309,7 +386,13 @@ def _split_maxilla(skull: np.ndarray, teeth_up: np.ndarray, img: sitk.Image) -> 
     x_c = np.median(pts[:, 0])
     x_half = np.percentile(np.abs(pts[:, 0] - x_c), 99) + 8.0
     y_back = pts[:, 1].max() + 10.0  # the tuberosity, just behind the last molar
-    zz, yy, xx = np.nonzero(skull)
+    # only skull voxels in the box of the upper teeth's reach can be maxilla
+    reach = np.zeros_like(skull)
+    box = bounding_box(teeth_up, margin=int(np.ceil(45.0 / min(img.GetSpacing()))))
+    if box is None:
+        return reach
+    reach[box] = skull[box]
+    zz, yy, xx = np.nonzero(reach)
     P = _index_to_lps(img, np.stack([xx, yy, zz], 1))
     # the maxilla rises ~37 mm above the occlusal plane at the front (nasal floor, sinus
     # walls) and ~20 mm at the tuberosity; above lie the orbit floors and the skull base
@@ -369,6 +452,7 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
             f"no voxel of the CT is above {params.skin_min_hu} HU: it is empty, not in Hounsfield units, or not a CT.",
             "Check the series (a localizer or a blank series?) or stages.segment_ct.skin_min_hu.",
         )
+    body = _cut_thin_bridges(body, params.bridge_cut_mm)
     body, n_body = _largest_component(body)
     if n_body > 1:
         log.info("soft tissue: kept the largest of %d pieces (table, head-rest, noise dropped)", n_body)
@@ -390,9 +474,7 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
     # 50 % rule at the boundary: a rim voxel of the bone mask is bone only when it holds at
     # least half bone (HU at least the soft/cortical mid-point); interior voxels (marrow,
     # diploe) are bone whatever their HU
-    from scipy.ndimage import binary_erosion
-
-    rim = bone & ~binary_erosion(bone, iterations=1)
+    rim = _np(sitk.BinaryContour(_img(bone.astype(np.uint8), img), fullyConnected=False)).astype(bool)
     bone &= ~(rim & (a < params.bone_surface_hu))
     if not bone.any():
         raise InputError(

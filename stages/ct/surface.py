@@ -29,6 +29,8 @@ from vtkmodules.vtkFiltersCore import vtkFlyingEdges3D, vtkWindowedSincPolyDataF
 from pipeline.data import LabelMap, Mesh, Volume
 from pipeline.stage import Params, stage
 from pipeline.toolkit_logs import vtk_errors_raise
+from stages.concurrency import map_threads
+from stages.ct.arrays import bounding_box
 from stages.mesh.topology import flip_faces, keep_large_pieces, signed_volume_mm3
 
 log = logging.getLogger("headmodel.stages.ct.surface")
@@ -42,7 +44,15 @@ def index_to_lps(image: sitk.Image, ijk: np.ndarray) -> np.ndarray:
     return origin + (ijk * spacing) @ direction.T
 
 
-def isosurface(hu_zyx: np.ndarray, mask_zyx: np.ndarray, threshold: int, image: sitk.Image, name: str) -> Mesh:
+def isosurface(
+    hu_zyx: np.ndarray,
+    mask_zyx: np.ndarray,
+    threshold: int,
+    image: sitk.Image,
+    name: str,
+    crop: bool = True,
+    pool: int = 1,
+) -> Mesh:
     """The threshold iso-surface of ``hu_zyx`` constrained to ``mask_zyx`` (see module docstring).
 
     Parameters
@@ -52,11 +62,23 @@ def isosurface(hu_zyx: np.ndarray, mask_zyx: np.ndarray, threshold: int, image: 
     threshold : HU; voxels of the tissue have at least this value.
     image : SimpleITK image giving the geometry of the grid.
     name : the surface's name.
+    crop : work in the mask's bounding box (+2 voxels) only: same surface, less work.
+    pool : average ``pool`` × ``pool`` voxels in-plane first (large surfaces on fine grids:
+        4× fewer triangles to smooth and decimate, sub-voxel accuracy kept by the averaging).
 
     Returns
     -------
     Mesh : closed, outward-oriented triangles in LPS mm.
     """
+    offset = np.zeros(3)
+    if pool > 1:
+        return _pooled_isosurface(hu_zyx, mask_zyx, threshold, image, name, pool)
+    if crop:
+        box = bounding_box(mask_zyx, margin=2)
+        if box is None:
+            return Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int32), name=name)
+        hu_zyx, mask_zyx = hu_zyx[box], mask_zyx[box]
+        offset = np.array([box[2].start, box[1].start, box[0].start], float)  # (x, y, z) index offset
     lo = np.int16(threshold - 1)
     s = np.full(tuple(n + 2 for n in hu_zyx.shape), -1024, dtype=np.int16)
     inner = s[1:-1, 1:-1, 1:-1]
@@ -82,13 +104,38 @@ def isosurface(hu_zyx: np.ndarray, mask_zyx: np.ndarray, threshold: int, image: 
     out = fe.GetOutput()
     if out.GetNumberOfPoints() == 0:
         return Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int32), name=name)
-    ijk = ns.vtk_to_numpy(out.GetPoints().GetData()).astype(np.float64)
+    ijk = ns.vtk_to_numpy(out.GetPoints().GetData()).astype(np.float64) + offset
     faces = ns.vtk_to_numpy(out.GetPolys().GetConnectivityArray()).reshape(-1, 3)
     mesh = Mesh(index_to_lps(image, ijk), faces, name=name)
     # A region's enclosed volume is positive when faces point outward.
     if signed_volume_mm3(mesh.vertices_mm, mesh.faces) < 0:
         mesh = flip_faces(mesh)
     return mesh
+
+
+def _pooled_isosurface(
+    hu_zyx: np.ndarray, mask_zyx: np.ndarray, threshold: int, image: sitk.Image, name: str, pool: int
+) -> Mesh:
+    """:func:`isosurface` on a grid averaged ``pool`` × ``pool`` in-plane (mask by majority)."""
+    box = bounding_box(mask_zyx, margin=2 * pool)
+    if box is None:
+        return Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int32), name=name)
+    hu, m = hu_zyx[box], mask_zyx[box]
+    ny, nx = (n // pool * pool for n in hu.shape[1:])
+    hu, m = hu[:, :ny, :nx], m[:, :ny, :nx]
+    shp = (hu.shape[0], ny // pool, pool, nx // pool, pool)
+    hu_p = hu.reshape(shp).mean(axis=(2, 4)).astype(np.int16)
+    m_p = m.reshape(shp).mean(axis=(2, 4)) >= 0.5
+    mesh = isosurface(hu_p, m_p, threshold, image, name, crop=False)
+    # pooled index (i, j, k) is the centre of a pool x pool block of original voxels
+    v = mesh.vertices_mm
+    origin = np.array(image.GetOrigin())
+    spacing = np.array(image.GetSpacing())
+    D = np.array(image.GetDirection()).reshape(3, 3)
+    ijk_pooled = ((v - origin) @ D) / spacing  # what isosurface used: the pooled index in original units
+    ijk = ijk_pooled * np.array([pool, pool, 1.0]) + np.array([(pool - 1) / 2, (pool - 1) / 2, 0.0])
+    ijk += np.array([box[2].start, box[1].start, box[0].start], float)
+    return Mesh(index_to_lps(image, ijk), mesh.faces, name=name)
 
 
 class ExtractParams(Params):
@@ -102,6 +149,12 @@ class ExtractParams(Params):
     )
     min_bone_piece_fraction: float = Field(
         0.01, ge=0, le=1, description="Pieces of a bone part smaller than this fraction of its largest are dropped."
+    )
+    pooled_resolution_mm: float = Field(
+        0.8,
+        ge=0,
+        description="Skin and cranium on grids finer than this in-plane are extracted from 2 x 2 averaged "
+        "voxels (0: never); smaller parts always at full resolution.",
     )
 
 
@@ -136,24 +189,29 @@ def extract_surfaces(volume: Volume, labels: LabelMap, params: ExtractParams) ->
     bone_thr = labels.min_hu.get("bone_surface", labels.min_hu["bone"])
     out: dict[str, Mesh] = {}
     # the skin is the outer envelope of everything that is not background
-    skin = isosurface(hu, lab > 0, skin_thr, volume.image, "skin")
+    sx, sy = volume.image.GetSpacing()[:2]
+    pool = 2 if params.pooled_resolution_mm > 0 and 2 * max(sx, sy) <= params.pooled_resolution_mm + 0.2 else 1
+    skin = isosurface(hu, lab > 0, skin_thr, volume.image, "skin", pool=pool)
     skin, dropped = keep_large_pieces(skin, min_faces=params.min_piece_faces)
     skin, dropped2 = keep_large_pieces(skin, min_fraction=0.5)  # the head is one closed envelope
     log.info("skin: %d faces (%d debris pieces dropped)", skin.n_faces, dropped + dropped2)
     out["skin"] = skin
-    for value, name in sorted(labels.labels.items()):
-        if name not in PART_SURFACES:
-            continue
-        mask = lab == value
-        if not mask.any():
-            continue
+    jobs = [(v, n) for v, n in sorted(labels.labels.items()) if n in PART_SURFACES and (lab == v).any()]
+
+    def part(job: tuple[int, str]) -> Mesh:
+        value, name = job
         thr = params.teeth_surface_hu if name.startswith("teeth") else bone_thr
-        mesh = isosurface(hu, mask, thr, volume.image, "skull" if name == "bone" else name)
+        big = name in ("cranium", "bone")
+        out_name = "skull" if name == "bone" else name
+        mesh = isosurface(hu, lab == value, thr, volume.image, out_name, pool=pool if big else 1)
         mesh, dropped = keep_large_pieces(
             mesh, min_fraction=params.min_bone_piece_fraction, min_faces=params.min_piece_faces // 4
         )
         log.info("%s: %d faces (%d debris pieces dropped)", name, mesh.n_faces, dropped)
-        out["skull" if name == "bone" else name] = mesh
+        return mesh
+
+    for mesh in map_threads(part, jobs):
+        out[mesh.name] = mesh
     return out
 
 
@@ -193,4 +251,6 @@ def smooth_mesh(mesh: Mesh, iterations: int, passband: float) -> Mesh:
 )
 def smooth_surfaces(surfaces: dict[str, Mesh], params: SmoothParams) -> dict[str, Mesh]:
     """Smooth every surface with a windowed-sinc filter (vertices move, faces stay)."""
-    return {k: smooth_mesh(m, params.iterations, params.passband) for k, m in surfaces.items()}
+    names = list(surfaces)
+    done = map_threads(lambda k: smooth_mesh(surfaces[k], params.iterations, params.passband), names)
+    return dict(zip(names, done, strict=True))

@@ -7,7 +7,7 @@ import logging
 import numpy as np
 
 from pipeline.data import Mesh
-from stages.mesh.topology import flip_faces, mesh_report
+from stages.mesh.topology import close_small_holes, flip_faces, keep_large_pieces, mesh_report
 
 __all__ = ["repair_surface"]
 
@@ -26,6 +26,13 @@ def repair_surface(mesh: Mesh, max_hole_edges: int = 40) -> Mesh:
         return mesh
     import pymeshlab
 
+    from stages.concurrency import PYMESHLAB_LOCK
+
+    with PYMESHLAB_LOCK:
+        return _repair_locked(mesh, max_hole_edges, pymeshlab)
+
+
+def _repair_locked(mesh: Mesh, max_hole_edges: int, pymeshlab) -> Mesh:
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(np.array(mesh.vertices_mm), np.array(mesh.faces)))
     ms.meshing_remove_duplicate_faces()
@@ -38,6 +45,10 @@ def repair_surface(mesh: Mesh, max_hole_edges: int = 40) -> Mesh:
     ms.meshing_remove_unreferenced_vertices()
     m = ms.current_mesh()
     out = Mesh(m.vertex_matrix(), m.face_matrix(), name=mesh.name)
+    # splitting a pinched vertex can leave a shred of a few faces: not part of the surface;
+    # MeshLab leaves some tiny holes open (its self-intersection guard): fan-fill those
+    out, _ = keep_large_pieces(out, min_fraction=0.002, min_faces=50)
+    out, _ = close_small_holes(out, max_hole_edges)
     rep = mesh_report(out)
     if rep.volume_mm3 < 0:
         out = flip_faces(out)

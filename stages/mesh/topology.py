@@ -180,3 +180,56 @@ def keep_large_pieces(mesh: Mesh, min_fraction: float = 0.0, min_faces: int = 0)
     if removed == 0:
         return mesh, 0
     return compact(mesh, keep_comp[face_comp]), removed
+
+
+def close_small_holes(mesh: Mesh, max_edges: int = 40) -> tuple[Mesh, int]:
+    """Close boundary loops of up to ``max_edges`` edges with a fan around their centroid.
+
+    New faces follow the orientation of the faces around the hole. Returns the mesh
+    and the number of holes closed.
+    """
+    f = mesh.faces.astype(np.int64)
+    n = mesh.n_vertices
+    e = _edges(f)
+    und = np.sort(e, axis=1)
+    key = und[:, 0] * n + und[:, 1]
+    uniq, counts = np.unique(key, return_counts=True)
+    border_keys = set(uniq[counts == 1].tolist())
+    if not border_keys:
+        return mesh, 0
+    # directed boundary edges a->b as the faces have them; the hole runs b->a
+    nxt: dict[int, int] = {}
+    for (a, b), k in zip(e, key, strict=True):
+        if int(k) in border_keys:
+            nxt[int(b)] = int(a)
+    verts = [mesh.vertices_mm]
+    new_faces = []
+    count = 0
+    seen: set[int] = set()
+    n_new = n
+    for start in list(nxt):
+        if start in seen:
+            continue
+        loop = [start]
+        seen.add(start)
+        cur = nxt.get(start)
+        while cur is not None and cur != start and cur not in seen and len(loop) <= max_edges:
+            loop.append(cur)
+            seen.add(cur)
+            cur = nxt.get(cur)
+        if cur != start or len(loop) > max_edges or len(loop) < 3:
+            continue
+        if len(loop) == 3:
+            new_faces.append(loop)
+        else:
+            c = mesh.vertices_mm[loop].mean(0)
+            verts.append(c[None])
+            for i in range(len(loop)):
+                new_faces.append([loop[i], loop[(i + 1) % len(loop)], n_new])
+            n_new += 1
+        count += 1
+    if not count:
+        return mesh, 0
+    v = np.vstack(verts)
+    faces = np.vstack([f, np.array(new_faces, np.int64)])
+    return Mesh(v, faces, name=mesh.name), count

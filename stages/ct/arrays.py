@@ -1,0 +1,22 @@
+"""Small array helpers shared by the CT stages."""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["bounding_box"]
+
+
+def bounding_box(mask: np.ndarray, margin: int = 2) -> tuple[slice, slice, slice] | None:
+    """Index box (z, y, x slices) around the True voxels of a (z, y, x) mask, grown by ``margin``.
+
+    None when the mask is empty. Used to run expensive steps on a part's box only.
+    """
+    if not mask.any():
+        return None
+    out = []
+    for ax in range(3):
+        other = tuple(i for i in range(3) if i != ax)
+        nz = np.nonzero(mask.any(axis=other))[0]
+        out.append(slice(max(0, int(nz[0]) - margin), min(mask.shape[ax], int(nz[-1]) + margin + 1)))
+    return out[0], out[1], out[2]

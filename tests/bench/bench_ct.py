@@ -1,0 +1,243 @@
+"""Benchmark: the CT route against a 3D-Slicer-style reference chain on a 512 × 512 × 300 phantom CT.
+
+Run on demand (not part of the test suite)::
+
+    python tests/bench/bench_ct.py [--out DIR] [--skip-reference]
+
+It generates (once, cached in ``$HEADMODEL_BENCH_DIR`` or ``~/.cache/headmodel/bench``)
+the ``normal`` phantom on a 512 × 512 × 300 grid (0.469 × 0.469 × 0.9 mm) as
+DICOM, then, each in a fresh subprocess so that wall time and peak memory are
+its own:
+
+* **ours**: ``read_dicom -> segment_ct -> extract_surfaces -> smooth_surfaces ->
+  decimate`` (DICOM folder to decimated skin and every skull part);
+* **reference**, as 3D Slicer's Segment Editor exports segmentations: bone and
+  skin thresholds, keep largest island, vtkDiscreteFlyingEdges3D on the label
+  map, 20 windowed-sinc iterations (pass band 0.01 = smoothing factor 0.5),
+  vtkQuadricDecimation to the same face counts.
+
+Both are compared with the phantom's exact surfaces (mean / 95th percentile
+surface distance, in voxels of the geometric-mean voxel size) and checked for
+closed manifold output. Prints both times, both errors, the ratios, and
+whether the issue-4 targets hold (≤ 10 s, ≤ 2.5 GB, ≥ 10× faster, error not
+worse, closed manifold).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+GRID = {"pixel_mm": 0.46875, "slice_mm": 0.9, "z_from_mm": -140.0, "z_to_mm": 129.1}
+
+
+def bench_dir() -> Path:
+    d = Path(os.environ.get("HEADMODEL_BENCH_DIR", Path.home() / ".cache" / "headmodel" / "bench"))
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def ensure_phantom() -> Path:
+    out = bench_dir() / "normal_512x512x300"
+    if (out / "ct").is_dir() and (out / "phantom.json").exists():
+        return out
+    from sample_volumes.phantom import make_phantom, write_phantom
+    from sample_volumes.presets import preset_params
+
+    print("generating the 512 x 512 x 300 phantom (once; cached) ...", flush=True)
+    t = time.perf_counter()
+    ph = make_phantom(preset_params("normal", **GRID))
+    write_phantom(ph, out, truth=False, modalities=False)
+    print(f"  {time.perf_counter() - t:.0f} s -> {out}", flush=True)
+    return out
+
+
+OURS = r"""
+import json, sys, time, resource
+t0 = time.perf_counter()
+from pipeline.data import InputPath
+from pipeline.toolkit_logs import install_toolkit_log_routing
+from stages.io.dicom import read_dicom
+from stages.ct.segment import segment_ct
+from stages.ct.surface import extract_surfaces, smooth_surfaces
+from stages.ct.decimate import decimate
+from stages.io.meshes import write_mesh
+install_toolkit_log_routing()
+t_import = time.perf_counter() - t0
+times = {}
+t = time.perf_counter(); vol = read_dicom(InputPath(sys.argv[1], "ct")); times["read_dicom"] = time.perf_counter() - t
+t = time.perf_counter(); lab = segment_ct(vol); times["segment_ct"] = time.perf_counter() - t
+t = time.perf_counter(); raw = extract_surfaces(vol, lab); times["extract_surfaces"] = time.perf_counter() - t
+t = time.perf_counter(); sm = smooth_surfaces(raw); times["smooth_surfaces"] = time.perf_counter() - t
+t = time.perf_counter(); dec, rep = decimate(sm); times["decimate"] = time.perf_counter() - t
+wall = sum(times.values())
+for k, m in dec.items():
+    write_mesh(m, f"{sys.argv[2]}/ours_{k}.vtp")
+faces = {k: m.n_faces for k, m in dec.items()}
+raw_faces = {k: m.n_faces for k, m in raw.items()}
+peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+print(json.dumps({"wall_s": wall, "import_s": t_import, "stages_s": times, "faces": faces, "raw_faces": raw_faces, "peak_mib": peak}))
+"""
+
+REFERENCE = r"""
+import json, sys, time, resource
+import numpy as np
+import SimpleITK as sitk
+from vtkmodules.util import numpy_support as ns
+from vtkmodules.vtkCommonDataModel import vtkImageData
+from vtkmodules.vtkFiltersCore import vtkQuadricDecimation, vtkWindowedSincPolyDataFilter
+from vtkmodules.vtkFiltersGeneral import vtkDiscreteFlyingEdges3D
+from vtkmodules.vtkIOXML import vtkXMLPolyDataWriter
+from vtkmodules.vtkCommonCore import vtkOutputWindow, vtkStringOutputWindow
+vtkOutputWindow.SetInstance(vtkStringOutputWindow())
+targets = json.loads(sys.argv[3])
+t0 = time.perf_counter()
+r = sitk.ImageSeriesReader()
+r.SetFileNames(r.GetGDCMSeriesFileNames(sys.argv[1]))
+r.SetOutputPixelType(sitk.sitkInt16)
+img = r.Execute()
+out = {}
+for name, lo in (("skin", -500), ("skull", 226)):
+    m = sitk.BinaryThreshold(img, lo, 32767, 1, 0)
+    cc = sitk.RelabelComponent(sitk.ConnectedComponent(m), sortByObjectSize=True)
+    m = sitk.Equal(cc, 1)  # keep largest island
+    a = sitk.GetArrayFromImage(m).astype(np.uint8)
+    vi = vtkImageData(); nz, ny, nx = a.shape
+    vi.SetDimensions(nx, ny, nz); vi.SetSpacing(img.GetSpacing()); vi.SetOrigin(img.GetOrigin())
+    vi.GetPointData().SetScalars(ns.numpy_to_vtk(a.ravel(), deep=True))
+    fe = vtkDiscreteFlyingEdges3D(); fe.SetInputData(vi); fe.SetValue(0, 1); fe.ComputeNormalsOff(); fe.Update()
+    sm = vtkWindowedSincPolyDataFilter(); sm.SetInputConnection(fe.GetOutputPort()); sm.SetNumberOfIterations(20)
+    sm.SetPassBand(0.01); sm.NormalizeCoordinatesOn(); sm.BoundarySmoothingOff(); sm.FeatureEdgeSmoothingOff(); sm.NonManifoldSmoothingOn(); sm.Update()
+    n = sm.GetOutput().GetNumberOfCells()
+    dec = vtkQuadricDecimation(); dec.SetInputConnection(sm.GetOutputPort()); dec.SetTargetReduction(max(0.0, 1 - targets[name] / n)); dec.VolumePreservationOn(); dec.Update()
+    w = vtkXMLPolyDataWriter(); w.SetFileName(f"{sys.argv[2]}/ref_{name}.vtp"); w.SetInputConnection(dec.GetOutputPort()); w.Write()
+    out[name] = dec.GetOutput().GetNumberOfCells()
+wall = time.perf_counter() - t0
+print(json.dumps({"wall_s": wall, "faces": out, "peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+"""
+
+
+def run_child(code: str, *args: str) -> dict:
+    env = dict(os.environ, PYTHONPATH=str(ROOT), VTK_DEFAULT_OPENGL_WINDOW="vtkEGLRenderWindow")
+    p = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, env=env, cwd=ROOT)
+    if p.returncode != 0:
+        raise SystemExit(f"child failed:\n{p.stderr[-3000:]}")
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def errors(mesh_files: dict[str, Path], voxel_mm: float) -> dict[str, dict]:
+    """Surface distance of each mesh to the exact surface(s) it stands for, in voxels."""
+    from pipeline.data import Mesh
+    from sample_volumes.anatomy import build_anatomy
+    from sample_volumes.surfaces import exact_surface
+    from stages.io.meshes import read_mesh
+    from stages.mesh.distance import point_to_surface_mm
+    from stages.mesh.topology import mesh_report
+
+    an = build_anatomy()
+    cache = bench_dir() / "exact"
+    cache.mkdir(exist_ok=True)
+    exact: dict[str, Mesh] = {}
+
+    def truth(part: str) -> Mesh:
+        if part not in exact:
+            f = cache / f"{part}.npz"
+            if f.exists():
+                z = np.load(f)
+                exact[part] = Mesh(z["v"], z["f"], name=part)
+            else:
+                m = exact_surface(an.parts[part], part, step_mm=0.5)
+                np.savez(f, v=m.vertices_mm, f=m.faces)
+                exact[part] = m
+        return exact[part]
+
+    bone_parts = ("cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower")
+    lo = np.array([-119.8, -124.8, -140.0]) + 2
+    hi = np.array([119.8, 114.8, 129.1]) - 2
+    out = {}
+    for name, path in mesh_files.items():
+        m = read_mesh(path)
+        parts = bone_parts if name == "skull" else (name,)
+        d_mesh = np.min([point_to_surface_mm(m.vertices_mm, truth(p)) for p in parts], axis=0)
+        t_pts = np.vstack([truth(p).vertices_mm for p in parts])
+        t_pts = t_pts[np.all((t_pts > lo) & (t_pts < hi), axis=1)][::4]
+        d_truth = point_to_surface_mm(t_pts, m)
+        d = np.concatenate([d_mesh, d_truth])
+        rep = mesh_report(m)
+        out[name] = {
+            "mean_vox": float(d.mean() / voxel_mm),
+            "p95_vox": float(np.percentile(d, 95) / voxel_mm),
+            "faces": m.n_faces,
+            "closed": bool(rep.closed),
+            "manifold": bool(rep.manifold),
+            "pieces": rep.n_components,
+            "boundary_edges": rep.boundary_edges,
+            "nonmanifold_edges": rep.nonmanifold_edges,
+        }
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=None, help="folder for the meshes and bench.json")
+    ap.add_argument("--skip-reference", action="store_true")
+    args = ap.parse_args()
+    ph = ensure_phantom()
+    out = args.out or Path(tempfile.mkdtemp(prefix="bench-ct-"))
+    out.mkdir(parents=True, exist_ok=True)
+    voxel = float(np.prod([GRID["pixel_mm"], GRID["pixel_mm"], GRID["slice_mm"]]) ** (1 / 3))
+    print(f"phantom: {ph} (512 x 512 x 300, voxel {voxel:.3f} mm geometric mean)")
+    ours = run_child(OURS, str(ph / "ct"), str(out))
+    print(
+        f"ours: {ours['wall_s']:.1f} s wall (+{ours['import_s']:.1f} s imports), peak {ours['peak_mib'] / 1024:.2f} GiB"
+    )
+    for k, v in ours["stages_s"].items():
+        print(f"  {k:18s} {v:6.2f} s")
+    ours_err = errors({k: out / f"ours_{k}.vtp" for k in ours["faces"]}, voxel)
+    result = {"ours": ours, "ours_error": ours_err}
+    if not args.skip_reference:
+        bone_faces = sum(v for k, v in ours["faces"].items() if k != "skin")
+        targets = {"skin": ours["faces"]["skin"], "skull": bone_faces}
+        ref = run_child(REFERENCE, str(ph / "ct"), str(out), json.dumps(targets))
+        print(f"reference (Slicer-style): {ref['wall_s']:.1f} s wall, peak {ref['peak_mib'] / 1024:.2f} GiB")
+        ref_err = errors({k: out / f"ref_{k}.vtp" for k in ref["faces"]}, voxel)
+        result.update(reference=ref, reference_error=ref_err, speedup=ref["wall_s"] / ours["wall_s"])
+    print("\nsurface error (voxels) and topology")
+    print(f"  {'surface':14s} {'mean':>6s} {'p95':>6s} {'faces':>7s} closed manifold pieces")
+    for tag, errs in (("ours", ours_err), ("reference", result.get("reference_error", {}))):
+        for k, e in errs.items():
+            print(
+                f"  {tag + ' ' + k:24s} {e['mean_vox']:6.3f} {e['p95_vox']:6.3f} {e['faces']:7d} {e['closed']!s:6s} {e['manifold']!s:8s} {e['pieces']}"
+            )
+    if "speedup" in result:
+        print(f"\nspeed-up ours vs reference: {result['speedup']:.1f}x")
+        ours_skull = np.mean([e["mean_vox"] for k, e in ours_err.items() if k != "skin"])
+        checks = {
+            "ours <= 10 s": ours["wall_s"] <= 10,
+            "ours <= 2.5 GB": ours["peak_mib"] <= 2.5 * 1024,
+            ">= 10x faster": result["speedup"] >= 10,
+            "skin error <= reference": ours_err["skin"]["mean_vox"] <= result["reference_error"]["skin"]["mean_vox"],
+            "skull error <= reference": ours_skull <= result["reference_error"]["skull"]["mean_vox"],
+            "ours closed manifold": all(e["closed"] and e["manifold"] for e in ours_err.values()),
+        }
+        for k, ok in checks.items():
+            print(f"  {'PASS' if ok else 'FAIL'}  {k}")
+        result["checks"] = {k: bool(v) for k, v in checks.items()}
+    (out / "bench.json").write_text(json.dumps(result, indent=2))
+    print(f"\nwrote {out / 'bench.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
