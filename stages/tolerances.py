@@ -55,6 +55,7 @@ MAXILLA_SURFACE_VOXELS = (0.75, 3.5)
 THICK_SLICES = {
     "dice": {"soft_tissue": 0.97, "cranium": 0.89, "maxilla": 0.75, "mandible": 0.92, "teeth": 0.86},
     "surface": (0.40, 1.3),
+    "maxilla_surface": (0.9, 3.0),
 }
 
 
@@ -76,6 +77,7 @@ def accuracy_targets(preset: str) -> dict[str, dict[str, object]]:
         t = THICK_SLICES["dice"]
         dice.update({k: t.get(k, t["teeth"]) for k in dice})
         surface.update({k: THICK_SLICES["surface"] for k in surface if k != "maxilla"})
+        surface["maxilla"] = THICK_SLICES["maxilla_surface"]
     return {"dice": dice, "surface": surface}
 
 

@@ -157,33 +157,37 @@ def fill_body(mask: sitk.Image) -> sitk.Image:
 
 
 def fill_small_holes(mask: sitk.Image, max_volume_mm3: float) -> sitk.Image:
-    """Fill enclosed holes of a mask up to ``max_volume_mm3`` each (marrow in bone).
+    """Fill enclosed holes of a mask up to ``max_volume_mm3`` each (marrow, noise in cancellous bone).
 
-    Found on a 2 × 2 × 2 max-pooled copy (a block is bone if any voxel is), where
-    hole blocks are certainly hole voxels at full resolution; a hole's rim within
-    one block of the bone may stay unfilled, which the 50 % rim rule would undo anyway.
+    Works in the mask's bounding box only (the fill is the costly step).
     """
     if max_volume_mm3 <= 0:
         return mask
-    small = sitk.BinShrink(sitk.Cast(mask, sitk.sitkFloat32), [2, 2, 2]) if min(mask.GetSize()) >= 8 else None
-    if small is None:
+    a = sitk.GetArrayViewFromImage(mask)
+    box = bounding_box(a > 0, margin=1)
+    if box is None:
         return mask
-    small = sitk.BinaryThreshold(small, 1e-6, 2.0, 1, 0)
-    all_filled = sitk.BinaryFillhole(small, fullyConnected=False, foregroundValue=1)
-    holes = sitk.And(all_filled, sitk.Not(small))
-    cc = sitk.ConnectedComponent(holes, False)
-    stats = sitk.LabelShapeStatisticsImageFilter()
-    stats.Execute(cc)
-    voxel_mm3 = float(np.prod(small.GetSpacing()))
-    small_ones = [lab for lab in stats.GetLabels() if stats.GetNumberOfPixels(lab) * voxel_mm3 <= max_volume_mm3]
-    if not small_ones:
+    index = [box[2].start, box[1].start, box[0].start]
+    size = [box[2].stop - box[2].start, box[1].stop - box[1].start, box[0].stop - box[0].start]
+    sub = sitk.RegionOfInterest(sitk.Cast(mask, sitk.sitkUInt8), size, index)
+    all_filled = sitk.BinaryFillhole(sub, fullyConnected=False, foregroundValue=1)
+    holes = sitk.And(all_filled, sitk.Not(sub))
+    relabel = sitk.RelabelComponentImageFilter()
+    cc = relabel.Execute(sitk.ConnectedComponent(holes, False))
+    sizes = np.array(relabel.GetSizeOfObjectsInPixels(), float)
+    if not len(sizes):
         return mask
-    lut = np.zeros(int(max(stats.GetLabels())) + 1, np.uint8)
-    lut[small_ones] = 1
-    fill_small = sitk.GetImageFromArray(lut[sitk.GetArrayViewFromImage(cc)])
-    fill_small.CopyInformation(small)
-    fill = sitk.Resample(fill_small, mask, sitk.Transform(), sitk.sitkNearestNeighbor, 0, sitk.sitkUInt8)
-    return sitk.Or(sitk.Cast(mask, sitk.sitkUInt8), fill)
+    voxel_mm3 = float(np.prod(mask.GetSpacing()))
+    small = np.nonzero(sizes * voxel_mm3 <= max_volume_mm3)[0] + 1
+    if not len(small):
+        return mask
+    # relabelled by size: the small holes are the labels from small[0] on
+    fill = sitk.BinaryThreshold(cc, int(small[0]), len(sizes), 1, 0)
+    out = sitk.GetArrayFromImage(mask).astype(np.uint8)
+    out[box] |= sitk.GetArrayViewFromImage(fill).astype(np.uint8)
+    res = sitk.GetImageFromArray(out)
+    res.CopyInformation(mask)
+    return res
 
 
 def keep_pieces(mask: sitk.Image, min_fraction: float) -> tuple[sitk.Image, int, int]:
@@ -493,6 +497,14 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
         teeth = _teeth_mask(a, bone, params)
         t_up, t_low = _split_arches(teeth, a, img)
         mand, radius = _separate_mandible(work, bone, t_up, t_low)
+        if mand.any():
+            # the mandible is one bone: islands the split handed it (bits of the skull base
+            # near the condyles, noise) go back to the skull
+            # face connectivity, as the surface sees it
+            cc = sitk.RelabelComponent(
+                sitk.ConnectedComponent(_img(mand.astype(np.uint8), img), False), sortByObjectSize=True
+            )
+            mand = _np(cc) == 1
         if not mand.any():
             log.warning("the mandible could not be separated from the skull (no gap found): it stays in 'cranium'")
         skull = bone & ~teeth & ~mand
