@@ -30,17 +30,20 @@ Adaptivity and artefacts
 
 Skull parts
 -----------
-Teeth are grown from enamel cores by a marker watershed on the gradient
-magnitude (their boundary with bone and soft tissue is where HU changes
-fastest). The mandible is found as the large bone piece below the skull once
-the joint spaces and the teeth contacts are opened (erosion of the bone mask,
-growing radius until it separates), and the parts are grown back to the full
-bone mask by a marker watershed on −HU, so the cut runs along the joint space
-(its lowest HU). Upper and lower teeth are split by which jaw they are grown
-from. The maxilla is cut from the rest of the skull geometrically: bone within
-the height of the upper alveolus up to the orbit floors, medial to the
-zygomas and anterior to the pterygoid plates, measured from the upper teeth
-(this is a first rule; a registered template refines it in the model stages).
+Teeth by the 50 % rule: enamel cores (≥ ``enamel_min_hu``) plus the rim
+voxels that face soft tissue and reach the enamel/soft-tissue mid-point; they
+are split into upper and lower by the occlusal plane fitted through the HU
+dips where crowns meet. The mandible is found on the lower skull at ~1 mm: the
+bone mask (teeth removed) is eroded with a growing radius (1–3 working
+voxels) until a piece wider than 50 mm separates below the skull (opening the
+1–3 mm joint spaces and the occlusal contacts); every bone voxel then goes to
+the nearer core (a Voronoi split, lower teeth with the mandible, upper with
+the skull), so the cut runs through the middle of the joint space, and the
+mandible is the largest face-connected piece of its side. The maxilla is cut
+from the rest of the skull geometrically: bone within the height of the upper
+alveolus up to the orbit floors, medial to the zygomas and anterior to the
+pterygoid plates, measured from the upper teeth (a first rule; a registered
+template refines it in the model stages).
 """
 
 from __future__ import annotations
