@@ -8,7 +8,6 @@ cache files, not user outputs (those are VTP/NRRD/STL, written by I/O stages).
 from __future__ import annotations
 
 import json
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -18,10 +17,8 @@ import SimpleITK as sitk
 from pipeline.data import (
     HeadModel,
     LabelMap,
-    Landmark,
     Landmarks,
     Mesh,
-    Muscle,
     SeriesInfo,
     TetMesh,
     Volume,
@@ -73,19 +70,12 @@ def save_artifact(obj: Any, d: Path) -> None:
         )
     elif isinstance(obj, Landmarks):
         kind = "Landmarks"
-        (d / "landmarks.json").write_text(json.dumps([asdict(p) for p in obj.points]))
+        (d / "landmarks.json").write_text(json.dumps(obj.to_dict()))
     elif isinstance(obj, HeadModel):
         kind = "HeadModel"
         save_artifact(obj.skin, d / "skin")
         save_artifact(obj.skull, d / "skull")
-        meta = {
-            "route": obj.route,
-            "accuracy_class": obj.accuracy_class,
-            "landmarks": obj.landmarks,
-            "muscles": [asdict(m) for m in obj.muscles],
-            "missing": list(obj.missing),
-        }
-        (d / "model.json").write_text(json.dumps(meta))
+        (d / "model.json").write_text(json.dumps(obj.meta()))
     elif isinstance(obj, dict) and all(isinstance(v, Mesh | Volume | LabelMap | Landmarks) for v in obj.values()):
         kind = "dict"
         keys = list(obj)
@@ -116,28 +106,10 @@ def load_artifact(d: Path) -> Any:
             tags = {k[2:]: z[k] for k in z.files if k.startswith("t_")}
             return TetMesh(z["nodes_mm"], z["tets"], z["region"], tags)
     if kind == "Landmarks":
-        pts = json.loads((d / "landmarks.json").read_text())
-        return Landmarks(tuple(Landmark(p["name"], tuple(p["position_mm"]), p["source"], p["confidence"]) for p in pts))
+        return Landmarks.from_dict(json.loads((d / "landmarks.json").read_text()))
     if kind == "HeadModel":
         meta = json.loads((d / "model.json").read_text())
-        return HeadModel(
-            skin=load_artifact(d / "skin"),
-            skull=load_artifact(d / "skull"),
-            route=meta["route"],
-            accuracy_class=meta["accuracy_class"],
-            landmarks={k: (v[0], int(v[1])) for k, v in meta["landmarks"].items()},
-            muscles=tuple(
-                Muscle(
-                    **{
-                        **m,
-                        "origin_vertices": tuple(m["origin_vertices"]),
-                        "insertion_vertices": tuple(m["insertion_vertices"]),
-                    }
-                )
-                for m in meta["muscles"]
-            ),
-            missing=tuple(meta["missing"]),
-        )
+        return HeadModel.from_meta(meta, load_artifact(d / "skin"), load_artifact(d / "skull"))
     if kind == "dict":
         keys = json.loads((d / "keys.json").read_text())
         return {k: load_artifact(d / f"item{i:03d}") for i, k in enumerate(keys)}

@@ -408,9 +408,14 @@ class Landmark:
 
 @dataclass(frozen=True)
 class Landmarks:
-    """An ordered set of named 3D landmarks (names from the shared vocabulary)."""
+    """An ordered set of named 3D landmarks (names from the shared vocabulary).
+
+    missing : name -> reason, for landmarks that were looked for and not found
+    (outside the field of view, no surface there); never invented.
+    """
 
     points: tuple[Landmark, ...] = ()
+    missing: dict[str, str] = field(default_factory=dict)
 
     def __getitem__(self, name: str) -> Landmark:
         for p in self.points:
@@ -425,8 +430,28 @@ class Landmarks:
         """(K, 3) float64 positions in the order of :attr:`points`."""
         return np.array([p.position_mm for p in self.points], dtype=np.float64).reshape(-1, 3)
 
+    def __contains__(self, name: object) -> bool:
+        return any(p.name == name for p in self.points)
+
+    def get(self, name: str) -> Landmark | None:
+        for p in self.points:
+            if p.name == name:
+                return p
+        return None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"points": [asdict(p) for p in self.points], "missing": dict(self.missing)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Landmarks:
+        pts = tuple(
+            Landmark(p["name"], tuple(float(v) for v in p["position_mm"]), p.get("source", ""), p["confidence"])
+            for p in d["points"]
+        )
+        return cls(pts, dict(d.get("missing", {})))
+
     def content_hash(self) -> str:
-        return hash_json([asdict(p) for p in self.points])
+        return hash_json(self.to_dict())
 
 
 @dataclass(frozen=True)
@@ -489,7 +514,15 @@ class Photo:
 
 @dataclass(frozen=True)
 class Muscle:
-    """A muscle attached by vertex indices: origin on a skull part, insertion on the skin."""
+    """A muscle attached by vertex indices: origin on a skull part, insertion on the skin.
+
+    Radial muscles pull their insertion vertices toward the origin; sphincters
+    (``kind == "sphincter"``) contract their insertion ring (ordered vertex
+    indices) toward ``centre_mm``. ``influence_radius_mm``: zone of influence
+    around the insertion (Waters-style falloff); ``stiffness`` in N/mm;
+    ``max_shortening``: the largest contraction as a fraction of rest length
+    (C_r = 1); ``action_units``: FACS AUs it serves.
+    """
 
     name: str
     kind: str  # "radial" or "sphincter"
@@ -498,36 +531,156 @@ class Muscle:
     insertion_vertices: tuple[int, ...]
     stiffness: float = 1.0
     max_shortening: float = 0.3
+    influence_radius_mm: float = 15.0
+    action_units: tuple[int, ...] = ()
+    centre_mm: tuple[float, float, float] | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Muscle:
+        c = d.get("centre_mm")
+        return cls(
+            name=d["name"],
+            kind=d["kind"],
+            origin_part=d["origin_part"],
+            origin_vertices=tuple(int(v) for v in d["origin_vertices"]),
+            insertion_vertices=tuple(int(v) for v in d["insertion_vertices"]),
+            stiffness=float(d["stiffness"]),
+            max_shortening=float(d["max_shortening"]),
+            influence_radius_mm=float(d.get("influence_radius_mm", 15.0)),
+            action_units=tuple(int(v) for v in d.get("action_units", ())),
+            centre_mm=None if c is None else (float(c[0]), float(c[1]), float(c[2])),
+        )
+
+
+@dataclass(frozen=True)
+class ModelLandmark:
+    """A landmark of the assembled model: a vertex of one of its meshes, and where it was found."""
+
+    name: str
+    mesh: str  # "skin" or a skull part name
+    vertex: int
+    position_mm: tuple[float, float, float]
+    confidence: float = 1.0
+    source: str = ""
+
+
+@dataclass(frozen=True, eq=False)
+class SoftTissueSprings:
+    """Springs from skull vertices along the bone normal to the skin (PAPER.md §2, soft-tissue layer).
+
+    All arrays have one row per spring: ``part`` (N,) index into ``parts``,
+    ``skull_vertex`` (N,) vertex of that part, ``skin_vertex`` (N,) skin vertex
+    nearest the ray's hit, ``rest_length_mm`` (N,), ``stiffness`` (N,) N/mm.
+    """
+
+    parts: tuple[str, ...]
+    part: np.ndarray
+    skull_vertex: np.ndarray
+    skin_vertex: np.ndarray
+    rest_length_mm: np.ndarray
+    stiffness: np.ndarray
+
+    def __post_init__(self) -> None:
+        for k, dt in (("part", np.int32), ("skull_vertex", np.int64), ("skin_vertex", np.int64)):
+            object.__setattr__(self, k, _frozen(getattr(self, k), dt).reshape(-1))
+        for k in ("rest_length_mm", "stiffness"):
+            object.__setattr__(self, k, _frozen(getattr(self, k), np.float64).reshape(-1))
+        n = len(self.part)
+        if any(len(getattr(self, k)) != n for k in ("skull_vertex", "skin_vertex", "rest_length_mm", "stiffness")):
+            raise ValueError("soft-tissue spring arrays differ in length")
+
+    def __len__(self) -> int:
+        return len(self.part)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "parts": list(self.parts),
+            "part": self.part.tolist(),
+            "skull_vertex": self.skull_vertex.tolist(),
+            "skin_vertex": self.skin_vertex.tolist(),
+            "rest_length_mm": [round(float(v), 4) for v in self.rest_length_mm],
+            "stiffness": [round(float(v), 6) for v in self.stiffness],
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> SoftTissueSprings:
+        return cls(
+            tuple(d["parts"]), d["part"], d["skull_vertex"], d["skin_vertex"], d["rest_length_mm"], d["stiffness"]
+        )
+
+    def content_hash(self) -> str:
+        return hash_json(self.to_dict())
 
 
 @dataclass(frozen=True, eq=False)
 class HeadModel:
     """The layered head model every route ends in (DESIGN.md).
 
-    skin : the skin surface; skull : part name -> surface (``cranium``,
+    skin : the skin surface (point array ``region`` holds each vertex's region
+    index into ``regions``); skull : part name -> surface (``cranium``,
     ``maxilla``, ``mandible``, ``teeth_upper``, ``teeth_lower``, or ``skull``
-    while parts are not separated); landmarks : name -> (mesh name, vertex
-    index); route and accuracy_class : where it came from.
+    while parts are not separated); landmarks : name -> vertex of a mesh;
+    muscles; springs : the soft-tissue layer; regions : skin region name ->
+    stiffness (N/mm per spring); frame : the head frame (origin_mm, x, y, z
+    in LPS); route and accuracy_class : where it came from; missing : what
+    could not be built, name -> reason (``landmark:Me``, ``muscle:mentalis_L``).
     """
 
     skin: Mesh
     skull: dict[str, Mesh]
     route: str
     accuracy_class: str
-    landmarks: dict[str, tuple[str, int]] = field(default_factory=dict)
+    landmarks: dict[str, ModelLandmark] = field(default_factory=dict)
     muscles: tuple[Muscle, ...] = ()
-    missing: tuple[str, ...] = ()
+    springs: SoftTissueSprings | None = None
+    regions: dict[str, float] = field(default_factory=dict)
+    frame: dict[str, list[float]] | None = None
+    missing: dict[str, str] = field(default_factory=dict)
+
+    def meta(self) -> dict[str, Any]:
+        """Everything but the meshes, as JSON-ready data (``model.json`` adds file names and reports)."""
+        return {
+            "route": self.route,
+            "accuracy_class": self.accuracy_class,
+            "frame": self.frame,
+            "landmarks": {k: asdict(v) for k, v in self.landmarks.items()},
+            "muscles": [m.to_dict() for m in self.muscles],
+            "soft_tissue_springs": None if self.springs is None else self.springs.to_dict(),
+            "regions": dict(self.regions),
+            "missing": dict(self.missing),
+        }
+
+    @classmethod
+    def from_meta(cls, meta: dict[str, Any], skin: Mesh, skull: dict[str, Mesh]) -> HeadModel:
+        lms = {}
+        for k, v in meta.get("landmarks", {}).items():
+            lms[k] = ModelLandmark(
+                v["name"], v["mesh"], int(v["vertex"]), tuple(float(x) for x in v["position_mm"]),
+                float(v.get("confidence", 1.0)), v.get("source", ""),
+            )  # fmt: skip
+        sp = meta.get("soft_tissue_springs")
+        return cls(
+            skin=skin,
+            skull=skull,
+            route=meta["route"],
+            accuracy_class=meta["accuracy_class"],
+            landmarks=lms,
+            muscles=tuple(Muscle.from_dict(m) for m in meta.get("muscles", [])),
+            springs=None if sp is None else SoftTissueSprings.from_dict(sp),
+            regions={k: float(v) for k, v in meta.get("regions", {}).items()},
+            frame=meta.get("frame"),
+            missing=dict(meta.get("missing", {})),
+        )
 
     def content_hash(self) -> str:
         h = _new_hash()
         h.update(self.skin.content_hash().encode())
         for k in sorted(self.skull):
             h.update(k.encode() + self.skull[k].content_hash().encode())
-        h.update(
-            hash_json(
-                [self.route, self.accuracy_class, self.landmarks, [asdict(m) for m in self.muscles], self.missing]
-            ).encode()
-        )
+        h.update(hash_json(self.meta()).encode())
         return h.hexdigest()
 
 

@@ -194,7 +194,7 @@ def format_route_table(rows: list[RouteRow]) -> str:
 
 def run_targets(config: RunConfigBase) -> list[str]:
     """The artefacts a run must produce, from its config."""
-    targets = ["written.model", "written.exports"]
+    targets = ["written.model", "written.exports", "written.renders"]
     if config.simulate.expression is not None:
         targets.append("written.expression")
     if config.simulate.surgery is not None:

@@ -132,7 +132,12 @@ def build_anatomy(shape: AnatomyShape = AnatomyShape()) -> Anatomy:
     vault = Intersection(vault, base_cut, k=2)
     base_plate = Ellipsoid((0, 12, -24), (58, 70, 9))
     sphenoid = Ellipsoid((0, -22, -2), (16, 16, 16))  # sphenoid body, carries the sella turcica
-    sella_fossa = Ellipsoid((0, -22, 16), (7, 6, 5.5))
+    # the sella turcica: a fossa ~6 mm deep between the tuberculum (front) and the
+    # dorsum sellae (back), which rise above the sphenoid's roof
+    sella_fossa = Ellipsoid((0, -22, 12.5), (6.5, 5.5, 5.0))
+    sphenoid = Union(
+        [sphenoid, Ellipsoid((0, -29.0, 13.5), (6, 2.5, 2.5)), Ellipsoid((0, -15.0, 14.5), (5, 2.2, 4.0))], k=1.5
+    )
     foramen = RoundCone((0, 32, -45), (0, 32, -5), 15)
     brow = Ellipsoid((0, -64, 32), (55, 24, 20))  # frontal bone over the orbits: glabella, supraorbital rims
     orbits = Union([Ellipsoid(c, (17, 24, 16)) for c in _mirror(33, -66, 16)])
@@ -193,7 +198,9 @@ def build_anatomy(shape: AnatomyShape = AnatomyShape()) -> Anatomy:
     )  # rounded sockets: no crease sharper than the truth mesh can follow
 
     # ---------------------------------------------------------------- mandible
-    body_top = _arch(44, -75, 2, -58, n=15)
+    # the alveolar crest lies ~4.5 mm above the crowns' base (cervical line): crowns stand
+    # ~6.5 mm clear of the bone, as in life, not wrapped in it
+    body_top = _arch(44, -75, 2, -64, n=15)
     body_mid = _arch(45, -73, 2, -73, n=15)  # set back: the concavity of B point
     body_bot = _arch(46, -78, 2, -94, n=15)
     body_mid[:, 2] += np.abs(body_mid[:, 0]) / 45.0 * 6.0
@@ -319,7 +326,7 @@ def build_anatomy(shape: AnatomyShape = AnatomyShape()) -> Anatomy:
     mouth_slit = Ellipsoid((0, -95, -48.5), (30, 4.5, 1.4))
     skin = Subtraction(skin, Warped(mouth_slit, lambda p: warp(p) * 0.5, pad), k=0.4)
     # palpebral fissures: closed eyes, but with the lid line and its corners
-    eye_slits = Union([Ellipsoid(c, (14, 5, 0.6)) for c in _mirror(33, -80, 16)])
+    eye_slits = Union([Ellipsoid(c, (14, 5, 1.3)) for c in _mirror(33, -80, 16)])
     skin = Subtraction(skin, eye_slits, k=0.3)
     skin = Subtraction(skin, Union([RoundCone((s * 60, 0, -4), (s * 90, 0, -4), 3.5) for s in (1, -1)]), k=1)
 

@@ -19,6 +19,7 @@ import numpy as np
 import SimpleITK as sitk
 from pydantic import BaseModel, ConfigDict, Field
 
+from pipeline.data import Landmarks
 from sample_volumes.anatomy import Anatomy, AnatomyShape, build_anatomy
 from sample_volumes.raster import HU, Raster, rasterize
 from sample_volumes.sdf import SDF, Ellipsoid, Grid, RoundCone, Shell, Subtraction, Union, rotation_matrix
@@ -106,6 +107,13 @@ class Phantom:
     def label_image(self) -> sitk.Image:
         """The ground-truth label map (pipeline.data.TISSUE_LABELS values), uint8."""
         return self._image(self.raster.labels_zyx)
+
+    def truth_landmarks(self) -> Landmarks:
+        """The exact landmarks in scanner LPS (all of them, also those outside the CT's field of view)."""
+        from sample_volumes.truth_landmarks import phantom_landmarks, transform_landmarks
+
+        lms_head, _ = phantom_landmarks(self.anatomy)
+        return transform_landmarks(lms_head, self.params.head_rotation(), np.zeros(3))
 
     def to_dict(self) -> dict[str, Any]:
         return {

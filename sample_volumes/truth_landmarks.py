@@ -12,10 +12,12 @@ import numpy as np
 
 from pipeline.data import Landmark, Landmarks
 from sample_volumes.anatomy import Anatomy, _mandible_warp
+from sample_volumes.raster import PRIORITY
+from sample_volumes.sdf import SDF, Subtraction, Union
 from sample_volumes.sdf_query import SdfQuery
 from stages.model.landmarks import LANDMARKS, Rule, head_frame, locate_all
 
-__all__ = ["MANDIBULAR", "frame_of", "phantom_landmarks", "transform_landmarks"]
+__all__ = ["MANDIBULAR", "frame_of", "phantom_landmarks", "transform_landmarks", "visible_parts"]
 
 # landmarks that ride on the mandible (their seeds follow the mandibular warp)
 MANDIBULAR = {
@@ -41,6 +43,27 @@ def _seed_fn(anatomy: Anatomy):
     return seed
 
 
+def visible_parts(anatomy: Anatomy) -> dict[str, SDF]:
+    """Each part as imaging sees it: its solid minus the parts that win where they overlap.
+
+    The solids overlap (the alveolar bone around the tooth roots, the maxilla
+    against the cranium); the label map gives each voxel to the part of
+    highest priority (``sample_volumes.raster.PRIORITY``), so a landmark on the
+    mandible must lie on the mandible's *visible* surface, not inside a tooth.
+    """
+    out: dict[str, SDF] = {}
+    order = [p for p in PRIORITY if p in anatomy.parts and p not in ("air_cavity", "skin")]
+    for i, name in enumerate(order):
+        above = order[:i]
+        out[name] = (
+            anatomy.parts[name]
+            if not above
+            else Subtraction(anatomy.parts[name], Union([anatomy.parts[a] for a in above]))
+        )
+    out["skin"] = anatomy.parts["skin"]
+    return out
+
+
 def phantom_landmarks(anatomy: Anatomy) -> tuple[Landmarks, dict[str, str]]:
     """Exact landmarks of a phantom in its head frame.
 
@@ -49,8 +72,10 @@ def phantom_landmarks(anatomy: Anatomy) -> tuple[Landmarks, dict[str, str]]:
     landmarks : head frame, mm; ``source`` is the part name.
     missing : name -> reason, for rules that found nothing.
     """
-    queries = {k: SdfQuery(v) for k, v in anatomy.parts.items() if k != "air_cavity"}
-    res = locate_all(queries, _seed_fn(anatomy))
+    queries = {k: SdfQuery(v) for k, v in visible_parts(anatomy).items()}
+    shape = anatomy.shape
+    f = shape.scale * np.array([shape.width, shape.depth, shape.height])
+    res = locate_all(queries, _seed_fn(anatomy), box_scale=f)
     by_name = {r.name: r for r in LANDMARKS}
     pts, missing = [], {}
     for name, r in res.items():

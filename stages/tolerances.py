@@ -93,3 +93,119 @@ LANDMARK_ON_SURFACE_MM = 0.5
 #: defined only to about this much along a blended (rounded) corner: the turning
 #: angle is measured over ±1 mm of a contour sampled every 0.1 mm.
 LANDMARK_CORNER_MM = 0.2
+
+
+# ------------------------------------------------------------ template fit
+
+
+class _Fit:
+    """Settings of the template fit (``stages/model/register.py``), with reasons."""
+
+    #: patient surfaces are sampled on this grid for closest-point queries: 1 mm is the
+    #: accuracy we aim at; denser costs time and gains nothing after point-to-plane targets
+    target_sample_mm = 1.0
+    #: template samples for the similarity ICP (a few thousand points per part), coarser
+    #: for the multi-start search; the ICP stops when a step moves less than this (mm)
+    icp_sample_mm = 4.0
+    icp_coarse_sample_mm = 7.0
+    icp_converged_mm = 0.01
+    #: patient surface within this of the field-of-view box is the cap closing the cut (mm)
+    fov_cap_mm = 2.0
+    #: threads for closest-point queries (the machine has 2 cores)
+    workers = 2
+    #: pairs whose normals disagree more than ~70° are not the same side of a thin plate
+    #: (inner and outer table of the vault, the two faces of a lip)
+    normal_agreement = 0.35
+    #: a pair farther than this × the median pair distance (but at least the floor) is an
+    #: outlier: field-of-view cuts, caps, a tongue the template lacks
+    trim_factor = 2.5
+    trim_floor_mm = 3.0
+    #: the ICP's search radius shrinks with the fit, never below this
+    icp_min_reach_mm = 6.0
+    #: a part with fewer matched samples than this keeps the global pose (it is mostly
+    #: outside the field of view)
+    min_part_overlap = 0.4
+    #: non-rigid ICP: membrane stiffness α per round (stiff to soft, × mean edge² so it
+    #: does not depend on the template's resolution), rounds per stiffness, and the reach
+    #: of a match (mm). Values found on the phantom presets: softer rounds than the last
+    #: fit the patient's sampling noise and let the lips' faces cross.
+    stiffness_scale = 1.0
+    stiffness_schedule = (100.0, 25.0, 6.0)
+    #: the voxel size the schedule is for (the bundled phantom's slices); coarser scans stop
+    #: at a stiffer round (``register.stiffness_schedule``)
+    reference_voxel_mm = 2.0
+    nricp_iterations = 3
+    nricp_reach_mm = 10.0
+    #: the non-rigid fit may turn over at most this fraction of a template's faces (slivers
+    #: of the decimated template flip under sub-millimetre moves; a fold would turn many)
+    max_flipped_fraction = 0.01
+    #: weight of a vertex's backward (patient -> template) target against a forward pair
+    backward_weight = 0.5
+
+
+FIT = _Fit()
+
+
+class _Landmark:
+    """Automatic landmarks (``stages/model/fit.py``), with reasons."""
+
+    #: a rule's result farther than this from the transferred landmark is a different
+    #: feature (the rule's box met something else): the transfer is kept
+    gate_mm = 7.0
+    #: a landmark within this of the CT's field-of-view edge sits on the cap that closes
+    #: the cut surface, not on anatomy: missing
+    fov_margin_mm = 3.0
+    #: confidence of a transferred-only landmark, divided by 1 + the part's fit residual (mm)
+    transfer_confidence = 0.6
+    #: rules run on scans whose largest voxel is at most this (mm): on 5 mm slices a rule
+    #: finds the staircase of the slices, not the feature (errors of 5-9 mm on the
+    #: thick-slices phantom), and the transfer from the stiffer fit is better
+    max_rule_voxel_mm = 3.0
+    #: a transferred landmark is moved onto the patient's surface when that moves it less than
+    #: this (the fitted template lies within ~0.5 mm of the surface; a longer move is the nearest
+    #: point jumping across a concavity, e.g. into an eye corner)
+    max_projection_mm = 1.5
+    #: a transferred landmark farther than this from the patient's surface means the
+    #: patient lacks that region (a scan without the chin): missing. Above the ~5 mm by
+    #: which an eye corner the CT does not resolve can lie off the CT's skin
+    max_template_gap_mm = 8.0
+    #: landmarks whose rule is ill-conditioned on CT surfaces: corners of slits a CT at
+    #: ~1.5 mm barely resolves (eye and mouth corners: the rule jumps by 2-6 mm between
+    #: left and right, and with the meshing, on the bundled phantom), extremes of flat regions (vertex,
+    #: opisthocranion, soft glabella: a 0.1 mm change of the surface moves them by
+    #: several mm), the skin point nearest gonion (the cheek is flat there), and the
+    #: posterior nasal spine, whose place on a CT maxilla is where the route's geometric
+    #: maxilla/cranium cut runs, not bone. Their transferred position is kept
+    #: (projected onto the surface).
+    transfer_only = frozenset(
+        {"Ch_L", "Ch_R", "En_L", "En_R", "Ex_L", "Ex_R", "V'", "Op", "G'", "Go'_L", "Go'_R", "PNS"}
+    )
+
+
+LANDMARK = _Landmark()
+
+
+class _LandmarkSnap:
+    """Assembly of landmarks and muscles on the final meshes (``stages/model/assemble.py``)."""
+
+    #: a landmark's nearest vertex is moved onto it when closer than this: about half the
+    #: edge length in the decimated meshes' detail regions, so the surface changes by less
+    #: than the decimation error there
+    max_move_mm = 1.5
+    #: a muscle line may touch bone within this of its ends (its origin is on bone, its
+    #: insertion a few mm above the bone on the thin skin of the lips and eyelids)
+    muscle_end_clearance_mm = 2.0
+
+
+LANDMARK_SNAP = _LandmarkSnap()
+
+
+class _LandmarkTargets:
+    """Issue 5: automatic landmarks against the phantom's exact ones, on presets the generic
+    model was not built from, over every landmark in the field of view (mm)."""
+
+    mean_mm = 1.5
+    max_mm = 4.0
+
+
+LANDMARK_TARGETS = _LandmarkTargets()

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import os
 import shutil
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -49,3 +51,46 @@ def real_data() -> Path:
 def copy_tree(src: Path, dst: Path) -> Path:
     shutil.copytree(src, dst)
     return dst
+
+
+class CtCase:
+    """A phantom preset through the CT route's first stages, shared by the accuracy and model tests.
+
+    Generated on the bundled grid (1.6 × 1.6 × 2.0 mm; 5 mm slices for
+    ``thick-slices``): ``phantom``, ``volume``, ``labels``, ``smooth`` (the
+    smoothed, undecimated surfaces), ``truth`` (name -> exact LPS landmark).
+    """
+
+    def __init__(self, preset: str):
+        import numpy as np
+
+        from pipeline.data import Volume
+        from sample_volumes.phantom import make_phantom
+        from sample_volumes.presets import preset_params
+        from stages.ct.segment import segment_ct
+        from stages.ct.surface import extract_surfaces, smooth_surfaces
+
+        self.preset = preset
+        slice_mm = preset_params(preset).slice_mm if preset == "thick-slices" else 2.0
+        self.phantom = make_phantom(preset_params(preset, pixel_mm=1.6, slice_mm=slice_mm))
+        self.volume = Volume(self.phantom.ct_image())
+        self.labels = segment_ct(self.volume)
+        self.smooth = smooth_surfaces(extract_surfaces(self.volume, self.labels))
+        self.truth = {p.name: np.array(p.position_mm) for p in self.phantom.truth_landmarks().points}
+        self._derived: dict[str, object] = {}
+
+    def derived(self, key: str, make: Callable[[], Any]) -> Any:
+        """``make()``, computed once per case and key (fits and decimations shared by tests)."""
+        if key not in self._derived:
+            self._derived[key] = make()
+        return self._derived[key]
+
+
+_CASES: dict[str, CtCase] = {}
+
+
+def ct_case(preset: str) -> CtCase:
+    """The shared :class:`CtCase` of a preset (made once per test session)."""
+    if preset not in _CASES:
+        _CASES[preset] = CtCase(preset)
+    return _CASES[preset]

@@ -13,16 +13,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.data import Mesh, Volume
-from sample_volumes.phantom import make_phantom
-from sample_volumes.presets import preset_params
+from pipeline.data import Mesh
 from sample_volumes.surfaces import exact_surface
 from stages.ct.decimate import decimate
-from stages.ct.segment import segment_ct
-from stages.ct.surface import extract_surfaces, smooth_surfaces
 from stages.mesh.distance import point_to_surface_mm
 from stages.mesh.topology import mesh_report
 from stages.tolerances import accuracy_targets
+from tests.conftest import ct_case
 
 PRESETS = ["normal", "prognathic", "asymmetric", "thick-slices", "metal", "table", "low-dose"]
 LABELS = {"soft_tissue": 1, "cranium": 2, "maxilla": 3, "mandible": 4, "teeth_upper": 5, "teeth_lower": 6}
@@ -40,13 +37,10 @@ def _exact_surface(ph, part: str) -> Mesh:
 
 @pytest.fixture(scope="module", params=PRESETS)
 def run(request: pytest.FixtureRequest):
-    preset = request.param
-    slice_mm = preset_params(preset).slice_mm if preset == "thick-slices" else 2.0
-    ph = make_phantom(preset_params(preset, pixel_mm=1.6, slice_mm=slice_mm))
-    vol = Volume(ph.ct_image())
-    labels = segment_ct(vol)
-    surfaces, _ = decimate(smooth_surfaces(extract_surfaces(vol, labels)))
-    return preset, ph, labels, surfaces
+    case = ct_case(request.param)
+    # default decimation without landmarks: curvature-adaptive skin, the issue-4 setting
+    surfaces, _ = case.derived("decimated", lambda: decimate(case.smooth))
+    return case.preset, case.phantom, case.labels, surfaces
 
 
 def test_label_dice(run) -> None:

@@ -30,6 +30,7 @@ from pipeline.errors import StageError
 from pipeline.stage import Params, module_backend, stage
 from pipeline.toolkit_logs import vtk_errors_raise
 from stages.concurrency import FAST_SIMPLIFICATION_LOCK, map_threads
+from stages.mesh.geometry import face_areas
 from stages.mesh.repair import repair_surface
 from stages.mesh.topology import compact, keep_large_pieces
 from stages.tolerances import DECIMATION_TARGET_SLACK
@@ -56,7 +57,7 @@ class DecimateParams(Params):
         description="Per-surface overrides of target_faces, by surface name (skin, cranium, mandible, ...).",
     )
     adaptive: Literal["off", "curvature", "landmarks"] = Field(
-        "curvature",
+        "landmarks",
         description="Denser where the surface has detail: by curvature, or around named landmarks (eyes, nose, "
         "lips, ears) when the run has landmarks (else curvature).",
     )
@@ -153,13 +154,6 @@ def decimate_mesh(
     return out
 
 
-def _face_areas(m: Mesh) -> np.ndarray:
-    v = m.vertices_mm
-    return 0.5 * np.linalg.norm(
-        np.cross(v[m.faces[:, 1]] - v[m.faces[:, 0]], v[m.faces[:, 2]] - v[m.faces[:, 0]]), axis=1
-    )
-
-
 def _vertex_curvature(m: Mesh, smoothing_passes: int = 30) -> np.ndarray:
     """|mean curvature| per vertex (1/mm), from VTK, diffused over the surface.
 
@@ -195,7 +189,7 @@ def _clean_regions(m: Mesh, detail: np.ndarray, min_fraction: float = 0.01) -> n
     from scipy.sparse.csgraph import connected_components
 
     f = m.faces
-    area = _face_areas(m)
+    area = face_areas(m)
     # faces sharing an edge
     e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
     fid = np.tile(np.arange(len(f)), 3)
@@ -232,7 +226,7 @@ def region_masks(mesh: Mesh, params: DecimateParams, landmarks: Landmarks | None
         if used:
             return _clean_regions(mesh, detail), "landmarks: " + ", ".join(used)
     k = _vertex_curvature(mesh)[mesh.faces].mean(1)
-    area = _face_areas(mesh)
+    area = face_areas(mesh)
     order = np.argsort(-k)
     cum = np.cumsum(area[order]) / area.sum()
     detail = np.zeros(mesh.n_faces, bool)
@@ -254,7 +248,7 @@ def adaptive_decimate(
     mesh: Mesh, target: int, detail: np.ndarray, density: float, backend: str, agg: float
 ) -> tuple[Mesh, dict[str, Any]]:
     """Decimate the detail and smooth regions separately (borders fixed) and weld them."""
-    area = _face_areas(mesh)
+    area = face_areas(mesh)
     a_d, a_s = area[detail].sum(), area[~detail].sum()
     # faces split so that density_d = density * density_s and the total is the target
     n_s = target * a_s / (a_s + density * a_d)

@@ -319,7 +319,7 @@ def _separate_mandible(hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low
     upper as skull), so the cut runs through the middle of the joint space.
     Returns the mask and the erosion radius in working voxels (0: none separated).
     """
-    from scipy.ndimage import binary_erosion, distance_transform_edt, label
+    from scipy.ndimage import binary_erosion, label
 
     out = np.zeros_like(bone)
     teeth = t_up | t_low
@@ -372,8 +372,17 @@ def _separate_mandible(hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low
         seeds[upt] = 1
         seeds[lab == mand] = 2
         seeds[lowt] = 2
-        _, ind = distance_transform_edt(seeds == 0, sampling=spacing_s, return_indices=True)
-        nearest = seeds[tuple(ind)]
+        # pieces the erosion cut off (a condyle whose neck eroded away) are not seeds: the
+        # marker watershed on -HU gives them to the side they are joined to through bone (the
+        # neck) rather than through the joint space, whose HU is lower
+        small_pieces = (lab > 0) & (lab != mand) & (lab != skull)
+        seeds[small_pieces & ~upt] = 0
+        hu_s = np.pad(sitk.GetArrayViewFromImage(hu)[box].astype(np.float32), pad, mode="edge")
+        hu_s = hu_s.reshape(shape_s[0], f[0], shape_s[1], f[1], shape_s[2], f[2]).mean(axis=(1, 3, 5))
+        feature = sitk.GetImageFromArray(-hu_s)
+        markers = sitk.GetImageFromArray(seeds)
+        ws = sitk.MorphologicalWatershedFromMarkers(feature, markers, markWatershedLine=False, fullyConnected=False)
+        nearest = sitk.GetArrayFromImage(ws)
         # back to full resolution: each voxel takes its working voxel's side
         full = np.repeat(np.repeat(np.repeat(nearest == 2, f[0], 0), f[1], 1), f[2], 2)
         full = full[: sub.shape[0], : sub.shape[1], : sub.shape[2]]

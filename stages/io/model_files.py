@@ -11,17 +11,22 @@ import logging
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
 import SimpleITK as sitk
 from pydantic import Field
 
-from pipeline.data import HeadModel, LabelMap, Mesh
+from pipeline.data import HeadModel, LabelMap, Landmark, Landmarks, Mesh
+from pipeline.errors import InputError
 from pipeline.stage import Params, stage
-from stages.io.meshes import write_mesh
+from pipeline.toolkit_logs import vtk_errors_raise
+from stages.io.landmark_files import write_landmarks_csv, write_markups_json
+from stages.io.meshes import read_mesh, write_mesh
 from stages.mesh.topology import mesh_report
+from stages.model.landmarks import RULES
 
 log = logging.getLogger("headmodel.stages.io.model_files")
 
-MODEL_FORMAT_VERSION = 1
+MODEL_FORMAT_VERSION = 2
 
 
 def mesh_filename(part: str) -> str:
@@ -44,14 +49,21 @@ class WriteModelParams(Params):
 
 @stage(
     name="write_model",
-    version="1",
+    version="2",
     params=WriteModelParams,
-    consumes={"model": "head_model", "labels": "labels?"},
+    consumes={"model": "head_model", "labels": "labels?", "assembly": "report.assembly?"},
     produces=("written.model",),
     sink=True,
 )
-def write_model(model: HeadModel, labels: LabelMap | None, params: WriteModelParams, out_dir: Path) -> dict[str, Any]:
-    """Write ``model/``: surfaces as VTP, ``labels.nrrd`` (CT route) and the ``model.json`` index.
+def write_model(
+    model: HeadModel,
+    labels: LabelMap | None,
+    params: WriteModelParams,
+    out_dir: Path,
+    assembly: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Write ``model/``: surfaces as VTP, muscles.vtp, landmarks (markups JSON, CSV), ``labels.nrrd``
+    (CT route) and the ``model.json`` index (everything :func:`read_model` needs to load it back).
 
     Returns
     -------
@@ -83,22 +95,111 @@ def write_model(model: HeadModel, labels: LabelMap | None, params: WriteModelPar
             )
         )
         files += ["model/labels.nrrd", "model/labels.json"]
+    if model.muscles:
+        write_muscles_vtp(model, mdir / "muscles.vtp")
+        files.append("model/muscles.vtp")
+    if model.landmarks:
+        lms = Landmarks(tuple(Landmark(k, v.position_mm, v.source, v.confidence) for k, v in model.landmarks.items()))
+        extra = {
+            k: {"mesh": v.mesh, "vertex": v.vertex, "confidence": v.confidence, "source": v.source}
+            for k, v in model.landmarks.items()
+        }
+        descriptions = {k: RULES[k].description for k in model.landmarks if k in RULES}
+        write_markups_json(lms, mdir / "landmarks.mrk.json", descriptions)
+        write_landmarks_csv(lms, mdir / "landmarks.csv", extra)
+        files += ["model/landmarks.mrk.json", "model/landmarks.csv"]
     index = {
         "format": "headmodel-model",
         "format_version": MODEL_FORMAT_VERSION,
         "units": "mm",
-        "frame": "LPS",
-        "route": model.route,
-        "accuracy_class": model.accuracy_class,
+        "coordinates": "LPS",
         "meshes": meshes,
-        "landmarks": {k: {"mesh": m, "vertex": i} for k, (m, i) in model.landmarks.items()},
-        "muscles": [vars(m) for m in model.muscles],
-        "missing": list(model.missing),
+        **model.meta(),
         "labels": "labels.nrrd" if labels is not None else None,
+        "checks": assembly or {},
     }
-    (mdir / "model.json").write_text(json.dumps(index, indent=2))
+    tmp = mdir / ".model.json.tmp"
+    tmp.write_text(json.dumps(index, indent=1))
+    tmp.replace(mdir / "model.json")
     files.append("model/model.json")
     return {"files": files, "meshes": meshes}
+
+
+def write_muscles_vtp(model: HeadModel, path: Path) -> Path:
+    """One polyline cell per muscle: radial origin -> insertion (centroids of their vertices),
+    sphincters as closed rings; cell arrays ``name`` (string), ``kind`` (0 radial, 1 sphincter),
+    ``stiffness_n_per_mm``, ``max_shortening``, ``influence_radius_mm``."""
+    from vtkmodules.util import numpy_support as ns
+    from vtkmodules.vtkCommonCore import vtkPoints, vtkStringArray
+    from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkPolyData, vtkPolyLine
+    from vtkmodules.vtkIOXML import vtkXMLPolyDataWriter
+
+    meshes = model_surfaces(model)
+    pts = vtkPoints()
+    lines = vtkCellArray()
+    names = vtkStringArray()
+    names.SetName("name")
+    num = {k: [] for k in ("kind", "stiffness_n_per_mm", "max_shortening", "influence_radius_mm")}
+    for m in model.muscles:
+        skin = meshes["skin"].vertices_mm
+        if m.kind == "sphincter":
+            poly = [skin[i] for i in m.insertion_vertices]
+            poly.append(poly[0])
+        else:
+            o = meshes[m.origin_part].vertices_mm[list(m.origin_vertices)].mean(axis=0)
+            poly = [o, skin[list(m.insertion_vertices)].mean(axis=0)]
+        line = vtkPolyLine()
+        line.GetPointIds().SetNumberOfIds(len(poly))
+        for j, p in enumerate(poly):
+            line.GetPointIds().SetId(j, pts.InsertNextPoint(*map(float, p)))
+        lines.InsertNextCell(line)
+        names.InsertNextValue(m.name)
+        num["kind"].append(1 if m.kind == "sphincter" else 0)
+        num["stiffness_n_per_mm"].append(m.stiffness)
+        num["max_shortening"].append(m.max_shortening)
+        num["influence_radius_mm"].append(m.influence_radius_mm)
+    pd = vtkPolyData()
+    pd.SetPoints(pts)
+    pd.SetLines(lines)
+    pd.GetCellData().AddArray(names)
+    for k, v in num.items():
+        arr = ns.numpy_to_vtk(np.asarray(v, np.int32 if k == "kind" else np.float64), deep=True)
+        arr.SetName(k)
+        pd.GetCellData().AddArray(arr)
+    tmp = path.with_name(f".{path.name}.tmp")
+    w = vtkXMLPolyDataWriter()
+    w.SetFileName(str(tmp))
+    w.SetInputData(pd)
+    w.SetDataModeToBinary()
+    with vtk_errors_raise(f"writing {path.name}"):
+        if not w.Write():
+            raise OSError(f"could not write {path}")
+    tmp.replace(path)
+    return path
+
+
+def read_model(folder: str | Path) -> HeadModel:
+    """Load a ``model/`` folder (or the run folder holding it) back into a :class:`HeadModel`.
+
+    Raises :class:`InputError` naming ``model.json`` when it is missing or not a model index.
+    """
+    d = Path(folder)
+    if (d / "model" / "model.json").exists():
+        d = d / "model"
+    index_path = d / "model.json"
+    if not index_path.exists():
+        raise InputError(index_path, "there is no model.json here.", "Give a run folder or its model/ folder.")
+    try:
+        index = json.loads(index_path.read_text())
+    except json.JSONDecodeError as exc:
+        raise InputError(
+            index_path, f"not valid JSON ({exc.msg}, line {exc.lineno}).", "Re-run the pipeline."
+        ) from None
+    if index.get("format") != "headmodel-model":
+        raise InputError(index_path, "this is not a headmodel model index.", "Give a headmodel run's model folder.")
+    surfaces = {part: read_mesh(d / info["file"], name=part) for part, info in index["meshes"].items()}
+    skin = surfaces.pop("skin")
+    return HeadModel.from_meta(index, skin, surfaces)
 
 
 class ExportParams(Params):

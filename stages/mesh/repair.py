@@ -7,7 +7,7 @@ import logging
 import numpy as np
 
 from pipeline.data import Mesh
-from stages.mesh.topology import close_small_holes, flip_faces, keep_large_pieces, mesh_report
+from stages.mesh.topology import close_small_holes, flip_faces, keep_large_pieces, mesh_report, orient_coherently
 
 __all__ = ["repair_surface"]
 
@@ -32,7 +32,7 @@ def repair_surface(mesh: Mesh, max_hole_edges: int = 40) -> Mesh:
         return _repair_locked(mesh, max_hole_edges, pymeshlab)
 
 
-def _repair_locked(mesh: Mesh, max_hole_edges: int, pymeshlab) -> Mesh:
+def _pymeshlab_pass(mesh: Mesh, max_hole_edges: int, pymeshlab) -> Mesh:
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(np.array(mesh.vertices_mm), np.array(mesh.faces)))
     ms.meshing_remove_duplicate_faces()
@@ -44,11 +44,42 @@ def _repair_locked(mesh: Mesh, max_hole_edges: int, pymeshlab) -> Mesh:
     ms.meshing_re_orient_faces_coherently()
     ms.meshing_remove_unreferenced_vertices()
     m = ms.current_mesh()
-    out = Mesh(m.vertex_matrix(), m.face_matrix(), name=mesh.name)
-    # splitting a pinched vertex can leave a shred of a few faces: not part of the surface;
-    # MeshLab leaves some tiny holes open (its self-intersection guard): fan-fill those
-    out, _ = keep_large_pieces(out, min_fraction=0.002, min_faces=50)
-    out, _ = close_small_holes(out, max_hole_edges)
+    return Mesh(m.vertex_matrix(), m.face_matrix(), name=mesh.name)
+
+
+def _cut_twists(mesh: Mesh) -> Mesh:
+    """Remove the faces touching edges that two faces run the same way."""
+    f = mesh.faces.astype(np.int64)
+    n = mesh.n_vertices
+    e = f[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2)
+    key = e[:, 0] * n + e[:, 1]
+    u, c = np.unique(key, return_counts=True)
+    bad = np.isin(key, u[c > 1]).reshape(-1, 3).any(axis=1)
+    verts = np.unique(f[bad])
+    drop = np.isin(f, verts).any(axis=1)
+    return Mesh(mesh.vertices_mm, f[~drop], name=mesh.name)
+
+
+def _repair_locked(mesh: Mesh, max_hole_edges: int, pymeshlab) -> Mesh:
+    out = mesh
+    for _ in range(4):
+        out = _pymeshlab_pass(out, max_hole_edges, pymeshlab)
+        # splitting a pinched vertex can leave a shred of a few faces: not part of the surface;
+        # MeshLab leaves some tiny holes open (its self-intersection guard): fan-fill those,
+        # and orient once more (a hole beside a turned face keeps MeshLab from orienting it)
+        out, _ = keep_large_pieces(out, min_fraction=0.002, min_faces=50)
+        out, _ = close_small_holes(out, max_hole_edges)
+        rep = mesh_report(out)
+        if rep.closed and rep.manifold and rep.misoriented_edges:
+            out = orient_coherently(out)
+            rep = mesh_report(out)
+        if rep.misoriented_edges:
+            # a twist no orientation can undo (a hole fill that glued two sheets): cut out the
+            # faces around it; the next pass closes the hole again
+            out = _cut_twists(out)
+            continue
+        if rep.closed and rep.manifold and rep.misoriented_edges == 0:
+            break
     rep = mesh_report(out)
     if rep.volume_mm3 < 0:
         out = flip_faces(out)

@@ -23,6 +23,7 @@ __all__ = [
     "flip_faces",
     "keep_large_pieces",
     "mesh_report",
+    "orient_coherently",
     "signed_volume_mm3",
 ]
 
@@ -185,8 +186,10 @@ def keep_large_pieces(mesh: Mesh, min_fraction: float = 0.0, min_faces: int = 0)
 def close_small_holes(mesh: Mesh, max_edges: int = 40) -> tuple[Mesh, int]:
     """Close boundary loops of up to ``max_edges`` edges with a fan around their centroid.
 
-    New faces follow the orientation of the faces around the hole. Returns the mesh
-    and the number of holes closed.
+    Loops are found on the undirected boundary edges (so a face turned the wrong
+    way beside a hole does not hide it); the new faces take the orientation most
+    of the loop's neighbouring faces imply. Returns the mesh and the number of
+    holes closed.
     """
     f = mesh.faces.astype(np.int64)
     n = mesh.n_vertices
@@ -194,31 +197,36 @@ def close_small_holes(mesh: Mesh, max_edges: int = 40) -> tuple[Mesh, int]:
     und = np.sort(e, axis=1)
     key = und[:, 0] * n + und[:, 1]
     uniq, counts = np.unique(key, return_counts=True)
-    border_keys = set(uniq[counts == 1].tolist())
-    if not border_keys:
+    border = np.isin(key, uniq[counts == 1])
+    if not border.any():
         return mesh, 0
-    # directed boundary edges a->b as the faces have them; the hole runs b->a
-    nxt: dict[int, int] = {}
-    for (a, b), k in zip(e, key, strict=True):
-        if int(k) in border_keys:
-            nxt[int(b)] = int(a)
+    # the faces' directed boundary edges a->b; a hole face must run b->a along them
+    directed = {(int(a), int(b)) for a, b in e[border]}
+    nbrs: dict[int, list[int]] = {}
+    for a, b in und[border]:
+        nbrs.setdefault(int(a), []).append(int(b))
+        nbrs.setdefault(int(b), []).append(int(a))
     verts = [mesh.vertices_mm]
     new_faces = []
     count = 0
     seen: set[int] = set()
     n_new = n
-    for start in list(nxt):
-        if start in seen:
+    for start in list(nbrs):
+        if start in seen or len(nbrs[start]) != 2:
             continue
         loop = [start]
         seen.add(start)
-        cur = nxt.get(start)
-        while cur is not None and cur != start and cur not in seen and len(loop) <= max_edges:
+        prev, cur = start, nbrs[start][0]
+        while cur != start and cur not in seen and len(nbrs.get(cur, ())) == 2 and len(loop) <= max_edges:
             loop.append(cur)
             seen.add(cur)
-            cur = nxt.get(cur)
+            prev, cur = cur, next(x for x in nbrs[cur] if x != prev) if nbrs[cur][0] != nbrs[cur][1] else nbrs[cur][0]
         if cur != start or len(loop) > max_edges or len(loop) < 3:
             continue
+        # orientation: the faces beside the hole mostly run loop[i] -> loop[i+1] or the reverse
+        fwd = sum((loop[i], loop[(i + 1) % len(loop)]) in directed for i in range(len(loop)))
+        if fwd > len(loop) / 2:
+            loop = loop[::-1]
         if len(loop) == 3:
             new_faces.append(loop)
         else:
@@ -233,3 +241,57 @@ def close_small_holes(mesh: Mesh, max_edges: int = 40) -> tuple[Mesh, int]:
     v = np.vstack(verts)
     faces = np.vstack([f, np.array(new_faces, np.int64)])
     return Mesh(v, faces, name=mesh.name), count
+
+
+def orient_coherently(mesh: Mesh) -> Mesh:
+    """Turn faces so that every edge is used once in each direction (a closed manifold surface).
+
+    Breadth-first over the faces of each piece from its first face: a neighbour
+    that runs a shared edge the same way is flipped. Each piece then faces
+    outward (positive enclosed volume). Non-manifold edges are skipped.
+    """
+    from collections import deque
+
+    f = mesh.faces.astype(np.int64).copy()
+    n = mesh.n_vertices
+    e = f[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2)  # (3M, 2): face i's edges are rows 3i..3i+2
+    und = np.sort(e, axis=1)
+    key = und[:, 0] * n + und[:, 1]
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    pair = np.full(len(e), -1, np.int64)
+    same = ks[1:] == ks[:-1]
+    # exactly two faces on an edge: link them
+    two = same & np.r_[True, ~same[:-1]] & np.r_[~same[1:], True]
+    i0, i1 = order[:-1][two], order[1:][two]
+    pair[i0], pair[i1] = i1, i0
+    flipped = np.zeros(len(f), bool)
+    visited = np.zeros(len(f), bool)
+    for seed in range(len(f)):
+        if visited[seed]:
+            continue
+        visited[seed] = True
+        queue = deque([seed])
+        piece = [seed]
+        while queue:
+            fi = queue.popleft()
+            for k in range(3):
+                j = pair[3 * fi + k]
+                if j < 0:
+                    continue
+                fj = j // 3
+                if visited[fj]:
+                    continue
+                # fi's edge as fi now stands; fj (not yet visited) runs it the same way: flip fj
+                a = e[3 * fi + k] if not flipped[fi] else e[3 * fi + k][::-1]
+                flipped[fj] = bool(e[j][0] == a[0])
+                visited[fj] = True
+                queue.append(fj)
+                piece.append(fj)
+        piece_idx = np.array(piece)
+        out_f = f[piece_idx].copy()
+        out_f[flipped[piece_idx]] = out_f[flipped[piece_idx]][:, ::-1]
+        if signed_volume_mm3(mesh.vertices_mm, out_f) < 0:
+            flipped[piece_idx] = ~flipped[piece_idx]
+    f[flipped] = f[flipped][:, ::-1]
+    return Mesh(mesh.vertices_mm, f, mesh.point_arrays, mesh.cell_arrays, mesh.name)

@@ -1,8 +1,19 @@
-"""Assemble the layered :class:`HeadModel` from a route's surfaces.
+"""Assemble the layered :class:`HeadModel` from a route's surfaces and landmarks (DESIGN.md, PAPER.md §2).
 
-At this version the model has its skin and skull layers; landmarks, muscles
-and soft-tissue springs are added by the model-building stages of later
-versions and are listed as missing in ``model.json`` until then.
+Shared by every route:
+
+1. **Landmarks snapped** to vertex indices of the final (decimated) meshes:
+   the nearest vertex of the landmark's surface is moved onto the landmark
+   (when that flips no face and moves it less than
+   ``LANDMARK_SNAP.max_move_mm``), so index and position agree.
+2. **Muscles** from the table (``stages/model/tables.py``): anchors computed
+   from the landmarks, origin vertices on the skull part, insertion vertices
+   on the skin, sphincters as ordered rings. A muscle whose landmarks are
+   missing is listed as missing, never guessed. Each radial muscle's line is
+   checked not to pass through bone.
+3. **Skin regions** (nearest region seed) with their stiffness, and
+   **soft-tissue springs** from skull vertices along the bone normal to the
+   skin.
 """
 
 from __future__ import annotations
@@ -10,38 +21,338 @@ from __future__ import annotations
 import logging
 from typing import Any
 
-from pipeline.data import HeadModel, Mesh
+import numpy as np
+from pydantic import Field
+from scipy.spatial import cKDTree
+
+from pipeline.data import HeadModel, Landmarks, Mesh, ModelLandmark, Muscle, SoftTissueSprings
 from pipeline.errors import StageError
 from pipeline.stage import Params, stage
+from stages.mesh.geometry import grid_subsample, vertex_normals
+from stages.mesh.query import MeshQuery
+from stages.model.fit import model_frame
+from stages.model.landmarks import RULES
+from stages.model.register import Similarity
+from stages.model.tables import OTHER_REGION, REGIONS, SPRINGS, Anchor, muscle_specs
+from stages.tolerances import LANDMARK_SNAP
+
+__all__ = ["AssembleParams", "assemble_model", "attach_muscles", "skin_regions", "soft_tissue_springs"]
 
 log = logging.getLogger("headmodel.stages.model.assemble")
 
 SKULL_PARTS = ("cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower", "skull")
+BONE_PARTS = ("cranium", "maxilla", "mandible", "skull")
 
 
 class AssembleParams(Params):
-    """No parameters yet."""
+    """Switches for the model layers."""
+
+    muscles: bool = Field(True, description="Attach the muscle table's muscles (needs landmarks).")
+    springs: bool = Field(True, description="Build soft-tissue springs from bone to skin.")
+    snap_landmarks: bool = Field(True, description="Move each landmark's nearest vertex onto the landmark.")
+
+
+class _Placer:
+    """Anchors -> LPS points: landmark mean plus an offset in the head frame, scaled like the head."""
+
+    def __init__(self, landmarks: Landmarks, frame: dict[str, Any], scale: float):
+        self.lm = {p.name: np.asarray(p.position_mm, float) for p in landmarks.points}
+        self.missing = dict(landmarks.missing)
+        self.axes = np.column_stack([frame["x"], frame["y"], frame["z"]])
+        self.scale = scale
+
+    def lacks(self, a: Anchor) -> list[str]:
+        return [k for k in a.landmarks if k not in self.lm]
+
+    def point(self, a: Anchor) -> np.ndarray:
+        w = np.array(list(a.landmarks.values()), float)
+        p = sum(wi * self.lm[k] for k, wi in zip(a.landmarks, w, strict=True)) / w.sum()
+        return p + self.scale * self.axes @ np.asarray(a.offset_mm, float)
+
+
+def _near(mesh: Mesh, tree: cKDTree, p: np.ndarray, radius_mm: float) -> tuple[int, ...]:
+    idx = tree.query_ball_point(p, radius_mm)
+    if not idx:
+        idx = [int(tree.query(p)[1])]
+    return tuple(sorted(int(i) for i in idx))
+
+
+def attach_muscles(
+    skin: Mesh, skull: dict[str, Mesh], landmarks: Landmarks, frame: dict[str, Any], scale: float
+) -> tuple[list[Muscle], dict[str, str], dict[str, Any]]:
+    """Muscles of the table attached to the meshes by vertex indices.
+
+    Returns the muscles, the missing ones (name -> reason) and a check report
+    per muscle (origin/insertion distances to their anchors, bone crossings).
+    """
+    placer = _Placer(landmarks, frame, scale)
+    trees = {"skin": cKDTree(skin.vertices_mm), **{k: cKDTree(m.vertices_mm) for k, m in skull.items()}}
+    queries = {"skin": MeshQuery(skin), **{k: MeshQuery(m) for k, m in skull.items()}}
+    meshes = {"skin": skin, **skull}
+    muscles: list[Muscle] = []
+    missing: dict[str, str] = {}
+    checks: dict[str, Any] = {}
+    for spec in muscle_specs():
+        anchors = [a for a in (spec.origin, spec.insertion, spec.ring_centre) if a is not None]
+        lacking = sorted({k for a in anchors for k in placer.lacks(a)})
+        if lacking:
+            why = "; ".join(f"{k}: {placer.missing.get(k, 'not located')}" for k in lacking)
+            missing[f"muscle:{spec.name}"] = f"needs landmarks {', '.join(lacking)} ({why})"
+            continue
+        part = spec.origin.part
+        if part not in skull:
+            missing[f"muscle:{spec.name}"] = f"the model has no {part} surface"
+            continue
+        o_anchor = placer.point(spec.origin)
+        o_point = queries[part].project(o_anchor)
+        origin = _near(skull[part], trees[part], o_point, spec.origin_radius_mm * scale)
+        check: dict[str, Any] = {"origin_anchor_to_bone_mm": round(float(np.linalg.norm(o_point - o_anchor)), 2)}
+        if spec.kind == "radial":
+            assert spec.insertion is not None
+            i_anchor = placer.point(spec.insertion)
+            i_point = queries["skin"].project(i_anchor)
+            insertion = _near(skin, trees["skin"], i_point, spec.insertion_radius_mm * scale)
+            a = meshes[part].vertices_mm[list(origin)].mean(axis=0)
+            b = skin.vertices_mm[list(insertion)].mean(axis=0)
+            check["insertion_anchor_to_skin_mm"] = round(float(np.linalg.norm(i_point - i_anchor)), 2)
+            check["length_mm"] = round(float(np.linalg.norm(b - a)), 2)
+            check["bone_crossings"] = _bone_crossings(a, b, queries, skull)
+            centre = None
+        else:
+            assert spec.ring_centre is not None
+            c = placer.point(spec.ring_centre)
+            insertion = _ring(spec, c, placer, skin, trees["skin"])
+            centre = (float(c[0]), float(c[1]), float(c[2]))
+            check["ring_vertices"] = len(insertion)
+        checks[spec.name] = check
+        muscles.append(
+            Muscle(
+                name=spec.name,
+                kind=spec.kind,
+                origin_part=part,
+                origin_vertices=origin,
+                insertion_vertices=insertion,
+                stiffness=spec.stiffness_n_per_mm,
+                max_shortening=spec.max_shortening,
+                influence_radius_mm=spec.influence_radius_mm * scale,
+                action_units=spec.action_units,
+                centre_mm=centre,
+            )
+        )
+    return muscles, missing, checks
+
+
+def _ring(spec: Any, c: np.ndarray, placer: _Placer, skin: Mesh, tree: cKDTree) -> tuple[int, ...]:
+    """Ordered skin vertices on the ellipse around ``c`` in the head frame's x-z plane (duplicates dropped)."""
+    ax, az = spec.ring_axes_mm
+    t = np.linspace(0, 2 * np.pi, spec.ring_points, endpoint=False)
+    local = np.column_stack([ax * np.cos(t), np.zeros_like(t), az * np.sin(t)])
+    pts = c + placer.scale * local @ placer.axes.T
+    # the ring lies on the face: push each point forward onto the skin along -y (anterior)
+    q = MeshQuery(skin)
+    out: list[int] = []
+    for p in pts:
+        v = int(tree.query(q.project(p))[1])
+        if not out or (v != out[-1] and v != out[0]):
+            out.append(v)
+    return tuple(out)
+
+
+def _bone_crossings(a: np.ndarray, b: np.ndarray, queries: dict[str, MeshQuery], skull: dict[str, Mesh]) -> int:
+    """How often the segment a -> b passes through bone, ignoring the first and last ``clearance``."""
+    n = 0
+    length = float(np.linalg.norm(b - a))
+    if length == 0:
+        return 0
+    lo = LANDMARK_SNAP.muscle_end_clearance_mm / length
+    for k in skull:
+        t = queries[k].segment_hits(a, b)
+        t = np.unique(np.round(t, 4))
+        n += int(((t > lo) & (t < 1 - lo)).sum())
+    return n
+
+
+def skin_regions(
+    skin: Mesh, landmarks: Landmarks, frame: dict[str, Any], scale: float
+) -> tuple[np.ndarray, dict[str, float]]:
+    """Region index per skin vertex (N,) and region name -> stiffness (N/mm), by the nearest region seed."""
+    placer = _Placer(landmarks, frame, scale)
+    names = [r.name for r in REGIONS] + [OTHER_REGION[0]]
+    stiffness = {r.name: r.stiffness_n_per_mm for r in REGIONS}
+    stiffness[OTHER_REGION[0]] = OTHER_REGION[1]
+    seeds, owner, reach = [], [], []
+    for i, r in enumerate(REGIONS):
+        for a in r.seeds:
+            if placer.lacks(a):
+                continue
+            seeds.append(placer.point(a))
+            owner.append(i)
+            reach.append(r.reach_mm * scale)
+    region = np.full(skin.n_vertices, len(REGIONS), np.int32)
+    if seeds:
+        d, j = cKDTree(np.array(seeds)).query(skin.vertices_mm)
+        ok = d <= np.array(reach)[j]
+        region[ok] = np.array(owner)[j[ok]]
+    return region, {n: stiffness[n] for n in names}
+
+
+def soft_tissue_springs(
+    skin: Mesh, skull: dict[str, Mesh], region: np.ndarray, stiffness: dict[str, float]
+) -> SoftTissueSprings:
+    """Springs from sampled bone vertices along their outward normal to the skin (see ``SpringRules``)."""
+    names = list(stiffness)
+    k_region = np.array([stiffness[n] for n in names])
+    skin_q = MeshQuery(skin)
+    skin_tree = cKDTree(skin.vertices_mm)
+    bone_q = {k: MeshQuery(m) for k, m in skull.items() if k in BONE_PARTS}
+    parts = tuple(k for k in SPRINGS.parts if k in skull) or tuple(k for k in skull if k in BONE_PARTS)
+    rows: list[tuple[int, int, int, float, float]] = []
+    for pi, part in enumerate(parts):
+        m = skull[part]
+        nrm = vertex_normals(m)
+        for v in grid_subsample(m.vertices_mm, SPRINGS.sample_mm):
+            a = m.vertices_mm[v] + SPRINGS.bone_clearance_mm * nrm[v]
+            b = a + SPRINGS.max_depth_mm * nrm[v]
+            ts = skin_q.segment_hits(a, b)
+            if not len(ts):
+                continue
+            t_skin = float(ts[0])
+            # another bone in between (the inner table seen from the outer, the teeth): no spring
+            blocked = any(len(h := q.segment_hits(a, b)) and float(h[0]) < t_skin for q in bone_q.values())
+            if blocked:
+                continue
+            hit = a + t_skin * (b - a)
+            sv = int(skin_tree.query(hit)[1])
+            rest = float(np.linalg.norm(skin.vertices_mm[sv] - m.vertices_mm[v]))
+            k = k_region[region[sv]] * SPRINGS.depth_reference_mm / max(rest, 1.0)
+            rows.append((pi, int(v), sv, rest, k))
+    arr = np.array(rows, float).reshape(-1, 5)
+    return SoftTissueSprings(parts, arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 3], arr[:, 4])
+
+
+def snap_landmarks(
+    skin: Mesh, skull: dict[str, Mesh], landmarks: Landmarks, move: bool = True
+) -> tuple[Mesh, dict[str, Mesh], dict[str, ModelLandmark], dict[str, float]]:
+    """Landmarks as vertex indices of the final meshes; moves each nearest vertex onto its landmark.
+
+    A vertex is moved only when the landmark lies on the surface (not a
+    construction point such as sella), the move is under
+    ``LANDMARK_SNAP.max_move_mm`` and no adjacent face turns over; returns the
+    updated meshes, the model landmarks and the snap distance per landmark (mm).
+    """
+    verts = {"skin": skin.vertices_mm.copy(), **{k: m.vertices_mm.copy() for k, m in skull.items()}}
+    faces = {"skin": skin.faces, **{k: m.faces for k, m in skull.items()}}
+    trees = {k: cKDTree(v) for k, v in verts.items()}
+    out: dict[str, ModelLandmark] = {}
+    dist: dict[str, float] = {}
+    taken: set[tuple[str, int]] = set()
+    for p in landmarks.points:
+        part = RULES[p.name].part if p.name in RULES else "skin"
+        if part not in verts:
+            continue
+        x = np.asarray(p.position_mm, float)
+        d, v = trees[part].query(x)
+        v = int(v)
+        dist[p.name] = round(float(d), 3)
+        movable = move and p.name in RULES and RULES[p.name].on_surface and (part, v) not in taken
+        if movable and 0 < d <= LANDMARK_SNAP.max_move_mm and _move_ok(verts[part], faces[part], v, x):
+            verts[part][v] = x
+            dist[p.name] = 0.0
+        taken.add((part, v))
+        out[p.name] = ModelLandmark(p.name, part, v, tuple(float(c) for c in x), p.confidence, p.source)
+    new_skin = Mesh(verts["skin"], skin.faces, skin.point_arrays, skin.cell_arrays, skin.name)
+    new_skull = {k: Mesh(verts[k], m.faces, m.point_arrays, m.cell_arrays, m.name) for k, m in skull.items()}
+    return new_skin, new_skull, out, dist
+
+
+def _move_ok(v: np.ndarray, f: np.ndarray, i: int, x: np.ndarray) -> bool:
+    adj = f[(f == i).any(axis=1)]
+    before = np.cross(v[adj[:, 1]] - v[adj[:, 0]], v[adj[:, 2]] - v[adj[:, 0]])
+    w = v.copy()
+    w[i] = x
+    after = np.cross(w[adj[:, 1]] - w[adj[:, 0]], w[adj[:, 2]] - w[adj[:, 0]])
+    return bool((np.einsum("ij,ij->i", before, after) > 0).all())
 
 
 @stage(
     name="assemble_model",
-    version="1",
+    version="2",
     params=AssembleParams,
-    consumes={"surfaces": "surfaces", "route": "plan.route"},
-    produces=("head_model",),
+    consumes={
+        "surfaces": "surfaces",
+        "route": "plan.route",
+        "landmarks": "landmarks?",
+        "fit_report": "report.fit?",
+    },
+    produces=("head_model", "report.assembly"),
 )
-def assemble_model(surfaces: dict[str, Mesh], route: dict[str, Any], params: AssembleParams) -> HeadModel:
-    """Put the route's skin and skull surfaces into a HeadModel with its route and accuracy class."""
+def assemble_model(
+    surfaces: dict[str, Mesh],
+    route: dict[str, Any],
+    params: AssembleParams,
+    landmarks: Landmarks | None = None,
+    fit_report: dict[str, Any] | None = None,
+) -> tuple[HeadModel, dict[str, Any]]:
+    """Put skin, skull parts, landmarks, muscles, regions and springs into a HeadModel.
+
+    Returns
+    -------
+    model : the layered model; what could not be built is in ``model.missing``.
+    report : snap distances, muscle checks (bone crossings, anchor distances),
+        spring and region counts.
+    """
     if "skin" not in surfaces:
         raise StageError("assemble_model", None, "the route produced no skin surface")
     skull = {k: m for k, m in surfaces.items() if k in SKULL_PARTS}
     if not skull:
         raise StageError("assemble_model", None, "the route produced no skull surface")
-    missing = ("landmarks", "muscles", "soft_tissue_springs")
-    return HeadModel(
-        skin=surfaces["skin"],
+    skin = surfaces["skin"]
+    report: dict[str, Any] = {}
+    missing: dict[str, str] = {}
+    if landmarks is None:
+        missing = {"landmarks": "the route produced no landmarks", "muscles": "need landmarks"}
+        return (
+            HeadModel(skin, skull, str(route["name"]), str(route["accuracy_class"]), missing=missing),
+            report,
+        )
+    missing.update({f"landmark:{k}": v for k, v in landmarks.missing.items()})
+    frame = model_frame(landmarks, fit_report)
+    scale = Similarity.from_dict(fit_report["global"]).scale if fit_report else 1.0
+    skin, skull, model_lms, snap = snap_landmarks(skin, skull, landmarks, move=params.snap_landmarks)
+    report["landmark_snap_mm"] = snap
+    region, stiffness = skin_regions(skin, landmarks, frame, scale)
+    skin = Mesh(skin.vertices_mm, skin.faces, {**skin.point_arrays, "region": region}, skin.cell_arrays, skin.name)
+    report["regions"] = {n: int((region == i).sum()) for i, n in enumerate(stiffness)}
+    muscles: list[Muscle] = []
+    if params.muscles:
+        muscles, m_missing, checks = attach_muscles(skin, skull, landmarks, frame, scale)
+        missing.update(m_missing)
+        report["muscles"] = checks
+    springs = None
+    if params.springs:
+        springs = soft_tissue_springs(skin, skull, region, stiffness)
+        report["springs"] = {
+            "count": len(springs),
+            "mean_rest_length_mm": round(float(springs.rest_length_mm.mean()), 2),
+        }
+    log.info(
+        "model: %d landmarks, %d muscles, %d springs; missing: %s",
+        len(model_lms),
+        len(muscles),
+        0 if springs is None else len(springs),
+        ", ".join(missing) or "nothing",
+    )
+    model = HeadModel(
+        skin=skin,
         skull=skull,
         route=str(route["name"]),
         accuracy_class=str(route["accuracy_class"]),
+        landmarks=model_lms,
+        muscles=tuple(muscles),
+        springs=springs,
+        regions=stiffness,
+        frame={k: v for k, v in frame.items() if k != "source"},
         missing=missing,
     )
+    report["frame_source"] = frame.get("source", "")
+    return model, report

@@ -11,7 +11,7 @@ contour in that plane — an extreme point along a direction (``Pog``: most
 anterior point of the chin), the deepest point of a profile (``N``: deepest
 point between glabella and nasal bones, PAPER.md §4's curvature idea), the
 point farthest from a chord (``Gn``), the sharpest corner (mouth and eye
-corners), a circle centre (``S``), or the nearest surface point to another
+corners), the centroid of a bowl (``S``), or the nearest surface point to another
 landmark. The same rules run on the phantom's exact surfaces (ground truth)
 and on patient meshes (automatic landmarks), through the small
 :class:`SurfaceQuery` interface; seeds come from the template or the phantom's
@@ -62,7 +62,7 @@ class Rule:
     ``facing``, binned along ``bin_axis``: the bin whose most-facing point lies
     deepest), ``chord`` (farthest from the chord between ``refs`` on the side
     of ``direction``), ``corner`` (sharpest turn of the contour), ``centre``
-    (centre of the circle fitted to the contour in the box), ``nearest``
+    (centroid of the bowl the contour forms in the box, closed by its chord), ``nearest``
     (nearest point of ``part`` to landmark ``refs[0]``), ``ray`` (first surface
     crossing from the seed along ``direction``, within the section plane).
     """
@@ -123,8 +123,8 @@ LANDMARKS: list[Rule] = [
         "S",
         "cranium",
         "centre",
-        (0, -22, 15),
-        half_box=(1, 9, 7),
+        (0, -22, 11),
+        half_box=(1, 7.5, 4.5),  # the fossa between tuberculum and dorsum sellae, below their tops
         on_surface=False,
         description="sella: centre of the hypophyseal fossa (a construction point)",
         isbi=1,
@@ -259,7 +259,7 @@ LANDMARKS: list[Rule] = [
         "Id",
         "mandible",
         "extreme",
-        (0, -78, -56),
+        (0, -79, -60),
         half_box=(1, 6, 5),
         direction=(0, -0.5, 0.866),
         description="infradentale: anterior-superior point of the lower alveolar crest",
@@ -541,12 +541,13 @@ class LocateResult:
 class _Ctx:
     queries: dict[str, SurfaceQuery]
     seeds: Callable[[Rule], np.ndarray]
+    box_scale: np.ndarray = field(default_factory=lambda: np.ones(3))
     found: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def _contours(rule: Rule, ctx: _Ctx) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
     seed = ctx.seeds(rule)
-    hb = np.asarray(rule.half_box, float)
+    hb = np.asarray(rule.half_box, float) * ctx.box_scale
     lo, hi = seed - hb, seed + hb
     ax = _AXIS[rule.plane]
     polys = ctx.queries[rule.part].section(rule.plane, float(seed[ax]), lo, hi)
@@ -605,7 +606,9 @@ def _locate(rule: Rule, ctx: _Ctx) -> LocateResult:
         if best is None:
             return LocateResult(np.full(3, np.nan), False, "no corner in the search box")
     elif rule.kind == "centre":
-        best = _circle_centre(p, _AXIS[rule.plane])
+        best = _bowl_centroid(polys, lo, hi, _AXIS[rule.plane])
+        if best is None:
+            return LocateResult(np.full(3, np.nan), False, "no fossa contour in the search box")
     else:  # pragma: no cover - guarded by Literal
         raise ValueError(rule.kind)
     if rule.on_surface:
@@ -694,16 +697,36 @@ def _sharpest(polys: Sequence[np.ndarray], lo: np.ndarray, hi: np.ndarray, arc_m
     return best
 
 
-def _circle_centre(p: np.ndarray, plane_axis: int) -> np.ndarray:
-    """Least-squares circle through in-plane points (Kasa fit); returns the 3D centre."""
+def _bowl_centroid(polys: Sequence[np.ndarray], lo: np.ndarray, hi: np.ndarray, plane_axis: int) -> np.ndarray | None:
+    """Centroid of the area between a bowl-shaped contour and the chord across its ends.
+
+    The longest run of contour inside the box is closed by the straight line
+    between its ends and the centroid of that polygon is returned (shoelace
+    formula). Straight contour beside the bowl lies on the chord and adds no
+    area, so the result does not depend on how far the box reaches past the
+    rim — unlike a circle fit, which an elliptic bowl and the roof around it
+    pull about by millimetres.
+    """
     axes = [a for a in range(3) if a != plane_axis]
-    u, v = p[:, axes[0]], p[:, axes[1]]
-    A = np.column_stack([u, v, np.ones_like(u)])
-    rhs = u**2 + v**2
-    sol, *_ = np.linalg.lstsq(A, rhs, rcond=None)
+    best, best_len = None, 0
+    for poly in polys:
+        inside = _in_box(poly, lo, hi)
+        edges = np.flatnonzero(np.diff(np.r_[0, inside.astype(np.int8), 0]))
+        for s0, e0 in zip(edges[::2], edges[1::2], strict=True):
+            if e0 - s0 > best_len:
+                best, best_len = poly[s0:e0], e0 - s0
+    if best is None or best_len < 5:
+        return None
+    u, v = best[:, axes[0]], best[:, axes[1]]
+    u2, v2 = np.roll(u, -1), np.roll(v, -1)  # the last point joins the first: the chord
+    cross = u * v2 - u2 * v
+    area = cross.sum() / 2
+    if abs(area) < 1e-6:
+        return None
     c = np.empty(3)
-    c[axes[0]], c[axes[1]] = sol[0] / 2, sol[1] / 2
-    c[plane_axis] = p[:, plane_axis].mean()
+    c[axes[0]] = ((u + u2) * cross).sum() / (6 * area)
+    c[axes[1]] = ((v + v2) * cross).sum() / (6 * area)
+    c[plane_axis] = best[:, plane_axis].mean()
     return c
 
 
@@ -711,12 +734,17 @@ def locate_all(
     queries: dict[str, SurfaceQuery],
     seeds: Callable[[Rule], np.ndarray],
     names: Sequence[str] | None = None,
+    box_scale: Sequence[float] | float = 1.0,
 ) -> dict[str, LocateResult]:
     """Place landmarks (all, or ``names``) on the given part surfaces.
 
     Rules that refer to other landmarks run after them (the table is ordered so).
+    ``box_scale`` (per axis x, y, z) scales the search boxes with the head, as
+    the seeds are: the boxes are sized for the generic head, and a rule whose
+    box reaches a different part of a larger head's contour is a different
+    rule (a 10 % larger head with the generic boxes moves the sella ~1 mm).
     """
-    ctx = _Ctx(queries, seeds)
+    ctx = _Ctx(queries, seeds, np.broadcast_to(np.asarray(box_scale, float), (3,)).copy())
     out: dict[str, LocateResult] = {}
     for rule in LANDMARKS:
         if names is not None and rule.name not in names and not any(rule.name in RULES[n].refs for n in names):

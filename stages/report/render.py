@@ -10,13 +10,16 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+from pydantic import Field
 
-from pipeline.data import Mesh
+from pipeline.data import HeadModel, Mesh
+from pipeline.stage import Params, stage
 from pipeline.toolkit_logs import vtk_errors_raise
 
-__all__ = ["VIEWS", "Layer", "render_meshes"]
+__all__ = ["VIEWS", "Layer", "muscle_lines", "render_meshes", "render_model"]
 
 # camera direction (from the focal point toward the camera) and view-up, head frame
 VIEWS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
@@ -66,8 +69,15 @@ def render_meshes(
     points_mm: np.ndarray | None = None,
     point_radius_mm: float = 1.5,
     point_color: tuple[float, float, float] = (0.85, 0.1, 0.1),
+    lines: Sequence[np.ndarray] = (),
+    line_radius_mm: float = 0.8,
+    line_color: tuple[float, float, float] = (0.8, 0.15, 0.15),
 ) -> Path:
-    """Render meshes (and optional marker spheres at ``points_mm`` (K, 3)) to a PNG from a named view."""
+    """Render meshes to a PNG from a named view.
+
+    Optional marker spheres at ``points_mm`` (K, 3) and tubes along polylines
+    ``lines`` (each (K, 3), e.g. muscles).
+    """
     _setup_offscreen()
     import vtkmodules.vtkRenderingOpenGL2  # noqa: F401  (registers the OpenGL backend)
     from vtkmodules.vtkFiltersCore import vtkPolyDataNormals
@@ -125,6 +135,30 @@ def render_meshes(
             a.SetMapper(m)
             a.GetProperty().SetColor(*point_color)
             ren.AddActor(a)
+    if lines:
+        from vtkmodules.vtkCommonCore import vtkPoints
+        from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkPolyData
+        from vtkmodules.vtkFiltersCore import vtkTubeFilter
+
+        pts, cells = vtkPoints(), vtkCellArray()
+        for poly in lines:
+            poly = np.asarray(poly, float).reshape(-1, 3)
+            cells.InsertNextCell(len(poly))
+            for p in poly:
+                cells.InsertCellPoint(pts.InsertNextPoint(*p))
+        pd = vtkPolyData()
+        pd.SetPoints(pts)
+        pd.SetLines(cells)
+        tube = vtkTubeFilter()
+        tube.SetInputData(pd)
+        tube.SetRadius(line_radius_mm)
+        tube.SetNumberOfSides(10)
+        m = vtkPolyDataMapper()
+        m.SetInputConnection(tube.GetOutputPort())
+        a = vtkActor()
+        a.SetMapper(m)
+        a.GetProperty().SetColor(*line_color)
+        ren.AddActor(a)
     if not bounds:
         raise ValueError("nothing to render: every mesh is empty")
     lo = np.min([b[0] for b in bounds], axis=0)
@@ -154,3 +188,58 @@ def render_meshes(
         writer.Write()
     win.Finalize()
     return out
+
+
+class RenderParams(Params):
+    """Which model renders to write to ``renders/``."""
+
+    enabled: bool = Field(True, description="Write renders/model.png and renders/landmarks.png.")
+    size_px: int = Field(900, ge=200, le=4000, description="Width and height of each render.")
+
+
+def muscle_lines(model: HeadModel) -> list[np.ndarray]:
+    """Each muscle as a polyline (K, 3): origin -> insertion centroids, or its closed ring."""
+    meshes = {"skin": model.skin, **model.skull}
+    out = []
+    for m in model.muscles:
+        skin = model.skin.vertices_mm
+        if m.kind == "sphincter":
+            ring = skin[list(m.insertion_vertices)]
+            out.append(np.vstack([ring, ring[:1]]))
+        else:
+            o = meshes[m.origin_part].vertices_mm[list(m.origin_vertices)].mean(axis=0)
+            out.append(np.vstack([o, skin[list(m.insertion_vertices)].mean(axis=0)]))
+    return out
+
+
+@stage(
+    name="render_model",
+    version="1",
+    params=RenderParams,
+    consumes={"model": "head_model"},
+    produces=("written.renders",),
+    sink=True,
+)
+def render_model(model: HeadModel, params: RenderParams, out_dir: Path) -> dict[str, Any]:
+    """``renders/model.png``: translucent skin over the skull parts with the muscles drawn (the paper's
+    Fig. 1(d)); ``renders/landmarks.png``: the skull and skin with every landmark, front and side."""
+    if not params.enabled:
+        return {"files": []}
+    rdir = out_dir / "renders"
+    size = (params.size_px, params.size_px)
+    skull = [Layer(m) for m in model.skull.values()]
+    files = []
+    render_meshes(
+        [*skull, Layer(model.skin, opacity=0.35)], rdir / "model.png", view="oblique", size=size,
+        lines=muscle_lines(model),
+    )  # fmt: skip
+    files.append("renders/model.png")
+    if model.landmarks:
+        pts = np.array([v.position_mm for v in model.landmarks.values()])
+        for view in ("front", "left"):
+            render_meshes(
+                [*skull, Layer(model.skin, opacity=0.25)], rdir / f"landmarks_{view}.png", view=view, size=size,
+                points_mm=pts, point_radius_mm=1.8,
+            )  # fmt: skip
+            files.append(f"renders/landmarks_{view}.png")
+    return {"files": files}

@@ -10,7 +10,9 @@ DICOM, then, each in a fresh subprocess so that wall time and peak memory are
 its own:
 
 * **ours**: ``read_dicom -> segment_ct -> extract_surfaces -> smooth_surfaces ->
-  decimate`` (DICOM folder to decimated skin and every skull part);
+  decimate`` (DICOM folder to decimated skin and every skull part); then, timed
+  apart, the layered model on top (``fit_template``, ``locate_landmarks``,
+  landmark-adaptive ``decimate``, ``assemble_model``: issue 5's ≤ 15 s);
 * **reference**, as 3D Slicer's Segment Editor exports segmentations: bone and
   skin thresholds, keep largest island, vtkDiscreteFlyingEdges3D on the label
   map, 20 windowed-sinc iterations (pass band 0.01 = smoothing factor 0.5),
@@ -84,10 +86,20 @@ t = time.perf_counter(); dec, rep = decimate(sm); times["decimate"] = time.perf_
 wall = sum(times.values())
 for k, m in dec.items():
     write_mesh(m, f"{sys.argv[2]}/ours_{k}.vtp")
+# issue 5: the layered model on top (fit, landmarks, landmark-adaptive decimation, assembly)
+from stages.model.fit import fit_template, locate_landmarks
+from stages.model.assemble import assemble_model
+model_s = {}
+t = time.perf_counter(); fit, frep = fit_template(sm, labels=lab); model_s["fit_template"] = time.perf_counter() - t
+t = time.perf_counter(); lms = locate_landmarks(sm, fit, frep, labels=lab); model_s["locate_landmarks"] = time.perf_counter() - t
+t = time.perf_counter(); dec2, _ = decimate(sm, landmarks=lms); model_s["decimate_landmarks"] = time.perf_counter() - t
+t = time.perf_counter(); model, arep = assemble_model(dec2, {"name": "ct", "accuracy_class": "high"}, landmarks=lms, fit_report=frep); model_s["assemble_model"] = time.perf_counter() - t
+model_added = model_s["fit_template"] + model_s["locate_landmarks"] + model_s["assemble_model"] + max(0.0, model_s["decimate_landmarks"] - times["decimate"])
+model_info = {"stages_s": model_s, "added_s": model_added, "landmarks": len(lms.points), "missing": sorted(lms.missing), "muscles": len(model.muscles), "springs": len(model.springs) if model.springs else 0}
 faces = {k: m.n_faces for k, m in dec.items()}
 raw_faces = {k: m.n_faces for k, m in raw.items()}
 peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-print(json.dumps({"wall_s": wall, "import_s": t_import, "stages_s": times, "faces": faces, "raw_faces": raw_faces, "peak_mib": peak}))
+print(json.dumps({"wall_s": wall, "import_s": t_import, "stages_s": times, "faces": faces, "raw_faces": raw_faces, "peak_mib": peak, "model": model_info}))
 """
 
 REFERENCE = r"""
@@ -204,6 +216,13 @@ def main() -> int:
     )
     for k, v in ours["stages_s"].items():
         print(f"  {k:18s} {v:6.2f} s")
+    mi = ours["model"]
+    print(f"layered model (issue 5): adds {mi['added_s']:.1f} s to the CT route (target <= 15 s)")
+    for k, v in mi["stages_s"].items():
+        print(f"  {k:18s} {v:6.2f} s")
+    print(
+        f"  {mi['landmarks']} landmarks (missing: {mi['missing'] or 'none'}), {mi['muscles']} muscles, {mi['springs']} springs"
+    )
     ours_err = errors({k: out / f"ours_{k}.vtp" for k in ours["faces"]}, voxel)
     result = {"ours": ours, "ours_error": ours_err}
     if not args.skip_reference:
@@ -230,6 +249,7 @@ def main() -> int:
             "skin error <= reference": ours_err["skin"]["mean_vox"] <= result["reference_error"]["skin"]["mean_vox"],
             "skull error <= reference": ours_skull <= result["reference_error"]["skull"]["mean_vox"],
             "ours closed manifold": all(e["closed"] and e["manifold"] for e in ours_err.values()),
+            "model adds <= 15 s": ours["model"]["added_s"] <= 15,
         }
         for k, ok in checks.items():
             print(f"  {'PASS' if ok else 'FAIL'}  {k}")

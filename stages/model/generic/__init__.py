@@ -1,0 +1,162 @@
+"""The generic head model: skin and skull-part meshes with landmarks as vertex indices.
+
+Built from the bundled ``normal`` phantom by our own CT route, as the paper
+built its generic model from a CT (PAPER.md §2), at modest face counts so
+that fitting is fast. Rebuild with ``python -m stages.model.generic`` after
+changing the CT route, the phantom or the landmark rules; a test checks that
+the package data matches the rules' vocabulary.
+
+The generic frame is the phantom's: LPS millimetres with the head frame's
+axes (x to the patient's left, y posterior, z superior), origin between the
+porions. The landmark rules' seeds (``stages/model/landmarks.py``) are
+positions in this frame.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.data import InputPath, Landmark, Landmarks, Mesh
+
+__all__ = ["GENERIC_DIR", "GenericModel", "build_generic", "load_generic"]
+
+log = logging.getLogger("headmodel.stages.model.generic")
+
+GENERIC_DIR = Path(__file__).parent
+GENERIC_FORMAT_VERSION = 1
+# faces per surface of the template: enough for 1 mm landmark accuracy after the
+# fit (mean edge ~3 mm on the skin), few enough to fit in seconds
+TEMPLATE_FACES = {
+    "skin": 16000,
+    "cranium": 16000,
+    "maxilla": 5000,
+    "mandible": 8000,
+    "teeth_upper": 2500,
+    "teeth_lower": 2500,
+}
+
+
+@dataclass(frozen=True, eq=False)
+class GenericModel:
+    """The template: surfaces by name (``skin`` and skull parts) and landmarks (generic frame, mm).
+
+    ``landmark_vertices``: landmark name -> (surface name, nearest vertex index);
+    ``landmark_faces``: landmark name -> (surface name, face index, barycentric
+    coordinates), the exact position on the template, which moves with the fit.
+    """
+
+    surfaces: dict[str, Mesh]
+    landmarks: Landmarks
+    landmark_vertices: dict[str, tuple[str, int]]
+    landmark_faces: dict[str, tuple[str, int, tuple[float, float, float]]]
+    source: dict
+
+    def landmark_positions(self, surfaces: dict[str, Mesh]) -> dict[str, np.ndarray]:
+        """Landmark positions (mm) on deformed copies of the template surfaces (same faces)."""
+        from stages.model.register import warp_points
+
+        out = {}
+        for name, (mesh, face, bary) in self.landmark_faces.items():
+            if mesh not in surfaces:
+                continue
+            m = surfaces[mesh]
+            if face >= 0:
+                out[name] = np.asarray(bary) @ m.vertices_mm[m.faces[face]]
+            else:
+                p = np.asarray(self.landmarks[name].position_mm)
+                out[name] = warp_points(p, self.surfaces[mesh].vertices_mm, m.vertices_mm)[0]
+        return out
+
+
+def load_generic(folder: Path | None = None) -> GenericModel:
+    """Read the generic model (the package's, or one rebuilt into ``folder``)."""
+    return _load(str(folder or GENERIC_DIR))
+
+
+@lru_cache(maxsize=2)
+def _load(folder: str) -> GenericModel:
+    from stages.io.meshes import read_mesh
+
+    d = Path(folder)
+    index = json.loads((d / "generic.json").read_text())
+    surfaces = {name: read_mesh(d / f).with_name(name) for name, f in index["surfaces"].items()}
+    lms = Landmarks(tuple(Landmark(p["name"], tuple(p["position_mm"]), p["mesh"], 1.0) for p in index["landmarks"]))
+    lv = {p["name"]: (p["mesh"], int(p["vertex"])) for p in index["landmarks"]}
+    lf = {p["name"]: (p["mesh"], int(p["face"]), tuple(p["barycentric"])) for p in index["landmarks"]}
+    return GenericModel(surfaces, lms, lv, lf, index["source"])
+
+
+def build_generic(out_dir: Path = GENERIC_DIR) -> GenericModel:
+    """Run the CT route on the bundled phantom and write the template into ``out_dir``."""
+    from pipeline.stage import load_stages
+    from stages.ct.decimate import decimate
+    from stages.ct.segment import segment_ct
+    from stages.ct.surface import extract_surfaces, smooth_surfaces
+    from stages.io.dicom import read_dicom
+    from stages.io.landmark_files import read_landmarks
+    from stages.io.meshes import write_mesh
+    from stages.mesh.query import closest_on_mesh
+    from stages.model.landmarks import LANDMARKS
+
+    load_stages()
+    root = Path(__file__).resolve().parents[3]
+    vol = read_dicom(InputPath(root / "sample_volumes" / "normal" / "ct", "ct"))
+    labels = segment_ct(vol)
+    smooth = smooth_surfaces(extract_surfaces(vol, labels))
+    surfaces, _ = decimate(smooth, target_faces=16000, surface_target_faces=TEMPLATE_FACES, adaptive="curvature")
+    truth = read_landmarks(root / "sample_volumes" / "normal" / "truth" / "landmarks.csv")
+    part_of = {r.name: r.part for r in LANDMARKS}
+    lacking = sorted(set(part_of) - set(truth.names()))
+    if lacking:
+        raise RuntimeError(f"the bundled phantom's truth lacks landmarks {lacking}: regenerate it")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    index_surfaces = {}
+    for name, m in surfaces.items():
+        f = f"{name}.vtp"
+        write_mesh(m, out_dir / f)
+        index_surfaces[name] = f
+    lm_rows = []
+    on_surface = {r.name: r.on_surface for r in LANDMARKS}
+    for p in truth.points:
+        mesh = surfaces[part_of[p.name]]
+        face, bary, pos = closest_on_mesh(mesh, np.array(p.position_mm))
+        if not on_surface[p.name]:
+            # a construction point (sella): kept where it is, carried by the fit's deformation field
+            face, bary, pos = -1, np.zeros(3), np.array(p.position_mm)
+        v = int(mesh.faces[face][np.argmax(bary)])
+        lm_rows.append(
+            {
+                "name": p.name,
+                "mesh": part_of[p.name],
+                "vertex": v,
+                "face": int(face),
+                "barycentric": [round(float(x), 6) for x in bary],
+                "position_mm": [round(float(x), 4) for x in pos],
+                "truth_distance_mm": round(float(np.linalg.norm(pos - np.array(p.position_mm))), 4),
+            }
+        )
+    index = {
+        "format": "headmodel-generic",
+        "format_version": GENERIC_FORMAT_VERSION,
+        "frame": "generic (phantom head frame, LPS axes, mm)",
+        "surfaces": index_surfaces,
+        "landmarks": lm_rows,
+        "source": {
+            "phantom": "sample_volumes/normal (bundled)",
+            "built_by": "stages.model.generic.build_generic: read_dicom, segment_ct, extract_surfaces, "
+            "smooth_surfaces, decimate (curvature-adaptive); landmarks: the phantom's ground truth "
+            "(sample_volumes/normal/truth) projected onto these meshes (the paper's generic model was "
+            "annotated by hand; ours by its exact definition)",
+            "faces": {k: m.n_faces for k, m in surfaces.items()},
+        },
+    }
+    (out_dir / "generic.json").write_text(json.dumps(index, indent=1))
+    _load.cache_clear()
+    log.info("generic model written to %s", out_dir)
+    return load_generic(out_dir)

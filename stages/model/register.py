@@ -1,0 +1,439 @@
+"""Fitting the generic model to a patient's surfaces: similarity, then a regularised non-rigid fit.
+
+1. **Similarity** (scale, rotation, translation) of the whole template — skin
+   and every skull part, each matched to the same part of the patient — by a
+   trimmed, symmetric ICP (point-to-plane targets, pairs whose normals
+   disagree or whose distance is an outlier are dropped, so a field of view
+   that misses the vault or the chin does not pull the fit). Several starting
+   orientations (head tilts on the head-rest of up to ±30°) are tried and the
+   best kept: robust to pose, scale and field of view. LPS is a patient frame,
+   so prone and feet-first scans need no extra start.
+2. **Per part**, a similarity refinement (the mandible of a prognathic
+   patient sits forward of the template's).
+3. **Non-rigid**: a regularised non-rigid ICP (membrane energy on the
+   displacement field, stiff to soft, see :func:`_nonrigid`), which keeps
+   neighbouring vertices moving together (it cannot fold at the stiffness
+   schedule used here; the fitted meshes are checked for flipped faces and
+   the count is reported).
+
+Everything is expressed as vertex positions of the template's meshes in the
+patient frame (LPS mm); :func:`warp_points` carries any other point of the
+generic frame (a landmark rule's seed) along by the displacement of the
+template vertices around it.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from pipeline.data import Mesh
+from stages.mesh.geometry import face_normals, grid_subsample, vertex_normals
+from stages.tolerances import FIT
+
+__all__ = ["FitResult", "Similarity", "fit_template", "similarity_icp", "warp_points"]
+
+log = logging.getLogger("headmodel.stages.model.register")
+
+
+@dataclass(frozen=True)
+class Similarity:
+    """p -> scale · R p + t (mm); R (3, 3) a rotation."""
+
+    scale: float
+    rotation: np.ndarray
+    translation_mm: np.ndarray
+
+    @staticmethod
+    def identity() -> Similarity:
+        return Similarity(1.0, np.eye(3), np.zeros(3))
+
+    def apply(self, p: np.ndarray) -> np.ndarray:
+        return self.scale * np.asarray(p, float) @ self.rotation.T + self.translation_mm
+
+    def inverse(self) -> Similarity:
+        Ri = self.rotation.T
+        return Similarity(1.0 / self.scale, Ri, -(Ri @ self.translation_mm) / self.scale)
+
+    def then(self, other: Similarity) -> Similarity:
+        """``other ∘ self``: first this, then ``other``."""
+        return Similarity(
+            self.scale * other.scale,
+            other.rotation @ self.rotation,
+            other.scale * other.rotation @ self.translation_mm + other.translation_mm,
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "scale": float(self.scale),
+            "rotation": np.asarray(self.rotation).round(8).tolist(),
+            "translation_mm": np.asarray(self.translation_mm).round(5).tolist(),
+            "rotation_deg_xyz": Rotation.from_matrix(self.rotation).as_euler("xyz", degrees=True).round(3).tolist(),
+        }
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> Similarity:
+        return Similarity(float(d["scale"]), np.array(d["rotation"]), np.array(d["translation_mm"]))
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray, w: np.ndarray | None = None, scale: bool = True) -> Similarity:
+    """Least-squares similarity mapping ``src`` (N, 3) onto ``dst`` (N, 3) (Umeyama 1991), weighted."""
+    w = np.ones(len(src)) if w is None else np.asarray(w, float)
+    w = w / w.sum()
+    mu_s, mu_d = w @ src, w @ dst
+    xs, xd = src - mu_s, dst - mu_d
+    cov = (xd * w[:, None]).T @ xs
+    U, S, Vt = np.linalg.svd(cov)
+    D = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        D[2, 2] = -1
+    R = U @ D @ Vt
+    var_s = float(w @ (xs**2).sum(axis=1))
+    s = float(np.trace(np.diag(S) @ D) / var_s) if scale else 1.0
+    return Similarity(s, R, mu_d - s * R @ mu_s)
+
+
+@dataclass
+class _Target:
+    """A patient surface ready for closest-point queries: sampled points, normals and their tree."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    tree: cKDTree
+    fov: tuple[np.ndarray, np.ndarray] | None = None
+
+    @staticmethod
+    def of(mesh: Mesh, cell_mm: float, fov: tuple[np.ndarray, np.ndarray] | None = None) -> _Target:
+        """Samples of a patient surface; with a field of view (LPS box), the caps that close the
+        surface where the scan cuts it are left out (they are not anatomy)."""
+        n = vertex_normals(mesh)
+        idx = grid_subsample(mesh.vertices_mm, cell_mm)
+        p = mesh.vertices_mm[idx]
+        if fov is not None:
+            lo, hi = fov
+            m = FIT.fov_cap_mm
+            keep = np.all((p > lo + m) & (p < hi - m), axis=1)
+            p, idx = p[keep], idx[keep]
+        return _Target(p, n[idx], cKDTree(p), fov)
+
+    def sees(self, x: np.ndarray) -> np.ndarray:
+        """Which points (N, 3) lie inside the field of view (all, without one)."""
+        if self.fov is None:
+            return np.ones(len(x), bool)
+        lo, hi = self.fov
+        m = FIT.fov_cap_mm
+        return np.all((x > lo + m) & (x < hi - m), axis=1)
+
+
+def _pairs(
+    src: np.ndarray, src_n: np.ndarray, tgt: _Target, max_mm: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Trimmed point-to-plane pairs from ``src`` to ``tgt``: (source index, target point, distance)."""
+    d, j = tgt.tree.query(src, distance_upper_bound=max_mm, workers=FIT.workers)
+    # template points outside the scan's field of view have no partner (the membrane carries them)
+    ok = np.isfinite(d) & tgt.sees(src)
+    i = np.nonzero(ok)[0]
+    j = j[ok]
+    agree = np.einsum("ij,ij->i", src_n[i], tgt.normals[j]) > FIT.normal_agreement
+    i, j = i[agree], j[agree]
+    # the target on the patient's tangent plane (point-to-plane), so sparse samples do not bias
+    q, n = tgt.points[j], tgt.normals[j]
+    x = src[i]
+    y = x - np.einsum("ij,ij->i", x - q, n)[:, None] * n
+    dist = np.linalg.norm(y - x, axis=1)
+    if len(dist) > 10:
+        keep = dist <= max(FIT.trim_factor * np.median(dist), FIT.trim_floor_mm)
+        i, y, dist = i[keep], y[keep], dist[keep]
+    return i, y, dist
+
+
+def similarity_icp(
+    template: dict[str, Mesh],
+    targets: dict[str, _Target],
+    init: Similarity,
+    iterations: int = 30,
+    max_mm: float = 20.0,
+    scale: bool = True,
+    sample_mm: float | None = None,
+) -> tuple[Similarity, float, float]:
+    """Trimmed symmetric ICP of the template parts onto the patient parts (same names).
+
+    Returns the similarity (template -> patient), the mean pair distance (mm)
+    and the fraction of template samples that found a partner.
+    """
+    srcs = {}
+    for k, m in template.items():
+        if k not in targets:
+            continue
+        idx = grid_subsample(m.vertices_mm, sample_mm or FIT.icp_sample_mm)
+        srcs[k] = (m.vertices_mm[idx], vertex_normals(m)[idx])
+    T = init
+    mean_d, frac = np.inf, 0.0
+    for it in range(iterations):
+        A, B = [], []
+        n_src = n_pair = 0
+        dists = []
+        for k, (p, n) in srcs.items():
+            x = T.apply(p)
+            xn = n @ T.rotation.T
+            i, y, d = _pairs(x, xn, targets[k], max_mm)
+            A.append(p[i])
+            B.append(y)
+            dists.append(d)
+            n_src += len(p)
+            n_pair += len(i)
+            # backward pairs: patient samples to the template (keeps the fit from shrinking into part)
+            tgt = targets[k]
+            back = _Target(x, xn, cKDTree(x))
+            sub = np.arange(0, len(tgt.points), max(1, len(tgt.points) // len(p)))
+            jb, _, db = _pairs(tgt.points[sub], tgt.normals[sub], back, max_mm)
+            # the template point nearest each patient sample should move onto it
+            _, ib = back.tree.query(tgt.points[sub][jb])
+            A.append(p[ib])
+            B.append(tgt.points[sub][jb])
+            dists.append(db)
+        a, b = np.vstack(A), np.vstack(B)
+        if len(a) < 20:
+            break
+        new = umeyama(a, b, scale=scale)
+        d_all = np.concatenate(dists)
+        mean_d, frac = float(d_all.mean()), n_pair / max(n_src, 1)
+        step = np.abs(new.scale - T.scale) + np.linalg.norm(new.translation_mm - T.translation_mm)
+        T = new
+        if it > 3 and step < FIT.icp_converged_mm:
+            break
+        max_mm = max(FIT.icp_min_reach_mm, min(max_mm, 4.0 * mean_d + 2.0))
+    return T, mean_d, frac
+
+
+def _initial_guesses(template: dict[str, Mesh], patient: dict[str, Mesh]) -> list[Similarity]:
+    """Centroid-aligned starts with head tilts about x (nodding) and z (turning) and y (rolling)."""
+    common = [k for k in template if k in patient]
+    tp = np.vstack([template[k].vertices_mm for k in common])
+    pp = np.vstack([patient[k].vertices_mm for k in common])
+    # scale from the skin's extent across (x) and front-back (y): the height varies with the field of view
+    ts = np.ptp(template.get("skin", template[common[0]]).vertices_mm[:, :2], axis=0).mean()
+    ps = np.ptp(patient.get("skin", patient[common[0]]).vertices_mm[:, :2], axis=0).mean()
+    s = float(ps / ts)
+    out = []
+    for axis, angles in (("x", (0, -25, 25)), ("z", (-20, 20))):
+        for a in angles:
+            if axis != "x" and a == 0:
+                continue
+            R = Rotation.from_euler(axis, a, degrees=True).as_matrix()
+            # centroids: the patient's x and y are robust; the height depends on the field of view, so
+            # the face's height (teeth) is used when both have teeth
+            ct, cp = tp.mean(axis=0), pp.mean(axis=0)
+            if "teeth_upper" in template and "teeth_upper" in patient:
+                ct = template["teeth_upper"].vertices_mm.mean(axis=0)
+                cp = patient["teeth_upper"].vertices_mm.mean(axis=0)
+            out.append(Similarity(s, R, cp - s * R @ ct))
+    return out
+
+
+def warp_points(p: np.ndarray, rest: np.ndarray, moved: np.ndarray, sigma_mm: float = 6.0, k: int = 16) -> np.ndarray:
+    """Carry points (N, 3) of the template frame along with template vertices ``rest`` -> ``moved``.
+
+    Each point takes the Gaussian-weighted mean displacement of its ``k``
+    nearest template vertices (σ = ``sigma_mm``, never less than the nearest
+    distance), i.e. the fit's deformation field read off at that point.
+    """
+    p = np.asarray(p, float).reshape(-1, 3)
+    tree = cKDTree(rest)
+    d, j = tree.query(p, k=min(k, len(rest)))
+    s = np.maximum(sigma_mm, d[:, :1])
+    w = np.exp(-0.5 * (d / s) ** 2)
+    w /= w.sum(axis=1, keepdims=True)
+    disp = moved - rest
+    return p + np.einsum("nk,nkd->nd", w, disp[j])
+
+
+@dataclass(frozen=True, eq=False)
+class FitResult:
+    """The template fitted to a patient.
+
+    global_similarity : generic frame -> patient LPS; surfaces : the template's
+    meshes moved onto the patient (same faces as the generic); similar : the
+    template's meshes after the similarity stages only (global and per part);
+    report : residual distances (mm) per surface, flipped faces, timings.
+    """
+
+    global_similarity: Similarity
+    part_similarity: dict[str, Similarity]
+    surfaces: dict[str, Mesh]
+    similar: dict[str, Mesh]
+    report: dict[str, Any]
+
+
+def _flipped(rest: Mesh, moved: Mesh) -> int:
+    """Faces whose normal turned by more than 90° (folds); degenerate faces do not count."""
+    a, b = face_normals(rest), face_normals(moved)
+    size = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
+    return int(((np.einsum("ij,ij->i", a, b) < 0) & (size > 1e-12)).sum())
+
+
+def _edge_laplacian(faces: np.ndarray, n: int) -> sp.csr_matrix:
+    """Graph Laplacian (N, N) of the mesh's edges, each edge once: Σ_edges |u_i - u_j|² = uᵀ L u."""
+    e = np.vstack([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    e = np.unique(np.sort(e, axis=1), axis=0)
+    A = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    A = (A + A.T).tocsr()
+    return (sp.diags(np.asarray(A.sum(axis=1)).ravel()) - A).tocsr()
+
+
+def stiffness_schedule(voxel_mm: float) -> list[float]:
+    """The membrane stiffnesses of the non-rigid fit for a scan of this (largest) voxel size.
+
+    A coarse scan is trusted less in detail: no round is softer than
+    ``FIT.stiffness_schedule[-1] × (voxel / FIT.reference_voxel_mm)²`` (the
+    membrane's length scale grows with the voxel), so 5 mm slices keep the
+    template's shape where they cannot show it.
+    """
+    floor = FIT.stiffness_schedule[-1] * max(1.0, voxel_mm / FIT.reference_voxel_mm) ** 2
+    out: list[float] = []
+    for a in FIT.stiffness_schedule:
+        a = max(a, floor)
+        if not out or a < out[-1]:
+            out.append(a)
+    return out
+
+
+def _nonrigid(src: Mesh, tgt: _Target, voxel_mm: float = 2.0) -> np.ndarray:
+    """Regularised non-rigid ICP of ``src`` onto the patient surface; returns the moved vertices (N, 3).
+
+    Each round pairs template vertices with the patient surface (point-to-plane,
+    trimmed, normals agreeing) and patient samples with the template, then
+    solves for the displacement field U that minimises
+    ``Σ w_i |x_i + u_i - y_i|² + α Σ_edges |u_i - u_j|²`` — a sparse (N × N)
+    SPD system per round — with α decreasing from stiff to soft
+    (``FIT.stiffness_schedule``, × mean edge length² so it does not depend on
+    the template's resolution). The membrane term keeps neighbours moving
+    together, so the surface cannot fold at these stiffnesses (flipped faces
+    are counted in the report).
+
+    Why not ``trimesh.registration.nricp_amberg``: it solves a 4N × 4N system
+    per iteration, 1.1 s for our 8 k-vertex skin on this machine (40 s for a
+    head); this 3 × N × N formulation takes ~0.05 s.
+    """
+    x0 = src.vertices_mm
+    n = len(x0)
+    L = _edge_laplacian(src.faces, n)
+    edge = np.linalg.norm(x0[src.faces[:, 0]] - x0[src.faces[:, 1]], axis=1).mean()
+    u = np.zeros_like(x0)
+    reach = FIT.nricp_reach_mm
+    for alpha in stiffness_schedule(voxel_mm):
+        a = alpha * FIT.stiffness_scale / max(edge**2, 1e-9) * 1.0
+        for _ in range(FIT.nricp_iterations):
+            x = x0 + u
+            xn = vertex_normals(Mesh(x, src.faces))
+            i, y, _ = _pairs(x, xn, tgt, reach)
+            w = np.zeros(n)
+            rhs = np.zeros_like(x0)
+            w[i] += 1.0
+            rhs[i] += y - x0[i]
+            # backward: each patient sample pulls its nearest template vertex (covers what the
+            # forward pairs miss: a template too small, a chin the template lacks)
+            back = cKDTree(x)
+            db, ib = back.query(tgt.points, distance_upper_bound=reach, workers=FIT.workers)
+            ok = np.isfinite(db)
+            ib, q = ib[ok], tgt.points[ok]
+            if len(ib):
+                agree = np.einsum("ij,ij->i", xn[ib], tgt.normals[ok]) > FIT.normal_agreement
+                ib, q = ib[agree], q[agree]
+                dist = np.linalg.norm(q - x[ib], axis=1)
+                keep = (
+                    dist <= max(FIT.trim_factor * np.median(dist), FIT.trim_floor_mm) if len(dist) > 10 else dist >= 0
+                )
+                ib, q = ib[keep], q[keep]
+                cnt = np.bincount(ib, minlength=n).astype(float)
+                dq = q - x0[ib]
+                acc = np.column_stack([np.bincount(ib, weights=dq[:, k], minlength=n) for k in range(3)])
+                has = cnt > 0
+                # a vertex's backward target is the mean of its samples, weighted like one pair
+                w[has] += FIT.backward_weight
+                rhs[has] += FIT.backward_weight * acc[has] / cnt[has, None]
+            A = (sp.diags(w) + a * L).tocsc()
+            solve = spla.factorized(A)
+            u_new = np.column_stack([solve(rhs[:, k]) for k in range(3)])
+            step = float(np.abs(u_new - u).max())
+            u = u_new
+            if step < 0.02:
+                break
+        reach = max(FIT.icp_min_reach_mm / 2, reach * 0.75)
+    return x0 + u
+
+
+def _plane_distance(x: np.ndarray, tgt: _Target) -> np.ndarray:
+    """Point-to-plane distance (mm) of points to the nearest patient sample's tangent plane."""
+    _, j = tgt.tree.query(x)
+    return np.abs(np.einsum("ij,ij->i", x - tgt.points[j], tgt.normals[j]))
+
+
+def fit_template(
+    template: dict[str, Mesh],
+    patient: dict[str, Mesh],
+    fov: tuple[np.ndarray, np.ndarray] | None = None,
+    voxel_mm: float = 2.0,
+) -> FitResult:
+    """Fit the template's surfaces (generic frame) to the patient's (same names, LPS mm).
+
+    ``fov``: the scan's field of view as an LPS box (lo, hi), when it cuts the head;
+    ``voxel_mm``: the scan's largest voxel size, which sets how soft the fit may get.
+    """
+    import time
+
+    t0 = time.perf_counter()
+    targets = {k: _Target.of(patient[k], FIT.target_sample_mm, fov) for k in template if k in patient}
+    if "skin" not in targets:
+        raise ValueError("the patient has no skin surface to fit the template to")
+    # 1. global similarity, several starts
+    best = None
+    coarse = {k: m for k, m in template.items() if k in ("skin", "cranium", "maxilla", "mandible")}
+    for g in _initial_guesses(template, patient):
+        T, d, frac = similarity_icp(coarse, targets, g, iterations=8, sample_mm=FIT.icp_coarse_sample_mm)
+        score = d / max(frac, 1e-3)
+        if best is None or score < best[0]:
+            best = (score, T, d, frac)
+    assert best is not None
+    T, d, frac = similarity_icp(template, targets, best[1], iterations=25)
+    report: dict[str, Any] = {
+        "global": {**T.to_dict(), "mean_distance_mm": round(d, 3), "matched_fraction": round(frac, 3)}
+    }
+    t1 = time.perf_counter()
+    # 2. per part, in the patient frame
+    part_sim, similar, fitted = {}, {}, {}
+    per_part: dict[str, Any] = {}
+    for k, m in template.items():
+        if k not in targets:
+            continue
+        Tk, dk, fk = similarity_icp({k: m}, {k: targets[k]}, T, iterations=15, max_mm=8.0)
+        # a part with too little overlap (cut by the field of view) keeps the global pose
+        if fk < FIT.min_part_overlap:
+            Tk, dk = T, d
+        part_sim[k] = Tk
+        moved = Mesh(Tk.apply(m.vertices_mm), m.faces, name=k)
+        similar[k] = moved
+        v = _nonrigid(moved, targets[k], voxel_mm)
+        fitted[k] = Mesh(v, m.faces, name=k)
+        seen = targets[k].sees(v)  # residuals where the scan has surface, not over the cut-off rest
+        dist = _plane_distance(v[seen], targets[k]) if seen.any() else np.zeros(1)
+        per_part[k] = {
+            "similarity": Tk.to_dict(),
+            "similarity_mean_distance_mm": round(float(dk), 3),
+            "matched_fraction": round(float(fk), 3),
+            "residual_mean_mm": round(float(np.mean(dist)), 3),
+            "residual_p95_mm": round(float(np.percentile(dist, 95)), 3),
+            "flipped_faces": _flipped(moved, fitted[k]),
+        }
+    report["parts"] = per_part
+    report["stiffness_schedule"] = stiffness_schedule(voxel_mm)
+    report["voxel_mm"] = voxel_mm
+    report["time_s"] = {"similarity": round(t1 - t0, 2), "parts_nonrigid": round(time.perf_counter() - t1, 2)}
+    return FitResult(T, part_sim, fitted, similar, report)

@@ -1,0 +1,204 @@
+"""The layered head model from CT (issue 5): generic model, fit, landmarks, muscles, springs, round trip.
+
+Landmark accuracy is measured on phantom presets the generic model was not
+built from (it is built from ``normal``), on the bundled grid, against the
+phantom's exact landmarks (``sample_volumes/truth_landmarks.py``: the same
+rules on the exact surfaces). Targets: mean ≤ 1.5 mm and max ≤ 4 mm over all
+landmarks in the field of view (``stages/tolerances.py``, ``LANDMARK_TARGETS``).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from pipeline.data import Landmark, Landmarks, Mesh
+from stages.ct.decimate import decimate
+from stages.io.landmark_files import write_landmarks_csv
+from stages.io.model_files import read_model, write_model
+from stages.mesh.topology import mesh_report
+from stages.model.assemble import assemble_model
+from stages.model.fit import _fov_box, fit_template, locate_landmarks
+from stages.model.generic import load_generic
+from stages.model.landmarks import LANDMARKS
+from stages.model.register import Similarity, similarity_icp
+from stages.model.tables import EXPRESSIONS, MUSCLES, muscle_specs
+from stages.tolerances import FIT, LANDMARK, LANDMARK_TARGETS
+from tests.conftest import ct_case
+
+ACCURACY_PRESETS = ["scaled-up", "scaled-down", "prognathic", "asymmetric", "thick-slices", "rotated"]
+FOV_PRESETS = ["no-vault", "no-chin"]
+ROUTE = {"name": "ct", "accuracy_class": "high"}
+
+
+def _model(preset: str):
+    """Fit, landmarks, landmark-adaptive decimation and assembly for a preset (memoised)."""
+    case = ct_case(preset)
+
+    def make():
+        fit, rep = fit_template(case.smooth, labels=case.labels)
+        lms = locate_landmarks(case.smooth, fit, rep, labels=case.labels)
+        surfaces, _ = decimate(case.smooth, landmarks=lms)
+        model, arep = assemble_model(surfaces, ROUTE, landmarks=lms, fit_report=rep)
+        return fit, rep, lms, model, arep
+
+    return case, *case.derived("model", make)
+
+
+# ------------------------------------------------------------------ generic model and tables
+
+
+def test_generic_model_is_clean_and_complete() -> None:
+    g = load_generic()
+    assert set(g.surfaces) == {"skin", "cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower"}
+    for name, m in g.surfaces.items():
+        assert mesh_report(m).ok, name
+    assert set(g.landmarks.names()) == {r.name for r in LANDMARKS}
+    for name, (mesh, face, bary) in g.landmark_faces.items():
+        m = g.surfaces[mesh]
+        if face >= 0:
+            p = np.asarray(bary) @ m.vertices_mm[m.faces[face]]
+            assert np.allclose(p, g.landmarks[name].position_mm, atol=1e-3), name
+        v = g.landmark_vertices[name][1]
+        assert 0 <= v < m.n_vertices
+
+
+def test_muscle_table_covers_the_paper() -> None:
+    specs = muscle_specs()
+    radial = {m.name for m in MUSCLES if m.kind == "radial"}
+    assert len(radial) >= 12  # the paper's 12 radial kinds (+ procerus and LLSAN both)
+    assert {"orbicularis_oculi", "orbicularis_oris"} <= {m.name for m in MUSCLES if m.kind == "sphincter"}
+    assert len(specs) >= 26
+    vocab = {r.name for r in LANDMARKS}
+    for s in specs:
+        for a in (s.origin, s.insertion, s.ring_centre):
+            if a is not None:
+                assert set(a.landmarks) <= vocab, s.name
+        assert s.stiffness_n_per_mm > 0 and 0 < s.max_shortening < 1 and s.action_units, s.name
+    kinds = {m.name for m in MUSCLES}
+    for name, e in EXPRESSIONS.items():
+        assert set(e["contractions"]) <= kinds, name
+
+
+def test_similarity_icp_recovers_a_known_pose() -> None:
+    """Template onto itself moved by a known similarity: scale to 0.3 %, angles to 0.3°, shift to 0.5 mm."""
+    from scipy.spatial.transform import Rotation
+
+    from stages.model.register import _initial_guesses, _Target
+
+    g = load_generic()
+    R = Rotation.from_euler("xyz", [12.0, -4.0, 6.0], degrees=True).as_matrix()
+    true = Similarity(1.07, R, np.array([4.0, -15.0, 22.0]))
+    patient = {k: Mesh(true.apply(m.vertices_mm), m.faces, name=k) for k, m in g.surfaces.items()}
+    targets = {k: _Target.of(m, FIT.target_sample_mm) for k, m in patient.items()}
+    best = min(
+        (similarity_icp(g.surfaces, targets, s, iterations=8) for s in _initial_guesses(g.surfaces, patient)),
+        key=lambda r: r[1] / max(r[2], 1e-3),
+    )
+    T, _, _ = similarity_icp(g.surfaces, targets, best[0], iterations=30)
+    assert abs(T.scale - 1.07) < 0.003
+    angle = np.degrees(Rotation.from_matrix(T.rotation @ R.T).magnitude())
+    assert angle < 0.3
+    assert np.linalg.norm(T.translation_mm - true.translation_mm) < 0.5
+
+
+# ------------------------------------------------------------------ landmarks on presets
+
+
+def _inside(p: np.ndarray, box: tuple[np.ndarray, np.ndarray], margin: float) -> bool:
+    return bool(np.all(p > box[0] + margin) and np.all(p < box[1] - margin))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("preset", ACCURACY_PRESETS)
+def test_landmark_accuracy(preset: str) -> None:
+    case, _, rep, lms, _, _ = _model(preset)
+    box = _fov_box(case.labels)
+    errors = {}
+    for p in lms.points:
+        errors[p.name] = float(np.linalg.norm(np.asarray(p.position_mm) - case.truth[p.name]))
+    # report per landmark (pytest -s shows it), worst first
+    print(preset, {k: round(v, 2) for k, v in sorted(errors.items(), key=lambda x: -x[1])})
+    e = np.array(list(errors.values()))
+    assert e.mean() <= LANDMARK_TARGETS.mean_mm, (preset, round(float(e.mean()), 2))
+    assert e.max() <= LANDMARK_TARGETS.max_mm, (preset, max(errors, key=errors.get), round(float(e.max()), 2))
+    # every landmark the CT can see is found; the ones it cannot are listed, not invented
+    for name, t in case.truth.items():
+        if _inside(t, box, LANDMARK.fov_margin_mm + LANDMARK_TARGETS.max_mm):
+            assert name in lms, (preset, name, lms.missing.get(name))
+    for p in lms.points:
+        assert 0.0 < p.confidence <= 1.0
+    for part, r in rep["parts"].items():
+        assert r["flipped_faces"] <= FIT.max_flipped_fraction * load_generic().surfaces[part].n_faces, part
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("preset", ACCURACY_PRESETS)
+def test_muscles_attached_on_bone_and_skin_clear_of_bone(preset: str) -> None:
+    _, _, _, _, model, arep = _model(preset)
+    assert len(model.muscles) == len(muscle_specs()), model.missing
+    for m in model.muscles:
+        assert m.origin_part in model.skull
+        assert max(m.origin_vertices) < model.skull[m.origin_part].n_vertices
+        assert max(m.insertion_vertices) < model.skin.n_vertices
+        if m.kind == "radial":
+            assert arep["muscles"][m.name]["bone_crossings"] == 0, (preset, m.name)
+        else:
+            assert len(m.insertion_vertices) >= 8, (preset, m.name)
+    assert model.springs is not None and len(model.springs) > 1000
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("preset", FOV_PRESETS)
+def test_field_of_view_cut_lists_missing_never_invents(preset: str) -> None:
+    case, _, _, lms, model, _ = _model(preset)
+    box = _fov_box(case.labels)
+    outside = [n for n, t in case.truth.items() if not _inside(t, box, 0.0)]
+    assert outside, "the preset should cut some landmarks off"
+    for name in outside:
+        assert name not in lms and f"landmark:{name}" in model.missing, (preset, name)
+    for p in lms.points:  # what is reported lies in the field of view and is right
+        assert _inside(np.asarray(p.position_mm), box, 0.0)
+        assert np.linalg.norm(np.asarray(p.position_mm) - case.truth[p.name]) <= LANDMARK_TARGETS.max_mm, p.name
+    needing = {s.name for s in muscle_specs() if any(set(a.landmarks) & set(outside)
+               for a in (s.origin, s.insertion, s.ring_centre) if a is not None)}  # fmt: skip
+    for name in needing:
+        assert f"muscle:{name}" in model.missing
+    assert model.muscles  # the rest is still built
+
+
+# ------------------------------------------------------------------ files
+
+
+def test_model_folder_round_trips(tmp_path) -> None:
+    _, _, _, _, model, arep = _model("prognathic")
+    write_model(model, None, out_dir=tmp_path, assembly=arep)
+    back = read_model(tmp_path)
+    assert back.content_hash() == model.content_hash()
+    assert back.landmarks == model.landmarks and back.muscles == model.muscles
+    mrk = json.loads((tmp_path / "model" / "landmarks.mrk.json").read_text())
+    assert mrk["@schema"].startswith("https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/Markups")
+    assert mrk["markups"][0]["coordinateSystem"] == "LPS"
+    assert len(mrk["markups"][0]["controlPoints"]) == len(model.landmarks)
+    from vtkmodules.vtkIOXML import vtkXMLPolyDataReader
+
+    r = vtkXMLPolyDataReader()
+    r.SetFileName(str(tmp_path / "model" / "muscles.vtp"))
+    r.Update()
+    pd = r.GetOutput()
+    assert pd.GetNumberOfLines() == len(model.muscles)
+    names = pd.GetCellData().GetAbstractArray("name")
+    assert {names.GetValue(i) for i in range(names.GetNumberOfValues())} == {m.name for m in model.muscles}
+
+
+def test_user_landmarks_override_per_landmark(tmp_path) -> None:
+    from pipeline.data import InputPath
+
+    case, fit, rep, auto, _, _ = _model("prognathic")
+    pog = np.asarray(auto["Pog"].position_mm) + (0.0, -1.5, 0.5)
+    f = write_landmarks_csv(Landmarks((Landmark("Pog", tuple(pog), "user"),)), tmp_path / "mine.csv")
+    lms = locate_landmarks(case.smooth, fit, rep, labels=case.labels, user=InputPath(f, "landmarks"))
+    assert lms["Pog"].source == "user" and np.allclose(lms["Pog"].position_mm, pog)
+    assert np.allclose(lms["N"].position_mm, auto["N"].position_mm, atol=1e-6)
