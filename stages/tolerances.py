@@ -139,6 +139,12 @@ class _Fit:
     #: the non-rigid fit may turn over at most this fraction of a template's faces (slivers
     #: of the decimated template flip under sub-millimetre moves; a fold would turn many)
     max_flipped_fraction = 0.01
+    #: conjugate-gradient tolerance and iteration cap of the membrane solve (relative
+    #: residual 1e-5 moves vertices by < 0.01 mm here)
+    cg_rtol = 1e-5
+    cg_maxiter = 300
+    #: patient samples for backward pairs (patient -> template), coarser than the targets
+    backward_sample_mm = 2.0
     #: weight of a vertex's backward (patient -> template) target against a forward pair
     backward_weight = 0.5
 
@@ -192,9 +198,10 @@ class _LandmarkSnap:
     #: edge length in the decimated meshes' detail regions, so the surface changes by less
     #: than the decimation error there
     max_move_mm = 1.5
-    #: a muscle line may touch bone within this of its ends (its origin is on bone, its
-    #: insertion a few mm above the bone on the thin skin of the lips and eyelids)
-    muscle_end_clearance_mm = 2.0
+    #: a muscle line may run in bone within this of its ends: its origin patch is on a
+    #: curved bone (the line leaves it at a grazing angle), its insertion a few mm above
+    #: the bone on the thin skin of the lips and eyelids
+    muscle_end_clearance_mm = 3.0
 
 
 LANDMARK_SNAP = _LandmarkSnap()

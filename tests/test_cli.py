@@ -93,9 +93,15 @@ def test_run_json_mode_prints_json_lines(tmp_path: Path) -> None:
     events = [json.loads(line) for line in p.stdout.splitlines()]
     kinds = [e["event"] for e in events]
     assert kinds[0] == "planned" and kinds[-1] == "result"
-    assert kinds.count("stage_end") == 8
+    assert kinds.count("stage_end") == events[0]["steps"] == kinds.count("stage_start")
     assert events[-1]["route"] == "ct"
-    assert (tmp_path / "out" / "model" / "skin.vtp").is_file()
+    # the complete model folder (issue 5): meshes, muscles, landmarks, index, renders
+    model = tmp_path / "out" / "model"
+    for f in ("skin.vtp", "skull_mandible.vtp", "muscles.vtp", "landmarks.mrk.json", "landmarks.csv", "model.json"):
+        assert (model / f).is_file(), f
+    index = json.loads((model / "model.json").read_text())
+    assert len(index["landmarks"]) == 55 and len(index["muscles"]) == 29 and not index["missing"]
+    assert (tmp_path / "out" / "renders" / "model.png").is_file()
 
 
 def test_schema_and_stages_commands(tmp_path: Path) -> None:

@@ -30,6 +30,13 @@ from tests.conftest import ct_case
 
 ACCURACY_PRESETS = ["scaled-up", "scaled-down", "prognathic", "asymmetric", "thick-slices", "rotated"]
 FOV_PRESETS = ["no-vault", "no-chin"]
+
+
+def _grouped(presets: list[str]) -> list:
+    """Parameters that keep each preset's tests on one xdist worker (the preset is made once there)."""
+    return [pytest.param(p, marks=pytest.mark.xdist_group(p)) for p in presets]
+
+
 ROUTE = {"name": "ct", "accuracy_class": "high"}
 
 
@@ -112,7 +119,7 @@ def _inside(p: np.ndarray, box: tuple[np.ndarray, np.ndarray], margin: float) ->
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("preset", ACCURACY_PRESETS)
+@pytest.mark.parametrize("preset", _grouped(ACCURACY_PRESETS))
 def test_landmark_accuracy(preset: str) -> None:
     case, _, rep, lms, _, _ = _model(preset)
     box = _fov_box(case.labels)
@@ -135,7 +142,7 @@ def test_landmark_accuracy(preset: str) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("preset", ACCURACY_PRESETS)
+@pytest.mark.parametrize("preset", _grouped(ACCURACY_PRESETS))
 def test_muscles_attached_on_bone_and_skin_clear_of_bone(preset: str) -> None:
     _, _, _, _, model, arep = _model(preset)
     assert len(model.muscles) == len(muscle_specs()), model.missing
@@ -151,7 +158,7 @@ def test_muscles_attached_on_bone_and_skin_clear_of_bone(preset: str) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("preset", FOV_PRESETS)
+@pytest.mark.parametrize("preset", _grouped(FOV_PRESETS))
 def test_field_of_view_cut_lists_missing_never_invents(preset: str) -> None:
     case, _, _, lms, model, _ = _model(preset)
     box = _fov_box(case.labels)
@@ -172,6 +179,7 @@ def test_field_of_view_cut_lists_missing_never_invents(preset: str) -> None:
 # ------------------------------------------------------------------ files
 
 
+@pytest.mark.xdist_group("prognathic")
 def test_model_folder_round_trips(tmp_path) -> None:
     _, _, _, _, model, arep = _model("prognathic")
     write_model(model, None, out_dir=tmp_path, assembly=arep)
@@ -193,6 +201,7 @@ def test_model_folder_round_trips(tmp_path) -> None:
     assert {names.GetValue(i) for i in range(names.GetNumberOfValues())} == {m.name for m in model.muscles}
 
 
+@pytest.mark.xdist_group("prognathic")
 def test_user_landmarks_override_per_landmark(tmp_path) -> None:
     from pipeline.data import InputPath
 
@@ -200,5 +209,5 @@ def test_user_landmarks_override_per_landmark(tmp_path) -> None:
     pog = np.asarray(auto["Pog"].position_mm) + (0.0, -1.5, 0.5)
     f = write_landmarks_csv(Landmarks((Landmark("Pog", tuple(pog), "user"),)), tmp_path / "mine.csv")
     lms = locate_landmarks(case.smooth, fit, rep, labels=case.labels, user=InputPath(f, "landmarks"))
-    assert lms["Pog"].source == "user" and np.allclose(lms["Pog"].position_mm, pog)
+    assert lms["Pog"].source == "user" and np.allclose(lms["Pog"].position_mm, pog, atol=1e-3)  # CSV: 4 decimals
     assert np.allclose(lms["N"].position_mm, auto["N"].position_mm, atol=1e-6)

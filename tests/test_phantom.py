@@ -30,8 +30,9 @@ def test_same_parameters_and_seed_give_identical_volumes() -> None:
 
 def test_dicom_files_are_byte_identical_for_the_same_phantom(tmp_path: Path) -> None:
     ph = make_phantom(_coarse())
-    write_phantom(ph, tmp_path / "a", nrrd=False)
-    write_phantom(ph, tmp_path / "b", nrrd=False)
+    # the CT only: truth files and simulated modalities have their own tests
+    write_phantom(ph, tmp_path / "a", nrrd=False, truth=False, modalities=False)
+    write_phantom(ph, tmp_path / "b", nrrd=False, truth=False, modalities=False)
     assert (
         InputPath(tmp_path / "a" / "ct", "ct").content_hash() == InputPath(tmp_path / "b" / "ct", "ct").content_hash()
     )

@@ -32,6 +32,7 @@ def _landmarks(path: Path) -> dict[str, np.ndarray]:
         return {r["name"]: np.array([float(r["x_mm"]), float(r["y_mm"]), float(r["z_mm"])]) for r in csv.DictReader(f)}
 
 
+@pytest.mark.xdist_group("phantom_truth")  # one worker builds the folder for all
 def test_at_least_40_named_landmarks_lie_on_their_surfaces(phantom_dir) -> None:
     ph, out = phantom_dir
     lms = _landmarks(out / "truth" / "landmarks.csv")
@@ -56,6 +57,7 @@ def test_at_least_40_named_landmarks_lie_on_their_surfaces(phantom_dir) -> None:
         assert lms[soft][1] < lms[bone][1] - 3, (bone, soft)
 
 
+@pytest.mark.xdist_group("phantom_truth")  # one worker builds the folder for all
 def test_head_frame_is_the_frankfort_frame(phantom_dir) -> None:
     _, out = phantom_dir
     fr = json.loads((out / "truth" / "head_frame.json").read_text())
@@ -64,6 +66,7 @@ def test_head_frame_is_the_frankfort_frame(phantom_dir) -> None:
     np.testing.assert_allclose(fr["z"], [0, 0, 1], atol=0.03)  # orbitale sits within 1 mm of z = 0
 
 
+@pytest.mark.xdist_group("phantom_truth")  # one worker builds the folder for all
 def test_label_map_agrees_with_the_exact_solids(phantom_dir) -> None:
     ph, _ = phantom_dir
     lab = ph.raster.labels_zyx
@@ -82,6 +85,7 @@ def test_label_map_agrees_with_the_exact_solids(phantom_dir) -> None:
     assert np.all((lv > 0) == (d < 0))
 
 
+@pytest.mark.xdist_group("phantom_truth")  # one worker builds the folder for all
 def test_mandible_and_cranium_do_not_overlap_and_the_joint_gap_is_visible(phantom_dir) -> None:
     ph, out = phantom_dir
     mand = read_mesh(out / "truth" / "mandible.vtp")
@@ -94,6 +98,7 @@ def test_mandible_and_cranium_do_not_overlap_and_the_joint_gap_is_visible(phanto
     assert ph.anatomy.parts["teeth_upper"].eval_bounded(lower.vertices_mm, 10.0).min() < 1.0
 
 
+@pytest.mark.xdist_group("phantom_truth")  # one worker builds the folder for all
 def test_hu_statistics_per_label_match_the_specification(phantom_dir) -> None:
     from scipy.ndimage import binary_erosion
 
@@ -125,6 +130,7 @@ def test_hu_statistics_per_label_match_the_specification(phantom_dir) -> None:
     assert np.median(hu[lab == 5]) >= 1500  # enamel crowns (small: partial volume at 2 mm)
 
 
+@pytest.mark.xdist_group("phantom_truth")  # one worker builds the folder for all
 def test_ceph_landmarks_are_the_projections_of_the_3d_landmarks(phantom_dir) -> None:
     from PIL import Image
 
@@ -163,6 +169,7 @@ def test_ceph_landmarks_are_the_projections_of_the_3d_landmarks(phantom_dir) -> 
         assert img[:10, :10].max() < 0.02 * img.max()  # only the CT noise of air along the ray
 
 
+@pytest.mark.xdist_group("phantom_truth")  # one worker builds the folder for all
 def test_photo_points_lie_on_the_face_and_the_camera_model_matches_vtk(phantom_dir) -> None:
     from PIL import Image
 
@@ -211,6 +218,7 @@ def _check_vtk_projection(cam, pts: np.ndarray) -> None:
         assert abs(x - q[0]) < 0.6 and abs((cam.height_px - y) - q[1]) < 0.6
 
 
+@pytest.mark.xdist_group("phantom_truth")  # one worker builds the folder for all
 def test_surface_scan_has_noise_holes_colour_and_a_known_pose(phantom_dir) -> None:
     from stages.mesh.topology import mesh_report
 
@@ -228,6 +236,7 @@ def test_surface_scan_has_noise_holes_colour_and_a_known_pose(phantom_dir) -> No
     assert head[:, 2].min() > pose["params"]["neck_cut_z_mm"] - 3
 
 
+@pytest.mark.xdist_group("phantom_truth")  # one worker builds the folder for all
 def test_renders_look_like_images(phantom_dir) -> None:
     from PIL import Image
 

@@ -22,12 +22,15 @@ def test_ct_config_plans_the_ct_route_in_dependency_order() -> None:
         "segment_ct",
         "extract_surfaces",
         "smooth_surfaces",
+        "fit_template",
+        "locate_landmarks",
         "decimate",
         "assemble_model",
         "write_model",
         "export_meshes",
+        "render_model",
     ]
-    assert plan.steps[4].backend == "fast-simplification"
+    assert plan.steps[names.index("decimate")].backend == "fast-simplification"
     rows = {r.route.name: r.status for r in plan.table}
     assert rows == {"ct": "CHOSEN", "scan_ceph": "lacks input", "ceph_photo": "lacks input", "photos": "lacks input"}
     text = plan.format()

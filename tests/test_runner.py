@@ -56,7 +56,8 @@ def test_decimation_report_is_in_run_json(ct_run) -> None:
     doc = json.loads((ct_run.output / "run.json").read_text())
     rep = next(s for s in doc["stages"] if s["stage"] == "decimate")["summary"]["report.decimation"]
     skin = rep["skin"]
-    assert skin["regions"].startswith("curvature")
+    # the run has landmarks (issue 5): the skin is dense around eyes, nose, lips and ears
+    assert skin["regions"].startswith("landmarks: eyes, nose, lips")
     ratio = skin["detail_density_faces_per_cm2"] / skin["smooth_density_faces_per_cm2"]
     assert 3.0 < ratio < 5.0  # detail_density 4
     assert skin["error"]["p95_mm"] < 0.5 and skin["error"]["detail_p95_mm"] < 0.5
@@ -87,7 +88,8 @@ def test_second_identical_run_is_served_from_cache(tmp_path: Path, caplog: pytes
     assert first.cached_stages == []
     second = execute(_config(tmp_path / "a"), cache=cache)
     cacheable = [p["stage"] for p in second.provenance if p["cache"] != "off"]
-    assert second.cached_stages == cacheable and len(cacheable) == 6
+    sinks = {"write_model", "export_meshes", "render_model"}
+    assert second.cached_stages == cacheable and set(cacheable) == {p["stage"] for p in second.provenance} - sinks
     assert "served from cache" in (tmp_path / "a" / "log.txt").read_text()
     # the cached run rebuilds identical outputs
     assert (tmp_path / "a" / "model" / "skin.vtp").read_bytes() == _bytes_of_first(first)
@@ -101,8 +103,9 @@ def test_changing_a_decimation_parameter_reruns_only_decimation_onward(tmp_path:
     cache = StageCache(tmp_path / "cache")
     execute(_config(tmp_path / "a"), cache=cache)
     again = execute(_config(tmp_path / "a", "stages.decimate.target_faces=20000"), cache=cache)
-    assert again.cached_stages == ["read_dicom", "segment_ct", "extract_surfaces", "smooth_surfaces"]
-    assert again.executed_stages == ["decimate", "assemble_model", "write_model", "export_meshes"]
+    upstream = ["read_dicom", "segment_ct", "extract_surfaces", "smooth_surfaces", "fit_template", "locate_landmarks"]
+    assert again.cached_stages == upstream
+    assert again.executed_stages == ["decimate", "assemble_model", "write_model", "export_meshes", "render_model"]
     skin = read_mesh(tmp_path / "a" / "model" / "skin.vtp")
     assert abs(skin.n_faces - 20000) <= 0.05 * 20000
     # and changing segmentation re-runs segmentation onward but not the reader
@@ -119,7 +122,7 @@ def test_failed_run_keeps_the_last_good_output_and_leaves_no_half_model(
 
     spec = get_stage("write_model")
 
-    def exploding(model, labels, params, out_dir):
+    def exploding(model, labels, params, out_dir, assembly=None):
         (out_dir / "model").mkdir(exist_ok=True)
         (out_dir / "model" / "skin.vtp").write_bytes(b"half")
         raise RuntimeError("disk on fire")

@@ -23,9 +23,10 @@ def face_areas(m: Mesh) -> np.ndarray:
 def vertex_normals(m: Mesh) -> np.ndarray:
     """Unit vertex normals (N, 3): area-weighted mean of the adjacent face normals."""
     fn = face_normals(m)
-    n = np.zeros_like(m.vertices_mm)
-    for k in range(3):
-        np.add.at(n, m.faces[:, k], fn)
+    nv = m.n_vertices
+    idx = m.faces.ravel()
+    w = np.repeat(fn, 3, axis=0)
+    n = np.column_stack([np.bincount(idx, weights=w[:, k], minlength=nv) for k in range(3)])
     length = np.linalg.norm(n, axis=1, keepdims=True)
     return n / np.maximum(length, 1e-12)
 

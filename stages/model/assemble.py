@@ -112,7 +112,9 @@ def attach_muscles(
             i_anchor = placer.point(spec.insertion)
             i_point = queries["skin"].project(i_anchor)
             insertion = _near(skin, trees["skin"], i_point, spec.insertion_radius_mm * scale)
-            a = meshes[part].vertices_mm[list(origin)].mean(axis=0)
+            # the line of action: from the origin patch (its centroid put back on the bone surface,
+            # a convex patch's centroid lies inside the bone) to the insertion patch
+            a = queries[part].project(meshes[part].vertices_mm[list(origin)].mean(axis=0))
             b = skin.vertices_mm[list(insertion)].mean(axis=0)
             check["insertion_anchor_to_skin_mm"] = round(float(np.linalg.norm(i_point - i_anchor)), 2)
             check["length_mm"] = round(float(np.linalg.norm(b - a)), 2)
@@ -159,16 +161,18 @@ def _ring(spec: Any, c: np.ndarray, placer: _Placer, skin: Mesh, tree: cKDTree) 
 
 
 def _bone_crossings(a: np.ndarray, b: np.ndarray, queries: dict[str, MeshQuery], skull: dict[str, Mesh]) -> int:
-    """How often the segment a -> b passes through bone, ignoring the first and last ``clearance``."""
-    n = 0
+    """How many times the segment a -> b passes through bone (in and out), away from its ends.
+
+    Crossings of the skull surfaces beyond ``muscle_end_clearance_mm`` from either
+    end are counted per part, two (entering and leaving) making one pass: leaving
+    the origin's bone at a grazing angle is not a pass; going through a cheekbone is.
+    """
     length = float(np.linalg.norm(b - a))
-    if length == 0:
-        return 0
-    lo = LANDMARK_SNAP.muscle_end_clearance_mm / length
+    c = LANDMARK_SNAP.muscle_end_clearance_mm / max(length, 1e-9)
+    n = 0
     for k in skull:
-        t = queries[k].segment_hits(a, b)
-        t = np.unique(np.round(t, 4))
-        n += int(((t > lo) & (t < 1 - lo)).sum())
+        t = np.unique(np.round(queries[k].segment_hits(a, b), 4))
+        n += int(((t > c) & (t < 1 - c)).sum()) // 2
     return n
 
 

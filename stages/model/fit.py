@@ -58,7 +58,7 @@ def fit_template(
     template_fit : the template's surfaces moved onto the patient (LPS mm; the
         generic's faces, so its landmark faces and vertex numbers carry over).
     report : the global similarity (generic -> patient), per-part similarity,
-        residual distances (mm), flipped faces and timings.
+        residual distances (mm), flipped faces and the stiffness schedule used.
     """
     g = load_generic()
     template = {k: m for k, m in g.surfaces.items() if k in params.parts and k in surfaces}

@@ -108,6 +108,8 @@ class _Target:
     normals: np.ndarray
     tree: cKDTree
     fov: tuple[np.ndarray, np.ndarray] | None = None
+    #: indices of a coarser subset (backward pairs: every patient sample would cost 4× more)
+    coarse: np.ndarray | None = None
 
     @staticmethod
     def of(mesh: Mesh, cell_mm: float, fov: tuple[np.ndarray, np.ndarray] | None = None) -> _Target:
@@ -121,7 +123,8 @@ class _Target:
             m = FIT.fov_cap_mm
             keep = np.all((p > lo + m) & (p < hi - m), axis=1)
             p, idx = p[keep], idx[keep]
-        return _Target(p, n[idx], cKDTree(p), fov)
+        coarse = grid_subsample(p, FIT.backward_sample_mm)
+        return _Target(p, n[idx], cKDTree(p), fov, coarse)
 
     def sees(self, x: np.ndarray) -> np.ndarray:
         """Which points (N, 3) lie inside the field of view (all, without one)."""
@@ -262,7 +265,7 @@ class FitResult:
     global_similarity : generic frame -> patient LPS; surfaces : the template's
     meshes moved onto the patient (same faces as the generic); similar : the
     template's meshes after the similarity stages only (global and per part);
-    report : residual distances (mm) per surface, flipped faces, timings.
+    report : residual distances (mm) per surface, flipped faces, the stiffness schedule.
     """
 
     global_similarity: Similarity
@@ -341,11 +344,12 @@ def _nonrigid(src: Mesh, tgt: _Target, voxel_mm: float = 2.0) -> np.ndarray:
             # backward: each patient sample pulls its nearest template vertex (covers what the
             # forward pairs miss: a template too small, a chin the template lacks)
             back = cKDTree(x)
-            db, ib = back.query(tgt.points, distance_upper_bound=reach, workers=FIT.workers)
+            bp, bn = tgt.points[tgt.coarse], tgt.normals[tgt.coarse]
+            db, ib = back.query(bp, distance_upper_bound=reach, workers=FIT.workers)
             ok = np.isfinite(db)
-            ib, q = ib[ok], tgt.points[ok]
+            ib, q = ib[ok], bp[ok]
             if len(ib):
-                agree = np.einsum("ij,ij->i", xn[ib], tgt.normals[ok]) > FIT.normal_agreement
+                agree = np.einsum("ij,ij->i", xn[ib], bn[ok]) > FIT.normal_agreement
                 ib, q = ib[agree], q[agree]
                 dist = np.linalg.norm(q - x[ib], axis=1)
                 keep = (
@@ -359,9 +363,13 @@ def _nonrigid(src: Mesh, tgt: _Target, voxel_mm: float = 2.0) -> np.ndarray:
                 # a vertex's backward target is the mean of its samples, weighted like one pair
                 w[has] += FIT.backward_weight
                 rhs[has] += FIT.backward_weight * acc[has] / cnt[has, None]
-            A = (sp.diags(w) + a * L).tocsc()
-            solve = spla.factorized(A)
-            u_new = np.column_stack([solve(rhs[:, k]) for k in range(3)])
+            A = (sp.diags(w) + a * L).tocsr()
+            # conjugate gradients from the last field (Jacobi-preconditioned): the field changes
+            # little per round, so a few dozen iterations replace a sparse LU each round
+            M = sp.diags(1.0 / np.maximum(A.diagonal(), 1e-12))
+            u_new = np.column_stack(
+                [spla.cg(A, rhs[:, k], x0=u[:, k], rtol=FIT.cg_rtol, maxiter=FIT.cg_maxiter, M=M)[0] for k in range(3)]
+            )
             step = float(np.abs(u_new - u).max())
             u = u_new
             if step < 0.02:
@@ -435,5 +443,6 @@ def fit_template(
     report["parts"] = per_part
     report["stiffness_schedule"] = stiffness_schedule(voxel_mm)
     report["voxel_mm"] = voxel_mm
-    report["time_s"] = {"similarity": round(t1 - t0, 2), "parts_nonrigid": round(time.perf_counter() - t1, 2)}
+    # timings go to the log, not the report: a stage's outputs must not depend on the clock
+    log.info("fit: similarity %.1f s, parts and non-rigid %.1f s", t1 - t0, time.perf_counter() - t1)
     return FitResult(T, part_sim, fitted, similar, report)

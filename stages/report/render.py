@@ -194,7 +194,7 @@ class RenderParams(Params):
     """Which model renders to write to ``renders/``."""
 
     enabled: bool = Field(True, description="Write renders/model.png and renders/landmarks.png.")
-    size_px: int = Field(900, ge=200, le=4000, description="Width and height of each render.")
+    size_px: int = Field(700, ge=200, le=4000, description="Width and height of each render.")
 
 
 def muscle_lines(model: HeadModel) -> list[np.ndarray]:
