@@ -16,6 +16,19 @@ BUNDLED = ROOT / "sample_volumes" / "normal"
 REAL_DATA = Path(os.environ.get("HEADMODEL_REAL_DATA", ROOT.parent / "shared" / "real_data"))
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Grouped (long, phantom-making) tests first, so that with two xdist workers the many short
+    ungrouped tests fill the gaps at the end instead of one worker finishing a long group alone."""
+
+    def key(item: pytest.Item) -> int:
+        m = item.get_closest_marker("xdist_group")
+        if m is None:
+            return 2
+        return 0 if m.args and m.args[0] == "phantom_truth" else 1
+
+    items.sort(key=key)
+
+
 @pytest.fixture(autouse=True)
 def _isolated_cache(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> Path:
     """Every test gets its own stage cache unless it asks for the shared one."""

@@ -55,12 +55,3 @@ def test_every_part_is_present_with_plausible_volume() -> None:
     assert 450 < ml[2] < 750 and 60 < ml[4] < 150 and 20 < ml[3] < 120
     assert 2 < ml[5] < 15 and 2 < ml[6] < 15
     assert ml[7] > 20  # airway, sinuses and nasal cavity
-
-
-def test_written_phantom_folder(tmp_path: Path) -> None:
-    ph = make_phantom(_coarse())
-    out = write_phantom(ph, tmp_path / "p")
-    for name in ("ct", "ct.nrrd", "labels.nrrd", "phantom.json"):
-        assert (out / name).exists()
-    img = sitk.ReadImage(str(out / "ct.nrrd"))
-    assert img.GetSpacing() == (4.0, 4.0, 4.0)

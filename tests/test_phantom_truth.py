@@ -300,3 +300,12 @@ def test_presets_do_what_they_say(preset: str, check: str, tmp_path: Path) -> No
         base = make_phantom(preset_params("normal", pixel_mm=3.0, slice_mm=3.0)).raster.labels_zyx
         assert (lab != base).mean() > 0.005  # the head is turned in the scanner
         assert abs(int((lab == 4).sum()) - int((base == 4).sum())) / int((base == 4).sum()) < 0.1
+
+
+@pytest.mark.xdist_group("phantom_truth")  # one worker builds the folder for all
+def test_written_phantom_folder(phantom_dir) -> None:
+    _, out = phantom_dir
+    for name in ("ct", "ct.nrrd", "labels.nrrd", "phantom.json"):
+        assert (out / name).exists()
+    img = sitk.ReadImage(str(out / "ct.nrrd"))
+    assert img.GetSpacing() == (PIXEL_MM, PIXEL_MM, PIXEL_MM)
