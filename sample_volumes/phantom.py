@@ -26,7 +26,9 @@ from sample_volumes.sdf import SDF, Ellipsoid, Grid, RoundCone, Shell, Subtracti
 
 __all__ = ["Phantom", "PhantomParams", "make_phantom", "write_phantom"]
 
-GENERATOR_VERSION = "1"
+# 2: alveolar crest below the crowns, deeper sella with tuberculum and dorsum, open palpebral
+#    fissures, truth landmarks on the visible part surfaces with head-scaled search boxes
+GENERATOR_VERSION = "2"
 
 
 class PhantomParams(BaseModel):

@@ -51,12 +51,19 @@ def bench_dir() -> Path:
 
 
 def ensure_phantom() -> Path:
-    out = bench_dir() / "normal_512x512x300"
-    if (out / "ct").is_dir() and (out / "phantom.json").exists():
-        return out
-    from sample_volumes.phantom import make_phantom, write_phantom
+    """The cached 512 phantom, regenerated when the generator's version changed since it was made."""
+    from sample_volumes.phantom import GENERATOR_VERSION, make_phantom, write_phantom
     from sample_volumes.presets import preset_params
 
+    out = bench_dir() / "normal_512x512x300"
+    if (out / "ct").is_dir() and (out / "phantom.json").exists():
+        made_by = json.loads((out / "phantom.json").read_text()).get("generator_version")
+        if made_by == GENERATOR_VERSION:
+            return out
+        print(f"cached phantom is from generator version {made_by}, now {GENERATOR_VERSION}: regenerating")
+        import shutil
+
+        shutil.rmtree(out)
     print("generating the 512 x 512 x 300 phantom (once; cached) ...", flush=True)
     t = time.perf_counter()
     ph = make_phantom(preset_params("normal", **GRID))
