@@ -22,6 +22,7 @@ from pipeline.toolkit_logs import vtk_errors_raise
 from stages.io.landmark_files import write_landmarks_csv, write_markups_json
 from stages.io.meshes import read_mesh, write_mesh
 from stages.mesh.topology import mesh_report
+from stages.model.assemble import muscle_lines
 from stages.model.landmarks import RULES
 
 log = logging.getLogger("headmodel.stages.io.model_files")
@@ -134,20 +135,12 @@ def write_muscles_vtp(model: HeadModel, path: Path) -> Path:
     from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkPolyData, vtkPolyLine
     from vtkmodules.vtkIOXML import vtkXMLPolyDataWriter
 
-    meshes = model_surfaces(model)
     pts = vtkPoints()
     lines = vtkCellArray()
     names = vtkStringArray()
     names.SetName("name")
     num = {k: [] for k in ("kind", "stiffness_n_per_mm", "max_shortening", "influence_radius_mm")}
-    for m in model.muscles:
-        skin = meshes["skin"].vertices_mm
-        if m.kind == "sphincter":
-            poly = [skin[i] for i in m.insertion_vertices]
-            poly.append(poly[0])
-        else:
-            o = meshes[m.origin_part].vertices_mm[list(m.origin_vertices)].mean(axis=0)
-            poly = [o, skin[list(m.insertion_vertices)].mean(axis=0)]
+    for m, poly in zip(model.muscles, muscle_lines(model), strict=True):
         line = vtkPolyLine()
         line.GetPointIds().SetNumberOfIds(len(poly))
         for j, p in enumerate(poly):

@@ -16,7 +16,7 @@ from vtkmodules.vtkFiltersCore import vtkCutter, vtkStripper
 from pipeline.data import Mesh
 from pipeline.toolkit_logs import vtk_errors_raise
 
-__all__ = ["MeshQuery", "closest_on_mesh"]
+__all__ = ["MeshQuery"]
 
 _AX = {"x": 0, "y": 1, "z": 2}
 
@@ -100,16 +100,27 @@ class MeshQuery:
         self._loc.FindClosestPoint([float(v) for v in np.asarray(p, float)], closest, cell, sub, d2)
         return np.array(closest)
 
-    def project_many(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Nearest surface points (N, 3) and distances (N,) for query points (N, 3)."""
-        p = np.asarray(p, float).reshape(-1, 3)
-        out = np.empty_like(p)
-        for i, q in enumerate(p):
-            out[i] = self.project(q)
-        return out, np.linalg.norm(out - p, axis=1)
+    def closest(self, p: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
+        """The closest surface point to ``p``: (face index, barycentric coordinates (3,), point (3,))."""
+        closest = [0.0, 0.0, 0.0]
+        cell, sub, d2 = reference(0), reference(0), reference(0.0)
+        self._loc.FindClosestPoint([float(v) for v in np.asarray(p, float)], closest, cell, sub, d2)
+        face = int(cell)
+        tri = self.mesh.vertices_mm[self.mesh.faces[face]]
+        x = np.array(closest)
+        # barycentric coordinates by least squares in the triangle's plane
+        A = np.column_stack([tri[1] - tri[0], tri[2] - tri[0]])
+        uv, *_ = np.linalg.lstsq(A, x - tri[0], rcond=None)
+        bary = np.clip(np.array([1 - uv.sum(), uv[0], uv[1]]), 0.0, 1.0)
+        bary /= bary.sum()
+        return face, bary, bary @ tri
 
     def segment_hits(self, a: np.ndarray, b: np.ndarray, tol_mm: float = 1e-3) -> np.ndarray:
-        """Parametric positions t ∈ [0, 1] where the segment a→b crosses the surface (sorted)."""
+        """Parametric positions t ∈ [0, 1] where the segment a→b crosses the surface (sorted, unique).
+
+        VTK reports a crossing once per cell it touches: a hit on an edge or a
+        vertex comes back two or more times; those are merged (to 1e-4 of the segment).
+        """
         pts, ids = vtkPoints(), vtkIdList()
         self._loc.IntersectWithLine([float(v) for v in a], [float(v) for v in b], tol_mm, pts, ids)
         if pts.GetNumberOfPoints() == 0:
@@ -117,21 +128,4 @@ class MeshQuery:
         x = ns.vtk_to_numpy(pts.GetData()).astype(float)
         ab = np.asarray(b, float) - np.asarray(a, float)
         t = (x - np.asarray(a, float)) @ ab / max(float(ab @ ab), 1e-12)
-        return np.sort(t)
-
-
-def closest_on_mesh(mesh: Mesh, p: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
-    """The closest point of ``mesh`` to ``p``: (face index, barycentric coordinates (3,), point (3,))."""
-    q = MeshQuery(mesh)
-    closest = [0.0, 0.0, 0.0]
-    cell, sub, d2 = reference(0), reference(0), reference(0.0)
-    q._loc.FindClosestPoint([float(v) for v in np.asarray(p, float)], closest, cell, sub, d2)
-    face = int(cell)
-    tri = mesh.vertices_mm[mesh.faces[face]]
-    x = np.array(closest)
-    # barycentric coordinates by least squares in the triangle's plane
-    A = np.column_stack([tri[1] - tri[0], tri[2] - tri[0]])
-    uv, *_ = np.linalg.lstsq(A, x - tri[0], rcond=None)
-    bary = np.clip(np.array([1 - uv.sum(), uv[0], uv[1]]), 0.0, 1.0)
-    bary /= bary.sum()
-    return face, bary, bary @ tri
+        return np.unique(np.round(t, 4))

@@ -36,7 +36,14 @@ from stages.model.register import Similarity
 from stages.model.tables import OTHER_REGION, REGIONS, SPRINGS, Anchor, muscle_specs
 from stages.tolerances import LANDMARK_SNAP
 
-__all__ = ["AssembleParams", "assemble_model", "attach_muscles", "skin_regions", "soft_tissue_springs"]
+__all__ = [
+    "AssembleParams",
+    "assemble_model",
+    "attach_muscles",
+    "muscle_lines",
+    "skin_regions",
+    "soft_tissue_springs",
+]
 
 log = logging.getLogger("headmodel.stages.model.assemble")
 
@@ -123,7 +130,7 @@ def attach_muscles(
         else:
             assert spec.ring_centre is not None
             c = placer.point(spec.ring_centre)
-            insertion = _ring(spec, c, placer, skin, trees["skin"])
+            insertion = _ring(spec, c, placer, queries["skin"], trees["skin"])
             centre = (float(c[0]), float(c[1]), float(c[2]))
             check["ring_vertices"] = len(insertion)
         checks[spec.name] = check
@@ -144,17 +151,16 @@ def attach_muscles(
     return muscles, missing, checks
 
 
-def _ring(spec: Any, c: np.ndarray, placer: _Placer, skin: Mesh, tree: cKDTree) -> tuple[int, ...]:
+def _ring(spec: Any, c: np.ndarray, placer: _Placer, skin: MeshQuery, tree: cKDTree) -> tuple[int, ...]:
     """Ordered skin vertices on the ellipse around ``c`` in the head frame's x-z plane (duplicates dropped)."""
     ax, az = spec.ring_axes_mm
     t = np.linspace(0, 2 * np.pi, spec.ring_points, endpoint=False)
     local = np.column_stack([ax * np.cos(t), np.zeros_like(t), az * np.sin(t)])
     pts = c + placer.scale * local @ placer.axes.T
-    # the ring lies on the face: push each point forward onto the skin along -y (anterior)
-    q = MeshQuery(skin)
+    # the ring lies on the face: each point goes to the nearest skin vertex of its projection
     out: list[int] = []
     for p in pts:
-        v = int(tree.query(q.project(p))[1])
+        v = int(tree.query(skin.project(p))[1])
         if not out or (v != out[-1] and v != out[0]):
             out.append(v)
     return tuple(out)
@@ -171,7 +177,7 @@ def _bone_crossings(a: np.ndarray, b: np.ndarray, queries: dict[str, MeshQuery],
     c = LANDMARK_SNAP.muscle_end_clearance_mm / max(length, 1e-9)
     n = 0
     for k in skull:
-        t = np.unique(np.round(queries[k].segment_hits(a, b), 4))
+        t = queries[k].segment_hits(a, b)
         n += int(((t > c) & (t < 1 - c)).sum()) // 2
     return n
 
@@ -276,6 +282,21 @@ def _move_ok(v: np.ndarray, f: np.ndarray, i: int, x: np.ndarray) -> bool:
     w[i] = x
     after = np.cross(w[adj[:, 1]] - w[adj[:, 0]], w[adj[:, 2]] - w[adj[:, 0]])
     return bool((np.einsum("ij,ij->i", before, after) > 0).all())
+
+
+def muscle_lines(model: HeadModel) -> list[np.ndarray]:
+    """Each muscle as a polyline (K, 3): origin -> insertion centroids, or its closed ring."""
+    meshes = {"skin": model.skin, **model.skull}
+    out = []
+    for m in model.muscles:
+        skin = model.skin.vertices_mm
+        if m.kind == "sphincter":
+            ring = skin[list(m.insertion_vertices)]
+            out.append(np.vstack([ring, ring[:1]]))
+        else:
+            o = meshes[m.origin_part].vertices_mm[list(m.origin_vertices)].mean(axis=0)
+            out.append(np.vstack([o, skin[list(m.insertion_vertices)].mean(axis=0)]))
+    return out
 
 
 @stage(

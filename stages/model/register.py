@@ -62,14 +62,6 @@ class Similarity:
         Ri = self.rotation.T
         return Similarity(1.0 / self.scale, Ri, -(Ri @ self.translation_mm) / self.scale)
 
-    def then(self, other: Similarity) -> Similarity:
-        """``other ∘ self``: first this, then ``other``."""
-        return Similarity(
-            self.scale * other.scale,
-            other.rotation @ self.rotation,
-            other.scale * other.rotation @ self.translation_mm + other.translation_mm,
-        )
-
     def to_dict(self) -> dict[str, Any]:
         return {
             "scale": float(self.scale),
@@ -225,18 +217,16 @@ def _initial_guesses(template: dict[str, Mesh], patient: dict[str, Mesh]) -> lis
     ts = np.ptp(template.get("skin", template[common[0]]).vertices_mm[:, :2], axis=0).mean()
     ps = np.ptp(patient.get("skin", patient[common[0]]).vertices_mm[:, :2], axis=0).mean()
     s = float(ps / ts)
+    # centroids: the height of the whole depends on the field of view, so the teeth's
+    # centroids are matched when both have teeth
+    ct, cp = tp.mean(axis=0), pp.mean(axis=0)
+    if "teeth_upper" in template and "teeth_upper" in patient:
+        ct = template["teeth_upper"].vertices_mm.mean(axis=0)
+        cp = patient["teeth_upper"].vertices_mm.mean(axis=0)
     out = []
     for axis, angles in (("x", (0, -25, 25)), ("z", (-20, 20))):
         for a in angles:
-            if axis != "x" and a == 0:
-                continue
             R = Rotation.from_euler(axis, a, degrees=True).as_matrix()
-            # centroids: the patient's x and y are robust; the height depends on the field of view, so
-            # the face's height (teeth) is used when both have teeth
-            ct, cp = tp.mean(axis=0), pp.mean(axis=0)
-            if "teeth_upper" in template and "teeth_upper" in patient:
-                ct = template["teeth_upper"].vertices_mm.mean(axis=0)
-                cp = patient["teeth_upper"].vertices_mm.mean(axis=0)
             out.append(Similarity(s, R, cp - s * R @ ct))
     return out
 

@@ -18,8 +18,9 @@ from pydantic import Field
 from pipeline.data import HeadModel, Mesh
 from pipeline.stage import Params, stage
 from pipeline.toolkit_logs import vtk_errors_raise
+from stages.model.assemble import muscle_lines
 
-__all__ = ["VIEWS", "Layer", "muscle_lines", "render_meshes", "render_model"]
+__all__ = ["VIEWS", "Layer", "render_meshes", "render_model"]
 
 # camera direction (from the focal point toward the camera) and view-up, head frame
 VIEWS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
@@ -195,21 +196,6 @@ class RenderParams(Params):
 
     enabled: bool = Field(True, description="Write renders/model.png and renders/landmarks.png.")
     size_px: int = Field(700, ge=200, le=4000, description="Width and height of each render.")
-
-
-def muscle_lines(model: HeadModel) -> list[np.ndarray]:
-    """Each muscle as a polyline (K, 3): origin -> insertion centroids, or its closed ring."""
-    meshes = {"skin": model.skin, **model.skull}
-    out = []
-    for m in model.muscles:
-        skin = model.skin.vertices_mm
-        if m.kind == "sphincter":
-            ring = skin[list(m.insertion_vertices)]
-            out.append(np.vstack([ring, ring[:1]]))
-        else:
-            o = meshes[m.origin_part].vertices_mm[list(m.origin_vertices)].mean(axis=0)
-            out.append(np.vstack([o, skin[list(m.insertion_vertices)].mean(axis=0)]))
-    return out
 
 
 @stage(

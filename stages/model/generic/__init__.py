@@ -101,7 +101,7 @@ def build_generic(out_dir: Path = GENERIC_DIR) -> GenericModel:
     from stages.io.dicom import read_dicom
     from stages.io.landmark_files import read_landmarks
     from stages.io.meshes import write_mesh
-    from stages.mesh.query import closest_on_mesh
+    from stages.mesh.query import MeshQuery
     from stages.model.landmarks import LANDMARKS
 
     load_stages()
@@ -121,11 +121,12 @@ def build_generic(out_dir: Path = GENERIC_DIR) -> GenericModel:
         f = f"{name}.vtp"
         write_mesh(m, out_dir / f)
         index_surfaces[name] = f
+    queries = {k: MeshQuery(m) for k, m in surfaces.items()}
     lm_rows = []
     on_surface = {r.name: r.on_surface for r in LANDMARKS}
     for p in truth.points:
         mesh = surfaces[part_of[p.name]]
-        face, bary, pos = closest_on_mesh(mesh, np.array(p.position_mm))
+        face, bary, pos = queries[part_of[p.name]].closest(np.array(p.position_mm))
         if not on_surface[p.name]:
             # a construction point (sella): kept where it is, carried by the fit's deformation field
             face, bary, pos = -1, np.zeros(3), np.array(p.position_mm)
