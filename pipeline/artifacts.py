@@ -21,6 +21,7 @@ from pipeline.data import (
     Mesh,
     SeriesInfo,
     TetMesh,
+    Trajectory,
     Volume,
 )
 
@@ -76,6 +77,13 @@ def save_artifact(obj: Any, d: Path) -> None:
         save_artifact(obj.skin, d / "skin")
         save_artifact(obj.skull, d / "skull")
         (d / "model.json").write_text(json.dumps(obj.meta()))
+    elif isinstance(obj, Trajectory):
+        kind = "Trajectory"
+        np.savez(
+            d / "trajectory.npz", times_s=obj.times_s, skin_mm=obj.skin_mm, skin_faces=obj.skin_faces,
+            skin_vertex=obj.skin_vertex, **{f"m_{k}": v for k, v in obj.part_motion.items()},
+        )  # fmt: skip
+        (d / "trajectory.json").write_text(json.dumps({"name": obj.name, "landmarks": obj.landmarks, "info": obj.info}))
     elif isinstance(obj, dict) and all(isinstance(v, Mesh | Volume | LabelMap | Landmarks) for v in obj.values()):
         kind = "dict"
         keys = list(obj)
@@ -110,6 +118,14 @@ def load_artifact(d: Path) -> Any:
     if kind == "HeadModel":
         meta = json.loads((d / "model.json").read_text())
         return HeadModel.from_meta(meta, load_artifact(d / "skin"), load_artifact(d / "skull"))
+    if kind == "Trajectory":
+        meta = json.loads((d / "trajectory.json").read_text())
+        with np.load(d / "trajectory.npz") as z:
+            motion = {k[2:]: z[k] for k in z.files if k.startswith("m_")}
+            return Trajectory(
+                meta["name"], z["times_s"], z["skin_mm"], z["skin_faces"], z["skin_vertex"], motion,
+                {k: int(v) for k, v in meta["landmarks"].items()}, meta["info"],
+            )  # fmt: skip
     if kind == "dict":
         keys = json.loads((d / "keys.json").read_text())
         return {k: load_artifact(d / f"item{i:03d}") for i, k in enumerate(keys)}

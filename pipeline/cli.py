@@ -91,6 +91,17 @@ def _parser() -> argparse.ArgumentParser:
         help="override a phantom parameter, e.g. --set pixel_mm=1.0",
     )
 
+    p = sub.add_parser(
+        "estimate", help="estimate muscle contractions and the jaw of a built model from observed points"
+    )
+    p.add_argument("model", type=Path, help="a model folder (<run>/model) written by headmodel run")
+    p.add_argument("targets", type=Path, help="CSV name,x_mm,y_mm,z_mm (LPS) or name,u_px,v_px (with --camera)")
+    p.add_argument("-o", "--out", type=Path, default=None, help="output folder (default: beside the model)")
+    p.add_argument("--camera", type=Path, help="JSON with position_mm, look_at_mm, focal_px, principal_px[, up]")
+    p.add_argument("--muscles", help="comma-separated muscles to estimate (default: all)")
+    p.add_argument("--jaw", default="opening_deg", help="comma-separated jaw parameters ('' for none)")
+    p.add_argument("--name", default="observed", help="output folder suffix")
+
     p = sub.add_parser("cache", help="show or clear the stage cache")
     p.add_argument("action", choices=["info", "clear"])
     p.add_argument("--dir", type=Path, help="cache folder (default: $HEADMODEL_CACHE or ~/.cache/headmodel)")
@@ -230,6 +241,25 @@ def _cmd_phantom(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_estimate(args: argparse.Namespace) -> int:
+    from stages.io.model_files import read_model
+    from stages.simulate.estimate import EstimateParams, write_estimate
+
+    model = read_model(args.model)
+    spec: dict[str, Any] = {
+        "name": args.name,
+        "targets": str(args.targets),
+        "jaw": [j for j in args.jaw.split(",") if j],
+        "muscles": [m for m in args.muscles.split(",") if m] if args.muscles else None,
+    }
+    if args.camera:
+        spec["camera"] = json.loads(Path(args.camera).read_text())
+    root = args.out or (Path(args.model).resolve().parent / "simulation")
+    out = write_estimate(model, spec, EstimateParams(), root)
+    print(f"rms residual {out['rms_residual']} {out['units']}; wrote {out['folder']}")
+    return 0
+
+
 def _cmd_cache(args: argparse.Namespace) -> int:
     from pipeline.runner import StageCache
 
@@ -249,6 +279,7 @@ COMMANDS = {
     "schema": _cmd_schema,
     "stages": _cmd_stages,
     "phantom": _cmd_phantom,
+    "estimate": _cmd_estimate,
     "cache": _cmd_cache,
 }
 

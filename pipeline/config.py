@@ -174,11 +174,37 @@ class Surgery(Strict):
         return self
 
 
+class CameraSpec(Strict):
+    """A pinhole camera in the model's frame (LPS mm), for 2D targets: image x right, y down."""
+
+    position_mm: Vec3
+    look_at_mm: Vec3
+    focal_px: float = Field(gt=0)
+    principal_px: tuple[float, float]
+    up: Vec3 = (0.0, 0.0, 1.0)
+
+
+class Estimate(Strict):
+    """Estimate muscle contractions and the jaw from an observed expression (the inverse)."""
+
+    name: str = Field("observed", description="Output folder suffix: simulation/estimate-<name>/.")
+    targets: Path = Field(
+        description="CSV of observed points: name,x_mm,y_mm,z_mm (LPS) or name,u_px,v_px (with camera); names "
+        "are the model's skin landmarks or vertex:<i>."
+    )
+    camera: CameraSpec | None = None
+    muscles: list[str] | None = Field(None, description="Muscles to estimate (default: all of the model's).")
+    jaw: list[Literal["opening_deg", "protrusion_mm", "lateral_mm"]] = Field(
+        default_factory=lambda: ["opening_deg"], description="Jaw parameters to estimate."
+    )
+
+
 class Simulate(Strict):
     """What to simulate on the built model (run by later stages)."""
 
     expression: Expression | None = None
     surgery: Surgery | None = None
+    estimate: Estimate | None = None
 
 
 class Cache(Strict):

@@ -40,6 +40,7 @@ __all__ = [
     "Photo",
     "SeriesInfo",
     "TetMesh",
+    "Trajectory",
     "Volume",
     "hash_array",
     "hash_json",
@@ -681,6 +682,61 @@ class HeadModel:
         for k in sorted(self.skull):
             h.update(k.encode() + self.skull[k].content_hash().encode())
         h.update(hash_json(self.meta()).encode())
+        return h.hexdigest()
+
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """A simulated motion of the skin (an expression), frame by frame.
+
+    times_s : (T,); skin_mm : (T, N, 3) LPS positions of the simulated skin
+    nodes, whose faces are ``skin_faces`` (F, 3) (the model's skin, with the
+    oral fissure cut open: ``skin_vertex`` (N,) maps each node to the model
+    skin vertex it came from); part_motion : part name -> (T, 4, 4) rigid
+    motion of a moved skull part (the mandible); landmarks : skin landmark
+    name -> node index; info : JSON-ready facts (contractions, jaw, solver).
+    """
+
+    name: str
+    times_s: np.ndarray
+    skin_mm: np.ndarray
+    skin_faces: np.ndarray
+    skin_vertex: np.ndarray
+    part_motion: dict[str, np.ndarray] = field(default_factory=dict)
+    landmarks: dict[str, int] = field(default_factory=dict)
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "times_s", _frozen(self.times_s, np.float64).reshape(-1))
+        object.__setattr__(self, "skin_mm", _frozen(self.skin_mm, np.float64))
+        object.__setattr__(self, "skin_faces", _frozen(self.skin_faces, np.int64).reshape(-1, 3))
+        object.__setattr__(self, "skin_vertex", _frozen(self.skin_vertex, np.int64).reshape(-1))
+        object.__setattr__(
+            self, "part_motion", {k: _frozen(v, np.float64).reshape(-1, 4, 4) for k, v in self.part_motion.items()}
+        )
+        if self.skin_mm.shape != (len(self.times_s), len(self.skin_vertex), 3):
+            raise ValueError(f"skin_mm has shape {self.skin_mm.shape}, expected (T, N, 3) for T times, N nodes")
+
+    def frame(self, i: int) -> Mesh:
+        """Frame ``i``'s skin as a Mesh, with point arrays ``displacement_mm`` (N, 3) from frame 0."""
+        d = self.skin_mm[i] - self.skin_mm[0]
+        return Mesh(
+            self.skin_mm[i], self.skin_faces,
+            {"displacement_mm": d, "displacement_magnitude_mm": np.linalg.norm(d, axis=1)}, {}, "skin",
+        )  # fmt: skip
+
+    def landmark_track_mm(self, name: str) -> np.ndarray:
+        """(T, 3) positions of a skin landmark over the frames."""
+        return np.asarray(self.skin_mm[:, self.landmarks[name]])
+
+    def content_hash(self) -> str:
+        h = _new_hash()
+        for a in (self.times_s, self.skin_mm, self.skin_faces, self.skin_vertex):
+            hash_array(h, a)
+        for k in sorted(self.part_motion):
+            h.update(k.encode())
+            hash_array(h, self.part_motion[k])
+        h.update(hash_json({"name": self.name, "landmarks": self.landmarks, "info": self.info}).encode())
         return h.hexdigest()
 
 

@@ -199,6 +199,8 @@ def run_targets(config: RunConfigBase) -> list[str]:
         targets.append("written.expression")
     if config.simulate.surgery is not None:
         targets.append("written.surgery")
+    if config.simulate.estimate is not None:
+        targets.append("written.estimate")
     return targets
 
 

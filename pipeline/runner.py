@@ -535,6 +535,11 @@ def execute(
                 "title": plan.route.title,
             }
             store["plan.route"] = _Entry(hash_json(route_info), value=route_info, loaded=True)
+            # what to simulate, for the simulation stages (None when the run file asks for nothing)
+            for key in ("expression", "surgery", "estimate"):
+                spec_v = getattr(config.simulate, key, None)
+                doc = None if spec_v is None else spec_v.model_dump(mode="json")
+                store[f"plan.{key}"] = _Entry(hash_json(doc), value=doc, loaded=True)
             try:
                 for i, step in enumerate(plan.steps, 1):
                     rec = _run_step(i, step, specs[step.stage], store, cache, staging, progress, len(plan.steps))

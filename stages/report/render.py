@@ -20,7 +20,7 @@ from pipeline.stage import Params, stage
 from pipeline.toolkit_logs import vtk_errors_raise
 from stages.model.assemble import muscle_lines
 
-__all__ = ["VIEWS", "Layer", "render_meshes", "render_model"]
+__all__ = ["VIEWS", "Layer", "render_frames", "render_meshes", "render_model"]
 
 # camera direction (from the focal point toward the camera) and view-up, head frame
 VIEWS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
@@ -189,6 +189,113 @@ def render_meshes(
         writer.Write()
     win.Finalize()
     return out
+
+
+def render_frames(
+    faces: np.ndarray,
+    frames_mm: np.ndarray,
+    out_dir: str | Path,
+    *,
+    layers: Sequence[Layer] = (),
+    view: str = "front",
+    size: tuple[int, int] = (480, 480),
+    zoom: float = 1.6,
+    gif: str | None = "expression.gif",
+    fps: float = 30.0,
+    color: tuple[float, float, float] = COLORS["skin"],
+) -> list[Path]:
+    """Render a moving surface, frame by frame, to ``frame_NNNN.png`` (and an animated GIF).
+
+    faces : (F, 3); frames_mm : (T, N, 3) positions per frame (LPS). The scene
+    is built once and only the points change, so a frame costs one render.
+    ``layers``: static meshes drawn with it (e.g. the skull), or pass moving
+    bones as extra frames yourself. Returns the PNG paths.
+    """
+    _setup_offscreen()
+    import vtkmodules.vtkRenderingOpenGL2  # noqa: F401
+    from PIL import Image
+    from vtkmodules.util.numpy_support import numpy_to_vtk, vtk_to_numpy
+    from vtkmodules.vtkFiltersCore import vtkPolyDataNormals
+    from vtkmodules.vtkRenderingCore import (
+        vtkActor,
+        vtkPolyDataMapper,
+        vtkRenderer,
+        vtkRenderWindow,
+        vtkWindowToImageFilter,
+    )
+
+    from pipeline.data import Mesh
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ren = vtkRenderer()
+    ren.SetBackground(1.0, 1.0, 1.0)
+    win = vtkRenderWindow()
+    win.SetOffScreenRendering(True)
+    win.SetSize(*size)
+    win.AddRenderer(ren)
+    pd = Mesh(frames_mm[0], faces).to_vtk()
+    normals = vtkPolyDataNormals()
+    normals.SetInputData(pd)
+    normals.SplittingOff()
+    mapper = vtkPolyDataMapper()
+    mapper.SetInputConnection(normals.GetOutputPort())
+    mapper.ScalarVisibilityOff()
+    actor = vtkActor()
+    actor.SetMapper(mapper)
+    actor.GetProperty().SetColor(*color)
+    actor.GetProperty().SetSpecular(0.2)
+    ren.AddActor(actor)
+    for layer in layers:
+        m = vtkPolyDataMapper()
+        m.SetInputData(layer.mesh.to_vtk())
+        m.ScalarVisibilityOff()
+        a = vtkActor()
+        a.SetMapper(m)
+        a.GetProperty().SetColor(*(layer.color or COLORS.get(layer.mesh.name, (0.8, 0.8, 0.8))))
+        a.GetProperty().SetOpacity(layer.opacity)
+        ren.AddActor(a)
+    # frame the face: the front half of the head, centred on the skin's anterior part
+    v0 = frames_mm[0]
+    front = v0[v0[:, 1] <= np.quantile(v0[:, 1], 0.35)]
+    lo, hi = front.min(0), front.max(0)
+    centre = (lo + hi) / 2
+    radius = float(np.linalg.norm(hi - lo) / 2)
+    direction, up = VIEWS[view]
+    cam = ren.GetActiveCamera()
+    cam.SetFocalPoint(*centre)
+    cam.SetPosition(*(centre + np.asarray(direction) * radius * 4))
+    cam.SetViewUp(*up)
+    cam.ParallelProjectionOn()
+    cam.SetParallelScale(radius / zoom)
+    ren.ResetCameraClippingRange()
+    grab = vtkWindowToImageFilter()
+    grab.SetInput(win)
+    grab.SetInputBufferTypeToRGB()
+    grab.ReadFrontBufferOff()
+    images, paths = [], []
+    pts = pd.GetPoints()
+    with vtk_errors_raise("rendering expression frames"):
+        for i, x in enumerate(frames_mm):
+            pts.SetData(numpy_to_vtk(np.ascontiguousarray(x, dtype=np.float64), deep=True))
+            pts.Modified()
+            pd.Modified()
+            win.Render()
+            grab.Modified()
+            grab.Update()
+            img = grab.GetOutput()
+            w, h, _ = img.GetDimensions()
+            arr = vtk_to_numpy(img.GetPointData().GetScalars()).reshape(h, w, -1)[::-1]
+            im = Image.fromarray(np.ascontiguousarray(arr[:, :, :3]))
+            p = out / f"frame_{i:04d}.png"
+            im.save(p, optimize=False, compress_level=1)
+            paths.append(p)
+            images.append(im)
+    win.Finalize()
+    if gif and images:
+        # palette per frame, ms per frame from the frame rate; loop forever
+        images[0].save(out / gif, save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0)
+    return paths
 
 
 class RenderParams(Params):

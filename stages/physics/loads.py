@@ -1,0 +1,135 @@
+"""What drives the network: muscle contractions, bone-part motions (the jaw), gravity.
+
+Jaw (PAPER.md §3: "rotation angles about each axis, translations along each
+axis"): the opening is a rotation about the condylar axis, the line through
+the two condylia (``Co_L``, ``Co_R``), positive opening the mouth; then extra
+rotations about the head frame's x, y, z through the condylar midpoint, then
+a translation along the head axes (x left, y posterior, z up). The mandible
+and the lower teeth move together.
+
+Gravity (eq. 1's m·g) acts in the head frame for a posture: ``upright``
+(down is −z), ``supine`` (lying on the back, as in the CT scanner: down is
++y, posterior), ``prone`` (−y), ``none``. The captured shape is the
+equilibrium in the posture it was captured in (a CT is supine, photos and
+scans upright), so the load applied is the *difference* between the
+simulated and the captured posture's gravity: simulating the capture
+posture moves nothing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from pipeline.data import HeadModel
+from stages.physics.network import GRAVITY_MM_S2, Network
+
+__all__ = ["JAW_PARTS", "Loads", "capture_posture", "gravity_lps", "jaw_transform", "node_positions"]
+
+JAW_PARTS = ("mandible", "teeth_lower")
+
+_DOWN = {"upright": (0.0, 0.0, -1.0), "supine": (0.0, 1.0, 0.0), "prone": (0.0, -1.0, 0.0), "none": (0.0, 0.0, 0.0)}
+
+
+def _frame(model: HeadModel) -> tuple[np.ndarray, np.ndarray]:
+    """(origin (3,), R (3, 3) with rows the head axes x, y, z in LPS)."""
+    if model.frame is None:
+        return np.zeros(3), np.eye(3)
+    f = model.frame
+    return np.asarray(f["origin_mm"], float), np.array([f["x"], f["y"], f["z"]], float)
+
+
+def capture_posture(model: HeadModel) -> str:
+    """The posture the model's shape was captured in: supine for CT, upright otherwise."""
+    return "supine" if model.route == "ct" else "upright"
+
+
+def gravity_lps(model: HeadModel, posture: str, reference: str = "auto") -> np.ndarray:
+    """The gravity load (3,) in LPS mm/s²: g(posture) − g(reference posture)."""
+    ref = capture_posture(model) if reference == "auto" else reference
+    if posture not in _DOWN or ref not in _DOWN:
+        raise ValueError(f"posture must be one of {sorted(_DOWN)}")
+    _, R = _frame(model)
+    if posture == "none":
+        return np.zeros(3)
+    g_head = GRAVITY_MM_S2 * (np.asarray(_DOWN[posture]) - np.asarray(_DOWN[ref]))
+    return g_head @ R  # head-frame vector -> LPS
+
+
+def _rotation(axis: np.ndarray, angle_rad: float) -> np.ndarray:
+    a = axis / np.linalg.norm(axis)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(angle_rad) * K + (1 - np.cos(angle_rad)) * (K @ K)
+
+
+def condylar_axis(model: HeadModel) -> tuple[np.ndarray, np.ndarray]:
+    """(midpoint (3,), unit axis toward the left condyle (3,)), LPS; from Co_L/Co_R or the head frame."""
+    o, R = _frame(model)
+    if "Co_L" in model.landmarks and "Co_R" in model.landmarks:
+        a = np.asarray(model.landmarks["Co_L"].position_mm)
+        b = np.asarray(model.landmarks["Co_R"].position_mm)
+        return 0.5 * (a + b), (a - b) / np.linalg.norm(a - b)
+    if "mandible" in model.skull:  # no condyle landmarks: the top-back of the mandible, head x axis
+        v = model.skull["mandible"].vertices_mm
+        h = (v - o) @ R.T
+        top = v[h[:, 2] >= np.quantile(h[:, 2], 0.98)].mean(axis=0)
+        return top, R[0]
+    return o, R[0]
+
+
+def jaw_transform(
+    model: HeadModel,
+    opening_deg: float = 0.0,
+    rotation_deg: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    translation_mm: tuple[float, float, float] = (0.0, 0.0, 0.0),
+) -> np.ndarray:
+    """The mandible's rigid motion (4, 4) in LPS (see module docstring)."""
+    _, R = _frame(model)
+    pivot, axis = condylar_axis(model)
+    # positive rotation about the left-pointing axis takes the chin down and back
+    rot = _rotation(axis, np.radians(opening_deg))
+    for i in range(3):
+        if rotation_deg[i]:
+            rot = _rotation(R[i], np.radians(rotation_deg[i])) @ rot
+    T = np.eye(4)
+    T[:3, :3] = rot
+    T[:3, 3] = pivot - rot @ pivot + np.asarray(translation_mm, float) @ R
+    return T
+
+
+@dataclass(frozen=True)
+class Loads:
+    """Loads at one instant: contractions (M,), part name -> 4×4 rigid motion, gravity (3,) mm/s²."""
+
+    contractions: np.ndarray
+    part_motion: dict[str, np.ndarray] = field(default_factory=dict)
+    gravity_mm_s2: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def scaled(self, f: float) -> Loads:
+        """The loads a fraction ``f`` of the way from rest (rotations by angle, translations linearly)."""
+        motions = {}
+        for part, T in self.part_motion.items():
+            rv = Rotation.from_matrix(T[:3, :3]).as_rotvec()
+            M = np.eye(4)
+            M[:3, :3] = Rotation.from_rotvec(f * rv).as_matrix()
+            # keep the motion's fixed point (the pivot) where it is: solve (I − R) p = t for p
+            p = np.linalg.lstsq(np.eye(3) - T[:3, :3], T[:3, 3], rcond=None)[0] if np.any(rv) else np.zeros(3)
+            t_rest = T[:3, 3] - (p - T[:3, :3] @ p)  # the translation beyond the rotation about p
+            M[:3, 3] = p - M[:3, :3] @ p + f * t_rest
+            motions[part] = M
+        return Loads(f * self.contractions, motions, f * self.gravity_mm_s2)
+
+
+def node_positions(net: Network, x: np.ndarray, loads: Loads) -> np.ndarray:
+    """``x`` with every kinematic node placed by its part's motion (a copy)."""
+    x = x.copy()
+    kin = ~net.free
+    x[kin] = net.x0_mm[kin]
+    for part, T in loads.part_motion.items():
+        if part not in net.parts:
+            continue
+        sel = net.node_part == net.parts.index(part)
+        x[sel] = net.x0_mm[sel] @ T[:3, :3].T + T[:3, 3]
+    return x

@@ -1,0 +1,1 @@
+"""Simulations on a built model: expressions (and their inverse), surgery."""

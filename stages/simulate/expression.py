@@ -1,0 +1,252 @@
+"""Expressions by physics (PAPER.md §3): contractions and jaw motion in, a moving face out.
+
+``simulate: {expression: smile}`` (or contractions, FACS action units, a
+jaw motion, a duration and a frame rate) runs two stages:
+
+* ``simulate_expression``: resolves what contracts (a preset of
+  ``stages/model/tables.py``, then action units, then named contractions,
+  each overriding the one before), ramps the contractions and the jaw from
+  rest to their targets over the first ``ramp_fraction`` of the duration
+  (a smoothstep, so the face starts and stops without a jerk), and
+  integrates eq. (1) (``stages/physics``), one implicit step per frame by
+  default;
+* ``write_expression``: ``simulation/expression-<name>/`` with
+  ``frames.pvd`` + ``frame_NNNN.vtp`` (skin with ``displacement_mm``),
+  ``final_skin.vtp`` (and the moved mandible), ``landmarks.csv`` (every skin
+  landmark in every frame), ``expression.json`` (what contracted, solver
+  figures), PNG frames and ``expression.gif``, and ``before_after.png``.
+
+Contraction names may be a muscle of the model (``zygomaticus_major_L``) or
+a muscle kind (``zygomaticus_major``: both sides).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import Field
+
+from pipeline.data import HeadModel, Trajectory
+from pipeline.errors import ConfigError, ConfigProblem
+from pipeline.stage import Params, stage
+from stages.model.tables import EXPRESSIONS
+from stages.physics.build import PhysicsParams, SimModel, build_network, restrict_to_active
+from stages.physics.integrate import energy, run_dynamics, static_equilibrium
+from stages.physics.loads import JAW_PARTS, Loads, gravity_lps, jaw_transform
+
+__all__ = [
+    "ExpressionParams",
+    "resolve_contractions",
+    "simulate_expression",
+    "smoothstep",
+]
+
+log = logging.getLogger("headmodel.stages.simulate")
+
+
+#: the face's sag into the simulated posture is solved to 0.05 mm (it is 1-4 mm)
+SETTLE_TOL_MM = 0.05
+
+
+class ExpressionParams(Params):
+    """How an expression is simulated (what to simulate is ``simulate.expression`` of the run file)."""
+
+    integrator: Literal["implicit", "explicit"] = Field(
+        "implicit", description="Backward Euler (stable at any step) or semi-implicit Euler (small steps)."
+    )
+    step_s: float | None = Field(
+        None, gt=0, description="Time step; default one frame (implicit) or the stable step (explicit)."
+    )
+    newton_iterations: int = Field(1, ge=1, le=20, description="Newton iterations per implicit step.")
+    posture: Literal["capture", "upright", "supine", "prone", "none"] = Field(
+        "capture",
+        description="Gravity's direction in the head frame. 'capture': the posture the shape was captured in "
+        "(its gravity is already in the shape, so no settling is needed; a CT is supine); 'upright' first "
+        "settles the face into the upright posture (a static solve, ~5-15 s on a 5 000-node skin); 'none': "
+        "no gravity.",
+    )
+    capture_posture: Literal["auto", "upright", "supine", "prone"] = Field(
+        "auto", description="The posture the model's shape was captured in (auto: supine for CT, else upright)."
+    )
+    ramp_fraction: float = Field(
+        0.5, gt=0, le=1, description="Fraction of the duration over which contractions and jaw reach their targets."
+    )
+    active_margin_mm: float | None = Field(
+        60.0,
+        gt=0,
+        description="Simulate only the skin within this distance of a contracting muscle's zone or of tissue "
+        "on a moving bone (the rest is held at rest); None simulates the whole skin. At 60 mm a smile's final "
+        "face differs from the whole-skin solve by ≤ 0.3 mm (99 % of nodes ≤ 0.09 mm) and is solved 2.3× "
+        "faster; at 30 mm by up to 2 mm (the chin follows the lips).",
+    )
+    physics: PhysicsParams = Field(default_factory=PhysicsParams)
+
+
+def smoothstep(t: np.ndarray | float) -> np.ndarray | float:
+    """0 → 1 with zero slope at both ends (3t² − 2t³), t clipped to [0, 1]."""
+    t = np.clip(t, 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+def _kind(name: str) -> str:
+    return name[:-2] if name.endswith(("_L", "_R")) else name
+
+
+def resolve_contractions(model: HeadModel, expression: dict[str, Any]) -> tuple[dict[str, float], dict[str, Any]]:
+    """Muscle name -> C_r for an expression spec, and the jaw (opening_deg, rotation_deg, translation_mm).
+
+    Raises
+    ------
+    ConfigError : a contraction names no muscle of the model, or an action
+        unit no muscle serves.
+    """
+    names = [m.name for m in model.muscles]
+    kinds: dict[str, list[str]] = {}
+    for n in names:
+        kinds.setdefault(_kind(n), []).append(n)
+    out: dict[str, float] = {}
+    problems: list[ConfigProblem] = []
+    jaw = dict(expression.get("jaw") or {})
+    jaw.setdefault("opening_deg", 0.0)
+    jaw.setdefault("rotation_deg", (0.0, 0.0, 0.0))
+    jaw.setdefault("translation_mm", (0.0, 0.0, 0.0))
+    preset = expression.get("preset")
+    if preset:
+        spec = EXPRESSIONS[preset]
+        for kind, c in spec["contractions"].items():  # type: ignore[union-attr]
+            for n in kinds.get(kind, []):
+                out[n] = float(c)
+        if not jaw["opening_deg"]:
+            jaw["opening_deg"] = float(spec.get("jaw_opening_deg", 0.0))  # type: ignore[arg-type]
+    for au, c in (expression.get("action_units") or {}).items():
+        num = int(str(au).upper().removeprefix("AU"))
+        served = [m.name for m in model.muscles if num in m.action_units]
+        if num == 26 or num == 27:  # jaw drop / mouth stretch: the jaw, not a facial muscle
+            jaw["opening_deg"] = max(float(jaw["opening_deg"]), float(c) * (12.0 if num == 26 else 25.0))
+            continue
+        if not served:
+            problems.append(
+                ConfigProblem(f"simulate.expression.action_units.{au}", f"no muscle of the model serves AU{num}")
+            )
+        for n in served:
+            out[n] = max(out.get(n, 0.0), float(c))
+    for key, c in (expression.get("contractions") or {}).items():
+        targets = [key] if key in names else kinds.get(key, [])
+        if not targets:
+            problems.append(
+                ConfigProblem(
+                    f"simulate.expression.contractions.{key}",
+                    f"the model has no muscle '{key}'; muscles: {', '.join(sorted(kinds))} (a kind means both sides)",
+                )
+            )
+        for n in targets:
+            out[n] = float(c)
+    if problems:
+        raise ConfigError(problems)
+    return {k: v for k, v in out.items() if v > 0}, jaw
+
+
+def _loads_at(model: HeadModel, sim: SimModel, c_target: np.ndarray, jaw: dict[str, Any], g: np.ndarray, ramp_s: float):
+    moved = bool(float(jaw["opening_deg"]) or any(jaw["rotation_deg"]) or any(jaw["translation_mm"]))
+
+    def loads(t: float) -> Loads:
+        s = float(smoothstep(t / ramp_s))
+        motion = {}
+        if moved:
+            T = jaw_transform(
+                model,
+                float(jaw["opening_deg"]) * s,
+                tuple(s * float(v) for v in jaw["rotation_deg"]),  # type: ignore[arg-type]
+                tuple(s * float(v) for v in jaw["translation_mm"]),  # type: ignore[arg-type]
+            )
+            motion = {p: T for p in JAW_PARTS}
+        return Loads(c_target * s, motion, g)
+
+    return loads, moved
+
+
+@stage(
+    name="simulate_expression",
+    version="1",
+    params=ExpressionParams,
+    consumes={"model": "head_model", "expression": "plan.expression"},
+    produces=("expression_motion",),
+)
+def simulate_expression(model: HeadModel, expression: dict[str, Any], params: ExpressionParams) -> Trajectory:
+    """Integrate eq. (1) for an expression: contractions and jaw ramped in, the skin's motion out."""
+    t0 = time.perf_counter()
+    if not model.muscles:
+        raise ConfigError([ConfigProblem("simulate.expression", "the model has no muscles (see model.json 'missing')")])
+    contractions, jaw = resolve_contractions(model, expression)
+    jaw_moves = bool(float(jaw["opening_deg"]) or any(jaw["rotation_deg"]) or any(jaw["translation_mm"]))
+    sim = build_network(model, params.physics, jaw_moves=jaw_moves)
+    net = sim.network
+    t_build = time.perf_counter() - t0
+    duration = float(expression.get("duration_s", 2.0))
+    fps = float(expression.get("fps", 30.0))
+    n_frames = round(duration * fps) + 1
+    times = np.linspace(0.0, duration, n_frames)
+    ref = params.capture_posture
+    g = np.zeros(3) if params.posture == "capture" else gravity_lps(model, params.posture, ref)
+    c_target = net.contraction_vector(contractions)
+    loads_at, jaw_moved = _loads_at(model, sim, c_target, jaw, g, params.ramp_fraction * duration)
+    x_start = net.x0_mm
+    settle = {}
+    if np.any(g):  # the face at rest in the simulated posture is frame 0
+        x_start, st = static_equilibrium(net, net.x0_mm, Loads(np.zeros(len(net.muscles)), {}, g), tol_mm=SETTLE_TOL_MM)
+        sag = np.linalg.norm(x_start[: sim.n_skin] - net.x0_mm[: sim.n_skin], axis=1)
+        settle = {"max_sag_mm": round(float(sag.max()), 3), **st.to_dict()}
+    node_map = np.arange(net.n_nodes)
+    if params.active_margin_mm is not None:
+        net, node_map = restrict_to_active(
+            sim, x_start, list(contractions), JAW_PARTS if jaw_moved else (), params.active_margin_mm
+        )
+    n_free = int(net.free.sum())
+    energies: list[float] = []
+
+    def on_frame(i: int, x: np.ndarray, v: np.ndarray) -> None:
+        energies.append(energy(net, x, v, loads_at(float(times[i]))))
+
+    t1 = time.perf_counter()
+    frames_sub, stats, h = run_dynamics(
+        net, loads_at, times, integrator=params.integrator, dt_s=params.step_s, x_start=x_start[node_map],
+        newton_iterations=params.newton_iterations, on_frame=on_frame,
+    )  # fmt: skip
+    t_dyn = time.perf_counter() - t1
+    frames = np.broadcast_to(x_start, (len(times), *x_start.shape)).copy()
+    frames[:, node_map] = frames_sub
+    motion = {}
+    if jaw_moved:
+        mats = np.stack([loads_at(float(t)).part_motion["mandible"] for t in times])
+        motion = {p: mats for p in JAW_PARTS if p in model.skull}
+    landmarks = {k: sim.skin_node(v.vertex) for k, v in model.landmarks.items() if v.mesh == "skin"}
+    skin = frames[:, : sim.n_skin]
+    disp = np.linalg.norm(skin[-1] - skin[0], axis=1)
+    info = {
+        "contractions": {k: round(v, 4) for k, v in sorted(contractions.items())},
+        "jaw": {k: (list(v) if isinstance(v, tuple | list) else v) for k, v in jaw.items()},
+        "preset": expression.get("preset"),
+        "duration_s": duration,
+        "fps": fps,
+        "integrator": params.integrator,
+        "step_s": h,
+        "posture": params.posture,
+        "gravity_lps_mm_s2": [round(float(v), 3) for v in g],
+        "settle": settle,
+        "solver": stats.to_dict(),
+        "solver_notes": sorted(set(stats.notes)),
+        "network": {**sim.report, "free_nodes_simulated": n_free},
+        "energy_mj": [round(e, 6) for e in energies],
+        "max_displacement_mm": round(float(disp.max()), 3),
+        "wall_s": {"build": round(t_build, 3), "dynamics": round(t_dyn, 3)},
+    }
+    log.info(
+        "expression %s: %d frames, %s, step %.4f s, max displacement %.1f mm, dynamics %.1f s",
+        expression.get("name") or expression.get("preset") or "custom", n_frames, params.integrator, h,
+        disp.max(), t_dyn,
+    )  # fmt: skip
+    name = expression.get("name") or expression.get("preset") or "custom"
+    return Trajectory(str(name), times, skin, sim.skin_faces, sim.skin_vertex, motion, landmarks, info)

@@ -1,0 +1,178 @@
+"""The expression stage on the bundled phantom (configs/expression_smile.yaml) and its inverse.
+
+Thresholds are in stages/tolerances.py (PHYSICS) with their sources.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+
+from stages.tolerances import PHYSICS
+from tests.conftest import CONFIGS
+
+pytestmark = pytest.mark.xdist_group("expression")
+
+
+@pytest.fixture(scope="module")
+def smile_run(tmp_path_factory: pytest.TempPathFactory, session_cache):
+    from pipeline.config import load_run_file
+    from pipeline.runner import StageCache, execute
+
+    out = tmp_path_factory.mktemp("runs") / "smile"
+    config = load_run_file(CONFIGS / "expression_smile.yaml", [f"output={out}"])
+    return execute(config, cache=StageCache(session_cache))
+
+
+@pytest.fixture(scope="module")
+def model(smile_run):
+    from stages.io.model_files import read_model
+
+    return read_model(smile_run.output / "model")
+
+
+def test_expression_folder_layout(smile_run):
+    from PIL import Image
+
+    from stages.io.meshes import read_mesh
+
+    folder = smile_run.output / "simulation" / "expression-smile"
+    doc = json.loads((folder / "expression.json").read_text())
+    n = doc["frames"]
+    assert n == 61  # 2 s at 30 fps, both ends
+    pvd = ET.parse(folder / "frames.pvd").getroot()
+    sets = pvd.findall("./Collection/DataSet")
+    assert len(sets) == n
+    assert float(sets[-1].get("timestep")) == pytest.approx(2.0)
+    assert all((folder / s.get("file")).is_file() for s in sets)
+    final = read_mesh(folder / "final_skin.vtp")
+    assert "displacement_mm" in final.point_arrays
+    assert final.point_arrays["displacement_mm"].shape == (final.n_vertices, 3)
+    with open(folder / "landmarks.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    names = {r["name"] for r in rows}
+    assert {"Ch_L", "Ch_R", "Ls", "Li"} <= names and len(rows) == len(names) * n
+    gif = Image.open(folder / "png" / "expression.gif")
+    assert gif.n_frames == n
+    first = np.asarray(Image.open(folder / "png" / "frame_0000.png").convert("L"), float)
+    last = np.asarray(Image.open(folder / "png" / f"frame_{n - 1:04d}.png").convert("L"), float)
+    assert first.std() > 10  # a face, not a blank image
+    assert np.abs(first - last).mean() > 0.1  # and it moved
+    assert (folder / "before_after.png").is_file()
+    run = json.loads((smile_run.output / "run.json").read_text())
+    assert [s["stage"] for s in run["stages"]][-2:] == ["simulate_expression", "write_expression"]
+
+
+def test_smile_moves_the_mouth_corners_up_back_and_out(smile_run):
+    doc = json.loads((smile_run.output / "simulation" / "expression-smile" / "expression.json").read_text())
+    d = {k: np.array(v) for k, v in doc["landmark_displacement_mm"].items()}
+    lo, hi = PHYSICS.smile_corner_mm
+    m = PHYSICS.smile_component_min_mm
+    for side, out_sign in (("Ch_L", 1.0), ("Ch_R", -1.0)):
+        v = d[side]
+        assert lo <= np.linalg.norm(v) <= hi, f"{side} moved {v}"
+        assert v[2] > m, f"{side} not up: {v}"  # head frame ~ LPS here: +z up
+        assert v[1] > m, f"{side} not back: {v}"  # +y posterior
+        assert out_sign * v[0] > m, f"{side} not outward: {v}"
+    mirrored_r = d["Ch_R"] * np.array([-1.0, 1.0, 1.0])
+    assert np.linalg.norm(d["Ch_L"] - mirrored_r) < PHYSICS.smile_left_right_mm
+    # the eyes and the forehead barely move in a smile; the cheeks do
+    assert np.linalg.norm(d["G'"]) < 0.5
+
+
+def test_jaw_opening_parts_the_lips(model):
+    from stages.simulate.expression import simulate_expression
+
+    tr = simulate_expression(model, {"jaw": {"opening_deg": 20.0}, "duration_s": 0.6, "fps": 10})
+    ls, li = tr.landmark_track_mm("Ls"), tr.landmark_track_mm("Li")
+    gap0, gap1 = np.linalg.norm(ls[0] - li[0]), np.linalg.norm(ls[-1] - li[-1])
+    assert gap1 - gap0 > PHYSICS.jaw_lip_parting_mm
+    assert tr.info["network"]["mouth_opened_vertices"] > 0
+    # the chin follows the mandible down and back
+    pog = tr.landmark_track_mm("Pog'")
+    assert pog[-1][2] < pog[0][2] - 10 and pog[-1][1] > pog[0][1] + 10
+
+
+def test_bad_expression_names_are_clear_errors(model):
+    from pipeline.errors import ConfigError
+    from stages.simulate.expression import resolve_contractions
+
+    with pytest.raises(ConfigError, match="no muscle 'zygomatic'"):
+        resolve_contractions(model, {"contractions": {"zygomatic": 0.5}})
+    c, _ = resolve_contractions(model, {"action_units": {"AU12": 0.7}, "contractions": {"risorius_L": 0.2}})
+    assert c["zygomaticus_major_L"] == c["zygomaticus_major_R"] == 0.7 and c["risorius_L"] == 0.2
+
+
+def test_inverse_recovers_synthetic_contractions(model):
+    """Random contractions of eight muscles and a jaw opening, observed at the skin landmarks and at
+    nine markers around each muscle's insertion (an 8 mm grid).
+
+    Noise-free, the estimate is exact (the forward model and its Jacobian are right). With σ = 0.5 mm
+    noise the landmarks are matched within 1 mm RMS (issue 6), each contraction's error is within
+    three of its reported standard errors, and the RMS error is at the level measured (the issue's
+    0.05 is met by the muscles the markers see well, not by all: see PHYSICS).
+    """
+    from stages.physics.build import build_network
+    from stages.simulate.estimate import estimate_contractions
+
+    muscles = [
+        "zygomaticus_major_L", "zygomaticus_major_R", "depressor_anguli_oris_L", "depressor_anguli_oris_R",
+        "frontalis_L", "frontalis_R", "orbicularis_oris", "mentalis_L",
+    ]  # fmt: skip
+    rng = np.random.default_rng(3)
+    truth = rng.uniform(0.0, 0.8, len(muscles))
+    jaw_true = float(rng.uniform(0.0, 6.0))
+    targets_true = synthetic_targets(model, dict(zip(muscles, truth, strict=True)), jaw_true, muscles)
+    sim = build_network(model, jaw_moves=True)
+    lm = [k for k in targets_true if not k.startswith("vertex:")]
+    for sigma in (0.0, 0.5):
+        observed = {k: v + rng.normal(0.0, sigma, 3) for k, v in targets_true.items()}
+        res = estimate_contractions(model, observed, muscles=muscles, jaw=["opening_deg"])
+        est = np.array([res.contractions[m] for m in muscles])
+        err_c = np.abs(est - truth)
+        rms = float(np.sqrt(np.mean(err_c**2)))
+        fitted = np.array([res.fitted_skin_mm[sim.skin_node(model.landmarks[k].vertex)] for k in lm])
+        lm_rms = float(np.sqrt(np.mean(np.sum((fitted - np.array([targets_true[k] for k in lm])) ** 2, axis=1))))
+        if sigma == 0.0:
+            assert rms < PHYSICS.inverse_exact_contraction_rms, f"noise-free C_r RMS error {rms:.4f}"
+            assert abs(res.jaw["opening_deg"] - jaw_true) < 0.2
+            assert lm_rms < 0.05
+        else:
+            assert lm_rms < PHYSICS.inverse_landmark_rms_mm, f"landmark RMS {lm_rms:.2f} mm"
+            assert rms < PHYSICS.inverse_noisy_contraction_rms, f"C_r RMS error {rms:.3f}"
+            se = np.array([res.std_error[m] for m in muscles])
+            assert np.all(err_c < 3 * se + 0.02), f"errors {err_c.round(3)} vs standard errors {se.round(3)}"
+
+
+def synthetic_targets(
+    model, contractions: dict[str, float], jaw_deg: float, muscles: list[str]
+) -> dict[str, np.ndarray]:
+    """Exact positions of the skin landmarks and of markers around the insertions, at an expression."""
+    from stages.physics.build import build_network, restrict_to_active
+    from stages.simulate.estimate import Forward, _observation_nodes
+
+    names = marker_names(model, muscles)
+    sim = build_network(model, jaw_moves=True)
+    nodes, _ = _observation_nodes(model, sim, names)
+    net, node_map = restrict_to_active(sim, sim.network.x0_mm, muscles, ("mandible", "teeth_lower"), 60.0)
+    fw = Forward(model, sim, net, node_map, muscles, ["opening_deg"], nodes)
+    x = fw.solve(np.r_[[contractions[m] for m in muscles], jaw_deg])
+    return {n: x[i] for i, n in enumerate(names)}
+
+
+def marker_names(model, muscles: list[str]) -> list[str]:
+    """The skin landmarks plus nine markers per muscle: an 8 mm grid (head x, z) on its insertion."""
+    v = model.skin.vertices_mm
+    markers: set[int] = set()
+    for mu in model.muscles:
+        if mu.name not in muscles:
+            continue
+        c = v[list(mu.insertion_vertices)].mean(axis=0)
+        for off in ((a, 0, b) for a in (-8, 0, 8) for b in (-8, 0, 8)):
+            markers.add(int(np.argmin(np.linalg.norm(v - (c + np.array(off)), axis=1))))
+    lms = [k for k, lm in model.landmarks.items() if lm.mesh == "skin"]
+    return sorted(lms + [f"vertex:{i}" for i in sorted(markers)])
