@@ -176,3 +176,34 @@ def marker_names(model, muscles: list[str]) -> list[str]:
             markers.add(int(np.argmin(np.linalg.norm(v - (c + np.array(off)), axis=1))))
     lms = [k for k, lm in model.landmarks.items() if lm.mesh == "skin"]
     return sorted(lms + [f"vertex:{i}" for i in sorted(markers)])
+
+
+def test_estimate_command_line(smile_run, tmp_path, capsys):
+    """``headmodel estimate MODEL TARGETS``: the smile's own landmarks give back a contracted zygomaticus."""
+    from pipeline.cli import main
+
+    with open(smile_run.output / "simulation" / "expression-smile" / "landmarks.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    last = max(int(r["frame"]) for r in rows)
+    targets = tmp_path / "targets.csv"
+    with open(targets, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["name", "x_mm", "y_mm", "z_mm"])
+        for r in rows:
+            if int(r["frame"]) == last:
+                w.writerow([r["name"], r["x_mm"], r["y_mm"], r["z_mm"]])
+    before = targets.read_bytes()
+    out = tmp_path / "est"
+    rc = main(["estimate", str(smile_run.output / "model"), str(targets), "-o", str(out), "--name", "smile",
+               "--muscles", "zygomaticus_major_L,zygomaticus_major_R", "--jaw", ""])  # fmt: skip
+    assert rc == 0
+    assert targets.read_bytes() == before  # inputs are never modified
+    doc = json.loads((out / "estimate-smile" / "estimate.json").read_text())
+    assert doc["contractions"]["zygomaticus_major_L"] > 0.4 and doc["contractions"]["zygomaticus_major_R"] > 0.4
+    assert (out / "estimate-smile" / "fitted_skin.vtp").is_file()
+    assert not any(p.name.startswith(".") for p in out.iterdir())  # no staging folder left behind
+    bad = tmp_path / "bad.csv"
+    bad.write_text("label,a,b\nCh_L,1,2\n")
+    rc = main(["estimate", str(smile_run.output / "model"), str(bad), "-o", str(out)])
+    assert rc != 0
+    assert "bad.csv" in capsys.readouterr().err
