@@ -158,7 +158,7 @@ def synthetic_targets(
     names = marker_names(model, muscles)
     sim = build_network(model, jaw_moves=True)
     nodes, _ = _observation_nodes(model, sim, names)
-    net, node_map = restrict_to_active(sim, sim.network.x0_mm, muscles, ("mandible", "teeth_lower"), 60.0)
+    net, node_map = restrict_to_active(sim, sim.network.x0_mm, muscles, ("mandible", "teeth_lower"), 30.0)
     fw = Forward(model, sim, net, node_map, muscles, ["opening_deg"], nodes)
     x = fw.solve(np.r_[[contractions[m] for m in muscles], jaw_deg])
     return {n: x[i] for i, n in enumerate(names)}

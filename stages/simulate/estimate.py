@@ -111,7 +111,7 @@ class EstimateParams(Params):
     noise_mm: float = Field(0.5, gt=0, description="Expected error of a 3D target (or, for 2D targets, in px).")
     max_iterations: int = Field(30, ge=1, le=200, description="Least-squares iterations (Jacobian evaluations).")
     active_margin_mm: float | None = Field(
-        60.0, gt=0, description="Region of interest around the estimated muscles' zones (see the expression stage)."
+        30.0, gt=0, description="Region of interest around the estimated muscles' zones (see the expression stage)."
     )
     physics: PhysicsParams = Field(default_factory=PhysicsParams)
 

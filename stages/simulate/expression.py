@@ -75,12 +75,12 @@ class ExpressionParams(Params):
         0.5, gt=0, le=1, description="Fraction of the duration over which contractions and jaw reach their targets."
     )
     active_margin_mm: float | None = Field(
-        60.0,
+        30.0,
         gt=0,
         description="Simulate only the skin within this distance of a contracting muscle's zone or of tissue "
-        "on a moving bone (the rest is held at rest); None simulates the whole skin. At 60 mm a smile's final "
-        "face differs from the whole-skin solve by ≤ 0.3 mm (99 % of nodes ≤ 0.09 mm) and is solved 2.3× "
-        "faster; at 30 mm by up to 2 mm (the chin follows the lips).",
+        "on a moving bone (the rest is held at rest); None simulates the whole skin. At 30 mm a smile's final "
+        "face differs from the whole-skin solve by ≤ 0.05 mm (99 % of nodes ≤ 0.006 mm) and is solved 4.5× "
+        "faster (the tissue's shear ties distant skin to the bone); at 20 mm by ≤ 0.12 mm.",
     )
     physics: PhysicsParams = Field(default_factory=PhysicsParams)
 
