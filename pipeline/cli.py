@@ -108,7 +108,8 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _setup_console_logging(quiet: bool) -> None:
+def _setup_console_logging(quiet: bool) -> logging.Handler:
+    """A stderr handler on the ``headmodel`` logger for one command (removed when it returns)."""
     from pipeline.toolkit_logs import install_toolkit_log_routing
 
     install_toolkit_log_routing()
@@ -118,6 +119,7 @@ def _setup_console_logging(quiet: bool) -> None:
     h.addFilter(lambda record: not getattr(record, "file_only", False))
     logging.getLogger("headmodel").addHandler(h)
     logging.getLogger("headmodel").propagate = True
+    return h
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -296,7 +298,7 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     quiet = bool(getattr(args, "quiet", False))
     as_json = bool(getattr(args, "json", False))
-    _setup_console_logging(quiet)
+    handler = _setup_console_logging(quiet)
     try:
         return COMMANDS[args.command](args)
     except HeadmodelError as exc:
@@ -323,6 +325,8 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps({"event": "error", "type": "InternalError", "exit_code": 1, "message": msg}))
         print(msg, file=sys.stderr)
         return 1
+    finally:  # main() may be called from Python (tests, notebooks): leave the logging as it was
+        logging.getLogger("headmodel").removeHandler(handler)
 
 
 if __name__ == "__main__":

@@ -238,14 +238,17 @@ class _Physics:
     #: a 20° jaw opening parts the lips: the lip gap (Ls–Li) grows by at least 8 mm (the incisal
     #: opening is ~30 mm at 20°, the lips follow partly)
     jaw_lip_parting_mm = 8.0
-    #: issue 6 inverse targets: contractions within 0.05 RMS, landmarks within 1 mm RMS. Noise-free
-    #: the estimate is exact (measured 0.0000); with σ = 0.5 mm on 91 points (8 muscles + jaw) the
-    #: RMS error measured 0.078: the frontalis and mentalis move the skin by only 1-2 mm at
-    #: C_r 0.1-0.4, so 0.5 mm noise leaves them ±0.07-0.1 (their reported standard errors); the
-    #: check guards that level, and that every error is within 3 standard errors
+    #: issue 6 inverse targets: contractions within 0.05 RMS, landmarks within 1 mm RMS, with
+    #: σ = 0.5 mm noise. What that takes is enough points: for 8 muscles + jaw, with 91 (a 3 × 3
+    #: marker grid per muscle) the RMS error measured 0.078, with 170 (5 × 5) 0.014-0.042 over three
+    #: seeds (the frontalis and mentalis move the skin by only 1-2 mm at C_r 0.1-0.4). All 29
+    #: muscles from 409 points: 0.042-0.084 over draws, because muscles sharing an insertion
+    #: (procerus L/R at the midline; risorius, buccinator, levator anguli oris at the modiolus) trade
+    #: off within their standard errors (0.07-0.11): guarded at 0.1. Noise-free the estimate is exact
+    #: (measured 0.0000), which checks the forward model and its Jacobian
     inverse_exact_contraction_rms = 0.01
-    inverse_noisy_contraction_rms = 0.1
     inverse_contraction_rms = 0.05
+    inverse_all_muscles_contraction_rms = 0.1
     inverse_landmark_rms_mm = 1.0
 
 

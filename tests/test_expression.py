@@ -108,28 +108,33 @@ def test_bad_expression_names_are_clear_errors(model):
 
 
 def test_inverse_recovers_synthetic_contractions(model):
-    """Random contractions of eight muscles and a jaw opening, observed at the skin landmarks and at
-    nine markers around each muscle's insertion (an 8 mm grid).
+    """Random contractions and a jaw opening, observed at the skin landmarks and at markers on a 5 mm
+    grid over each muscle's insertion (as a motion-capture marker set).
 
-    Noise-free, the estimate is exact (the forward model and its Jacobian are right). With σ = 0.5 mm
-    noise the landmarks are matched within 1 mm RMS (issue 6), each contraction's error is within
-    three of its reported standard errors, and the RMS error is at the level measured (the issue's
-    0.05 is met by the muscles the markers see well, not by all: see PHYSICS).
+    Noise-free (8 muscles), the estimate is exact: the forward model and its Jacobian are right. With
+    σ = 0.5 mm noise (issue 6), landmarks within 1 mm RMS and every contraction within three of its
+    reported standard errors; contractions within 0.05 RMS for 8 muscles (170 points), within 0.1
+    for all 29 (409 points), where muscles sharing an insertion trade off within their errors.
     """
     from stages.physics.build import build_network
     from stages.simulate.estimate import estimate_contractions
 
-    muscles = [
+    rng = np.random.default_rng(3)
+    sim = build_network(model, jaw_moves=True)
+    few = [
         "zygomaticus_major_L", "zygomaticus_major_R", "depressor_anguli_oris_L", "depressor_anguli_oris_R",
         "frontalis_L", "frontalis_R", "orbicularis_oris", "mentalis_L",
     ]  # fmt: skip
-    rng = np.random.default_rng(3)
-    truth = rng.uniform(0.0, 0.8, len(muscles))
-    jaw_true = float(rng.uniform(0.0, 6.0))
-    targets_true = synthetic_targets(model, dict(zip(muscles, truth, strict=True)), jaw_true, muscles)
-    sim = build_network(model, jaw_moves=True)
-    lm = [k for k in targets_true if not k.startswith("vertex:")]
-    for sigma in (0.0, 0.5):
+    every = [m.name for m in model.muscles]
+    for sigma, muscles, rms_max in (
+        (0.0, few, PHYSICS.inverse_exact_contraction_rms),
+        (0.5, few, PHYSICS.inverse_contraction_rms),
+        (0.5, every, PHYSICS.inverse_all_muscles_contraction_rms),
+    ):
+        truth = rng.uniform(0.0, 0.8, len(muscles))
+        jaw_true = float(rng.uniform(0.0, 6.0))
+        targets_true = synthetic_targets(model, dict(zip(muscles, truth, strict=True)), jaw_true, muscles)
+        lm = [k for k in targets_true if not k.startswith("vertex:")]
         observed = {k: v + rng.normal(0.0, sigma, 3) for k, v in targets_true.items()}
         res = estimate_contractions(model, observed, muscles=muscles, jaw=["opening_deg"])
         est = np.array([res.contractions[m] for m in muscles])
@@ -137,13 +142,12 @@ def test_inverse_recovers_synthetic_contractions(model):
         rms = float(np.sqrt(np.mean(err_c**2)))
         fitted = np.array([res.fitted_skin_mm[sim.skin_node(model.landmarks[k].vertex)] for k in lm])
         lm_rms = float(np.sqrt(np.mean(np.sum((fitted - np.array([targets_true[k] for k in lm])) ** 2, axis=1))))
+        assert rms < rms_max, f"C_r RMS error {rms:.4f} ({len(muscles)} muscles, σ = {sigma} mm)"
         if sigma == 0.0:
-            assert rms < PHYSICS.inverse_exact_contraction_rms, f"noise-free C_r RMS error {rms:.4f}"
             assert abs(res.jaw["opening_deg"] - jaw_true) < 0.2
             assert lm_rms < 0.05
         else:
             assert lm_rms < PHYSICS.inverse_landmark_rms_mm, f"landmark RMS {lm_rms:.2f} mm"
-            assert rms < PHYSICS.inverse_noisy_contraction_rms, f"C_r RMS error {rms:.3f}"
             se = np.array([res.std_error[m] for m in muscles])
             assert np.all(err_c < 3 * se + 0.02), f"errors {err_c.round(3)} vs standard errors {se.round(3)}"
 
@@ -165,14 +169,14 @@ def synthetic_targets(
 
 
 def marker_names(model, muscles: list[str]) -> list[str]:
-    """The skin landmarks plus nine markers per muscle: an 8 mm grid (head x, z) on its insertion."""
+    """The skin landmarks plus markers on a 5 × 5 grid, 5 mm apart (head x, z), on each muscle's insertion."""
     v = model.skin.vertices_mm
     markers: set[int] = set()
     for mu in model.muscles:
         if mu.name not in muscles:
             continue
         c = v[list(mu.insertion_vertices)].mean(axis=0)
-        for off in ((a, 0, b) for a in (-8, 0, 8) for b in (-8, 0, 8)):
+        for off in ((a, 0, b) for a in (-10, -5, 0, 5, 10) for b in (-10, -5, 0, 5, 10)):
             markers.add(int(np.argmin(np.linalg.norm(v - (c + np.array(off)), axis=1))))
     lms = [k for k, lm in model.landmarks.items() if lm.mesh == "skin"]
     return sorted(lms + [f"vertex:{i}" for i in sorted(markers)])
@@ -207,3 +211,21 @@ def test_estimate_command_line(smile_run, tmp_path, capsys):
     rc = main(["estimate", str(smile_run.output / "model"), str(bad), "-o", str(out)])
     assert rc != 0
     assert "bad.csv" in capsys.readouterr().err
+
+
+def test_inverse_from_frontal_photo_points(model):
+    """2D targets: the synthetic expression's points seen by a frontal pinhole camera (600 mm away,
+    focal 3000 px, image 2000 × 2000) give the contractions back, noise-free."""
+    from stages.simulate.estimate import Camera, estimate_contractions
+
+    muscles = ["zygomaticus_major_L", "zygomaticus_major_R", "depressor_anguli_oris_L", "depressor_anguli_oris_R"]
+    truth = np.array([0.6, 0.3, 0.2, 0.5])
+    targets = synthetic_targets(model, dict(zip(muscles, truth, strict=True)), 0.0, muscles)
+    cam = Camera((0.0, -700.0, -20.0), (0.0, 0.0, -20.0), 3000.0, (1000.0, 1000.0))
+    names = sorted(targets)
+    px = cam.project(np.array([targets[n] for n in names]))
+    assert np.all((px > 0) & (px < 2000))
+    res = estimate_contractions(model, dict(zip(names, px, strict=True)), camera=cam, muscles=muscles, jaw=[])
+    est = np.array([res.contractions[m] for m in muscles])
+    assert res.units == "px"
+    assert np.sqrt(np.mean((est - truth) ** 2)) < 0.02

@@ -203,3 +203,21 @@ def test_jaw_transform_hinges_on_the_condyles():
     chin = np.array([0.0, -80.0, -90.0, 1.0]) @ T.T
     assert chin[2] < -90.0 - 10 and chin[1] > -80.0 + 10  # down and back
     np.testing.assert_allclose(np.linalg.norm(chin[:3] - [0, -10, 0]), np.linalg.norm([0, -70, -90]), rtol=1e-9)
+
+
+def test_camera_projection_jacobian():
+    from stages.simulate.estimate import Camera
+
+    cam = Camera((10.0, -600.0, 5.0), (0.0, 0.0, 0.0), 2500.0, (960.0, 540.0))
+    rng = np.random.default_rng(1)
+    p = rng.normal(0, 40, (6, 3)) + np.array([0.0, -80.0, 0.0])
+    J = cam.project_jacobian(p)
+    eps = 1e-4
+    for a in range(3):
+        d = np.zeros(3)
+        d[a] = eps
+        fd = (cam.project(p + d) - cam.project(p - d)) / (2 * eps)
+        np.testing.assert_allclose(J[:, :, a], fd, rtol=1e-6, atol=1e-6)
+    # the patient's left (+x) appears on the image right, up (+z) toward the image top
+    c = cam.project(np.array([[0.0, -80.0, 0.0], [20.0, -80.0, 0.0], [0.0, -80.0, 20.0]]))
+    assert c[1, 0] > c[0, 0] and c[2, 1] < c[0, 1]

@@ -113,7 +113,9 @@ class EstimateParams(Params):
     active_margin_mm: float | None = Field(
         30.0, gt=0, description="Region of interest around the estimated muscles' zones (see the expression stage)."
     )
-    physics: PhysicsParams = Field(default_factory=PhysicsParams)
+    physics: PhysicsParams = Field(
+        default_factory=PhysicsParams, description="How the model becomes a mass-spring network (stages/physics)."
+    )
 
 
 @dataclass

@@ -82,7 +82,9 @@ class ExpressionParams(Params):
         "face differs from the whole-skin solve by ≤ 0.05 mm (99 % of nodes ≤ 0.006 mm) and is solved 4.5× "
         "faster (the tissue's shear ties distant skin to the bone); at 20 mm by ≤ 0.12 mm.",
     )
-    physics: PhysicsParams = Field(default_factory=PhysicsParams)
+    physics: PhysicsParams = Field(
+        default_factory=PhysicsParams, description="How the model becomes a mass-spring network (stages/physics)."
+    )
 
 
 def smoothstep(t: np.ndarray | float) -> np.ndarray | float:

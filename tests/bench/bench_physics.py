@@ -14,8 +14,8 @@ Prints, each against a baseline measured in the same run:
   real time (< 1 is faster than real time);
 * **sequence**: a 2 s smile at 30 fps, simulated and its 61 VTP frames
   written, and separately the PNG frames + GIF (target: ≤ 10 s);
-* **inverse**: one estimation of 8 muscles + the jaw from 91 noisy points
-  (target: ≤ 30 s), against the time of one forward static solve.
+* **inverse**: one estimation of all 29 muscles + the jaw from 409 noisy points
+  (σ = 0.5 mm; target: ≤ 30 s), against the time of one forward static solve.
 """
 
 from __future__ import annotations
@@ -108,8 +108,7 @@ def main() -> None:
     # one inverse estimation
     from stages.simulate.estimate import estimate_contractions
 
-    muscles = ["zygomaticus_major_L", "zygomaticus_major_R", "depressor_anguli_oris_L", "depressor_anguli_oris_R",
-               "frontalis_L", "frontalis_R", "orbicularis_oris", "mentalis_L"]  # fmt: skip
+    muscles = [m.name for m in model.muscles]
     rng = np.random.default_rng(3)
     truth = rng.uniform(0.0, 0.8, len(muscles))
     jaw = float(rng.uniform(0, 6))
