@@ -48,10 +48,11 @@ log = logging.getLogger("headmodel.stages.physics")
 
 #: CG relative residual of static (Newton) solves; 1e-8 keeps the solve error far below 1 µm
 CG_RTOL = 1e-8
-#: ... and of a time step's velocity update: an error of 1e-4 of one frame's motion (< 1 mm) is
-#: < 1 µm, and it does not accumulate (every step recomputes the forces, so the motion still
-#: settles where the forces balance)
-DYNAMIC_CG_RTOL = 1e-4
+#: ... and of a time step's velocity update: 1 % of one frame's update. The error does not
+#: accumulate (every step recomputes the forces, so the motion settles where they balance):
+#: measured on the phantom's smile, every frame within 0.012 mm of the solve at 1e-4 (final
+#: frame 0.002 mm), at 25 instead of 34 ms per frame
+DYNAMIC_CG_RTOL = 1e-2
 #: static solves stop when the largest Newton update is below this: 10 µm, a tenth of the
 #: smallest tolerance any check uses (0.1 mm), far below what a face can show
 STATIC_TOL_MM = 0.01
@@ -119,8 +120,11 @@ class LinearSolver:
             self.reg = 1e-6 * float(np.abs(Kff.diagonal()).mean() or 1.0)
         A0 = Kff + sp.diags(np.repeat(self.shift, 3) + self.reg)
         # minimum-degree ordering on AᵀA+A with symmetric pivoting: the matrix is SPD; ~4x less fill than COLAMD
+        # the dynamics' preconditioner in single precision (CG stays in double): the triangular
+        # solves are memory-bound, and a preconditioner needs no more than 7 digits
+        dtype = np.float32 if self.rtol >= 1e-6 else np.float64
         self.lu = spla.splu(
-            A0.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}
+            A0.astype(dtype).tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}
         )
         self.stats.factorisations += 1
 
@@ -143,7 +147,15 @@ class LinearSolver:
 
         A = spla.LinearOperator((3 * len(free), 3 * len(free)), matvec=apply, dtype=float)
         assert self.lu is not None
-        P = spla.LinearOperator(A.shape, matvec=self.lu.solve, dtype=float)
+        lu = self.lu
+        if lu.L.dtype == np.float32:
+
+            def precondition(r: np.ndarray) -> np.ndarray:
+                return lu.solve(r.astype(np.float32)).astype(np.float64)
+
+        else:
+            precondition = lu.solve
+        P = spla.LinearOperator(A.shape, matvec=precondition, dtype=float)
         it = [0]
 
         def count(_: np.ndarray) -> None:

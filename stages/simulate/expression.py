@@ -79,7 +79,7 @@ class ExpressionParams(Params):
         gt=0,
         description="Simulate only the skin within this distance of a contracting muscle's zone or of tissue "
         "on a moving bone (the rest is held at rest); None simulates the whole skin. At 30 mm a smile's final "
-        "face differs from the whole-skin solve by ≤ 0.05 mm (99 % of nodes ≤ 0.006 mm) and is solved 4.5× "
+        "face differs from the whole-skin solve by ≤ 0.05 mm (99 % of nodes ≤ 0.006 mm) and is solved ~3× "
         "faster (the tissue's shear ties distant skin to the bone); at 20 mm by ≤ 0.12 mm.",
     )
     physics: PhysicsParams = Field(
