@@ -47,7 +47,7 @@ __all__ = [
 log = logging.getLogger("headmodel.stages.simulate")
 
 
-#: the face's sag into the simulated posture is solved to 0.05 mm (it is 1-4 mm)
+#: the face's sag into the simulated posture is solved to 0.05 mm (it is up to 0.5 mm on the phantom)
 SETTLE_TOL_MM = 0.05
 
 
@@ -64,9 +64,9 @@ class ExpressionParams(Params):
     posture: Literal["capture", "upright", "supine", "prone", "none"] = Field(
         "capture",
         description="Gravity's direction in the head frame. 'capture': the posture the shape was captured in "
-        "(its gravity is already in the shape, so no settling is needed; a CT is supine); 'upright' first "
-        "settles the face into the upright posture (a static solve, ~5-15 s on a 5 000-node skin); 'none': "
-        "no gravity.",
+        "(its gravity is already in the shape, so no settling is needed; a CT is supine); 'upright' "
+        "settles the face into the upright posture first (a static solve: 3 Newton iterations, ≤ 0.5 mm of "
+        "sag on the phantom); 'none': no gravity.",
     )
     capture_posture: Literal["auto", "upright", "supine", "prone"] = Field(
         "auto", description="The posture the model's shape was captured in (auto: supine for CT, else upright)."
