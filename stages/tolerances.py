@@ -242,7 +242,7 @@ class _Physics:
     #: σ = 0.5 mm noise. What that takes is enough points: for 8 muscles + jaw, with 91 (a 3 × 3
     #: marker grid per muscle) the RMS error measured 0.078, with 170 (5 × 5) 0.014-0.042 over three
     #: seeds (the frontalis and mentalis move the skin by only 1-2 mm at C_r 0.1-0.4). All 29
-    #: muscles from 409 points: 0.042-0.084 over draws, because muscles sharing an insertion
+    #: muscles from 409 points: 0.042-0.10 over draws, because muscles sharing an insertion
     #: (procerus L/R at the midline; risorius, buccinator, levator anguli oris at the modiolus) trade
     #: off within their standard errors (0.07-0.11): guarded at 0.1. Noise-free the estimate is exact
     #: (measured 0.0000), which checks the forward model and its Jacobian

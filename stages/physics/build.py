@@ -6,6 +6,8 @@ on (kinematic: they move rigidly with their skull part). Springs:
 * **skin**: every edge of the skin mesh (PAPER.md §2: "every edge is a
   nonlinear spring"), stiffness the mean of its two vertices' region
   stiffness (``model.regions``);
+* the lips hang on their own jaw: no support joins the maxilla (or cranium)
+  to skin below the oral fissure, or the mandible to skin above it;
 * **support** (the soft-tissue layer): each of the model's bone-to-skin
   springs is spread over the skin vertices within ``support_radius_mm`` of
   its skin end, with cosine falloff weights summing to one (one spring per
@@ -267,6 +269,32 @@ def open_fissure(
     return np.vstack(new_vertices), faces, np.asarray(source, np.int64)
 
 
+#: bone parts above and below the mouth: the upper lip hangs on the first, the lower lip on the second
+UPPER_PARTS = ("cranium", "maxilla", "teeth_upper", "skull")
+LOWER_PARTS = ("mandible", "teeth_lower")
+
+
+def lip_sides(model: HeadModel, vertices: np.ndarray) -> np.ndarray:
+    """(N,) +1 for skin over the upper lip, −1 over the lower lip, 0 elsewhere.
+
+    The lips' region: within 10 mm beyond the mouth corners (head x), 25 mm above or below the
+    line through Ch_R, Sto, Ch_L, in front of the corners (head y). Without those landmarks, all 0.
+    """
+    side = np.zeros(len(vertices), np.int8)
+    names = ("Ch_R", "Sto", "Ch_L")
+    if any(n not in model.landmarks for n in names):
+        return side
+    h = _head_coords(model, vertices)
+    ref = _head_coords(model, np.array([model.landmarks[n].position_mm for n in names]))
+    order = np.argsort(ref[:, 0])
+    z_line = np.interp(h[:, 0], ref[order, 0], ref[order, 2])
+    reach = np.abs(ref[:, 0]).max() + 10.0
+    region = (np.abs(h[:, 0]) <= reach) & (np.abs(h[:, 2] - z_line) <= 25.0) & (h[:, 1] <= ref[:, 1].max() + 5.0)
+    side[region & (h[:, 2] > z_line)] = 1
+    side[region & (h[:, 2] < z_line)] = -1
+    return side
+
+
 def _falloff(d: np.ndarray, radius: float) -> np.ndarray:
     """Waters' cosine falloff: 1 at the centre, 0 at ``radius``."""
     return np.cos(0.5 * np.pi * np.clip(d / radius, 0.0, 1.0))
@@ -319,6 +347,7 @@ def build_network(model: HeadModel, params: PhysicsParams | None = None, *, jaw_
         n_rows += count
 
     tree = cKDTree(verts)
+    side = lip_sides(model, verts)
     # --- muscles first: their zones decide the skin springs' drivers
     muscle_names = tuple(m.name for m in model.muscles)
     zone_weight = np.zeros(n_skin)
@@ -423,6 +452,11 @@ def build_network(model: HeadModel, params: PhysicsParams | None = None, *, jaw_
             b = bone_node(part, int(s.skull_vertex[q]))
             bpos = skull_v[part][int(s.skull_vertex[q])]
             zn = np.union1d(np.asarray(near[q], np.int64), [ends[q]])
+            # a lip hangs on its own jaw: no spring from the maxilla to the lower lip, or back
+            wrong = -1 if part in UPPER_PARTS else (1 if part in LOWER_PARTS else 0)
+            zn = zn[side[zn] != wrong] if wrong else zn
+            if not len(zn):
+                continue
             w = _falloff(np.linalg.norm(verts[zn] - verts[ends[q]], axis=1), params.support_radius_mm) + 1e-3
             w /= w.sum()
             lengths = np.linalg.norm(verts[zn] - bpos, axis=1)
@@ -459,7 +493,14 @@ def build_network(model: HeadModel, params: PhysicsParams | None = None, *, jaw_
         all_v = np.vstack([skull_v[p] for p in bone_parts])
         owner = np.concatenate([np.full(len(skull_v[p]), i) for i, p in enumerate(bone_parts)])
         first = np.cumsum([0] + [len(skull_v[p]) for p in bone_parts])
-        dist, j = cKDTree(all_v).query(verts[unsupported])
+        dist = np.full(len(unsupported), np.inf)
+        j = np.zeros(len(unsupported), np.int64)
+        for sd, allowed in ((0, bone_parts), (1, UPPER_PARTS), (-1, LOWER_PARTS)):
+            sel = side[unsupported] == sd
+            cand = np.flatnonzero(np.isin(np.array(bone_parts)[owner], [p for p in allowed if p in bone_parts]))
+            if sel.any() and len(cand):
+                d_s, j_s = cKDTree(all_v[cand]).query(verts[unsupported[sel]])
+                dist[sel], j[sel] = d_s, cand[j_s]
         ok = dist <= params.fill_max_depth_mm
         held = unsupported[~ok]
         fill = unsupported[ok]

@@ -255,12 +255,13 @@ def render_frames(
         a.GetProperty().SetColor(*(layer.color or COLORS.get(layer.mesh.name, (0.8, 0.8, 0.8))))
         a.GetProperty().SetOpacity(layer.opacity)
         ren.AddActor(a)
-    # frame the face: the front half of the head, centred on the skin's anterior part
+    # frame the face: the anterior part of the head (a third from the front; half for side and
+    # oblique views, whose horizontal extent is the head's depth)
     v0 = frames_mm[0]
-    front = v0[v0[:, 1] <= np.quantile(v0[:, 1], 0.35)]
+    front = v0[v0[:, 1] <= np.quantile(v0[:, 1], 0.35 if view == "front" else 0.5)]
     lo, hi = front.min(0), front.max(0)
     centre = (lo + hi) / 2
-    radius = float(np.linalg.norm(hi - lo) / 2)
+    radius = float(np.linalg.norm(hi - lo) / 2) * (1.0 if view == "front" else 1.15)
     direction, up = VIEWS[view]
     cam = ren.GetActiveCamera()
     cam.SetFocalPoint(*centre)

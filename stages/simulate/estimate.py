@@ -29,6 +29,7 @@ as a large standard error, not as a confident number.
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import logging
 import os
@@ -446,7 +447,9 @@ def write_estimate(model: HeadModel, spec: dict[str, Any], params: EstimateParam
     final = Path(folder_root) / f"estimate-{safe_name(str(spec.get('name', 'observed')))}"
     final.parent.mkdir(parents=True, exist_ok=True)
     folder = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-", dir=final.parent))  # written, then renamed
-    doc = {"targets_file": Path(spec["targets"]).name, **res.to_dict()}
+    # provenance: which targets, by content (the stage reads the file itself and is not cached)
+    digest = hashlib.sha256(Path(spec["targets"]).read_bytes()).hexdigest()
+    doc = {"targets_file": Path(spec["targets"]).name, "targets_sha256": digest, **res.to_dict()}
     (folder / "estimate.json").write_text(json.dumps(doc, indent=1))
     with open(folder / "residuals.csv", "w", newline="") as fh:
         w = csv.writer(fh)

@@ -172,7 +172,7 @@ def _loads_at(model: HeadModel, sim: SimModel, c_target: np.ndarray, jaw: dict[s
 
 @stage(
     name="simulate_expression",
-    version="1",
+    version="2",
     params=ExpressionParams,
     consumes={"model": "head_model", "expression": "plan.expression"},
     produces=("expression_motion",),
