@@ -211,6 +211,10 @@ def test_estimate_command_line(smile_run, tmp_path, capsys):
     rc = main(["estimate", str(smile_run.output / "model"), str(bad), "-o", str(out)])
     assert rc != 0
     assert "bad.csv" in capsys.readouterr().err
+    bad.write_text("name,x_mm,y_mm,z_mm\nNose_tip,1,2,3\n")
+    rc = main(["estimate", str(smile_run.output / "model"), str(bad), "-o", str(out)])
+    err = capsys.readouterr().err
+    assert rc != 0 and "bad.csv" in err and "Nose_tip" in err and "Prn" in err
 
 
 def test_inverse_from_frontal_photo_points(model):

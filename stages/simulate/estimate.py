@@ -274,6 +274,11 @@ class Forward:
         return J
 
 
+def _is_vertex_name(name: str, n_vertices: int) -> bool:
+    head, _, tail = name.partition(":")
+    return head == "vertex" and tail.isdigit() and int(tail) < n_vertices
+
+
 def _observation_nodes(model: HeadModel, sim: SimModel, names: list[str]) -> tuple[np.ndarray, list[str]]:
     nodes, unknown = [], []
     for n in names:
@@ -430,6 +435,13 @@ def write_estimate(model: HeadModel, spec: dict[str, Any], params: EstimateParam
     from stages.io.simulation_files import safe_name
 
     targets, units = read_targets(spec["targets"])
+    skin_lms = {k for k, v in model.landmarks.items() if v.mesh == "skin"}
+    unknown = [n for n in targets if n not in skin_lms and not _is_vertex_name(n, model.skin.n_vertices)]
+    if unknown:
+        raise InputError(
+            spec["targets"], f"these names are no skin landmark of the model: {', '.join(unknown)}.",
+            f"Use the model's skin landmarks ({', '.join(sorted(skin_lms))}) or vertex:<i> for a skin vertex.",
+        )  # fmt: skip
     cam = spec.get("camera")
     camera = None if cam is None else Camera(
         tuple(cam["position_mm"]), tuple(cam["look_at_mm"]), float(cam["focal_px"]), tuple(cam["principal_px"]),
