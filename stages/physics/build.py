@@ -57,6 +57,7 @@ from scipy.spatial import cKDTree
 from pipeline.data import HeadModel, Mesh
 from pipeline.stage import Params
 from stages.mesh.geometry import face_areas
+from stages.physics.loads import head_coords
 from stages.physics.network import KIND_MUSCLE, KIND_SHEAR, KIND_SKIN, KIND_SUPPORT, Network
 
 __all__ = ["PhysicsParams", "SimModel", "build_network", "open_fissure", "restrict_to_active"]
@@ -165,22 +166,16 @@ class SimModel:
     report: dict[str, object]
 
     def skin_node(self, model_vertex: int) -> int:
-        """The simulated node of a model skin vertex (its upper-lip copy where the mouth was cut)."""
-        return int(np.flatnonzero(self.skin_vertex == model_vertex)[0])
+        """The simulated node of a model skin vertex: the same index (the mouth's cut appends its
+        lower-lip copies after the model's vertices, so vertex i stays node i, on the upper lip)."""
+        if not 0 <= model_vertex < len(self.skin_vertex):
+            raise IndexError(f"skin vertex {model_vertex} out of range")
+        return int(model_vertex)
 
 
 def _edges(faces: np.ndarray) -> np.ndarray:
     e = np.sort(np.vstack([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
     return np.unique(e, axis=0)
-
-
-def _head_coords(model: HeadModel, p: np.ndarray) -> np.ndarray:
-    """LPS points (K, 3) -> head-frame coordinates (x left, y posterior, z up)."""
-    if model.frame is None:
-        return p
-    o = np.asarray(model.frame["origin_mm"])
-    R = np.array([model.frame["x"], model.frame["y"], model.frame["z"]])
-    return (p - o) @ R.T
 
 
 def fissure_path(model: HeadModel, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -189,7 +184,7 @@ def fissure_path(model: HeadModel, vertices: np.ndarray, faces: np.ndarray) -> n
     if any(n not in model.landmarks or model.landmarks[n].mesh != "skin" for n in names):
         return np.zeros(0, np.int64)
     ids = [model.landmarks[n].vertex for n in names]
-    h = _head_coords(model, vertices)
+    h = head_coords(model, vertices)
     ref = h[ids]
     e = _edges(faces)
     mid = 0.5 * (h[e[:, 0]] + h[e[:, 1]])
@@ -284,8 +279,8 @@ def lip_sides(model: HeadModel, vertices: np.ndarray) -> np.ndarray:
     names = ("Ch_R", "Sto", "Ch_L")
     if any(n not in model.landmarks for n in names):
         return side
-    h = _head_coords(model, vertices)
-    ref = _head_coords(model, np.array([model.landmarks[n].position_mm for n in names]))
+    h = head_coords(model, vertices)
+    ref = head_coords(model, np.array([model.landmarks[n].position_mm for n in names]))
     order = np.argsort(ref[:, 0])
     z_line = np.interp(h[:, 0], ref[order, 0], ref[order, 2])
     reach = np.abs(ref[:, 0]).max() + 10.0
@@ -356,7 +351,7 @@ def build_network(model: HeadModel, params: PhysicsParams | None = None, *, jaw_
     skull_v = {p: m.vertices_mm for p, m in model.skull.items()}
     gain = params.muscle_gain
     for mi, mus in enumerate(model.muscles):
-        ins_nodes = np.array([int(np.flatnonzero(skin_vertex == v)[0]) for v in mus.insertion_vertices])
+        ins_nodes = np.asarray(mus.insertion_vertices, np.int64)  # model vertex i is node i
         R = float(mus.influence_radius_mm)
         if mus.kind == "sphincter":
             # Waters' sphincter: the skin around the ring is drawn toward the ring's centre (a point
@@ -442,9 +437,7 @@ def build_network(model: HeadModel, params: PhysicsParams | None = None, *, jaw_
     if model.springs is not None and len(model.springs):
         s = model.springs
         n_support_model = len(s)
-        model_to_node = np.full(skin.n_vertices, -1)
-        model_to_node[skin_vertex[::-1]] = np.arange(n_skin)[::-1]  # first copy (upper lip)
-        ends = model_to_node[s.skin_vertex]
+        ends = s.skin_vertex
         near = tree.query_ball_point(verts[ends], params.support_radius_mm)
         sk_nodes, b_nodes, kk, rl = [], [], [], []
         for q in range(len(s)):

@@ -26,7 +26,7 @@ from scipy.spatial.transform import Rotation
 from pipeline.data import HeadModel
 from stages.physics.network import GRAVITY_MM_S2, Network
 
-__all__ = ["JAW_PARTS", "Loads", "capture_posture", "gravity_lps", "jaw_transform", "node_positions"]
+__all__ = ["JAW_PARTS", "Loads", "capture_posture", "gravity_lps", "head_coords", "jaw_transform", "node_positions"]
 
 JAW_PARTS = ("mandible", "teeth_lower")
 
@@ -39,6 +39,12 @@ def _frame(model: HeadModel) -> tuple[np.ndarray, np.ndarray]:
         return np.zeros(3), np.eye(3)
     f = model.frame
     return np.asarray(f["origin_mm"], float), np.array([f["x"], f["y"], f["z"]], float)
+
+
+def head_coords(model: HeadModel, p_lps: np.ndarray) -> np.ndarray:
+    """LPS points (K, 3) -> head-frame coordinates (x left, y posterior, z up), (K, 3)."""
+    o, R = _frame(model)
+    return (np.asarray(p_lps) - o) @ R.T
 
 
 def capture_posture(model: HeadModel) -> str:

@@ -208,20 +208,6 @@ class Network:
         w = (s.k - s.geo)[:, None] * (a[:, None] * s.u) + s.geo[:, None] * dv
         return self.gt_csr @ w
 
-    def tangent_diagonal(self, s: SpringState, rows: np.ndarray | None = None) -> np.ndarray:
-        """The diagonal of K (N, 3) from the springs ``rows`` (a mask or indices; all by default)."""
-        G = self.G if rows is None else self.G[rows]
-        G2 = G.multiply(G).tocsr()  # squared weights
-        k, geo, u = (s.k, s.geo, s.u) if rows is None else (s.k[rows], s.geo[rows], s.u[rows])
-        per = (k - geo)[:, None] * u**2 + geo[:, None]
-        return G2.T @ per
-
-    def tangent_matrix(self, s: SpringState, rows: np.ndarray | None = None) -> sp.csr_matrix:
-        """The assembled tangent (3N, 3N), node-major (x, y, z per node), of the springs ``rows``."""
-        if rows is None:
-            return assemble_tangent(self.G, s.u, s.k, s.geo)
-        return assemble_tangent(self.G[rows], s.u[rows], s.k[rows], s.geo[rows])
-
 
 def assemble_tangent(G: sp.csr_matrix, u: np.ndarray, k: np.ndarray, geo: np.ndarray) -> sp.csr_matrix:
     """Gᵀ B G for per-spring blocks ``B = (k − geo) u uᵀ + geo I`` (3 × columns of G, node-major)."""

@@ -58,6 +58,40 @@ def _setup_offscreen() -> None:
     os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
 
 
+def _surface_actor(polydata: Any, color: tuple[float, float, float], opacity: float = 1.0) -> Any:
+    """A lit, smooth-shaded actor of a surface (normals computed on the fly, so it follows point edits)."""
+    from vtkmodules.vtkFiltersCore import vtkPolyDataNormals
+    from vtkmodules.vtkRenderingCore import vtkActor, vtkPolyDataMapper
+
+    normals = vtkPolyDataNormals()
+    normals.SetInputData(polydata)
+    normals.SplittingOff()
+    mapper = vtkPolyDataMapper()
+    mapper.SetInputConnection(normals.GetOutputPort())
+    mapper.ScalarVisibilityOff()
+    actor = vtkActor()
+    actor.SetMapper(mapper)
+    actor.GetProperty().SetColor(*color)
+    actor.GetProperty().SetOpacity(opacity)
+    actor.GetProperty().SetSpecular(0.2)
+    return actor
+
+
+def _aim_camera(ren: Any, lo: np.ndarray, hi: np.ndarray, view: str, zoom: float, parallel: bool = True) -> None:
+    """Look at the box [lo, hi] from the named view, the whole box in the picture at zoom 1."""
+    centre = (lo + hi) / 2
+    radius = float(np.linalg.norm(hi - lo) / 2)
+    direction, up = VIEWS[view]
+    cam = ren.GetActiveCamera()
+    cam.SetFocalPoint(*centre)
+    cam.SetPosition(*(centre + np.asarray(direction) * radius * 4))
+    cam.SetViewUp(*up)
+    if parallel:
+        cam.ParallelProjectionOn()
+        cam.SetParallelScale(radius / zoom)
+    ren.ResetCameraClippingRange()
+
+
 def render_meshes(
     layers: Sequence[Layer | Mesh],
     path: str | Path,
@@ -81,7 +115,6 @@ def render_meshes(
     """
     _setup_offscreen()
     import vtkmodules.vtkRenderingOpenGL2  # noqa: F401  (registers the OpenGL backend)
-    from vtkmodules.vtkFiltersCore import vtkPolyDataNormals
     from vtkmodules.vtkIOImage import vtkPNGWriter
     from vtkmodules.vtkRenderingCore import (
         vtkActor,
@@ -107,19 +140,8 @@ def render_meshes(
         layer = item if isinstance(item, Layer) else Layer(item)
         if layer.mesh.n_faces == 0:
             continue
-        normals = vtkPolyDataNormals()
-        normals.SetInputData(layer.mesh.to_vtk())
-        normals.SplittingOff()
-        mapper = vtkPolyDataMapper()
-        mapper.SetInputConnection(normals.GetOutputPort())
-        mapper.ScalarVisibilityOff()
-        actor = vtkActor()
-        actor.SetMapper(mapper)
         color = layer.color or COLORS.get(layer.mesh.name, (0.8, 0.8, 0.8))
-        actor.GetProperty().SetColor(*color)
-        actor.GetProperty().SetOpacity(layer.opacity)
-        actor.GetProperty().SetSpecular(0.2)
-        ren.AddActor(actor)
+        ren.AddActor(_surface_actor(layer.mesh.to_vtk(), color, layer.opacity))
         bounds.append((layer.mesh.vertices_mm.min(0), layer.mesh.vertices_mm.max(0)))
     if points_mm is not None and len(points_mm):
         from vtkmodules.vtkFiltersSources import vtkSphereSource
@@ -164,17 +186,7 @@ def render_meshes(
         raise ValueError("nothing to render: every mesh is empty")
     lo = np.min([b[0] for b in bounds], axis=0)
     hi = np.max([b[1] for b in bounds], axis=0)
-    centre = (lo + hi) / 2
-    radius = float(np.linalg.norm(hi - lo) / 2)
-    direction, up = VIEWS[view]
-    cam = ren.GetActiveCamera()
-    cam.SetFocalPoint(*centre)
-    cam.SetPosition(*(centre + np.asarray(direction) * radius * 4))
-    cam.SetViewUp(*up)
-    if parallel:
-        cam.ParallelProjectionOn()
-        cam.SetParallelScale(radius / zoom)
-    ren.ResetCameraClippingRange()
+    _aim_camera(ren, lo, hi, view, zoom, parallel)
     grab = vtkWindowToImageFilter()
     grab.SetInput(win)
     grab.SetInputBufferTypeToRGB()
@@ -215,10 +227,7 @@ def render_frames(
     import vtkmodules.vtkRenderingOpenGL2  # noqa: F401
     from PIL import Image
     from vtkmodules.util.numpy_support import numpy_to_vtk, vtk_to_numpy
-    from vtkmodules.vtkFiltersCore import vtkPolyDataNormals
     from vtkmodules.vtkRenderingCore import (
-        vtkActor,
-        vtkPolyDataMapper,
         vtkRenderer,
         vtkRenderWindow,
         vtkWindowToImageFilter,
@@ -235,41 +244,15 @@ def render_frames(
     win.SetSize(*size)
     win.AddRenderer(ren)
     pd = Mesh(frames_mm[0], faces).to_vtk()
-    normals = vtkPolyDataNormals()
-    normals.SetInputData(pd)
-    normals.SplittingOff()
-    mapper = vtkPolyDataMapper()
-    mapper.SetInputConnection(normals.GetOutputPort())
-    mapper.ScalarVisibilityOff()
-    actor = vtkActor()
-    actor.SetMapper(mapper)
-    actor.GetProperty().SetColor(*color)
-    actor.GetProperty().SetSpecular(0.2)
-    ren.AddActor(actor)
+    ren.AddActor(_surface_actor(pd, color))
     for layer in layers:
-        m = vtkPolyDataMapper()
-        m.SetInputData(layer.mesh.to_vtk())
-        m.ScalarVisibilityOff()
-        a = vtkActor()
-        a.SetMapper(m)
-        a.GetProperty().SetColor(*(layer.color or COLORS.get(layer.mesh.name, (0.8, 0.8, 0.8))))
-        a.GetProperty().SetOpacity(layer.opacity)
-        ren.AddActor(a)
+        ren.AddActor(_surface_actor(layer.mesh.to_vtk(), layer.color or COLORS.get(layer.mesh.name, (0.8, 0.8, 0.8)),
+                                    layer.opacity))  # fmt: skip
     # frame the face: the anterior part of the head (a third from the front; half for side and
-    # oblique views, whose horizontal extent is the head's depth)
+    # oblique views, whose horizontal extent is the head's depth, shown 15 % wider)
     v0 = frames_mm[0]
     front = v0[v0[:, 1] <= np.quantile(v0[:, 1], 0.35 if view == "front" else 0.5)]
-    lo, hi = front.min(0), front.max(0)
-    centre = (lo + hi) / 2
-    radius = float(np.linalg.norm(hi - lo) / 2) * (1.0 if view == "front" else 1.15)
-    direction, up = VIEWS[view]
-    cam = ren.GetActiveCamera()
-    cam.SetFocalPoint(*centre)
-    cam.SetPosition(*(centre + np.asarray(direction) * radius * 4))
-    cam.SetViewUp(*up)
-    cam.ParallelProjectionOn()
-    cam.SetParallelScale(radius / zoom)
-    ren.ResetCameraClippingRange()
+    _aim_camera(ren, front.min(0), front.max(0), view, zoom if view == "front" else zoom / 1.15)
     grab = vtkWindowToImageFilter()
     grab.SetInput(win)
     grab.SetInputBufferTypeToRGB()

@@ -135,9 +135,10 @@ class EstimateResult:
     poorly_determined: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     fitted_skin_mm: np.ndarray | None = field(default=None, repr=False)
+    fitted_skin_faces: np.ndarray | None = field(default=None, repr=False)
 
     def to_dict(self) -> dict[str, Any]:
-        return {k: v for k, v in self.__dict__.items() if k != "fitted_skin_mm"}
+        return {k: v for k, v in self.__dict__.items() if not k.startswith("fitted_")}
 
 
 def read_targets(path: str | Path) -> tuple[dict[str, np.ndarray], str]:
@@ -403,6 +404,7 @@ def estimate_contractions(
         wall_s=round(time.perf_counter() - t0, 2),
         poorly_determined=poorly,
         fitted_skin_mm=_full_skin(sim, fw, node_map),
+        fitted_skin_faces=sim.skin_faces,
         notes=sorted(set(fw.stats.notes)) + ([] if sol.success else [f"least squares: {sol.message}"]),
     )
     log.info(
@@ -470,8 +472,7 @@ def write_estimate(model: HeadModel, spec: dict[str, Any], params: EstimateParam
             w.writerow([k, f"{v:.4f}"])
     files = ["estimate.json", "residuals.csv"]
     if res.fitted_skin_mm is not None:
-        sim_faces = build_network(model, params.physics, jaw_moves=bool(spec.get("jaw"))).skin_faces
-        write_mesh(Mesh(res.fitted_skin_mm, sim_faces, name="skin"), folder / "fitted_skin.vtp")
+        write_mesh(Mesh(res.fitted_skin_mm, res.fitted_skin_faces, name="skin"), folder / "fitted_skin.vtp")
         files.append("fitted_skin.vtp")
     if final.exists():  # an earlier estimate of the same name (an output, never an input)
         shutil.rmtree(final)

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from typing import Any, Literal
 
 import numpy as np
@@ -33,7 +34,7 @@ from pipeline.data import HeadModel, Trajectory
 from pipeline.errors import ConfigError, ConfigProblem
 from pipeline.stage import Params, stage
 from stages.model.tables import EXPRESSIONS
-from stages.physics.build import PhysicsParams, SimModel, build_network, restrict_to_active
+from stages.physics.build import PhysicsParams, build_network, restrict_to_active
 from stages.physics.integrate import energy, run_dynamics, static_equilibrium
 from stages.physics.loads import JAW_PARTS, Loads, gravity_lps, jaw_transform
 
@@ -151,13 +152,15 @@ def resolve_contractions(model: HeadModel, expression: dict[str, Any]) -> tuple[
     return {k: v for k, v in out.items() if v > 0}, jaw
 
 
-def _loads_at(model: HeadModel, sim: SimModel, c_target: np.ndarray, jaw: dict[str, Any], g: np.ndarray, ramp_s: float):
-    moved = bool(float(jaw["opening_deg"]) or any(jaw["rotation_deg"]) or any(jaw["translation_mm"]))
+def _loads_at(
+    model: HeadModel, c_target: np.ndarray, jaw: dict[str, Any], jaw_moves: bool, g: np.ndarray, ramp_s: float
+) -> Callable[[float], Loads]:
+    """The loads at time t (s): contractions and jaw eased in over ``ramp_s``, gravity constant."""
 
     def loads(t: float) -> Loads:
         s = float(smoothstep(t / ramp_s))
         motion = {}
-        if moved:
+        if jaw_moves:
             T = jaw_transform(
                 model,
                 float(jaw["opening_deg"]) * s,
@@ -167,7 +170,7 @@ def _loads_at(model: HeadModel, sim: SimModel, c_target: np.ndarray, jaw: dict[s
             motion = {p: T for p in JAW_PARTS}
         return Loads(c_target * s, motion, g)
 
-    return loads, moved
+    return loads
 
 
 @stage(
@@ -194,7 +197,7 @@ def simulate_expression(model: HeadModel, expression: dict[str, Any], params: Ex
     ref = params.capture_posture
     g = np.zeros(3) if params.posture == "capture" else gravity_lps(model, params.posture, ref)
     c_target = net.contraction_vector(contractions)
-    loads_at, jaw_moved = _loads_at(model, sim, c_target, jaw, g, params.ramp_fraction * duration)
+    loads_at = _loads_at(model, c_target, jaw, jaw_moves, g, params.ramp_fraction * duration)
     x_start = net.x0_mm
     settle = {}
     if np.any(g):  # the face at rest in the simulated posture is frame 0
@@ -204,7 +207,7 @@ def simulate_expression(model: HeadModel, expression: dict[str, Any], params: Ex
     node_map = np.arange(net.n_nodes)
     if params.active_margin_mm is not None:
         net, node_map = restrict_to_active(
-            sim, x_start, list(contractions), JAW_PARTS if jaw_moved else (), params.active_margin_mm
+            sim, x_start, list(contractions), JAW_PARTS if jaw_moves else (), params.active_margin_mm
         )
     n_free = int(net.free.sum())
     energies: list[float] = []
@@ -221,7 +224,7 @@ def simulate_expression(model: HeadModel, expression: dict[str, Any], params: Ex
     frames = np.broadcast_to(x_start, (len(times), *x_start.shape)).copy()
     frames[:, node_map] = frames_sub
     motion = {}
-    if jaw_moved:
+    if jaw_moves:
         mats = np.stack([loads_at(float(t)).part_motion["mandible"] for t in times])
         motion = {p: mats for p in JAW_PARTS if p in model.skull}
     landmarks = {k: sim.skin_node(v.vertex) for k, v in model.landmarks.items() if v.mesh == "skin"}
