@@ -163,9 +163,15 @@ class Surgery(Strict):
     procedure: Literal["mandibular_setback", "mandibular_advancement", "bsso", "genioplasty", "le_fort_1", "custom"] = (
         "custom"
     )
-    setback_mm: float | None = Field(None, description="Shorthand: move the mandible back by this much.")
+    setback_mm: float | None = Field(
+        None,
+        description="Shorthand: move the mandible's distal segment (BSSO) back by this much (mm, head frame); "
+        "negative advances it.",
+    )
     moves: list[SegmentMove] = Field(default_factory=list)
-    solver: Literal["mass-spring", "fem"] = "fem"
+    solver: Literal["mass-spring", "fem", "both"] = Field(
+        "fem", description="'both': the FEM prediction, with the mass-spring answer and their agreement beside it."
+    )
 
     @model_validator(mode="after")
     def _has_move(self) -> Surgery:

@@ -540,6 +540,9 @@ def execute(
                 spec_v = getattr(config.simulate, key, None)
                 doc = None if spec_v is None else spec_v.model_dump(mode="json")
                 store[f"plan.{key}"] = _Entry(hash_json(doc), value=doc, loaded=True)
+            # the surgery's solver alone, so that the tissue mesh is cached across changes of the moves
+            solver = None if config.simulate.surgery is None else config.simulate.surgery.solver
+            store["plan.surgery_solver"] = _Entry(hash_json(solver), value=solver, loaded=True)
             try:
                 for i, step in enumerate(plan.steps, 1):
                     rec = _run_step(i, step, specs[step.stage], store, cache, staging, progress, len(plan.steps))

@@ -9,4 +9,4 @@ from stages.ct import decimate, segment, surface  # noqa: F401
 from stages.io import dicom, model_files, simulation_files  # noqa: F401
 from stages.model import assemble, fit  # noqa: F401
 from stages.report import render  # noqa: F401
-from stages.simulate import estimate, expression  # noqa: F401
+from stages.simulate import estimate, expression, surgery  # noqa: F401

@@ -18,7 +18,7 @@ from pipeline.stage import Params, stage
 from stages.io.meshes import write_mesh
 from stages.io.model_files import mesh_filename
 
-__all__ = ["WriteExpressionParams", "safe_name", "write_expression", "write_pvd"]
+__all__ = ["WriteExpressionParams", "WriteSurgeryParams", "safe_name", "write_expression", "write_pvd", "write_surgery"]
 
 log = logging.getLogger("headmodel.stages.io")
 
@@ -136,3 +136,108 @@ def _before_after(motion: Trajectory, path: Path, size_px: int) -> None:
         canvas.paste(rest, (col * size_px, 0))
         canvas.paste(final, (col * size_px, size_px))
     canvas.save(path)
+
+
+class WriteSurgeryParams(Params):
+    """What to write for a surgery simulation."""
+
+    render: bool = Field(True, description="Render profile_overlay.png and displacement_map.png.")
+    size_px: int = Field(480, ge=100, le=2000, description="Tile size of the renders.")
+
+
+def _profile(mesh: Mesh, model: HeadModel) -> list[np.ndarray]:
+    """The mid-sagittal section (x = 0 in the head frame) of a surface, as (y, z) head-frame polylines."""
+    from stages.mesh.query import MeshQuery
+    from stages.physics.loads import head_coords
+
+    h = Mesh(head_coords(model, mesh.vertices_mm), mesh.faces)
+    lo, hi = h.vertices_mm.min(0), h.vertices_mm.max(0)
+    if not lo[0] <= 0.0 <= hi[0]:
+        return []
+    return [p[:, 1:] for p in MeshQuery(h).section("x", 0.0, lo, hi)]
+
+
+def _profile_overlay(model: HeadModel, meshes: dict[str, Mesh], path: Path, size_px: int) -> None:
+    """Pre (black) and post-operative (red) mid-sagittal profiles of skin and moved bone (the paper's Fig. 17)."""
+    from PIL import Image, ImageDraw
+
+    pre_bone = [model.skull[p] for p in ("mandible", "maxilla", "teeth_upper", "teeth_lower") if p in model.skull]
+    post_bone = [m for k, m in meshes.items() if k.startswith("bone:")]
+    groups = [
+        ([model.skin], (0, 0, 0), 3),
+        ([meshes["postop_skin"]], (220, 30, 30), 3),
+        (pre_bone, (150, 150, 150), 1),
+        (post_bone, (40, 90, 220), 1),
+    ]
+    lines = [(poly, col, w) for ms, col, w in groups for m in ms for poly in _profile(m, model) if len(poly) > 1]
+    if not lines:
+        return
+    # frame the lower face: from the nose down, front half of the head
+    allp = np.vstack([p for p, _, _ in lines])
+    skin_p = np.vstack([p for p, c, _ in lines if c == (0, 0, 0)])
+    y0 = float(skin_p[:, 0].min()) - 10
+    z1 = float(np.quantile(skin_p[:, 1], 0.75))
+    z0 = float(allp[:, 1].min()) - 5
+    span = max(z1 - z0, 1.0)
+    W = H = size_px * 2
+    scale = H / span
+
+    def px(p: np.ndarray) -> list[tuple[float, float]]:
+        # the face looks left in the image (−y to the left), up is +z
+        return [(float((q[0] - y0) * scale), float((z1 - q[1]) * scale)) for q in p]
+
+    img = Image.new("RGB", (W, H), "white")
+    d = ImageDraw.Draw(img)
+    for poly, col, w in lines:
+        d.line(px(poly), fill=col, width=w)
+    d.text((10, 10), "pre-op skin (black), post-op skin (red), bone pre (grey) / post (blue)", fill=(0, 0, 0))
+    img.save(path)
+
+
+@stage(
+    name="write_surgery",
+    version="1",
+    params=WriteSurgeryParams,
+    consumes={"meshes": "surgery_meshes", "report": "surgery_report", "model": "head_model"},
+    produces=("written.surgery",),
+    sink=True,
+)
+def write_surgery(
+    meshes: dict[str, Mesh], report: dict[str, Any], model: HeadModel, params: WriteSurgeryParams, out_dir: Path
+) -> dict[str, Any]:
+    """``simulation/surgery-<name>/``: postop_skin.vtp (displacement_mm), moved bone pieces, landmarks.csv,
+    surgery.json, profile_overlay.png and displacement_map.png."""
+    folder = out_dir / "simulation" / f"surgery-{safe_name(str(report['name']))}"
+    folder.mkdir(parents=True, exist_ok=True)
+    files = []
+    for key, mesh in meshes.items():
+        fn = f"postop_{key.removeprefix('bone:')}.vtp" if key.startswith("bone:") else f"{key}.vtp"
+        write_mesh(mesh, folder / fn)
+        files.append(fn)
+    with open(folder / "landmarks.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(
+            ["name", "kind", "pre_x_mm", "pre_y_mm", "pre_z_mm", "post_x_mm", "post_y_mm", "post_z_mm",
+             "move_left_mm", "move_posterior_mm", "move_up_mm", "move_mm", "ratio_to", "soft_hard_ratio"]
+        )  # fmt: skip
+        for r in report["landmarks"]:
+            mv = r["move_head_mm"]
+            w.writerow(
+                [r["name"], r["kind"], *r["pre_mm"], *r["post_mm"], *mv, round(float(np.linalg.norm(mv)), 4),
+                 r["ratio_to"], "" if r["ratio"] is None else r["ratio"]]
+            )  # fmt: skip
+    files.append("landmarks.csv")
+    (folder / "surgery.json").write_text(json.dumps(report, indent=1))
+    files.append("surgery.json")
+    if params.render:
+        from stages.report.render import render_scalar_map
+
+        skin = meshes["postop_skin"]
+        render_scalar_map(
+            skin, np.asarray(skin.point_arrays["displacement_magnitude_mm"]), folder / "displacement_map.png",
+            size_px=params.size_px, views=("front", "left", "oblique"),
+        )  # fmt: skip
+        _profile_overlay(model, meshes, folder / "profile_overlay.png", params.size_px)
+        files += ["displacement_map.png", "profile_overlay.png"]
+    log.info("surgery %s written to %s", report["name"], folder)
+    return {"folder": str(folder.relative_to(out_dir)), "files": files}

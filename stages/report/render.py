@@ -20,7 +20,7 @@ from pipeline.stage import Params, stage
 from pipeline.toolkit_logs import vtk_errors_raise
 from stages.model.assemble import muscle_lines
 
-__all__ = ["VIEWS", "Layer", "render_frames", "render_meshes", "render_model"]
+__all__ = ["VIEWS", "Layer", "render_frames", "render_meshes", "render_model", "render_scalar_map"]
 
 # camera direction (from the focal point toward the camera) and view-up, head frame
 VIEWS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
@@ -320,3 +320,75 @@ def render_model(model: HeadModel, params: RenderParams, out_dir: Path) -> dict[
             )  # fmt: skip
             files.append(f"renders/landmarks_{view}.png")
     return {"files": files}
+
+
+def render_scalar_map(
+    mesh: Mesh,
+    scalars: np.ndarray,
+    path: str | Path,
+    *,
+    title: str = "displacement (mm)",
+    views: Sequence[str] = ("front", "left"),
+    size_px: int = 480,
+    range_: tuple[float, float] | None = None,
+) -> Path:
+    """A surface coloured by a point scalar (blue → red) with a colour bar, one tile per view side by side."""
+    _setup_offscreen()
+    import vtkmodules.vtkRenderingOpenGL2  # noqa: F401
+    from PIL import Image
+    from vtkmodules.util.numpy_support import numpy_to_vtk, vtk_to_numpy
+    from vtkmodules.vtkRenderingAnnotation import vtkScalarBarActor
+    from vtkmodules.vtkRenderingCore import vtkRenderer, vtkRenderWindow, vtkWindowToImageFilter
+
+    pd = mesh.to_vtk()
+    arr = numpy_to_vtk(np.ascontiguousarray(scalars, dtype=np.float64), deep=True)
+    arr.SetName("value")
+    pd.GetPointData().SetScalars(arr)
+    lo, hi = range_ or (float(np.min(scalars)), float(max(np.max(scalars), np.min(scalars) + 1e-6)))
+    tiles = []
+    with vtk_errors_raise("rendering a colour map"):
+        for view in views:
+            ren = vtkRenderer()
+            ren.SetBackground(1.0, 1.0, 1.0)
+            win = vtkRenderWindow()
+            win.SetOffScreenRendering(True)
+            win.SetSize(size_px, size_px)
+            win.AddRenderer(ren)
+            actor = _surface_actor(pd, (1.0, 1.0, 1.0))
+            mapper = actor.GetMapper()
+            mapper.ScalarVisibilityOn()
+            mapper.SetScalarModeToUsePointData()
+            mapper.SetScalarRange(lo, hi)
+            lut = mapper.GetLookupTable()
+            lut.SetHueRange(0.667, 0.0)
+            lut.Build()
+            ren.AddActor(actor)
+            bar = vtkScalarBarActor()
+            bar.SetLookupTable(lut)
+            bar.SetTitle(title)
+            bar.SetNumberOfLabels(5)
+            bar.SetWidth(0.12)
+            bar.SetHeight(0.5)
+            bar.GetTitleTextProperty().SetColor(0, 0, 0)
+            bar.GetLabelTextProperty().SetColor(0, 0, 0)
+            ren.AddViewProp(bar)
+            v = mesh.vertices_mm
+            front = v[v[:, 1] <= np.quantile(v[:, 1], 0.35 if view == "front" else 0.5)]
+            _aim_camera(ren, front.min(0), front.max(0), view, 1.5 if view == "front" else 1.3)
+            win.Render()
+            grab = vtkWindowToImageFilter()
+            grab.SetInput(win)
+            grab.SetInputBufferTypeToRGB()
+            grab.ReadFrontBufferOff()
+            grab.Update()
+            img = grab.GetOutput()
+            w, h, _ = img.GetDimensions()
+            a = vtk_to_numpy(img.GetPointData().GetScalars()).reshape(h, w, -1)[::-1]
+            tiles.append(Image.fromarray(np.ascontiguousarray(a[:, :, :3])))
+            win.Finalize()
+    canvas = Image.new("RGB", (size_px * len(tiles), size_px), "white")
+    for i, t in enumerate(tiles):
+        canvas.paste(t, (i * size_px, 0))
+    out = Path(path)
+    canvas.save(out)
+    return out

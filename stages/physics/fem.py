@@ -1,0 +1,329 @@
+"""Linear and corotational elasticity on linear (P1) tetrahedra, for the surgery simulation.
+
+Units: mm, N, tonne, s, so stresses and Young's moduli are in N/mm² (MPa);
+a soft tissue's E of a few kPa is ~0.003 N/mm². A displacement-driven
+problem (bone moves, skin free, no gravity) does not depend on E at all,
+only on Poisson's ratio ν; gravity brings E in.
+
+Arrays: ``nodes_mm`` (N, 3) LPS (x, y, z); ``tets`` (T, 4) node indices,
+positive orientation (the signed volume of (p1−p0, p2−p0, p3−p0) > 0);
+displacements (N, 3); degrees of freedom ordered node-major (3n + axis).
+
+* :func:`stiffness_matrix` assembles K (3N × 3N, CSR) from per-tet
+  gradients without a Python loop over tets;
+* :func:`solve_linear` solves K u = f with prescribed displacements on some
+  dofs (eliminated) and optional normal-only constraints (sliding);
+* :func:`solve_corotational` is the large-deformation option: stiffness
+  warping with per-tet rotations from the polar decomposition of F,
+  iterated to equilibrium (exact for rigid motions, unlike the linear model,
+  which stretches tissue that rotates).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+__all__ = [
+    "FemResult",
+    "lame",
+    "shape_gradients",
+    "solve_corotational",
+    "solve_linear",
+    "stiffness_matrix",
+    "tet_quality",
+    "tet_volumes_mm3",
+]
+
+log = logging.getLogger("headmodel.stages.physics")
+
+#: the solve is accepted at this relative residual (x100): far below a micrometre on a head
+CG_RTOL = 1e-8
+#: the direct sparse LU is used up to this many free dofs (3D fill-in makes it slower than CG above)
+DIRECT_MAX_DOF = 6_000
+
+
+def tet_volumes_mm3(nodes_mm: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """Signed volumes (T,) in mm³; positive for positively oriented tets."""
+    p = nodes_mm[tets]
+    return np.einsum("ij,ij->i", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), p[:, 3] - p[:, 0]) / 6.0
+
+
+def tet_quality(nodes_mm: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """Mean-ratio quality (T,): 1 for a regular tet, → 0 for a sliver, negative when inverted.
+
+    q = 12 (3|V|)^(2/3) / Σ l² (Liu & Joe 1994), signed by the volume.
+    """
+    p = nodes_mm[tets]
+    v = tet_volumes_mm3(nodes_mm, tets)
+    pairs = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
+    l2 = sum(np.einsum("ij,ij->i", p[:, a] - p[:, b], p[:, a] - p[:, b]) for a, b in pairs)
+    return np.sign(v) * 12.0 * np.cbrt(3.0 * np.abs(v)) ** 2 / np.maximum(l2, 1e-300)
+
+
+def shape_gradients(nodes_mm: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(∇φ (T, 4, 3) of the four barycentric functions in 1/mm, volumes (T,) mm³)."""
+    p = nodes_mm[tets]
+    D = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]], axis=2)  # columns: edges
+    vol = np.linalg.det(D) / 6.0
+    if np.any(vol <= 0):
+        raise ValueError(f"{int((vol <= 0).sum())} tetrahedra have zero or negative volume")
+    Dinv = np.linalg.inv(D)  # rows: ∇φ1, ∇φ2, ∇φ3
+    g = np.empty((len(tets), 4, 3))
+    g[:, 1:] = Dinv
+    g[:, 0] = -Dinv.sum(axis=1)
+    return g, vol
+
+
+def lame(youngs_mpa: float, poisson: float) -> tuple[float, float]:
+    """(λ, μ) in N/mm² from E (N/mm²) and ν."""
+    if not 0.0 <= poisson < 0.5:
+        raise ValueError(f"Poisson's ratio {poisson} must be in [0, 0.5)")
+    lam = youngs_mpa * poisson / ((1 + poisson) * (1 - 2 * poisson))
+    mu = youngs_mpa / (2 * (1 + poisson))
+    return lam, mu
+
+
+def element_matrices(g: np.ndarray, vol: np.ndarray, lam: float, mu: float) -> np.ndarray:
+    """Element stiffness matrices (T, 12, 12), dof order (node a, axis i) -> 3a + i.
+
+    K[a i, b j] = V (λ g_ai g_bj + μ g_aj g_bi + μ δ_ij g_a·g_b).
+    """
+    T = len(vol)
+    gg = np.einsum("tak,tbk->tab", g, g)  # g_a · g_b
+    Ke = lam * np.einsum("tai,tbj->taibj", g, g) + mu * np.einsum("taj,tbi->taibj", g, g)
+    Ke += mu * np.einsum("tab,ij->taibj", gg, np.eye(3))
+    return (Ke * vol[:, None, None, None, None]).reshape(T, 12, 12)
+
+
+def _assemble(tets: np.ndarray, Ke: np.ndarray, n_nodes: int) -> sp.csr_matrix:
+    dofs = (3 * tets[:, :, None] + np.arange(3)).reshape(len(tets), 12).astype(np.int32)
+    rows = np.repeat(dofs, 12, axis=1).ravel()
+    cols = np.tile(dofs, (1, 12)).ravel()
+    K = sp.csr_matrix((Ke.ravel(), (rows, cols)), shape=(3 * n_nodes, 3 * n_nodes))  # sums duplicates
+    K.sum_duplicates()
+    return K
+
+
+def stiffness_matrix(nodes_mm: np.ndarray, tets: np.ndarray, youngs_mpa: float, poisson: float) -> sp.csr_matrix:
+    """The global linear-elastic stiffness K (3N × 3N) in N/mm, symmetric positive semi-definite."""
+    g, vol = shape_gradients(nodes_mm, tets)
+    lam, mu = lame(youngs_mpa, poisson)
+    return _assemble(tets, element_matrices(g, vol, lam, mu), len(nodes_mm))
+
+
+def lumped_body_force(
+    nodes_mm: np.ndarray, tets: np.ndarray, density_t_mm3: float, accel_mm_s2: np.ndarray
+) -> np.ndarray:
+    """Nodal forces (N, 3) in N of a uniform body acceleration (gravity), a quarter of each tet's weight per node."""
+    vol = np.abs(tet_volumes_mm3(nodes_mm, tets))
+    w = np.bincount(tets.ravel(), weights=np.repeat(vol / 4.0, 4), minlength=len(nodes_mm))
+    return density_t_mm3 * w[:, None] * np.asarray(accel_mm_s2, float)[None, :]
+
+
+@dataclass
+class FemResult:
+    """Displacements (N, 3) mm and what the solve took."""
+
+    u_mm: np.ndarray
+    solver: str
+    iterations: int
+    residual: float
+    wall_s: float
+    notes: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, object]:
+        return {
+            "solver": self.solver,
+            "iterations": self.iterations,
+            "relative_residual": float(f"{self.residual:.3g}"),
+            "wall_s": round(self.wall_s, 3),
+            "notes": self.notes,
+        }
+
+
+def _sliding_penalty(
+    n_nodes: int, slide_nodes: np.ndarray, normals: np.ndarray, target_mm: np.ndarray, k: float
+) -> tuple[sp.csr_matrix, np.ndarray]:
+    """Penalty k n nᵀ on each sliding node and its load k n (n · u_target): only the normal is held."""
+    rows, cols, vals = [], [], []
+    f = np.zeros(3 * n_nodes)
+    for i in range(3):
+        for j in range(3):
+            rows.append(3 * slide_nodes + i)
+            cols.append(3 * slide_nodes + j)
+            vals.append(k * normals[:, i] * normals[:, j])
+    un = np.einsum("ij,ij->i", normals, target_mm)
+    for i in range(3):
+        f[3 * slide_nodes + i] = k * normals[:, i] * un
+    P = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), (3 * n_nodes, 3 * n_nodes))
+    return P, f
+
+
+def _solve_free(A: sp.csr_matrix, b: np.ndarray, x0: np.ndarray | None) -> tuple[np.ndarray, str, int, float]:
+    """Solve the SPD system A x = b: sparse LU when small, else Jacobi-preconditioned CG in float32.
+
+    CG in single precision runs ~5-10x faster than in double here (the
+    sparse products are memory-bound), to a relative residual of 1e-6 (a
+    fraction of a micrometre); one refinement pass in double precision
+    follows when the double-precision residual is above ``CG_RTOL``.
+    """
+    n = A.shape[0]
+    if n == 0:
+        return np.zeros(0), "none", 0, 0.0
+    nb = float(np.linalg.norm(b)) or 1.0
+    if n <= DIRECT_MAX_DOF:
+        lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A")
+        x = lu.solve(b)
+        return x, "superlu", 1, float(np.linalg.norm(A @ x - b)) / nb
+    its = 0
+
+    def count(_xk: np.ndarray) -> None:
+        nonlocal its
+        its += 1
+
+    A32 = A.astype(np.float32)
+    d = A32.diagonal()
+    M = sp.diags((1.0 / np.where(d > 0, d, 1.0)).astype(np.float32))
+    x = np.zeros(n) if x0 is None else np.asarray(x0, float).copy()
+    res = 1.0
+    for _ in range(3):
+        r = b - A @ x
+        res = float(np.linalg.norm(r)) / nb
+        if res <= CG_RTOL * 100:
+            break
+        dx, _ = spla.cg(A32, r.astype(np.float32), rtol=1e-6, maxiter=20 * int(np.sqrt(n)) + 2000, M=M,
+                           callback=count)  # fmt: skip
+        x += dx
+    res = float(np.linalg.norm(A @ x - b)) / nb
+    if res > 1e-5:
+        raise RuntimeError(f"CG did not converge ({its} iterations, relative residual {res:.2g})")
+    return x, "cg-jacobi-float32", its, res
+
+
+def solve_linear(
+    K: sp.csr_matrix,
+    fixed_nodes: np.ndarray,
+    fixed_u_mm: np.ndarray,
+    force_n: np.ndarray | None = None,
+    *,
+    slide_nodes: np.ndarray | None = None,
+    slide_normals: np.ndarray | None = None,
+    slide_u_mm: np.ndarray | None = None,
+    x0: np.ndarray | None = None,
+) -> FemResult:
+    """Solve K u = f with u prescribed on ``fixed_nodes`` (K, 3) and normal-only on ``slide_nodes``.
+
+    Parameters
+    ----------
+    K : (3N, 3N) stiffness (N/mm).
+    fixed_nodes : (K,) node indices whose displacement is ``fixed_u_mm`` (K, 3).
+    force_n : (N, 3) nodal loads in N (gravity), or None.
+    slide_nodes, slide_normals, slide_u_mm : nodes that follow a surface's normal motion
+        (unit normals (S, 3), the surface's displacement (S, 3)) and slide freely along it.
+    x0 : (N, 3) a starting guess for the iterative solver.
+    """
+    t0 = time.perf_counter()
+    n = K.shape[0] // 3
+    u = np.zeros((n, 3))
+    u[fixed_nodes] = fixed_u_mm
+    f = np.zeros(3 * n) if force_n is None else np.asarray(force_n, float).reshape(-1).copy()
+    A_full = K
+    if slide_nodes is not None and len(slide_nodes):
+        # penalty 1000× the largest diagonal term: the normal gap is < 1e-3 of the motion
+        kp = 1e3 * float(K.diagonal().max())
+        P, fp = _sliding_penalty(n, slide_nodes, slide_normals, slide_u_mm, kp)
+        A_full = K + P
+        f = f + fp
+    fixed_dof = np.zeros(3 * n, bool)
+    fixed_dof[(3 * np.asarray(fixed_nodes)[:, None] + np.arange(3)).ravel()] = True
+    free = np.flatnonzero(~fixed_dof)
+    uc = u.reshape(-1)
+    b = f[free] - A_full[free][:, fixed_dof] @ uc[fixed_dof]
+    A = A_full[free][:, free]
+    guess = None if x0 is None else np.asarray(x0, float).reshape(-1)[free]
+    xf, name, its, res = _solve_free(A.tocsr(), b, guess)
+    uc = uc.copy()
+    uc[free] = xf
+    return FemResult(uc.reshape(n, 3), name, its, res, time.perf_counter() - t0)
+
+
+def _polar_rotations(F: np.ndarray) -> np.ndarray:
+    """The rotation of each deformation gradient (T, 3, 3), from its SVD (reflections removed)."""
+    U, _, Vt = np.linalg.svd(F)
+    R = U @ Vt
+    bad = np.linalg.det(R) < 0
+    if bad.any():
+        U[bad, :, 2] *= -1
+        R[bad] = U[bad] @ Vt[bad]
+    return R
+
+
+def solve_corotational(
+    nodes_mm: np.ndarray,
+    tets: np.ndarray,
+    youngs_mpa: float,
+    poisson: float,
+    fixed_nodes: np.ndarray,
+    fixed_u_mm: np.ndarray,
+    force_n: np.ndarray | None = None,
+    *,
+    tol_mm: float = 1e-3,
+    max_iterations: int = 20,
+    u_start: np.ndarray | None = None,
+) -> FemResult:
+    """Large-deformation (corotational) elasticity: iterate stiffness warping to equilibrium.
+
+    Each tet's rotation R comes from the polar decomposition of its
+    deformation gradient; its forces are R Kₑ (Rᵀ x − X) and its stiffness
+    R Kₑ Rᵀ (the derivative of R is neglected, the usual quasi-Newton
+    corotational scheme). Iterates until the largest update is below
+    ``tol_mm``; a rigid motion of the whole mesh gives zero stress exactly.
+    """
+    t0 = time.perf_counter()
+    n = len(nodes_mm)
+    g, vol = shape_gradients(nodes_mm, tets)
+    lam, mu = lame(youngs_mpa, poisson)
+    Ke = element_matrices(g, vol, lam, mu)
+    K0 = _assemble(tets, Ke, n)
+    if u_start is None:
+        u = solve_linear(K0, fixed_nodes, fixed_u_mm, force_n).u_mm
+    else:
+        u = np.asarray(u_start, float).copy()
+        u[fixed_nodes] = fixed_u_mm
+    f_ext = np.zeros(3 * n) if force_n is None else np.asarray(force_n, float).reshape(-1)
+    X = nodes_mm[tets]  # (T, 4, 3)
+    step = np.inf
+    it = 0
+    notes: list[str] = []
+    zero = np.zeros((len(fixed_nodes), 3))
+    for it in range(1, max_iterations + 1):  # noqa: B007 (the count is reported)
+        x = nodes_mm + u
+        F = np.einsum("tai,taj->tij", x[tets], g)  # F = Σ x_a ⊗ ∇φ_a
+        R = _polar_rotations(F)
+        # element forces f = R Kₑ (Rᵀ x − X), with x, X per node (12,)
+        xr = np.einsum("tji,taj->tai", R, x[tets]) - X  # Rᵀ x − X per node
+        fe = np.einsum("tij,tj->ti", Ke, xr.reshape(-1, 12)).reshape(-1, 4, 3)
+        fe = np.einsum("tij,taj->tai", R, fe)
+        f_int = np.zeros((n, 3))
+        np.add.at(f_int, tets, fe)
+        # rotated element stiffness: blockdiag(R) Kₑ blockdiag(R)ᵀ
+        Rb = np.zeros((len(tets), 12, 12))
+        for a in range(4):
+            Rb[:, 3 * a : 3 * a + 3, 3 * a : 3 * a + 3] = R
+        Kr = Rb @ Ke @ Rb.transpose(0, 2, 1)
+        K = _assemble(tets, Kr, n)
+        residual = (f_ext - f_int.reshape(-1)).reshape(n, 3)
+        du = solve_linear(K, fixed_nodes, zero, residual).u_mm
+        u = u + du
+        step = float(np.abs(du).max())
+        if step < tol_mm:
+            break
+    else:
+        notes.append(f"corotational iterations stopped at {max_iterations} with an update of {step:.3g} mm")
+    return FemResult(u, "corotational", it, step, time.perf_counter() - t0, notes)

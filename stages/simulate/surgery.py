@@ -1,0 +1,645 @@
+"""Jaw-surgery simulation (PAPER.md §8, issue 7): move bone segments, predict the face.
+
+``simulate: {surgery: ...}`` (``pipeline.config.Surgery``: procedure,
+``setback_mm`` shorthand or segment moves, solver) runs three stages:
+
+* ``mesh_soft_tissue`` (FEM only): the tetrahedral mesh of the tissue
+  between skin and bone in the lower face (``stages/physics/tetmesh.py``),
+  cut along the oral fissure; cached by the model and its parameters, so
+  changing the plan's amounts reuses it;
+* ``simulate_surgery``: resolves the plan (``surgery_plan.py``), checks
+  that no moved segment enters another bone, then solves the soft tissue
+  with the same boundary conditions in either model:
+
+  - **mass-spring** (eq. 1): the model's network with the mouth opened;
+    kinematic bone nodes follow their piece; static equilibrium;
+  - **fem**: linear elasticity (or corotational, large deformation) on the
+    tet mesh, near-incompressible (ν 0.45 default); nodes on moved bone
+    follow their segment, nodes on fixed bone and on the crop faces stay,
+    skin free; optionally the tissue slides on the teeth (normal held only);
+    the skin's displacement is interpolated from the tets;
+  - **both**: FEM for the prediction, the mass-spring answer beside it and
+    their agreement in ``surgery.json``.
+
+* ``write_surgery`` (``stages/io/simulation_files.py``): the outputs of
+  DESIGN.md ``simulation/surgery-<name>/``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import Field
+from scipy.spatial import cKDTree
+
+from pipeline.data import HeadModel, Mesh, TetMesh
+from pipeline.errors import ConfigError, ConfigProblem, StageError
+from pipeline.stage import Params, stage
+from stages.mesh.distance import point_to_surface_mm
+from stages.mesh.geometry import vertex_normals
+from stages.physics.build import PhysicsParams, build_network
+from stages.physics.fem import (
+    lumped_body_force,
+    solve_corotational,
+    solve_linear,
+    stiffness_matrix,
+    tet_quality,
+)
+from stages.physics.integrate import static_equilibrium
+from stages.physics.loads import Loads, _frame, gravity_lps, head_coords
+from stages.physics.tetmesh import (
+    TetMeshError,
+    classify_boundary,
+    mesh_quality,
+    split_mouth,
+    tetwild_tet_mesh,
+    voxel_tet_mesh,
+)
+from stages.simulate.surgery_plan import (
+    SurgicalPlan,
+    check_collisions,
+    moved_parts,
+    piece_meshes,
+    resolve_plan,
+    segment_labels,
+)
+
+__all__ = [
+    "FemParams",
+    "MeshParams",
+    "SurgeryParams",
+    "landmark_table",
+    "locate",
+    "mesh_soft_tissue",
+    "simulate_surgery",
+    "solve_fem",
+    "solve_mass_spring",
+    "tissue_mesh",
+]
+
+log = logging.getLogger("headmodel.stages.simulate")
+
+#: soft landmark -> the hard landmarks whose movement it follows (the ratio is taken against the first
+#: that moves): the pairs of the setback literature (soft/bony pogonion, B, lower lip/lower incisor,
+#: upper lip against the upper incisor, else the lower incisor that drives it in a mandibular move)
+SOFT_HARD_PAIRS: dict[str, tuple[str, ...]] = {
+    "Pog'": ("Pog",),
+    "B'": ("B",),
+    "Me'": ("Me",),
+    "Gn'": ("Gn",),
+    "Li": ("LIT",),
+    "Sto": ("LIT",),
+    "Ls": ("UIT", "LIT"),
+    "Sn": ("A", "LIT"),
+    "Prn": ("ANS", "LIT"),
+}
+#: a hard landmark moving less than this (mm) does not define a ratio
+RATIO_MIN_MOVE_MM = 0.1
+
+
+class MeshParams(Params):
+    """How the soft tissue is tetrahedralised for the FEM solver."""
+
+    mesher: Literal["auto", "voxel", "tetwild"] = Field(
+        "voxel",
+        description="'voxel' (six tets per voxel of the tissue, < 1 s, regular quality), 'tetwild' (fTetWild, "
+        "conforming to the surfaces, ~1-3 min), 'auto' (tetwild, the voxel mesh when it fails or exceeds "
+        "tetwild_timeout_s). The voxel mesh is the default: see docs for the measured accuracy and speed.",
+    )
+    voxel_mm: float = Field(4.0, gt=0.5, le=10, description="Voxel size of the voxel mesher.")
+    tetwild_edge_mm: float = Field(8.0, gt=1, le=30, description="fTetWild's ideal edge length.")
+    tetwild_timeout_s: float = Field(240.0, gt=0, description="fTetWild is stopped (and the voxel mesh used) after.")
+    tetwild_skin_faces: int = Field(4000, ge=500, description="The skin is coarsened to this many faces first.")
+    tetwild_bone_faces: int = Field(5000, ge=500, description="All bones together are coarsened to this many.")
+    roi_top_mm: float = Field(10.0, description="Region of interest: up to this height above the Frankfort plane.")
+    roi_back_mm: float = Field(30.0, description="Region of interest: up to this far behind the porions.")
+    roi_neck_mm: float = Field(
+        10.0, ge=0, description="Region of interest: from this far above the skin's lowest point (the neck's cut)."
+    )
+    cut_mouth: bool = Field(True, description="Cut the tissue along the oral fissure so the lips slide apart.")
+
+
+class FemParams(Params):
+    """The FEM solver of the surgery simulation."""
+
+    model: Literal["linear", "corotational"] = Field(
+        "linear", description="Linear elasticity, or corotational (large rotations, iterated)."
+    )
+    poisson: float = Field(0.45, ge=0.0, le=0.49, description="Poisson's ratio (soft tissue: 0.45-0.49).")
+    youngs_kpa: float = Field(
+        3.0, gt=0, description="Young's modulus (facial soft tissue: ~1-10 kPa); matters only with gravity."
+    )
+    osteotomy_release_mm: float = Field(
+        4.5,
+        ge=0,
+        description="Tissue on bone within this distance of bone that moves differently (the other side of "
+        "an osteotomy, where the periosteum is stripped; the opposing teeth) is released from the bone: a jump "
+        "in the bone's motion under one element would invert it.",
+    )
+    sliding: Literal["none", "teeth"] = Field(
+        "none", description="'teeth': tissue on the teeth follows only their normal motion (slides along them)."
+    )
+
+
+class SurgeryParams(Params):
+    """How a surgical plan is simulated (what to do is ``simulate.surgery``)."""
+
+    on_collision: Literal["error", "warn"] = Field(
+        "error", description="A moved segment entering another bone: stop with an error, or warn and go on."
+    )
+    teeth_contact_mm: float = Field(0.5, ge=0, description="Teeth may enter each other this deep (contact).")
+    bone_contact_mm: float = Field(0.5, ge=0, description="Other bones may enter each other this deep.")
+    posture: Literal["capture", "upright", "supine", "none"] = Field(
+        "capture", description="Gravity relative to the capture posture (as for expressions): 'capture' adds none."
+    )
+    static_tol_mm: float = Field(0.01, gt=0, description="The mass-spring equilibrium's Newton tolerance.")
+    load_steps: int = Field(3, ge=1, le=20, description="Mass-spring continuation steps (the move in increments).")
+    fem: FemParams = Field(default_factory=FemParams)
+    physics: PhysicsParams = Field(
+        default_factory=lambda: PhysicsParams(open_mouth="always", support_radius_mm=8.0),
+        description="The mass-spring network: the mouth opened (the lips slide on each other) and each skin "
+        "node supported by the tissue springs within 8 mm (4 mm for expressions): with 4 mm the upper lip "
+        "follows a setback by 0.39 of the lower incisor's move on the prognathic phantom, with 8 mm by 0.09 "
+        "(clinically < 0.3).",
+    )
+
+
+def _roi(model: HeadModel, params: MeshParams, pad_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Head-frame box of the lower face: the skin's extent, up to roi_top_mm and back to roi_back_mm."""
+    h = head_coords(model, model.skin.vertices_mm)
+    lo = h.min(axis=0) - pad_mm
+    hi = h.max(axis=0) + pad_mm
+    po = [model.landmarks[k] for k in ("Po_L", "Po_R") if k in model.landmarks]
+    y_po = float(np.mean([head_coords(model, np.array([p.position_mm]))[0, 1] for p in po])) if po else 0.0
+    hi[1] = min(hi[1], y_po + params.roi_back_mm)
+    hi[2] = min(hi[2], params.roi_top_mm)
+    lo[2] = h[:, 2].min() + params.roi_neck_mm  # the neck's cut is no free surface: held like the crop
+    return lo, hi
+
+
+def _mouth_zone(model: HeadModel, tm: TetMesh) -> tuple[np.ndarray, np.ndarray] | None:
+    """(zone nodes (N,) bool, upper tets (T,) bool) of the oral fissure cut, or None without the landmarks.
+
+    The cut is the horizontal plane through the mouth corners and stomion,
+    between the corners (+2 mm), from the skin back to the front of the teeth.
+    """
+    names = ("Ch_L", "Ch_R", "Sto")
+    if not all(n in model.landmarks for n in names):
+        return None
+    pts = head_coords(model, np.array([model.landmarks[n].position_mm for n in names]))
+    z_cut = float(pts[:, 2].mean())
+    x_half = float(np.abs(pts[:, 0]).max()) + 2.0
+    h = head_coords(model, tm.nodes_mm)
+    teeth = [model.skull[p].vertices_mm for p in ("teeth_upper", "teeth_lower") if p in model.skull]
+    if teeth:
+        th = head_coords(model, np.vstack(teeth))
+        # the front of the arches per 2 mm of x
+        bins = np.round(th[:, 0] / 2.0).astype(int)
+        front: dict[int, float] = {}
+        for b, y in zip(bins, th[:, 1], strict=True):
+            front[b] = min(front.get(b, np.inf), y)
+        keys = np.array(sorted(front))
+        y_front = np.interp(h[:, 0] / 2.0, keys, [front[k] for k in keys])
+    else:
+        y_front = np.full(len(h), float(pts[:, 1].max()) + 10.0)
+    # the nodes of the grid layer nearest the cut height (tets straddle it otherwise)
+    dz = np.abs(h[:, 2] - z_cut)
+    step = float(np.median(np.abs(np.diff(np.unique(np.round(h[:, 2], 3)))))) if len(h) > 1 else 1.0
+    zone = (dz <= 0.5 * step + 1e-6) & (np.abs(h[:, 0]) <= x_half) & (h[:, 1] < y_front)
+    centroid_z = h[tm.tets, 2].mean(axis=1)
+    return zone, centroid_z > z_cut
+
+
+@stage(
+    name="mesh_soft_tissue",
+    version="1",
+    params=MeshParams,
+    consumes={"model": "head_model", "solver": "plan.surgery_solver"},
+    produces=("tet_mesh",),
+)
+def mesh_soft_tissue(model: HeadModel, solver: str | None, params: MeshParams) -> TetMesh | None:
+    """The tet mesh of the lower face's soft tissue (FEM surgery only; None for the mass-spring solver)."""
+    if solver not in ("fem", "both"):
+        return None
+    return tissue_mesh(model, params)
+
+
+def tissue_mesh(model: HeadModel, params: MeshParams) -> TetMesh:
+    """The tagged, mouth-cut tet mesh of a model (the function behind ``mesh_soft_tissue``)."""
+    t0 = time.perf_counter()
+    frame = _frame(model)
+    bones = {k: m for k, m in model.skull.items() if m.n_vertices}
+    lo, hi = _roi(model, params, pad_mm=params.voxel_mm)
+    mesher = params.mesher
+    notes = []
+    tm: TetMesh | None = None
+    if mesher in ("tetwild", "auto"):
+        try:
+            tm = tetwild_tet_mesh(
+                model.skin, bones, frame, lo, hi, params.tetwild_edge_mm, skin_faces=params.tetwild_skin_faces,
+                bone_faces=params.tetwild_bone_faces, timeout_s=params.tetwild_timeout_s,
+            )  # fmt: skip
+            mesher = "tetwild"
+        except TetMeshError as e:
+            if params.mesher == "tetwild":
+                raise StageError("mesh_soft_tissue", "tetwild", str(e)) from e
+            log.warning("tetwild failed (%s): using the voxel mesher", e)
+            notes.append(f"tetwild failed: {e}; voxel mesh used")
+    if tm is None:
+        tm = voxel_tet_mesh(model.skin, bones, frame, lo, hi, params.voxel_mm)
+        mesher = "voxel"
+    crop_tol = 0.5 * params.voxel_mm if mesher == "voxel" else 0.35 * params.tetwild_edge_mm
+    tm = classify_boundary(tm, model.skin, bones, frame, lo, hi, crop_tol)
+    n_split = 0
+    if params.cut_mouth:
+        mz = _mouth_zone(model, tm)
+        if mz is not None:
+            tm, _ = split_mouth(tm, *mz)
+            n_split = len(tm.surface_tags.get("mouth_cut", ())) // 2
+    q = mesh_quality(tm)
+    log.info(
+        "soft-tissue mesh (%s): %d nodes, %d tets, min quality %.3f, %d nodes split at the mouth, %.1f s",
+        mesher, q["nodes"], q["tets"], q["min_quality"], n_split, time.perf_counter() - t0,
+    )  # fmt: skip
+    return tm
+
+
+def locate(tm: TetMesh, points_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(node indices (P, 4), barycentric weights (P, 4)) of each point in the tet mesh.
+
+    A point outside the mesh (the voxel mesh's staircase lies up to half a
+    voxel inside the skin) takes the closest point of the mesh's boundary
+    (weights on that face's three nodes, the fourth 0).
+    """
+    from vtkmodules.util import numpy_support as ns
+    from vtkmodules.vtkCommonCore import mutable, vtkPoints
+    from vtkmodules.vtkCommonDataModel import (
+        VTK_TETRA,
+        vtkCellArray,
+        vtkGenericCell,
+        vtkStaticCellLocator,
+        vtkUnstructuredGrid,
+    )
+
+    from stages.physics.tetmesh import boundary_faces
+
+    ug = vtkUnstructuredGrid()
+    pts = vtkPoints()
+    pts.SetData(ns.numpy_to_vtk(np.ascontiguousarray(tm.nodes_mm), deep=True))
+    ug.SetPoints(pts)
+    ca = vtkCellArray()
+    ca.SetData(4, ns.numpy_to_vtkIdTypeArray(np.ascontiguousarray(tm.tets.astype(np.int64).ravel()), deep=True))
+    ug.SetCells(VTK_TETRA, ca)
+    loc = vtkStaticCellLocator()
+    loc.SetDataSet(ug)
+    loc.BuildLocator()
+    P = len(points_mm)
+    idx = np.zeros((P, 4), np.int64)
+    w = np.zeros((P, 4))
+    outside = []
+    cell = vtkGenericCell()
+    pc = [0.0, 0.0, 0.0]
+    wt = [0.0] * 4
+    for i, p in enumerate(np.asarray(points_mm, float)):
+        c = loc.FindCell(p, 1e-10, cell, pc, wt)
+        if c < 0:
+            outside.append(i)
+            continue
+        idx[i] = tm.tets[c]
+        w[i] = wt
+    if outside:
+        faces = boundary_faces(tm.tets)
+        surf = Mesh(tm.nodes_mm, faces)
+        sl = vtkStaticCellLocator()
+        pd = surf.to_vtk()
+        sl.SetDataSet(pd)
+        sl.BuildLocator()
+        closest = [0.0, 0.0, 0.0]
+        cid, sub, d2 = mutable(0), mutable(0), mutable(0.0)
+        for i in outside:
+            sl.FindClosestPoint(points_mm[i], closest, cid, sub, d2)
+            f = faces[int(cid)]
+            a, b, c3 = tm.nodes_mm[f]
+            # barycentric weights of the closest point in the triangle
+            v0, v1, v2 = b - a, c3 - a, np.asarray(closest) - a
+            d00, d01, d11 = v0 @ v0, v0 @ v1, v1 @ v1
+            d20, d21 = v2 @ v0, v2 @ v1
+            den = d00 * d11 - d01 * d01 or 1.0
+            wb = (d11 * d20 - d01 * d21) / den
+            wc = (d00 * d21 - d01 * d20) / den
+            ww = np.clip([1 - wb - wc, wb, wc], 0, 1)
+            idx[i, :3] = f
+            idx[i, 3] = f[0]
+            w[i, :3] = ww / ww.sum()
+            w[i, 3] = 0.0
+    return idx, w
+
+
+def _node_motion(
+    model: HeadModel,
+    plan: SurgicalPlan,
+    labels: dict[str, np.ndarray],
+    points: np.ndarray,
+    part_code: np.ndarray,
+    release_mm: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Displacement (K, 3) of bone-contact points by the piece of their nearest vertex, the piece names,
+    and (K,) True where a piece of the same bone that moves differently is within ``release_mm``."""
+    names = sorted(k for k, m in model.skull.items() if m.n_vertices)
+    u = np.zeros((len(points), 3))
+    piece = np.empty(len(points), dtype=object)
+    release = np.zeros(len(points), bool)
+    for i, part in enumerate(names):
+        sel = np.flatnonzero(part_code == i)
+        if not len(sel):
+            continue
+        verts = model.skull[part].vertices_mm
+        _, j = cKDTree(verts).query(points[sel])
+        lab = labels[part][j]
+        piece[sel] = lab
+        M = plan.vertex_motion(lab)
+        u[sel] = np.einsum("kij,kj->ki", M[:, :3, :3], points[sel]) + M[:, :3, 3] - points[sel]
+    if release_mm > 0 and len(points):
+        # group every bone vertex by the motion it gets; a node near a vertex of another group is released
+        verts = np.vstack([model.skull[p].vertices_mm for p in names])
+        vlab = np.concatenate([labels[p] for p in names])
+        moving = np.isin(vlab, plan.moving_pieces)
+        vkey = np.where(moving, vlab, "fixed")
+        nkey = np.where(np.isin(piece, plan.moving_pieces), piece, "fixed")
+        for key in set(nkey):
+            others = vkey != key
+            if not others.any():
+                continue
+            mine = nkey == key
+            d, _ = cKDTree(verts[others]).query(points[mine])
+            release[np.flatnonzero(mine)] = d < release_mm
+    return u, piece, release
+
+
+def solve_fem(
+    model: HeadModel,
+    tm: TetMesh,
+    plan: SurgicalPlan,
+    labels: dict[str, np.ndarray],
+    params: FemParams,
+    gravity_mm_s2: np.ndarray | None = None,
+    density_g_cm3: float = 1.05,
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """The post-operative skin (V, 3) of the model's skin vertices by FEM on ``tm``, and solver facts."""
+    t0 = time.perf_counter()
+    bone = tm.surface_tags["bone"]
+    part_code = tm.surface_tags["bone_part"]
+    crop = np.setdiff1d(tm.surface_tags.get("crop", np.zeros(0, np.int64)), bone)
+    u_bone, piece, release = _node_motion(
+        model, plan, labels, tm.nodes_mm[bone], part_code, params.osteotomy_release_mm
+    )
+    bone, part_code, u_bone, piece = bone[~release], part_code[~release], u_bone[~release], piece[~release]
+    fixed = np.r_[bone, crop]
+    u_fixed = np.r_[u_bone, np.zeros((len(crop), 3))]
+    force = None
+    if gravity_mm_s2 is not None and np.any(gravity_mm_s2):
+        force = lumped_body_force(tm.nodes_mm, tm.tets, density_g_cm3 * 1e-9, gravity_mm_s2)
+    E = params.youngs_kpa * 1e-3  # kPa -> N/mm²
+    slide = {}
+    if params.sliding == "teeth":
+        names = sorted(k for k, m in model.skull.items() if m.n_vertices)
+        teeth_codes = [i for i, n in enumerate(names) if n.startswith("teeth")]
+        on_teeth = np.isin(part_code, teeth_codes)
+        if on_teeth.any():
+            nrm = np.zeros((on_teeth.sum(), 3))
+            pts = tm.nodes_mm[bone[on_teeth]]
+            for i in teeth_codes:
+                sel = part_code[on_teeth] == i
+                m = model.skull[names[i]]
+                _, j = cKDTree(m.vertices_mm).query(pts[sel])
+                nrm[sel] = vertex_normals(m)[j]
+            slide = {"slide_nodes": bone[on_teeth], "slide_normals": nrm, "slide_u_mm": u_bone[on_teeth]}
+            keep = ~np.isin(fixed, bone[on_teeth])
+            fixed, u_fixed = fixed[keep], u_fixed[keep]
+    t_setup = time.perf_counter() - t0
+    if params.model == "corotational" and not slide:
+        res = solve_corotational(tm.nodes_mm, tm.tets, E, params.poisson, fixed, u_fixed, force)
+        t_assemble = 0.0
+    else:
+        t1 = time.perf_counter()
+        K = stiffness_matrix(tm.nodes_mm, tm.tets, E, params.poisson)
+        t_assemble = time.perf_counter() - t1
+        res = solve_linear(K, fixed, u_fixed, force, **slide)
+        if params.model == "corotational":
+            res.notes.append("corotational with sliding is not implemented: solved linear")
+    idx, w = locate(tm, model.skin.vertices_mm)
+    u_skin = np.einsum("pk,pkj->pj", w, res.u_mm[idx])
+    x = tm.nodes_mm + res.u_mm
+    q = tet_quality(x, tm.tets)
+    info = {
+        "mesh": mesh_quality(tm),
+        "post_min_quality": round(float(q.min()), 4),
+        "post_inverted_tets": int((q <= 0).sum()),
+        "bone_nodes": len(bone),
+        "released_at_osteotomy": int(release.sum()),
+        "moved_bone_nodes": int(np.isin(piece, plan.moving_pieces).sum()),
+        "crop_nodes": len(crop),
+        "sliding_nodes": len(slide.get("slide_nodes", ())),
+        "linear_solve": res.to_dict(),
+        "wall_s": {"setup": round(t_setup, 3), "assemble": round(t_assemble, 3), "total": 0.0},
+        "model": params.model,
+        "poisson": params.poisson,
+        "youngs_kpa": params.youngs_kpa,
+    }
+    info["wall_s"]["total"] = round(time.perf_counter() - t0, 3)
+    return model.skin.vertices_mm + u_skin, info
+
+
+def solve_mass_spring(
+    model: HeadModel,
+    plan: SurgicalPlan,
+    labels: dict[str, np.ndarray],
+    physics: PhysicsParams,
+    gravity_mm_s2: np.ndarray | None = None,
+    *,
+    tol_mm: float = 0.01,
+    load_steps: int = 3,
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """The post-operative skin (V, 3) by the mass-spring model's static equilibrium, and solver facts."""
+    t0 = time.perf_counter()
+    sim = build_network(model, physics, jaw_moves=True)
+    net = sim.network
+    pieces = list(net.parts)
+    node_part = net.node_part.copy()
+    bone_nodes = np.flatnonzero(node_part >= 0)
+    bone_nodes = bone_nodes[bone_nodes >= sim.n_skin]  # skin nodes held with the cranium stay so
+    for pi, part in enumerate(net.parts):
+        sel = bone_nodes[node_part[bone_nodes] == pi]
+        if not len(sel) or part not in labels:
+            continue
+        _, j = cKDTree(model.skull[part].vertices_mm).query(net.x0_mm[sel])
+        lab = labels[part][j]
+        for piece in set(lab) & set(plan.piece_motion):
+            if piece not in pieces:
+                pieces.append(piece)
+            node_part[sel[lab == piece]] = pieces.index(piece)
+    net = dataclasses.replace(net, parts=tuple(pieces), node_part=node_part, _cache={})
+    g = np.zeros(3) if gravity_mm_s2 is None else np.asarray(gravity_mm_s2, float)
+    loads = Loads(np.zeros(len(net.muscles)), dict(plan.piece_motion), g)
+    t_build = time.perf_counter() - t0
+    x, stats = static_equilibrium(net, net.x0_mm, loads, tol_mm=tol_mm, load_steps=load_steps)
+    n = model.skin.n_vertices
+    info = {
+        "network": sim.report,
+        "solver": stats.to_dict(),
+        "wall_s": {"build": round(t_build, 3), "total": round(time.perf_counter() - t0, 3)},
+    }
+    return x[:n].copy(), info
+
+
+def landmark_table(
+    model: HeadModel, plan: SurgicalPlan, labels: dict[str, np.ndarray], post_skin_mm: np.ndarray
+) -> list[dict[str, Any]]:
+    """Pre/post positions (LPS) and movements (head frame) of every landmark, with soft/hard ratios.
+
+    The ratio of a soft landmark is its movement along its hard partner's
+    movement over that movement's length (d_soft · d_hard / |d_hard|²): for a
+    pure setback, the soft tissue's setback over the bone's.
+    """
+    _, R = _frame(model)
+    rows: dict[str, dict[str, Any]] = {}
+    for name, lm in model.landmarks.items():
+        pre = np.asarray(lm.position_mm, float)
+        if lm.mesh == "skin":
+            post = post_skin_mm[lm.vertex]
+            kind = "soft"
+        elif lm.mesh in labels:
+            M = plan.vertex_motion(labels[lm.mesh][[lm.vertex]])[0]
+            post = M[:3, :3] @ pre + M[:3, 3]
+            kind = "hard"
+        else:
+            continue
+        d_h = R @ (post - pre)
+        rows[name] = {"name": name, "kind": kind, "pre_mm": pre, "post_mm": post, "move_head_mm": d_h}
+    for name, r in rows.items():
+        r["ratio_to"], r["ratio"] = "", None
+        if r["kind"] != "soft":
+            continue
+        for hard in SOFT_HARD_PAIRS.get(name, ()):
+            if hard in rows and np.linalg.norm(rows[hard]["move_head_mm"]) >= RATIO_MIN_MOVE_MM:
+                dh = rows[hard]["move_head_mm"]
+                r["ratio_to"], r["ratio"] = hard, float(r["move_head_mm"] @ dh / (dh @ dh))
+                break
+    return list(rows.values())
+
+
+def _skin_in_bone(post_skin_mm: np.ndarray, bones_post: dict[str, Mesh], tol_mm: float) -> dict[str, int]:
+    """Skin vertices more than ``tol_mm`` inside each moved bone surface."""
+    out = {}
+    for part, mesh in bones_post.items():
+        lo, hi = mesh.vertices_mm.min(0), mesh.vertices_mm.max(0)
+        near = np.all((post_skin_mm >= lo) & (post_skin_mm <= hi), axis=1)
+        if near.any():
+            sd = point_to_surface_mm(post_skin_mm[near], mesh, signed=True)
+            out[part] = int((sd < -tol_mm).sum())
+        else:
+            out[part] = 0
+    return out
+
+
+@stage(
+    name="simulate_surgery",
+    version="1",
+    params=SurgeryParams,
+    consumes={"model": "head_model", "surgery": "plan.surgery", "tets": "tet_mesh"},
+    produces=("surgery_meshes", "surgery_report"),
+)
+def simulate_surgery(
+    model: HeadModel, surgery: dict[str, Any], tets: TetMesh | None, params: SurgeryParams
+) -> tuple[dict[str, Mesh], dict[str, Any]]:
+    """Plan, collision check, soft-tissue solve: the post-operative skin and bones (module docstring)."""
+    t0 = time.perf_counter()
+    plan = resolve_plan(model, surgery)
+    labels = segment_labels(model)
+    collisions = check_collisions(
+        model, plan, labels, teeth_contact_mm=params.teeth_contact_mm, bone_contact_mm=params.bone_contact_mm
+    )
+    hits = [c for c in collisions if c["collision"]]
+    for c in hits:
+        msg = (
+            f"after the move, {c['part']} enters {c['into']} by {c['depth_after_mm']} mm "
+            f"(before: {c['depth_before_mm']} mm; allowed {c['allowed_mm']} mm)"
+        )
+        if params.on_collision == "error":
+            raise ConfigError(
+                [ConfigProblem("simulate.surgery.moves", msg + "; change the move, or set stages.simulate_surgery."
+                               "on_collision: warn to simulate it anyway")]
+            )  # fmt: skip
+        log.warning("collision: %s", msg)
+    solver = str(surgery.get("solver", "fem"))
+    g = None if params.posture == "capture" else gravity_lps(model, params.posture)
+    t_check = time.perf_counter() - t0
+    results: dict[str, tuple[np.ndarray, dict[str, Any]]] = {}
+    if solver in ("fem", "both"):
+        if tets is None:
+            raise StageError("simulate_surgery", None, "the FEM solver needs the tissue mesh (tet_mesh is missing)")
+        results["fem"] = solve_fem(model, tets, plan, labels, params.fem, g, params.physics.tissue_density_g_cm3)
+    if solver in ("mass-spring", "both"):
+        results["mass-spring"] = solve_mass_spring(
+            model, plan, labels, params.physics, g, tol_mm=params.static_tol_mm, load_steps=params.load_steps
+        )
+    main = "fem" if "fem" in results else "mass-spring"
+    post_skin = results[main][0]
+    d = post_skin - model.skin.vertices_mm
+    meshes: dict[str, Mesh] = {
+        "postop_skin": Mesh(
+            post_skin, model.skin.faces,
+            {"displacement_mm": d, "displacement_magnitude_mm": np.linalg.norm(d, axis=1)}, {}, "skin",
+        ),
+    }  # fmt: skip
+    if "mass-spring" in results and main != "mass-spring":
+        ms = results["mass-spring"][0]
+        meshes["postop_skin_mass_spring"] = Mesh(
+            ms, model.skin.faces, {"displacement_mm": ms - model.skin.vertices_mm}, {}, "skin"
+        )
+    pieces = piece_meshes(model, plan, labels)
+    for k, m in pieces.items():
+        meshes[f"bone:{k}"] = m
+    bones_post = moved_parts(model, plan, labels)
+    table = landmark_table(model, plan, labels, post_skin)
+    mag = np.linalg.norm(d, axis=1)
+    report: dict[str, Any] = {
+        "name": plan.name,
+        "procedure": plan.procedure,
+        "solver": solver,
+        "moves": plan.moves,
+        "moving_pieces": list(plan.moving_pieces),
+        "collisions": collisions,
+        # skin vertices > 0.5 mm inside a bone, after the move and in the model itself (its thin chin tissue)
+        "skin_vertices_inside_bone": _skin_in_bone(post_skin, bones_post, 0.5),
+        "skin_vertices_inside_bone_before": _skin_in_bone(model.skin.vertices_mm, dict(model.skull), 0.5),
+        "max_displacement_mm": round(float(mag.max()), 3),
+        "landmarks": [
+            {
+                **r,
+                "pre_mm": [round(float(v), 4) for v in r["pre_mm"]],
+                "post_mm": [round(float(v), 4) for v in r["post_mm"]],
+                "move_head_mm": [round(float(v), 4) for v in r["move_head_mm"]],
+                "ratio": None if r["ratio"] is None else round(r["ratio"], 4),
+            }
+            for r in table
+        ],
+        "solvers": {k: v[1] for k, v in results.items()},
+        "wall_s": {"plan_and_collision_check": round(t_check, 3), "total": round(time.perf_counter() - t0, 3)},
+    }
+    if len(results) == 2:
+        diff = np.linalg.norm(results["fem"][0] - results["mass-spring"][0], axis=1)
+        report["solver_agreement_mm"] = {
+            "max": round(float(diff.max()), 3),
+            "p95": round(float(np.percentile(diff, 95)), 3),
+            "mean": round(float(diff.mean()), 3),
+        }
+    log.info(
+        "surgery %s (%s, %s): max skin displacement %.2f mm, %.1f s",
+        plan.name, plan.procedure, solver, mag.max(), time.perf_counter() - t0,
+    )  # fmt: skip
+    return meshes, report

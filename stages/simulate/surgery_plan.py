@@ -1,0 +1,311 @@
+"""The surgical plan: bone segments, their rigid moves, and the collision check (issue 7).
+
+Segments (head frame: x left, y posterior, z up; landmarks of ``model.json``):
+
+* ``mandible``: the whole mandible with the lower teeth (condyles included);
+* ``mandible_distal``: the distal segment of a bilateral sagittal split
+  osteotomy (BSSO): the tooth-bearing body with the lower teeth. The
+  proximal segments (condyles, coronoids, rami) stay: everything behind a
+  coronal plane 4 mm behind the last lower tooth, or above the lower teeth's
+  occlusal level + 2 mm (the coronoid processes);
+* ``chin``: a genioplasty segment: the mandible below a horizontal cut
+  30 % of the way from B down to Me (below the incisor apices) and in front
+  of the first molars (L6, else 35 mm behind Pog);
+* ``maxilla``: a Le Fort I segment: the maxilla below a horizontal cut 2 mm
+  above ANS, with the upper teeth.
+
+A move is a rotation (degrees, about the head axes x, y, z in that order)
+about a pivot followed by a translation (mm, head axes). A chin move is
+relative to the mandible segment it sits on (as genioplasties are planned):
+its motion is that segment's motion after its own.
+
+:func:`check_collisions` moves the parts and measures how deep any moved
+piece enters another part (signed distance of its vertices to the other's
+closed surface), against the same measure before the move (parts that touch
+in the model, like teeth in occlusion, are not a new collision).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from pipeline.data import HeadModel, Mesh
+from pipeline.errors import ConfigError, ConfigProblem
+from stages.mesh.distance import point_to_surface_mm
+from stages.physics.loads import _frame, condylar_axis, head_coords
+
+__all__ = [
+    "FIXED",
+    "SEGMENTS",
+    "SurgicalPlan",
+    "check_collisions",
+    "moved_parts",
+    "resolve_plan",
+    "segment_labels",
+]
+
+FIXED = "fixed"
+SEGMENTS = ("mandible", "mandible_distal", "chin", "maxilla")
+#: which segment a more specific one sits on (its move is relative to it)
+_PARENT = {"chin": ("mandible_distal", "mandible")}
+#: per-vertex label names, most specific last
+_PIECES = {
+    "mandible": ("mandible_proximal", "mandible_distal", "chin"),
+    "maxilla": ("maxilla_upper", "maxilla_lefort"),
+}
+
+
+def _h(model: HeadModel, name: str) -> np.ndarray | None:
+    lm = model.landmarks.get(name)
+    return None if lm is None else head_coords(model, np.array([lm.position_mm]))[0]
+
+
+def segment_labels(model: HeadModel) -> dict[str, np.ndarray]:
+    """Part name -> (V,) array of piece names per vertex (``mandible_distal``, ``chin``, …, or the part).
+
+    Pieces: the mandible is ``mandible_proximal`` / ``mandible_distal`` /
+    ``chin`` (the chin lies inside the distal segment), the maxilla
+    ``maxilla_upper`` / ``maxilla_lefort``; teeth are one piece each.
+    """
+    out: dict[str, np.ndarray] = {}
+    for part, mesh in model.skull.items():
+        out[part] = np.full(mesh.n_vertices, part, dtype=object)
+    if "mandible" in model.skull:
+        h = head_coords(model, model.skull["mandible"].vertices_mm)
+        if "teeth_lower" in model.skull and model.skull["teeth_lower"].n_vertices:
+            t = head_coords(model, model.skull["teeth_lower"].vertices_mm)
+            y_split, z_top = float(t[:, 1].max()) + 4.0, float(t[:, 2].max()) + 2.0
+        else:  # no teeth: halfway between gonion and B, below the top of the body
+            go = [p for p in (_h(model, "Go_L"), _h(model, "Go_R")) if p is not None]
+            b = _h(model, "B")
+            y_split = 0.5 * (np.mean([p[1] for p in go]) + b[1]) if go and b is not None else float(np.median(h[:, 1]))
+            z_top = float(np.quantile(h[:, 2], 0.6))
+        lab = np.where((h[:, 1] > y_split) | (h[:, 2] > z_top), "mandible_proximal", "mandible_distal").astype(object)
+        b, me, pog = _h(model, "B"), _h(model, "Me"), _h(model, "Pog")
+        if b is not None and me is not None:
+            z_cut = b[2] - 0.3 * (b[2] - me[2])
+            l6 = [p for p in (_h(model, "L6_L"), _h(model, "L6_R")) if p is not None]
+            y_back = float(np.mean([p[1] for p in l6])) if l6 else (pog[1] if pog is not None else b[1]) + 35.0
+            lab[(h[:, 2] < z_cut) & (h[:, 1] < y_back) & (lab == "mandible_distal")] = "chin"
+        out["mandible"] = lab
+    if "maxilla" in model.skull:
+        h = head_coords(model, model.skull["maxilla"].vertices_mm)
+        ans = _h(model, "ANS")
+        z_cut = ans[2] + 2.0 if ans is not None else float(np.quantile(h[:, 2], 0.6))
+        out["maxilla"] = np.where(h[:, 2] < z_cut, "maxilla_lefort", "maxilla_upper").astype(object)
+    return out
+
+
+# which pieces each segment moves
+_SEGMENT_PIECES = {
+    "mandible": ("mandible_proximal", "mandible_distal", "chin", "teeth_lower"),
+    "mandible_distal": ("mandible_distal", "chin", "teeth_lower"),
+    "chin": ("chin",),
+    "maxilla": ("maxilla_lefort", "teeth_upper"),
+}
+
+
+@dataclass(frozen=True)
+class SurgicalPlan:
+    """Resolved moves: segment -> 4×4 LPS motion, and piece -> the motion it ends up with."""
+
+    name: str
+    procedure: str
+    segment_motion: dict[str, np.ndarray]
+    piece_motion: dict[str, np.ndarray]
+    moves: list[dict[str, object]]
+
+    def vertex_motion(self, labels: np.ndarray) -> np.ndarray:
+        """(V, 4, 4) the motion of each vertex of a part, from its piece labels."""
+        out = np.broadcast_to(np.eye(4), (len(labels), 4, 4)).copy()
+        for piece, T in self.piece_motion.items():
+            out[labels == piece] = T
+        return out
+
+    @property
+    def moving_pieces(self) -> tuple[str, ...]:
+        return tuple(sorted(self.piece_motion))
+
+
+def _pivot_lps(model: HeadModel, seg: str, pivot: object, labels: dict[str, np.ndarray]) -> np.ndarray:
+    o, R = _frame(model)
+    if isinstance(pivot, list | tuple):
+        return o + np.asarray(pivot, float) @ R
+    if pivot == "condyles":
+        return condylar_axis(model)[0]
+    if pivot == "incisors":
+        name = {"maxilla": "UIT", "chin": "Pog"}.get(seg, "LIT")
+        lm = model.landmarks.get(name)
+        if lm is None:
+            raise ConfigError([ConfigProblem("simulate.surgery.moves.pivot", f"the model has no landmark {name}")])
+        return np.asarray(lm.position_mm, float)
+    # centroid of the segment's bone vertices
+    pts = [model.skull[p].vertices_mm[np.isin(labels[p], _SEGMENT_PIECES[seg])] for p in model.skull if p in labels]
+    pts = [p for p in pts if len(p)]
+    return np.vstack(pts).mean(axis=0)
+
+
+def _motion(model: HeadModel, rotation_deg: tuple, translation_mm: tuple, pivot_lps: np.ndarray) -> np.ndarray:
+    _, R = _frame(model)
+    rot_head = Rotation.from_euler("xyz", rotation_deg, degrees=True).as_matrix()
+    rot = R.T @ rot_head @ R  # head-frame rotation expressed in LPS
+    T = np.eye(4)
+    T[:3, :3] = rot
+    T[:3, 3] = pivot_lps - rot @ pivot_lps + np.asarray(translation_mm, float) @ R
+    return T
+
+
+def resolve_plan(model: HeadModel, surgery: dict) -> SurgicalPlan:
+    """The plan (``simulate.surgery`` as a dict) in LPS motions, checked against the model.
+
+    Raises
+    ------
+    ConfigError : a segment the model lacks, a segment moved twice, a
+        procedure without the move it implies.
+    """
+    labels = segment_labels(model)
+    moves = [dict(m) for m in surgery.get("moves") or []]
+    procedure = str(surgery.get("procedure", "custom"))
+    setback = surgery.get("setback_mm")
+    problems: list[ConfigProblem] = []
+    if setback is not None:
+        if any(m["segment"] in ("mandible", "mandible_distal") for m in moves):
+            problems.append(
+                ConfigProblem("simulate.surgery.setback_mm", "give setback_mm or a mandible move in moves, not both")
+            )
+        moves.append(
+            {"segment": "mandible_distal", "translation_mm": (0.0, float(setback), 0.0), "rotation_deg": (0, 0, 0),
+             "pivot": "condyles"}
+        )  # fmt: skip
+    needs = {
+        "mandibular_setback": ("mandible", "mandible_distal"),
+        "mandibular_advancement": ("mandible", "mandible_distal"),
+        "bsso": ("mandible_distal",),
+        "genioplasty": ("chin",),
+        "le_fort_1": ("maxilla",),
+    }
+    segs = [m["segment"] for m in moves]
+    if procedure in needs and not set(needs[procedure]) & set(segs):
+        problems.append(
+            ConfigProblem(
+                "simulate.surgery.moves", f"procedure {procedure} moves {' or '.join(needs[procedure])}: add that move"
+            )
+        )
+    for s in set(segs):
+        if segs.count(s) > 1:
+            problems.append(ConfigProblem("simulate.surgery.moves", f"segment {s} is moved twice"))
+    if "mandible" in segs and "mandible_distal" in segs:
+        problems.append(ConfigProblem("simulate.surgery.moves", "move the whole mandible or its distal segment"))
+    for s in segs:
+        part = "maxilla" if s == "maxilla" else "mandible"
+        if part not in model.skull:
+            problems.append(ConfigProblem("simulate.surgery.moves", f"segment {s} needs the model's {part}"))
+    if problems:
+        raise ConfigError(problems)
+    seg_T: dict[str, np.ndarray] = {}
+    resolved = []
+    for m in moves:
+        s = m["segment"]
+        pivot = m.get("pivot", "condyles")
+        p = _pivot_lps(model, s, pivot, labels)
+        rot = tuple(float(v) for v in m.get("rotation_deg", (0, 0, 0)))
+        tr = tuple(float(v) for v in m.get("translation_mm", (0, 0, 0)))
+        seg_T[s] = _motion(model, rot, tr, p)
+        resolved.append({"segment": s, "rotation_deg": list(rot), "translation_mm": list(tr), "pivot": pivot,
+                         "pivot_lps_mm": [round(float(v), 3) for v in p]})  # fmt: skip
+    # pieces: the most specific segment's motion, composed with its parent's
+    piece_T: dict[str, np.ndarray] = {}
+    for s in ("mandible", "mandible_distal", "maxilla", "chin"):
+        if s not in seg_T:
+            continue
+        T = seg_T[s]
+        for parent in _PARENT.get(s, ()):
+            if parent in seg_T:
+                T = seg_T[parent] @ T
+                break
+        for piece in _SEGMENT_PIECES[s]:
+            piece_T[piece] = T
+    name = str(surgery.get("name", "plan"))
+    return SurgicalPlan(name, procedure, seg_T, piece_T, resolved)
+
+
+def moved_parts(model: HeadModel, plan: SurgicalPlan, labels: dict[str, np.ndarray]) -> dict[str, Mesh]:
+    """Every skull part after the move (vertex by vertex: a split part stretches across its cut)."""
+    out = {}
+    for part, mesh in model.skull.items():
+        M = plan.vertex_motion(labels[part])
+        v = np.einsum("vij,vj->vi", M[:, :3, :3], mesh.vertices_mm) + M[:, :3, 3]
+        out[part] = Mesh(v, mesh.faces, name=part)
+    return out
+
+
+def piece_meshes(model: HeadModel, plan: SurgicalPlan, labels: dict[str, np.ndarray]) -> dict[str, Mesh]:
+    """The moved pieces as separate meshes (faces by the majority label of their vertices), named by piece."""
+    from stages.mesh.topology import compact
+
+    out = {}
+    for part, mesh in model.skull.items():
+        lab = labels[part]
+        if not mesh.n_vertices:
+            continue
+        pieces = sorted(set(lab))
+        if not set(pieces) & set(plan.piece_motion):
+            continue  # a part that does not move is the model's own mesh
+        fl = lab[mesh.faces]
+        for piece in pieces:
+            keep = (fl == piece).sum(axis=1) >= 2
+            if not keep.any():
+                continue
+            sub = compact(mesh, np.flatnonzero(keep))
+            T = plan.piece_motion.get(piece, np.eye(4))
+            out[piece] = Mesh(sub.vertices_mm @ T[:3, :3].T + T[:3, 3], sub.faces, name=piece)
+    return out
+
+
+def check_collisions(
+    model: HeadModel,
+    plan: SurgicalPlan,
+    labels: dict[str, np.ndarray],
+    *,
+    teeth_contact_mm: float,
+    bone_contact_mm: float,
+) -> list[dict[str, object]]:
+    """Pairs of parts where a moved piece enters another part deeper than before the move.
+
+    Returns one record per pair checked (part, into, depth before/after in
+    mm, allowed, collision: bool), the colliding ones first. Pieces of one
+    part (the two sides of an osteotomy) are not checked against each other:
+    they slide along the cut.
+    """
+    post = moved_parts(model, plan, labels)
+    pre = dict(model.skull)
+    moving = {p for p in model.skull if np.isin(labels[p], plan.moving_pieces).any()}
+    records = []
+    for a in model.skull:
+        for b in model.skull:
+            if a == b or not (a in moving or b in moving):
+                continue
+            if not pre[a].n_vertices or not pre[b].n_vertices:
+                continue
+            depth = []
+            for meshes in (pre, post):
+                va, mb = meshes[a].vertices_mm, meshes[b]
+                lo, hi = mb.vertices_mm.min(0) - 1, mb.vertices_mm.max(0) + 1
+                near = np.all((va >= lo) & (va <= hi), axis=1)
+                if not near.any():
+                    depth.append(0.0)
+                    continue
+                sd = point_to_surface_mm(va[near], mb, signed=True)
+                depth.append(float(max(0.0, -sd.min())))
+            teeth = a.startswith("teeth") and b.startswith("teeth")
+            allowed = teeth_contact_mm if teeth else bone_contact_mm
+            new = depth[1] - depth[0]
+            records.append(
+                {"part": a, "into": b, "depth_before_mm": round(depth[0], 2), "depth_after_mm": round(depth[1], 2),
+                 "allowed_mm": allowed, "collision": bool(new > allowed)}
+            )  # fmt: skip
+    records.sort(key=lambda r: (not r["collision"], -float(r["depth_after_mm"])))  # type: ignore[arg-type]
+    return records

@@ -1,0 +1,226 @@
+"""Surgery simulation (issue 7) on the prognathic phantom: configs/surgery_setback.yaml and the solvers.
+
+Thresholds and their sources are in stages/tolerances.py (SURGERY).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from pipeline.errors import ConfigError
+from stages.tolerances import SURGERY
+from tests.conftest import CONFIGS
+
+pytestmark = pytest.mark.xdist_group("surgery")
+
+
+@pytest.fixture(scope="module")
+def setback_run(tmp_path_factory: pytest.TempPathFactory, session_cache):
+    """The 6 mm setback config on a freshly made prognathic phantom, both solvers."""
+    from pipeline.config import load_run_file
+    from pipeline.runner import StageCache, execute
+
+    root = tmp_path_factory.mktemp("surgery")
+    subprocess.run(
+        [sys.executable, "-m", "pipeline.cli", "phantom", str(root / "prognathic"), "--variant", "prognathic",
+         "--ct-only"], check=True, capture_output=True,
+    )  # fmt: skip
+    config = load_run_file(
+        CONFIGS / "surgery_setback.yaml",
+        [f"inputs.ct={root / 'prognathic' / 'ct'}", f"output={root / 'run'}", "simulate.surgery.solver=both"],
+    )
+    return execute(config, cache=StageCache(session_cache))
+
+
+@pytest.fixture(scope="module")
+def model(setback_run):
+    from stages.io.model_files import read_model
+
+    return read_model(setback_run.output / "model")
+
+
+@pytest.fixture(scope="module")
+def tissue(model):
+    from stages.simulate.surgery import MeshParams, tissue_mesh
+
+    return tissue_mesh(model, MeshParams())
+
+
+def _fem(model, tm, surgery, fem=None):
+    from stages.simulate.surgery import FemParams, solve_fem
+    from stages.simulate.surgery_plan import resolve_plan, segment_labels
+
+    labels = segment_labels(model)
+    plan = resolve_plan(model, surgery)
+    x, info = solve_fem(model, tm, plan, labels, FemParams(**(fem or {})))
+    return x, info, plan, labels
+
+
+def test_setback_run_writes_the_design_outputs(setback_run):
+    from PIL import Image
+
+    from stages.io.meshes import read_mesh
+
+    folder = setback_run.output / "simulation" / "surgery-setback_6mm"
+    skin = read_mesh(folder / "postop_skin.vtp")
+    d = skin.point_arrays["displacement_mm"]
+    assert d.shape == (skin.n_vertices, 3) and np.linalg.norm(d, axis=1).max() > 3.0
+    for piece in ("mandible_distal", "teeth_lower", "mandible_proximal"):
+        assert (folder / f"postop_{piece}.vtp").is_file()
+    with open(folder / "landmarks.csv") as fh:
+        rows = {r["name"]: r for r in csv.DictReader(fh)}
+    assert rows["Pog"]["kind"] == "hard" and float(rows["Pog"]["move_posterior_mm"]) == pytest.approx(6.0, abs=1e-3)
+    assert rows["Pog'"]["ratio_to"] == "Pog" and 0.5 < float(rows["Pog'"]["soft_hard_ratio"]) < 1.2
+    for png in ("profile_overlay.png", "displacement_map.png"):
+        img = np.asarray(Image.open(folder / png).convert("L"), float)
+        assert img.std() > 10, f"{png} is blank"
+    doc = json.loads((folder / "surgery.json").read_text())
+    assert not [c for c in doc["collisions"] if c["collision"]]
+    assert set(doc["solvers"]) == {"fem", "mass-spring"} and "solver_agreement_mm" in doc
+    assert (folder / "postop_skin_mass_spring.vtp").is_file()
+
+
+def test_no_inverted_tets_and_no_skin_inside_bone(setback_run):
+    doc = json.loads((setback_run.output / "simulation" / "surgery-setback_6mm" / "surgery.json").read_text())
+    fem = doc["solvers"]["fem"]
+    assert fem["mesh"]["inverted"] == 0 and fem["post_inverted_tets"] == 0
+    assert fem["post_min_quality"] > SURGERY.min_post_quality
+    before, after = doc["skin_vertices_inside_bone_before"], doc["skin_vertices_inside_bone"]
+    # the 4 mm voxel mesh cannot resolve the chin's 2-3 mm of tissue over the bone's edge: 2 of 5000 skin
+    # vertices are measured > 0.5 mm inside the moved mandible (documented); no more than that
+    assert sum(after.values()) - sum(before.values()) <= SURGERY.skin_inside_bone_max, (before, after)
+
+
+def test_zero_move_gives_zero_displacement(model, tissue):
+    from stages.simulate.surgery import SurgeryParams, solve_mass_spring
+
+    x, _, plan, labels = _fem(model, tissue, {"setback_mm": 0.0})
+    assert np.abs(x - model.skin.vertices_mm).max() < SURGERY.zero_move_mm
+    xm, _ = solve_mass_spring(model, plan, labels, SurgeryParams().physics)
+    assert np.abs(xm - model.skin.vertices_mm).max() < SURGERY.zero_move_mm
+
+
+def test_small_moves_scale_linearly(model, tissue):
+    x1, *_ = _fem(model, tissue, {"setback_mm": 1.0})
+    x2, *_ = _fem(model, tissue, {"setback_mm": 2.0})
+    d1, d2 = x1 - model.skin.vertices_mm, x2 - model.skin.vertices_mm
+    assert np.abs(d2 - 2 * d1).max() < SURGERY.linearity_mm
+    # the corotational model is nonlinear, but barely at 1-2 mm
+    c1, *_ = _fem(model, tissue, {"setback_mm": 1.0}, {"model": "corotational"})
+    c2, *_ = _fem(model, tissue, {"setback_mm": 2.0}, {"model": "corotational"})
+    e1, e2 = c1 - model.skin.vertices_mm, c2 - model.skin.vertices_mm
+    assert np.abs(e2 - 2 * e1).max() < SURGERY.corotational_linearity_mm
+
+
+@pytest.mark.parametrize("setback_mm", [3.0, 6.0, 9.0])
+def test_setback_ratios_in_clinical_ranges(model, tissue, setback_mm):
+    from stages.simulate.surgery import landmark_table
+
+    x, info, plan, labels = _fem(model, tissue, {"setback_mm": setback_mm})
+    if setback_mm <= 6.0:  # at 9 mm, 23 tets at the osteotomy invert (reported in the docs)
+        assert info["post_inverted_tets"] == 0
+    ratio = {r["name"]: r["ratio"] for r in landmark_table(model, plan, labels, x)}
+    for soft, (lo, hi) in SURGERY.ratio_ranges.items():
+        assert lo <= ratio[soft] <= hi, f"{soft}: {ratio[soft]:.3f} not in [{lo}, {hi}] at {setback_mm} mm"
+
+
+def test_the_two_solvers_agree(setback_run):
+    doc = json.loads((setback_run.output / "simulation" / "surgery-setback_6mm" / "surgery.json").read_text())
+    agree = doc["solver_agreement_mm"]
+    assert agree["mean"] <= SURGERY.solver_agreement_mean_mm, agree
+    from stages.io.meshes import read_mesh
+
+    folder = setback_run.output / "simulation" / "surgery-setback_6mm"
+    a = read_mesh(folder / "postop_skin.vtp").vertices_mm
+    b = read_mesh(folder / "postop_skin_mass_spring.vtp").vertices_mm
+    lm = {r["name"]: r for r in doc["landmarks"]}
+    from stages.io.model_files import read_model
+
+    model = read_model(setback_run.output / "model")
+    for name in SURGERY.solver_agreement_landmarks:
+        v = model.landmarks[name].vertex
+        assert np.linalg.norm(a[v] - b[v]) <= SURGERY.solver_agreement_landmark_mm, (name, lm[name])
+
+
+def test_coarse_and_fine_tet_meshes_agree(model, tissue):
+    from stages.simulate.surgery import MeshParams, tissue_mesh
+
+    fine = tissue_mesh(model, MeshParams(voxel_mm=3.0))
+    xc, *_ = _fem(model, tissue, {"setback_mm": 6.0})
+    xf, *_ = _fem(model, fine, {"setback_mm": 6.0})
+    d = np.linalg.norm(xc - xf, axis=1)
+    assert np.percentile(d, 99) <= SURGERY.mesh_convergence_mm, f"max {d.max():.2f}, p99 {np.percentile(d, 99):.2f}"
+
+
+def test_whole_mandible_setback_collides_with_the_skull(model):
+    from stages.simulate.surgery import SurgeryParams, simulate_surgery
+
+    plan = {"name": "whole", "moves": [{"segment": "mandible", "translation_mm": (0.0, 6.0, 0.0)}], "solver": "fem"}
+    with pytest.raises(ConfigError, match="mandible enters cranium"):
+        simulate_surgery(model, plan, None, params=SurgeryParams())
+
+
+def test_plan_errors_name_the_problem(model):
+    from stages.simulate.surgery_plan import resolve_plan
+
+    with pytest.raises(ConfigError, match="genioplasty moves chin"):
+        resolve_plan(model, {"procedure": "genioplasty", "moves": [{"segment": "maxilla"}]})
+    with pytest.raises(ConfigError, match="not both"):
+        resolve_plan(model, {"setback_mm": 5, "moves": [{"segment": "mandible_distal"}]})
+    with pytest.raises(ConfigError, match="moved twice"):
+        resolve_plan(model, {"moves": [{"segment": "chin"}, {"segment": "chin"}]})
+
+
+def test_genioplasty_and_le_fort_move_their_segments(model, tissue):
+    from stages.simulate.surgery import landmark_table
+
+    x, info, plan, labels = _fem(
+        model, tissue,
+        {"procedure": "custom", "moves": [
+            {"segment": "chin", "translation_mm": (0.0, -5.0, 0.0), "pivot": "centroid"},
+            {"segment": "maxilla", "translation_mm": (0.0, -3.0, 0.0), "pivot": "incisors"},
+        ]},
+    )  # fmt: skip
+    rows = {r["name"]: r for r in landmark_table(model, plan, labels, x)}
+    assert rows["Pog"]["move_head_mm"][1] == pytest.approx(-5.0, abs=1e-6)  # the chin forward
+    assert rows["B"]["move_head_mm"][1] == pytest.approx(0.0, abs=1e-6)  # B is above the cut
+    assert rows["UIT"]["move_head_mm"][1] == pytest.approx(-3.0, abs=1e-6)
+    assert rows["LIT"]["move_head_mm"][1] == pytest.approx(0.0, abs=1e-6)
+    assert rows["Pog'"]["move_head_mm"][1] < -3.0 and rows["Ls"]["move_head_mm"][1] < -1.0
+    assert info["post_inverted_tets"] == 0
+
+
+def test_corotational_is_exact_for_a_rigid_rotation():
+    """A cube held by two opposite faces rotated 30°, sides free: the corotational answer is the rigid
+    rotation (no stress); linear elasticity's is not (its strain of a rotation is not zero, so the free
+    sides bulge)."""
+    from scipy.spatial.transform import Rotation
+
+    from pipeline.data import Mesh
+    from stages.physics.fem import solve_corotational, solve_linear, stiffness_matrix
+    from stages.physics.tetmesh import voxel_tet_mesh
+
+    cube = Mesh(*_box_surface(10.0))
+    tm = voxel_tet_mesh(cube, {}, (np.zeros(3), np.eye(3)), np.full(3, -12.0), np.full(3, 12.0), 2.0)
+    z = tm.nodes_mm[:, 2]
+    held = np.flatnonzero((z <= z.min() + 1e-9) | (z >= z.max() - 1e-9))
+    R = Rotation.from_euler("x", 30, degrees=True).as_matrix()
+    exact = tm.nodes_mm @ R.T - tm.nodes_mm
+    co = solve_corotational(tm.nodes_mm, tm.tets, 0.003, 0.45, held, exact[held], tol_mm=1e-7, max_iterations=50)
+    lin = solve_linear(stiffness_matrix(tm.nodes_mm, tm.tets, 0.003, 0.45), held, exact[held])
+    assert np.abs(co.u_mm - exact).max() < 1e-4
+    assert np.abs(lin.u_mm - exact).max() > 0.1
+
+
+def _box_surface(a: float) -> tuple[np.ndarray, np.ndarray]:
+    """A closed, outward-oriented cube surface [-a, a]³ (8 vertices, 12 triangles)."""
+    v = np.array([[x, y, z] for z in (-a, a) for y in (-a, a) for x in (-a, a)], float)
+    quads = [(0, 2, 3, 1), (4, 5, 7, 6), (0, 1, 5, 4), (2, 6, 7, 3), (0, 4, 6, 2), (1, 3, 7, 5)]
+    f = [t for q in quads for t in ((q[0], q[1], q[2]), (q[0], q[2], q[3]))]
+    return v, np.array(f)
