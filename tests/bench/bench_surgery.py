@@ -1,0 +1,77 @@
+"""Surgery benchmark (on demand): tet meshers, one FEM solve, the mass-spring solve, against baselines.
+
+    python tests/bench/bench_surgery.py --model runs/surgery_setback/model [--tetwild]
+
+Prints wall times and ratios measured in the same run: the voxel mesher against fTetWild (with
+--tetwild, ~100 s), the single-precision CG against double precision on the same system.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--model", required=True)
+    ap.add_argument("--setback-mm", type=float, default=6.0)
+    ap.add_argument("--tetwild", action="store_true", help="also time fTetWild (slow)")
+    a = ap.parse_args()
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    from stages.io.model_files import read_model
+    from stages.physics.fem import stiffness_matrix
+    from stages.simulate.surgery import (
+        FemParams,
+        MeshParams,
+        SurgeryParams,
+        _node_motion,
+        solve_fem,
+        solve_mass_spring,
+        tissue_mesh,
+    )
+    from stages.simulate.surgery_plan import resolve_plan, segment_labels
+
+    model = read_model(a.model)
+    labels = segment_labels(model)
+    plan = resolve_plan(model, {"setback_mm": a.setback_mm})
+    t = time.perf_counter()
+    tm = tissue_mesh(model, MeshParams())
+    t_vox = time.perf_counter() - t
+    print(f"voxel mesh 4 mm: {len(tm.tets)} tets in {t_vox:.2f} s")
+    if a.tetwild:
+        t = time.perf_counter()
+        tw = tissue_mesh(model, MeshParams(mesher="tetwild"))
+        t_tw = time.perf_counter() - t
+        print(f"tetwild mesh: {len(tw.tets)} tets in {t_tw:.1f} s  (voxel is {t_tw / t_vox:.0f}x faster)")
+    t = time.perf_counter()
+    _, info = solve_fem(model, tm, plan, labels, FemParams())
+    t_fem = time.perf_counter() - t
+    print(f"FEM solve: {t_fem:.2f} s  ({info['linear_solve']})")
+    # baseline: the same system in double precision
+    bone = tm.surface_tags["bone"]
+    u_b, _, rel = _node_motion(model, plan, labels, tm.nodes_mm[bone], tm.surface_tags["bone_part"], 4.5)
+    fixed = np.r_[bone[~rel], tm.surface_tags["crop"]]
+    K = stiffness_matrix(tm.nodes_mm, tm.tets, 0.003, 0.45)
+    n = len(tm.nodes_mm)
+    fd = np.zeros(3 * n, bool)
+    fd[(3 * fixed[:, None] + np.arange(3)).ravel()] = True
+    u = np.zeros(3 * n)
+    u[(3 * bone[~rel][:, None] + np.arange(3)).ravel()] = u_b[~rel].ravel()
+    A = K[~fd][:, ~fd].tocsr()
+    b = -K[~fd][:, fd] @ u[fd]
+    t = time.perf_counter()
+    spla.cg(A, b, rtol=1e-8, M=sp.diags(1.0 / A.diagonal()))
+    t64 = time.perf_counter() - t
+    print(f"baseline CG float64 on the same system: {t64:.2f} s")
+    t = time.perf_counter()
+    _, ms = solve_mass_spring(model, plan, labels, SurgeryParams().physics)
+    print(f"mass-spring solve: {time.perf_counter() - t:.2f} s ({ms['solver']})")
+
+
+if __name__ == "__main__":
+    main()
