@@ -17,6 +17,7 @@ from pipeline.data import HeadModel, Mesh, Trajectory
 from pipeline.stage import Params, stage
 from stages.io.meshes import write_mesh
 from stages.io.model_files import mesh_filename
+from stages.physics.loads import apply_rigid
 
 __all__ = ["WriteExpressionParams", "WriteSurgeryParams", "safe_name", "write_expression", "write_pvd", "write_surgery"]
 
@@ -54,8 +55,7 @@ def _moved_parts(model: HeadModel, motion: Trajectory, i: int) -> dict[str, Mesh
     out = {}
     for part, mats in motion.part_motion.items():
         m = model.skull[part]
-        T = mats[i]
-        out[part] = Mesh(m.vertices_mm @ T[:3, :3].T + T[:3, 3], m.faces, name=part)
+        out[part] = Mesh(apply_rigid(mats[i], m.vertices_mm), m.faces, name=part)
     return out
 
 

@@ -44,7 +44,8 @@ log = logging.getLogger("headmodel.stages.physics")
 
 #: the solve is accepted at this relative residual (x100): far below a micrometre on a head
 CG_RTOL = 1e-8
-#: the direct sparse LU is used up to this many free dofs (3D fill-in makes it slower than CG above)
+#: the direct sparse LU is used up to this many free dofs (small meshes, e.g. tests); above, the fill-in
+#: of a 3D factorisation grows fast (MEASURED.md: scipy spsolve 184 s at 129 k dofs) and CG is used
 DIRECT_MAX_DOF = 6_000
 
 
@@ -128,7 +129,8 @@ def lumped_body_force(
 
 @dataclass
 class FemResult:
-    """Displacements (N, 3) mm and what the solve took."""
+    """Displacements (N, 3) mm and what the solve took; ``residual`` is the relative residual of a
+    linear solve, or the last update (mm) of the corotational iterations."""
 
     u_mm: np.ndarray
     solver: str
@@ -141,7 +143,7 @@ class FemResult:
         return {
             "solver": self.solver,
             "iterations": self.iterations,
-            "relative_residual": float(f"{self.residual:.3g}"),
+            ("last_update_mm" if self.solver == "corotational" else "relative_residual"): float(f"{self.residual:.3g}"),
             "wall_s": round(self.wall_s, 3),
             "notes": self.notes,
         }

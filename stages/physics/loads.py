@@ -26,14 +26,24 @@ from scipy.spatial.transform import Rotation
 from pipeline.data import HeadModel
 from stages.physics.network import GRAVITY_MM_S2, Network
 
-__all__ = ["JAW_PARTS", "Loads", "capture_posture", "gravity_lps", "head_coords", "jaw_transform", "node_positions"]
+__all__ = [
+    "JAW_PARTS",
+    "Loads",
+    "apply_rigid",
+    "capture_posture",
+    "frame_axes",
+    "gravity_lps",
+    "head_coords",
+    "jaw_transform",
+    "node_positions",
+]
 
 JAW_PARTS = ("mandible", "teeth_lower")
 
 _DOWN = {"upright": (0.0, 0.0, -1.0), "supine": (0.0, 1.0, 0.0), "prone": (0.0, -1.0, 0.0), "none": (0.0, 0.0, 0.0)}
 
 
-def _frame(model: HeadModel) -> tuple[np.ndarray, np.ndarray]:
+def frame_axes(model: HeadModel) -> tuple[np.ndarray, np.ndarray]:
     """(origin (3,), R (3, 3) with rows the head axes x, y, z in LPS)."""
     if model.frame is None:
         return np.zeros(3), np.eye(3)
@@ -41,9 +51,17 @@ def _frame(model: HeadModel) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(f["origin_mm"], float), np.array([f["x"], f["y"], f["z"]], float)
 
 
+def apply_rigid(T: np.ndarray, points_mm: np.ndarray) -> np.ndarray:
+    """Points (K, 3) moved by a 4×4 rigid motion, or each by its own motion (K, 4, 4)."""
+    p = np.asarray(points_mm, float)
+    if T.ndim == 3:
+        return np.einsum("kij,kj->ki", T[:, :3, :3], p) + T[:, :3, 3]
+    return p @ T[:3, :3].T + T[:3, 3]
+
+
 def head_coords(model: HeadModel, p_lps: np.ndarray) -> np.ndarray:
     """LPS points (K, 3) -> head-frame coordinates (x left, y posterior, z up), (K, 3)."""
-    o, R = _frame(model)
+    o, R = frame_axes(model)
     return (np.asarray(p_lps) - o) @ R.T
 
 
@@ -57,7 +75,7 @@ def gravity_lps(model: HeadModel, posture: str, reference: str = "auto") -> np.n
     ref = capture_posture(model) if reference == "auto" else reference
     if posture not in _DOWN or ref not in _DOWN:
         raise ValueError(f"posture must be one of {sorted(_DOWN)}")
-    _, R = _frame(model)
+    _, R = frame_axes(model)
     if posture == "none":
         return np.zeros(3)
     g_head = GRAVITY_MM_S2 * (np.asarray(_DOWN[posture]) - np.asarray(_DOWN[ref]))
@@ -72,7 +90,7 @@ def _rotation(axis: np.ndarray, angle_rad: float) -> np.ndarray:
 
 def condylar_axis(model: HeadModel) -> tuple[np.ndarray, np.ndarray]:
     """(midpoint (3,), unit axis toward the left condyle (3,)), LPS; from Co_L/Co_R or the head frame."""
-    o, R = _frame(model)
+    o, R = frame_axes(model)
     if "Co_L" in model.landmarks and "Co_R" in model.landmarks:
         a = np.asarray(model.landmarks["Co_L"].position_mm)
         b = np.asarray(model.landmarks["Co_R"].position_mm)
@@ -92,7 +110,7 @@ def jaw_transform(
     translation_mm: tuple[float, float, float] = (0.0, 0.0, 0.0),
 ) -> np.ndarray:
     """The mandible's rigid motion (4, 4) in LPS (see module docstring)."""
-    _, R = _frame(model)
+    _, R = frame_axes(model)
     pivot, axis = condylar_axis(model)
     # positive rotation about the left-pointing axis takes the chin down and back
     rot = _rotation(axis, np.radians(opening_deg))
@@ -137,5 +155,5 @@ def node_positions(net: Network, x: np.ndarray, loads: Loads) -> np.ndarray:
         if part not in net.parts:
             continue
         sel = net.node_part == net.parts.index(part)
-        x[sel] = net.x0_mm[sel] @ T[:3, :3].T + T[:3, 3]
+        x[sel] = apply_rigid(T, net.x0_mm[sel])
     return x

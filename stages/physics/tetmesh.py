@@ -7,7 +7,7 @@ node tags ``skin``, ``bone``, ``crop``):
   voxelised on a grid aligned with the head frame, each voxel cut into six
   tetrahedra around its diagonal (Freudenthal/Kuhn: neighbouring voxels
   share faces, so the mesh is conforming; every tet has the same shape,
-  mean-ratio quality 0.72). Fast (< 1 s) and never fails; the boundary is a
+  mean-ratio quality 0.76). Fast (~1 s for 130 k tets) and never fails; the boundary is a
   staircase within half a voxel of the surfaces.
 * :func:`tetwild_tet_mesh`: fTetWild (pytetwild) on the skin and the
   reversed bone surfaces (reversed so that the bones are cavities; measured
@@ -50,6 +50,7 @@ from stages.physics.fem import tet_quality, tet_volumes_mm3
 
 __all__ = [
     "TetMeshError",
+    "bone_part_names",
     "boundary_faces",
     "classify_boundary",
     "inside_mask",
@@ -226,6 +227,11 @@ def tetwild_tet_mesh(
     return TetMesh(nodes[used], inv.reshape(-1, 4), np.zeros(len(tets), np.int32), {})
 
 
+def bone_part_names(bones: dict[str, Mesh]) -> list[str]:
+    """The non-empty bone parts in the order the ``bone_part`` tag's codes index."""
+    return sorted(k for k, m in bones.items() if m.n_vertices)
+
+
 def boundary_faces(tets: np.ndarray) -> np.ndarray:
     """(B, 3) faces that belong to one tet only, oriented outward."""
     f = np.concatenate([tets[:, [1, 2, 3]], tets[:, [0, 3, 2]], tets[:, [0, 1, 3]], tets[:, [0, 2, 1]]])
@@ -244,7 +250,8 @@ def classify_boundary(
     crop_tol_mm: float,
 ) -> TetMesh:
     """Tag the boundary nodes: ``crop`` (on a cut face of the region box), ``bone`` (nearer a bone than
-    the skin) or ``skin``; also ``bone_part`` codes in ``surface_tags['bone_part']`` (index into sorted bone names)."""
+    the skin) or ``skin``; ``surface_tags['bone_part']`` gives each ``bone`` node's part as an index into
+    :func:`bone_part_names`."""
     o, R = frame
     faces = boundary_faces(tm.tets)
     bnd = np.unique(faces)
@@ -252,7 +259,7 @@ def classify_boundary(
     h = (p - o) @ R.T
     on_box = np.any((np.abs(h - roi_lo_h) < crop_tol_mm) | (np.abs(h - roi_hi_h) < crop_tol_mm), axis=1)
     d_skin = point_to_surface_mm(p, skin)
-    names = sorted(k for k, m in bones.items() if m.n_vertices)
+    names = bone_part_names(bones)
     d_bone = np.full(len(p), np.inf)
     part = np.full(len(p), -1)
     for i, name in enumerate(names):
@@ -292,21 +299,15 @@ def split_mouth(tm: TetMesh, zone: np.ndarray, upper_tet: np.ndarray) -> tuple[T
     tets[lo] = new_id[tets[lo]]
     origin = np.r_[np.arange(n), split]
     nodes = tm.nodes_mm[origin]
-    tags = {}
-    for k, v in tm.surface_tags.items():
-        if k == "bone_part":
-            continue
-        tags[k] = v
-    if "bone" in tm.surface_tags:
-        b = tm.surface_tags["bone"]
-        bp = tm.surface_tags.get("bone_part", np.zeros(len(b), np.int64))
-        m = np.isin(b, split)
-        tags["bone"] = np.r_[b, new_id[b[m]]]
-        tags["bone_part"] = np.r_[bp, bp[m]]
-    for k in ("skin", "crop"):
+    # every node tag gains the copies of its split nodes; bone_part stays parallel to bone
+    tags = dict(tm.surface_tags)
+    for k in ("skin", "bone", "crop"):
         if k in tags:
             v = tags[k]
-            tags[k] = np.r_[v, new_id[v[np.isin(v, split)]]]
+            m = np.isin(v, split)
+            tags[k] = np.r_[v, new_id[v[m]]]
+            if k == "bone" and "bone_part" in tags:
+                tags["bone_part"] = np.r_[tags["bone_part"], tags["bone_part"][m]]
     tags["mouth_cut"] = np.r_[split, new_id[split]]
     return TetMesh(nodes, tets, tm.region, tags), origin
 

@@ -92,6 +92,27 @@ def _aim_camera(ren: Any, lo: np.ndarray, hi: np.ndarray, view: str, zoom: float
     ren.ResetCameraClippingRange()
 
 
+def _aim_at_face(ren: Any, vertices_mm: np.ndarray, view: str, zoom: float) -> None:
+    """Frame the face: the front third of the head from the front, the front half from the side and
+    obliquely (views whose horizontal extent is the head's depth, shown 15 % wider)."""
+    v = vertices_mm
+    front = v[v[:, 1] <= np.quantile(v[:, 1], 0.35 if view == "front" else 0.5)]
+    _aim_camera(ren, front.min(0), front.max(0), view, zoom if view == "front" else zoom / 1.15)
+
+
+def _grab_rgb(grab: Any) -> Any:
+    """The window's current picture as a PIL RGB image (``grab``: a vtkWindowToImageFilter on it)."""
+    from PIL import Image
+    from vtkmodules.util.numpy_support import vtk_to_numpy
+
+    grab.Modified()
+    grab.Update()
+    img = grab.GetOutput()
+    w, h, _ = img.GetDimensions()
+    arr = vtk_to_numpy(img.GetPointData().GetScalars()).reshape(h, w, -1)[::-1]
+    return Image.fromarray(np.ascontiguousarray(arr[:, :, :3]))
+
+
 def render_meshes(
     layers: Sequence[Layer | Mesh],
     path: str | Path,
@@ -225,8 +246,7 @@ def render_frames(
     """
     _setup_offscreen()
     import vtkmodules.vtkRenderingOpenGL2  # noqa: F401
-    from PIL import Image
-    from vtkmodules.util.numpy_support import numpy_to_vtk, vtk_to_numpy
+    from vtkmodules.util.numpy_support import numpy_to_vtk
     from vtkmodules.vtkRenderingCore import (
         vtkRenderer,
         vtkRenderWindow,
@@ -248,11 +268,7 @@ def render_frames(
     for layer in layers:
         ren.AddActor(_surface_actor(layer.mesh.to_vtk(), layer.color or COLORS.get(layer.mesh.name, (0.8, 0.8, 0.8)),
                                     layer.opacity))  # fmt: skip
-    # frame the face: the anterior part of the head (a third from the front; half for side and
-    # oblique views, whose horizontal extent is the head's depth, shown 15 % wider)
-    v0 = frames_mm[0]
-    front = v0[v0[:, 1] <= np.quantile(v0[:, 1], 0.35 if view == "front" else 0.5)]
-    _aim_camera(ren, front.min(0), front.max(0), view, zoom if view == "front" else zoom / 1.15)
+    _aim_at_face(ren, frames_mm[0], view, zoom)
     grab = vtkWindowToImageFilter()
     grab.SetInput(win)
     grab.SetInputBufferTypeToRGB()
@@ -265,12 +281,7 @@ def render_frames(
             pts.Modified()
             pd.Modified()
             win.Render()
-            grab.Modified()
-            grab.Update()
-            img = grab.GetOutput()
-            w, h, _ = img.GetDimensions()
-            arr = vtk_to_numpy(img.GetPointData().GetScalars()).reshape(h, w, -1)[::-1]
-            im = Image.fromarray(np.ascontiguousarray(arr[:, :, :3]))
+            im = _grab_rgb(grab)
             p = out / f"frame_{i:04d}.png"
             im.save(p, optimize=False, compress_level=1)
             paths.append(p)
@@ -336,7 +347,7 @@ def render_scalar_map(
     _setup_offscreen()
     import vtkmodules.vtkRenderingOpenGL2  # noqa: F401
     from PIL import Image
-    from vtkmodules.util.numpy_support import numpy_to_vtk, vtk_to_numpy
+    from vtkmodules.util.numpy_support import numpy_to_vtk
     from vtkmodules.vtkRenderingAnnotation import vtkScalarBarActor
     from vtkmodules.vtkRenderingCore import vtkRenderer, vtkRenderWindow, vtkWindowToImageFilter
 
@@ -345,47 +356,41 @@ def render_scalar_map(
     arr.SetName("value")
     pd.GetPointData().SetScalars(arr)
     lo, hi = range_ or (float(np.min(scalars)), float(max(np.max(scalars), np.min(scalars) + 1e-6)))
+    ren = vtkRenderer()
+    ren.SetBackground(1.0, 1.0, 1.0)
+    win = vtkRenderWindow()
+    win.SetOffScreenRendering(True)
+    win.SetSize(size_px, size_px)
+    win.AddRenderer(ren)
+    actor = _surface_actor(pd, (1.0, 1.0, 1.0))
+    mapper = actor.GetMapper()
+    mapper.ScalarVisibilityOn()
+    mapper.SetScalarModeToUsePointData()
+    mapper.SetScalarRange(lo, hi)
+    lut = mapper.GetLookupTable()
+    lut.SetHueRange(0.667, 0.0)  # blue (small) to red (large)
+    lut.Build()
+    ren.AddActor(actor)
+    bar = vtkScalarBarActor()
+    bar.SetLookupTable(lut)
+    bar.SetTitle(title)
+    bar.SetNumberOfLabels(5)
+    bar.SetWidth(0.12)
+    bar.SetHeight(0.5)
+    bar.GetTitleTextProperty().SetColor(0, 0, 0)
+    bar.GetLabelTextProperty().SetColor(0, 0, 0)
+    ren.AddViewProp(bar)
+    grab = vtkWindowToImageFilter()
+    grab.SetInput(win)
+    grab.SetInputBufferTypeToRGB()
+    grab.ReadFrontBufferOff()
     tiles = []
     with vtk_errors_raise("rendering a colour map"):
         for view in views:
-            ren = vtkRenderer()
-            ren.SetBackground(1.0, 1.0, 1.0)
-            win = vtkRenderWindow()
-            win.SetOffScreenRendering(True)
-            win.SetSize(size_px, size_px)
-            win.AddRenderer(ren)
-            actor = _surface_actor(pd, (1.0, 1.0, 1.0))
-            mapper = actor.GetMapper()
-            mapper.ScalarVisibilityOn()
-            mapper.SetScalarModeToUsePointData()
-            mapper.SetScalarRange(lo, hi)
-            lut = mapper.GetLookupTable()
-            lut.SetHueRange(0.667, 0.0)
-            lut.Build()
-            ren.AddActor(actor)
-            bar = vtkScalarBarActor()
-            bar.SetLookupTable(lut)
-            bar.SetTitle(title)
-            bar.SetNumberOfLabels(5)
-            bar.SetWidth(0.12)
-            bar.SetHeight(0.5)
-            bar.GetTitleTextProperty().SetColor(0, 0, 0)
-            bar.GetLabelTextProperty().SetColor(0, 0, 0)
-            ren.AddViewProp(bar)
-            v = mesh.vertices_mm
-            front = v[v[:, 1] <= np.quantile(v[:, 1], 0.35 if view == "front" else 0.5)]
-            _aim_camera(ren, front.min(0), front.max(0), view, 1.5 if view == "front" else 1.3)
+            _aim_at_face(ren, mesh.vertices_mm, view, 1.5)
             win.Render()
-            grab = vtkWindowToImageFilter()
-            grab.SetInput(win)
-            grab.SetInputBufferTypeToRGB()
-            grab.ReadFrontBufferOff()
-            grab.Update()
-            img = grab.GetOutput()
-            w, h, _ = img.GetDimensions()
-            a = vtk_to_numpy(img.GetPointData().GetScalars()).reshape(h, w, -1)[::-1]
-            tiles.append(Image.fromarray(np.ascontiguousarray(a[:, :, :3])))
-            win.Finalize()
+            tiles.append(_grab_rgb(grab))
+    win.Finalize()
     canvas = Image.new("RGB", (size_px * len(tiles), size_px), "white")
     for i, t in enumerate(tiles):
         canvas.paste(t, (i * size_px, 0))

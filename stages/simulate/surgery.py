@@ -50,9 +50,11 @@ from stages.physics.fem import (
     tet_quality,
 )
 from stages.physics.integrate import static_equilibrium
-from stages.physics.loads import Loads, _frame, gravity_lps, head_coords
+from stages.physics.loads import Loads, apply_rigid, frame_axes, gravity_lps, head_coords
 from stages.physics.tetmesh import (
     TetMeshError,
+    bone_part_names,
+    boundary_faces,
     classify_boundary,
     mesh_quality,
     split_mouth,
@@ -69,9 +71,11 @@ from stages.simulate.surgery_plan import (
 )
 
 __all__ = [
+    "FemBoundary",
     "FemParams",
     "MeshParams",
     "SurgeryParams",
+    "fem_boundary",
     "landmark_table",
     "locate",
     "mesh_soft_tissue",
@@ -158,7 +162,7 @@ class SurgeryParams(Params):
     )
     static_tol_mm: float = Field(0.01, gt=0, description="The mass-spring equilibrium's Newton tolerance.")
     load_steps: int = Field(3, ge=1, le=20, description="Mass-spring continuation steps (the move in increments).")
-    fem: FemParams = Field(default_factory=FemParams)
+    fem: FemParams = Field(default_factory=FemParams, description="The FEM solver (solver: fem or both).")
     physics: PhysicsParams = Field(
         default_factory=lambda: PhysicsParams(open_mouth="always", support_radius_mm=8.0),
         description="The mass-spring network: the mouth opened (the lips slide on each other) and each skin "
@@ -197,13 +201,12 @@ def _mouth_zone(model: HeadModel, tm: TetMesh) -> tuple[np.ndarray, np.ndarray] 
     teeth = [model.skull[p].vertices_mm for p in ("teeth_upper", "teeth_lower") if p in model.skull]
     if teeth:
         th = head_coords(model, np.vstack(teeth))
-        # the front of the arches per 2 mm of x
+        # the front of the arches per 2 mm of x (the smallest y of the teeth in each bin)
         bins = np.round(th[:, 0] / 2.0).astype(int)
-        front: dict[int, float] = {}
-        for b, y in zip(bins, th[:, 1], strict=True):
-            front[b] = min(front.get(b, np.inf), y)
-        keys = np.array(sorted(front))
-        y_front = np.interp(h[:, 0] / 2.0, keys, [front[k] for k in keys])
+        keys, inv = np.unique(bins, return_inverse=True)
+        front = np.full(len(keys), np.inf)
+        np.minimum.at(front, inv, th[:, 1])
+        y_front = np.interp(h[:, 0] / 2.0, keys, front)
     else:
         y_front = np.full(len(h), float(pts[:, 1].max()) + 10.0)
     # the nodes of the grid layer nearest the cut height (tets straddle it otherwise)
@@ -231,7 +234,7 @@ def mesh_soft_tissue(model: HeadModel, solver: str | None, params: MeshParams) -
 def tissue_mesh(model: HeadModel, params: MeshParams) -> TetMesh:
     """The tagged, mouth-cut tet mesh of a model (the function behind ``mesh_soft_tissue``)."""
     t0 = time.perf_counter()
-    frame = _frame(model)
+    frame = frame_axes(model)
     bones = {k: m for k, m in model.skull.items() if m.n_vertices}
     lo, hi = _roi(model, params, pad_mm=params.voxel_mm)
     mesher = params.mesher
@@ -284,8 +287,6 @@ def locate(tm: TetMesh, points_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         vtkStaticCellLocator,
         vtkUnstructuredGrid,
     )
-
-    from stages.physics.tetmesh import boundary_faces
 
     ug = vtkUnstructuredGrid()
     pts = vtkPoints()
@@ -348,8 +349,8 @@ def _node_motion(
     release_mm: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Displacement (K, 3) of bone-contact points by the piece of their nearest vertex, the piece names,
-    and (K,) True where a piece of the same bone that moves differently is within ``release_mm``."""
-    names = sorted(k for k, m in model.skull.items() if m.n_vertices)
+    and (K,) True where bone that moves differently (any part) is within ``release_mm``."""
+    names = bone_part_names(model.skull)
     u = np.zeros((len(points), 3))
     piece = np.empty(len(points), dtype=object)
     release = np.zeros(len(points), bool)
@@ -357,18 +358,14 @@ def _node_motion(
         sel = np.flatnonzero(part_code == i)
         if not len(sel):
             continue
-        verts = model.skull[part].vertices_mm
-        _, j = cKDTree(verts).query(points[sel])
-        lab = labels[part][j]
-        piece[sel] = lab
-        M = plan.vertex_motion(lab)
-        u[sel] = np.einsum("kij,kj->ki", M[:, :3, :3], points[sel]) + M[:, :3, 3] - points[sel]
+        _, j = cKDTree(model.skull[part].vertices_mm).query(points[sel])
+        piece[sel] = labels[part][j]
+        u[sel] = apply_rigid(plan.vertex_motion(piece[sel]), points[sel]) - points[sel]
     if release_mm > 0 and len(points):
         # group every bone vertex by the motion it gets; a node near a vertex of another group is released
         verts = np.vstack([model.skull[p].vertices_mm for p in names])
         vlab = np.concatenate([labels[p] for p in names])
-        moving = np.isin(vlab, plan.moving_pieces)
-        vkey = np.where(moving, vlab, "fixed")
+        vkey = np.where(np.isin(vlab, plan.moving_pieces), vlab, "fixed")
         nkey = np.where(np.isin(piece, plan.moving_pieces), piece, "fixed")
         for key in set(nkey):
             others = vkey != key
@@ -378,6 +375,56 @@ def _node_motion(
             d, _ = cKDTree(verts[others]).query(points[mine])
             release[np.flatnonzero(mine)] = d < release_mm
     return u, piece, release
+
+
+@dataclasses.dataclass(frozen=True)
+class FemBoundary:
+    """The FEM's boundary conditions: held nodes (K,) and their displacement (K, 3); sliding nodes with
+    their surface normals and displacement (S,), (S, 3), (S, 3); counts for the report."""
+
+    fixed: np.ndarray
+    u_fixed_mm: np.ndarray
+    slide: dict[str, np.ndarray]
+    counts: dict[str, int]
+
+
+def fem_boundary(
+    model: HeadModel, tm: TetMesh, plan: SurgicalPlan, labels: dict[str, np.ndarray], params: FemParams
+) -> FemBoundary:
+    """Nodes on moved bone follow their piece, on fixed bone and crop faces stay, near differently moving
+    bone are released; with ``sliding='teeth'`` nodes on the teeth keep only the teeth's normal motion."""
+    bone = tm.surface_tags["bone"]
+    part_code = tm.surface_tags["bone_part"]
+    crop = np.setdiff1d(tm.surface_tags.get("crop", np.zeros(0, np.int64)), bone)
+    u_bone, piece, release = _node_motion(
+        model, plan, labels, tm.nodes_mm[bone], part_code, params.osteotomy_release_mm
+    )
+    bone, part_code, u_bone, piece = bone[~release], part_code[~release], u_bone[~release], piece[~release]
+    held = np.ones(len(bone), bool)
+    slide: dict[str, np.ndarray] = {}
+    if params.sliding == "teeth":
+        names = bone_part_names(model.skull)
+        teeth_codes = [i for i, n in enumerate(names) if n.startswith("teeth")]
+        on_teeth = np.isin(part_code, teeth_codes)
+        if on_teeth.any():
+            nrm = np.zeros((on_teeth.sum(), 3))
+            pts = tm.nodes_mm[bone[on_teeth]]
+            for i in teeth_codes:
+                sel = part_code[on_teeth] == i
+                m = model.skull[names[i]]
+                _, j = cKDTree(m.vertices_mm).query(pts[sel])
+                nrm[sel] = vertex_normals(m)[j]
+            slide = {"slide_nodes": bone[on_teeth], "slide_normals": nrm, "slide_u_mm": u_bone[on_teeth]}
+            held = ~on_teeth
+    counts = {
+        "bone_nodes": len(bone),
+        "released_at_osteotomy": int(release.sum()),
+        "moved_bone_nodes": int(np.isin(piece, plan.moving_pieces).sum()),
+        "crop_nodes": len(crop),
+        "sliding_nodes": int((~held).sum()),
+    }
+    fixed = np.r_[bone[held], crop]
+    return FemBoundary(fixed, np.r_[u_bone[held], np.zeros((len(crop), 3))], slide, counts)
 
 
 def solve_fem(
@@ -391,66 +438,40 @@ def solve_fem(
 ) -> tuple[np.ndarray, dict[str, Any]]:
     """The post-operative skin (V, 3) of the model's skin vertices by FEM on ``tm``, and solver facts."""
     t0 = time.perf_counter()
-    bone = tm.surface_tags["bone"]
-    part_code = tm.surface_tags["bone_part"]
-    crop = np.setdiff1d(tm.surface_tags.get("crop", np.zeros(0, np.int64)), bone)
-    u_bone, piece, release = _node_motion(
-        model, plan, labels, tm.nodes_mm[bone], part_code, params.osteotomy_release_mm
-    )
-    bone, part_code, u_bone, piece = bone[~release], part_code[~release], u_bone[~release], piece[~release]
-    fixed = np.r_[bone, crop]
-    u_fixed = np.r_[u_bone, np.zeros((len(crop), 3))]
+    bc = fem_boundary(model, tm, plan, labels, params)
     force = None
     if gravity_mm_s2 is not None and np.any(gravity_mm_s2):
         force = lumped_body_force(tm.nodes_mm, tm.tets, density_g_cm3 * 1e-9, gravity_mm_s2)
     E = params.youngs_kpa * 1e-3  # kPa -> N/mm²
-    slide = {}
-    if params.sliding == "teeth":
-        names = sorted(k for k, m in model.skull.items() if m.n_vertices)
-        teeth_codes = [i for i, n in enumerate(names) if n.startswith("teeth")]
-        on_teeth = np.isin(part_code, teeth_codes)
-        if on_teeth.any():
-            nrm = np.zeros((on_teeth.sum(), 3))
-            pts = tm.nodes_mm[bone[on_teeth]]
-            for i in teeth_codes:
-                sel = part_code[on_teeth] == i
-                m = model.skull[names[i]]
-                _, j = cKDTree(m.vertices_mm).query(pts[sel])
-                nrm[sel] = vertex_normals(m)[j]
-            slide = {"slide_nodes": bone[on_teeth], "slide_normals": nrm, "slide_u_mm": u_bone[on_teeth]}
-            keep = ~np.isin(fixed, bone[on_teeth])
-            fixed, u_fixed = fixed[keep], u_fixed[keep]
     t_setup = time.perf_counter() - t0
-    if params.model == "corotational" and not slide:
-        res = solve_corotational(tm.nodes_mm, tm.tets, E, params.poisson, fixed, u_fixed, force)
-        t_assemble = 0.0
+    t_assemble = 0.0
+    if params.model == "corotational" and not bc.slide:
+        res = solve_corotational(tm.nodes_mm, tm.tets, E, params.poisson, bc.fixed, bc.u_fixed_mm, force)
     else:
         t1 = time.perf_counter()
         K = stiffness_matrix(tm.nodes_mm, tm.tets, E, params.poisson)
         t_assemble = time.perf_counter() - t1
-        res = solve_linear(K, fixed, u_fixed, force, **slide)
+        res = solve_linear(K, bc.fixed, bc.u_fixed_mm, force, **bc.slide)
         if params.model == "corotational":
             res.notes.append("corotational with sliding is not implemented: solved linear")
     idx, w = locate(tm, model.skin.vertices_mm)
     u_skin = np.einsum("pk,pkj->pj", w, res.u_mm[idx])
-    x = tm.nodes_mm + res.u_mm
-    q = tet_quality(x, tm.tets)
+    q = tet_quality(tm.nodes_mm + res.u_mm, tm.tets)
     info = {
         "mesh": mesh_quality(tm),
         "post_min_quality": round(float(q.min()), 4),
         "post_inverted_tets": int((q <= 0).sum()),
-        "bone_nodes": len(bone),
-        "released_at_osteotomy": int(release.sum()),
-        "moved_bone_nodes": int(np.isin(piece, plan.moving_pieces).sum()),
-        "crop_nodes": len(crop),
-        "sliding_nodes": len(slide.get("slide_nodes", ())),
+        **bc.counts,
         "linear_solve": res.to_dict(),
-        "wall_s": {"setup": round(t_setup, 3), "assemble": round(t_assemble, 3), "total": 0.0},
+        "wall_s": {
+            "setup": round(t_setup, 3),
+            "assemble": round(t_assemble, 3),
+            "total": round(time.perf_counter() - t0, 3),
+        },
         "model": params.model,
         "poisson": params.poisson,
         "youngs_kpa": params.youngs_kpa,
     }
-    info["wall_s"]["total"] = round(time.perf_counter() - t0, 3)
     return model.skin.vertices_mm + u_skin, info
 
 
@@ -505,7 +526,7 @@ def landmark_table(
     movement over that movement's length (d_soft · d_hard / |d_hard|²): for a
     pure setback, the soft tissue's setback over the bone's.
     """
-    _, R = _frame(model)
+    _, R = frame_axes(model)
     rows: dict[str, dict[str, Any]] = {}
     for name, lm in model.landmarks.items():
         pre = np.asarray(lm.position_mm, float)
@@ -513,8 +534,7 @@ def landmark_table(
             post = post_skin_mm[lm.vertex]
             kind = "soft"
         elif lm.mesh in labels:
-            M = plan.vertex_motion(labels[lm.mesh][[lm.vertex]])[0]
-            post = M[:3, :3] @ pre + M[:3, 3]
+            post = apply_rigid(plan.vertex_motion(labels[lm.mesh][[lm.vertex]])[0], pre)
             kind = "hard"
         else:
             continue

@@ -35,10 +35,9 @@ from scipy.spatial.transform import Rotation
 from pipeline.data import HeadModel, Mesh
 from pipeline.errors import ConfigError, ConfigProblem
 from stages.mesh.distance import point_to_surface_mm
-from stages.physics.loads import _frame, condylar_axis, head_coords
+from stages.physics.loads import apply_rigid, condylar_axis, frame_axes, head_coords
 
 __all__ = [
-    "FIXED",
     "SEGMENTS",
     "SurgicalPlan",
     "check_collisions",
@@ -47,15 +46,9 @@ __all__ = [
     "segment_labels",
 ]
 
-FIXED = "fixed"
 SEGMENTS = ("mandible", "mandible_distal", "chin", "maxilla")
 #: which segment a more specific one sits on (its move is relative to it)
 _PARENT = {"chin": ("mandible_distal", "mandible")}
-#: per-vertex label names, most specific last
-_PIECES = {
-    "mandible": ("mandible_proximal", "mandible_distal", "chin"),
-    "maxilla": ("maxilla_upper", "maxilla_lefort"),
-}
 
 
 def _h(model: HeadModel, name: str) -> np.ndarray | None:
@@ -131,7 +124,7 @@ class SurgicalPlan:
 
 
 def _pivot_lps(model: HeadModel, seg: str, pivot: object, labels: dict[str, np.ndarray]) -> np.ndarray:
-    o, R = _frame(model)
+    o, R = frame_axes(model)
     if isinstance(pivot, list | tuple):
         return o + np.asarray(pivot, float) @ R
     if pivot == "condyles":
@@ -149,7 +142,7 @@ def _pivot_lps(model: HeadModel, seg: str, pivot: object, labels: dict[str, np.n
 
 
 def _motion(model: HeadModel, rotation_deg: tuple, translation_mm: tuple, pivot_lps: np.ndarray) -> np.ndarray:
-    _, R = _frame(model)
+    _, R = frame_axes(model)
     rot_head = Rotation.from_euler("xyz", rotation_deg, degrees=True).as_matrix()
     rot = R.T @ rot_head @ R  # head-frame rotation expressed in LPS
     T = np.eye(4)
@@ -236,9 +229,7 @@ def moved_parts(model: HeadModel, plan: SurgicalPlan, labels: dict[str, np.ndarr
     """Every skull part after the move (vertex by vertex: a split part stretches across its cut)."""
     out = {}
     for part, mesh in model.skull.items():
-        M = plan.vertex_motion(labels[part])
-        v = np.einsum("vij,vj->vi", M[:, :3, :3], mesh.vertices_mm) + M[:, :3, 3]
-        out[part] = Mesh(v, mesh.faces, name=part)
+        out[part] = Mesh(apply_rigid(plan.vertex_motion(labels[part]), mesh.vertices_mm), mesh.faces, name=part)
     return out
 
 
@@ -261,7 +252,7 @@ def piece_meshes(model: HeadModel, plan: SurgicalPlan, labels: dict[str, np.ndar
                 continue
             sub = compact(mesh, np.flatnonzero(keep))
             T = plan.piece_motion.get(piece, np.eye(4))
-            out[piece] = Mesh(sub.vertices_mm @ T[:3, :3].T + T[:3, 3], sub.faces, name=piece)
+            out[piece] = Mesh(apply_rigid(T, sub.vertices_mm), sub.faces, name=piece)
     return out
 
 

@@ -29,7 +29,7 @@ def main() -> None:
         FemParams,
         MeshParams,
         SurgeryParams,
-        _node_motion,
+        fem_boundary,
         solve_fem,
         solve_mass_spring,
         tissue_mesh,
@@ -52,18 +52,16 @@ def main() -> None:
     _, info = solve_fem(model, tm, plan, labels, FemParams())
     t_fem = time.perf_counter() - t
     print(f"FEM solve: {t_fem:.2f} s  ({info['linear_solve']})")
-    # baseline: the same system in double precision
-    bone = tm.surface_tags["bone"]
-    u_b, _, rel = _node_motion(model, plan, labels, tm.nodes_mm[bone], tm.surface_tags["bone_part"], 4.5)
-    fixed = np.r_[bone[~rel], tm.surface_tags["crop"]]
+    # baseline: the same system, solved by CG in double precision
+    bc = fem_boundary(model, tm, plan, labels, FemParams())
     K = stiffness_matrix(tm.nodes_mm, tm.tets, 0.003, 0.45)
     n = len(tm.nodes_mm)
     fd = np.zeros(3 * n, bool)
-    fd[(3 * fixed[:, None] + np.arange(3)).ravel()] = True
-    u = np.zeros(3 * n)
-    u[(3 * bone[~rel][:, None] + np.arange(3)).ravel()] = u_b[~rel].ravel()
+    fd[(3 * bc.fixed[:, None] + np.arange(3)).ravel()] = True
+    u = np.zeros((n, 3))
+    u[bc.fixed] = bc.u_fixed_mm
     A = K[~fd][:, ~fd].tocsr()
-    b = -K[~fd][:, fd] @ u[fd]
+    b = -K[~fd][:, fd] @ u.reshape(-1)[fd]
     t = time.perf_counter()
     spla.cg(A, b, rtol=1e-8, M=sp.diags(1.0 / A.diagonal()))
     t64 = time.perf_counter() - t
