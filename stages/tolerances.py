@@ -264,7 +264,8 @@ class _Surgery:
     zero_move_mm = 1e-6
     #: linear FEM is exactly linear in the move (CG residual 1e-8 of the load)
     linearity_mm = 1e-3
-    #: the corotational model at 1-2 mm: nonlinear by rotation only (measured ~0.01 mm)
+    #: the corotational model at 1 mm against the linear one (measured 0.018 mm; 1 → 2 mm departs from
+    #: linear scaling by 0.035 mm): nonlinear by rotation only
     corotational_linearity_mm = 0.1
     #: soft/hard movement ratios of mandibular setbacks (issue 7's ranges; the setback literature, e.g.
     #: the systematic review of Joss, Joss-Vassalli, Kiliaridis & Kuijpers-Jagtman 2010, J Oral Maxillofac

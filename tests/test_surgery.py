@@ -7,30 +7,27 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 from pipeline.errors import ConfigError
 from stages.tolerances import SURGERY
-from tests.conftest import CONFIGS
+from tests.conftest import CONFIGS, ct_case
 
-pytestmark = pytest.mark.xdist_group("surgery")
+# the prognathic phantom is made once per worker: share it with test_model.py
+pytestmark = pytest.mark.xdist_group("prognathic")
 
 
 @pytest.fixture(scope="module")
 def setback_run(tmp_path_factory: pytest.TempPathFactory, session_cache):
-    """The 6 mm setback config on a freshly made prognathic phantom, both solvers."""
+    """The 6 mm setback config on the prognathic phantom (the one test_model.py uses), both solvers."""
     from pipeline.config import load_run_file
     from pipeline.runner import StageCache, execute
+    from sample_volumes.phantom import write_phantom
 
     root = tmp_path_factory.mktemp("surgery")
-    subprocess.run(
-        [sys.executable, "-m", "pipeline.cli", "phantom", str(root / "prognathic"), "--variant", "prognathic",
-         "--ct-only"], check=True, capture_output=True,
-    )  # fmt: skip
+    write_phantom(ct_case("prognathic").phantom, root / "prognathic", nrrd=False, truth=False, modalities=False)
     config = load_run_file(
         CONFIGS / "surgery_setback.yaml",
         [f"inputs.ct={root / 'prognathic' / 'ct'}", f"output={root / 'run'}", "simulate.surgery.solver=both"],
@@ -111,11 +108,10 @@ def test_small_moves_scale_linearly(model, tissue):
     x2, *_ = _fem(model, tissue, {"setback_mm": 2.0})
     d1, d2 = x1 - model.skin.vertices_mm, x2 - model.skin.vertices_mm
     assert np.abs(d2 - 2 * d1).max() < SURGERY.linearity_mm
-    # the corotational model is nonlinear, but barely at 1-2 mm
-    c1, *_ = _fem(model, tissue, {"setback_mm": 1.0}, {"model": "corotational"})
-    c2, *_ = _fem(model, tissue, {"setback_mm": 2.0}, {"model": "corotational"})
-    e1, e2 = c1 - model.skin.vertices_mm, c2 - model.skin.vertices_mm
-    assert np.abs(e2 - 2 * e1).max() < SURGERY.corotational_linearity_mm
+    # the corotational model is nonlinear by rotation only: at 1 mm it is the linear answer
+    c1, info, *_ = _fem(model, tissue, {"setback_mm": 1.0}, {"model": "corotational"})
+    assert info["linear_solve"]["solver"] == "corotational"
+    assert np.abs(c1 - x1).max() < SURGERY.corotational_linearity_mm
 
 
 @pytest.mark.parametrize("setback_mm", [3.0, 6.0, 9.0])
@@ -130,7 +126,7 @@ def test_setback_ratios_in_clinical_ranges(model, tissue, setback_mm):
         assert lo <= ratio[soft] <= hi, f"{soft}: {ratio[soft]:.3f} not in [{lo}, {hi}] at {setback_mm} mm"
 
 
-def test_the_two_solvers_agree(setback_run):
+def test_the_two_solvers_agree(setback_run, model):
     doc = json.loads((setback_run.output / "simulation" / "surgery-setback_6mm" / "surgery.json").read_text())
     agree = doc["solver_agreement_mm"]
     assert agree["mean"] <= SURGERY.solver_agreement_mean_mm, agree
@@ -140,9 +136,6 @@ def test_the_two_solvers_agree(setback_run):
     a = read_mesh(folder / "postop_skin.vtp").vertices_mm
     b = read_mesh(folder / "postop_skin_mass_spring.vtp").vertices_mm
     lm = {r["name"]: r for r in doc["landmarks"]}
-    from stages.io.model_files import read_model
-
-    model = read_model(setback_run.output / "model")
     for name in SURGERY.solver_agreement_landmarks:
         v = model.landmarks[name].vertex
         assert np.linalg.norm(a[v] - b[v]) <= SURGERY.solver_agreement_landmark_mm, (name, lm[name])
