@@ -279,21 +279,21 @@ class _Surgery:
         "Ls": (-0.1, 0.3),
     }
     #: mass-spring vs FEM (issue 7: "within 1 mm"): met at the profile landmarks below and on average
-    #: (measured mean 0.30 mm); not everywhere: p95 2.1 mm, max 5.3 mm over the cheeks above the
+    #: (measured mean 0.26 mm; B' 0.76 mm); not everywhere: p95 1.6 mm, max 5.4 mm over the cheeks above the
     #: mandibular body (the mass-spring model ties skin to its nearest bone, the FEM lets the thick cheek
-    #: shear) and at the lower lip (Li: FEM 0.78, mass-spring 1.0 of the incisor's move)
+    #: shear) and at the lower lip (Li 2.3 mm: FEM 0.81, mass-spring 1.0 of the incisor's move)
     solver_agreement_mean_mm = 0.5
     solver_agreement_landmark_mm = 1.0
     #: (Ls differs by 1.06 mm: the FEM upper lip moves 0.16 of the setback back and 1 mm down, the
     #: mass-spring one 0.09 and less down)
     solver_agreement_landmarks = ("Pog'", "B'", "Me'", "Sn", "Prn")
-    #: voxel 4 mm vs 3 mm (issue 7: "within 0.5 mm"): measured mean 0.11, p95 0.59, max 1.6 mm (at the
+    #: voxel 4 mm vs 3 mm (issue 7: "within 0.5 mm"): measured mean 0.10, p95 0.55, p99 1.12, max 1.9 mm (at the
     #: lips, where the mouth cut is one voxel layer): guarded at p99 and documented as not met at the max
     mesh_convergence_mm = 1.2
     #: skin vertices > 0.5 mm inside a moved bone after a 6 mm setback (measured 2 of 5000, at the chin
     #: where the tissue is thinner than a 4 mm voxel; the issue asks for none: not met, documented)
     skin_inside_bone_max = 5
-    #: the deformed mesh's worst tet (mean-ratio quality; 0.36 measured at 6 mm)
+    #: the deformed mesh's worst tet (mean-ratio quality; 0.33 measured at 6 mm)
     min_post_quality = 0.1
 
 

@@ -119,7 +119,7 @@ def test_setback_ratios_in_clinical_ranges(model, tissue, setback_mm):
     from stages.simulate.surgery import landmark_table
 
     x, info, plan, labels = _fem(model, tissue, {"setback_mm": setback_mm})
-    if setback_mm <= 6.0:  # at 9 mm, 23 tets at the osteotomy invert (reported in the docs)
+    if setback_mm <= 6.0:  # at 9 mm, 26 tets at the osteotomy invert (reported in the docs)
         assert info["post_inverted_tets"] == 0
     ratio = {r["name"]: r["ratio"] for r in landmark_table(model, plan, labels, x)}
     for soft, (lo, hi) in SURGERY.ratio_ranges.items():

@@ -365,8 +365,17 @@ def _node_motion(
         # group every bone vertex by the motion it gets; a node near a vertex of another group is released
         verts = np.vstack([model.skull[p].vertices_mm for p in names])
         vlab = np.concatenate([labels[p] for p in names])
-        vkey = np.where(np.isin(vlab, plan.moving_pieces), vlab, "fixed")
-        nkey = np.where(np.isin(piece, plan.moving_pieces), piece, "fixed")
+        # pieces that move alike are one group (the distal segment, its chin and the lower teeth)
+        groups: list[np.ndarray] = []
+        group_of: dict[str, int] = {}
+        for name, T in plan.piece_motion.items():
+            g = next((i for i, G in enumerate(groups) if np.allclose(G, T)), None)
+            if g is None:
+                groups.append(T)
+                g = len(groups) - 1
+            group_of[name] = g
+        vkey = np.array([group_of.get(v, -1) for v in vlab])
+        nkey = np.array([group_of.get(v, -1) for v in piece])
         for key in set(nkey):
             others = vkey != key
             if not others.any():
@@ -568,7 +577,7 @@ def _skin_in_bone(post_skin_mm: np.ndarray, bones_post: dict[str, Mesh], tol_mm:
 
 @stage(
     name="simulate_surgery",
-    version="1",
+    version="2",
     params=SurgeryParams,
     consumes={"model": "head_model", "surgery": "plan.surgery", "tets": "tet_mesh"},
     produces=("surgery_meshes", "surgery_report"),
