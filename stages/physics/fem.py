@@ -42,7 +42,7 @@ __all__ = [
 
 log = logging.getLogger("headmodel.stages.physics")
 
-#: the solve is accepted at this relative residual (x100): far below a micrometre on a head
+#: CG's relative residual: far below a micrometre on a head (accepted up to 100x, else an error)
 CG_RTOL = 1e-8
 #: the direct sparse LU is used up to this many free dofs (small meshes, e.g. tests); above, the fill-in
 #: of a 3D factorisation grows fast (MEASURED.md: scipy spsolve 184 s at 129 k dofs) and CG is used
@@ -168,12 +168,10 @@ def _sliding_penalty(
 
 
 def _solve_free(A: sp.csr_matrix, b: np.ndarray, x0: np.ndarray | None) -> tuple[np.ndarray, str, int, float]:
-    """Solve the SPD system A x = b: sparse LU when small, else Jacobi-preconditioned CG in float32.
+    """Solve the SPD system A x = b: sparse LU when small, else Jacobi-preconditioned CG.
 
-    CG in single precision runs ~5-10x faster than in double here (the
-    sparse products are memory-bound), to a relative residual of 1e-6 (a
-    fraction of a micrometre); one refinement pass in double precision
-    follows when the double-precision residual is above ``CG_RTOL``.
+    (Single-precision CG was tried: 0.7-0.8 s against 1.1-1.5 s on a 132 k-tet head to the same
+    accuracy after a refinement pass, no gain worth the second pass; AMG (pyamg) took 4.4-4.7 s.)
     """
     n = A.shape[0]
     if n == 0:
@@ -189,23 +187,13 @@ def _solve_free(A: sp.csr_matrix, b: np.ndarray, x0: np.ndarray | None) -> tuple
         nonlocal its
         its += 1
 
-    A32 = A.astype(np.float32)
-    d = A32.diagonal()
-    M = sp.diags((1.0 / np.where(d > 0, d, 1.0)).astype(np.float32))
-    x = np.zeros(n) if x0 is None else np.asarray(x0, float).copy()
-    res = 1.0
-    for _ in range(3):
-        r = b - A @ x
-        res = float(np.linalg.norm(r)) / nb
-        if res <= CG_RTOL * 100:
-            break
-        dx, _ = spla.cg(A32, r.astype(np.float32), rtol=1e-6, maxiter=20 * int(np.sqrt(n)) + 2000, M=M,
-                           callback=count)  # fmt: skip
-        x += dx
+    d = A.diagonal()
+    M = sp.diags(1.0 / np.where(d > 0, d, 1.0))
+    x, _ = spla.cg(A, b, x0=x0, rtol=CG_RTOL, maxiter=20 * int(np.sqrt(n)) + 2000, M=M, callback=count)
     res = float(np.linalg.norm(A @ x - b)) / nb
-    if res > 1e-5:
+    if res > 100 * CG_RTOL:
         raise RuntimeError(f"CG did not converge ({its} iterations, relative residual {res:.2g})")
-    return x, "cg-jacobi-float32", its, res
+    return x, "cg-jacobi", its, res
 
 
 def solve_linear(

@@ -3,7 +3,7 @@
     python tests/bench/bench_surgery.py --model runs/surgery_setback/model [--tetwild]
 
 Prints wall times and ratios measured in the same run: the voxel mesher against fTetWild (with
---tetwild, ~100 s), the single-precision CG against double precision on the same system.
+--tetwild, ~100 s), Jacobi-preconditioned CG against plain CG on the same system.
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ def main() -> None:
     _, info = solve_fem(model, tm, plan, labels, FemParams())
     t_fem = time.perf_counter() - t
     print(f"FEM solve: {t_fem:.2f} s  ({info['linear_solve']})")
-    # baseline: the same system, solved by CG in double precision
+    # baseline: the same system by CG without the Jacobi preconditioner
     bc = fem_boundary(model, tm, plan, labels, FemParams())
     K = stiffness_matrix(tm.nodes_mm, tm.tets, 0.003, 0.45)
     n = len(tm.nodes_mm)
@@ -63,9 +63,12 @@ def main() -> None:
     A = K[~fd][:, ~fd].tocsr()
     b = -K[~fd][:, fd] @ u.reshape(-1)[fd]
     t = time.perf_counter()
+    spla.cg(A, b, rtol=1e-8, maxiter=20000)
+    t0 = time.perf_counter() - t
+    t = time.perf_counter()
     spla.cg(A, b, rtol=1e-8, M=sp.diags(1.0 / A.diagonal()))
-    t64 = time.perf_counter() - t
-    print(f"baseline CG float64 on the same system: {t64:.2f} s")
+    tj = time.perf_counter() - t
+    print(f"CG on the same system: Jacobi {tj:.2f} s, no preconditioner {t0:.2f} s ({t0 / tj:.1f}x)")
     t = time.perf_counter()
     _, ms = solve_mass_spring(model, plan, labels, SurgeryParams().physics)
     print(f"mass-spring solve: {time.perf_counter() - t:.2f} s ({ms['solver']})")
