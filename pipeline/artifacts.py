@@ -15,10 +15,13 @@ import numpy as np
 import SimpleITK as sitk
 
 from pipeline.data import (
+    Cephalogram,
     HeadModel,
+    ImagePoints,
     LabelMap,
     Landmarks,
     Mesh,
+    Photo,
     SeriesInfo,
     TetMesh,
     Trajectory,
@@ -42,6 +45,17 @@ def _load_mesh(d: Path) -> Mesh:
         c = {k[2:]: z[k] for k in z.files if k.startswith("c_")}
         name = json.loads((d / "mesh.json").read_text())["name"]
         return Mesh(z["vertices_mm"], z["faces"], p, c, name)
+
+
+def _points_doc(p: ImagePoints) -> dict[str, Any]:
+    return {"points_px": {k: list(v) for k, v in p.points_px.items()}, "spacing": p.pixel_spacing_mm}
+
+
+def _points_obj(doc: dict[str, Any] | None) -> ImagePoints | None:
+    if doc is None:
+        return None
+    spacing = None if doc["spacing"] is None else tuple(doc["spacing"])
+    return ImagePoints({k: (float(a), float(b)) for k, (a, b) in doc["points_px"].items()}, spacing)
 
 
 def save_artifact(obj: Any, d: Path) -> None:
@@ -84,7 +98,22 @@ def save_artifact(obj: Any, d: Path) -> None:
             skin_vertex=obj.skin_vertex, **{f"m_{k}": v for k, v in obj.part_motion.items()},
         )  # fmt: skip
         (d / "trajectory.json").write_text(json.dumps({"name": obj.name, "landmarks": obj.landmarks, "info": obj.info}))
-    elif isinstance(obj, dict) and all(isinstance(v, Mesh | Volume | LabelMap | Landmarks) for v in obj.values()):
+    elif isinstance(obj, Cephalogram):
+        kind = "Cephalogram"
+        np.savez(d / "image.npz", image=obj.image, **{f"c_{i}": v for i, v in enumerate(obj.contours_px.values())})
+        meta = {k: getattr(obj, k) for k in ("view", "pixel_spacing_mm", "source_midsagittal_mm", "source_film_mm")}
+        meta.update(geometry=obj.geometry, provenance=obj.provenance, contours=list(obj.contours_px))
+        meta["points"] = None if obj.points is None else _points_doc(obj.points)
+        (d / "ceph.json").write_text(json.dumps(meta))
+    elif isinstance(obj, Photo):
+        kind = "Photo"
+        np.savez(d / "image.npz", image=obj.image)
+        meta = {"view": obj.view, "mm_per_px": obj.mm_per_px}
+        meta["points"] = None if obj.points is None else _points_doc(obj.points)
+        (d / "photo.json").write_text(json.dumps(meta))
+    elif isinstance(obj, dict) and all(
+        isinstance(v, Mesh | Volume | LabelMap | Landmarks | Cephalogram | Photo) for v in obj.values()
+    ):
         kind = "dict"
         keys = list(obj)
         for i, k in enumerate(keys):
@@ -126,6 +155,20 @@ def load_artifact(d: Path) -> Any:
                 meta["name"], z["times_s"], z["skin_mm"], z["skin_faces"], z["skin_vertex"], motion,
                 {k: int(v) for k, v in meta["landmarks"].items()}, meta["info"],
             )  # fmt: skip
+    if kind == "Cephalogram":
+        meta = json.loads((d / "ceph.json").read_text())
+        with np.load(d / "image.npz") as z:
+            image = z["image"]
+            contours = {k: z[f"c_{i}"] for i, k in enumerate(meta["contours"])}
+        return Cephalogram(
+            image, meta["view"], tuple(meta["pixel_spacing_mm"]), meta["source_midsagittal_mm"],
+            meta["source_film_mm"], _points_obj(meta["points"]), meta["geometry"], contours, meta["provenance"],
+        )  # fmt: skip
+    if kind == "Photo":
+        meta = json.loads((d / "photo.json").read_text())
+        with np.load(d / "image.npz") as z:
+            image = z["image"]
+        return Photo(image, meta["view"], meta["mm_per_px"], _points_obj(meta["points"]))
     if kind == "dict":
         keys = json.loads((d / "keys.json").read_text())
         return {k: load_artifact(d / f"item{i:03d}") for i, k in enumerate(keys)}

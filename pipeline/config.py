@@ -60,7 +60,12 @@ class Cephalograms(Strict):
         None, description="2D landmarks on the lateral image (ISBI txt, labelme JSON, CSV)."
     )
     pa_landmarks: Path | None = Field(None, description="2D landmarks on the PA image.")
-    geometry: Path | None = Field(None, description="Sidecar JSON with pixel spacing and source distances.")
+    lateral_geometry: Path | None = Field(
+        None,
+        description="Sidecar JSON of the lateral view's geometry (pixel_mm, source distances, ear_rod_px, "
+        "or a full source/film description); default: the DICOM header and the stage's parameters.",
+    )
+    pa_geometry: Path | None = Field(None, description="Sidecar JSON of the PA view's geometry.")
 
 
 class Photos(Strict):
@@ -92,7 +97,12 @@ class Inputs(Strict):
             ("scan", self.scan),
             ("ceph_lateral", self.cephalograms.lateral),
             ("ceph_pa", self.cephalograms.pa),
+            ("ceph_lateral_landmarks", self.cephalograms.lateral_landmarks),
+            ("ceph_pa_landmarks", self.cephalograms.pa_landmarks),
+            ("ceph_lateral_geometry", self.cephalograms.lateral_geometry),
+            ("ceph_pa_geometry", self.cephalograms.pa_geometry),
             ("photo_frontal", self.photos.frontal),
+            ("photo_frontal_points", self.photos.frontal_points),
             ("photo_profile", self.photos.profile),
             ("landmarks", self.landmarks),
         ):

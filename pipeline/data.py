@@ -468,10 +468,14 @@ class ImagePoints:
 
 @dataclass(frozen=True, eq=False)
 class Cephalogram:
-    """A radiograph with its cephalostat geometry.
+    """A radiograph with its cephalostat geometry and 2D landmarks.
 
     view : ``lateral`` or ``pa``; image : (rows, cols) array; ``source_midsagittal_mm``
-    is L1 and ``source_film_mm`` L2 of PAPER.md eq. 3.
+    is L1 and ``source_film_mm`` L2 of PAPER.md eq. 3; ``geometry`` the full
+    projection (:class:`stages.ceph.geometry.CephView` as a dict: source, film
+    point and axes in the cephalostat frame, pixel spacing, principal point);
+    ``contours_px`` named polylines (K, 2) in pixels (column, row);
+    ``provenance`` says where each geometry value came from.
     """
 
     image: np.ndarray
@@ -480,15 +484,23 @@ class Cephalogram:
     source_midsagittal_mm: float = 1524.0
     source_film_mm: float = 1674.0
     points: ImagePoints | None = None
+    geometry: dict[str, Any] | None = None
+    contours_px: dict[str, np.ndarray] = field(default_factory=dict)
+    provenance: dict[str, str] = field(default_factory=dict)
 
     def content_hash(self) -> str:
         h = _new_hash()
         hash_array(h, self.image)
         h.update(
-            json.dumps([self.view, self.pixel_spacing_mm, self.source_midsagittal_mm, self.source_film_mm]).encode()
+            json.dumps(
+                [self.view, self.pixel_spacing_mm, self.source_midsagittal_mm, self.source_film_mm, self.geometry]
+            ).encode()
         )
         if self.points is not None:
             h.update(self.points.content_hash().encode())
+        for k in sorted(self.contours_px):
+            h.update(k.encode())
+            hash_array(h, np.asarray(self.contours_px[k], np.float64))
         return h.hexdigest()
 
 

@@ -36,6 +36,16 @@ class Route:
     accuracy_class: str
     skin_from: str
     skull_from: str
+    reduced: tuple[tuple[str, str], ...] = ()  # (optional input, accuracy class when it is absent)
+
+    def accuracy_for(self, present: set[str] | dict[str, Any]) -> str:
+        """The accuracy class with the inputs given (lower when an optional input it uses is absent)."""
+        order = ("low", "medium-low", "medium", "medium-high", "high")
+        cls = self.accuracy_class
+        for name, lower in self.reduced:
+            if name not in present and order.index(lower) < order.index(cls):
+                cls = lower
+        return cls
 
 
 # Most accurate first (PAPER.md §1, DESIGN.md "Adaptive route selection").
@@ -52,12 +62,14 @@ ROUTES: tuple[Route, ...] = (
     ),
     Route(
         "ceph_photo",
-        "cephalograms + frontal photo",
-        ("ceph_lateral", "photo_frontal"),
-        ("ceph_pa", "landmarks"),
+        "cephalograms (+ frontal photo)",
+        ("ceph_lateral",),
+        ("ceph_pa", "photo_frontal", "landmarks"),
         "medium",
         "template fitted to ceph soft profile + photo points",
         "template fitted to 3D ceph landmarks",
+        # a lateral view alone measures no depth; without the photo the eyes, nose and mouth are the template's
+        reduced=(("ceph_pa", "medium-low"), ("photo_frontal", "medium-low")),
     ),
     Route(
         "photos",
@@ -75,6 +87,11 @@ INPUT_LABELS = {
     "scan": "inputs.scan",
     "ceph_lateral": "inputs.cephalograms.lateral",
     "ceph_pa": "inputs.cephalograms.pa",
+    "ceph_lateral_landmarks": "inputs.cephalograms.lateral_landmarks",
+    "ceph_pa_landmarks": "inputs.cephalograms.pa_landmarks",
+    "ceph_lateral_geometry": "inputs.cephalograms.lateral_geometry",
+    "ceph_pa_geometry": "inputs.cephalograms.pa_geometry",
+    "photo_frontal_points": "inputs.photos.frontal_points",
     "photo_frontal": "inputs.photos.frontal",
     "photo_profile": "inputs.photos.profile",
     "landmarks": "inputs.landmarks",
@@ -134,11 +151,16 @@ class Plan:
     rejected: list[Rejection] = field(default_factory=list)
     table: list[RouteRow] = field(default_factory=list)
 
+    @property
+    def accuracy_class(self) -> str:
+        """The route's accuracy class with the inputs this run has."""
+        return self.route.accuracy_for(self.inputs)
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "route": self.route.name,
             "route_title": self.route.title,
-            "accuracy_class": self.route.accuracy_class,
+            "accuracy_class": self.accuracy_class,
             "targets": self.targets,
             "inputs": {k: str(v) for k, v in self.inputs.items()},
             "steps": [s.to_dict() for s in self.steps],
@@ -157,7 +179,7 @@ class Plan:
 
     def format(self) -> str:
         lines = [
-            f"Route: {self.route.name} ({self.route.title}), accuracy class {self.route.accuracy_class}",
+            f"Route: {self.route.name} ({self.route.title}), accuracy class {self.accuracy_class}",
             f"  skin from {self.route.skin_from}; skull from {self.route.skull_from}",
             "",
             "Steps:",

@@ -531,7 +531,7 @@ def execute(
                 store[f"input.{name}"] = _Entry(ip.content_hash(), value=ip, loaded=True)
             route_info = {
                 "name": plan.route.name,
-                "accuracy_class": plan.route.accuracy_class,
+                "accuracy_class": plan.accuracy_class,
                 "title": plan.route.title,
             }
             store["plan.route"] = _Entry(hash_json(route_info), value=route_info, loaded=True)

@@ -162,3 +162,40 @@ def write_ceph(path: Path, image: np.ndarray, geom: CephGeometry, points_px: dic
     Image.fromarray(scaled).save(path)
     side = {"geometry": geom.to_dict(), "landmarks_px": {k: [float(a), float(b)] for k, (a, b) in points_px.items()}}
     path.with_suffix(".json").write_text(json.dumps(side, indent=2))
+
+
+# What a clinician marks on each view (PAPER.md §5): the lateral shows the midline skeleton, both
+# sides' bilateral points as two images, and the soft-tissue profile; the PA shows bilateral and
+# midline skeletal points and the ear rods, but neither sella, the profile nor the posterior midline.
+LATERAL_SOFT = ("V'", "G'", "N'", "Prn", "Sn", "Ls", "Sto", "Li", "B'", "Pog'", "Gn'", "Me'")
+PA_VISIBLE = (
+    "N", "ANS", "Or_L", "Or_R", "Po_L", "Po_R", "Zy_L", "Zy_R", "Co_L", "Co_R", "Go_L", "Go_R",
+    "Me", "UIT", "LIT", "U6_L", "U6_R", "L6_L", "L6_R",
+)  # fmt: skip
+
+
+def write_landmark_files(
+    cdir: Path, geom: CephGeometry, points_px: dict[str, tuple[float, float]], bony: set[str]
+) -> None:
+    """``<view>_landmarks.csv`` (name,x_px,y_px) with what a clinician marks on the view (and is on
+    the film); for the lateral view also ``lateral_isbi.txt``, the 19 ISBI 2015 landmarks in the
+    challenge's format."""
+    import csv
+
+    from stages.model.landmarks import ISBI_LATERAL
+
+    view = geom.view
+    keep = [n for n in points_px if (n in bony or n in LATERAL_SOFT)] if view == "lateral" else list(PA_VISIBLE)
+    keep = [
+        n
+        for n in keep
+        if 0 <= points_px[n][0] <= geom.width_px - 1 and 0 <= points_px[n][1] <= geom.height_px - 1
+    ]
+    with open(cdir / f"{view}_landmarks.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["name", "x_px", "y_px"])
+        for n in keep:
+            w.writerow([n, f"{points_px[n][0]:.3f}", f"{points_px[n][1]:.3f}"])
+    if view == "lateral":
+        lines = [f"{points_px[ISBI_LATERAL[i]][0]:.0f},{points_px[ISBI_LATERAL[i]][1]:.0f}" for i in range(1, 20)]
+        (cdir / "lateral_isbi.txt").write_text("\n".join(lines) + "\n")

@@ -240,7 +240,7 @@ def write_phantom(
 def write_truth(phantom: Phantom, out: Path, surface_step_mm: float = 1.0, modalities: bool = True) -> dict[str, Any]:
     """Ground truth and simulated modalities; returns what was written (for phantom.json)."""
     from pipeline.data import Mesh
-    from sample_volumes.ceph import CephGeometry, drr, project_points, write_ceph
+    from sample_volumes.ceph import CephGeometry, drr, project_points, write_ceph, write_landmark_files
     from sample_volumes.photos import Camera, frontal_feature_points, render_photo, skin_colors, write_photo
     from sample_volumes.scan import ScanParams, simulate_scan, write_scan
     from sample_volumes.surfaces import exact_surface
@@ -294,7 +294,9 @@ def write_truth(phantom: Phantom, out: Path, surface_step_mm: float = 1.0, modal
     for geom in (CephGeometry("lateral"), CephGeometry("pa", center_offset_mm=(0.0, -20.0))):
         image = drr(geom, phantom.ct_hu_zyx, np.array(img.GetOrigin()), np.array(img.GetSpacing()), head_to_scan=R)
         px = project_points(geom, head_xyz)
-        write_ceph(cdir / f"{geom.view}.png", image, geom, {n: tuple(p) for n, p in zip(names, px, strict=True)})
+        pts = {n: tuple(p) for n, p in zip(names, px, strict=True)}
+        write_ceph(cdir / f"{geom.view}.png", image, geom, pts)
+        write_landmark_files(cdir, geom, pts, {n for n in names if RULES[n].part != "skin"})
     # photos of the skin
     pdir = out / "photos"
     pdir.mkdir(exist_ok=True)
@@ -314,4 +316,26 @@ def write_truth(phantom: Phantom, out: Path, surface_step_mm: float = 1.0, modal
     scan, pose = simulate_scan(skin_head, an, ScanParams(seed=phantom.params.seed))
     write_scan(sdir / "scan.ply", scan, pose)
     written.update(ceph=["lateral", "pa"], photos=["frontal", "profile"], scan="scan/scan.ply")
+    (out / "run_xray.yaml").write_text(RUN_XRAY)
+    written["run_files"] = ["run_xray.yaml"]
     return written
+
+
+RUN_XRAY = """\
+# The X-ray route on this phantom's simulated cephalograms and frontal photo (PAPER.md §5):
+#   headmodel run run_xray.yaml
+# Relative paths are relative to this file.
+inputs:
+  cephalograms:
+    lateral: ceph/lateral.png
+    lateral_landmarks: ceph/lateral_landmarks.csv   # or ceph/lateral_isbi.txt (the 19 ISBI 2015 points)
+    lateral_geometry: ceph/lateral.json
+    pa: ceph/pa.png
+    pa_landmarks: ceph/pa_landmarks.csv
+    pa_geometry: ceph/pa.json
+  photos:
+    frontal: photos/frontal.png
+    frontal_points: photos/frontal.json
+output: runs/xray
+route: ceph_photo
+"""

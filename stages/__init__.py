@@ -5,8 +5,10 @@ Importing this package registers every built-in stage with
 :func:`pipeline.stage.load_stages`, never directly).
 """
 
+from stages.ceph import cephalometry  # noqa: F401
+from stages.ceph import fit as ceph_fit  # noqa: F401
 from stages.ct import decimate, segment, surface  # noqa: F401
-from stages.io import dicom, model_files, simulation_files  # noqa: F401
+from stages.io import ceph_files, dicom, model_files, simulation_files  # noqa: F401
 from stages.model import assemble, fit  # noqa: F401
 from stages.report import render  # noqa: F401
 from stages.simulate import estimate, expression, surgery  # noqa: F401

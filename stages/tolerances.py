@@ -298,3 +298,30 @@ class _Surgery:
 
 
 SURGERY = _Surgery()
+
+
+class _Ceph:
+    """The X-ray route (issue 8): 3D cephalometry and the template fitted to it."""
+
+    #: issue 8: 3D landmarks from lateral + PA with σ = 0.5 mm 2D noise, ~10 % magnification and a
+    #: PA rotation up to 5°: RMS ≤ 1.0 mm. Triangulation alone gives ~0.45 mm per coordinate (σ at
+    #: the film / magnification 1.1), ~0.75 mm in 3D; the target leaves ~25 % for the geometry.
+    landmark_rms_mm: ClassVar[float] = 1.0
+    #: the paper's eqs. 3-5 take the depth k from the population: the same target, measured
+    #: side by side (it is met; the least-squares method is better still).
+    paper_landmark_rms_mm: ClassVar[float] = 1.0
+    #: θ from every two-view point: with 20+ points it is found to a few hundredths of a degree;
+    #: 0.3° moves a point 80 mm in front of the ear rods by 0.4 mm.
+    theta_error_deg: ClassVar[float] = 0.3
+    #: issue 8: lateral-only mid-sagittal landmarks within 1.0 mm (RMS) in the sagittal plane;
+    #: k = 0 is exact there, so only the 2D noise (0.45 mm per coordinate) remains.
+    lateral_midsagittal_rms_mm: ClassVar[float] = 1.0
+    #: issue 8: fitted skull and skin on a phantom variant that is not the template.
+    surface_mean_mm: ClassVar[float] = 2.0
+    surface_p95_mm: ClassVar[float] = 5.0
+    #: the truth is compared above this height (head frame): below, the phantom's neck runs on
+    #: (its SDF has no cut) while the template's skin ends at the CT's field of view.
+    compare_above_z_mm: ClassVar[float] = -100.0
+
+
+CEPH = _Ceph()

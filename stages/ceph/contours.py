@@ -1,0 +1,102 @@
+"""Soft-tissue outlines on cephalograms: the lateral facial profile (PAPER.md §5's face outline).
+
+A given contour (a labelme ``linestrip`` or CSV ``contour:`` rows labelled
+``soft_profile``) is used as it is; otherwise the profile is traced on the
+image: per row, from the anterior edge inward, the first pixel whose
+(smoothed) value rises above the air level by ``max(6 σ_air, 3 % of the
+tissue range)`` — the soft tissue/air silhouette, which in front of the face
+is the mid-sagittal profile. Either way the profile must pass through the
+marked soft-tissue landmarks (median distance ≤ ``max_landmark_distance_mm``);
+one that does not (a filter edge, a positioning device, a wrong threshold)
+is dropped with a warning, never used.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+from scipy.ndimage import gaussian_filter
+
+from pipeline.data import Cephalogram
+from stages.ceph.geometry import CephView
+
+__all__ = ["PROFILE_LANDMARKS", "lateral_profile_px", "profile_distance_px"]
+
+log = logging.getLogger("headmodel.stages.ceph")
+
+# soft landmarks on the mid-sagittal profile, top to bottom
+PROFILE_LANDMARKS = ("G'", "N'", "Prn", "Sn", "Ls", "Sto", "Li", "B'", "Pog'", "Gn'", "Me'")
+
+
+def profile_distance_px(profile_px: np.ndarray, points_px: np.ndarray) -> np.ndarray:
+    """Distance (px) from each point (N, 2) to the polyline (K, 2)."""
+    a, b = profile_px[:-1], profile_px[1:]
+    ab = b - a
+    L2 = np.maximum((ab**2).sum(1), 1e-12)
+    out = []
+    for p in np.asarray(points_px, float).reshape(-1, 2):
+        t = np.clip(((p - a) * ab).sum(1) / L2, 0, 1)
+        out.append(np.sqrt((((a + t[:, None] * ab) - p) ** 2).sum(1)).min())
+    return np.array(out)
+
+
+def _trace(image: np.ndarray, rows: np.ndarray, anterior_right: bool, start_col: float) -> np.ndarray:
+    img = gaussian_filter(np.asarray(image, np.float32), 1.0)
+    if not anterior_right:
+        img = img[:, ::-1]
+        start_col = img.shape[1] - 1 - start_col
+    c0 = int(min(img.shape[1] - 1, max(0, start_col)))
+    air = img[:, c0:] if c0 < img.shape[1] - 4 else img[:, -8:]
+    air_level, air_sigma = float(np.median(air)), float(1.4826 * np.median(np.abs(air - np.median(air))))
+    tissue = float(np.percentile(img, 99))
+    thr = air_level + max(6 * air_sigma, 0.03 * (tissue - air_level))
+    out = []
+    for r in rows:
+        line = img[int(r)]
+        above = np.nonzero(line > thr)[0]
+        if len(above) == 0:
+            continue
+        c = int(above.max())  # the anterior-most tissue pixel of the row
+        if c + 1 < len(line):  # sub-pixel: where the row crosses the threshold
+            f = (line[c] - thr) / max(line[c] - line[c + 1], 1e-9)
+            cc = c + float(np.clip(f, 0, 1))
+        else:
+            cc = float(c)
+        out.append((cc, float(r)))
+    prof = np.array(out, float).reshape(-1, 2)
+    if not anterior_right:
+        prof[:, 0] = img.shape[1] - 1 - prof[:, 0]
+    return prof
+
+
+def lateral_profile_px(ceph: Cephalogram, max_landmark_distance_mm: float = 1.5) -> tuple[np.ndarray | None, str]:
+    """The lateral soft-tissue profile (K, 2) px, top to bottom, or None; and how it was found."""
+    pts = ceph.points.points_px if ceph.points else {}
+    marks = np.array([pts[n] for n in PROFILE_LANDMARKS if n in pts], float).reshape(-1, 2)
+    view = CephView.from_dict(ceph.geometry) if ceph.geometry else None
+    px_mm = float(np.mean(ceph.pixel_spacing_mm))
+    if "soft_profile" in ceph.contours_px:
+        prof, how = np.asarray(ceph.contours_px["soft_profile"], float), "given contour 'soft_profile'"
+    else:
+        if len(marks) < 3 or view is None:
+            return None, "not traced: fewer than 3 soft-tissue profile landmarks marked"
+        anterior_right = float(np.asarray(view.u)[1]) < 0  # columns run anteriorly
+        lo, hi = marks[:, 1].min(), marks[:, 1].max()
+        pad = 5.0 / px_mm
+        rows = np.arange(max(0, np.floor(lo - pad)), min(ceph.image.shape[0], np.ceil(hi + pad)))
+        front = marks[:, 0].max() + 15.0 / px_mm if anterior_right else marks[:, 0].min() - 15.0 / px_mm
+        prof, how = _trace(ceph.image, rows, anterior_right, front), "traced on the image"
+    if len(prof) < 10:
+        return None, f"{how}: too short"
+    if len(marks):
+        d = profile_distance_px(prof, marks) * px_mm
+        if float(np.median(d)) > max_landmark_distance_mm:
+            log.warning(
+                "lateral soft-tissue profile (%s) misses the marked soft landmarks (median %.1f mm): not used",
+                how,
+                float(np.median(d)),
+            )
+            return None, f"{how}: rejected, median {float(np.median(d)):.2f} mm from the soft landmarks"
+        how += f", median {float(np.median(d)):.2f} mm from the marked soft landmarks"
+    return prof, how

@@ -1,0 +1,508 @@
+"""Fit the generic model to 3D cephalometric landmarks (PAPER.md §5 "Fitting the skull and face").
+
+Skull, two methods (``skull_method``):
+
+* ``tps`` (default) — a thin-plate spline per bone group, from the generic
+  model's landmarks to the measured ones: the upper skull (cranium, maxilla,
+  upper teeth) and the mandible with the lower teeth as its own part, so
+  that the mandible's position (prognathism, asymmetry) is fitted on its own
+  and surgery can move it. A light smoothing absorbs landmark noise.
+* ``piecewise`` — the paper's piecewise-linear fitting: width first, the
+  ratio of measured to model width at two levels (bizygomatic, bigonial)
+  interpolated linearly in height between them (eq. 6); then height and
+  depth by the linear interpolation of the displacements of two measured
+  points (eq. 7) in three regions: maxilla and above (N, Pr), anterior
+  mandible (Id, Me), posterior mandible (Co, Go), the two mandible regions
+  blended along the body.
+
+Skin (both methods): each skin node first follows its nearest bone group
+(a distance-weighted blend of the two groups' fields, so soft tissue keeps
+its template thickness), then the measured soft-tissue points correct it
+— soft landmarks (3D), the lateral soft-tissue profile (y, z), the PA face
+outline (x) and the frontal photo's eye, nose and mouth points (x, z) —
+by Gaussian radial basis interpolation of their residuals (σ = ``skin_rbf_sigma_mm``),
+each coordinate from the points that measure it.
+
+Frames: everything in the head frame (LPS axes, mm), as the generic model.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import Field
+from scipy.interpolate import RBFInterpolator
+from scipy.spatial import cKDTree
+
+from pipeline.data import Cephalogram, Landmark, Landmarks, Mesh, Photo
+from pipeline.errors import StageError
+from pipeline.stage import Params, stage
+from stages.model.register import umeyama
+
+__all__ = ["LOWER", "UPPER", "SkinTargets", "bone_group", "correct_skin", "fit_ceph_model", "fit_skull", "follow_bone"]
+
+log = logging.getLogger("headmodel.stages.ceph")
+
+UPPER = ("cranium", "maxilla", "teeth_upper")
+LOWER = ("mandible", "teeth_lower")
+DisplacementField = Callable[[np.ndarray], np.ndarray]  # (N, 3) points -> (N, 3) displacements, mm
+
+
+def bone_group(part: str) -> str:
+    """``upper`` or ``lower`` (the mandible with its teeth)."""
+    return "lower" if part in LOWER else "upper"
+
+
+def _mirror(name: str) -> str | None:
+    for a, b in (("_L", "_R"), ("_R", "_L")):
+        if name.endswith(a):
+            return name[: -len(a)] + b
+    return None
+
+
+def symmetric_completion(measured: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], list[str]]:
+    """Add the missing partner of a measured bilateral landmark by mirroring (x -> -x)."""
+    out = dict(measured)
+    added = []
+    for n, p in measured.items():
+        m = _mirror(n)
+        if m is not None and m not in measured:
+            out[m] = np.asarray(p) * np.array([-1.0, 1.0, 1.0])
+            added.append(m)
+    return out, sorted(added)
+
+
+def _tps_field(src: np.ndarray, dst: np.ndarray, smoothing: float) -> Field:
+    if len(src) < 5:  # too few for a spline: the best similarity
+        S = umeyama(src, dst)
+        return lambda p: S.apply(p) - p
+    f = RBFInterpolator(src, dst - src, kernel="thin_plate_spline", degree=1, smoothing=smoothing)
+    return lambda p: f(np.asarray(p, float).reshape(-1, 3))
+
+
+@dataclass
+class SkullFit:
+    """The fitted skull parts and the two bone groups' displacement fields."""
+
+    surfaces: dict[str, Mesh]
+    fields: dict[str, DisplacementField]
+    report: dict[str, Any] = field(default_factory=dict)
+
+
+def fit_skull(
+    template: dict[str, Mesh],
+    template_landmarks: dict[str, tuple[str, np.ndarray]],
+    measured: dict[str, np.ndarray],
+    method: Literal["tps", "piecewise"] = "tps",
+    smoothing: float = 1.0,
+) -> SkullFit:
+    """Move the template's skull parts onto the measured landmarks.
+
+    Parameters
+    ----------
+    template : part name -> template mesh (generic frame = head frame, mm).
+    template_landmarks : name -> (part, (3,) position) on the template.
+    measured : name -> (3,) measured position, head frame (mm); skin ones ignored here.
+    method : ``tps`` or ``piecewise`` (module docstring).
+    smoothing : TPS smoothing (RBFInterpolator's; 0 interpolates exactly).
+    """
+    groups: dict[str, list[str]] = {"upper": [], "lower": []}
+    for n, (part, _p) in template_landmarks.items():
+        if part != "skin" and n in measured:
+            groups[bone_group(part)].append(n)
+    fields: dict[str, DisplacementField] = {}
+    rep: dict[str, Any] = {"method": method, "landmarks": {g: sorted(v) for g, v in groups.items()}}
+    if method == "tps":
+        for g, names in groups.items():
+            if len(names) < 3:
+                raise ValueError(f"too few measured {g} skull landmarks ({names}) to fit the template")
+            src = np.array([template_landmarks[n][1] for n in names])
+            dst = np.array([measured[n] for n in names])
+            fields[g] = _tps_field(src, dst, smoothing)
+    elif method == "piecewise":
+        fields = _piecewise_fields(template_landmarks, measured)
+    else:
+        raise ValueError(f"unknown skull fitting method {method!r} (tps or piecewise)")
+    out = {}
+    for part, m in template.items():
+        if part == "skin":
+            continue
+        v = m.vertices_mm + fields[bone_group(part)](m.vertices_mm)
+        out[part] = Mesh(v, m.faces, name=part)
+    # how well the fitted template reproduces the measured landmarks (0 for an interpolating spline)
+    res = {}
+    for g, names in groups.items():
+        if names:
+            src = np.array([template_landmarks[n][1] for n in names])
+            d = src + fields[g](src) - np.array([measured[n] for n in names])
+            res[g] = round(float(np.sqrt((d**2).sum(1).mean())), 3)
+    rep["landmark_rms_mm"] = res
+    return SkullFit(out, fields, rep)
+
+
+# ------------------------------------------------------------------ the paper's piecewise fit
+
+
+def _lerp_field(z_or_t: Callable[[np.ndarray], np.ndarray], d1: np.ndarray, d2: np.ndarray) -> Field:
+    """Eq. 7: Δr_i = (i p2 + (s_n - i) p1) / s_n, i/s_n = t(point) clamped to [0, 1]."""
+
+    def f(p: np.ndarray) -> np.ndarray:
+        t = np.clip(z_or_t(np.asarray(p, float).reshape(-1, 3)), 0.0, 1.0)[:, None]
+        return (1.0 - t) * d1 + t * d2
+
+    return f
+
+
+def _param_between(a: np.ndarray, b: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """Position of points between a and b along the line a -> b (0 at a, 1 at b)."""
+    d = b - a
+    return lambda p: (p - a) @ d / (d @ d)
+
+
+def _piecewise_fields(
+    tl: dict[str, tuple[str, np.ndarray]], meas: dict[str, np.ndarray]
+) -> dict[str, DisplacementField]:
+    def pair(*names: str) -> tuple[np.ndarray, np.ndarray] | None:
+        for n in names:
+            if n in tl and n in meas:
+                return tl[n][1], meas[n]
+        return None
+
+    def width(left: str, right: str) -> tuple[float, float] | None:
+        if all(n in tl and n in meas for n in (left, right)):
+            w_t = abs(tl[left][1][0] - tl[right][1][0])
+            w_m = abs(meas[left][0] - meas[right][0])
+            z = 0.5 * (tl[left][1][2] + tl[right][1][2])
+            return w_m / w_t, z
+        return None
+
+    # eq. 6: width ratio at two levels, linear in height between them (constant beyond)
+    w1 = width("Zy_L", "Zy_R") or width("Po_L", "Po_R") or (1.0, 0.0)
+    w2 = width("Go_L", "Go_R") or (w1[0], w1[1] - 60.0)
+    (r1, z1), (r2, z2) = w1, w2
+
+    def widen(p: np.ndarray) -> np.ndarray:
+        t = np.clip((p[:, 2] - z1) / (z2 - z1), 0.0, 1.0) if z2 != z1 else np.zeros(len(p))
+        ratio = (1.0 - t) * r1 + t * r2
+        return np.column_stack([p[:, 0] * (ratio - 1.0), np.zeros(len(p)), np.zeros(len(p))])
+
+    def region(top: tuple[str, ...], bottom: tuple[str, ...]) -> Field:
+        a, b = pair(*top), pair(*bottom)
+        if a is None or b is None:
+            raise ValueError(f"the piecewise fit needs one of {top} and one of {bottom} measured")
+        # displacements after the width step, so that eq. 7 fits height and depth only
+        da = a[1] - (a[0] + widen(a[0][None])[0])
+        db = b[1] - (b[0] + widen(b[0][None])[0])
+        return _lerp_field(_param_between(a[0], b[0]), da, db)
+
+    upper = region(("N", "G"), ("Pr", "UIT", "A", "ANS"))
+    anterior = region(("Id", "B", "LIT"), ("Me", "Gn", "Pog"))
+    side = "_L" if "Go_L" in meas else "_R"
+    posterior = region((f"Co{side}", f"Ar{side}"), (f"Go{side}", "Go_R", "Go_L"))
+    go, pog = pair(f"Go{side}", "Go_R", "Go_L"), pair("Pog", "Gn", "Me")
+    along = _param_between(go[0], pog[0]) if go and pog else (lambda p: np.full(len(p), 0.5))
+
+    def lower(p: np.ndarray) -> np.ndarray:
+        t = np.clip(along(p), 0.0, 1.0)[:, None]  # 0 at the gonion (posterior region), 1 at the chin
+        return widen(p) + (1.0 - t) * posterior(p) + t * anterior(p)
+
+    return {"upper": lambda p: widen(p) + upper(p), "lower": lower}
+
+
+# ------------------------------------------------------------------------------------- skin
+
+
+@dataclass
+class SkinTargets:
+    """Measured skin points, each with the coordinates it measures (head frame, mm).
+
+    points : (N, 3) target positions; template : (N, 3) the corresponding
+    points' current positions on the skin being corrected; mask : (N, 3) bool,
+    which of x, y, z each point measures; kind : (N,) labels for the report.
+    """
+
+    points: np.ndarray
+    template: np.ndarray
+    mask: np.ndarray
+    kind: list[str]
+
+    @staticmethod
+    def empty() -> SkinTargets:
+        return SkinTargets(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3), bool), [])
+
+    def extend(self, points: np.ndarray, template: np.ndarray, mask: np.ndarray, kind: str) -> SkinTargets:
+        m = np.broadcast_to(np.asarray(mask, bool), (len(points), 3))
+        return SkinTargets(
+            np.vstack([self.points, points]),
+            np.vstack([self.template, template]),
+            np.vstack([self.mask, m]),
+            self.kind + [kind] * len(points),
+        )
+
+
+def follow_bone(
+    points: np.ndarray, template: dict[str, Mesh], fields: dict[str, DisplacementField], power: float = 4.0
+) -> np.ndarray:
+    """Template skin points moved with their nearest bone group (distance-weighted blend)."""
+    d = {}
+    for g, parts in (("upper", UPPER), ("lower", LOWER)):
+        verts = np.vstack([template[p].vertices_mm for p in parts if p in template])
+        d[g], _ = cKDTree(verts).query(points)
+    w_low = 1.0 / (1.0 + (d["lower"] / np.maximum(d["upper"], 1e-6)) ** power)
+    return points + w_low[:, None] * fields["lower"](points) + (1.0 - w_low[:, None]) * fields["upper"](points)
+
+
+def gaussian_correction(
+    at: np.ndarray, residual: np.ndarray, mask: np.ndarray, sigma_mm: float, regular: float = 1e-3
+) -> Callable[[np.ndarray], np.ndarray]:
+    """A smooth displacement field that takes each control point's residual, per measured coordinate.
+
+    Gaussian radial basis functions (σ = ``sigma_mm``) vanish away from the
+    measured points, so unmeasured regions keep the bone-following fit.
+    ``regular`` (relative ridge) keeps nearby, slightly inconsistent targets
+    (a landmark on a measured profile) from ringing.
+    """
+    coefs = []
+    for a in range(3):
+        sel = mask[:, a]
+        if not sel.any():
+            coefs.append(None)
+            continue
+        c = at[sel]
+        K = np.exp(-((c[:, None, :] - c[None, :, :]) ** 2).sum(-1) / (2 * sigma_mm**2))
+        coefs.append((c, np.linalg.solve(K + regular * np.eye(len(c)), residual[sel, a])))
+
+    def f(p: np.ndarray) -> np.ndarray:
+        p = np.asarray(p, float).reshape(-1, 3)
+        out = np.zeros_like(p)
+        for a, cf in enumerate(coefs):
+            if cf is None:
+                continue
+            c, w = cf
+            for i in range(0, len(p), 20000):  # bounded memory for dense skins
+                q = p[i : i + 20000]
+                out[i : i + 20000, a] = np.exp(-((q[:, None, :] - c[None, :, :]) ** 2).sum(-1) / (2 * sigma_mm**2)) @ w
+        return out
+
+    return f
+
+
+def correct_skin(skin: Mesh, targets: SkinTargets, sigma_mm: float = 15.0) -> tuple[Mesh, dict[str, Any]]:
+    """``skin`` moved so that each target's current position (``targets.template``) reaches its target,
+    in the coordinates it measures, by Gaussian RBF interpolation of the residuals."""
+    rep: dict[str, Any] = {"targets": {k: targets.kind.count(k) for k in dict.fromkeys(targets.kind)}}
+    if not len(targets.points):
+        return skin, rep
+    at = targets.template
+    res = np.where(targets.mask, targets.points - at, 0.0)
+    corr = gaussian_correction(at, res, targets.mask, sigma_mm)
+    v = skin.vertices_mm + corr(skin.vertices_mm)
+    err = np.where(targets.mask, targets.points - (at + corr(at)), 0.0)
+    rep["residual_before_mm"] = round(float(np.sqrt((res**2).sum(1).mean())), 3)
+    rep["residual_after_mm"] = round(float(np.sqrt((err**2).sum(1).mean())), 3)
+    return Mesh(v, skin.faces, name=skin.name or "skin"), rep
+
+
+# ------------------------------------------------------------------------------ photo points
+
+
+def photo_landmarks(points_px: dict[str, tuple[float, float]]) -> dict[str, np.ndarray]:
+    """Vocabulary landmarks from the frontal photo's 63 feature points (PAPER.md §4 layout).
+
+    Eye contours (``eye_R_01..12``, ``eye_L_..``): the corners are the
+    contour's horizontal extremes (medial = En, lateral = Ex); the lower nose
+    (``nose_01..05``): alare right, subnasale (03), alare left; the mouth
+    contour (``mouth_..``): its horizontal extremes are the cheilia, its top
+    and bottom near the middle the labrale superius and inferius. Columns
+    grow toward the patient's left (a photo facing the patient).
+    """
+    out: dict[str, np.ndarray] = {}
+
+    def group(prefix: str) -> np.ndarray:
+        return np.array([v for k, v in sorted(points_px.items()) if k.startswith(prefix)], float).reshape(-1, 2)
+
+    mid = None
+    for side, sign in (("R", -1.0), ("L", 1.0)):
+        e = group(f"eye_{side}_")
+        if len(e) >= 4:
+            lat_i = np.argmax(sign * e[:, 0])  # the lateral corner is farther toward the patient's side
+            med_i = np.argmin(sign * e[:, 0])
+            out[f"Ex_{side}"], out[f"En_{side}"] = e[lat_i], e[med_i]
+    if "nose_01" in points_px and "nose_05" in points_px:
+        out["Al_R"], out["Al_L"] = np.array(points_px["nose_01"]), np.array(points_px["nose_05"])
+    if "nose_03" in points_px:
+        out["Sn"] = np.array(points_px["nose_03"])
+    m = group("mouth_")
+    if len(m) >= 6:
+        out["Ch_R"], out["Ch_L"] = m[np.argmin(m[:, 0])], m[np.argmax(m[:, 0])]
+        mid = 0.5 * (out["Ch_R"][0] + out["Ch_L"][0])
+        near = m[np.abs(m[:, 0] - mid) < 0.2 * abs(out["Ch_L"][0] - out["Ch_R"][0])]
+        if len(near):
+            out["Ls"], out["Li"] = near[np.argmin(near[:, 1])], near[np.argmax(near[:, 1])]
+    return out
+
+
+def similarity_2d(src: np.ndarray, dst: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """Least-squares 2D similarity (scale, rotation, shift) mapping src (N, 2) onto dst (N, 2)."""
+    a = np.c_[np.asarray(src, float), np.zeros(len(src))]
+    b = np.c_[np.asarray(dst, float), np.zeros(len(dst))]
+    S = umeyama(a, b)
+    return lambda p: S.apply(np.c_[np.asarray(p, float).reshape(-1, 2), np.zeros(len(p))])[:, :2]
+
+
+# ------------------------------------------------------------------------------------ stage
+
+
+class CephFitParams(Params):
+    """How the template is fitted to the cephalometric landmarks and outlines."""
+
+    skull_method: Literal["tps", "piecewise"] = Field(
+        "tps",
+        description="tps: a thin-plate spline per bone group (default, better: see README); piecewise: the "
+        "paper's piecewise-linear width, height and depth fitting (eqs. 6, 7).",
+    )
+    tps_smoothing: float = Field(5.0, ge=0, description="Thin-plate spline smoothing (0: interpolate the landmarks).")
+    skin_rbf_sigma_mm: float = Field(15.0, gt=1, description="Reach of a measured skin point's correction (mm).")
+    profile: bool = Field(True, description="Fit the skin to the lateral soft-tissue profile (given or traced).")
+    profile_step_mm: float = Field(2.0, gt=0.2, description="Spacing of the profile's control points (mm).")
+    profile_max_landmark_distance_mm: float = Field(
+        1.5, gt=0, description="A traced profile farther than this (median) from the soft landmarks is not used."
+    )
+
+
+def _profile_targets(
+    skin: Mesh, ceph: Cephalogram, to_head: tuple[np.ndarray, np.ndarray], params: CephFitParams
+) -> tuple[np.ndarray, np.ndarray, str]:
+    """(targets (K, 3), their current positions on ``skin`` (K, 3), how): the mid-sagittal profile."""
+    from stages.ceph.contours import lateral_profile_px
+    from stages.ceph.geometry import CephView
+    from stages.mesh.query import MeshQuery
+
+    prof_px, how = lateral_profile_px(ceph, params.profile_max_landmark_distance_mm)
+    if prof_px is None:
+        return np.zeros((0, 3)), np.zeros((0, 3)), how
+    view = CephView.from_dict(ceph.geometry or {})
+    R, o = to_head
+    prof = (view.point_at_depth(prof_px, 0, 0.0) - o) @ R.T  # the midline: k = 0 (eq. 3)
+    seg = np.linalg.norm(np.diff(prof, axis=0), axis=1)
+    s = np.r_[0.0, np.cumsum(seg)]
+    q = np.array([np.interp(t, s, prof[:, i]) for t in np.arange(0, s[-1], params.profile_step_mm) for i in range(3)])
+    q = q.reshape(-1, 3)
+    lo, hi = q.min(0) - 15.0, q.max(0) + 15.0
+    lo[1] = -200.0
+    polys = MeshQuery(skin).section("x", 0.0, lo, hi)
+    if not polys:
+        return np.zeros((0, 3)), np.zeros((0, 3)), how + "; no midline section of the skin"
+    sec = np.vstack(polys)
+    # the anterior face profile only: per height band, the section's front-most points
+    sec = sec[sec[:, 1] < np.percentile(sec[:, 1], 60)]
+    tree = cKDTree(sec[:, 1:])
+    _, j = tree.query(q[:, 1:])
+    at = sec[j]
+    keep = np.linalg.norm(at[:, 1:] - q[:, 1:], axis=1) < 12.0  # a far match is the wrong branch
+    return q[keep], at[keep], how + f", {int(keep.sum())} control points"
+
+
+@stage(
+    name="fit_ceph_model",
+    version="1",
+    params=CephFitParams,
+    consumes={
+        "ceph_landmarks": "ceph_landmarks",
+        "ceph_report": "report.cephalometry",
+        "cephalograms": "cephalograms",
+        "photo": "photo_frontal?",
+    },
+    produces=("surfaces", "landmarks", "report.fit"),
+    route="ceph_photo",
+)
+def fit_ceph_model(
+    ceph_landmarks: Landmarks,
+    ceph_report: dict[str, Any],
+    cephalograms: dict[str, Cephalogram],
+    params: CephFitParams,
+    photo: Photo | None = None,
+) -> tuple[dict[str, Mesh], Landmarks, dict[str, Any]]:
+    """The generic model fitted to the 3D cephalometric landmarks, profile and photo (head frame, mm)."""
+    from stages.model.generic import load_generic
+
+    g = load_generic()
+    tl = {p.name: (p.source, np.asarray(p.position_mm)) for p in g.landmarks.points}
+    meas0 = {p.name: np.asarray(p.position_mm) for p in ceph_landmarks.points if p.name in tl}
+    bony = {n: p for n, p in meas0.items() if tl[n][0] != "skin"}
+    bony_all, mirrored = symmetric_completion(bony)
+    try:
+        sk = fit_skull(g.surfaces, tl, bony_all, params.skull_method, params.tps_smoothing)
+    except ValueError as exc:
+        raise StageError("fit_ceph_model", None, str(exc)) from None
+    names = sorted(bony_all)
+    glob = umeyama(np.array([tl[n][1] for n in names]), np.array([bony_all[n] for n in names]))
+    rep: dict[str, Any] = {"skull": sk.report, "mirrored_landmarks": mirrored, "global": glob.to_dict()}
+    # skin pass 1: follow the bones, then the measured soft landmarks
+    skin0 = Mesh(follow_bone(g.surfaces["skin"].vertices_mm, g.surfaces, sk.fields), g.surfaces["skin"].faces)
+    conf = {p.name: p.confidence for p in ceph_landmarks.points}
+    soft = [n for n in meas0 if tl[n][0] == "skin"]
+    T = SkinTargets.empty()
+    for n in soft:
+        mask = [True, True, True] if conf[n] >= 1.0 or abs(tl[n][1][0]) < 2.0 else [False, True, True]
+        at = follow_bone(tl[n][1][None], g.surfaces, sk.fields)
+        T = T.extend(meas0[n][None], at, mask, "soft landmarks")
+    skin1, rep["skin_landmarks"] = correct_skin(skin0, T, params.skin_rbf_sigma_mm)
+    # skin pass 2: profile and photo on the landmark-corrected skin; the landmarks stay where they are
+    T2 = SkinTargets.empty()
+    if len(T.points):
+        fixed = T.points.copy()
+        T2 = T2.extend(fixed, fixed, T.mask, "soft landmarks (held)")
+    prof_how = "off"
+    if params.profile:
+        cl = cephalograms["lateral"]
+        frame = ceph_report["cephalostat_to_head"]
+        R, o = np.array(frame["rotation"]), np.array(frame["origin_mm"])
+        q, at, prof_how = _profile_targets(skin1, cl, (R, o), params)
+        if len(q):
+            T2 = T2.extend(q, at, [False, True, True], "lateral profile")
+    rep["profile"] = prof_how
+    if photo is not None and photo.points is not None:
+        T2, rep["photo"] = _photo_targets(T2, photo, g, skin1)
+    skin2, rep["skin_outline"] = correct_skin(skin1, T2, params.skin_rbf_sigma_mm * 0.5)
+    surfaces = {"skin": skin2.with_name("skin"), **sk.surfaces}
+    # landmarks: measured where measured, else transferred from the template onto the fitted surfaces
+    moved = g.landmark_positions(surfaces)
+    pts = []
+    for n in tl:
+        if n in meas0:
+            p = next(q for q in ceph_landmarks.points if q.name == n)
+            pts.append(p)
+        elif n in bony_all:
+            pts.append(Landmark(n, tuple(float(a) for a in bony_all[n]), "mirrored (symmetry)", 0.4))
+        elif n in moved:
+            pts.append(Landmark(n, tuple(float(a) for a in moved[n]), "template (fitted)", 0.5))
+    log.info(
+        "ceph fit (%s): skull landmark RMS %s mm; skin %s; profile: %s",
+        params.skull_method,
+        sk.report["landmark_rms_mm"],
+        rep["skin_outline"].get("residual_after_mm"),
+        prof_how,
+    )
+    return surfaces, Landmarks(tuple(pts)), rep
+
+
+def _photo_targets(T: SkinTargets, photo: Photo, g: Any, skin: Mesh) -> tuple[SkinTargets, dict[str, Any]]:
+    """Eye corners, alae and mouth corners in x and z from the photo, aligned on the fitted skin."""
+    marks = photo_landmarks(photo.points.points_px if photo.points else {})
+    cur = g.landmark_positions({"skin": skin})
+    shared = [n for n in marks if n in cur]
+    if len(shared) < 4:
+        return T, {"used": False, "why": f"only {len(shared)} photo points map to skin landmarks"}
+    # image rows grow downward: (column, row) -> (x, -z) up to the similarity
+    to_xz = similarity_2d(np.array([marks[n] for n in shared]), np.array([[cur[n][0], cur[n][2]] for n in shared]))
+    xz = to_xz(np.array([marks[n] for n in shared]))
+    tgt = np.array([[x, cur[n][1], z] for n, (x, z) in zip(shared, xz, strict=True)])
+    at = np.array([cur[n] for n in shared])
+    resid = np.linalg.norm((tgt - at)[:, [0, 2]], axis=1)
+    T = T.extend(tgt, at, [True, False, True], "frontal photo")
+    return T, {"used": True, "points": shared, "residual_mean_mm": round(float(resid.mean()), 3)}

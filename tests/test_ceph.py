@@ -1,0 +1,214 @@
+"""The X-ray route's pieces: landmark files, cephalostat geometry, 3D cephalometry (issue 8).
+
+Accuracy tests project a known head's landmarks through the phantom's
+cephalostat (``sample_volumes/ceph.py``, an independent implementation of
+the same geometry), add 2D noise and reconstruct. The head is the bundled
+phantom's truth, scaled by 1.08 with the mandible 5 mm forward, so that the
+population prior (the generic model, which is the unscaled head) is off by
+what a real patient's would be.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.errors import InputError
+from sample_volumes.ceph import CephGeometry, project_points
+from stages.ceph.cephalometry import Observations, frankfort_frame, reconstruct
+from stages.ceph.geometry import CephView, rotation_x, standard_view
+from stages.io.ceph_files import ISBI_NAMES, read_image_points, vocabulary_name
+from stages.model.landmarks import ISBI_LATERAL, RULES
+from stages.tolerances import CEPH
+from tests.conftest import BUNDLED
+
+FIXTURES = Path(__file__).parent / "fixtures" / "ceph"
+
+
+def _truth_head() -> dict[str, np.ndarray]:
+    """A head unlike the template: the bundled truth x 1.08, mandible and lower teeth 5 mm forward."""
+    with open(BUNDLED / "truth" / "landmarks_head_frame.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    out = {}
+    for r in rows:
+        p = np.array([float(r["x_mm"]), float(r["y_mm"]), float(r["z_mm"])]) * 1.08
+        if RULES[r["name"]].part in ("mandible", "teeth_lower"):
+            p[1] -= 5.0
+        out[r["name"]] = p
+    return out
+
+
+def _view(g: CephGeometry) -> CephView:
+    d = g.to_dict()
+    return CephView(
+        g.view, tuple(d["source_mm"]), tuple(d["film_point_mm"]), tuple(d["film_u_axis"]),
+        tuple(d["film_v_axis"]), (g.pixel_mm, g.pixel_mm), g.center_px,
+    )  # fmt: skip
+
+
+def _prior() -> dict[str, np.ndarray]:
+    from stages.model.generic import load_generic
+
+    return {p.name: np.asarray(p.position_mm) for p in load_generic().landmarks.points}
+
+
+def _observe(truth: dict[str, np.ndarray], theta_deg: float, sigma_mm: float, seed: int) -> tuple:
+    rng = np.random.default_rng(seed)
+    names = sorted(truth)
+    X = np.array([truth[n] for n in names])
+    out = []
+    for g in (CephGeometry("lateral"), CephGeometry("pa", center_offset_mm=(0.0, -20.0), rotation_deg=theta_deg)):
+        px = project_points(g, X) + rng.normal(0.0, sigma_mm / g.pixel_mm, (len(X), 2))
+        out.append(Observations(_view(g), {n: tuple(p) for n, p in zip(names, px, strict=True)}))
+    return out[0], out[1]
+
+
+# ------------------------------------------------------------------------------ landmark files
+
+
+def test_isbi_fixture_loads_all_19_in_the_challenge_order() -> None:
+    pf = read_image_points(FIXTURES / "isbi_001.txt")
+    assert pf.format == "ISBI 2015"
+    assert len(pf.points_px) == 19 and set(pf.points_px) == set(ISBI_LATERAL.values())
+    assert pf.points_px["S"] == (835.0, 996.0)  # line 1 is sella
+    assert pf.points_px["Ar_R"] == (688.0, 1562.0)  # line 19 is articulare
+    assert pf.points_px["Pog'"] == (1507.0, 2130.0)  # line 16 is soft-tissue pogonion
+
+
+def test_labelme_fixture_names_numbers_isbi_names_and_contours() -> None:
+    pf = read_image_points(FIXTURES / "labelme_001.json")
+    assert pf.format == "labelme"
+    # our names, ISBI numbers ("2" = nasion) and ISBI names ("porion", "Subnasale") all resolve
+    assert {"S", "N", "Or_R", "Po_R", "A", "B", "Pog", "Me", "ANS", "Sn"} <= set(pf.points_px)
+    assert pf.points_px["N"] == (1473.0, 1029.0)
+    assert pf.unknown == ["ruler tip"]  # listed, not guessed
+    assert pf.contours_px["soft_profile"].shape == (6, 2)
+
+
+def test_isbi_names_cover_the_vocabulary_mapping() -> None:
+    for i, name in ISBI_NAMES.items():
+        assert vocabulary_name(name) == ISBI_LATERAL[i]
+        assert vocabulary_name(str(i)) == ISBI_LATERAL[i]
+
+
+@pytest.mark.parametrize(
+    ("name", "text", "problem"),
+    [
+        ("bad.csv", "label,x,y\nS,1,2\n", "not name,x_px,y_px"),
+        ("empty.csv", "name,x_px,y_px\n", "holds no landmark"),
+        ("nan.csv", "name,x_px,y_px\nS,nan,3\n", "not finite"),
+        ("bad.json", "{not json", "not valid JSON"),
+        ("other.json", '{"a": 1}', "neither labelme"),
+        ("short.csv", "name,x_px,y_px\nS,1\n", "fewer than 3 columns"),
+    ],
+)
+def test_bad_landmark_files_name_the_file_and_the_fix(tmp_path: Path, name: str, text: str, problem: str) -> None:
+    p = tmp_path / name
+    p.write_text(text)
+    with pytest.raises(InputError) as e:
+        read_image_points(p)
+    assert problem in e.value.problem and e.value.file == str(p)
+    assert p.read_text() == text  # inputs are never modified
+
+
+def test_missing_landmark_file_is_an_input_error(tmp_path: Path) -> None:
+    with pytest.raises(InputError, match="does not exist"):
+        read_image_points(tmp_path / "none.txt")
+
+
+# ------------------------------------------------------------------------------------ geometry
+
+
+def test_standard_view_projects_and_back_projects() -> None:
+    lat = standard_view("lateral", (0.1, 0.1), (1000.0, 1200.0))
+    p = np.array([[12.0, -80.0, -30.0], [-30.0, 10.0, 40.0]])
+    px = lat.project(p)
+    # the ear rods (origin) image at the principal point; a midline point is magnified by L2 / L1
+    assert np.allclose(lat.project(np.zeros((1, 3))), [[1000.0, 1200.0]])
+    m = lat.project(np.array([[0.0, -100.0, 0.0]]))[0, 0] - 1000.0
+    assert m * 0.1 == pytest.approx(100.0 * 1674.0 / 1524.0)
+    back = lat.point_at_depth(px, 0, p[:, 0])
+    assert np.allclose(back, p, atol=1e-9)
+    pa = standard_view("pa", (0.1, 0.1), (900.0, 1100.0))
+    R = rotation_x(5.0)
+    back_pa = R.T @ pa.point_at_depth(pa.project(p, R), 1, (p @ R.T)[:, 1]).T
+    assert np.allclose(back_pa.T, p, atol=1e-9)
+
+
+def test_frankfort_frame_levels_a_pitched_head() -> None:
+    truth = _truth_head()
+    R0 = rotation_x(7.0)  # the head tipped in the cephalostat
+    pts = {n: R0 @ p for n, p in truth.items()}
+    R, o, how = frankfort_frame(pts)
+    R1, o1, _ = frankfort_frame(truth)
+    assert "Frankfort" in how
+    for n in ("Po_L", "Po_R", "Or_L", "Or_R", "N", "Me"):
+        assert np.allclose(R @ (pts[n] - o), R1 @ (truth[n] - o1), atol=1e-9), n
+    level = R @ (pts["Or_L"] + pts["Or_R"]) / 2 - R @ o
+    assert abs(level[2]) < 1e-9  # orbitale on the Frankfort plane
+
+
+# ----------------------------------------------------------------------------- 3D cephalometry
+
+
+def test_cephalometry_accuracy_both_methods() -> None:
+    """σ = 0.5 mm 2D noise, ~10 % magnification, PA rotation 5°: RMS 3D error ≤ 1.0 mm (issue 8)."""
+    truth = _truth_head()
+    prior = _prior()
+    rms, theta = {}, {}
+    for method in ("paper", "least_squares"):
+        errs, th = [], []
+        for seed in range(5):
+            lat, pa = _observe(truth, 5.0, 0.5, seed)
+            rec = reconstruct(lat, pa, prior, method=method)
+            errs += [rec.points_mm[n] - truth[n] for n in truth]
+            th.append(rec.theta_deg)
+        e = np.array(errs)
+        rms[method] = float(np.sqrt((e**2).sum(1).mean()))
+        theta[method] = float(np.mean(np.abs(np.array(th) - 5.0)))
+    print("RMS 3D error (mm):", {k: round(v, 3) for k, v in rms.items()}, "|θ error| (deg):", theta)
+    assert rms["least_squares"] <= CEPH.landmark_rms_mm
+    assert rms["paper"] <= CEPH.paper_landmark_rms_mm
+    assert rms["least_squares"] < rms["paper"]  # the default is the better one
+    assert theta["least_squares"] <= CEPH.theta_error_deg
+
+
+def test_cephalometry_noise_free_least_squares_is_exact() -> None:
+    truth = _truth_head()
+    lat, pa = _observe(truth, 4.0, 0.0, 0)
+    rec = reconstruct(lat, pa, _prior())
+    err = max(np.linalg.norm(rec.points_mm[n] - truth[n]) for n in truth)
+    assert err < 0.01 and rec.theta_deg == pytest.approx(4.0, abs=1e-4)
+
+
+def test_lateral_only_midsagittal_points_in_the_sagittal_plane() -> None:
+    truth = _truth_head()
+    mid = [n for n, p in truth.items() if abs(p[0]) < 0.5]
+    errs = []
+    for seed in range(5):
+        lat, _ = _observe(truth, 0.0, 0.5, seed)
+        rec = reconstruct(lat, None, _prior())
+        errs += [rec.points_mm[n][1:] - truth[n][1:] for n in mid]
+        assert rec.theta_deg is None
+        assert all(v == ("lateral",) for v in rec.views.values())
+    rms = float(np.sqrt((np.array(errs) ** 2).sum(1).mean()))
+    print(f"lateral only: {len(mid)} mid-sagittal landmarks, sagittal-plane RMS {rms:.3f} mm")
+    assert rms <= CEPH.lateral_midsagittal_rms_mm
+
+
+def test_points_on_one_view_keep_the_population_depth() -> None:
+    truth = _truth_head()
+    lat, pa = _observe(truth, 0.0, 0.0, 0)
+    pa_only = {k: v for k, v in pa.points_px.items() if k in ("Or_L", "Or_R", "N", "Me", "Go_L", "Go_R", "ANS")}
+    lat_s = {k: v for k, v in lat.points_px.items() if k != "Zy_L"}
+    rec = reconstruct(Observations(lat.view, lat_s), Observations(pa.view, {**pa_only, "Zy_L": pa.points_px["Zy_L"]}))
+    assert rec.views["S"] == ("lateral",) and rec.views["Zy_L"] == ("pa",) and rec.views["N"] == ("lateral", "pa")
+    # Zy_L seen on the PA only: on its ray, at the prior depth (0 without a prior)
+    assert abs(rec.points_mm["Zy_L"][1]) < 0.5
+    rep = rec.report()
+    assert "S" in rep["lateral_only"] and rep["pa_only"] == ["Zy_L"]
+    json.dumps(rep)  # the report is plain JSON
