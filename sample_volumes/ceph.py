@@ -186,11 +186,7 @@ def write_landmark_files(
 
     view = geom.view
     keep = [n for n in points_px if (n in bony or n in LATERAL_SOFT)] if view == "lateral" else list(PA_VISIBLE)
-    keep = [
-        n
-        for n in keep
-        if 0 <= points_px[n][0] <= geom.width_px - 1 and 0 <= points_px[n][1] <= geom.height_px - 1
-    ]
+    keep = [n for n in keep if 0 <= points_px[n][0] <= geom.width_px - 1 and 0 <= points_px[n][1] <= geom.height_px - 1]
     with open(cdir / f"{view}_landmarks.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["name", "x_px", "y_px"])

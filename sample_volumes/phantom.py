@@ -240,8 +240,6 @@ def write_phantom(
 def write_truth(phantom: Phantom, out: Path, surface_step_mm: float = 1.0, modalities: bool = True) -> dict[str, Any]:
     """Ground truth and simulated modalities; returns what was written (for phantom.json)."""
     from pipeline.data import Mesh
-    from sample_volumes.ceph import CephGeometry, drr, project_points, write_ceph, write_landmark_files
-    from sample_volumes.photos import Camera, frontal_feature_points, render_photo, skin_colors, write_photo
     from sample_volumes.scan import ScanParams, simulate_scan, write_scan
     from sample_volumes.surfaces import exact_surface
     from sample_volumes.truth_landmarks import frame_of, phantom_landmarks, transform_landmarks
@@ -285,31 +283,9 @@ def write_truth(phantom: Phantom, out: Path, surface_step_mm: float = 1.0, modal
     }
     if not modalities:
         return written
-    # cephalograms from the simulated CT, held in the cephalostat by the head frame
-    cdir = out / "ceph"
-    cdir.mkdir(exist_ok=True)
-    img = phantom.ct_image()
-    names = [p.name for p in lms_head.points]
-    head_xyz = lms_head.as_array_mm()
-    for geom in (CephGeometry("lateral"), CephGeometry("pa", center_offset_mm=(0.0, -20.0))):
-        image = drr(geom, phantom.ct_hu_zyx, np.array(img.GetOrigin()), np.array(img.GetSpacing()), head_to_scan=R)
-        px = project_points(geom, head_xyz)
-        pts = {n: tuple(p) for n, p in zip(names, px, strict=True)}
-        write_ceph(cdir / f"{geom.view}.png", image, geom, pts)
-        write_landmark_files(cdir, geom, pts, {n for n in names if RULES[n].part != "skin"})
-    # photos of the skin
-    pdir = out / "photos"
-    pdir.mkdir(exist_ok=True)
+    write_cephalograms(phantom, out, lms_head)
+    write_photos(phantom, out, lms_head, meshes_head["skin"])
     skin_head = meshes_head["skin"]
-    colors = skin_colors(an, skin_head)
-    for cam in (Camera.frontal(), Camera.profile()):
-        image, _mask = render_photo(skin_head, cam, colors)
-        if cam.view == "frontal":
-            pts = frontal_feature_points(an, lms_head, skin_head, cam)
-        else:
-            prof = ("G'", "N'", "Prn", "Sn", "Ls", "Sto", "Li", "B'", "Pog'", "Me'", "Gn'")
-            pts = {n: tuple(float(v) for v in cam.project(np.array([lms_head[n].position_mm]))[0]) for n in prof}
-        write_photo(pdir / f"{cam.view}.png", image, cam, pts)
     # surface scan
     sdir = out / "scan"
     sdir.mkdir(exist_ok=True)
@@ -319,6 +295,51 @@ def write_truth(phantom: Phantom, out: Path, surface_step_mm: float = 1.0, modal
     (out / "run_xray.yaml").write_text(RUN_XRAY)
     written["run_files"] = ["run_xray.yaml"]
     return written
+
+
+def write_cephalograms(phantom: Phantom, out: Path, lms_head: Landmarks, pixel_mm: float = 0.5) -> None:
+    """``ceph/``: lateral and PA DRRs from the simulated CT, held in the cephalostat by the head frame,
+    with sidecars and landmark files (``pixel_mm`` at the film; the film stays 300 x 320 mm)."""
+    from sample_volumes.ceph import CephGeometry, drr, project_points, write_ceph, write_landmark_files
+    from stages.model.landmarks import RULES
+
+    cdir = out / "ceph"
+    cdir.mkdir(parents=True, exist_ok=True)
+    img = phantom.ct_image()
+    names = [p.name for p in lms_head.points]
+    head_xyz = lms_head.as_array_mm()
+    w, h = round(300.0 / pixel_mm), round(320.0 / pixel_mm)
+    film = {"pixel_mm": pixel_mm, "width_px": w, "height_px": h, "center_px": (w / 2.0, h / 2.0)}
+    for geom in (CephGeometry("lateral", **film), CephGeometry("pa", center_offset_mm=(0.0, -20.0), **film)):
+        image = drr(
+            geom,
+            phantom.ct_hu_zyx,
+            np.array(img.GetOrigin()),
+            np.array(img.GetSpacing()),
+            head_to_scan=phantom.params.head_rotation(),
+        )
+        px = project_points(geom, head_xyz)
+        pts = {n: tuple(p) for n, p in zip(names, px, strict=True)}
+        write_ceph(cdir / f"{geom.view}.png", image, geom, pts)
+        write_landmark_files(cdir, geom, pts, {n for n in names if RULES[n].part != "skin"})
+
+
+def write_photos(phantom: Phantom, out: Path, lms_head: Landmarks, skin_head: Any) -> None:
+    """``photos/``: frontal and profile renders of the skin with their feature points."""
+    from sample_volumes.photos import Camera, frontal_feature_points, render_photo, skin_colors, write_photo
+
+    an = phantom.anatomy
+    pdir = out / "photos"
+    pdir.mkdir(parents=True, exist_ok=True)
+    colors = skin_colors(an, skin_head)
+    for cam in (Camera.frontal(), Camera.profile()):
+        image, _mask = render_photo(skin_head, cam, colors)
+        if cam.view == "frontal":
+            pts = frontal_feature_points(an, lms_head, skin_head, cam)
+        else:
+            prof = ("G'", "N'", "Prn", "Sn", "Ls", "Sto", "Li", "B'", "Pog'", "Me'", "Gn'")
+            pts = {n: tuple(float(v) for v in cam.project(np.array([lms_head[n].position_mm]))[0]) for n in prof}
+        write_photo(pdir / f"{cam.view}.png", image, cam, pts)
 
 
 RUN_XRAY = """\

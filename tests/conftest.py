@@ -107,3 +107,11 @@ def ct_case(preset: str) -> CtCase:
     if preset not in _CASES:
         _CASES[preset] = CtCase(preset)
     return _CASES[preset]
+
+
+def exact_truth_surface(preset: str, part: str):
+    """A preset's exact part surface in the head frame (1 mm sampling), made once per session."""
+    from sample_volumes.surfaces import exact_surface
+
+    case = ct_case(preset)
+    return case.derived(f"exact:{part}", lambda: exact_surface(case.phantom.anatomy.parts[part], part, step_mm=1.0))

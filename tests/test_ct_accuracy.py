@@ -14,23 +14,18 @@ import numpy as np
 import pytest
 
 from pipeline.data import Mesh
-from sample_volumes.surfaces import exact_surface
 from stages.ct.decimate import decimate
 from stages.mesh.distance import point_to_surface_mm
 from stages.mesh.topology import mesh_report
 from stages.tolerances import accuracy_targets
-from tests.conftest import ct_case
+from tests.conftest import ct_case, exact_truth_surface
 
 PRESETS = ["normal", "prognathic", "asymmetric", "thick-slices", "metal", "table", "low-dose"]
 LABELS = {"soft_tissue": 1, "cranium": 2, "maxilla": 3, "mandible": 4, "teeth_upper": 5, "teeth_lower": 6}
-_exact: dict[tuple, Mesh] = {}
 
 
 def _exact_surface(ph, part: str) -> Mesh:
-    key = (ph.params.anatomy_shape(), part)
-    if key not in _exact:
-        _exact[key] = exact_surface(ph.anatomy.parts[part], part, step_mm=1.0)
-    m = _exact[key]
+    m = exact_truth_surface(ph.params.name, part)
     R = ph.params.head_rotation()
     return Mesh(m.vertices_mm @ R.T, m.faces, name=part)
 

@@ -369,6 +369,9 @@ class CephFitParams(Params):
     skin_rbf_sigma_mm: float = Field(15.0, gt=1, description="Reach of a measured skin point's correction (mm).")
     profile: bool = Field(True, description="Fit the skin to the lateral soft-tissue profile (given or traced).")
     profile_step_mm: float = Field(2.0, gt=0.2, description="Spacing of the profile's control points (mm).")
+    photo_outlier_mm: float = Field(
+        3.0, gt=0, description="Frontal-photo points farther than this from the aligned face are not used (mm)."
+    )
     profile_max_landmark_distance_mm: float = Field(
         1.5, gt=0, description="A traced profile farther than this (median) from the soft landmarks is not used."
     )
@@ -467,7 +470,7 @@ def fit_ceph_model(
             T2 = T2.extend(q, at, [False, True, True], "lateral profile")
     rep["profile"] = prof_how
     if photo is not None and photo.points is not None:
-        T2, rep["photo"] = _photo_targets(T2, photo, g, skin1)
+        T2, rep["photo"] = _photo_targets(T2, photo, g, skin1, params.photo_outlier_mm)
     skin2, rep["skin_outline"] = correct_skin(skin1, T2, params.skin_rbf_sigma_mm * 0.5)
     surfaces = {"skin": skin2.with_name("skin"), **sk.surfaces}
     # landmarks: measured where measured, else transferred from the template onto the fitted surfaces
@@ -491,18 +494,39 @@ def fit_ceph_model(
     return surfaces, Landmarks(tuple(pts)), rep
 
 
-def _photo_targets(T: SkinTargets, photo: Photo, g: Any, skin: Mesh) -> tuple[SkinTargets, dict[str, Any]]:
+def _photo_targets(
+    T: SkinTargets, photo: Photo, g: Any, skin: Mesh, outlier_mm: float
+) -> tuple[SkinTargets, dict[str, Any]]:
     """Eye corners, alae and mouth corners in x and z from the photo, aligned on the fitted skin."""
     marks = photo_landmarks(photo.points.points_px if photo.points else {})
     cur = g.landmark_positions({"skin": skin})
     shared = [n for n in marks if n in cur]
     if len(shared) < 4:
         return T, {"used": False, "why": f"only {len(shared)} photo points map to skin landmarks"}
-    # image rows grow downward: (column, row) -> (x, -z) up to the similarity
-    to_xz = similarity_2d(np.array([marks[n] for n in shared]), np.array([[cur[n][0], cur[n][2]] for n in shared]))
-    xz = to_xz(np.array([marks[n] for n in shared]))
-    tgt = np.array([[x, cur[n][1], z] for n, (x, z) in zip(shared, xz, strict=True)])
-    at = np.array([cur[n] for n in shared])
-    resid = np.linalg.norm((tgt - at)[:, [0, 2]], axis=1)
+    # image rows grow downward: (column, row) -> (x, -z) up to the similarity (it absorbs the sign);
+    # a point the similarity cannot place within photo_outlier_mm is a misplaced annotation: dropped
+    src = np.array([marks[n] for n in shared])
+    dst = np.array([[cur[n][0], cur[n][2]] for n in shared])
+    keep = np.ones(len(shared), bool)
+    for _ in range(3):
+        to_xz = similarity_2d(src[keep], dst[keep])
+        resid = np.linalg.norm(to_xz(src) - dst, axis=1)
+        new_keep = resid <= outlier_mm
+        if new_keep.sum() < 4 or (new_keep == keep).all():
+            break
+        keep = new_keep
+    used = [n for n, k in zip(shared, keep, strict=True) if k]
+    xz = to_xz(src[keep])
+    tgt = np.array([[x, cur[n][1], z] for n, (x, z) in zip(used, xz, strict=True)])
+    at = np.array([cur[n] for n in used])
     T = T.extend(tgt, at, [True, False, True], "frontal photo")
-    return T, {"used": True, "points": shared, "residual_mean_mm": round(float(resid.mean()), 3)}
+    dropped = sorted(set(shared) - set(used))
+    if dropped:
+        log.warning("frontal photo points that do not fit the face (> %.1f mm), not used: %s", outlier_mm, dropped)
+    resid = resid[keep]
+    return T, {
+        "used": True,
+        "points": used,
+        "dropped": dropped,
+        "residual_mean_mm": round(float(resid.mean()), 3),
+    }

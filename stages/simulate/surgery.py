@@ -540,7 +540,9 @@ def landmark_table(
     for name, lm in model.landmarks.items():
         pre = np.asarray(lm.position_mm, float)
         if lm.mesh == "skin":
-            post = post_skin_mm[lm.vertex]
+            # the skin's movement at the landmark's vertex (the landmark need not sit on the vertex:
+            # snapping is skipped where it would fold the mesh)
+            post = pre + post_skin_mm[lm.vertex] - model.skin.vertices_mm[lm.vertex]
             kind = "soft"
         elif lm.mesh in labels:
             post = apply_rigid(plan.vertex_motion(labels[lm.mesh][[lm.vertex]])[0], pre)
@@ -577,7 +579,7 @@ def _skin_in_bone(post_skin_mm: np.ndarray, bones_post: dict[str, Mesh], tol_mm:
 
 @stage(
     name="simulate_surgery",
-    version="2",
+    version="3",
     params=SurgeryParams,
     consumes={"model": "head_model", "surgery": "plan.surgery", "tets": "tet_mesh"},
     produces=("surgery_meshes", "surgery_report"),

@@ -1,0 +1,173 @@
+"""The X-ray route end to end (issue 8): phantom cephalograms + frontal photo -> fitted layered model.
+
+The prognathic phantom (the CT of ``ct_case``, shared with the surgery and
+accuracy tests in the same xdist group) is radiographed at 1 mm film pixels
+(DRRs, ``sample_volumes/ceph.py``) and photographed; its landmark files get
+σ = 0.5 mm of 2D noise at the film (the issue's figure). The fitted model is
+compared with the phantom's exact surfaces, which the template (the normal
+head) is not: its mandible sits 7 mm back.
+"""
+
+from __future__ import annotations
+
+import csv
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.config import load_run_file
+from pipeline.errors import InputError
+from pipeline.runner import StageCache, execute
+from stages.io.meshes import read_mesh
+from stages.mesh.distance import point_to_surface_mm
+from stages.tolerances import CEPH
+from tests.conftest import CONFIGS, ct_case, exact_truth_surface
+
+pytestmark = pytest.mark.xdist_group("prognathic")
+PARTS = ("cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower")
+
+
+def _noisy(path: Path, sigma_px: float, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    for r in rows[1:]:
+        r[1], r[2] = (f"{float(v) + rng.normal(0.0, sigma_px):.3f}" for v in r[1:3])
+    with open(path, "w", newline="") as f:
+        csv.writer(f).writerows(rows)
+
+
+@pytest.fixture(scope="module")
+def phantom_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from sample_volumes.phantom import RUN_XRAY, write_cephalograms, write_photos
+
+    case = ct_case("prognathic")
+    out = tmp_path_factory.mktemp("xray") / "prognathic"
+    ph = case.phantom
+    from sample_volumes.truth_landmarks import phantom_landmarks
+
+    lms_head, _ = phantom_landmarks(ph.anatomy)
+    write_cephalograms(ph, out, lms_head, pixel_mm=1.0)
+    write_photos(ph, out, lms_head, exact_truth_surface("prognathic", "skin"))
+    for view in ("lateral", "pa"):  # σ = 0.5 mm at the film = 0.5 px at 1 mm pixels
+        _noisy(out / "ceph" / f"{view}_landmarks.csv", 0.5, seed={"lateral": 1, "pa": 2}[view])
+    (out / "run_xray.yaml").write_text(RUN_XRAY)
+    return out
+
+
+@pytest.fixture(scope="module")
+def xray_run(phantom_dir: Path, session_cache: Path):
+    config = load_run_file(phantom_dir / "run_xray.yaml")
+    return execute(config, cache=StageCache(session_cache))
+
+
+def _distances(mesh, truth) -> np.ndarray:
+    """Symmetric point-to-surface distances above the compared height (tolerances.CEPH)."""
+    z = CEPH.compare_above_z_mm
+    a = mesh.vertices_mm[mesh.vertices_mm[:, 2] > z]
+    b = truth.vertices_mm[truth.vertices_mm[:, 2] > z]
+    return np.concatenate([point_to_surface_mm(a, truth), point_to_surface_mm(b[::2], mesh)])
+
+
+def test_xray_run_builds_the_model_folder_with_route_and_class(xray_run) -> None:
+    import json
+
+    model = xray_run.output / "model"
+    meta = json.loads((model / "model.json").read_text())
+    assert meta["route"] == "ceph_photo" and meta["accuracy_class"] == "medium"
+    for f in ("skin.vtp", "skull_cranium.vtp", "skull_maxilla.vtp", "skull_mandible.vtp", "muscles.vtp"):
+        assert (model / f).is_file(), f
+    run = json.loads((xray_run.output / "run.json").read_text())
+    stages = [s["stage"] for s in run["stages"]]
+    assert stages[:4] == ["read_cephalograms", "cephalometry", "read_frontal_photo", "fit_ceph_model"]
+
+
+def test_fitted_skull_and_skin_match_the_truth(xray_run) -> None:
+    """Mean ≤ 2 mm and p95 ≤ 5 mm for the skull (all parts pooled) and the skin (issue 8)."""
+    model = xray_run.output / "model"
+    skull = []
+    per_part = {}
+    for part in PARTS:
+        f = model / (f"skull_{part}.vtp" if part in ("cranium", "maxilla", "mandible") else f"{part}.vtp")
+        d = _distances(read_mesh(f), exact_truth_surface("prognathic", part))
+        per_part[part] = round(float(d.mean()), 2)
+        skull.append(d)
+    d_skull = np.concatenate(skull)
+    d_skin = _distances(read_mesh(model / "skin.vtp"), exact_truth_surface("prognathic", "skin"))
+    figures = {
+        "skull": (round(float(d_skull.mean()), 2), round(float(np.percentile(d_skull, 95)), 2)),
+        "skin": (round(float(d_skin.mean()), 2), round(float(np.percentile(d_skin, 95)), 2)),
+    }
+    print("X-ray route (mean, p95) mm:", figures, "per part mean:", per_part)
+    for d in (d_skull, d_skin):
+        assert d.mean() <= CEPH.surface_mean_mm and np.percentile(d, 95) <= CEPH.surface_p95_mm, figures
+    # the mandible is fitted as its own part: prognathism recovered (the template's sits 7 mm back)
+    assert per_part["mandible"] <= CEPH.surface_mean_mm
+
+
+def test_lateral_only_run_is_lower_class_with_a_warning(phantom_dir: Path, tmp_path: Path, session_cache) -> None:
+    out = tmp_path / "lat"
+    config = load_run_file(
+        phantom_dir / "run_xray.yaml",
+        [
+            "inputs.cephalograms.pa=null",
+            "inputs.cephalograms.pa_landmarks=null",
+            "inputs.cephalograms.pa_geometry=null",
+            f"inputs.cephalograms.lateral_landmarks={phantom_dir / 'ceph' / 'lateral_isbi.txt'}",
+            f"output={out}",
+        ],
+    )
+    execute(config, cache=StageCache(session_cache))
+    import json
+
+    meta = json.loads((out / "model" / "model.json").read_text())
+    assert meta["accuracy_class"] == "medium-low"
+    log = (out / "log.txt").read_text()
+    assert "lateral cephalogram only" in log
+
+
+def test_landmark_file_of_another_image_is_refused(phantom_dir: Path, tmp_path: Path) -> None:
+    bad = tmp_path / "big.csv"
+    bad.write_text("name,x_px,y_px\nS,5000,10\nN,20,30\nPog,40,50\n")
+    config = load_run_file(
+        phantom_dir / "run_xray.yaml",
+        [f"inputs.cephalograms.lateral_landmarks={bad}", f"output={tmp_path / 'out'}"],
+    )
+    with pytest.raises(InputError) as e:
+        execute(config)
+    assert "outside" in e.value.problem and e.value.file == str(bad)
+    assert not (tmp_path / "out" / "model").exists()
+
+
+def test_pa_without_its_landmarks_is_refused(phantom_dir: Path, tmp_path: Path) -> None:
+    config = load_run_file(
+        phantom_dir / "run_xray.yaml", ["inputs.cephalograms.pa_landmarks=null", f"output={tmp_path / 'out'}"]
+    )
+    with pytest.raises(InputError, match="without its landmarks"):
+        execute(config)
+
+
+def test_setback_on_the_xray_model(phantom_dir: Path, tmp_path: Path, session_cache) -> None:
+    """The issue-7 setback runs unchanged on the X-ray-built model; its ratios are reported (README)."""
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    shutil.copytree(phantom_dir, runs / "prognathic", symlinks=True)
+    cfg = tmp_path / "configs" / "surgery_setback_xray.yaml"
+    cfg.parent.mkdir()
+    shutil.copy(CONFIGS / "surgery_setback_xray.yaml", cfg)
+    res = execute(load_run_file(cfg), cache=StageCache(session_cache))
+    rows = {}
+    with open(next((res.output / "simulation").glob("surgery-*/landmarks.csv")), newline="") as f:
+        for r in csv.DictReader(f):
+            rows[r["name"]] = r
+    ratios = {n: round(float(rows[n]["soft_hard_ratio"]), 2) for n in ("Pog'", "B'", "Li", "Ls")}
+    print("X-ray-built model, 6 mm setback, soft/hard ratios:", ratios)
+    from stages.tolerances import SURGERY
+
+    for n in ("Pog'", "B'", "Li"):
+        lo, hi = SURGERY.ratio_ranges[n]
+        assert lo <= ratios[n] <= hi, (n, ratios)
+    # far from the moved bone nothing moves (the ratio table measures the skin, not landmark offsets)
+    assert float(rows["N'"]["move_mm"]) < 0.05 and float(rows["V'"]["move_mm"]) < 0.05
