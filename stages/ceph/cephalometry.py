@@ -150,6 +150,19 @@ def _least_squares(
     lat: Observations, pa: Observations | None, prior: dict[str, np.ndarray], prior_sigma_mm: float
 ) -> Reconstruction:
     start = _paper(lat, pa, prior)
+    # this head's width against the population's, from the bilateral points both views measure:
+    # lateral-only bilateral points then sit at the scaled population offset (not the raw one)
+    pairs = [
+        (abs(start.points_mm[n][0]), abs(prior[n][0]))
+        for n, v in start.views.items()
+        if len(v) == 2 and n in prior and abs(prior[n][0]) > 10.0
+    ]
+    width = float(np.median([a / b for a, b in pairs])) if len(pairs) >= 2 else 1.0
+    if width != 1.0:
+        for n, v in start.views.items():
+            if v == ("lateral",) and n in prior:
+                k = width * float(prior[n][0])
+                start.points_mm[n] = lat.view.point_at_depth(np.array([lat.points_px[n]]), 0, k)[0]
     names = sorted(start.points_mm)
     x0 = np.concatenate([[start.theta_deg or 0.0], np.concatenate([start.points_mm[n] for n in names])])
     idx = {n: i for i, n in enumerate(names)}

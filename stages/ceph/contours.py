@@ -5,7 +5,8 @@ A given contour (a labelme ``linestrip`` or CSV ``contour:`` rows labelled
 image: per row, from the anterior edge inward, the first pixel whose
 (smoothed) value rises above the air level by ``max(6 σ_air, 3 % of the
 tissue range)`` — the soft tissue/air silhouette, which in front of the face
-is the mid-sagittal profile. Either way the profile must pass through the
+is the mid-sagittal profile (traced from the top-most marked profile landmark
+down to the chin's front, Gn′ or Pog′). Either way the profile must pass through the
 marked soft-tissue landmarks (median distance ≤ ``max_landmark_distance_mm``);
 one that does not (a filter edge, a positioning device, a wrong threshold)
 is dropped with a warning, never used.
@@ -82,9 +83,12 @@ def lateral_profile_px(ceph: Cephalogram, max_landmark_distance_mm: float = 1.5)
         if len(marks) < 3 or view is None:
             return None, "not traced: fewer than 3 soft-tissue profile landmarks marked"
         anterior_right = float(np.asarray(view.u)[1]) < 0  # columns run anteriorly
-        lo, hi = marks[:, 1].min(), marks[:, 1].max()
-        pad = 5.0 / px_mm
-        rows = np.arange(max(0, np.floor(lo - pad)), min(ceph.image.shape[0], np.ceil(hi + pad)))
+        # from the top-most profile landmark down to the chin's front (Gn', else Pog'): below it a
+        # row meets the chin's underside at a grazing angle and the first tissue pixel is not the midline
+        lo = marks[:, 1].min()
+        chin = [pts[n][1] for n in ("Gn'", "Pog'") if n in pts]
+        hi = max(chin) if chin else marks[:, 1].max()
+        rows = np.arange(max(0, np.ceil(lo)), min(ceph.image.shape[0], np.floor(hi) + 1))
         front = marks[:, 0].max() + 15.0 / px_mm if anterior_right else marks[:, 0].min() - 15.0 / px_mm
         prof, how = _trace(ceph.image, rows, anterior_right, front), "traced on the image"
     if len(prof) < 10:

@@ -291,7 +291,9 @@ def gaussian_correction(
     return f
 
 
-def correct_skin(skin: Mesh, targets: SkinTargets, sigma_mm: float = 15.0) -> tuple[Mesh, dict[str, Any]]:
+def correct_skin(
+    skin: Mesh, targets: SkinTargets, sigma_mm: float = 15.0, regular: float = 1e-3
+) -> tuple[Mesh, dict[str, Any]]:
     """``skin`` moved so that each target's current position (``targets.template``) reaches its target,
     in the coordinates it measures, by Gaussian RBF interpolation of the residuals."""
     rep: dict[str, Any] = {"targets": {k: targets.kind.count(k) for k in dict.fromkeys(targets.kind)}}
@@ -299,7 +301,7 @@ def correct_skin(skin: Mesh, targets: SkinTargets, sigma_mm: float = 15.0) -> tu
         return skin, rep
     at = targets.template
     res = np.where(targets.mask, targets.points - at, 0.0)
-    corr = gaussian_correction(at, res, targets.mask, sigma_mm)
+    corr = gaussian_correction(at, res, targets.mask, sigma_mm, regular)
     v = skin.vertices_mm + corr(skin.vertices_mm)
     err = np.where(targets.mask, targets.points - (at + corr(at)), 0.0)
     rep["residual_before_mm"] = round(float(np.sqrt((res**2).sum(1).mean())), 3)
@@ -369,6 +371,12 @@ class CephFitParams(Params):
     skin_rbf_sigma_mm: float = Field(15.0, gt=1, description="Reach of a measured skin point's correction (mm).")
     profile: bool = Field(True, description="Fit the skin to the lateral soft-tissue profile (given or traced).")
     profile_step_mm: float = Field(2.0, gt=0.2, description="Spacing of the profile's control points (mm).")
+    outline_regular: float = Field(
+        0.1,
+        gt=0,
+        description="Ridge of the profile/photo correction (relative to the RBF's diagonal): dense, slightly "
+        "inconsistent outline points are approximated, not interpolated.",
+    )
     photo_outlier_mm: float = Field(
         3.0, gt=0, description="Frontal-photo points farther than this from the aligned face are not used (mm)."
     )
@@ -400,12 +408,17 @@ def _profile_targets(
     polys = MeshQuery(skin).section("x", 0.0, lo, hi)
     if not polys:
         return np.zeros((0, 3)), np.zeros((0, 3)), how + "; no midline section of the skin"
-    sec = np.vstack(polys)
-    # the anterior face profile only: per height band, the section's front-most points
-    sec = sec[sec[:, 1] < np.percentile(sec[:, 1], 60)]
-    tree = cKDTree(sec[:, 1:])
-    _, j = tree.query(q[:, 1:])
-    at = sec[j]
+    # the section within 15 mm of the traced profile (the box); each control point's current
+    # position is its closest point on the section's segments, so that the residual is normal to the
+    # profile (a vertex-to-vertex match would also pull the skin along it)
+    a = np.vstack([p[:-1] for p in polys])[:, 1:]
+    b = np.vstack([p[1:] for p in polys])[:, 1:]
+    ab = b - a
+    L2 = np.maximum((ab**2).sum(1), 1e-12)
+    t = np.clip((((q[:, None, 1:] - a[None]) * ab[None]).sum(-1)) / L2[None], 0.0, 1.0)
+    foot = a[None] + t[..., None] * ab[None]
+    j = np.argmin(((foot - q[:, None, 1:]) ** 2).sum(-1), axis=1)
+    at = np.column_stack([np.zeros(len(q)), foot[np.arange(len(q)), j]])
     keep = np.linalg.norm(at[:, 1:] - q[:, 1:], axis=1) < 12.0  # a far match is the wrong branch
     return q[keep], at[keep], how + f", {int(keep.sum())} control points"
 
@@ -471,7 +484,7 @@ def fit_ceph_model(
     rep["profile"] = prof_how
     if photo is not None and photo.points is not None:
         T2, rep["photo"] = _photo_targets(T2, photo, g, skin1, params.photo_outlier_mm)
-    skin2, rep["skin_outline"] = correct_skin(skin1, T2, params.skin_rbf_sigma_mm * 0.5)
+    skin2, rep["skin_outline"] = correct_skin(skin1, T2, params.skin_rbf_sigma_mm * 0.5, params.outline_regular)
     surfaces = {"skin": skin2.with_name("skin"), **sk.surfaces}
     # landmarks: measured where measured, else transferred from the template onto the fitted surfaces
     moved = g.landmark_positions(surfaces)

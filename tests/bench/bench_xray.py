@@ -62,6 +62,7 @@ def main() -> None:
         gl, gp = CephGeometry("lateral"), CephGeometry("pa", center_offset_mm=(0.0, -20.0), rotation_deg=5.0)
         rng = np.random.default_rng(0)
         rms: dict[str, list[float]] = {"paper": [], "least_squares": []}
+        rms1: dict[str, list[float]] = {"paper": [], "least_squares": []}
         last = None
         for _ in range(a.trials):
             pl = project_points(gl, X) + rng.normal(0, 0.5 / gl.pixel_mm, X.shape[:1] + (2,))
@@ -70,12 +71,16 @@ def main() -> None:
             pa = Observations(view(gp), {n: tuple(p) for n, p in zip(names, pp, strict=True) if n in PA_VISIBLE})
             for method in rms:
                 r = reconstruct(lat, pa, prior, method=method)
+                two = np.array([len(r.views[n]) == 2 for n in names])
                 e = np.array([r.points_mm[n] - x for n, x in zip(names, X, strict=True)])
-                rms[method].append(float(np.sqrt((e**2).sum(1).mean())))
+                rms[method].append(float(np.sqrt((e[two] ** 2).sum(1).mean())))
+                rms1[method].append(float(np.sqrt((e[~two] ** 2).sum(1).mean())))
                 last = r if method == "least_squares" else last
         print(
-            f"{variant}: 3D landmark RMS (mm) paper {np.mean(rms['paper']):.3f}, "
-            f"least squares {np.mean(rms['least_squares']):.3f} (PA with the clinician's {len(PA_VISIBLE)} points)"
+            f"{variant}: 3D landmark RMS (mm), the {len(PA_VISIBLE)} seen on both views: paper "
+            f"{np.mean(rms['paper']):.3f}, least squares {np.mean(rms['least_squares']):.3f}; the others "
+            f"(lateral only, population depth): paper {np.mean(rms1['paper']):.3f}, "
+            f"least squares {np.mean(rms1['least_squares']):.3f}"
         )
         meas = last.points_mm
         bony, _ = symmetric_completion({n: p for n, p in meas.items() if tl[n][0] != "skin"})
