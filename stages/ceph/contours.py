@@ -22,7 +22,7 @@ from scipy.ndimage import gaussian_filter
 from pipeline.data import Cephalogram
 from stages.ceph.geometry import CephView
 
-__all__ = ["PROFILE_LANDMARKS", "lateral_profile_px", "profile_distance_px"]
+__all__ = ["PROFILE_LANDMARKS", "lateral_profile_px", "pa_outline_px", "profile_distance_px"]
 
 log = logging.getLogger("headmodel.stages.ceph")
 
@@ -42,16 +42,20 @@ def profile_distance_px(profile_px: np.ndarray, points_px: np.ndarray) -> np.nda
     return np.array(out)
 
 
+def _threshold(img: np.ndarray, air: np.ndarray) -> float:
+    """The tissue/air threshold: air level + max(6 σ_air, 3 % of the tissue range)."""
+    air_level, air_sigma = float(np.median(air)), float(1.4826 * np.median(np.abs(air - np.median(air))))
+    tissue = float(np.percentile(img, 99))
+    return air_level + max(6 * air_sigma, 0.03 * (tissue - air_level))
+
+
 def _trace(image: np.ndarray, rows: np.ndarray, anterior_right: bool, start_col: float) -> np.ndarray:
     img = gaussian_filter(np.asarray(image, np.float32), 1.0)
     if not anterior_right:
         img = img[:, ::-1]
         start_col = img.shape[1] - 1 - start_col
     c0 = int(min(img.shape[1] - 1, max(0, start_col)))
-    air = img[:, c0:] if c0 < img.shape[1] - 4 else img[:, -8:]
-    air_level, air_sigma = float(np.median(air)), float(1.4826 * np.median(np.abs(air - np.median(air))))
-    tissue = float(np.percentile(img, 99))
-    thr = air_level + max(6 * air_sigma, 0.03 * (tissue - air_level))
+    thr = _threshold(img, img[:, c0:] if c0 < img.shape[1] - 4 else img[:, -8:])
     out = []
     for r in rows:
         line = img[int(r)]
@@ -104,3 +108,23 @@ def lateral_profile_px(ceph: Cephalogram, max_landmark_distance_mm: float = 1.5)
             return None, f"{how}: rejected, median {float(np.median(d)):.2f} mm from the soft landmarks"
         how += f", median {float(np.median(d)):.2f} mm from the marked soft landmarks"
     return prof, how
+
+
+def pa_outline_px(ceph: Cephalogram, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The head's outline on a PA image: per row (N,), the (left-edge, right-edge) columns (N, 2)
+    of the tissue silhouette (NaN where the row has no tissue or touches the image edge)."""
+    img = gaussian_filter(np.asarray(ceph.image, np.float32), 1.0)
+    edge = max(4, img.shape[1] // 40)  # the image's outer columns are air on a PA film of the head
+    thr = _threshold(img, np.concatenate([img[:, :edge].ravel(), img[:, -edge:].ravel()]))
+    out = np.full((len(rows), 2), np.nan)
+    for i, r in enumerate(np.asarray(rows, int)):
+        if not 0 <= r < img.shape[0]:
+            continue
+        line = img[r]
+        above = np.nonzero(line > thr)[0]
+        if len(above) < 2 or above[0] == 0 or above[-1] == len(line) - 1:
+            continue
+        a, b = int(above[0]), int(above[-1])
+        out[i, 0] = a - float(np.clip((line[a] - thr) / max(line[a] - line[a - 1], 1e-9), 0, 1))
+        out[i, 1] = b + float(np.clip((line[b] - thr) / max(line[b] - line[b + 1], 1e-9), 0, 1))
+    return np.asarray(rows, float), out

@@ -367,7 +367,12 @@ class CephFitParams(Params):
         description="tps: a thin-plate spline per bone group (default, better: see README); piecewise: the "
         "paper's piecewise-linear width, height and depth fitting (eqs. 6, 7).",
     )
-    tps_smoothing: float = Field(5.0, ge=0, description="Thin-plate spline smoothing (0: interpolate the landmarks).")
+    tps_smoothing: float = Field(
+        1000.0,
+        ge=0,
+        description="Thin-plate spline smoothing (RBFInterpolator; 0 interpolates the landmarks). 1000 absorbs "
+        "σ = 0.5 mm landmark noise best on the phantom variants (tests/bench/bench_xray.py).",
+    )
     skin_rbf_sigma_mm: float = Field(15.0, gt=1, description="Reach of a measured skin point's correction (mm).")
     profile: bool = Field(True, description="Fit the skin to the lateral soft-tissue profile (given or traced).")
     profile_step_mm: float = Field(2.0, gt=0.2, description="Spacing of the profile's control points (mm).")
@@ -376,6 +381,11 @@ class CephFitParams(Params):
         gt=0,
         description="Ridge of the profile/photo correction (relative to the RBF's diagonal): dense, slightly "
         "inconsistent outline points are approximated, not interpolated.",
+    )
+    pa_outline: bool = Field(True, description="Fit the skin's width to the head outline traced on the PA image.")
+    outline_step_mm: float = Field(4.0, gt=0.5, description="Height between the PA outline's control points (mm).")
+    outline_outlier_mm: float = Field(
+        4.0, gt=0, description="PA outline points farther than this from the skin (ears, ear rods) are not used (mm)."
     )
     photo_outlier_mm: float = Field(
         3.0, gt=0, description="Frontal-photo points farther than this from the aligned face are not used (mm)."
@@ -421,6 +431,65 @@ def _profile_targets(
     at = np.column_stack([np.zeros(len(q)), foot[np.arange(len(q)), j]])
     keep = np.linalg.norm(at[:, 1:] - q[:, 1:], axis=1) < 12.0  # a far match is the wrong branch
     return q[keep], at[keep], how + f", {int(keep.sum())} control points"
+
+
+def _outline_targets(
+    skin: Mesh,
+    ceph: Cephalogram,
+    to_head: tuple[np.ndarray, np.ndarray],
+    theta_deg: float,
+    z_range_mm: tuple[float, float],
+    params: CephFitParams,
+) -> tuple[np.ndarray, np.ndarray, str]:
+    """(targets, current positions, how): the skin's PA silhouette moved (in x) onto the traced outline.
+
+    Horizontal sections of ``skin`` every ``outline_step_mm`` give, on each side, the point whose
+    projection is outermost (the silhouette point); the traced outline at its image row gives the
+    column it should project to, i.e. the x it should have at its depth. Points farther than
+    ``outline_outlier_mm`` (ears, ear rods, positioning devices) are not used.
+    """
+    from stages.ceph.contours import pa_outline_px
+    from stages.ceph.geometry import CephView, rotation_x
+    from stages.mesh.query import MeshQuery
+
+    view = CephView.from_dict(ceph.geometry or {})
+    R, o = to_head
+    Rt = rotation_x(theta_deg)
+    query = MeshQuery(skin)
+    cur, rows, side = [], [], []
+    for z in np.arange(z_range_mm[1], z_range_mm[0], -params.outline_step_mm):
+        polys = query.section("z", float(z), np.array([-300.0, -300.0, z - 1]), np.array([300.0, 300.0, z + 1]))
+        if not polys:
+            continue
+        P = np.vstack(polys)
+        px = view.project(P @ R + o, Rt)  # head -> cephalostat (p = R^T h + o) -> the rotated PA view
+        for s, j in ((0, int(np.argmin(px[:, 0]))), (1, int(np.argmax(px[:, 0])))):
+            cur.append(P[j])
+            rows.append(px[j, 1])
+            side.append(s)
+    if not cur:
+        return np.zeros((0, 3)), np.zeros((0, 3)), "no skin sections"
+    cur_a, rows_a = np.array(cur), np.array(rows)
+    _, cols = pa_outline_px(ceph, np.rint(rows_a))
+    col_t = cols[np.arange(len(cur_a)), np.array(side)]
+    ok = np.isfinite(col_t)
+    if not ok.any():
+        return np.zeros((0, 3)), np.zeros((0, 3)), "outline not traced (no tissue edge on the rows)"
+    p_ceph = cur_a @ R + o
+    depth = (p_ceph @ Rt.T)[:, 1]
+    tgt = np.full_like(cur_a, np.nan)
+    hit = view.point_at_depth(np.column_stack([col_t[ok], rows_a[ok]]), 1, depth[ok]) @ Rt  # un-rotate
+    tgt[ok] = (hit - o) @ R.T
+    dx = np.abs(tgt[:, 0] - cur_a[:, 0])
+    good = ok & (dx <= params.outline_outlier_mm)
+    if good.sum() < 6 or float(np.median(dx[ok])) > params.outline_outlier_mm:
+        log.warning("the PA outline does not follow the face (median %.1f mm off): not used", float(np.median(dx[ok])))
+        return np.zeros((0, 3)), np.zeros((0, 3)), f"rejected: median {float(np.median(dx[ok])):.2f} mm off the skin"
+    how = (
+        f"traced on the PA image, {int(good.sum())} silhouette points (median {float(np.median(dx[good])):.2f} mm "
+        f"correction, {int((ok & ~good).sum())} outliers dropped)"
+    )
+    return tgt[good], cur_a[good], how
 
 
 @stage(
@@ -482,6 +551,23 @@ def fit_ceph_model(
         if len(q):
             T2 = T2.extend(q, at, [False, True, True], "lateral profile")
     rep["profile"] = prof_how
+    rep["pa_outline"] = "off (no PA cephalogram)" if "pa" not in cephalograms else "off"
+    if params.pa_outline and "pa" in cephalograms:
+        frame = ceph_report["cephalostat_to_head"]
+        zs = [p[2] for n, p in meas0.items() if n in ("Me'", "Gn'", "Me")]
+        z_lo = min(zs) + 3.0 if zs else float(skin1.vertices_mm[:, 2].min()) + 40.0
+        z_range = (z_lo, float(skin1.vertices_mm[:, 2].max()) - 3.0)
+        theta = float(ceph_report.get("pa_rotation_deg") or 0.0)
+        q, at, rep["pa_outline"] = _outline_targets(
+            skin1,
+            cephalograms["pa"],
+            (np.array(frame["rotation"]), np.array(frame["origin_mm"])),
+            theta,
+            z_range,
+            params,
+        )
+        if len(q):
+            T2 = T2.extend(q, at, [True, False, False], "PA outline")
     if photo is not None and photo.points is not None:
         T2, rep["photo"] = _photo_targets(T2, photo, g, skin1, params.photo_outlier_mm)
     skin2, rep["skin_outline"] = correct_skin(skin1, T2, params.skin_rbf_sigma_mm * 0.5, params.outline_regular)
@@ -498,11 +584,12 @@ def fit_ceph_model(
         elif n in moved:
             pts.append(Landmark(n, tuple(float(a) for a in moved[n]), "template (fitted)", 0.5))
     log.info(
-        "ceph fit (%s): skull landmark RMS %s mm; skin %s; profile: %s",
+        "ceph fit (%s): skull landmark RMS %s mm; skin %s; profile: %s; PA outline: %s",
         params.skull_method,
         sk.report["landmark_rms_mm"],
         rep["skin_outline"].get("residual_after_mm"),
         prof_how,
+        rep["pa_outline"],
     )
     return surfaces, Landmarks(tuple(pts)), rep
 

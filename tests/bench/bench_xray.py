@@ -22,6 +22,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--variants", nargs="+", default=["prognathic", "scaled-up", "asymmetric"])
     ap.add_argument("--trials", type=int, default=5)
+    ap.add_argument("--smoothing", type=float, nargs="+", default=[5.0], help="TPS smoothing values to compare")
     a = ap.parse_args()
     from pipeline.data import Mesh
     from sample_volumes.anatomy import build_anatomy
@@ -85,8 +86,8 @@ def main() -> None:
         meas = last.points_mm
         bony, _ = symmetric_completion({n: p for n, p in meas.items() if tl[n][0] != "skin"})
         soft = [n for n in meas if tl[n][0] == "skin"]
-        for method in ("tps", "piecewise"):
-            sk = fit_skull(g.surfaces, tl, bony, method, smoothing=5.0)
+        for method, sm in [("tps", v) for v in a.smoothing] + [("piecewise", 0.0)]:
+            sk = fit_skull(g.surfaces, tl, bony, method, smoothing=sm)
             d_skull = np.concatenate([dist(m, truth[p]) for p, m in sk.surfaces.items()])
             skin0 = Mesh(follow_bone(g.surfaces["skin"].vertices_mm, g.surfaces, sk.fields), g.surfaces["skin"].faces)
             at = follow_bone(np.array([tl[n][1] for n in soft]), g.surfaces, sk.fields)
@@ -94,7 +95,7 @@ def main() -> None:
             skin, _ = correct_skin(skin0, T)
             d_skin = dist(skin, truth["skin"])
             print(
-                f"  {method:9s}: skull {d_skull.mean():.2f} / {np.percentile(d_skull, 95):.2f} mm, "
+                f"  {method:9s}{f' (smoothing {sm:g})' if method == 'tps' else ''}: skull {d_skull.mean():.2f} / {np.percentile(d_skull, 95):.2f} mm, "
                 f"skin {d_skin.mean():.2f} / {np.percentile(d_skin, 95):.2f} mm (mean / p95)"
             )
         print(f"  ({time.perf_counter() - t0:.0f} s)")
