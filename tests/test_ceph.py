@@ -212,3 +212,115 @@ def test_points_on_one_view_keep_the_population_depth() -> None:
     rep = rec.report()
     assert "S" in rep["lateral_only"] and rep["pa_only"] == ["Zy_L"]
     json.dumps(rep)  # the report is plain JSON
+
+
+# ------------------------------------------------------------------------------ images, geometry
+
+
+def _write_dicom(path: Path, arr: np.ndarray, **tags: object) -> None:
+    import pydicom
+    from pydicom.dataset import FileDataset, FileMetaDataset
+    from pydicom.uid import ExplicitVRLittleEndian, generate_uid
+
+    meta = FileMetaDataset()
+    meta.MediaStorageSOPClassUID = "1.2.840.10008.5.1.4.1.1.1.1"  # Digital X-Ray Image Storage
+    meta.MediaStorageSOPInstanceUID = generate_uid()
+    meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    ds = FileDataset(str(path), {}, file_meta=meta, preamble=b"\0" * 128)
+    ds.SOPClassUID = meta.MediaStorageSOPClassUID
+    ds.Modality = "DX"
+    ds.PatientName = "Doe^Jane"
+    ds.PatientID = "SECRET-42"
+    ds.Rows, ds.Columns = arr.shape
+    ds.SamplesPerPixel = 1
+    ds.PhotometricInterpretation = "MONOCHROME2"
+    ds.BitsAllocated = ds.BitsStored = 16
+    ds.HighBit = 15
+    ds.PixelRepresentation = 0
+    for k, v in tags.items():
+        setattr(ds, k, v)
+    ds.PixelData = arr.astype(np.uint16).tobytes()
+    pydicom.dcmwrite(path, ds, enforce_file_format=True)
+
+
+def test_dicom_cephalogram_gives_film_spacing_and_distances_but_no_identifier(tmp_path: Path) -> None:
+    from stages.io.ceph_files import read_radiograph
+
+    arr = (np.arange(64 * 80).reshape(64, 80) % 4000).astype(np.uint16)
+    p = tmp_path / "lat.dcm"
+    _write_dicom(
+        p, arr, ImagerPixelSpacing=[0.1, 0.12], DistanceSourceToDetector=1650.0, DistanceSourceToPatient=1500.0
+    )
+    img = read_radiograph(p)
+    assert np.array_equal(img.image, arr)
+    assert img.pixel_spacing_mm == (0.12, 0.1)  # (column, row): DICOM stores (row, column)
+    assert "ImagerPixelSpacing" in img.spacing_source
+    assert (img.source_film_mm, img.source_patient_mm) == (1650.0, 1500.0)
+    assert "Doe" not in repr(vars(img)) and "SECRET" not in repr(vars(img))
+
+
+def test_tiff_and_png_16_bit_load_and_bad_images_are_refused(tmp_path: Path) -> None:
+    from PIL import Image
+
+    from stages.io.ceph_files import read_radiograph
+
+    arr = (np.arange(40 * 50).reshape(40, 50) * 13 % 65535).astype(np.uint16)
+    for suffix in (".tif", ".png"):
+        Image.fromarray(arr).save(tmp_path / f"c{suffix}")
+        assert np.array_equal(read_radiograph(tmp_path / f"c{suffix}").image, arr)
+    Image.fromarray(np.zeros((40, 50, 3), np.uint8) + np.array([200, 10, 10], np.uint8)).save(tmp_path / "rgb.png")
+    (tmp_path / "note.png").write_text("not an image")
+    full = (tmp_path / "c.png").read_bytes()
+    (tmp_path / "cut.png").write_bytes(full[: len(full) // 2])
+    for name, problem in (("rgb.png", "colour image"), ("note.png", "cannot be read"), ("cut.png", "cannot be read")):
+        with pytest.raises(InputError) as e:
+            read_radiograph(tmp_path / name)
+        assert problem in e.value.problem and e.value.file == str(tmp_path / name), name
+
+
+def test_standard_geometry_from_spacing_and_porions_equals_the_phantoms(tmp_path: Path) -> None:
+    """No sidecar: L1/L2 defaults, the given pixel spacing and the marked porions (the ear rods)
+    rebuild the phantom's projection exactly (its source lies on the ear-rod axis)."""
+    from PIL import Image
+
+    from pipeline.data import InputPath
+    from stages.io.ceph_files import ReadCephParams, load_cephalogram
+
+    truth = _truth_head()
+    g = CephGeometry("lateral")
+    names = sorted(truth)
+    px = project_points(g, np.array([truth[n] for n in names]))
+    Image.fromarray(np.zeros((g.height_px, g.width_px), np.uint16)).save(tmp_path / "lat.png")
+    with open(tmp_path / "lat.csv", "w") as f:
+        f.write("name,x_px,y_px\n")
+        for n, (c, r) in zip(names, px, strict=True):
+            if 0 <= c < g.width_px and 0 <= r < g.height_px:
+                f.write(f"{n},{c},{r}\n")
+    ceph = load_cephalogram(
+        InputPath(tmp_path / "lat.png", "ceph_lateral"),
+        "lateral",
+        InputPath(tmp_path / "lat.csv", "l"),
+        None,
+        ReadCephParams(lateral_pixel_mm=g.pixel_mm),
+    )
+    view = CephView.from_dict(ceph.geometry)
+    X = np.array([truth[n] for n in names])
+    assert np.abs(view.project(X) - px).max() < 1e-6
+    assert "marked porion" in ceph.provenance["ear_rods"]
+    # a ruler of 50 mm at the mid-sagittal plane, imaged 50 * L2 / L1 mm long on the film
+    film_mm = 50.0 * 1674.0 / 1524.0
+    ruler = {"p1_px": (10.0, 10.0), "p2_px": (10.0 + film_mm / 0.25, 10.0), "distance_mm": 50.0}
+    ceph_r = load_cephalogram(
+        InputPath(tmp_path / "lat.png", "ceph_lateral"),
+        "lateral",
+        InputPath(tmp_path / "lat.csv", "l"),
+        None,
+        ReadCephParams(lateral_ruler=ruler),
+    )
+    assert ceph_r.pixel_spacing_mm == pytest.approx((0.25, 0.25))
+    # without any spacing: a clear error that says what to give
+    with pytest.raises(InputError, match="pixel spacing is unknown"):
+        load_cephalogram(
+            InputPath(tmp_path / "lat.png", "ceph_lateral"), "lateral", InputPath(tmp_path / "lat.csv", "l"), None,
+            ReadCephParams(),
+        )  # fmt: skip

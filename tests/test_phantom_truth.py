@@ -131,6 +131,26 @@ def test_hu_statistics_per_label_match_the_specification(phantom_dir) -> None:
 
 
 @pytest.mark.xdist_group("phantom_truth")  # one worker builds the folder for all
+def test_phantom_writes_the_xray_run_file_and_landmark_files(phantom_dir) -> None:
+    """``headmodel phantom OUT`` leaves a ready run file for the X-ray route (issue 8) that plans."""
+    from pipeline.config import load_run_file
+    from pipeline.planner import make_plan
+    from stages.io.ceph_files import read_image_points
+
+    _, out = phantom_dir
+    plan = make_plan(load_run_file(out / "run_xray.yaml"))
+    assert plan.route.name == "ceph_photo" and plan.accuracy_class == "medium"
+    lat = read_image_points(out / "ceph" / "lateral_landmarks.csv")
+    isbi = read_image_points(out / "ceph" / "lateral_isbi.txt")
+    side = json.loads((out / "ceph" / "lateral.json").read_text())["landmarks_px"]
+    assert isbi.format == "ISBI 2015" and len(isbi.points_px) == 19
+    for n, (c, r) in isbi.points_px.items():  # the ISBI file holds whole pixels
+        assert abs(c - side[n][0]) <= 0.5 and abs(r - side[n][1]) <= 0.5, n
+    assert {"S", "N", "Prn", "Pog'"} <= set(lat.points_px) and "V'" not in lat.points_px  # V' is above the film
+    pa = read_image_points(out / "ceph" / "pa_landmarks.csv")
+    assert "S" not in pa.points_px and {"Or_L", "Or_R", "Go_L", "Go_R"} <= set(pa.points_px)
+
+
 def test_ceph_landmarks_are_the_projections_of_the_3d_landmarks(phantom_dir) -> None:
     from PIL import Image
 

@@ -256,6 +256,38 @@ def follow_bone(
     return points + w_low[:, None] * fields["lower"](points) + (1.0 - w_low[:, None]) * fields["upper"](points)
 
 
+# midline soft landmarks and the bony points under them (soft-tissue depth pairs)
+DEPTH_PAIRS = (("G'", "G"), ("N'", "N"), ("Sn", "A"), ("B'", "B"), ("Pog'", "Pog"), ("Gn'", "Gn"), ("Me'", "Me"))
+
+
+def depth_ratio(
+    template_landmarks: dict[str, tuple[str, np.ndarray]], measured: dict[str, np.ndarray]
+) -> tuple[float, dict[str, Any]]:
+    """This face's soft-tissue depth over the template's: the median ratio over :data:`DEPTH_PAIRS`
+    measured on both (clamped to 0.6-1.8; 1 with fewer than 3 pairs)."""
+    ratios = {}
+    for soft, hard in DEPTH_PAIRS:
+        if all(n in measured and n in template_landmarks for n in (soft, hard)):
+            t = np.linalg.norm(template_landmarks[soft][1] - template_landmarks[hard][1])
+            if t > 2.0:
+                ratios[soft] = float(np.linalg.norm(measured[soft] - measured[hard]) / t)
+    if len(ratios) < 3:
+        return 1.0, {"ratio": 1.0, "why": f"only {len(ratios)} soft/hard pairs measured"}
+    r = float(np.clip(np.median(list(ratios.values())), 0.6, 1.8))
+    return r, {"ratio": round(r, 3), "pairs": {k: round(v, 3) for k, v in ratios.items()}}
+
+
+def thicken(points: np.ndarray, skull: cKDTree, ratio: float, max_depth_mm: float = 40.0) -> np.ndarray:
+    """Skin points moved away from (or toward) their nearest skull point so that the depth scales by ``ratio``
+    (depths beyond ``max_depth_mm``, e.g. the neck far from bone, are scaled as that depth)."""
+    if ratio == 1.0:
+        return points
+    d, j = skull.query(points)
+    off = points - skull.data[j]
+    scale = np.minimum(d, max_depth_mm) / np.maximum(d, 1e-9)
+    return points + (ratio - 1.0) * off * scale[:, None]
+
+
 def gaussian_correction(
     at: np.ndarray, residual: np.ndarray, mask: np.ndarray, sigma_mm: float, regular: float = 1e-3
 ) -> Callable[[np.ndarray], np.ndarray]:
@@ -527,15 +559,20 @@ def fit_ceph_model(
     names = sorted(bony_all)
     glob = umeyama(np.array([tl[n][1] for n in names]), np.array([bony_all[n] for n in names]))
     rep: dict[str, Any] = {"skull": sk.report, "mirrored_landmarks": mirrored, "global": glob.to_dict()}
-    # skin pass 1: follow the bones, then the measured soft landmarks
-    skin0 = Mesh(follow_bone(g.surfaces["skin"].vertices_mm, g.surfaces, sk.fields), g.surfaces["skin"].faces)
+    # skin pass 1: follow the bones, with this face's soft-tissue depth, then the measured soft landmarks
+    depth, rep["soft_tissue_depth"] = depth_ratio(tl, meas0)
+    skull_tree = cKDTree(np.vstack([m.vertices_mm for m in sk.surfaces.values()]))
+
+    def place(points: np.ndarray) -> np.ndarray:
+        return thicken(follow_bone(points, g.surfaces, sk.fields), skull_tree, depth)
+
+    skin0 = Mesh(place(g.surfaces["skin"].vertices_mm), g.surfaces["skin"].faces)
     conf = {p.name: p.confidence for p in ceph_landmarks.points}
     soft = [n for n in meas0 if tl[n][0] == "skin"]
     T = SkinTargets.empty()
     for n in soft:
         mask = [True, True, True] if conf[n] >= 1.0 or abs(tl[n][1][0]) < 2.0 else [False, True, True]
-        at = follow_bone(tl[n][1][None], g.surfaces, sk.fields)
-        T = T.extend(meas0[n][None], at, mask, "soft landmarks")
+        T = T.extend(meas0[n][None], place(tl[n][1][None]), mask, "soft landmarks")
     skin1, rep["skin_landmarks"] = correct_skin(skin0, T, params.skin_rbf_sigma_mm)
     # skin pass 2: profile and photo on the landmark-corrected skin; the landmarks stay where they are
     T2 = SkinTargets.empty()
