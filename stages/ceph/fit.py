@@ -325,12 +325,12 @@ def gaussian_correction(
 
 def correct_skin(
     skin: Mesh, targets: SkinTargets, sigma_mm: float = 15.0, regular: float = 1e-3
-) -> tuple[Mesh, dict[str, Any]]:
+) -> tuple[Mesh, dict[str, Any], DisplacementField]:
     """``skin`` moved so that each target's current position (``targets.template``) reaches its target,
-    in the coordinates it measures, by Gaussian RBF interpolation of the residuals."""
+    in the coordinates it measures, by Gaussian RBF interpolation of the residuals; also the field."""
     rep: dict[str, Any] = {"targets": {k: targets.kind.count(k) for k in dict.fromkeys(targets.kind)}}
     if not len(targets.points):
-        return skin, rep
+        return skin, rep, lambda p: np.zeros_like(np.asarray(p, float).reshape(-1, 3))
     at = targets.template
     res = np.where(targets.mask, targets.points - at, 0.0)
     corr = gaussian_correction(at, res, targets.mask, sigma_mm, regular)
@@ -338,7 +338,23 @@ def correct_skin(
     err = np.where(targets.mask, targets.points - (at + corr(at)), 0.0)
     rep["residual_before_mm"] = round(float(np.sqrt((res**2).sum(1).mean())), 3)
     rep["residual_after_mm"] = round(float(np.sqrt((err**2).sum(1).mean())), 3)
-    return Mesh(v, skin.faces, name=skin.name or "skin"), rep
+    return Mesh(v, skin.faces, name=skin.name or "skin"), rep, corr
+
+
+def subdivide(mesh: Mesh, levels: int) -> Mesh:
+    """Linear subdivision (each triangle into four, ``levels`` times): the same surface, finer."""
+    if levels <= 0:
+        return mesh
+    from vtkmodules.vtkFiltersModeling import vtkLinearSubdivisionFilter
+
+    from pipeline.toolkit_logs import vtk_errors_raise
+
+    f = vtkLinearSubdivisionFilter()
+    f.SetInputData(mesh.to_vtk())
+    f.SetNumberOfSubdivisions(levels)
+    with vtk_errors_raise("linear subdivision"):
+        f.Update()
+    return Mesh.from_vtk(f.GetOutput()).with_name(mesh.name)
 
 
 # ------------------------------------------------------------------------------ photo points
@@ -413,6 +429,9 @@ class CephFitParams(Params):
         gt=0,
         description="Ridge of the profile/photo correction (relative to the RBF's diagonal): dense, slightly "
         "inconsistent outline points are approximated, not interpolated.",
+    )
+    skin_subdivide: int = Field(
+        1, ge=0, le=2, description="Linear subdivisions of the template's skin (each quadruples its 16 k faces)."
     )
     pa_outline: bool = Field(True, description="Fit the skin's width to the head outline traced on the PA image.")
     outline_step_mm: float = Field(4.0, gt=0.5, description="Height between the PA outline's control points (mm).")
@@ -573,7 +592,7 @@ def fit_ceph_model(
     for n in soft:
         mask = [True, True, True] if conf[n] >= 1.0 or abs(tl[n][1][0]) < 2.0 else [False, True, True]
         T = T.extend(meas0[n][None], place(tl[n][1][None]), mask, "soft landmarks")
-    skin1, rep["skin_landmarks"] = correct_skin(skin0, T, params.skin_rbf_sigma_mm)
+    skin1, rep["skin_landmarks"], corr1 = correct_skin(skin0, T, params.skin_rbf_sigma_mm)
     # skin pass 2: profile and photo on the landmark-corrected skin; the landmarks stay where they are
     T2 = SkinTargets.empty()
     if len(T.points):
@@ -607,7 +626,7 @@ def fit_ceph_model(
             T2 = T2.extend(q, at, [True, False, False], "PA outline")
     if photo is not None and photo.points is not None:
         T2, rep["photo"] = _photo_targets(T2, photo, g, skin1, params.photo_outlier_mm)
-    skin2, rep["skin_outline"] = correct_skin(skin1, T2, params.skin_rbf_sigma_mm * 0.5, params.outline_regular)
+    skin2, rep["skin_outline"], corr2 = correct_skin(skin1, T2, params.skin_rbf_sigma_mm * 0.5, params.outline_regular)
     surfaces = {"skin": skin2.with_name("skin"), **sk.surfaces}
     # landmarks: measured where measured, else transferred from the template onto the fitted surfaces
     moved = g.landmark_positions(surfaces)
@@ -620,6 +639,15 @@ def fit_ceph_model(
             pts.append(Landmark(n, tuple(float(a) for a in bony_all[n]), "mirrored (symmetry)", 0.4))
         elif n in moved:
             pts.append(Landmark(n, tuple(float(a) for a in moved[n]), "template (fitted)", 0.5))
+    if params.skin_subdivide:
+        # the template's skin is coarse (16 k faces): the same fit on its subdivision, for the FEM, the muscles'
+        # attachment and the landmarks' vertices (the landmarks above were found on the coarse fit)
+        fine = subdivide(g.surfaces["skin"], params.skin_subdivide)
+        v = place(fine.vertices_mm)
+        v = v + corr1(v)
+        v = v + corr2(v)
+        surfaces["skin"] = Mesh(v, fine.faces, name="skin")
+    rep["skin_faces"] = surfaces["skin"].n_faces
     log.info(
         "ceph fit (%s): skull landmark RMS %s mm; skin %s; profile: %s; PA outline: %s",
         params.skull_method,

@@ -185,18 +185,25 @@ def _roi(model: HeadModel, params: MeshParams, pad_mm: float) -> tuple[np.ndarra
     return lo, hi
 
 
+def _mouth_plane(model: HeadModel) -> tuple[float, float, np.ndarray] | None:
+    """(height of the oral fissure (head frame z, mm), its half width + 2 mm, the Ch_L, Ch_R, Sto points)."""
+    names = ("Ch_L", "Ch_R", "Sto")
+    if not all(n in model.landmarks for n in names):
+        return None
+    pts = head_coords(model, np.array([model.landmarks[n].position_mm for n in names]))
+    return float(pts[:, 2].mean()), float(np.abs(pts[:, 0]).max()) + 2.0, pts
+
+
 def _mouth_zone(model: HeadModel, tm: TetMesh) -> tuple[np.ndarray, np.ndarray] | None:
     """(zone nodes (N,) bool, upper tets (T,) bool) of the oral fissure cut, or None without the landmarks.
 
     The cut is the horizontal plane through the mouth corners and stomion,
     between the corners (+2 mm), from the skin back to the front of the teeth.
     """
-    names = ("Ch_L", "Ch_R", "Sto")
-    if not all(n in model.landmarks for n in names):
+    plane = _mouth_plane(model)
+    if plane is None:
         return None
-    pts = head_coords(model, np.array([model.landmarks[n].position_mm for n in names]))
-    z_cut = float(pts[:, 2].mean())
-    x_half = float(np.abs(pts[:, 0]).max()) + 2.0
+    z_cut, x_half, pts = plane
     h = head_coords(model, tm.nodes_mm)
     teeth = [model.skull[p].vertices_mm for p in ("teeth_upper", "teeth_lower") if p in model.skull]
     if teeth:
@@ -219,7 +226,7 @@ def _mouth_zone(model: HeadModel, tm: TetMesh) -> tuple[np.ndarray, np.ndarray] 
 
 @stage(
     name="mesh_soft_tissue",
-    version="1",
+    version="2",
     params=MeshParams,
     consumes={"model": "head_model", "solver": "plan.surgery_solver"},
     produces=("tet_mesh",),
@@ -253,6 +260,12 @@ def tissue_mesh(model: HeadModel, params: MeshParams) -> TetMesh:
             log.warning("tetwild failed (%s): using the voxel mesher", e)
             notes.append(f"tetwild failed: {e}; voxel mesh used")
     if tm is None:
+        plane = _mouth_plane(model) if params.cut_mouth else None
+        if plane is not None:
+            # a node layer exactly at the fissure's height: the cut then runs between the lips, not up to
+            # half a voxel above or below them (which tied a lip to the other jaw)
+            lo = np.array(lo, float)
+            lo[2] = plane[0] - np.ceil((plane[0] - lo[2]) / params.voxel_mm) * params.voxel_mm
         tm = voxel_tet_mesh(model.skin, bones, frame, lo, hi, params.voxel_mm)
         mesher = "voxel"
     crop_tol = 0.5 * params.voxel_mm if mesher == "voxel" else 0.35 * params.tetwild_edge_mm
