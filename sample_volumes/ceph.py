@@ -74,6 +74,15 @@ class CephGeometry:
         """Rotation of the head in the cephalostat (PA θ about x)."""
         return rotation_matrix((1, 0, 0), self.rotation_deg)
 
+    def as_view(self):  # -> stages.ceph.geometry.CephView
+        """The same projection as the pipeline's :class:`stages.ceph.geometry.CephView` (without θ)."""
+        from stages.ceph.geometry import CephView
+
+        src, film0, u, v = self.frame()
+        return CephView(
+            self.view, tuple(src), tuple(film0), tuple(u), tuple(v), (self.pixel_mm, self.pixel_mm), self.center_px
+        )
+
     def to_dict(self) -> dict:
         src, film0, u, v = self.frame()
         d = asdict(self)

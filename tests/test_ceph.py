@@ -42,14 +42,6 @@ def _truth_head() -> dict[str, np.ndarray]:
     return out
 
 
-def _view(g: CephGeometry) -> CephView:
-    d = g.to_dict()
-    return CephView(
-        g.view, tuple(d["source_mm"]), tuple(d["film_point_mm"]), tuple(d["film_u_axis"]),
-        tuple(d["film_v_axis"]), (g.pixel_mm, g.pixel_mm), g.center_px,
-    )  # fmt: skip
-
-
 def _prior() -> dict[str, np.ndarray]:
     from stages.model.generic import load_generic
 
@@ -63,7 +55,7 @@ def _observe(truth: dict[str, np.ndarray], theta_deg: float, sigma_mm: float, se
     out = []
     for g in (CephGeometry("lateral"), CephGeometry("pa", center_offset_mm=(0.0, -20.0), rotation_deg=theta_deg)):
         px = project_points(g, X) + rng.normal(0.0, sigma_mm / g.pixel_mm, (len(X), 2))
-        out.append(Observations(_view(g), {n: tuple(p) for n, p in zip(names, px, strict=True)}))
+        out.append(Observations(g.as_view(), {n: tuple(p) for n, p in zip(names, px, strict=True)}))
     return out[0], out[1]
 
 

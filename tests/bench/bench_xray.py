@@ -32,7 +32,6 @@ def main() -> None:
     from sample_volumes.truth_landmarks import phantom_landmarks
     from stages.ceph.cephalometry import Observations, reconstruct
     from stages.ceph.fit import SkinTargets, correct_skin, fit_skull, follow_bone, symmetric_completion
-    from stages.ceph.geometry import CephView
     from stages.mesh.distance import point_to_surface_mm
     from stages.model.generic import load_generic
     from stages.tolerances import CEPH
@@ -40,13 +39,6 @@ def main() -> None:
     g = load_generic()
     tl = {p.name: (p.source, np.asarray(p.position_mm)) for p in g.landmarks.points}
     prior = {n: p for n, (_s, p) in tl.items()}
-
-    def view(geom: CephGeometry) -> CephView:
-        d = geom.to_dict()
-        return CephView(
-            geom.view, tuple(d["source_mm"]), tuple(d["film_point_mm"]), tuple(d["film_u_axis"]),
-            tuple(d["film_v_axis"]), (geom.pixel_mm, geom.pixel_mm), geom.center_px,
-        )  # fmt: skip
 
     def dist(m: Mesh, t: Mesh) -> np.ndarray:
         z = CEPH.compare_above_z_mm
@@ -68,8 +60,8 @@ def main() -> None:
         for _ in range(a.trials):
             pl = project_points(gl, X) + rng.normal(0, 0.5 / gl.pixel_mm, X.shape[:1] + (2,))
             pp = project_points(gp, X) + rng.normal(0, 0.5 / gp.pixel_mm, X.shape[:1] + (2,))
-            lat = Observations(view(gl), {n: tuple(p) for n, p in zip(names, pl, strict=True)})
-            pa = Observations(view(gp), {n: tuple(p) for n, p in zip(names, pp, strict=True) if n in PA_VISIBLE})
+            lat = Observations(gl.as_view(), {n: tuple(p) for n, p in zip(names, pl, strict=True)})
+            pa = Observations(gp.as_view(), {n: tuple(p) for n, p in zip(names, pp, strict=True) if n in PA_VISIBLE})
             for method in rms:
                 r = reconstruct(lat, pa, prior, method=method)
                 two = np.array([len(r.views[n]) == 2 for n in names])
