@@ -299,6 +299,7 @@ def test_standard_geometry_from_spacing_and_porions_equals_the_phantoms(tmp_path
     X = np.array([truth[n] for n in names])
     assert np.abs(view.project(X) - px).max() < 1e-6
     assert "marked porion" in ceph.provenance["ear_rods"]
+    assert "missing_isbi_landmarks" not in ceph.provenance  # all 19 are on this film
     # a ruler of 50 mm at the mid-sagittal plane, imaged 50 * L2 / L1 mm long on the film
     film_mm = 50.0 * 1674.0 / 1524.0
     ruler = {"p1_px": (10.0, 10.0), "p2_px": (10.0 + film_mm / 0.25, 10.0), "distance_mm": 50.0}
@@ -316,3 +317,22 @@ def test_standard_geometry_from_spacing_and_porions_equals_the_phantoms(tmp_path
             InputPath(tmp_path / "lat.png", "ceph_lateral"), "lateral", InputPath(tmp_path / "lat.csv", "l"), None,
             ReadCephParams(),
         )  # fmt: skip
+
+
+def test_isbi_and_labelme_files_read_as_cephalograms_with_what_is_missing(tmp_path: Path) -> None:
+    """The hand-made fixtures on a blank 1935 x 2400 film (the ISBI images' size, 0.1 mm pixels)."""
+    from PIL import Image
+
+    from pipeline.data import InputPath
+    from stages.io.ceph_files import ReadCephParams, load_cephalogram
+
+    Image.fromarray(np.zeros((2400, 1935), np.uint16)).save(tmp_path / "001.png")
+    params = ReadCephParams(lateral_pixel_mm=0.1)
+    img = InputPath(tmp_path / "001.png", "ceph_lateral")
+    isbi = load_cephalogram(img, "lateral", InputPath(FIXTURES / "isbi_001.txt", "l"), None, params)
+    assert len(isbi.points.points_px) == 19 and "missing_isbi_landmarks" not in isbi.provenance
+    assert "face toward the right" in isbi.provenance["geometry"]  # N is right of S on this film
+    lm = load_cephalogram(img, "lateral", InputPath(FIXTURES / "labelme_001.json", "l"), None, params)
+    missing = lm.provenance["missing_isbi_landmarks"].split(", ")
+    assert set(missing) == set(ISBI_LATERAL.values()) - set(lm.points.points_px)
+    assert lm.provenance["unknown_labels"] == "ruler tip" and "soft_profile" in lm.contours_px

@@ -398,6 +398,14 @@ def load_cephalogram(
     pf = read_image_points(landmarks.path)
     side = read_geometry_sidecar(geometry.path) if geometry is not None else normalise_geometry(pf.geometry or {})
     prov = {"landmarks": f"{landmarks.path.name} ({pf.format})"}
+    if view == "lateral":  # the ISBI 19 are the lateral cephalogram's standard set: say which are absent
+        absent = [ISBI_LATERAL[i] for i in sorted(ISBI_LATERAL) if ISBI_LATERAL[i] not in pf.points_px]
+        if absent:
+            prov["missing_isbi_landmarks"] = ", ".join(absent)
+            log.warning("%s: ISBI landmarks not marked (their 3D positions come from the template): %s",
+                        landmarks.path.name, ", ".join(absent))  # fmt: skip
+    if pf.unknown:
+        prov["unknown_labels"] = ", ".join(pf.unknown)
     rows, cols = img.image.shape[:2]
     outside = [n for n, (c, r) in pf.points_px.items() if not (-0.5 <= c <= cols - 0.5 and -0.5 <= r <= rows - 0.5)]
     if outside:

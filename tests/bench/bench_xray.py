@@ -84,7 +84,7 @@ def main() -> None:
             skin0 = Mesh(follow_bone(g.surfaces["skin"].vertices_mm, g.surfaces, sk.fields), g.surfaces["skin"].faces)
             at = follow_bone(np.array([tl[n][1] for n in soft]), g.surfaces, sk.fields)
             T = SkinTargets.empty().extend(np.array([meas[n] for n in soft]), at, True, "soft landmarks")
-            skin, _ = correct_skin(skin0, T)
+            skin, _, _ = correct_skin(skin0, T)
             d_skin = dist(skin, truth["skin"])
             print(
                 f"  {method:9s}{f' (smoothing {sm:g})' if method == 'tps' else ''}: skull {d_skull.mean():.2f} / {np.percentile(d_skull, 95):.2f} mm, "
