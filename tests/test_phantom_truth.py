@@ -151,6 +151,7 @@ def test_phantom_writes_the_xray_run_file_and_landmark_files(phantom_dir) -> Non
     assert "S" not in pa.points_px and {"Or_L", "Or_R", "Go_L", "Go_R"} <= set(pa.points_px)
 
 
+@pytest.mark.xdist_group("phantom_truth")  # one worker builds the folder for all
 def test_ceph_landmarks_are_the_projections_of_the_3d_landmarks(phantom_dir) -> None:
     from PIL import Image
 
