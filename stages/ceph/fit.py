@@ -375,7 +375,6 @@ def photo_landmarks(points_px: dict[str, tuple[float, float]]) -> dict[str, np.n
     def group(prefix: str) -> np.ndarray:
         return np.array([v for k, v in sorted(points_px.items()) if k.startswith(prefix)], float).reshape(-1, 2)
 
-    mid = None
     for side, sign in (("R", -1.0), ("L", 1.0)):
         e = group(f"eye_{side}_")
         if len(e) >= 4:
@@ -589,9 +588,12 @@ def fit_ceph_model(
     conf = {p.name: p.confidence for p in ceph_landmarks.points}
     soft = [n for n in meas0 if tl[n][0] == "skin"]
     T = SkinTargets.empty()
-    for n in soft:
-        mask = [True, True, True] if conf[n] >= 1.0 or abs(tl[n][1][0]) < 2.0 else [False, True, True]
-        T = T.extend(meas0[n][None], place(tl[n][1][None]), mask, "soft landmarks")
+    if soft:  # one placement for all (each builds the bone groups' KD-trees)
+        # a soft landmark seen on one view measures its x only on the midline
+        mask = np.array([[conf[n] >= 1.0 or abs(tl[n][1][0]) < 2.0, True, True] for n in soft])
+        T = T.extend(
+            np.array([meas0[n] for n in soft]), place(np.array([tl[n][1] for n in soft])), mask, "soft landmarks"
+        )
     skin1, rep["skin_landmarks"], corr1 = correct_skin(skin0, T, params.skin_rbf_sigma_mm)
     # skin pass 2: profile and photo on the landmark-corrected skin; the landmarks stay where they are
     T2 = SkinTargets.empty()
@@ -633,8 +635,7 @@ def fit_ceph_model(
     pts = []
     for n in tl:
         if n in meas0:
-            p = next(q for q in ceph_landmarks.points if q.name == n)
-            pts.append(p)
+            pts.append(ceph_landmarks[n])
         elif n in bony_all:
             pts.append(Landmark(n, tuple(float(a) for a in bony_all[n]), "mirrored (symmetry)", 0.4))
         elif n in moved:
@@ -649,12 +650,13 @@ def fit_ceph_model(
         surfaces["skin"] = Mesh(v, fine.faces, name="skin")
     rep["skin_faces"] = surfaces["skin"].n_faces
     log.info(
-        "ceph fit (%s): skull landmark RMS %s mm; skin %s; profile: %s; PA outline: %s",
+        "ceph fit (%s): skull landmark RMS %s mm; skin %s; profile: %s; PA outline: %s; photo points used: %s",
         params.skull_method,
         sk.report["landmark_rms_mm"],
         rep["skin_outline"].get("residual_after_mm"),
         prof_how,
         rep["pa_outline"],
+        ", ".join(rep.get("photo", {}).get("points", [])) or "none",
     )
     return surfaces, Landmarks(tuple(pts)), rep
 

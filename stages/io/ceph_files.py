@@ -110,8 +110,8 @@ def _dicom_float(ds: Any, tag: str) -> list[float] | None:
     v = getattr(ds, tag, None)
     if v is None:
         return None
-    try:
-        return [float(x) for x in (v if isinstance(v, list | tuple) or hasattr(v, "__iter__") else [v])]
+    try:  # a multi-valued tag iterates, a single value does not
+        return [float(x) for x in (v if hasattr(v, "__iter__") and not isinstance(v, str) else [v])]
     except (TypeError, ValueError):
         return None
 
