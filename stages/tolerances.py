@@ -346,3 +346,34 @@ class _Photo:
 
 
 PHOTO = _Photo()
+
+
+class _Scan:
+    """The scan route (issue 10): finding the head in a scan, registering it, the figures it must meet."""
+
+    #: the pose search: scan samples on this grid (mm), template samples on a coarser one; rigid ICP
+    #: steps per start (each start is within ~20° of the truth: a few steps tell a basin), its reach
+    search_sample_mm: ClassVar[float] = 5.0
+    search_template_sample_mm: ClassVar[float] = 9.0
+    search_iterations: ClassVar[int] = 6
+    search_reach_mm: ClassVar[float] = 25.0
+    #: the best starts refined with scale
+    search_keep: ClassVar[int] = 4
+    #: a scan sample is explained by the placed template within this (mm); a head differs from the
+    #: template by a few mm, by more only where a scan has geometry the template lacks (hair, shoulders)
+    explain_reach_mm: ClassVar[float] = 6.0
+    #: a face scan is at least this much explained by the generic head, at a plausible size
+    min_explained_fraction: ClassVar[float] = 0.6
+    #: a coarse start explaining this much has found the head (refined: > 0.9): the search stops there
+    good_explained_fraction: ClassVar[float] = 0.6
+    scale_range: ClassVar[tuple[float, float]] = (0.7, 1.4)
+    #: the ceph profile's ICP onto the scan: initial and smallest reach (mm)
+    profile_reach_mm: ClassVar[float] = 15.0
+    profile_min_reach_mm: ClassVar[float] = 3.0
+    #: issue 10's figures on synthetic scans of variants that are not the template
+    landmark_mean_mm: ClassVar[float] = 2.0
+    skin_to_scan_mm: ClassVar[float] = 0.5
+    skull_placement_mm: ClassVar[float] = 2.0
+
+
+SCAN = _Scan()

@@ -328,8 +328,8 @@ def cephalometry(cephalograms: dict[str, Cephalogram], params: CephalometryParam
         log.warning("landmarks whose views disagree (reprojection residual, px): %s", suspect)
     if pa is None:
         log.warning(
-            "lateral cephalogram only: bilateral landmarks and widths come from the population (template); "
-            "accuracy class medium-low"
+            "lateral cephalogram only: the bilateral bony landmarks' widths come from the population (template), "
+            "which lowers the route's accuracy class"
         )
     rep = rec.report()
     rep.update(

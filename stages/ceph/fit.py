@@ -415,20 +415,29 @@ def _profile_targets(
     skin: Mesh, ceph: Cephalogram, to_head: tuple[np.ndarray, np.ndarray], params: CephFitParams
 ) -> tuple[np.ndarray, np.ndarray, str]:
     """(targets (K, 3), their current positions on ``skin`` (K, 3), how): the mid-sagittal profile."""
-    from stages.ceph.contours import lateral_profile_px
-    from stages.ceph.geometry import CephView
-
-    prof_px, how = lateral_profile_px(ceph, params.profile_max_landmark_distance_mm)
-    if prof_px is None:
+    prof, how = profile_head_mm(ceph, to_head, params.profile_max_landmark_distance_mm)
+    if prof is None:
         return np.zeros((0, 3)), np.zeros((0, 3)), how
-    view = CephView.from_dict(ceph.geometry or {})
-    R, o = to_head
-    prof = (view.point_at_depth(prof_px, 0, 0.0) - o) @ R.T  # the midline: k = 0 (eq. 3)
     from stages.mesh.geometry import resample_polyline
 
     q = resample_polyline(prof, step=params.profile_step_mm)
     tgt, at, how2 = midline_targets(skin, q)
     return tgt, at, how + how2
+
+
+def profile_head_mm(
+    ceph: Cephalogram, to_head: tuple[np.ndarray, np.ndarray], max_landmark_distance_mm: float
+) -> tuple[np.ndarray | None, str]:
+    """The lateral soft-tissue profile (given or traced) as mid-sagittal points (K, 3), head frame mm; and how."""
+    from stages.ceph.contours import lateral_profile_px
+    from stages.ceph.geometry import CephView
+
+    prof_px, how = lateral_profile_px(ceph, max_landmark_distance_mm)
+    if prof_px is None:
+        return None, how
+    view = CephView.from_dict(ceph.geometry or {})
+    R, o = to_head
+    return (view.point_at_depth(prof_px, 0, 0.0) - o) @ R.T, how  # the midline: k = 0 (eq. 3)
 
 
 def midline_targets(skin: Mesh, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, str]:

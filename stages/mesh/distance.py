@@ -9,7 +9,7 @@ from vtkmodules.vtkFiltersCore import vtkImplicitPolyDataDistance
 
 from pipeline.data import Mesh
 
-__all__ = ["point_to_surface_mm", "surface_distance_stats"]
+__all__ = ["closest_points", "point_to_surface_mm", "surface_distance_stats"]
 
 
 def point_to_surface_mm(points_mm: np.ndarray, surface: Mesh, signed: bool = False) -> np.ndarray:
@@ -36,3 +36,65 @@ def surface_distance_stats(a: Mesh, b: Mesh) -> dict[str, float]:
         "p95_mm": float(np.percentile(d, 95)),
         "max_mm": float(d.max()),
     }
+
+
+def _closest_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Closest points (N, 3) on triangles (a, b, c) to points p, all (N, 3) (Ericson, RTCD §5.1.5)."""
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = (ab * ap).sum(1), (ac * ap).sum(1)
+    bp = p - b
+    d3, d4 = (ab * bp).sum(1), (ac * bp).sum(1)
+    cp = p - c
+    d5, d6 = (ab * cp).sum(1), (ac * cp).sum(1)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    denom = va + vb + vc
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = vb / denom
+        w = vc / denom
+        out = a + ab * v[:, None] + ac * w[:, None]  # inside the face
+        # edges, then vertices: later assignments win, in the order of the regions' priority
+        t_ab = d1 / (d1 - d3)
+        e_ab = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+        out[e_ab] = (a + ab * t_ab[:, None])[e_ab]
+        t_ac = d2 / (d2 - d6)
+        e_ac = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+        out[e_ac] = (a + ac * t_ac[:, None])[e_ac]
+        t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        e_bc = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
+        out[e_bc] = (b + (c - b) * t_bc[:, None])[e_bc]
+    out[(d1 <= 0) & (d2 <= 0)] = a[(d1 <= 0) & (d2 <= 0)]
+    out[(d3 >= 0) & (d4 <= d3)] = b[(d3 >= 0) & (d4 <= d3)]
+    out[(d6 >= 0) & (d5 <= d6)] = c[(d6 >= 0) & (d5 <= d6)]
+    bad = ~np.isfinite(out).all(1)  # degenerate faces: their first vertex
+    out[bad] = a[bad]
+    return out
+
+
+def closest_points(points_mm: np.ndarray, surface: Mesh, k: int = 8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For each point (N, 3): (distance (N,) mm, closest point on ``surface`` (N, 3), its face (N,)).
+
+    Vectorised: the exact closest point on each of the ``k`` faces whose centroids are nearest,
+    the best kept. Exact wherever the closest face is among them, i.e. for points within a few
+    face sizes of the surface (what registration and projection need); for far points an upper
+    bound of the distance.
+    """
+    from scipy.spatial import cKDTree
+
+    p = np.asarray(points_mm, float).reshape(-1, 3)
+    v, f = surface.vertices_mm, surface.faces
+    tri = v[f]
+    k = int(min(k, len(f)))
+    _, cand = cKDTree(tri.mean(1)).query(p, k=k)
+    cand = cand.reshape(len(p), k)
+    best_d = np.full(len(p), np.inf)
+    best_q = np.zeros_like(p)
+    best_f = np.zeros(len(p), np.int64)
+    for i in range(k):
+        fi = cand[:, i]
+        q = _closest_on_triangles(p, tri[fi, 0], tri[fi, 1], tri[fi, 2])
+        d = np.linalg.norm(q - p, axis=1)
+        better = d < best_d
+        best_d[better], best_q[better], best_f[better] = d[better], q[better], fi[better]
+    return best_d, best_q, best_f

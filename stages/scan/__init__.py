@@ -1,0 +1,1 @@
+"""Surface-scan registration and the scan routes (PAPER.md §6)."""

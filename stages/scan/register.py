@@ -1,0 +1,259 @@
+"""Where the head is in a surface scan, and the scan brought into the head frame (PAPER.md §6).
+
+A scanner writes the face in its own frame: any orientation, any position.
+
+- :func:`locate_head` finds the generic head in the scan from any pose: a
+  global search over the 60 rotations of the icosahedral group (no rotation
+  is farther than 38° from one of them), each composed with a turn of 36°
+  about the vertical (so the starts are at most ~20° apart, inside ICP's
+  basin), two placements each (the scan's centroid on the template's whole
+  head, or on its face, tried when the first finds nothing), a few rigid ICP steps per start on coarse samples,
+  scored by how much of the *scan* the template explains (the template is a
+  whole head, the scan often only a face); the best few refined with scale.
+  With landmarks in the scan's frame (3 or more of the vocabulary's soft
+  ones), a Umeyama fit to them replaces the search.
+- :func:`profile_pose` refines the head frame -> scanner pose from the
+  cephalogram's soft-tissue profile and soft landmarks (mid-sagittal points in
+  the head frame, in mm): the scan's own symmetry plane fixes the three
+  degrees of freedom the profile cannot see (across the plane, the turn and
+  the roll), a trimmed point-to-plane ICP within the plane the other three.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from pipeline.data import Mesh
+from stages.mesh.geometry import grid_subsample, vertex_normals
+from stages.model.register import Similarity, _Target, similarity_icp, umeyama
+from stages.tolerances import SCAN
+
+__all__ = ["explained_fraction", "locate_head", "plane_aligned", "profile_pose", "symmetry_plane"]
+
+log = logging.getLogger("headmodel.stages.scan.register")
+
+
+def _starts() -> list[np.ndarray]:
+    ico = Rotation.create_group("I").as_matrix()
+    turn = Rotation.from_euler("z", 36.0, degrees=True).as_matrix()
+    return [R for g in ico for R in (g, g @ turn)]
+
+
+def explained_fraction(
+    scan_pts: np.ndarray,
+    scan_n: np.ndarray,
+    model: Mesh,
+    reach_mm: float,
+    T: Similarity | None = None,
+    tree: cKDTree | None = None,
+    normals: np.ndarray | None = None,
+) -> tuple[float, float]:
+    """(fraction of scan samples within ``reach_mm`` of ``model`` placed by ``T`` with agreeing normals,
+    their mean distance in mm); ``tree``/``normals`` of the unplaced model may be passed to save time."""
+    T = T or Similarity.identity()
+    inv = T.inverse()
+    tree = tree or cKDTree(model.vertices_mm)
+    mn = vertex_normals(model) if normals is None else normals
+    d, j = tree.query(inv.apply(scan_pts), distance_upper_bound=reach_mm / T.scale)
+    ok = np.isfinite(d)
+    ok[ok] &= np.einsum("ij,ij->i", scan_n[ok] @ T.rotation, mn[j[ok]]) > 0.5  # normals into the model's frame
+    return float(ok.mean()), float(d[ok].mean() * T.scale) if ok.any() else np.inf
+
+
+def _coarse_rigid(src: np.ndarray, src_n: np.ndarray, tgt: _Target, T: Similarity) -> Similarity:
+    """A few trimmed point-to-plane rigid ICP steps of template samples onto the scan (the search's inner loop)."""
+    reach = SCAN.search_reach_mm
+    for _ in range(SCAN.search_iterations):
+        x = T.apply(src)
+        d, j = tgt.tree.query(x, distance_upper_bound=reach)
+        ok = np.isfinite(d)
+        ok[ok] &= np.einsum("ij,ij->i", src_n[ok] @ T.rotation.T, tgt.normals[j[ok]]) > 0.5
+        if ok.sum() < 20:
+            return T
+        q, n = tgt.points[j[ok]], tgt.normals[j[ok]]
+        y = x[ok] - np.einsum("ij,ij->i", x[ok] - q, n)[:, None] * n
+        dist = np.linalg.norm(y - x[ok], axis=1)
+        keep = dist <= max(2.5 * float(np.median(dist)), 3.0)
+        T = umeyama(src[ok][keep], y[keep], scale=False)
+        reach = max(8.0, min(reach, 4.0 * float(np.median(dist)) + 2.0))
+    return T
+
+
+def locate_head(scan: Mesh, landmarks: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
+    """The generic head's similarity into the scan (template -> scanner, mm), from any pose.
+
+    Returns
+    -------
+    dict : ``Similarity.to_dict()`` plus ``mean_distance_mm`` (scan samples to the placed
+        template), ``explained_fraction`` and ``how`` (search or landmarks).
+
+    Raises
+    ------
+    ValueError : the template explains too little of the scan (not a face), with the figures.
+    """
+    from stages.model.generic import load_generic
+
+    g = load_generic()
+    skin_t = g.surfaces["skin"]
+    tgt = _Target.of(scan, SCAN.search_sample_mm)
+    idx = grid_subsample(scan.vertices_mm, SCAN.search_sample_mm)
+    sp, sn = scan.vertices_mm[idx], vertex_normals(scan)[idx]
+    tmpl = {"skin": skin_t}
+    targets = {"skin": tgt}
+    how = "search"
+    tl = {p.name: np.asarray(p.position_mm) for p in g.landmarks.points}
+    shared = [n for n in (landmarks or {}) if n in tl]
+    if len(shared) >= 3:
+        S0 = umeyama(np.array([tl[n] for n in shared]), np.array([landmarks[n] for n in shared]))  # type: ignore[index]
+        cands = [S0]
+        how = f"landmarks ({', '.join(shared)})"
+    else:
+        tv = skin_t.vertices_mm
+        face = tv[(tv[:, 1] < 0.0) & (tv[:, 2] > -110.0)].mean(0)  # the part a frontal scanner sees (LPS: -y front)
+        centres = (tv.mean(0), face)
+        c_scan = sp.mean(0)
+        t_tree, t_normals = cKDTree(tv), vertex_normals(skin_t)
+        ti = grid_subsample(tv, SCAN.search_template_sample_mm)
+        src, src_n = tv[ti], vertex_normals(skin_t)[ti]
+        coarse: list[tuple[float, float, Similarity]] = []
+        for c in centres:  # the face's centre only when the whole head's finds no head (a face-only scan)
+            for R in _starts():
+                T = _coarse_rigid(src, src_n, tgt, Similarity(1.0, R, c_scan - R @ c))
+                frac, dist = explained_fraction(sp, sn, skin_t, SCAN.explain_reach_mm, T, t_tree, t_normals)
+                coarse.append((dist / max(frac, 1e-3) ** 2, frac, T))
+            if max(x[1] for x in coarse) >= SCAN.good_explained_fraction:
+                break
+        coarse.sort(key=lambda x: x[0])
+        cands = [T for _s, _f, T in coarse[: SCAN.search_keep]]
+    best: tuple[float, Similarity, float, float] | None = None
+    for init in cands:
+        T, _d, _f = similarity_icp(tmpl, targets, init, iterations=25, scale=True, max_mm=SCAN.search_reach_mm)
+        frac, dist = explained_fraction(sp, sn, skin_t, SCAN.explain_reach_mm, T)
+        score = dist / max(frac, 1e-3) ** 2
+        if best is None or score < best[0]:
+            best = (score, T, frac, dist)
+    assert best is not None
+    _, T, frac, dist = best
+    if frac < SCAN.min_explained_fraction or not (SCAN.scale_range[0] <= T.scale <= SCAN.scale_range[1]):
+        raise ValueError(
+            f"the generic head explains {100 * frac:.0f} % of it (at least {100 * SCAN.min_explained_fraction:.0f} % "
+            f"expected) at a scale of {T.scale:.2f} (a head is {SCAN.scale_range[0]}-{SCAN.scale_range[1]} times the "
+            "template)"
+        )
+    return {**T.to_dict(), "mean_distance_mm": round(dist, 3), "explained_fraction": round(frac, 3), "how": how}
+
+
+def symmetry_plane(scan: Mesh, normal: np.ndarray, point: np.ndarray) -> tuple[np.ndarray, float, dict[str, Any]]:
+    """The scan's plane of mirror symmetry (unit normal n, offset d: n·p = d), from a first guess.
+
+    The scan is mirrored in the guessed plane and registered back onto itself (the trimmed
+    point-to-plane ICP of the template fit, rigid): the composition X(p) = A p + b of the mirror and
+    that registration is a reflection, whose plane is the symmetry plane: n is A's eigenvector of
+    eigenvalue -1, d = n·b / 2. Asymmetric parts and one-sided holes are trimmed by the ICP.
+    """
+    n0 = np.asarray(normal, float) / np.linalg.norm(normal)
+    d0 = float(n0 @ point)
+    H = np.eye(3) - 2.0 * np.outer(n0, n0)  # p -> H p + 2 d0 n0
+    v = scan.vertices_mm @ H.T + 2.0 * d0 * n0
+    mirrored = Mesh(v, scan.faces[:, ::-1], name="skin")
+    tgt = _Target.of(scan, 2.0)
+    T, dist, frac = similarity_icp(
+        {"skin": mirrored}, {"skin": tgt}, Similarity.identity(), iterations=40, scale=False, max_mm=10.0
+    )
+    A = T.rotation @ H
+    b = T.rotation @ (2.0 * d0 * n0) + T.translation_mm
+    w, vecs = np.linalg.eig(A)
+    n = np.real(vecs[:, int(np.argmin(np.abs(w + 1.0)))])
+    n /= np.linalg.norm(n)
+    if n @ n0 < 0:
+        n = -n
+    d = float(n @ b) / 2.0
+    return n, d, {"mirror_distance_mean_mm": round(float(dist), 3), "matched_fraction": round(float(frac), 3)}
+
+
+def _rotation_onto(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking unit vector ``a`` onto unit vector ``b``."""
+    v, c = np.cross(a, b), float(a @ b)
+    if np.linalg.norm(v) < 1e-12:
+        return np.eye(3)
+    K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + K + K @ K * (1.0 / (1.0 + c))
+
+
+def plane_aligned(scan: Mesh, init: Similarity) -> tuple[Similarity, dict[str, Any]]:
+    """``init`` (head -> scanner, rigid) turned and shifted least so that the head's mid-sagittal plane
+    (x = 0) lies on the scan's symmetry plane; and the plane's report."""
+    R0, t0 = init.rotation, init.translation_mm
+    n, d, rep = symmetry_plane(scan, R0[:, 0], t0)
+    Rb = _rotation_onto(R0[:, 0], n) @ R0  # head x -> the plane's normal, the rest as init's
+    tb = t0 - (n @ t0 - d) * n  # the head frame's origin onto the plane
+    return Similarity(1.0, Rb, tb), rep
+
+
+def profile_pose(
+    profile_head: np.ndarray, soft_head: np.ndarray, scan: Mesh, init: Similarity
+) -> tuple[Similarity, dict[str, Any]]:
+    """Head frame -> scanner pose from the ceph's profile points and soft landmarks (head frame, mm).
+
+    The profile lies in the mid-sagittal plane, where by symmetry the skin's normals do too: its
+    point-to-plane distances do not see a move across the plane (x), nor a turn about the vertical or
+    the front-back axis. Those three come from the scan's own symmetry plane (:func:`symmetry_plane`,
+    started from ``init``'s); the profile and the soft landmarks then fix the other three (up-down,
+    front-back, the nod) by a trimmed rigid ICP within the plane. The soft landmarks weigh as much as
+    the whole profile (few, but exact where a trace may wander)."""
+    base, rep_sym = plane_aligned(scan, init)
+    Rb, tb = base.rotation, base.translation_mm
+    pts = np.vstack([profile_head, soft_head]) if len(soft_head) else profile_head
+    w = np.r_[np.ones(len(profile_head)), np.full(len(soft_head), max(1.0, len(profile_head) / max(len(soft_head), 1)))]
+    tree = cKDTree(scan.vertices_mm)
+    normals = vertex_normals(scan)
+    theta, ty, tz = 0.0, 0.0, 0.0
+    reach = SCAN.profile_reach_mm
+
+    def pose_of(theta: float, ty: float, tz: float) -> Similarity:
+        c, s_ = np.cos(theta), np.sin(theta)
+        P = np.array([[1.0, 0, 0], [0, c, -s_], [0, s_, c]])
+        return Similarity(1.0, Rb @ P, tb + Rb @ np.array([0.0, ty, tz]))
+
+    T = pose_of(theta, ty, tz)
+    for _ in range(60):
+        x = T.apply(pts)
+        dist, j = tree.query(x, distance_upper_bound=reach)
+        ok = np.isfinite(dist)
+        if ok.sum() < 6:
+            break
+        q, nn = scan.vertices_mm[j[ok]], normals[j[ok]]
+        y = x[ok] - np.einsum("ij,ij->i", x[ok] - q, nn)[:, None] * nn
+        r = np.linalg.norm(y - x[ok], axis=1)
+        keep = r <= max(3.0 * float(np.median(r)), 0.5)
+        # the targets back in the head frame; a weighted 2D rigid fit in its y-z plane
+        yh = T.inverse().apply(y[keep])[:, 1:]
+        ph = pts[ok][keep][:, 1:]
+        ww = w[ok][keep] / w[ok][keep].sum()
+        mp, mq = ww @ ph, ww @ yh
+        H = ((ph - mp) * ww[:, None]).T @ (yh - mq)
+        dth = float(np.arctan2(H[0, 1] - H[1, 0], H[0, 0] + H[1, 1]))
+        c, s_ = np.cos(dth), np.sin(dth)
+        R2 = np.array([[c, -s_], [s_, c]])
+        shift = mq - R2 @ mp  # head-frame (y, z) move, composed with the current in-plane pose
+        cur = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+        t_cur = np.array([ty, tz])
+        theta += dth
+        ty, tz = (cur @ shift + t_cur).tolist()
+        T = pose_of(theta, ty, tz)
+        reach = max(SCAN.profile_min_reach_mm, min(reach, 4.0 * float(np.median(r)) + 1.0))
+        if abs(dth) < 1e-6 and np.linalg.norm(shift) < 1e-4:
+            break
+    dd, _ = tree.query(T.apply(pts))
+    return T, {
+        "symmetry_plane": rep_sym,
+        "points": len(pts),
+        "residual_mean_mm": round(float(dd.mean()), 3),
+        "residual_median_mm": round(float(np.median(dd)), 3),
+        "residual_p95_mm": round(float(np.percentile(dd, 95)), 3),
+    }
