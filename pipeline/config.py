@@ -41,7 +41,7 @@ __all__ = [
     "validate_run_dict",
 ]
 
-ROUTE_NAMES = ("ct", "scan_ceph", "ceph_photo", "photos")
+ROUTE_NAMES = ("ct", "scan_ceph", "ceph_photo", "scan", "photos")
 
 
 class Strict(BaseModel):
@@ -247,8 +247,14 @@ class RunConfigBase(Strict):
         description="Run folder, replaced atomically when the run succeeds; default runs/<run-file name> "
         "under the current directory.",
     )
-    route: Literal["auto", "ct", "scan_ceph", "ceph_photo", "photos"] = Field(
+    route: Literal["auto", "ct", "scan_ceph", "ceph_photo", "scan", "photos"] = Field(
         "auto", description="`auto` picks the most accurate route the inputs allow."
+    )
+    on_unusable_input: Literal["fallback", "fail"] = Field(
+        "fallback",
+        description="When the chosen route's input turns out unusable at run time (a corrupt or non-CT DICOM "
+        "series, a scan that is not a face): `fallback` goes on by the next route the other inputs allow "
+        "(recorded in run.json and the report, with the lower accuracy class); `fail` stops with the error.",
     )
     simulate: Simulate = Field(default_factory=Simulate)
     cache: Cache = Field(default_factory=Cache)

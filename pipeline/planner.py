@@ -59,6 +59,8 @@ ROUTES: tuple[Route, ...] = (
         "medium-high",
         "scan surface",
         "template fitted to 3D ceph landmarks",
+        # a lateral view alone measures no skull widths (the scan measures the skin's)
+        reduced=(("ceph_pa", "medium"),),
     ),
     Route(
         "ceph_photo",
@@ -70,6 +72,15 @@ ROUTES: tuple[Route, ...] = (
         "template fitted to 3D ceph landmarks",
         # a lateral view alone measures no depth; without the photo the eyes, nose and mouth are the template's
         reduced=(("ceph_pa", "medium-low"), ("photo_frontal", "medium-low")),
+    ),
+    Route(
+        "scan",
+        "surface scan (no cephalograms)",
+        ("scan",),
+        ("landmarks",),
+        "medium-low",
+        "scan surface",
+        "template placed by soft-tissue depths",
     ),
     Route(
         "photos",
@@ -332,8 +343,11 @@ class _Resolver:
         return order
 
 
-def make_plan(config: RunConfigBase) -> Plan:
+def make_plan(config: RunConfigBase, unusable: dict[str, str] | None = None) -> Plan:
     """Plan a run: the route, the ordered steps, the rejected producers, the route table.
+
+    ``unusable``: input name (``ct``, ``scan``, ...) -> why, for inputs found unusable at run time;
+    they count as absent (the runner's fallback re-plans with them).
 
     Raises
     ------
@@ -341,7 +355,8 @@ def make_plan(config: RunConfigBase) -> Plan:
         carries the table of what each route lacks.
     """
     specs = load_stages()
-    present_paths = config.inputs.present()
+    unusable = unusable or {}
+    present_paths = {k: v for k, v in config.inputs.present().items() if k not in unusable}
     present = set(present_paths)
     targets = run_targets(config)
     rows: list[RouteRow] = []
@@ -349,6 +364,10 @@ def make_plan(config: RunConfigBase) -> Plan:
     for route in ROUTES:
         missing = [n for n in route.needs if n not in present]
         forced_out = config.route != "auto" and config.route != route.name
+        bad = [n for n in missing if n in unusable]
+        if bad:
+            rows.append(RouteRow(route, missing, "input unusable", "; ".join(unusable[n] for n in bad)))
+            continue
         if missing:
             rows.append(RouteRow(route, missing, "lacks input"))
             continue

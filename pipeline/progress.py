@@ -60,6 +60,16 @@ class Progress:
         elif self.mode != "quiet":
             self._print(f"headmodel: route '{route}', {n_steps} steps -> {output}")
 
+    def fallback(self, from_route: str, to_route: str, input_label: str, reason: str) -> None:
+        """The chosen route's input turned out unusable: the run goes on by another route."""
+        if self.mode == "json":
+            self._emit_json("fallback", from_route=from_route, to_route=to_route, input=input_label, reason=reason)
+        elif self.mode != "quiet":
+            self._print(
+                f"headmodel: FALLBACK: {input_label} is unusable ({reason}); route '{from_route}' abandoned, "
+                f"going on by route '{to_route}' (lower accuracy)"
+            )
+
     def stage_start(self, index: int, total: int, stage: str) -> None:
         self._label = f"[{index}/{total}] {stage}"
         self._t0 = time.perf_counter()

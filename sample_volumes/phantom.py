@@ -294,7 +294,9 @@ def write_truth(phantom: Phantom, out: Path, surface_step_mm: float = 1.0, modal
     written.update(ceph=["lateral", "pa"], photos=["frontal", "profile"], scan="scan/scan.ply")
     (out / "run_xray.yaml").write_text(RUN_XRAY)
     (out / "run_photos.yaml").write_text(photo_run)
-    written["run_files"] = ["run_xray.yaml", "run_photos.yaml"]
+    (out / "run_scan.yaml").write_text(RUN_SCAN)
+    (out / "run_all.yaml").write_text(run_all_text(photo_run))
+    written["run_files"] = ["run_xray.yaml", "run_photos.yaml", "run_scan.yaml", "run_all.yaml"]
     return written
 
 
@@ -377,6 +379,53 @@ stages:
   read_profile_photo:
     scale: {{camera_distance_mm: {profile_mm}, focal_length_mm: {focal_mm}, sensor_height_mm: {sensor_mm}}}
 """
+
+
+RUN_SCAN = """\
+# The scan route on this phantom's simulated surface scan and cephalograms (PAPER.md §6):
+#   headmodel run run_scan.yaml
+# The scan (scan/scan.ply: noise, holes, cut neck, an arbitrary scanner pose, vertex colours) is
+# the model's skin; the skull comes from the cephalograms, registered to the scan by the lateral
+# soft-tissue profile. Without the cephalograms the route is `scan` (skull by soft-tissue depths).
+inputs:
+  scan: scan/scan.ply
+  cephalograms:
+    lateral: ceph/lateral.png
+    lateral_landmarks: ceph/lateral_landmarks.csv
+    lateral_geometry: ceph/lateral.json
+    pa: ceph/pa.png
+    pa_landmarks: ceph/pa_landmarks.csv
+    pa_geometry: ceph/pa.json
+output: runs/scan
+"""
+
+
+def run_all_text(photo_run: str) -> str:
+    """``run_all.yaml``: every input of this phantom at once (the planner picks the CT route; if the CT
+    turns out unusable the run falls back to the scan route, and so on), with the photos' scale."""
+    stages = photo_run[photo_run.index("stages:") :]
+    return f"""\
+# Every input of this phantom at once: CT, surface scan, cephalograms and photos.
+#   headmodel plan run_all.yaml     (the route table: CT chosen, the others possible)
+#   headmodel run run_all.yaml
+# When the chosen route's input is unusable at run time the run falls back to the next route the
+# inputs allow (on_unusable_input: fallback) and says so in run.json and report.html.
+inputs:
+  ct: ct
+  scan: scan/scan.ply
+  cephalograms:
+    lateral: ceph/lateral.png
+    lateral_landmarks: ceph/lateral_landmarks.csv
+    lateral_geometry: ceph/lateral.json
+    pa: ceph/pa.png
+    pa_landmarks: ceph/pa_landmarks.csv
+    pa_geometry: ceph/pa.json
+  photos:
+    frontal: photos/frontal.png
+    frontal_points: photos/frontal_points.csv
+    profile: photos/profile.png
+output: runs/all
+{stages}"""
 
 
 RUN_XRAY = """\

@@ -36,7 +36,7 @@ def test_plan_without_inputs_exits_3_with_the_table(tmp_path: Path) -> None:
     p = hm("plan", str(f))
     assert p.returncode == 3
     _no_traceback(p)
-    for r in ("ct", "scan_ceph", "ceph_photo", "photos"):
+    for r in ("ct", "scan_ceph", "ceph_photo", "scan", "photos"):
         assert r in p.stderr
 
 

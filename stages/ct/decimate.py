@@ -292,7 +292,7 @@ def _region_error(dec: Mesh, ref: Mesh, detail_ref: np.ndarray, n_samples: int =
 
 @stage(
     name="decimate",
-    version="2",
+    version="3",
     params=DecimateParams,
     consumes={"surfaces": "surfaces_smooth", "landmarks": "landmarks?"},
     produces=("surfaces", "report.decimation"),
@@ -346,6 +346,13 @@ def decimate(
         # In this (main) thread: pymeshlab corrupts memory when called from worker threads.
         dec, _ = keep_large_pieces(dec, min_fraction=0.002, min_faces=50)
         dec = repair_surface(dec)
+        src = surfaces[name]
+        if src.point_arrays and dec.n_vertices:  # colours, flags: from the nearest undecimated vertex
+            from scipy.spatial import cKDTree
+
+            _, j = cKDTree(src.vertices_mm).query(dec.vertices_mm)
+            arrays = {k: np.asarray(a)[j] for k, a in src.point_arrays.items()}
+            dec = Mesh(dec.vertices_mm, dec.faces, arrays, dec.cell_arrays, dec.name)
         entry["faces_out"] = dec.n_faces
         log.info(
             "%s: %d -> %d faces (%s%s)",

@@ -47,19 +47,23 @@ COLORS = {
 
 @dataclass(frozen=True)
 class Layer:
-    """One mesh to draw: colour (RGB 0..1) and opacity."""
+    """One mesh to draw: colour (RGB 0..1) and opacity, or its own ``rgb`` point colours."""
 
     mesh: Mesh
     color: tuple[float, float, float] | None = None
     opacity: float = 1.0
+    use_rgb: bool = False
 
 
 def _setup_offscreen() -> None:
     os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
 
 
-def _surface_actor(polydata: Any, color: tuple[float, float, float], opacity: float = 1.0) -> Any:
-    """A lit, smooth-shaded actor of a surface (normals computed on the fly, so it follows point edits)."""
+def _surface_actor(
+    polydata: Any, color: tuple[float, float, float], opacity: float = 1.0, use_rgb: bool = False
+) -> Any:
+    """A lit, smooth-shaded actor of a surface (normals computed on the fly, so it follows point edits);
+    ``use_rgb``: coloured by its ``rgb`` point array (uint8, e.g. a scan's colours) instead of ``color``."""
     from vtkmodules.vtkFiltersCore import vtkPolyDataNormals
     from vtkmodules.vtkRenderingCore import vtkActor, vtkPolyDataMapper
 
@@ -68,7 +72,13 @@ def _surface_actor(polydata: Any, color: tuple[float, float, float], opacity: fl
     normals.SplittingOff()
     mapper = vtkPolyDataMapper()
     mapper.SetInputConnection(normals.GetOutputPort())
-    mapper.ScalarVisibilityOff()
+    if use_rgb and polydata.GetPointData().GetArray("rgb") is not None:
+        mapper.ScalarVisibilityOn()
+        mapper.SetScalarModeToUsePointFieldData()
+        mapper.SelectColorArray("rgb")
+        mapper.SetColorModeToDirectScalars()
+    else:
+        mapper.ScalarVisibilityOff()
     actor = vtkActor()
     actor.SetMapper(mapper)
     actor.GetProperty().SetColor(*color)
@@ -162,7 +172,7 @@ def render_meshes(
         if layer.mesh.n_faces == 0:
             continue
         color = layer.color or COLORS.get(layer.mesh.name, (0.8, 0.8, 0.8))
-        ren.AddActor(_surface_actor(layer.mesh.to_vtk(), color, layer.opacity))
+        ren.AddActor(_surface_actor(layer.mesh.to_vtk(), color, layer.opacity, layer.use_rgb))
         bounds.append((layer.mesh.vertices_mm.min(0), layer.mesh.vertices_mm.max(0)))
     if points_mm is not None and len(points_mm):
         from vtkmodules.vtkFiltersSources import vtkSphereSource
@@ -302,7 +312,7 @@ class RenderParams(Params):
 
 @stage(
     name="render_model",
-    version="1",
+    version="2",
     params=RenderParams,
     consumes={"model": "head_model"},
     produces=("written.renders",),
@@ -313,20 +323,32 @@ def render_model(model: HeadModel, params: RenderParams, out_dir: Path) -> dict[
     Fig. 1(d)); ``renders/landmarks.png``: the skull and skin with every landmark, front and side."""
     if not params.enabled:
         return {"files": []}
+    from stages.physics.loads import frame_axes
+
     rdir = out_dir / "renders"
     size = (params.size_px, params.size_px)
-    skull = [Layer(m) for m in model.skull.values()]
+    # the views are the head frame's: a model in a scanner's frame (a rotated CT, a surface scan) is drawn in it
+    o, R = frame_axes(model)
+
+    def head(m: Mesh) -> Mesh:
+        return Mesh((m.vertices_mm - o) @ R.T, m.faces, m.point_arrays, name=m.name)
+
+    skin = head(model.skin)
+    skull = [Layer(head(m)) for m in model.skull.values()]
     files = []
     render_meshes(
-        [*skull, Layer(model.skin, opacity=0.35)], rdir / "model.png", view="oblique", size=size,
-        lines=muscle_lines(model),
+        [*skull, Layer(skin, opacity=0.35)], rdir / "model.png", view="oblique", size=size,
+        lines=[(ln - o) @ R.T for ln in muscle_lines(model)],
     )  # fmt: skip
     files.append("renders/model.png")
+    if "rgb" in skin.point_arrays:  # the scan's colours on the skin
+        render_meshes([Layer(skin, use_rgb=True)], rdir / "skin_colour.png", view="oblique", size=size)
+        files.append("renders/skin_colour.png")
     if model.landmarks:
-        pts = np.array([v.position_mm for v in model.landmarks.values()])
+        pts = (np.array([v.position_mm for v in model.landmarks.values()]) - o) @ R.T
         for view in ("front", "left"):
             render_meshes(
-                [*skull, Layer(model.skin, opacity=0.25)], rdir / f"landmarks_{view}.png", view=view, size=size,
+                [*skull, Layer(skin, opacity=0.25)], rdir / f"landmarks_{view}.png", view=view, size=size,
                 points_mm=pts, point_radius_mm=1.8,
             )  # fmt: skip
             files.append(f"renders/landmarks_{view}.png")
