@@ -48,6 +48,7 @@ from pipeline.data import InputPath, content_hash, hash_json
 from pipeline.errors import HeadmodelError, InputError, StageError
 from pipeline.planner import Plan, Step, make_plan
 from pipeline.progress import Progress
+from pipeline.report import write_report
 from pipeline.stage import StageSpec, load_stages
 from pipeline.toolkit_logs import install_toolkit_log_routing
 
@@ -554,6 +555,10 @@ def execute(
             run_doc["status"] = "ok"
             run_doc["wall_s"] = round(result.seconds, 3)
             log.info("run finished in %.2f s", result.seconds)
+            try:  # a report that cannot be written must not cost the run
+                write_report(staging, run_doc)
+            except Exception as exc:
+                log.warning("report.html not written: %s", exc)
         _write_json(staging / "run.json", run_doc)
         _replace_dir(staging, output)
         stale = failed_dir(output)
