@@ -530,12 +530,7 @@ def execute(
             for name, p in plan.inputs.items():
                 ip = InputPath(p.resolve(), name)
                 store[f"input.{name}"] = _Entry(ip.content_hash(), value=ip, loaded=True)
-            route_info = {
-                "name": plan.route.name,
-                "accuracy_class": plan.accuracy_class,
-                "title": plan.route.title,
-            }
-            store["plan.route"] = _Entry(hash_json(route_info), value=route_info, loaded=True)
+            _set_route(store, plan)
             # what to simulate, for the simulation stages (None when the run file asks for nothing)
             for key in ("expression", "surgery", "estimate"):
                 spec_v = getattr(config.simulate, key, None)
@@ -544,13 +539,33 @@ def execute(
             # the surgery's solver alone, so that the tissue mesh is cached across changes of the moves
             solver = None if config.simulate.surgery is None else config.simulate.surgery.solver
             store["plan.surgery_solver"] = _Entry(hash_json(solver), value=solver, loaded=True)
-            try:
-                for i, step in enumerate(plan.steps, 1):
-                    rec = _run_step(i, step, specs[step.stage], store, cache, staging, progress, len(plan.steps))
-                    result.provenance.append(rec)
-            except BaseException:
-                log.error("run failed:\n%s", traceback.format_exc(), extra=FILE_ONLY)
-                raise
+            unusable: dict[str, str] = {}
+            while True:
+                try:
+                    for i, step in enumerate(plan.steps, 1):
+                        rec = _run_step(i, step, specs[step.stage], store, cache, staging, progress, len(plan.steps))
+                        result.provenance.append(rec)
+                    break
+                except InputError as exc:
+                    log.error("run failed:\n%s", traceback.format_exc(), extra=FILE_ONLY)
+                    new_plan = _fallback_plan(config, plan, exc, unusable, run_doc)
+                    if new_plan is None:
+                        raise
+                    entry = run_doc["fallback"][-1]
+                    log.warning(
+                        "FALLBACK: %s is unusable (%s): route '%s' abandoned, going on by route '%s' (accuracy %s)",
+                        entry["input"], entry["reason"], entry["from_route"], entry["to_route"],
+                        entry["to_accuracy_class"],
+                    )  # fmt: skip
+                    progress.fallback(entry["from_route"], entry["to_route"], entry["input"], entry["reason"])
+                    plan = result.plan = new_plan
+                    run_doc["plan"] = plan.to_dict()
+                    result.provenance.clear()  # the abandoned route's stages are in the log, not the provenance
+                    _set_route(store, plan)
+                    progress.planned(plan.route.name, len(plan.steps), str(output))
+                except BaseException:
+                    log.error("run failed:\n%s", traceback.format_exc(), extra=FILE_ONLY)
+                    raise
             result.seconds = time.perf_counter() - t_start
             run_doc["status"] = "ok"
             run_doc["wall_s"] = round(result.seconds, 3)
@@ -575,6 +590,57 @@ def execute(
         raise
     progress.finished(str(output), result.seconds, ok=True)
     return result
+
+
+def _set_route(store: dict[str, _Entry], plan: Plan) -> None:
+    """The route the stages see (``plan.route``: the assembly records it and its accuracy class)."""
+    route_info = {"name": plan.route.name, "accuracy_class": plan.accuracy_class, "title": plan.route.title}
+    store["plan.route"] = _Entry(hash_json(route_info), value=route_info, loaded=True)
+
+
+def _unusable_input(exc: InputError, plan: Plan) -> str | None:
+    """Which of the plan's inputs the error is about (its file is the input or lies inside it)."""
+    if exc.file is None:
+        return None
+    f = Path(exc.file).expanduser().resolve()
+    for name, p in plan.inputs.items():
+        q = Path(p).expanduser().resolve()
+        if f == q or q in f.parents:
+            return name
+    return None
+
+
+def _fallback_plan(
+    config: RunConfigBase, plan: Plan, exc: InputError, unusable: dict[str, str], run_doc: dict[str, Any]
+) -> Plan | None:
+    """The next route's plan when an input the route needs is unusable (None: fail with ``exc``).
+
+    Only the inputs a route *needs* fall back (an unusable optional input is an error the user should
+    see); the run file can forbid it (``on_unusable_input: fail``) or force its route.
+    """
+    from pipeline.errors import PlanError
+    from pipeline.planner import INPUT_LABELS
+
+    name = _unusable_input(exc, plan)
+    if config.on_unusable_input != "fallback" or config.route != "auto" or name not in plan.route.needs:
+        return None
+    unusable[name] = exc.problem.rstrip(".")
+    try:
+        new = make_plan(config, unusable=unusable)
+    except PlanError as pe:
+        log.error("no other route without %s:\n%s", INPUT_LABELS.get(name, name), pe.table)
+        return None
+    run_doc.setdefault("fallback", []).append(
+        {
+            "input": INPUT_LABELS.get(name, name),
+            "reason": unusable[name],
+            "from_route": plan.route.name,
+            "from_accuracy_class": plan.accuracy_class,
+            "to_route": new.route.name,
+            "to_accuracy_class": new.accuracy_class,
+        }
+    )
+    return new
 
 
 def failed_dir(output: Path) -> Path:
