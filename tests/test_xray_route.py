@@ -23,20 +23,10 @@ from pipeline.runner import StageCache, execute
 from stages.io.meshes import read_mesh
 from stages.mesh.distance import point_to_surface_mm
 from stages.tolerances import CEPH
-from tests.conftest import CONFIGS, ct_case, exact_truth_surface
+from tests.conftest import CONFIGS, ct_case, exact_truth_surface, jitter_landmark_csv
 
 pytestmark = pytest.mark.xdist_group("prognathic")
 PARTS = ("cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower")
-
-
-def _noisy(path: Path, sigma_px: float, seed: int) -> None:
-    rng = np.random.default_rng(seed)
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
-    for r in rows[1:]:
-        r[1], r[2] = (f"{float(v) + rng.normal(0.0, sigma_px):.3f}" for v in r[1:3])
-    with open(path, "w", newline="") as f:
-        csv.writer(f).writerows(rows)
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +42,7 @@ def phantom_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     write_cephalograms(ph, out, lms_head, pixel_mm=1.0)
     write_photos(ph, out, lms_head, exact_truth_surface("prognathic", "skin"))
     for view in ("lateral", "pa"):  # σ = 0.5 mm at the film = 0.5 px at 1 mm pixels
-        _noisy(out / "ceph" / f"{view}_landmarks.csv", 0.5, seed={"lateral": 1, "pa": 2}[view])
+        jitter_landmark_csv(out / "ceph" / f"{view}_landmarks.csv", 0.5, seed={"lateral": 1, "pa": 2}[view])
     (out / "run_xray.yaml").write_text(RUN_XRAY)
     return out
 

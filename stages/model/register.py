@@ -379,11 +379,14 @@ def fit_template(
     patient: dict[str, Mesh],
     fov: tuple[np.ndarray, np.ndarray] | None = None,
     voxel_mm: float = 2.0,
+    init: Similarity | None = None,
 ) -> FitResult:
     """Fit the template's surfaces (generic frame) to the patient's (same names, LPS mm).
 
     ``fov``: the scan's field of view as an LPS box (lo, hi), when it cuts the head;
-    ``voxel_mm``: the scan's largest voxel size, which sets how soft the fit may get.
+    ``voxel_mm``: the scan's largest voxel size, which sets how soft the fit may get;
+    ``init``: a known approximate similarity (template -> patient), tried first among the starts
+    (a surface scan's face-only coverage moves its centroid, which the other starts align on).
     """
     import time
 
@@ -394,7 +397,14 @@ def fit_template(
     # 1. global similarity, several starts
     best = None
     coarse = {k: m for k, m in template.items() if k in ("skin", "cranium", "maxilla", "mandible")}
-    for g in _initial_guesses(template, patient):
+    starts = _initial_guesses(template, patient)
+    if init is not None:  # and nods about it: a face-only surface leaves the nod least determined
+        c = template["skin"].vertices_mm.mean(axis=0) if "skin" in template else np.zeros(3)
+        for a in (0.0, -4.0, 4.0, -8.0, 8.0):
+            Rx = Rotation.from_euler("x", a, degrees=True).as_matrix()
+            # template -> nod about its centre -> init
+            starts.insert(0, Similarity(init.scale, init.rotation @ Rx, init.apply((c - Rx @ c).reshape(1, 3))[0]))
+    for g in starts:
         T, d, frac = similarity_icp(coarse, targets, g, iterations=8, sample_mm=FIT.icp_coarse_sample_mm)
         score = d / max(frac, 1e-3)
         if best is None or score < best[0]:

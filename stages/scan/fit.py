@@ -48,7 +48,7 @@ from stages.ceph.fit import bone_group, fit_skull, subdivide, symmetric_completi
 from stages.mesh.distance import closest_points
 from stages.mesh.geometry import face_normals, vertex_normals
 from stages.mesh.topology import compact, keep_large_pieces
-from stages.model.register import Similarity, _edge_laplacian, warp_points
+from stages.model.register import Similarity, _edge_laplacian, umeyama, warp_points
 from stages.model.register import fit_template as register_template
 
 __all__ = ["ScanFitParams", "complete_skin", "fit_scan", "fit_scan_ceph"]
@@ -166,7 +166,8 @@ def _skin_from_scan(
 
     g = load_generic()
     cropped, rep_crop = _crop(scan_h, placed_template, chin_z_mm, params)
-    res = register_template({"skin": g.surfaces["skin"]}, {"skin": cropped}, None, voxel_mm=1.0)
+    init = umeyama(g.surfaces["skin"].vertices_mm, placed_template.vertices_mm)  # the found pose, in this frame
+    res = register_template({"skin": g.surfaces["skin"]}, {"skin": cropped}, None, voxel_mm=1.0, init=init)
     fitted = res.surfaces["skin"]
     skin, rep_skin = complete_skin(fitted, cropped, params)
     return skin, fitted, res, {"crop": rep_crop, "template_fit": res.report, "skin": rep_skin, "scan": cropped}
@@ -220,7 +221,7 @@ def _pose_from_report(scan_report: dict[str, Any]) -> Similarity:
 
 @stage(
     name="fit_scan_ceph",
-    version="1",
+    version="2",
     params=ScanFitParams,
     consumes={
         "scan": "scan_surface",
@@ -261,8 +262,6 @@ def fit_scan_ceph(
     soft = [n for n in meas if tl[n][0] == "skin"]
     soft_h = np.array([meas[n] for n in soft]).reshape(-1, 3)
     # the template's soft landmarks placed by S0 against the measured ones: the rigid start
-    from stages.model.register import umeyama
-
     if len(soft) >= 3:
         start = umeyama(soft_h, S0.apply(np.array([tl[n][1] for n in soft])), scale=False)
     else:
@@ -304,7 +303,7 @@ def fit_scan_ceph(
 
 @stage(
     name="fit_scan",
-    version="1",
+    version="2",
     params=ScanFitParams,
     consumes={"scan": "scan_surface", "scan_report": "report.scan", "user": "input.landmarks?"},
     produces=("surfaces_smooth", "landmarks", "report.fit"),
@@ -350,7 +349,9 @@ def fit_scan(
     placed_by_depth = []
     for s_name, b_name in DEPTH_PAIRS:
         if s_name in soft3 and b_name in depth and b_name in bony and bone_group(tl[b_name][0]) == "lower":
-            u = soft3[s_name] - bony[b_name]  # the depth's direction: the fitted template's, bone -> skin
+            # the depth's direction: the template's, bone -> skin, turned with the fit (the warped skull's own
+            # bone -> skin line would carry the template's mandible position into the placement)
+            u = S.rotation @ (tl[s_name][1] - tl[b_name][1])
             u /= max(np.linalg.norm(u), 1e-9)
             bony[b_name] = soft3[s_name] - depth[b_name] * u
             placed_by_depth.append(b_name)
