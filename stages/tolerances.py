@@ -367,6 +367,12 @@ class _Scan:
     #: a coarse start explaining this much has found the head (refined: > 0.9): the search stops there
     good_explained_fraction: ClassVar[float] = 0.6
     scale_range: ClassVar[tuple[float, float]] = (0.7, 1.4)
+    #: the best start is refined in rounds of 25 ICP steps until it turns < 0.05° and moves < 0.05 mm
+    refine_rounds: ClassVar[int] = 6
+    #: the symmetry plane: mirror-and-register rounds until it turns < 0.05° (from 10° off: 3 rounds), and
+    #: below this matched fraction of the mirrored scan the plane is uncertain (a warning)
+    symmetry_rounds: ClassVar[int] = 5
+    symmetry_min_matched: ClassVar[float] = 0.9
     #: the ceph profile's ICP onto the scan: initial and smallest reach (mm)
     profile_reach_mm: ClassVar[float] = 15.0
     profile_min_reach_mm: ClassVar[float] = 3.0

@@ -166,7 +166,6 @@ def test_a_mesh_head_sized_in_no_unit_is_refused_naming_the_file(tmp_path: Path,
     assert rep["units"] == "mm" and m.n_faces > 2000
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: units are detected before the specks are dropped (see report)")
 def test_a_far_speck_does_not_spoil_the_unit_detection(tmp_path: Path, scan) -> None:
     """A stray triangle 0.6 m from the face (a bit of wall behind the sitter) is a speck like any other;
     the head alone decides the unit."""
@@ -252,12 +251,7 @@ def _write_textured_plane(folder: Path, usemtl: bool, n: int = 40, size: float =
     "usemtl",
     [
         False,
-        pytest.param(
-            True,
-            marks=pytest.mark.xfail(
-                strict=True, reason="BUG: with 'usemtl' VTK names the texture coordinates after the material"
-            ),
-        ),
+        True,
     ],
     ids=["no_usemtl", "usemtl"],
 )
@@ -359,7 +353,6 @@ def test_spikes_are_pulled_back_onto_the_surface_and_counted(tmp_path: Path, sca
     assert rep["spikes_removed"] == 20
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: the 2 × median-edge cap makes the spike threshold ~5 edges, not 2.5")
 def test_8mm_spikes_on_a_2mm_scan_are_removed(scan) -> None:
     """8 mm spikes on a scan with 2.07 mm median edges are ~4 local edge lengths off their neighbours'
     mean, more than ``spike_ratio`` = 2.5: spikes by the documented rule."""
@@ -457,8 +450,9 @@ def test_read_scan_finds_the_head_in_an_arbitrary_pose(odd_read) -> None:
     placed by the true pose it explains 99.7 % of the scan, and from a landmark start the fit lands 0.2 mm
     (mean over its vertices) from the true place (next test). The scan sees only the front of the head (no
     back, top, under the chin), so any rotation error of the search grows with the lever arm across the whole
-    template head (1° at 200 mm: 3.5 mm). The 8 mm bound is the brief's; it leaves room for the search's
-    unconverged refinement, which here stops 7.1 mm (3.1°) short (the strict test below).
+    template head (1° at 200 mm: 3.5 mm). The 8 mm bound is the brief's; the converged search is much
+    closer (next test: within 2 mm of the landmark start; before the refinement rounds it stopped 7.1 mm,
+    3.1° short).
     explained_fraction > 0.9: 9 in 10 scan samples within 6 mm of the placed template, normals agreeing."""
     *_, mesh, rep, pose = odd_read
     loc = rep["template_to_scan"]
@@ -492,11 +486,10 @@ def _true_landmarks(pose: dict) -> dict[str, np.ndarray]:
     return {name: R @ tl[name] + t for name in SOFT}
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: locate_head's 25-step refinement stops short of the basin's bottom")
 def test_the_search_converges_as_far_as_the_landmark_start(odd_read) -> None:
-    """The search found the right basin (7 mm, 3° off); its own score then is worse than the truth's
-    (explained 0.938 vs 0.997) and 25 more ICP steps from its answer reach 0.3 mm: the refinement is not
-    converged. Converged, it lands where the landmark start does (0.2 mm): within 2 mm."""
+    """The search finds the right basin from this pose; refined in rounds until it stops moving
+    (``SCAN.refine_rounds``; 25 steps alone left it 7 mm, 3° off, explained 0.938 vs the truth's 0.997),
+    it lands where the landmark start does (0.2 mm): within 2 mm."""
     from stages.scan.register import locate_head
 
     *_, mesh, rep, pose = odd_read
@@ -555,10 +548,10 @@ def test_symmetry_plane_from_a_guess_2_degrees_off(scan_dir: Path, scan) -> None
     assert ang < 0.5 and abs(off) < 0.5
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: symmetry_plane's 40 ICP steps stop short from 10° off (see report)")
 def test_symmetry_plane_from_a_guess_10_degrees_off(scan_dir: Path, scan) -> None:
-    """10° off, the mirrored scan starts 20° from the scan; the ICP's 40 steps end ~4.7° (and ~0.7 mm) short,
-    matched fraction 0.72, with no sign of it. (200 steps, or mirroring again in the plane found, reach 0.1°.)"""
+    """10° off, the mirrored scan starts 20° from the scan; one round of 40 ICP steps ended ~4.7° short
+    (matched 0.72); mirroring again in the plane found, round after round (``SCAN.symmetry_rounds``),
+    converges (observed 0.02°, 0.01 mm)."""
     from stages.scan.register import symmetry_plane
 
     _, pose = scan

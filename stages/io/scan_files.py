@@ -87,26 +87,30 @@ def detect_units(vertices: np.ndarray, path: Path | None = None) -> tuple[str, f
 
 
 def remove_spikes(mesh: Mesh, ratio: float) -> tuple[Mesh, int]:
-    """Vertices farther than ``ratio`` local edge lengths from their neighbours' mean, moved onto it."""
+    """Vertices farther than ``ratio`` local edge lengths from their neighbours' mean, moved onto it.
+
+    The local length is the mean of the edges *opposite* the vertex in its faces (its ring), which a
+    spike does not lengthen; border vertices are left alone (their neighbours lie to one side).
+    """
     v, f = mesh.vertices_mm, mesh.faces
     n = len(v)
     e_all = np.sort(np.vstack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
     e, count = np.unique(e_all, axis=0, return_counts=True)
-    border = np.zeros(n, bool)  # a border vertex's neighbours lie to one side: its offset is no spike
+    border = np.zeros(n, bool)
     border[e[count == 1].ravel()] = True
     deg = np.bincount(e.ravel(), minlength=n).astype(float)
     s = np.zeros_like(v)
     np.add.at(s, e[:, 0], v[e[:, 1]])
     np.add.at(s, e[:, 1], v[e[:, 0]])
-    length = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)
-    mean_len = np.zeros(n)
-    np.add.at(mean_len, e[:, 0], length)
-    np.add.at(mean_len, e[:, 1], length)
-    ok = deg > 0
-    mean_len[ok] /= deg[ok]
+    ring = np.zeros(n)
+    ring_n = np.zeros(n)
+    for i in range(3):  # the edge opposite corner i of each face
+        a, b = f[:, (i + 1) % 3], f[:, (i + 2) % 3]
+        np.add.at(ring, f[:, i], np.linalg.norm(v[a] - v[b], axis=1))
+        np.add.at(ring_n, f[:, i], 1.0)
+    ok = (deg > 0) & (ring_n > 0)
+    ref = np.where(ok, ring / np.maximum(ring_n, 1), 0.0)
     centre = np.where(ok[:, None], s / np.maximum(deg, 1)[:, None], v)
-    # the edge lengths around a spike are long because of it: the median edge of the whole scan bounds them
-    ref = np.minimum(mean_len, 2.0 * float(np.median(length)))
     spike = ok & ~border & (np.linalg.norm(v - centre, axis=1) > ratio * np.maximum(ref, 1e-9))
     if not spike.any():
         return mesh, 0
@@ -165,6 +169,9 @@ def _colours(mesh: Mesh, path: Path) -> np.ndarray | None:
                 a = a * 255.0
             return np.clip(np.rint(a), 0, 255).astype(np.uint8)
     uv = mesh.point_arrays.get("TCoords")
+    if uv is None and path.suffix.lower() == ".obj":  # VTK names an OBJ's texture coordinates after its material
+        uv = next((a for a in mesh.point_arrays.values() if a.ndim == 2 and a.shape[1] == 2 and a.dtype.kind == "f"),
+                  None)  # fmt: skip
     if path.suffix.lower() == ".obj" and uv is not None:
         tex = _obj_texture(path)
         if tex is not None:
@@ -183,6 +190,15 @@ def read_scan_mesh(path: Path, params: ReadScanParams) -> tuple[Mesh, dict[str, 
     rgb = _colours(raw, path)
     m = Mesh(raw.vertices_mm, raw.faces, {} if rgb is None else {"rgb": rgb}, name="scan")
     m = _merge_duplicates(m)
+    # specks first (a speck far away would make the head look bigger); nothing here depends on the unit
+    n_comp, lab = component_labels(m.faces, m.n_vertices)
+    if n_comp > 1:
+        size = np.bincount(lab[m.faces[:, 0]], minlength=n_comp)
+        keep = size[lab[m.faces[:, 0]]] >= params.min_piece_fraction * size.max()
+        dropped = int((size[size > 0] < params.min_piece_fraction * size.max()).sum())
+        m = compact(m, keep)
+    else:
+        dropped = 0
     if params.units == "auto":
         unit, diag = detect_units(m.vertices_mm, path)
         if unit != "mm":
@@ -194,16 +210,9 @@ def read_scan_mesh(path: Path, params: ReadScanParams) -> tuple[Mesh, dict[str, 
         unit = params.units
     scale = UNITS_MM[unit]
     m = Mesh(m.vertices_mm * scale, m.faces, m.point_arrays, name="scan")
-    rep: dict[str, Any] = {"units": unit, "units_detected": params.units == "auto", "faces_read": raw.n_faces}
-    # cleaning
-    n_comp, lab = component_labels(m.faces, m.n_vertices)
-    if n_comp > 1:
-        size = np.bincount(lab[m.faces[:, 0]], minlength=n_comp)
-        keep = size[lab[m.faces[:, 0]]] >= params.min_piece_fraction * size.max()
-        rep["pieces_dropped"] = int((size[size > 0] < params.min_piece_fraction * size.max()).sum())
-        m = compact(m, keep)
-    else:
-        rep["pieces_dropped"] = 0
+    rep: dict[str, Any] = {
+        "units": unit, "units_detected": params.units == "auto", "faces_read": raw.n_faces, "pieces_dropped": dropped,
+    }  # fmt: skip
     m, rep["spikes_removed"] = remove_spikes(m, params.spike_ratio)
     if params.max_hole_edges:
         n_before, arrays = m.n_vertices, m.point_arrays
@@ -229,24 +238,31 @@ def read_scan_mesh(path: Path, params: ReadScanParams) -> tuple[Mesh, dict[str, 
 
 @stage(
     name="read_scan",
-    version="1",
+    version="2",
     params=ReadScanParams,
-    consumes={"scan": "input.scan"},
+    consumes={"scan": "input.scan", "landmarks": "input.landmarks?"},
     produces=("scan_surface", "report.scan"),
 )
-def read_scan(scan: InputPath, params: ReadScanParams) -> tuple[Mesh, dict[str, Any]]:
+def read_scan(
+    scan: InputPath, params: ReadScanParams, landmarks: InputPath | None = None
+) -> tuple[Mesh, dict[str, Any]]:
     """A face/head surface scan in mm (its own frame), cleaned, coloured, checked to be a face.
 
-    The check registers the generic head to it (``stages.scan.register.locate_head``, any pose):
-    a mesh the template's face does not fit is refused here, naming the file, so that a run can
-    fall back to another route.
+    The check registers the generic head to it (``stages.scan.register.locate_head``, any pose;
+    from the user's landmarks when 3 or more are given, in the scan's frame in mm): a mesh the
+    template's face does not fit is refused here, naming the file, so that a run can fall back to
+    another route.
     """
+    from stages.io.landmark_files import read_landmarks
     from stages.scan.register import locate_head
 
     path = Path(scan.path)
     mesh, rep = read_scan_mesh(path, params)
+    given = None
+    if landmarks is not None:
+        given = {p.name: np.asarray(p.position_mm) for p in read_landmarks(landmarks.path).points}
     try:
-        pose = locate_head(mesh)
+        pose = locate_head(mesh, given)
     except ValueError as exc:
         raise InputError(path, f"this does not look like a face scan: {exc}.", "Give a scan of the face.") from None
     rep["template_to_scan"] = pose

@@ -173,7 +173,7 @@ def _skin_from_scan(
     return skin, fitted, res, {"crop": rep_crop, "template_fit": res.report, "skin": rep_skin, "scan": cropped}
 
 
-def _landmarks(skin: Mesh, fitted_skin: Mesh, skull: dict[str, Mesh], res: Any, user: InputPath | None) -> Landmarks:
+def _landmarks(skin: Mesh, fitted_skin: Mesh, skull: dict[str, Mesh], res: Any) -> Landmarks:
     """The vocabulary's landmarks: soft ones on the scan skin (transfer + rules), bony ones on the skull."""
     from stages.model.fit import LandmarkParams, locate_landmarks
 
@@ -183,7 +183,7 @@ def _landmarks(skin: Mesh, fitted_skin: Mesh, skull: dict[str, Mesh], res: Any, 
         "voxel_mm": 1.0,
     }
     return locate_landmarks(  # type: ignore[no-any-return]
-        {"skin": skin, **skull}, {"skin": fitted_skin, **skull}, rep, params=LandmarkParams(), user=user
+        {"skin": skin, **skull}, {"skin": fitted_skin, **skull}, rep, params=LandmarkParams()
     )
 
 
@@ -212,6 +212,20 @@ def _to_scanner(
     return out, Landmarks(pts, lms.missing), rep
 
 
+def _with_user(
+    out: tuple[dict[str, Mesh], Landmarks, dict[str, Any]], user: InputPath | None
+) -> tuple[dict[str, Mesh], Landmarks, dict[str, Any]]:
+    """User landmarks (in the scan's frame, mm, as the model) override the found ones, per landmark."""
+    if user is None:
+        return out
+    from stages.model.fit import _user_landmarks
+
+    surfaces, lms, rep = out
+    given = _user_landmarks(user)
+    rep["user_landmarks"] = sorted(given)
+    return surfaces, _replace(lms, given), rep
+
+
 def _pose_from_report(scan_report: dict[str, Any]) -> Similarity:
     return Similarity.from_dict(scan_report["template_to_scan"])
 
@@ -221,7 +235,7 @@ def _pose_from_report(scan_report: dict[str, Any]) -> Similarity:
 
 @stage(
     name="fit_scan_ceph",
-    version="2",
+    version="3",
     params=ScanFitParams,
     consumes={
         "scan": "scan_surface",
@@ -287,7 +301,7 @@ def fit_scan_ceph(
     skin, fitted, res, rs = _skin_from_scan(scan_h, params, float(chin[2]), placed)
     rep.update({k: v for k, v in rs.items() if k != "scan"})
     rep["global"] = res.global_similarity.to_dict()
-    lms = _landmarks(skin, fitted, sk.surfaces, res, user)
+    lms = _landmarks(skin, fitted, sk.surfaces, res)
     measured = {n: ceph_landmarks[n] for n in bony}
     measured.update(
         {n: Landmark(n, tuple(float(a) for a in bony_all[n]), "mirrored (symmetry)", 0.4) for n in mirrored}
@@ -298,12 +312,12 @@ def fit_scan_ceph(
         how, rep.get("profile_registration", {}).get("residual_median_mm", "-"),
         100 * rs["skin"]["covered_fraction"], rs["skin"]["scan_to_skin_mean_mm"], sk.report["landmark_rms_mm"],
     )  # fmt: skip
-    return _to_scanner({"skin": skin, **sk.surfaces}, lms, pose, rep)
+    return _with_user(_to_scanner({"skin": skin, **sk.surfaces}, lms, pose, rep), user)
 
 
 @stage(
     name="fit_scan",
-    version="2",
+    version="3",
     params=ScanFitParams,
     consumes={"scan": "scan_surface", "scan_report": "report.scan", "user": "input.landmarks?"},
     produces=("surfaces_smooth", "landmarks", "report.fit"),
@@ -339,7 +353,7 @@ def fit_scan(
         for k, m in g.surfaces.items()
         if k != "skin"
     }
-    soft_l = _landmarks(skin, fitted, {}, res, user)
+    soft_l = _landmarks(skin, fitted, {}, res)
     soft3 = {p.name: np.asarray(p.position_mm) for p in soft_l.points if tl[p.name][0] == "skin"}
     moved = g.landmark_positions(glob)
     bony = {n: moved[n] for n in moved if tl[n][0] != "skin"}
@@ -360,10 +374,10 @@ def fit_scan(
     except ValueError as exc:
         raise StageError("fit_scan", None, str(exc)) from None
     rep["skull"] = {**sk.report, "placed_by_depth": placed_by_depth, "depth_table": params.depth_table}
-    lms = _landmarks(skin, fitted, sk.surfaces, res, user)
+    lms = _landmarks(skin, fitted, sk.surfaces, res)
     log.info(
         "scan (no cephalograms): skin covered %.0f %%, scan to skin %s mm; mandible placed by %s depths at %s",
         100 * rs["skin"]["covered_fraction"], rs["skin"]["scan_to_skin_mean_mm"], params.depth_table,
         ", ".join(placed_by_depth) or "none",
     )  # fmt: skip
-    return _to_scanner({"skin": skin, **sk.surfaces}, lms, pose, rep)
+    return _with_user(_to_scanner({"skin": skin, **sk.surfaces}, lms, pose, rep), user)

@@ -138,7 +138,17 @@ def locate_head(scan: Mesh, landmarks: dict[str, np.ndarray] | None = None) -> d
         if best is None or score < best[0]:
             best = (score, T, frac, dist)
     assert best is not None
-    _, T, frac, dist = best
+    # the best start, refined to the bottom of its basin (25 steps leave up to ~10° from a far start;
+    # similarity_icp's own stop looks at scale and translation only, so it is rounds of it, checked here)
+    T = best[1]
+    for _ in range(SCAN.refine_rounds):
+        T_new, _d, _f = similarity_icp(tmpl, targets, T, iterations=25, scale=True, max_mm=10.0)
+        turn = float(np.degrees(np.arccos(np.clip((np.trace(T_new.rotation @ T.rotation.T) - 1) / 2, -1, 1))))
+        moved = float(np.linalg.norm(T_new.translation_mm - T.translation_mm))
+        T = T_new
+        if turn < 0.05 and moved < 0.05:
+            break
+    frac, dist = explained_fraction(sp, sn, skin_t, SCAN.explain_reach_mm, T)
     if frac < SCAN.min_explained_fraction or not (SCAN.scale_range[0] <= T.scale <= SCAN.scale_range[1]):
         raise ValueError(
             f"the generic head explains {100 * frac:.0f} % of it (at least {100 * SCAN.min_explained_fraction:.0f} % "
@@ -157,23 +167,35 @@ def symmetry_plane(scan: Mesh, normal: np.ndarray, point: np.ndarray) -> tuple[n
     eigenvalue -1, d = n·b / 2. Asymmetric parts and one-sided holes are trimmed by the ICP.
     """
     n0 = np.asarray(normal, float) / np.linalg.norm(normal)
-    d0 = float(n0 @ point)
-    H = np.eye(3) - 2.0 * np.outer(n0, n0)  # p -> H p + 2 d0 n0
-    v = scan.vertices_mm @ H.T + 2.0 * d0 * n0
-    mirrored = Mesh(v, scan.faces[:, ::-1], name="skin")
+    n, d = n0, float(n0 @ point)
     tgt = _Target.of(scan, 2.0)
-    T, dist, frac = similarity_icp(
-        {"skin": mirrored}, {"skin": tgt}, Similarity.identity(), iterations=40, scale=False, max_mm=10.0
-    )
-    A = T.rotation @ H
-    b = T.rotation @ (2.0 * d0 * n0) + T.translation_mm
-    w, vecs = np.linalg.eig(A)
-    n = np.real(vecs[:, int(np.argmin(np.abs(w + 1.0)))])
-    n /= np.linalg.norm(n)
-    if n @ n0 < 0:
-        n = -n
-    d = float(n @ b) / 2.0
-    return n, d, {"mirror_distance_mean_mm": round(float(dist), 3), "matched_fraction": round(float(frac), 3)}
+    c = scan.vertices_mm.mean(axis=0)
+    dist, frac, rounds = np.inf, 0.0, 0
+    # rounds: mirror in the plane found, register back; a far first guess converges over a few rounds
+    for rounds in range(1, SCAN.symmetry_rounds + 1):  # noqa: B007 (reported)
+        H = np.eye(3) - 2.0 * np.outer(n, n)  # p -> H p + 2 d n
+        mirrored = Mesh(scan.vertices_mm @ H.T + 2.0 * d * n, scan.faces[:, ::-1], name="skin")
+        T, dist, frac = similarity_icp(
+            {"skin": mirrored}, {"skin": tgt}, Similarity.identity(), iterations=40, scale=False, max_mm=10.0
+        )
+        A = T.rotation @ H
+        b = T.rotation @ (2.0 * d * n) + T.translation_mm
+        w, vecs = np.linalg.eig(A)
+        n_new = np.real(vecs[:, int(np.argmin(np.abs(w + 1.0)))])
+        n_new /= np.linalg.norm(n_new)
+        if n_new @ n < 0:
+            n_new = -n_new
+        d_new = float(n_new @ b) / 2.0
+        turn = float(np.degrees(np.arccos(np.clip(n_new @ n, -1.0, 1.0))))
+        shift = abs((d_new - n_new @ c) - (d - n @ c))  # the plane's move at the scan's centre
+        n, d = n_new, d_new
+        if turn < 0.05 and shift < 0.05:
+            break
+    if frac < SCAN.symmetry_min_matched:
+        log.warning("the scan's symmetry plane is uncertain: only %.0f %% of the mirrored scan matches it", 100 * frac)
+    return n, d, {
+        "mirror_distance_mean_mm": round(float(dist), 3), "matched_fraction": round(float(frac), 3), "rounds": rounds,
+    }  # fmt: skip
 
 
 def _rotation_onto(a: np.ndarray, b: np.ndarray) -> np.ndarray:
