@@ -173,6 +173,24 @@ def test_phantom_writes_the_photo_run_file_and_point_files(phantom_dir) -> None:
 
 
 @pytest.mark.xdist_group("phantom_truth")  # one worker builds the folder for all
+def test_phantom_writes_the_scan_and_all_inputs_run_files(phantom_dir) -> None:
+    """``run_scan.yaml`` plans the scan + ceph route; ``run_all.yaml`` (every input) the CT route, with
+    every other route possible (the fallbacks)."""
+    from pipeline.config import load_run_file
+    from pipeline.planner import make_plan
+
+    _, out = phantom_dir
+    plan = make_plan(load_run_file(out / "run_scan.yaml"))
+    assert plan.route.name == "scan_ceph" and plan.accuracy_class == "medium-high"
+    assert [s.stage for s in plan.steps][:4] == ["read_scan", "read_cephalograms", "cephalometry", "fit_scan_ceph"]
+    plan = make_plan(load_run_file(out / "run_all.yaml"))
+    rows = {r.route.name: r.status for r in plan.table}
+    assert plan.route.name == "ct" and set(rows.values()) == {"CHOSEN", "possible"}, rows
+    pose = json.loads((out / "scan" / "scan.pose.json").read_text())
+    assert pose["units"] == "mm" and np.allclose(np.linalg.det(np.array(pose["R_head_to_scanner"])), 1.0)
+
+
+@pytest.mark.xdist_group("phantom_truth")  # one worker builds the folder for all
 def test_ceph_landmarks_are_the_projections_of_the_3d_landmarks(phantom_dir) -> None:
     from PIL import Image
 

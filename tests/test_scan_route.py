@@ -185,3 +185,15 @@ def test_the_last_route_has_nothing_to_fall_back_to(tmp_path: Path) -> None:
         )
     assert "f.png" in ei.value.user_message() or "f.csv" in ei.value.user_message()
     assert (tmp_path / "runs" / "photos.failed" / "run.json").is_file()
+
+
+def test_user_landmarks_override_in_the_scan_frame(tmp_path: Path) -> None:
+    """User landmarks are in the scan's frame (mm), as the model is: they replace the found ones as given."""
+    from pipeline.data import InputPath, Landmark, Landmarks
+    from stages.scan.fit import _with_user
+
+    (tmp_path / "lm.csv").write_text("name,x_mm,y_mm,z_mm\nPrn,1.0,2.0,3.0\n")
+    found = Landmarks((Landmark("Prn", (9.0, 9.0, 9.0), "rule", 0.9), Landmark("Sn", (4.0, 4.0, 4.0), "rule", 0.9)))
+    _, lms, rep = _with_user(({}, found, {}), InputPath(tmp_path / "lm.csv", "landmarks"))
+    assert lms["Prn"].position_mm == (1.0, 2.0, 3.0) and lms["Prn"].source == "user"
+    assert lms["Sn"].position_mm == (4.0, 4.0, 4.0) and rep["user_landmarks"] == ["Prn"]
