@@ -525,6 +525,37 @@ def _outline_targets(
     return tgt[good], cur_a[good], how
 
 
+@dataclass
+class CephSkull:
+    """The template's skull fitted to the 3D cephalometric landmarks, with what it was fitted to."""
+
+    template: dict[str, tuple[str, np.ndarray]]  # template landmark name -> (part, position mm)
+    measured: dict[str, np.ndarray]  # the ceph landmarks the template has (head frame, mm)
+    bony: dict[str, np.ndarray]  # the bony ones, bilateral partners mirrored in
+    mirrored: list[str]
+    fit: SkullFit
+
+
+def skull_from_ceph(
+    g: Any, ceph_landmarks: Landmarks, method: Literal["tps", "piecewise"], smoothing: float, stage_name: str
+) -> CephSkull:
+    """``fit_skull`` on the cephalometric landmarks (shared by the X-ray and the scan route).
+
+    Raises
+    ------
+    StageError : too few bony landmarks for the method (named ``stage_name``).
+    """
+    tl = {p.name: (p.source, np.asarray(p.position_mm)) for p in g.landmarks.points}
+    meas = {p.name: np.asarray(p.position_mm) for p in ceph_landmarks.points if p.name in tl}
+    bony = {n: p for n, p in meas.items() if tl[n][0] != "skin"}
+    bony_all, mirrored = symmetric_completion(bony)
+    try:
+        sk = fit_skull(g.surfaces, tl, bony_all, method, smoothing)
+    except ValueError as exc:
+        raise StageError(stage_name, None, str(exc)) from None
+    return CephSkull(tl, meas, bony_all, mirrored, sk)
+
+
 @stage(
     name="fit_ceph_model",
     version="2",
@@ -549,14 +580,8 @@ def fit_ceph_model(
     from stages.model.generic import load_generic
 
     g = load_generic()
-    tl = {p.name: (p.source, np.asarray(p.position_mm)) for p in g.landmarks.points}
-    meas0 = {p.name: np.asarray(p.position_mm) for p in ceph_landmarks.points if p.name in tl}
-    bony = {n: p for n, p in meas0.items() if tl[n][0] != "skin"}
-    bony_all, mirrored = symmetric_completion(bony)
-    try:
-        sk = fit_skull(g.surfaces, tl, bony_all, params.skull_method, params.tps_smoothing)
-    except ValueError as exc:
-        raise StageError("fit_ceph_model", None, str(exc)) from None
+    cs = skull_from_ceph(g, ceph_landmarks, params.skull_method, params.tps_smoothing, "fit_ceph_model")
+    tl, meas0, bony_all, mirrored, sk = cs.template, cs.measured, cs.bony, cs.mirrored, cs.fit
     names = sorted(bony_all)
     glob = umeyama(np.array([tl[n][1] for n in names]), np.array([bony_all[n] for n in names]))
     rep: dict[str, Any] = {"skull": sk.report, "mirrored_landmarks": mirrored, "global": glob.to_dict()}

@@ -44,7 +44,7 @@ from pydantic import Field
 from pipeline.data import Cephalogram, InputPath, Landmark, Landmarks, Mesh
 from pipeline.errors import StageError
 from pipeline.stage import Params, stage
-from stages.ceph.fit import bone_group, fit_skull, subdivide, symmetric_completion
+from stages.ceph.fit import bone_group, fit_skull, skull_from_ceph, subdivide
 from stages.mesh.distance import closest_points
 from stages.mesh.geometry import face_normals, vertex_normals
 from stages.mesh.topology import compact, keep_large_pieces
@@ -262,14 +262,9 @@ def fit_scan_ceph(
     from stages.model.generic import load_generic
 
     g = load_generic()
-    tl = {p.name: (p.source, np.asarray(p.position_mm)) for p in g.landmarks.points}
-    meas = {p.name: np.asarray(p.position_mm) for p in ceph_landmarks.points if p.name in tl}
-    bony = {n: p for n, p in meas.items() if tl[n][0] != "skin"}
-    bony_all, mirrored = symmetric_completion(bony)
-    try:
-        sk = fit_skull(g.surfaces, tl, bony_all, params.skull_method, params.tps_smoothing)
-    except ValueError as exc:
-        raise StageError("fit_scan_ceph", None, str(exc)) from None
+    cs = skull_from_ceph(g, ceph_landmarks, params.skull_method, params.tps_smoothing, "fit_scan_ceph")
+    tl, meas, bony_all, mirrored, sk = cs.template, cs.measured, cs.bony, cs.mirrored, cs.fit
+    bony = [n for n in meas if tl[n][0] != "skin"]
     rep: dict[str, Any] = {"skull": sk.report, "mirrored_landmarks": mirrored}
     # the template's pose in the scan, as a first head -> scanner pose: its rigid part, about the bony fit
     S0 = _pose_from_report(scan_report)
