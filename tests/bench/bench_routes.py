@@ -1,0 +1,154 @@
+"""Scan-route figures and the four routes side by side (on demand; issue 10).
+
+    python tests/bench/bench_routes.py [--variants prognathic asymmetric ...] [--routes-on prognathic]
+
+For each variant (none is the template, the normal head): the phantom of ``headmodel phantom``
+(CT at 1.6 × 1.6 × 2 mm, its DRR cephalograms at 0.5 mm film pixels with the exact landmark files,
+rendered photos with their 63 points and the camera — the marked points with annotators' noise: σ 1 px
+(0.5 mm) on the cephalometric landmarks, 2 px (~0.7 mm) on the photo points — and the simulated
+surface scan: σ 0.3 mm
+noise, holes, neck cut, vertex colours, an arbitrary pose per variant, written in metres for every
+other variant). Runs ``run_scan.yaml`` (scan + cephalograms) and the scan alone, and prints, in the
+scan's frame: the mean distance of the scan to the model's skin, skin / skull mean and p95 against
+the exact surfaces, landmark mean (soft, bony), and wall time.
+
+Then on one variant all four routes of Table 1 from ``run_all.yaml`` (forcing each route): the
+table of skin, skull and landmark error per route, which must order as Table 1 does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # run as a script: the repository's tests package
+
+from pipeline.config import load_run_file
+from pipeline.runner import StageCache, execute
+from stages.io.meshes import read_mesh
+from stages.mesh.distance import point_to_surface_mm
+from tests.route_truth import SKULL_PARTS, model_figures
+
+POSES = {  # (pose_deg, shift_mm, units) per variant: arbitrary, different each
+    "prognathic": ((-25.0, 40.0, 160.0), (-300.0, 50.0, 1200.0), "m"),
+    "retrognathic": ((10.0, -20.0, 35.0), (120.0, -40.0, 900.0), "mm"),
+    "asymmetric": ((80.0, 5.0, -30.0), (0.0, 0.0, 600.0), "m"),
+    "scaled-up": ((-5.0, 170.0, 10.0), (40.0, 400.0, -700.0), "mm"),
+    "scaled-down": ((0.0, 0.0, 90.0), (10.0, 10.0, 10.0), "m"),
+    "thick-soft-tissue": ((30.0, 30.0, 30.0), (-500.0, 200.0, 800.0), "mm"),
+}
+
+
+def make_case(variant: str, root: Path) -> tuple[Path, dict]:
+    from sample_volumes.phantom import make_phantom, write_phantom
+    from sample_volumes.presets import preset_params
+    from sample_volumes.scan import ScanParams, simulate_scan, write_scan
+    from sample_volumes.surfaces import exact_surface
+
+    out = root / variant
+    ph = make_phantom(preset_params(variant, pixel_mm=1.6, slice_mm=2.0))
+    write_phantom(ph, out)
+    pose_deg, shift, units = POSES[variant]
+    an = ph.anatomy
+    skin = exact_surface(an.parts["skin"], "skin", step_mm=1.0)
+    scan, pose = simulate_scan(skin, an, ScanParams(seed=7, pose_deg=pose_deg, pose_shift_mm=shift, units=units))
+    write_scan(out / "scan" / "scan.ply", scan, pose)
+    # annotators' noise on the marked points (the exact ones would favour the routes that use them):
+    # cephalometric landmarks σ 1 px (0.5 mm at the film), frontal photo points σ 2 px (~0.7 mm)
+    from tests.conftest import jitter_landmark_csv
+
+    for i, f in enumerate(("ceph/lateral_landmarks.csv", "ceph/pa_landmarks.csv")):
+        jitter_landmark_csv(out / f, 1.0, seed=11 + i)
+    jitter_landmark_csv(out / "photos" / "frontal_points.csv", 2.0, seed=13)
+    truth = {p: exact_surface(an.parts[p], p, step_mm=1.0) for p in ("skin", *SKULL_PARTS)}
+    from sample_volumes.truth_landmarks import phantom_landmarks
+
+    head, _ = phantom_landmarks(an)
+    return out, {
+        "truth": truth,
+        "landmarks": {p.name: np.asarray(p.position_mm) for p in head.points},
+        "pose": pose,
+        "head_rotation": ph.params.head_rotation(),
+    }
+
+
+def run(folder: Path, yaml_name: str, overrides: list[str], cache: Path) -> tuple[Path, float]:
+    cfg = load_run_file(folder / yaml_name, overrides)
+    t0 = time.perf_counter()
+    res = execute(cfg, cache=StageCache(cache))
+    return res.output, time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--variants", nargs="+", default=["prognathic", "retrognathic", "asymmetric", "scaled-up"])
+    ap.add_argument("--routes-on", default="prognathic")
+    a = ap.parse_args()
+    root = Path(tempfile.mkdtemp(prefix="bench-routes-"))
+    cache = root / "cache"
+    rows = []
+    cases = {}
+    for variant in a.variants:
+        t0 = time.perf_counter()
+        folder, info = make_case(variant, root)
+        cases[variant] = (folder, info)
+        print(f"\n{variant}: phantom + modalities in {time.perf_counter() - t0:.0f} s", flush=True)
+        R, t = np.array(info["pose"]["R_head_to_scanner"]), np.array(info["pose"]["t_mm"])
+        unit = 1000.0 if info["pose"]["units"] == "m" else 1.0
+        scan = read_mesh(folder / "scan" / "scan.ply")
+        for label, overrides in (
+            ("scan+ceph", [f"output={root}/runs/{variant}-scan-ceph"]),
+            ("scan only", [f"output={root}/runs/{variant}-scan", "inputs.cephalograms.lateral=null",
+                           "inputs.cephalograms.pa=null"]),
+        ):  # fmt: skip
+            out, wall = run(folder, "run_scan.yaml", overrides, cache)
+            fig = model_figures(out / "model", info["truth"], info["landmarks"], R, t)
+            d = point_to_surface_mm(scan.vertices_mm * unit, read_mesh(out / "model" / "skin.vtp"))
+            fig.update(scan_to_skin_mm=round(float(d.mean()), 3), wall_s=round(wall, 1))
+            rows.append((variant, label, fig))
+            print(f"  {label:<10} {json.dumps(fig)}", flush=True)
+    print("\nScan routes (mm; scan's frame):")
+    print(f"{'variant':<18}{'route':<11}{'scan->skin':>11}{'skin':>7}{'skull':>7}{'p95':>7}{'mand.':>7}"
+          f"{'lmk':>7}{'soft':>7}{'bony':>7}{'s':>6}")  # fmt: skip
+    for v, label, f in rows:
+        print(f"{v:<18}{label:<11}{f['scan_to_skin_mm']:>11.2f}{f['skin_mean_mm']:>7.2f}{f['skull_mean_mm']:>7.2f}"
+              f"{f['skull_p95_mm']:>7.2f}{f['mandible_mean_mm']:>7.2f}{f['landmark_mean_mm']:>7.2f}"
+              f"{f['landmark_soft_mean_mm']:>7.2f}{f['landmark_bony_mean_mm']:>7.2f}{f['wall_s']:>6.0f}")  # fmt: skip
+
+    # the four routes on one phantom
+    v = a.routes_on
+    folder, info = cases.get(v) or make_case(v, root)
+    print(f"\nThe four routes on the {v} phantom (run_all.yaml, each route forced):")
+    table = []
+    for route in ("ct", "scan_ceph", "ceph_photo", "photos"):
+        out, wall = run(folder, "run_all.yaml", [f"route={route}", f"output={root}/runs/{v}-{route}"], cache)
+        meta = json.loads((out / "model" / "model.json").read_text())
+        if route == "scan_ceph":  # the scan's frame
+            R, t = np.array(info["pose"]["R_head_to_scanner"]), np.array(info["pose"]["t_mm"])
+        elif route == "ct":  # the CT's (scanner LPS) frame: the head's pose in it
+            R, t = np.asarray(info["head_rotation"]), np.zeros(3)
+        else:  # the cephalograms' / the template's head frame
+            R, t = np.eye(3), np.zeros(3)
+        fig = model_figures(out / "model", info["truth"], info["landmarks"], R, t)
+        table.append((route, meta["accuracy_class"], fig, wall))
+    print(
+        f"{'route':<12}{'class':<13}{'skin':>7}{'p95':>7}{'skull':>7}{'p95':>7}{'lmk':>7}{'soft':>7}{'bony':>7}{'s':>6}"
+    )
+    for route, cls, f, wall in table:
+        print(f"{route:<12}{cls:<13}{f['skin_mean_mm']:>7.2f}{f['skin_p95_mm']:>7.2f}{f['skull_mean_mm']:>7.2f}"
+              f"{f['skull_p95_mm']:>7.2f}{f['landmark_mean_mm']:>7.2f}{f['landmark_soft_mean_mm']:>7.2f}"
+              f"{f['landmark_bony_mean_mm']:>7.2f}{wall:>6.0f}")  # fmt: skip
+    skin = [f["skin_mean_mm"] for _r, _c, f, _w in table]
+    skull = [f["skull_mean_mm"] for _r, _c, f, _w in table]
+    print("ordered as Table 1 (CT best, photos worst):",
+          "skin" if skin == sorted(skin) else "skin NOT", "/", "skull" if skull == sorted(skull) else "skull NOT")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
