@@ -1,6 +1,6 @@
 """The ``headmodel`` command line.
 
-``headmodel run | plan | validate | schema | stages | phantom | cache``
+``headmodel run | plan | validate | schema | stages | phantom | batch | cache``
 
 Every command that reads a run file accepts ``--set KEY=VALUE`` (repeatable)
 to override any key, e.g. ``--set inputs.ct=DIR --set output=runs/x
@@ -101,6 +101,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--muscles", help="comma-separated muscles to estimate (default: all)")
     p.add_argument("--jaw", default="opening_deg", help="comma-separated jaw parameters ('' for none)")
     p.add_argument("--name", default="observed", help="output folder suffix")
+
+    p = sub.add_parser("batch", help="run a cohort: one run per subject, locally or on Dask, resumable")
+    p.add_argument("cohort", type=Path, help="cohort YAML (base run file, subjects or a folder pattern, output)")
+    p.add_argument("--jobs", "-j", type=int, default=None, help="subjects at once (default: the cohort file's)")
+    p.add_argument("--executor", choices=["local", "dask"], default=None, help="default: the cohort file's")
+    p.add_argument("--scheduler", default=None, help="Dask scheduler address (default: a LocalCluster)")
 
     p = sub.add_parser("cache", help="show or clear the stage cache")
     p.add_argument("action", choices=["info", "clear"])
@@ -274,6 +280,13 @@ def _cmd_cache(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_batch(args: argparse.Namespace) -> int:
+    from pipeline.batch import run_batch
+
+    rows = run_batch(args.cohort, jobs=args.jobs, executor=args.executor, scheduler=args.scheduler)
+    return 0 if all(r["status"] == "ok" for r in rows) else 4
+
+
 COMMANDS = {
     "run": _cmd_run,
     "plan": _cmd_plan,
@@ -282,6 +295,7 @@ COMMANDS = {
     "stages": _cmd_stages,
     "phantom": _cmd_phantom,
     "estimate": _cmd_estimate,
+    "batch": _cmd_batch,
     "cache": _cmd_cache,
 }
 

@@ -94,6 +94,11 @@ class Inputs(Strict):
     landmarks: Path | None = Field(
         None, description="User landmarks (3D Slicer .mrk.json or CSV) overriding automatic ones, per landmark."
     )
+    truth: Path | None = Field(
+        None,
+        description="A synthetic phantom's truth/ folder (from `headmodel phantom`): the run also writes "
+        "truth_errors.json (the model against the exact surfaces and landmarks), for regression and cohorts.",
+    )
 
     def present(self) -> dict[str, Path]:
         """Input artefact name (without ``input.``) -> path, for the inputs given."""
@@ -113,6 +118,7 @@ class Inputs(Strict):
             ("photo_profile_points", self.photos.profile_points),
             ("photo_mask", self.photos.mask),
             ("landmarks", self.landmarks),
+            ("truth", self.truth),
         ):
             if p is not None:
                 out[name] = p

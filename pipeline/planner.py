@@ -108,6 +108,7 @@ INPUT_LABELS = {
     "photo_profile_points": "inputs.photos.profile_points",
     "photo_mask": "inputs.photos.mask",
     "landmarks": "inputs.landmarks",
+    "truth": "inputs.truth",
 }
 
 
@@ -236,6 +237,8 @@ def run_targets(config: RunConfigBase) -> list[str]:
         targets.append("written.surgery")
     if config.simulate.estimate is not None:
         targets.append("written.estimate")
+    if config.inputs.truth is not None:
+        targets.append("written.truth")
     return targets
 
 

@@ -11,6 +11,6 @@ from stages.ct import decimate, segment, surface  # noqa: F401
 from stages.io import ceph_files, dicom, model_files, photo_files, scan_files, simulation_files  # noqa: F401
 from stages.model import assemble, fit  # noqa: F401
 from stages.photo import fit as photo_fit  # noqa: F401
-from stages.report import render  # noqa: F401
+from stages.report import render, truth  # noqa: F401
 from stages.scan import fit as scan_fit  # noqa: F401
 from stages.simulate import estimate, expression, surgery  # noqa: F401

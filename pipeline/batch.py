@@ -1,0 +1,543 @@
+"""Cohorts: one run per subject, locally or on a Dask cluster, resumable, with a summary table.
+
+``headmodel batch cohort.yaml`` runs a base run file over many subjects::
+
+    base: ct.yaml                  # the run file every subject starts from (relative to this file)
+    output: runs/cohort            # one run folder per subject: runs/cohort/<id>/
+    subjects:                      # an explicit list ...
+      - id: s01
+        inputs: {ct: data/s01/dicom}
+        set: [stages.decimate.target_faces=20000]   # per-subject overrides, as `--set`
+    pattern:                       # ... and/or every sub-folder of a directory
+      root: data/ct                # each sub-folder is one subject (its name is the id) ...
+      input: ct                    # ... given as this input (ct or scan)
+    executor:
+      kind: local                  # local (a pool of worker processes) or dask (dask.distributed)
+      jobs: 2
+      scheduler: null              # dask: a scheduler address; null starts a LocalCluster for the batch
+      memory_gb: null              # the memory the subjects may use at once; null: 80 % of what is free
+
+Design (no scheduler of our own):
+
+- **Isolation**: every subject runs in its own process (``python -m pipeline.batch worker``), which
+  writes its summary row; a subject that fails is recorded (error class, message, log path) and
+  the others go on; a worker killed mid-run (out of memory, a signal) loses that subject only,
+  recorded as ``killed``. With ``dask`` the same worker process is launched from a Dask task, so the
+  results are the same either way.
+- **Resumable**: a subject whose run folder is complete (``run.json`` status ok) and whose
+  fingerprint — the hash of its resolved run configuration and of its inputs' content — matches the
+  one recorded when it finished is skipped (``status: ok``, ``skipped: true``); the rest is redone.
+- **Memory-aware**: a subject is started only while the running subjects' estimated peak memory
+  (its last run's measured peak when known, else from its inputs' size) fits in the budget, so a
+  24 GiB machine is not overrun; at least one subject always runs.
+- **Progress** over the whole batch (done / failed / running, ETA) on stderr; per-subject logs
+  are the runs' own ``log.txt`` (``<id>.failed/log.txt`` for failures); ``summary.csv`` and
+  ``summary.json`` in the output root, written atomically after every subject.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import logging
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from pipeline.errors import ConfigError, ConfigProblem
+
+__all__ = ["Cohort", "SubjectSpec", "load_cohort", "run_batch", "subject_specs"]
+
+log = logging.getLogger("headmodel.batch")
+
+SUMMARY_FIELDS = (
+    "subject", "status", "skipped", "route", "accuracy_class", "wall_s", "peak_rss_mib", "skin_faces",
+    "skull_faces", "landmarks", "fallback", "error_class", "message", "log",
+)  # fmt: skip
+#: memory a subject needs beyond its data (the interpreter, VTK, the template), MiB; and per input MiB
+BASE_MEMORY_MIB = 700.0
+MEMORY_PER_INPUT_MIB = 14.0
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class Subject(_Strict):
+    """One subject of an explicit list."""
+
+    id: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]*$", description="Folder name of its run (no paths).")
+    inputs: dict[str, Any] = Field(
+        default_factory=dict, description="Run-file `inputs` (paths relative to the cohort file)."
+    )
+    set: list[str] = Field(default_factory=list, description="Overrides as `--set KEY=VALUE` strings.")
+
+
+class Pattern(_Strict):
+    """Every sub-folder of ``root`` (matching ``glob``) is a subject; its name is the id."""
+
+    root: Path
+    input: Literal["ct", "scan"] = "ct"
+    glob: str = "*"
+
+
+class Executor(_Strict):
+    kind: Literal["local", "dask"] = "local"
+    jobs: int = Field(2, ge=1, description="Subjects at once (local) / Dask workers of a LocalCluster.")
+    scheduler: str | None = Field(None, description="Dask scheduler address; none: a LocalCluster for the batch.")
+    memory_gb: float | None = Field(None, gt=0, description="Memory budget of the running subjects (GB).")
+
+
+class Cohort(_Strict):
+    """A cohort file (module docstring)."""
+
+    base: Path
+    output: Path
+    subjects: list[Subject] = Field(default_factory=list)
+    pattern: Pattern | None = None
+    executor: Executor = Field(default_factory=Executor)
+
+
+@dataclass(frozen=True)
+class SubjectSpec:
+    """A subject ready to run: its id, its resolved run file (absolute paths) and where it goes."""
+
+    id: str
+    run_file: Path
+    output: Path
+    fingerprint: str
+    memory_mib: float
+
+
+def load_cohort(path: str | Path) -> tuple[Cohort, Path]:
+    """The cohort and its folder (for relative paths).
+
+    Raises
+    ------
+    ConfigError : missing file, not YAML, invalid keys (all listed), duplicate ids, no subjects.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError([ConfigProblem("", f"cohort file not found: {p}")], source=p)
+    try:
+        data = yaml.safe_load(p.read_text(encoding="utf-8")) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError([ConfigProblem("", f"not valid YAML: {exc}")], source=p) from None
+    try:
+        cohort = Cohort.model_validate(data)
+    except ValidationError as exc:
+        problems = [ConfigProblem(".".join(str(x) for x in e["loc"]), e["msg"]) for e in exc.errors()]
+        raise ConfigError(problems, source=p) from None
+    ids = [s.id for s in cohort.subjects]
+    dup = sorted({i for i in ids if ids.count(i) > 1})
+    if dup:
+        raise ConfigError([ConfigProblem("subjects", f"duplicate subject ids: {', '.join(dup)}")], source=p)
+    return cohort, p.resolve().parent
+
+
+def _absolute(value: Any, base: Path) -> Any:
+    """Input paths (strings, nested in dicts) made absolute against ``base``."""
+    if isinstance(value, dict):
+        return {k: _absolute(v, base) for k, v in value.items()}
+    if isinstance(value, str):
+        q = Path(os.path.expanduser(value))
+        return str(q if q.is_absolute() else (base / q).resolve())
+    return value
+
+
+def _merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _input_bytes(paths: list[Path]) -> tuple[str, int]:
+    """Content hash and total size of every file under the given inputs."""
+    h = hashlib.sha256()
+    size = 0
+    for root in sorted(paths):
+        files = [root] if root.is_file() else sorted(q for q in root.rglob("*") if q.is_file())
+        for f in files:
+            h.update(str(f.relative_to(root.parent)).encode())
+            with open(f, "rb") as fh:
+                for chunk in iter(lambda fh=fh: fh.read(1 << 20), b""):
+                    h.update(chunk)
+            size += f.stat().st_size
+    return h.hexdigest(), size
+
+
+def subject_specs(cohort: Cohort, folder: Path) -> list[SubjectSpec]:
+    """Every subject's resolved run file (written under ``<output>/.subjects/``) with its fingerprint.
+
+    Raises
+    ------
+    ConfigError : the base run file or a subject's run configuration is invalid (which subject, what).
+    """
+    from pipeline.config import load_run_file
+
+    base_path = (folder / cohort.base).resolve()
+    base_cfg = load_run_file(base_path)  # validated once, paths absolute
+    base = base_cfg.model_dump(mode="json", exclude={"stages"}, exclude_none=True)
+    base["stages"] = base_cfg.stages.model_dump(mode="json", exclude_defaults=True)  # type: ignore[attr-defined]
+    root = (folder / cohort.output).resolve()
+    subjects = list(cohort.subjects)
+    if cohort.pattern is not None:
+        pr = (folder / cohort.pattern.root).resolve()
+        if not pr.is_dir():
+            raise ConfigError([ConfigProblem("pattern.root", f"not a folder: {pr}")])
+        known = {s.id for s in subjects}
+        for d in sorted(q for q in pr.glob(cohort.pattern.glob) if q.is_dir() and not q.name.startswith(".")):
+            if d.name not in known:
+                subjects.append(Subject(id=d.name, inputs={cohort.pattern.input: str(d)}))
+    if not subjects:
+        raise ConfigError([ConfigProblem("subjects", "the cohort has no subjects (give `subjects` or `pattern`)")])
+    sdir = root / ".subjects"
+    sdir.mkdir(parents=True, exist_ok=True)
+    specs = []
+    for s in subjects:
+        data = dict(base)
+        data["inputs"] = _merge({}, _absolute(s.inputs, folder))  # the subject's inputs, not the base's
+        data["output"] = str(root / s.id)
+        run_file = sdir / f"{s.id}.yaml"
+        tmp = run_file.with_suffix(".yaml.tmp")
+        tmp.write_text(yaml.safe_dump(data, sort_keys=True))
+        os.replace(tmp, run_file)
+        try:
+            cfg = load_run_file(run_file, s.set)
+        except ConfigError as exc:
+            raise ConfigError([ConfigProblem(f"subjects.{s.id}.{p.path}", p.message) for p in exc.problems]) from None
+        present = [Path(p) for p in cfg.inputs.present().values()]
+        missing = [str(p) for p in present if not p.exists()]
+        ihash, size = _input_bytes([p for p in present if p.exists()])
+        doc = cfg.model_dump(mode="json", exclude={"output", "cache"})
+        fp = hashlib.sha256(json.dumps({"config": doc, "inputs": ihash, "missing": missing}, sort_keys=True,
+                                       default=str).encode()).hexdigest()  # fmt: skip
+        memory = BASE_MEMORY_MIB + MEMORY_PER_INPUT_MIB * size / 2**20
+        specs.append(SubjectSpec(s.id, run_file, root / s.id, fp, memory))
+        if s.set:  # the overrides go with the run file the worker reads
+            tmp.write_text(yaml.safe_dump(cfg.model_dump(mode="json", exclude_none=True), sort_keys=True))
+            os.replace(tmp, run_file)
+    return specs
+
+
+# ------------------------------------------------------------------------------------ the worker
+
+
+def _peak_rss_mib() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def run_one(run_file: Path, row_path: Path, subject: str) -> dict[str, Any]:
+    """Run one subject in this process; write and return its summary row (never raises a HeadmodelError)."""
+    from pipeline.config import load_run_file
+    from pipeline.errors import HeadmodelError
+    from pipeline.progress import Progress
+    from pipeline.runner import execute, failed_dir
+
+    t0 = time.perf_counter()
+    row: dict[str, Any] = {"subject": subject, "status": "failed", "skipped": False}
+    out = None
+    try:
+        cfg = load_run_file(run_file)
+        out = Path(cfg.output)
+        execute(cfg, progress=Progress("quiet"))
+        row.update(_row_from_run(out))
+        row["status"] = "ok"
+        row["log"] = str(out / "log.txt")
+    except HeadmodelError as exc:
+        row.update(error_class=type(exc).__name__, message=exc.user_message().splitlines()[0])
+        if out is not None:
+            row["log"] = str(failed_dir(out) / "log.txt")
+    row["wall_s"] = round(time.perf_counter() - t0, 2)
+    row["peak_rss_mib"] = round(_peak_rss_mib(), 1)
+    _write_json(row_path, row)
+    return row
+
+
+def _row_from_run(out: Path) -> dict[str, Any]:
+    """Route, class and key figures of a finished run folder (its run.json and model.json)."""
+    run = json.loads((out / "run.json").read_text())
+    model = json.loads((out / "model" / "model.json").read_text())
+    meshes = model.get("meshes", {})
+
+    def faces(name: str) -> int | None:
+        n = (meshes.get(name) or {}).get("n_faces")
+        return int(n) if n is not None else None
+
+    skull = [faces(k) for k in meshes if k != "skin" and k != "muscles"]
+    row: dict[str, Any] = {
+        "route": run["plan"]["route"],
+        "accuracy_class": run["plan"]["accuracy_class"],
+        "skin_faces": faces("skin"),
+        "skull_faces": sum(f for f in skull if f) or None,
+        "landmarks": len(model.get("landmarks", {})),
+        "fallback": ";".join(f"{f['from_route']}->{f['to_route']}" for f in run.get("fallback", [])) or None,
+    }
+    truth = out / "truth_errors.json"
+    if truth.is_file():
+        row.update(json.loads(truth.read_text()).get("summary", {}))
+    return row
+
+
+def _write_json(path: Path, doc: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=1, default=str))
+    os.replace(tmp, path)
+
+
+def _worker_command(spec: SubjectSpec, row_path: Path) -> list[str]:
+    return [sys.executable, "-m", "pipeline.batch", "worker", str(spec.run_file), str(row_path), spec.id]
+
+
+def _run_subprocess(cmd: list[str], env: dict[str, str] | None = None) -> int:
+    """Run a worker process to the end (for a Dask task); its return code."""
+    return subprocess.run(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False).returncode
+
+
+# ------------------------------------------------------------------------------------ the batch
+
+
+def _done(spec: SubjectSpec) -> dict[str, Any] | None:
+    """The recorded row of a subject whose outputs are complete and current, else None."""
+    mark = spec.run_file.with_suffix(".done.json")
+    run = spec.output / "run.json"
+    if not (mark.is_file() and run.is_file()):
+        return None
+    try:
+        doc = json.loads(mark.read_text())
+        status = json.loads(run.read_text()).get("status")
+    except (OSError, json.JSONDecodeError):
+        return None
+    if doc.get("fingerprint") != spec.fingerprint or status != "ok":
+        return None
+    return dict(doc["row"], skipped=True)
+
+
+def _memory_budget_mib(executor: Executor) -> float:
+    if executor.memory_gb is not None:
+        return executor.memory_gb * 1024.0
+    try:
+        with open("/proc/meminfo") as f:
+            info = {ln.split(":")[0]: float(ln.split()[1]) for ln in f if ":" in ln}
+        return 0.8 * info["MemAvailable"] / 1024.0
+    except (OSError, KeyError, ValueError):
+        return 8 * 1024.0
+
+
+def _eta(done: int, total: int, elapsed: float) -> str:
+    if not done or done >= total:
+        return "-"
+    s = elapsed / done * (total - done)
+    return f"{int(s // 60)}m{int(s % 60):02d}s"
+
+
+def run_batch(
+    cohort_path: str | Path,
+    *,
+    jobs: int | None = None,
+    executor: Literal["local", "dask"] | None = None,
+    scheduler: str | None = None,
+    echo: Callable[[str], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Run a cohort; returns the summary rows (also written to ``summary.csv``/``summary.json``).
+
+    ``jobs``, ``executor``, ``scheduler`` override the cohort file's ``executor`` section.
+
+    Raises
+    ------
+    ConfigError : an invalid cohort file or subject configuration (before anything runs).
+    """
+    cohort, folder = load_cohort(cohort_path)
+    ex = cohort.executor.model_copy(
+        update={k: v for k, v in {"jobs": jobs, "kind": executor, "scheduler": scheduler}.items() if v is not None}
+    )
+    echo = echo or (lambda msg: print(msg, file=sys.stderr, flush=True))
+    specs = subject_specs(cohort, folder)
+    root = specs[0].output.parent
+    rows: dict[str, dict[str, Any]] = {}
+    todo: list[SubjectSpec] = []
+    for s in specs:
+        prev = _done(s)
+        if prev is not None:
+            rows[s.id] = prev
+        else:
+            todo.append(s)
+    echo(f"headmodel batch: {len(specs)} subjects, {len(rows)} complete and current, {len(todo)} to run "
+         f"({ex.kind}, {ex.jobs} at once) -> {root}")  # fmt: skip
+    _write_summary(root, specs, rows)
+    if todo:
+        launch = _DaskLauncher(ex) if ex.kind == "dask" else _LocalLauncher()
+        try:
+            _schedule(todo, ex, launch, rows, root, specs, echo)
+        finally:
+            launch.close()
+    failed = [r["subject"] for r in rows.values() if r["status"] != "ok"]
+    echo(f"headmodel batch: {len(rows) - len(failed)} ok, {len(failed)} failed"
+         + (f" ({', '.join(failed)})" if failed else "") + f"; summary: {root / 'summary.csv'}")  # fmt: skip
+    return [rows[s.id] for s in specs if s.id in rows]
+
+
+def _schedule(
+    todo: list[SubjectSpec],
+    ex: Executor,
+    launch: Any,
+    rows: dict[str, dict[str, Any]],
+    root: Path,
+    specs: list[SubjectSpec],
+    echo: Callable[[str], None],
+) -> None:
+    budget = _memory_budget_mib(ex)
+    previous = _previous_peaks(root)
+    pending = list(todo)
+    running: dict[str, tuple[SubjectSpec, Any, float]] = {}
+    t0 = time.perf_counter()
+    total, finished = len(todo), 0
+    while pending or running:
+        # start what fits: the running subjects' estimated peaks within the budget (at least one runs)
+        while pending and len(running) < ex.jobs:
+            spec = pending[0]
+            need = previous.get(spec.id, spec.memory_mib)
+            used = sum(m for _s, _h, m in running.values())
+            if running and used + need > budget:
+                break
+            pending.pop(0)
+            row_path = spec.run_file.with_suffix(".row.json")
+            row_path.unlink(missing_ok=True)
+            running[spec.id] = (spec, launch.start(spec, row_path), need)
+            echo(f"  start {spec.id} (est. {need:.0f} MiB)")
+        for sid, (spec, handle, _need) in list(running.items()):
+            code = launch.poll(handle)
+            if code is None:
+                continue
+            del running[sid]
+            finished += 1
+            row = _read_row(spec, code)
+            rows[sid] = row
+            if row["status"] == "ok":
+                _write_json(spec.run_file.with_suffix(".done.json"), {"fingerprint": spec.fingerprint, "row": row})
+            _write_summary(root, specs, rows)
+            n_fail = sum(1 for r in rows.values() if r["status"] != "ok" and not r.get("skipped"))
+            echo(f"  {row['status']:<6} {sid} ({row.get('wall_s', '-')} s"
+                 + (f": {row.get('error_class')}: {row.get('message')}" if row["status"] != "ok" else "")
+                 + f") [{finished}/{total} done, {n_fail} failed, {len(running)} running, "
+                 f"ETA {_eta(finished, total, time.perf_counter() - t0)}]")  # fmt: skip
+        time.sleep(0.2)
+
+
+def _read_row(spec: SubjectSpec, code: int) -> dict[str, Any]:
+    row_path = spec.run_file.with_suffix(".row.json")
+    if row_path.is_file():
+        try:
+            return dict(json.loads(row_path.read_text()))
+        except json.JSONDecodeError:
+            pass
+    how = f"killed by signal {-code}" if code < 0 else f"exited with code {code} before writing its result"
+    return {
+        "subject": spec.id, "status": "killed" if code < 0 else "failed", "skipped": False,
+        "error_class": "WorkerDied", "message": f"the worker process {how}; a re-run redoes this subject",
+        "log": str(spec.output.parent / f"{spec.output.name}.failed" / "log.txt"),
+    }  # fmt: skip
+
+
+def _previous_peaks(root: Path) -> dict[str, float]:
+    """Measured peak memory (MiB, + 20 %) per subject from the last summary, for the memory estimate."""
+    try:
+        rows = json.loads((root / "summary.json").read_text())["subjects"]
+    except (OSError, json.JSONDecodeError, KeyError):
+        return {}
+    return {r["subject"]: 1.2 * float(r["peak_rss_mib"]) for r in rows if r.get("peak_rss_mib")}
+
+
+def _write_summary(root: Path, specs: list[SubjectSpec], rows: dict[str, dict[str, Any]]) -> None:
+    ordered = [rows[s.id] for s in specs if s.id in rows]
+    extra = sorted({k for r in ordered for k in r} - set(SUMMARY_FIELDS))
+    fields = [*SUMMARY_FIELDS, *extra]
+    _write_json(root / "summary.json", {"headmodel_batch": 1, "subjects": ordered, "pending": [
+        s.id for s in specs if s.id not in rows]})  # fmt: skip
+    tmp = root / "summary.csv.tmp"
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
+        w.writeheader()
+        for r in ordered:
+            w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in fields})
+    os.replace(tmp, root / "summary.csv")
+
+
+class _LocalLauncher:
+    """Worker processes started directly (a killed one is that subject's loss only)."""
+
+    def start(self, spec: SubjectSpec, row_path: Path) -> subprocess.Popen[bytes]:
+        return subprocess.Popen(_worker_command(spec, row_path), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def poll(self, handle: subprocess.Popen[bytes]) -> int | None:
+        return handle.poll()
+
+    def close(self) -> None:
+        pass
+
+
+class _DaskLauncher:
+    """Each subject a Dask task that runs the same worker process on a Dask worker."""
+
+    def __init__(self, ex: Executor):
+        try:
+            import dask
+            from dask.distributed import Client, LocalCluster
+        except ImportError:
+            raise ConfigError(
+                [ConfigProblem("executor.kind", "dask needs the `cluster` extra: pip install 'headmodel[cluster]'")]
+            ) from None
+        # a task whose worker dies is not retried elsewhere: that subject is lost, the batch goes on
+        dask.config.set({"distributed.scheduler.allowed-failures": 0})
+        # Dask's nannies pin OMP/MKL/OpenBLAS to one thread in their workers; a subject's process is a
+        # whole run, threaded as it would be locally (and with the same round-off as the local executor)
+        dask.config.set({"distributed.nanny.pre-spawn-environ": {}})
+        self.cluster = None
+        if ex.scheduler:
+            self.client = Client(ex.scheduler)
+        else:
+            self.cluster = LocalCluster(
+                n_workers=ex.jobs, threads_per_worker=1, processes=True, dashboard_address=None, memory_limit=0
+            )
+            self.client = Client(self.cluster)
+
+    def start(self, spec: SubjectSpec, row_path: Path) -> Any:
+        return self.client.submit(_run_subprocess, _worker_command(spec, row_path), key=f"subject-{spec.id}-"
+                                  f"{time.time_ns()}", pure=False)  # fmt: skip
+
+    def poll(self, fut: Any) -> int | None:
+        if not fut.done():
+            return None
+        try:
+            return int(fut.result())
+        except Exception:  # the Dask worker died (KilledWorker) or the task failed to start
+            return -9
+
+    def close(self) -> None:
+        self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+
+
+def _main(argv: list[str]) -> int:
+    if len(argv) == 4 and argv[0] == "worker":
+        run_one(Path(argv[1]), Path(argv[2]), argv[3])
+        return 0
+    print("usage: python -m pipeline.batch worker RUN_FILE ROW_JSON SUBJECT", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(_main(sys.argv[1:]))

@@ -1,0 +1,204 @@
+"""Cohorts (issue 11): a batch of phantom variants through the CT route, locally and on Dask.
+
+Six phantom variants (none is another's copy) on a coarse grid (3 mm voxels, one sample per voxel:
+a CT run takes ~12 s) plus one corrupt subject (a DICOM folder whose only file is noise); renders
+off. The local batch computes everything (its own empty stage cache). The Dask batch runs the same
+cohort on a ``LocalCluster`` started for it; to keep the suite's time, two of its subjects are
+recomputed on the Dask workers (``cache.enabled=false`` for them: their models must come out
+byte-identical to the local ones) and four are served from the local batch's stage cache (their
+rows and files are compared all the same). The kill and memory tests reuse that cache too.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from pipeline.batch import run_batch
+
+pytestmark = pytest.mark.xdist_group("batch")
+
+VARIANTS = ("normal", "prognathic", "retrognathic", "asymmetric", "scaled-up", "thick-soft-tissue")
+VOLATILE = {"wall_s", "peak_rss_mib", "log", "skipped"}  # differ between runs by nature
+RECOMPUTED = ("prognathic", "asymmetric")  # recomputed by the Dask batch (module docstring)
+
+
+@pytest.fixture(scope="module")
+def cohort_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from sample_volumes.phantom import make_phantom, write_phantom
+    from sample_volumes.presets import preset_params
+    from stages.io.landmark_files import write_landmarks_csv
+
+    root = tmp_path_factory.mktemp("cohort")
+    for v in VARIANTS:
+        ph = make_phantom(preset_params(v, pixel_mm=3.0, slice_mm=3.0, supersample=1))
+        write_phantom(ph, root / "data" / v, nrrd=False, truth=False, modalities=False)
+        (root / "data" / v / "truth").mkdir()
+        write_landmarks_csv(ph.truth_landmarks(), root / "data" / v / "truth" / "landmarks.csv")
+    (root / "broken").mkdir()
+    (root / "broken" / "IM0001.dcm").write_bytes(np.random.default_rng(0).bytes(4096))
+    (root / "base.yaml").write_text(yaml.safe_dump({"stages": {"render_model": {"enabled": False}}}))
+    subjects = [{"id": v, "inputs": {"ct": f"data/{v}/ct", "truth": f"data/{v}/truth"}} for v in VARIANTS]
+    subjects.append({"id": "broken", "inputs": {"ct": "broken"}})
+    recompute = [{**s, "set": ["cache.enabled=false"]} if s["id"] in RECOMPUTED else s for s in subjects]
+    for name, kind, subs in (("local", "local", subjects), ("dask", "dask", recompute)):
+        doc = {"base": "base.yaml", "output": f"runs/{name}", "subjects": subs,
+               "executor": {"kind": kind, "jobs": 2}}  # fmt: skip
+        (root / f"{name}.yaml").write_text(yaml.safe_dump(doc))
+    return root
+
+
+@pytest.fixture(scope="module")
+def shared_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("cache-batch")
+
+
+def _model_hashes(run: Path) -> dict[str, str]:
+    return {f.name: hashlib.sha256(f.read_bytes()).hexdigest() for f in sorted((run / "model").glob("*.vtp"))}
+
+
+@pytest.fixture(scope="module")
+def local_rows(cohort_dir: Path, shared_cache: Path) -> list[dict]:
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("HEADMODEL_CACHE", str(shared_cache))
+        return run_batch(cohort_dir / "local.yaml")
+
+
+def test_local_batch_runs_every_subject_and_the_corrupt_one_fails_alone(local_rows, cohort_dir: Path) -> None:
+    rows = {r["subject"]: r for r in local_rows}
+    assert set(rows) == {*VARIANTS, "broken"}
+    for v in VARIANTS:
+        r = rows[v]
+        assert r["status"] == "ok" and r["route"] == "ct" and r["accuracy_class"] == "high", r
+        assert r["skin_faces"] > 1000 and r["landmarks"] >= 40 and r["peak_rss_mib"] > 100
+        # against the phantom's truth: landmarks within a few voxels (3 mm voxels, coarse rules)
+        assert 0.0 < r["truth_landmark_mean_mm"] < 6.0, r
+        assert (cohort_dir / "runs" / "local" / v / "model" / "skin.vtp").is_file()
+    b = rows["broken"]
+    assert b["status"] == "failed" and b["error_class"] == "InputError" and "DICOM" in b["message"]
+    assert b["log"].endswith("broken.failed/log.txt") and Path(b["log"]).is_file()
+    summary = json.loads((cohort_dir / "runs" / "local" / "summary.json").read_text())
+    assert [r["subject"] for r in summary["subjects"]] == [*VARIANTS, "broken"] and not summary["pending"]
+    csv_rows = (cohort_dir / "runs" / "local" / "summary.csv").read_text().splitlines()
+    assert csv_rows[0].startswith("subject,status,skipped,route") and len(csv_rows) == 8
+
+
+def test_dask_batch_gives_the_same_models_and_rows(local_rows, cohort_dir: Path, shared_cache, monkeypatch) -> None:
+    monkeypatch.setenv("HEADMODEL_CACHE", str(shared_cache))
+    dask_rows = run_batch(cohort_dir / "dask.yaml")
+    runs = {r["subject"]: json.loads((cohort_dir / "runs" / "dask" / r["subject"] / "run.json").read_text())
+            for r in dask_rows if r["status"] == "ok"}  # fmt: skip
+    for v in VARIANTS:  # the two recomputed on the Dask workers, the others from the cache
+        hits = {s["cache"] for s in runs[v]["stages"] if s["stage"] == "fit_template"}
+        assert hits == ({"off"} if v in RECOMPUTED else {"hit"}), (v, hits)
+    for a, b in zip(local_rows, dask_rows, strict=True):
+        assert {k: v for k, v in a.items() if k not in VOLATILE} == {k: v for k, v in b.items() if k not in VOLATILE}
+    for v in VARIANTS:
+        assert _model_hashes(cohort_dir / "runs" / "local" / v) == _model_hashes(cohort_dir / "runs" / "dask" / v)
+
+
+def test_a_rerun_skips_what_is_complete_and_current(local_rows, cohort_dir: Path, shared_cache, monkeypatch) -> None:
+    monkeypatch.setenv("HEADMODEL_CACHE", str(shared_cache))
+    t = {v: (cohort_dir / "runs" / "local" / v / "run.json").stat().st_mtime_ns for v in VARIANTS}
+    rows = {r["subject"]: r for r in run_batch(cohort_dir / "local.yaml")}
+    assert all(rows[v]["skipped"] and rows[v]["status"] == "ok" for v in VARIANTS)
+    assert not rows["broken"]["skipped"] and rows["broken"]["status"] == "failed"  # failures are redone
+    assert t == {v: (cohort_dir / "runs" / "local" / v / "run.json").stat().st_mtime_ns for v in VARIANTS}
+
+
+def test_a_killed_worker_loses_only_its_subject_and_a_rerun_completes(
+    local_rows, cohort_dir: Path, tmp_path: Path, shared_cache, monkeypatch
+) -> None:
+    subjects = [{"id": v, "inputs": {"ct": str(cohort_dir / "data" / v / "ct")}} for v in VARIANTS[:3]]
+    doc = {"base": str(cohort_dir / "base.yaml"), "output": str(tmp_path / "runs"), "subjects": subjects,
+           "executor": {"kind": "local", "jobs": 1}}  # fmt: skip
+    (tmp_path / "kill.yaml").write_text(yaml.safe_dump(doc))
+    monkeypatch.setenv("HEADMODEL_CACHE", str(shared_cache))  # the local batch's: the runs are short
+    env = dict(os.environ)
+    batch = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "batch", str(tmp_path / "kill.yaml")], env=env,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    victim = VARIANTS[1]
+    pid = None
+    deadline = time.time() + 300
+    while pid is None and time.time() < deadline:  # the second subject's worker, once it runs
+        for d in Path("/proc").iterdir():
+            if d.name.isdigit():
+                try:
+                    cmd = (d / "cmdline").read_bytes().split(b"\0")
+                except OSError:
+                    continue
+                if b"pipeline.batch" in cmd and victim.encode() in cmd and b"worker" in cmd:
+                    pid = int(d.name)
+        time.sleep(0.2)
+    assert pid is not None, "the second subject never started"
+    time.sleep(0.5)  # mid-run (served from the cache, a run takes ~3 s)
+    os.kill(pid, signal.SIGKILL)
+    _, err = batch.communicate(timeout=600)
+    assert batch.returncode == 4, err  # one subject failed
+    rows = {r["subject"]: r for r in json.loads((tmp_path / "runs" / "summary.json").read_text())["subjects"]}
+    assert rows[victim]["status"] == "killed" and "signal 9" in rows[victim]["message"]
+    assert rows[VARIANTS[0]]["status"] == rows[VARIANTS[2]]["status"] == "ok"
+    # the re-run redoes the killed subject only
+    rows2 = {r["subject"]: r for r in run_batch(tmp_path / "kill.yaml")}
+    assert rows2[victim]["status"] == "ok" and not rows2[victim]["skipped"]
+    assert rows2[VARIANTS[0]]["skipped"] and rows2[VARIANTS[2]]["skipped"]
+
+
+def test_memory_budget_bounds_the_subjects_at_once(local_rows, cohort_dir: Path, tmp_path: Path, shared_cache,
+                                                   monkeypatch) -> None:  # fmt: skip
+    """With a budget that fits one subject's estimate, two jobs still run one subject at a time."""
+    import pipeline.batch as batch
+
+    subjects = [{"id": v, "inputs": {"ct": str(cohort_dir / "data" / v / "ct")}} for v in VARIANTS[:2]]
+    doc = {"base": str(cohort_dir / "base.yaml"), "output": str(tmp_path / "runs"), "subjects": subjects,
+           "executor": {"kind": "local", "jobs": 2, "memory_gb": 1.0}}  # fmt: skip
+    (tmp_path / "mem.yaml").write_text(yaml.safe_dump(doc))
+    started: list[tuple[float, int]] = []
+    real = batch._LocalLauncher.start
+
+    def start(self, spec, row_path):
+        started.append((time.time(), len([p for p in procs if p.poll() is None])))
+        p = real(self, spec, row_path)
+        procs.append(p)
+        return p
+
+    procs: list = []
+    monkeypatch.setattr(batch._LocalLauncher, "start", start)
+    monkeypatch.setenv("HEADMODEL_CACHE", str(shared_cache))
+    rows = run_batch(tmp_path / "mem.yaml")
+    assert [r["status"] for r in rows] == ["ok", "ok"]
+    assert [n for _t, n in started] == [0, 0], started  # the second started when the first had finished
+
+
+def test_the_example_cohort_and_bad_cohorts(tmp_path: Path) -> None:
+    """configs/cohort.yaml resolves (its subjects, overrides and fingerprints); bad files say what is wrong."""
+    from pipeline.batch import load_cohort, subject_specs
+    from pipeline.errors import ConfigError
+    from tests.conftest import CONFIGS
+
+    cohort, folder = load_cohort(CONFIGS / "cohort.yaml")
+    cohort = cohort.model_copy(update={"output": tmp_path / "runs"})  # not into the repository
+    specs = subject_specs(cohort, folder)
+    assert [s.id for s in specs] == ["phantom", "phantom-coarse"]
+    assert specs[0].fingerprint != specs[1].fingerprint  # same CT, different settings
+    coarse = yaml.safe_load(specs[1].run_file.read_text())
+    assert coarse["stages"]["decimate"]["target_faces"] == 10000 and coarse["output"].endswith("phantom-coarse")
+    for doc, needle in (
+        ({"base": "x.yaml", "output": "o", "subjects": [{"id": "a"}, {"id": "a"}]}, "duplicate subject ids: a"),
+        ({"base": "x.yaml", "output": "o", "subjects": [{"id": "../etc"}]}, "subjects.0.id"),
+        ({"output": "o"}, "base"),
+    ):
+        (tmp_path / "bad.yaml").write_text(yaml.safe_dump(doc))
+        with pytest.raises(ConfigError) as ei:
+            load_cohort(tmp_path / "bad.yaml")
+        assert needle in ei.value.user_message(), ei.value.user_message()
