@@ -301,9 +301,19 @@ def _worker_command(spec: SubjectSpec, row_path: Path) -> list[str]:
     return [sys.executable, "-m", "pipeline.batch", "worker", str(spec.run_file), str(row_path), spec.id]
 
 
+def _thread_env(jobs: int) -> dict[str, str]:
+    """The cores shared out between the subjects at once: each run's own thread pools (per-part loops,
+    VTK's SMP filters) get ``cores // jobs`` threads, so that two subjects do not fight over two cores.
+    Neither changes results (the threads work on independent parts; VTK's SMP filters used here are
+    deterministic); BLAS/OpenMP are left alone (their thread count changes the last bits)."""
+    n = str(max(1, (os.cpu_count() or 1) // max(1, jobs)))
+    return {"HEADMODEL_THREADS": n, "VTK_SMP_MAX_THREADS": n}
+
+
 def _run_subprocess(cmd: list[str], env: dict[str, str] | None = None) -> int:
     """Run a worker process to the end (for a Dask task); its return code."""
-    return subprocess.run(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False).returncode
+    full = {**os.environ, **(env or {})}
+    return subprocess.run(cmd, env=full, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False).returncode
 
 
 # ------------------------------------------------------------------------------------ the batch
@@ -378,7 +388,7 @@ def run_batch(
          f"({ex.kind}, {ex.jobs} at once) -> {root}")  # fmt: skip
     _write_summary(root, specs, rows)
     if todo:
-        launch = _DaskLauncher(ex) if ex.kind == "dask" else _LocalLauncher()
+        launch = _DaskLauncher(ex) if ex.kind == "dask" else _LocalLauncher(ex)
         try:
             _schedule(todo, ex, launch, rows, root, specs, echo)
         finally:
@@ -478,8 +488,12 @@ def _write_summary(root: Path, specs: list[SubjectSpec], rows: dict[str, dict[st
 class _LocalLauncher:
     """Worker processes started directly (a killed one is that subject's loss only)."""
 
+    def __init__(self, ex: Executor):
+        self.env = {**os.environ, **_thread_env(ex.jobs)}
+
     def start(self, spec: SubjectSpec, row_path: Path) -> subprocess.Popen[bytes]:
-        return subprocess.Popen(_worker_command(spec, row_path), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        cmd = _worker_command(spec, row_path)
+        return subprocess.Popen(cmd, env=self.env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
     def poll(self, handle: subprocess.Popen[bytes]) -> int | None:
         return handle.poll()
@@ -504,6 +518,7 @@ class _DaskLauncher:
         # Dask's nannies pin OMP/MKL/OpenBLAS to one thread in their workers; a subject's process is a
         # whole run, threaded as it would be locally (and with the same round-off as the local executor)
         dask.config.set({"distributed.nanny.pre-spawn-environ": {}})
+        self.env = _thread_env(ex.jobs)
         self.cluster = None
         if ex.scheduler:
             self.client = Client(ex.scheduler)
@@ -514,8 +529,8 @@ class _DaskLauncher:
             self.client = Client(self.cluster)
 
     def start(self, spec: SubjectSpec, row_path: Path) -> Any:
-        return self.client.submit(_run_subprocess, _worker_command(spec, row_path), key=f"subject-{spec.id}-"
-                                  f"{time.time_ns()}", pure=False)  # fmt: skip
+        return self.client.submit(_run_subprocess, _worker_command(spec, row_path), self.env,
+                                  key=f"subject-{spec.id}-{time.time_ns()}", pure=False)  # fmt: skip
 
     def poll(self, fut: Any) -> int | None:
         if not fut.done():

@@ -47,7 +47,10 @@ def cohort_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
         write_landmarks_csv(ph.truth_landmarks(), root / "data" / v / "truth" / "landmarks.csv")
     (root / "broken").mkdir()
     (root / "broken" / "IM0001.dcm").write_bytes(np.random.default_rng(0).bytes(4096))
-    (root / "base.yaml").write_text(yaml.safe_dump({"stages": {"render_model": {"enabled": False}}}))
+    # renders off and small meshes: the batch machinery is under test, not the meshes (CI time)
+    base = {"render_model": {"enabled": False}, "export_meshes": {"formats": []},
+            "decimate": {"target_faces": 8000, "surface_target_faces": {}}}  # fmt: skip
+    (root / "base.yaml").write_text(yaml.safe_dump({"stages": base}))
     subjects = [{"id": v, "inputs": {"ct": f"data/{v}/ct", "truth": f"data/{v}/truth"}} for v in VARIANTS]
     subjects.append({"id": "broken", "inputs": {"ct": "broken"}})
     recompute = [{**s, "set": ["cache.enabled=false"]} if s["id"] in RECOMPUTED else s for s in subjects]
@@ -80,7 +83,7 @@ def test_local_batch_runs_every_subject_and_the_corrupt_one_fails_alone(local_ro
     for v in VARIANTS:
         r = rows[v]
         assert r["status"] == "ok" and r["route"] == "ct" and r["accuracy_class"] == "high", r
-        assert r["skin_faces"] > 1000 and r["landmarks"] >= 40 and r["peak_rss_mib"] > 100
+        assert 1000 < r["skin_faces"] <= 8000 and r["landmarks"] >= 40 and r["peak_rss_mib"] > 100
         # against the phantom's truth: landmarks within a few voxels (3 mm voxels, coarse rules)
         assert 0.0 < r["truth_landmark_mean_mm"] < 6.0, r
         assert (cohort_dir / "runs" / "local" / v / "model" / "skin.vtp").is_file()

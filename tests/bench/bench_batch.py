@@ -21,7 +21,7 @@ import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from pipeline.batch import run_batch  # noqa: E402
+from pipeline.batch import run_batch
 
 VARIANTS = ("normal", "prognathic", "retrognathic", "asymmetric", "scaled-up", "scaled-down", "thick-soft-tissue",
             "rotated")  # fmt: skip
