@@ -205,3 +205,25 @@ def test_the_example_cohort_and_bad_cohorts(tmp_path: Path) -> None:
         with pytest.raises(ConfigError) as ei:
             load_cohort(tmp_path / "bad.yaml")
         assert needle in ei.value.user_message(), ei.value.user_message()
+
+
+def test_a_folder_pattern_makes_one_subject_per_sub_folder(tmp_path: Path) -> None:
+    """``pattern``: each sub-folder of ``root`` is a subject's DICOM folder, named by the folder; an explicit
+    subject of the same id keeps its own entry; hidden folders and files are not subjects."""
+    from pipeline.batch import load_cohort, subject_specs
+    from tests.conftest import BUNDLED, CONFIGS
+
+    for name in ("p1", "p2", ".hidden"):
+        (tmp_path / "dicoms" / name).mkdir(parents=True)
+        for f in sorted((BUNDLED / "ct").iterdir())[:3]:
+            (tmp_path / "dicoms" / name / f.name).write_bytes(f.read_bytes())
+    (tmp_path / "dicoms" / "notes.txt").write_text("not a subject")
+    p2 = {"id": "p2", "inputs": {"ct": "dicoms/p2"}, "set": ["stages.decimate.target_faces=5000"]}
+    doc = {"base": str(CONFIGS / "ct.yaml"), "output": "runs", "pattern": {"root": "dicoms", "input": "ct"},
+           "subjects": [p2]}  # fmt: skip
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump(doc))
+    specs = {s.id: s for s in subject_specs(*load_cohort(tmp_path / "c.yaml"))}
+    assert sorted(specs) == ["p1", "p2"]
+    p1 = yaml.safe_load(specs["p1"].run_file.read_text())
+    assert p1["inputs"]["ct"] == str((tmp_path / "dicoms" / "p1").resolve())
+    assert yaml.safe_load(specs["p2"].run_file.read_text())["stages"]["decimate"]["target_faces"] == 5000
