@@ -54,6 +54,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from pipeline.errors import ConfigError, ConfigProblem
+from pipeline.runner import _write_json  # the atomic JSON write (temporary file, then rename)
 
 __all__ = ["Cohort", "SubjectSpec", "load_cohort", "run_batch", "subject_specs"]
 
@@ -289,12 +290,6 @@ def _row_from_run(out: Path) -> dict[str, Any]:
     if truth.is_file():
         row.update(json.loads(truth.read_text()).get("summary", {}))
     return row
-
-
-def _write_json(path: Path, doc: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1, default=str))
-    os.replace(tmp, path)
 
 
 def _worker_command(spec: SubjectSpec, row_path: Path) -> list[str]:
