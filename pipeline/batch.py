@@ -155,13 +155,6 @@ def _absolute(value: Any, base: Path) -> Any:
     return value
 
 
-def _merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
-    out = dict(a)
-    for k, v in b.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
 def _input_bytes(paths: list[Path]) -> tuple[str, int]:
     """Content hash and total size of every file under the given inputs."""
     h = hashlib.sha256()
@@ -207,7 +200,7 @@ def subject_specs(cohort: Cohort, folder: Path) -> list[SubjectSpec]:
     specs = []
     for s in subjects:
         data = dict(base)
-        data["inputs"] = _merge({}, _absolute(s.inputs, folder))  # the subject's inputs, not the base's
+        data["inputs"] = _absolute(s.inputs, folder)  # the subject's inputs, not the base's
         data["output"] = str(root / s.id)
         run_file = sdir / f"{s.id}.yaml"
         tmp = run_file.with_suffix(".yaml.tmp")

@@ -226,10 +226,6 @@ def _with_user(
     return surfaces, _replace(lms, given), rep
 
 
-def _pose_from_report(scan_report: dict[str, Any]) -> Similarity:
-    return Similarity.from_dict(scan_report["template_to_scan"])
-
-
 # --------------------------------------------------------------------------- stages
 
 
@@ -267,7 +263,7 @@ def fit_scan_ceph(
     bony = [n for n in meas if tl[n][0] != "skin"]
     rep: dict[str, Any] = {"skull": sk.report, "mirrored_landmarks": mirrored}
     # the template's pose in the scan, as a first head -> scanner pose: its rigid part, about the bony fit
-    S0 = _pose_from_report(scan_report)
+    S0 = Similarity.from_dict(scan_report["template_to_scan"])  # the template found in the scan
     soft = [n for n in meas if tl[n][0] == "skin"]
     soft_h = np.array([meas[n] for n in soft]).reshape(-1, 3)
     # the template's soft landmarks placed by S0 against the measured ones: the rigid start
@@ -327,7 +323,7 @@ def fit_scan(
 
     g = load_generic()
     tl = {p.name: (p.source, np.asarray(p.position_mm)) for p in g.landmarks.points}
-    S0 = _pose_from_report(scan_report)
+    S0 = Similarity.from_dict(scan_report["template_to_scan"])  # the template found in the scan
     from stages.scan.register import plane_aligned
 
     # the template's frame, unscaled (the patient's mm), its mid-sagittal plane on the scan's symmetry plane
