@@ -13,7 +13,11 @@ scan's frame: the mean distance of the scan to the model's skin, skin / skull me
 the exact surfaces, landmark mean (soft, bony), and wall time.
 
 Then on one variant all four routes of Table 1 from ``run_all.yaml`` (forcing each route): the
-table of skin, skull and landmark error per route, which must order as Table 1 does.
+table of skin, skull and landmark error per route, which must order as Table 1 does. Each route's
+model is compared in the frame it declares, with the truth mapped into it: CT the scanner's (the
+phantom's head pose in it), scan + cephalograms the scanner's (the scan's pose), cephalograms + photo
+the Frankfort frame of the films' porions and orbitales (so the truth's own Frankfort frame), photos
+the camera's head frame (the phantom's).
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # run as a script:
 
 from pipeline.config import load_run_file
 from pipeline.runner import StageCache, execute
+from stages.ceph.cephalometry import frankfort_frame
 from stages.io.meshes import read_mesh
 from stages.mesh.distance import point_to_surface_mm
 from tests.route_truth import SKULL_PARTS, model_figures
@@ -133,7 +138,12 @@ def main() -> None:
             R, t = np.array(info["pose"]["R_head_to_scanner"]), np.array(info["pose"]["t_mm"])
         elif route == "ct":  # the CT's (scanner LPS) frame: the head's pose in it
             R, t = np.asarray(info["head_rotation"]), np.zeros(3)
-        else:  # the cephalograms' / the template's head frame
+        elif route == "ceph_photo":  # the Frankfort frame the films' Po and Or define: the truth's own
+            # (the phantom's design frame is not its landmarks' Frankfort plane: on prognathic Or sits
+            # 0.8 mm above the porions' plane, a 0.6 deg pitch that is a convention, not an error)
+            R, o, _how = frankfort_frame(info["landmarks"])
+            t = -R @ o
+        else:  # photos: the camera's head frame (the phantom's)
             R, t = np.eye(3), np.zeros(3)
         fig = model_figures(out / "model", info["truth"], info["landmarks"], R, t)
         table.append((route, meta["accuracy_class"], fig, wall))
@@ -144,10 +154,11 @@ def main() -> None:
         print(f"{route:<12}{cls:<13}{f['skin_mean_mm']:>7.2f}{f['skin_p95_mm']:>7.2f}{f['skull_mean_mm']:>7.2f}"
               f"{f['skull_p95_mm']:>7.2f}{f['landmark_mean_mm']:>7.2f}{f['landmark_soft_mean_mm']:>7.2f}"
               f"{f['landmark_bony_mean_mm']:>7.2f}{wall:>6.0f}")  # fmt: skip
-    skin = [f["skin_mean_mm"] for _r, _c, f, _w in table]
-    skull = [f["skull_mean_mm"] for _r, _c, f, _w in table]
-    print("ordered as Table 1 (CT best, photos worst):",
-          "skin" if skin == sorted(skin) else "skin NOT", "/", "skull" if skull == sorted(skull) else "skull NOT")  # fmt: skip
+    for key in ("skin_mean_mm", "skin_p95_mm", "skull_mean_mm", "skull_p95_mm", "landmark_mean_mm"):
+        col = [f[key] for _r, _c, f, _w in table]
+        ends = col[0] == min(col) and col[-1] == max(col)
+        print(f"{key:<18} CT best, photos worst: {'yes' if ends else 'NO'}; "
+              f"the four in Table 1's order: {'yes' if col == sorted(col) else 'no'}")  # fmt: skip
 
 
 if __name__ == "__main__":
