@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
-__all__ = ["bounding_box"]
+if TYPE_CHECKING:
+    import SimpleITK as sitk
+
+__all__ = ["bounding_box", "index_to_lps"]
 
 
 def bounding_box(mask: np.ndarray, margin: int = 2) -> tuple[slice, slice, slice] | None:
@@ -20,3 +25,11 @@ def bounding_box(mask: np.ndarray, margin: int = 2) -> tuple[slice, slice, slice
         nz = np.nonzero(mask.any(axis=other))[0]
         out.append(slice(max(0, int(nz[0]) - margin), min(mask.shape[ax], int(nz[-1]) + margin + 1)))
     return out[0], out[1], out[2]
+
+
+def index_to_lps(image: sitk.Image, ijk: np.ndarray) -> np.ndarray:
+    """Continuous voxel indices (N, 3) in (x, y, z) order -> LPS mm (N, 3) of ``image``'s grid."""
+    origin = np.array(image.GetOrigin())
+    spacing = np.array(image.GetSpacing())
+    direction = np.array(image.GetDirection()).reshape(3, 3)
+    return origin + (ijk * spacing) @ direction.T

@@ -57,7 +57,7 @@ from pydantic import Field
 from pipeline.data import TISSUE_LABELS, LabelMap, Volume
 from pipeline.errors import InputError
 from pipeline.stage import Params, stage
-from stages.ct.arrays import bounding_box
+from stages.ct.arrays import bounding_box, index_to_lps
 
 log = logging.getLogger("headmodel.stages.ct.segment")
 
@@ -102,11 +102,20 @@ class SegmentParams(Params):
     )
 
 
-def _largest_component(mask: sitk.Image) -> tuple[sitk.Image, int]:
+def _largest_component(mask: sitk.Image, margin: int) -> tuple[sitk.Image, tuple[slice, slice, slice], int]:
+    """The largest (fully connected) piece of a 0/1 mask, cut to its (z, y, x) box grown by ``margin``
+    voxels; the box; and how many pieces there were."""
     cc = sitk.ConnectedComponent(mask, True)
-    rel = sitk.RelabelComponent(cc, sortByObjectSize=True)
-    n = int(sitk.GetArrayViewFromImage(rel).max())
-    return sitk.Equal(rel, 1), n
+    stats = sitk.LabelShapeStatisticsImageFilter()
+    stats.Execute(cc)
+    labels = stats.GetLabels()
+    big = max(labels, key=stats.GetNumberOfPixels)
+    x0, y0, z0, nx, ny, nz = stats.GetBoundingBox(big)
+    size = mask.GetSize()
+    lo = [max(0, v - margin) for v in (z0, y0, x0)]
+    hi = [min(n, v + w + margin) for v, w, n in zip((z0, y0, x0), (nz, ny, nx), size[::-1], strict=True)]
+    box = (slice(lo[0], hi[0]), slice(lo[1], hi[1]), slice(lo[2], hi[2]))
+    return sitk.Equal(_roi(cc, box), big), box, len(labels)
 
 
 def _cut_thin_bridges(mask: sitk.Image, cut_mm: float) -> sitk.Image:
@@ -121,7 +130,9 @@ def _cut_thin_bridges(mask: sitk.Image, cut_mm: float) -> sitk.Image:
         return mask
     spacing = np.array(mask.GetSpacing())
     f = [max(1, int(v)) for v in np.round(1.5 / spacing)]
-    small = sitk.BinaryThreshold(sitk.BinShrink(sitk.Cast(mask, sitk.sitkFloat32), f), 0.5, 2.0, 1, 0)
+    # cells at least half body (0/100 in uint8: a quarter of float32's memory traffic; no cell of
+    # < 100 voxels can average in [49.5, 50) whichever way the shrink rounds)
+    small = sitk.BinaryThreshold(sitk.BinShrink(sitk.Cast(mask, sitk.sitkUInt8) * 100, f), 50, 255, 1, 0)
     r = [max(1, int(v)) for v in np.round(cut_mm / np.array(small.GetSpacing()))]
     er = sitk.BinaryErode(small, r)
     if not np.any(sitk.GetArrayViewFromImage(er)):
@@ -143,6 +154,13 @@ def _cut_thin_bridges(mask: sitk.Image, cut_mm: float) -> sitk.Image:
     return sitk.And(sitk.Cast(mask, sitk.sitkUInt8), allowed_img)
 
 
+def _roi(image: sitk.Image, box: tuple[slice, slice, slice]) -> sitk.Image:
+    """The (z, y, x) index ``box`` of ``image``, in place in physical space (origin moved with it)."""
+    index = [box[2].start, box[1].start, box[0].start]
+    size = [box[2].stop - box[2].start, box[1].stop - box[1].start, box[0].stop - box[0].start]
+    return sitk.RegionOfInterest(image, size, index)
+
+
 def fill_body(mask: sitk.Image) -> sitk.Image:
     """Fill the internal air of a body mask (airway, sinuses, mouth), uint8 in and out.
 
@@ -159,51 +177,49 @@ def fill_body(mask: sitk.Image) -> sitk.Image:
     return out
 
 
-def fill_small_holes(mask: sitk.Image, max_volume_mm3: float) -> sitk.Image:
-    """Fill enclosed holes of a mask up to ``max_volume_mm3`` each (marrow, noise in cancellous bone).
+def fill_small_holes(mask: np.ndarray, voxel_mm3: float, max_volume_mm3: float) -> np.ndarray:
+    """Fill the enclosed holes of a (z, y, x) bool mask up to ``max_volume_mm3`` each (marrow, noise
+    in cancellous bone): the face-connected background pieces that do not reach the mask's box.
 
-    Works in the mask's bounding box only (the fill is the costly step).
+    Works in the mask's bounding box only (one labelling of the background there).
     """
-    if max_volume_mm3 <= 0:
+    box = bounding_box(mask, margin=1)
+    if max_volume_mm3 <= 0 or box is None:
         return mask
-    a = sitk.GetArrayViewFromImage(mask)
-    box = bounding_box(a > 0, margin=1)
-    if box is None:
+    relabel = sitk.RelabelComponentImageFilter()  # its sizes: np.bincount of the labels costs 8x more
+    cc = relabel.Execute(sitk.ConnectedComponent(sitk.GetImageFromArray((~mask[box]).astype(np.uint8)), False))
+    lab = sitk.GetArrayViewFromImage(cc)
+    hole = np.array([0, *relabel.GetSizeOfObjectsInPixels()], float) * voxel_mm3 <= max_volume_mm3
+    hole[0] = False  # the mask itself
+    for face in (lab[0], lab[-1], lab[:, 0], lab[:, -1], lab[:, :, 0], lab[:, :, -1]):
+        hole[np.unique(face)] = False  # open to the outside
+    if not hole.any():
         return mask
-    index = [box[2].start, box[1].start, box[0].start]
-    size = [box[2].stop - box[2].start, box[1].stop - box[1].start, box[0].stop - box[0].start]
-    sub = sitk.RegionOfInterest(sitk.Cast(mask, sitk.sitkUInt8), size, index)
-    all_filled = sitk.BinaryFillhole(sub, fullyConnected=False, foregroundValue=1)
-    holes = sitk.And(all_filled, sitk.Not(sub))
-    relabel = sitk.RelabelComponentImageFilter()
-    cc = relabel.Execute(sitk.ConnectedComponent(holes, False))
-    sizes = np.array(relabel.GetSizeOfObjectsInPixels(), float)
-    if not len(sizes):
-        return mask
-    voxel_mm3 = float(np.prod(mask.GetSpacing()))
-    small = np.nonzero(sizes * voxel_mm3 <= max_volume_mm3)[0] + 1
-    if not len(small):
-        return mask
-    # relabelled by size: the small holes are the labels from small[0] on
-    fill = sitk.BinaryThreshold(cc, int(small[0]), len(sizes), 1, 0)
-    out = sitk.GetArrayFromImage(mask).astype(np.uint8)
-    out[box] |= sitk.GetArrayViewFromImage(fill).astype(np.uint8)
-    res = sitk.GetImageFromArray(out)
-    res.CopyInformation(mask)
-    return res
+    out = mask.copy()
+    out[box] |= hole[lab]
+    return out
 
 
-def keep_pieces(mask: sitk.Image, min_fraction: float) -> tuple[sitk.Image, int, int]:
-    """Keep connected pieces of at least ``min_fraction`` of the largest: (mask, kept, dropped)."""
+def keep_pieces(mask: np.ndarray, min_fraction: float) -> tuple[np.ndarray, int, int]:
+    """Keep the (fully connected) pieces of a (z, y, x) bool mask of at least ``min_fraction`` of the
+    largest: (mask, kept, dropped)."""
     relabel = sitk.RelabelComponentImageFilter()
     relabel.SortByObjectSizeOn()
-    cc = relabel.Execute(sitk.ConnectedComponent(mask, True))
+    cc = relabel.Execute(sitk.ConnectedComponent(sitk.GetImageFromArray(mask.astype(np.uint8)), True))
     sizes = list(relabel.GetSizeOfObjectsInPixels())
     if not sizes:
         return mask, 0, 0
     keep = [i + 1 for i, s in enumerate(sizes) if s >= min_fraction * sizes[0]]
-    out = sitk.BinaryThreshold(cc, 1, max(keep), 1, 0)  # relabelled by size: kept ones are 1..k
-    return out, len(keep), len(sizes) - len(keep)
+    lab = sitk.GetArrayViewFromImage(cc)  # relabelled by size: the kept ones are 1..k
+    return (lab >= 1) & (lab <= max(keep)), len(keep), len(sizes) - len(keep)
+
+
+def _no_bone(params: SegmentParams) -> InputError:
+    return InputError(
+        None,
+        f"no bone (>= {params.bone_min_hu} HU) inside the head.",
+        "Check that the series is a head CT in HU, or lower stages.segment_ct.bone_min_hu.",
+    )
 
 
 def noise_sigma_hu(img: sitk.Image) -> float:
@@ -322,37 +338,50 @@ def _separate_mandible(hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low
     from scipy.ndimage import binary_erosion, label
 
     out = np.zeros_like(bone)
-    teeth = t_up | t_low
-    sk = bone & ~teeth
-    if not sk.any():
-        return out, 0
     sign = np.sign(np.array(hu.GetDirection()).reshape(3, 3)[2, 2]) or 1.0
-    zs = np.nonzero(sk.any(axis=(1, 2)))[0]
-    if teeth.any():
-        z_teeth = np.nonzero(teeth.any(axis=(1, 2)))[0]
+    z_bone = bone.any(axis=(1, 2))
+    if not z_bone.any():
+        return out, 0
+    z_teeth = np.nonzero((t_up | t_low).any(axis=(1, 2)))[0]
+    if len(z_teeth):
         reach = int(np.ceil(65.0 / hu.GetSpacing()[2]))
         z_top = z_teeth.max() + reach if sign > 0 else z_teeth.min() - reach
     else:
-        z_top = int(np.median(zs))
-    zsel = slice(0, min(len(sk), z_top + 1)) if sign > 0 else slice(max(0, z_top), len(sk))
-    box = bounding_box(sk[zsel], margin=3)
-    if box is None:
+        z_top = int(np.median(np.nonzero(z_bone)[0]))
+    zsel = slice(0, min(len(bone), z_top + 1)) if sign > 0 else slice(max(0, z_top), len(bone))
+    outer = bounding_box(bone[zsel], margin=0)
+    if outer is None:
         return out, 0
-    box = (slice(box[0].start + zsel.start, box[0].stop + zsel.start), box[1], box[2])
-    sub = sk[box]
+    outer = (slice(outer[0].start + zsel.start, outer[0].stop + zsel.start), outer[1], outer[2])
+    inner = bounding_box(bone[outer] & ~t_up[outer] & ~t_low[outer], margin=0)  # the skull without its teeth
+    if inner is None:
+        return out, 0
+    lim = ((zsel.start, zsel.stop), (0, bone.shape[1]), (0, bone.shape[2]))
+    box = tuple(
+        slice(max(lo, o.start + i.start - 3), min(hi, o.start + i.stop + 3))
+        for o, i, (lo, hi) in zip(outer, inner, lim, strict=True)
+    )
+    sub = bone[box] & ~t_up[box] & ~t_low[box]
     f = [max(1, int(v)) for v in np.round(1.0 / np.array(hu.GetSpacing())[::-1])]  # (z, y, x) to ~1 mm
     shape_s = tuple(-(-n // k) for n, k in zip(sub.shape, f, strict=True))
     pad = [(0, s * k - n) for s, k, n in zip(shape_s, f, sub.shape, strict=True)]
-    small = np.pad(sub, pad).reshape(shape_s[0], f[0], shape_s[1], f[1], shape_s[2], f[2]).mean(axis=(1, 3, 5)) >= 0.5
-    lowt = np.pad(t_low[box], pad).reshape(shape_s[0], f[0], shape_s[1], f[1], shape_s[2], f[2]).any(axis=(1, 3, 5))
-    upt = np.pad(t_up[box], pad).reshape(shape_s[0], f[0], shape_s[1], f[1], shape_s[2], f[2]).any(axis=(1, 3, 5))
+    cells = (shape_s[0], f[0], shape_s[1], f[1], shape_s[2], f[2])
+
+    def pooled(a: np.ndarray, mode: str = "constant") -> np.ndarray:
+        # integer sums over each working voxel's cell (a float mean of the full grid costs 3x more)
+        return np.pad(a, pad, mode=mode).reshape(cells).sum(axis=(1, 3, 5), dtype=np.int32)
+
+    bone_count = pooled(sub)
+    small = 2 * bone_count >= int(np.prod(f))
+    lowt = pooled(t_low[box]) > 0
+    upt = pooled(t_up[box]) > 0
     spacing_s = np.array(hu.GetSpacing())[::-1] * f
     for r in (1, 2, 3):
         er = binary_erosion(small, iterations=r)
         lab, n = label(er)
         if n < 2:
             continue
-        sizes = np.bincount(lab.ravel())[1:]
+        sizes = np.bincount(lab.ravel().astype(np.intp))[1:]  # intp: bincount of int32 is 4x slower
         order = np.argsort(-sizes) + 1
         skull = order[0]
         cand = []
@@ -377,8 +406,11 @@ def _separate_mandible(hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low
         # neck) rather than through the joint space, whose HU is lower
         small_pieces = (lab > 0) & (lab != mand) & (lab != skull)
         seeds[small_pieces & ~upt] = 0
-        hu_s = np.pad(sitk.GetArrayViewFromImage(hu)[box].astype(np.float32), pad, mode="edge")
-        hu_s = hu_s.reshape(shape_s[0], f[0], shape_s[1], f[1], shape_s[2], f[2]).mean(axis=(1, 3, 5))
+        # working voxels farther than 2 from any bone are a third marker, so the flood runs only
+        # through bone and the spaces between (joints, contacts): ~3x faster, the same split
+        near = sitk.BinaryDilate(sitk.GetImageFromArray((bone_count > 0).astype(np.uint8)), [2, 2, 2])
+        seeds[(sitk.GetArrayViewFromImage(near) == 0) & (seeds == 0)] = 3
+        hu_s = pooled(sitk.GetArrayViewFromImage(hu)[box], "edge").astype(np.float32) / float(np.prod(f))
         feature = sitk.GetImageFromArray(-hu_s)
         markers = sitk.GetImageFromArray(seeds)
         ws = sitk.MorphologicalWatershedFromMarkers(feature, markers, markWatershedLine=False, fullyConnected=False)
@@ -393,44 +425,34 @@ def _separate_mandible(hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low
 
 def _split_maxilla(skull: np.ndarray, teeth_up: np.ndarray, img: sitk.Image) -> np.ndarray:
     """Maxilla: skull bone above the upper teeth up to the orbit floors, medial and anterior (see module docstring)."""
-    if not teeth_up.any():
-        return np.zeros_like(skull)
-    idx = np.argwhere(teeth_up)  # (z, y, x)
-    ijk = idx[:, ::-1].astype(float)
-    pts = np.array([img.TransformContinuousIndexToPhysicalPoint(tuple(v)) for v in ijk[:: max(1, len(ijk) // 4000)]])
+    out = np.zeros_like(skull)
+    tb = bounding_box(teeth_up, margin=0)
+    if tb is None:
+        return out
+    idx = np.argwhere(teeth_up[tb]) + [s.start for s in tb]  # (z, y, x)
+    pts = index_to_lps(img, idx[:: max(1, len(idx) // 4000), ::-1].astype(float))
     z_occ = pts[:, 2].min()  # incisal/occlusal level of the upper crowns
     x_c = np.median(pts[:, 0])
     x_half = np.percentile(np.abs(pts[:, 0] - x_c), 99) + 8.0
     y_back = pts[:, 1].max() + 10.0  # the tuberosity, just behind the last molar
     # only skull voxels in the box of the upper teeth's reach can be maxilla
-    reach = np.zeros_like(skull)
-    box = bounding_box(teeth_up, margin=int(np.ceil(45.0 / min(img.GetSpacing()))))
-    if box is None:
-        return reach
-    reach[box] = skull[box]
-    zz, yy, xx = np.nonzero(reach)
-    P = _index_to_lps(img, np.stack([xx, yy, zz], 1))
+    m = int(np.ceil(45.0 / min(img.GetSpacing())))
+    box = tuple(slice(max(0, b.start - m), min(n, b.stop + m)) for b, n in zip(tb, skull.shape, strict=True))
+    zz, yy, xx = (i + b.start for i, b in zip(np.nonzero(skull[box]), box, strict=True))
+    P = index_to_lps(img, np.stack([xx, yy, zz], 1))
     # the maxilla rises ~37 mm above the occlusal plane at the front (nasal floor, sinus
     # walls) and ~20 mm at the tuberosity; above lie the orbit floors and the skull base
     y_front = pts[:, 1].min()
     w = np.clip((P[:, 1] - y_front) / max(y_back - y_front, 1.0), 0.0, 1.0)
     top = z_occ + 37.0 - 17.0 * w
     sel = (P[:, 2] < top) & (P[:, 2] > z_occ - 5.0) & (np.abs(P[:, 0] - x_c) < x_half) & (P[:, 1] < y_back)
-    out = np.zeros_like(skull)
     out[zz[sel], yy[sel], xx[sel]] = True
     return out
 
 
-def _index_to_lps(img: sitk.Image, ijk_xyz: np.ndarray) -> np.ndarray:
-    origin = np.array(img.GetOrigin())
-    spacing = np.array(img.GetSpacing())
-    direction = np.array(img.GetDirection()).reshape(3, 3)
-    return origin + (ijk_xyz * spacing) @ direction.T
-
-
 @stage(
     name="segment_ct",
-    version="2",
+    version="3",
     params=SegmentParams,
     consumes={"volume": "ct_volume"},
     produces=("labels",),
@@ -469,38 +491,47 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
             "Check the series (a localizer or a blank series?) or stages.segment_ct.skin_min_hu.",
         )
     body = _cut_thin_bridges(body, params.bridge_cut_mm)
-    body, n_body = _largest_component(body)
+    # the rest runs in the head's box (the table and the air around the head are most of a field
+    # of view): the same result, every filter on a third to a half of the voxels
+    full_shape = sitk.GetArrayViewFromImage(body).shape
+    body, box, n_body = _largest_component(body, margin=2)
     if n_body > 1:
         log.info("soft tissue: kept the largest of %d pieces (table, head-rest, noise dropped)", n_body)
+    same = work is img
+    img = _roi(img, box)
+    work = img if same else _roi(work, box)
     tissue = _np(body).astype(bool)
     filled = _np(fill_body(body)).astype(bool)
     a = _np(work)
     metal = (a >= params.metal_min_hu) & filled
-    bone_thr = np.full(a.shape, params.bone_min_hu, np.int16)
+    bone = a >= params.bone_min_hu
     if metal.any():
         zone = _metal_zone(metal, img, params.metal_streak_radius_mm)
-        bone_thr[zone] = params.metal_bone_min_hu
+        bone[zone] &= a[zone] >= params.metal_bone_min_hu
         log.info(
             "metal: %d voxels; bone needs %d HU within %.0f mm of it",
             int(metal.sum()),
             params.metal_bone_min_hu,
             params.metal_streak_radius_mm,
         )
-    bone = (a >= bone_thr) & filled & ~metal
+    bone &= filled & ~metal
+    # the bone's clean-up in the bone's box (the same result, on about half of the head's box)
+    bb = bounding_box(bone, margin=2)
+    if bb is None:
+        raise _no_bone(params)
+    b, ab = bone[bb], a[bb]
     # 50 % rule at the boundary: a rim voxel of the bone mask is bone only when it holds at
     # least half bone (HU at least the soft/cortical mid-point); interior voxels (marrow,
     # diploe) are bone whatever their HU
-    rim = _np(sitk.BinaryContour(_img(bone.astype(np.uint8), img), fullyConnected=False)).astype(bool)
-    bone &= ~(rim & (a < params.bone_surface_hu))
-    if not bone.any():
-        raise InputError(
-            None,
-            f"no bone (>= {params.bone_min_hu} HU) inside the head.",
-            "Check that the series is a head CT in HU, or lower stages.segment_ct.bone_min_hu.",
-        )
-    bone_img, kept, dropped = keep_pieces(_img(bone.astype(np.uint8), img), params.min_bone_piece_fraction)
+    rim = _np(sitk.BinaryContour(sitk.GetImageFromArray(b.astype(np.uint8)), fullyConnected=False)).astype(bool)
+    b &= ~(rim & (ab < params.bone_surface_hu))
+    if not b.any():
+        raise _no_bone(params)
+    b, kept, dropped = keep_pieces(b, params.min_bone_piece_fraction)
     log.info("bone: kept %d piece(s), dropped %d small piece(s)", kept, dropped)
-    bone = _np(fill_small_holes(bone_img, params.max_marrow_hole_mm3)).astype(bool) & ~metal
+    voxel_mm3 = float(np.prod(img.GetSpacing()))
+    bone = np.zeros(a.shape, bool)
+    bone[bb] = fill_small_holes(b, voxel_mm3, params.max_marrow_hole_mm3) & ~metal[bb]
     labels = np.zeros(a.shape, np.uint8)
     labels[filled] = SOFT
     labels[filled & ~tissue & ~bone] = AIR
@@ -513,10 +544,12 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
             # the mandible is one bone: islands the split handed it (bits of the skull base
             # near the condyles, noise) go back to the skull
             # face connectivity, as the surface sees it
+            mb = bounding_box(mand, margin=1)
             cc = sitk.RelabelComponent(
-                sitk.ConnectedComponent(_img(mand.astype(np.uint8), img), False), sortByObjectSize=True
+                sitk.ConnectedComponent(sitk.GetImageFromArray(mand[mb].astype(np.uint8)), False), sortByObjectSize=True
             )
-            mand = _np(cc) == 1
+            mand = np.zeros_like(mand)
+            mand[mb] = _np(cc) == 1
         if not mand.any():
             log.warning("the mandible could not be separated from the skull (no gap found): it stays in 'cranium'")
         skull = bone & ~teeth & ~mand
@@ -534,7 +567,9 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
     if metal.any():
         labels[metal] = METAL
         table[METAL] = TISSUE_LABELS[METAL]
-    out = _img(labels, img)
+    labels_full = np.zeros(full_shape, np.uint8)
+    labels_full[box] = labels
+    out = _img(labels_full, volume.image)
     return LabelMap(
         out,
         table,

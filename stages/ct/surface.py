@@ -30,18 +30,10 @@ from pipeline.data import LabelMap, Mesh, Volume
 from pipeline.stage import Params, stage
 from pipeline.toolkit_logs import vtk_errors_raise
 from stages.concurrency import map_threads
-from stages.ct.arrays import bounding_box
+from stages.ct.arrays import bounding_box, index_to_lps
 from stages.mesh.topology import flip_faces, keep_large_pieces, signed_volume_mm3
 
 log = logging.getLogger("headmodel.stages.ct.surface")
-
-
-def index_to_lps(image: sitk.Image, ijk: np.ndarray) -> np.ndarray:
-    """Continuous voxel indices (N, 3) in (x, y, z) order -> LPS mm (N, 3)."""
-    origin = np.array(image.GetOrigin())
-    spacing = np.array(image.GetSpacing())
-    direction = np.array(image.GetDirection()).reshape(3, 3)
-    return origin + (ijk * spacing) @ direction.T
 
 
 def isosurface(
