@@ -3,18 +3,31 @@
 VTK filters and SimpleITK release the GIL while they compute, so threads give
 a real speed-up for per-part loops (two windowed-sinc smoothings of 1.3 M faces:
 1.43 s serial, 0.86 s threaded on this 2-core machine). Libraries with global
-state must be called under their lock below.
+state must be called under their lock below; fast-simplification (global C++ state, the
+decimation's largest cost) can instead run in forked worker processes, in parallel
+(:func:`simplify_processes`).
 """
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import threading
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
-from typing import TypeVar
+from contextlib import contextmanager
+from typing import Any, TypeVar
 
-__all__ = ["FAST_SIMPLIFICATION_LOCK", "PYMESHLAB_LOCK", "map_threads"]
+import numpy as np
+
+__all__ = [
+    "FAST_SIMPLIFICATION_LOCK",
+    "PYMESHLAB_LOCK",
+    "map_threads",
+    "simplify",
+    "simplify_processes",
+    "thread_budget",
+]
 
 #: pymeshlab (MeshLab's plugin manager) is not thread-safe: hold this around its calls, and
 #: prefer the main thread (calls from worker threads corrupted the heap here even one at a time).
@@ -27,15 +40,64 @@ T = TypeVar("T")
 R = TypeVar("R")
 
 
+def thread_budget() -> int:
+    """Cores this run may use: ``$HEADMODEL_THREADS`` (set by cohort runs), else all."""
+    env = os.environ.get("HEADMODEL_THREADS")
+    return max(1, int(env) if env else (os.cpu_count() or 1))
+
+
 def map_threads(fn: Callable[[T], R], items: Iterable[T], workers: int | None = None) -> list[R]:
     """``[fn(x) for x in items]`` on a thread pool, in order; the first exception is re-raised.
 
     ``$HEADMODEL_THREADS`` caps the number of threads (1: run serially).
     """
     items = list(items)
-    env = os.environ.get("HEADMODEL_THREADS")
-    n = workers or min(len(items), int(env) if env else (os.cpu_count() or 1))
+    n = workers or min(len(items), thread_budget())
     if n <= 1 or len(items) <= 1:
         return [fn(x) for x in items]
     with ThreadPoolExecutor(max_workers=n) as ex:
         return list(ex.map(fn, items))
+
+
+_SIMPLIFY_POOL: Any = None  # a multiprocessing pool while simplify_processes() is active
+
+
+@contextmanager
+def simplify_processes(jobs: int) -> Iterator[None]:
+    """Within this block :func:`simplify` runs in up to ``jobs`` worker processes (capped by the
+    thread budget), so several surfaces decimate at once.
+
+    The workers are forked here, from the calling (main) thread, before any worker thread starts,
+    and only ever run fast-simplification. Without ``fork`` (Windows, macOS' default) or with a
+    budget of one, calls stay in this process, one at a time under the lock.
+    """
+    global _SIMPLIFY_POOL
+    n = min(jobs, thread_budget())
+    if n < 2 or _SIMPLIFY_POOL is not None or "fork" not in multiprocessing.get_all_start_methods():
+        yield
+        return
+    pool = multiprocessing.get_context("fork").Pool(n)
+    _SIMPLIFY_POOL = pool
+    try:
+        yield
+    finally:
+        _SIMPLIFY_POOL = None
+        pool.terminate()
+        pool.join()
+
+
+def simplify(points: np.ndarray, faces: np.ndarray, **kwargs: Any) -> tuple[np.ndarray, np.ndarray]:
+    """``fast_simplification.simplify`` in a worker process when :func:`simplify_processes` is
+    active, else here under :data:`FAST_SIMPLIFICATION_LOCK`. Arrays must be writable, contiguous."""
+    pool = _SIMPLIFY_POOL
+    if pool is not None:
+        return pool.apply(_simplify_here, (points, faces), kwargs)
+    with FAST_SIMPLIFICATION_LOCK:
+        return _simplify_here(points, faces, **kwargs)
+
+
+def _simplify_here(points: np.ndarray, faces: np.ndarray, **kwargs: Any) -> tuple[np.ndarray, np.ndarray]:
+    # module level, so a worker can be handed it (fast_simplification.simplify is a local wrapper)
+    import fast_simplification
+
+    return fast_simplification.simplify(points, faces, **kwargs)

@@ -85,3 +85,46 @@ def test_close_small_holes_fans_a_missing_patch_with_the_right_orientation() -> 
     assert n == 1 and mesh_report(closed).ok and closed.n_faces == 12
     _, n = close_small_holes(open_cube, max_edges=3)
     assert n == 0  # bigger holes than allowed stay open
+
+
+def _sphere(radius_mm: float, centre: tuple[float, float, float], resolution: int) -> Mesh:
+    from vtkmodules.vtkFiltersSources import vtkSphereSource
+
+    s = vtkSphereSource()
+    s.SetRadius(radius_mm)
+    s.SetCenter(*centre)
+    s.SetThetaResolution(resolution)
+    s.SetPhiResolution(resolution)
+    s.Update()
+    return Mesh.from_vtk(s.GetOutput(), "sphere")
+
+
+def test_decimation_in_worker_processes_equals_the_serial_one(monkeypatch) -> None:
+    """Two big surfaces decimated with fast-simplification in forked workers (two at once) come
+    out identical to the same decimation run here under the lock, one at a time."""
+    import multiprocessing
+
+    import stages.concurrency as conc
+    from stages.ct.decimate import DecimateParams, decimate
+
+    surfaces = {n: _sphere(60.0 + 10 * i, (i * 200.0, 0.0, 0.0), 260).with_name(n) for i, n in enumerate(("a", "b"))}
+    assert all(m.n_faces > 100_000 for m in surfaces.values())
+    params = DecimateParams(target_faces=5000, adaptive="off")
+    used = []
+    real = conc.simplify
+
+    def spy(points, faces, **kw):
+        used.append(conc._SIMPLIFY_POOL is not None)
+        return real(points, faces, **kw)
+
+    monkeypatch.setattr("stages.ct.decimate.simplify", spy)
+    monkeypatch.setenv("HEADMODEL_THREADS", "2")
+    parallel, _ = decimate(surfaces, params=params)
+    monkeypatch.setenv("HEADMODEL_THREADS", "1")
+    serial, _ = decimate(surfaces, params=params)
+    if "fork" in multiprocessing.get_all_start_methods():
+        assert used[:2] == [True, True] and used[2:] == [False, False]
+    for n in surfaces:
+        assert np.array_equal(parallel[n].faces, serial[n].faces)
+        assert np.array_equal(parallel[n].vertices_mm, serial[n].vertices_mm)
+        assert 4500 <= parallel[n].n_faces <= 5000 and mesh_report(parallel[n]).ok

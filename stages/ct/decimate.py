@@ -29,7 +29,7 @@ from pipeline.data import Landmarks, Mesh
 from pipeline.errors import StageError
 from pipeline.stage import Params, module_backend, stage
 from pipeline.toolkit_logs import vtk_errors_raise
-from stages.concurrency import FAST_SIMPLIFICATION_LOCK, map_threads
+from stages.concurrency import map_threads, simplify, simplify_processes
 from stages.mesh.geometry import face_areas
 from stages.mesh.repair import repair_surface
 from stages.mesh.topology import compact, keep_large_pieces
@@ -80,18 +80,16 @@ class DecimateParams(Params):
 
 
 def _fast_simplification(mesh: Mesh, target: int, agg: float, preserve_border: bool = False) -> Mesh:
-    import fast_simplification
-
     for a in (agg, min(10.0, agg + 2), 10.0):
-        # the C++ binding needs writable, contiguous arrays (ours are frozen); it is not thread-safe
-        with FAST_SIMPLIFICATION_LOCK:
-            pts, faces = fast_simplification.simplify(
-                np.array(mesh.vertices_mm),
-                np.array(mesh.faces),
-                target_count=target,
-                agg=a,
-                preserve_border=preserve_border,
-            )
+        # the C++ binding needs writable, contiguous arrays (ours are frozen); it is not thread-safe:
+        # `simplify` runs it in a worker process or under its lock
+        pts, faces = simplify(
+            np.array(mesh.vertices_mm),
+            np.array(mesh.faces),
+            target_count=target,
+            agg=a,
+            preserve_border=preserve_border,
+        )
         if len(faces) <= (1 + DECIMATION_TARGET_SLACK) * target or preserve_border:
             break
         log.info(
@@ -334,9 +332,12 @@ def decimate(
                 entry["error"] = _region_error(dec, mesh, np.zeros(mesh.n_faces, bool))
         return dec, entry
 
-    # the biggest surfaces first, so the threads finish together
+    # the biggest surfaces first, so the threads finish together; fast-simplification (global state)
+    # in forked processes, so that two surfaces decimate at once (2.9 -> 2.0 s at 512 x 512 x 300)
     names = sorted(surfaces, key=lambda k: -surfaces[k].n_faces)
-    results = dict(zip(names, map_threads(one, names), strict=True))
+    big = sum(surfaces[k].n_faces > params.target_for(k) and surfaces[k].n_faces > 100_000 for k in names)
+    with simplify_processes(big if backend == "fast-simplification" else 0):
+        results = dict(zip(names, map_threads(one, names), strict=True))
     out: dict[str, Mesh] = {}
     report: dict[str, Any] = {}
     for name in surfaces:

@@ -107,6 +107,7 @@ def _largest_component(mask: sitk.Image, margin: int) -> tuple[sitk.Image, tuple
     voxels; the box; and how many pieces there were."""
     cc = sitk.ConnectedComponent(mask, True)
     stats = sitk.LabelShapeStatisticsImageFilter()
+    stats.SetComputePerimeter(False)  # on by default: 3x the cost, and unused
     stats.Execute(cc)
     labels = stats.GetLabels()
     big = max(labels, key=stats.GetNumberOfPixels)
@@ -246,7 +247,7 @@ def _metal_zone(metal: np.ndarray, img: sitk.Image, radius_mm: float) -> np.ndar
     """Voxels within ``radius_mm`` in-plane of metal in the same slice (±1 slice): where streaks fall."""
     from scipy.ndimage import distance_transform_edt
 
-    zone = np.zeros_like(metal)
+    zone = np.zeros(metal.shape, metal.dtype)  # np.zeros, not zeros_like: calloc, no pass over the volume
     sx, sy, _ = img.GetSpacing()
     for k in np.nonzero(metal.any(axis=(1, 2)))[0]:
         d = distance_transform_edt(~metal[k], sampling=(sy, sx))
@@ -260,7 +261,7 @@ def _teeth_mask(a: np.ndarray, bone: np.ndarray, p: SegmentParams) -> np.ndarray
     plus their rim voxels that reach the enamel/soft-tissue mid-point where they face soft tissue."""
     from scipy.ndimage import binary_dilation, minimum_filter
 
-    out = np.zeros_like(bone)
+    out = np.zeros(bone.shape, bone.dtype)
     box = bounding_box((a >= p.enamel_min_hu) & bone, margin=2)
     if box is None:
         return out
@@ -281,8 +282,8 @@ def _split_arches(teeth: np.ndarray, a: np.ndarray, img: sitk.Image) -> tuple[np
     with outliers dropped, through those dips, and teeth voxels above it are upper
     (above = toward the patient's head, whatever the slice order).
     """
-    up = np.zeros_like(teeth)
-    low = np.zeros_like(teeth)
+    up = np.zeros(teeth.shape, teeth.dtype)
+    low = np.zeros(teeth.shape, teeth.dtype)
     box = bounding_box(teeth, margin=1)
     if box is None:
         return up, low
@@ -337,12 +338,12 @@ def _separate_mandible(hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low
     """
     from scipy.ndimage import binary_erosion, label
 
-    out = np.zeros_like(bone)
+    out = np.zeros(bone.shape, bone.dtype)
     sign = np.sign(np.array(hu.GetDirection()).reshape(3, 3)[2, 2]) or 1.0
     z_bone = bone.any(axis=(1, 2))
     if not z_bone.any():
         return out, 0
-    z_teeth = np.nonzero((t_up | t_low).any(axis=(1, 2)))[0]
+    z_teeth = np.nonzero(t_up.any(axis=(1, 2)) | t_low.any(axis=(1, 2)))[0]
     if len(z_teeth):
         reach = int(np.ceil(65.0 / hu.GetSpacing()[2]))
         z_top = z_teeth.max() + reach if sign > 0 else z_teeth.min() - reach
@@ -425,7 +426,7 @@ def _separate_mandible(hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low
 
 def _split_maxilla(skull: np.ndarray, teeth_up: np.ndarray, img: sitk.Image) -> np.ndarray:
     """Maxilla: skull bone above the upper teeth up to the orbit floors, medial and anterior (see module docstring)."""
-    out = np.zeros_like(skull)
+    out = np.zeros(skull.shape, skull.dtype)
     tb = bounding_box(teeth_up, margin=0)
     if tb is None:
         return out
@@ -548,7 +549,7 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
             cc = sitk.RelabelComponent(
                 sitk.ConnectedComponent(sitk.GetImageFromArray(mand[mb].astype(np.uint8)), False), sortByObjectSize=True
             )
-            mand = np.zeros_like(mand)
+            mand = np.zeros(mand.shape, mand.dtype)
             mand[mb] = _np(cc) == 1
         if not mand.any():
             log.warning("the mandible could not be separated from the skull (no gap found): it stays in 'cranium'")

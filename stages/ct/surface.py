@@ -27,6 +27,7 @@ from vtkmodules.vtkCommonDataModel import vtkImageData
 from vtkmodules.vtkFiltersCore import vtkFlyingEdges3D, vtkWindowedSincPolyDataFilter
 
 from pipeline.data import LabelMap, Mesh, Volume
+from pipeline.errors import StageError
 from pipeline.stage import Params, stage
 from pipeline.toolkit_logs import vtk_errors_raise
 from stages.concurrency import map_threads
@@ -44,6 +45,7 @@ def isosurface(
     name: str,
     crop: bool = True,
     pool: int = 1,
+    offset_zyx: tuple[int, int, int] = (0, 0, 0),
 ) -> Mesh:
     """The threshold iso-surface of ``hu_zyx`` constrained to ``mask_zyx`` (see module docstring).
 
@@ -57,20 +59,21 @@ def isosurface(
     crop : work in the mask's bounding box (+2 voxels) only: same surface, less work.
     pool : average ``pool`` × ``pool`` voxels in-plane first (large surfaces on fine grids:
         4× fewer triangles to smooth and decimate, sub-voxel accuracy kept by the averaging).
+    offset_zyx : index of ``hu_zyx[0, 0, 0]`` in ``image`` (the arrays may be a box of it).
 
     Returns
     -------
     Mesh : closed, outward-oriented triangles in LPS mm.
     """
-    offset = np.zeros(3)
+    offset = np.array(offset_zyx[::-1], float)  # (x, y, z) index offset
     if pool > 1:
-        return _pooled_isosurface(hu_zyx, mask_zyx, threshold, image, name, pool)
+        return _pooled_isosurface(hu_zyx, mask_zyx, threshold, image, name, pool, offset)
     if crop:
         box = bounding_box(mask_zyx, margin=2)
         if box is None:
             return Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int32), name=name)
         hu_zyx, mask_zyx = hu_zyx[box], mask_zyx[box]
-        offset = np.array([box[2].start, box[1].start, box[0].start], float)  # (x, y, z) index offset
+        offset += np.array([box[2].start, box[1].start, box[0].start], float)
     lo = np.int16(threshold - 1)
     s = np.full(tuple(n + 2 for n in hu_zyx.shape), -1024, dtype=np.int16)
     inner = s[1:-1, 1:-1, 1:-1]
@@ -106,7 +109,13 @@ def isosurface(
 
 
 def _pooled_isosurface(
-    hu_zyx: np.ndarray, mask_zyx: np.ndarray, threshold: int, image: sitk.Image, name: str, pool: int
+    hu_zyx: np.ndarray,
+    mask_zyx: np.ndarray,
+    threshold: int,
+    image: sitk.Image,
+    name: str,
+    pool: int,
+    offset: np.ndarray,
 ) -> Mesh:
     """:func:`isosurface` on a grid averaged ``pool`` × ``pool`` in-plane (mask by majority)."""
     box = bounding_box(mask_zyx, margin=2 * pool)
@@ -116,8 +125,9 @@ def _pooled_isosurface(
     ny, nx = (n // pool * pool for n in hu.shape[1:])
     hu, m = hu[:, :ny, :nx], m[:, :ny, :nx]
     shp = (hu.shape[0], ny // pool, pool, nx // pool, pool)
-    hu_p = hu.reshape(shp).mean(axis=(2, 4)).astype(np.int16)
-    m_p = m.reshape(shp).mean(axis=(2, 4)) >= 0.5
+    # integer sums (a float64 mean of the box costs 3x more); the mean truncated as before
+    hu_p = (hu.reshape(shp).sum(axis=(2, 4), dtype=np.int32) / np.float32(pool * pool)).astype(np.int16)
+    m_p = 2 * m.reshape(shp).sum(axis=(2, 4), dtype=np.int32) >= pool * pool
     mesh = isosurface(hu_p, m_p, threshold, image, name, crop=False)
     # pooled index (i, j, k) is the centre of a pool x pool block of original voxels
     v = mesh.vertices_mm
@@ -126,8 +136,21 @@ def _pooled_isosurface(
     D = np.array(image.GetDirection()).reshape(3, 3)
     ijk_pooled = ((v - origin) @ D) / spacing  # what isosurface used: the pooled index in original units
     ijk = ijk_pooled * np.array([pool, pool, 1.0]) + np.array([(pool - 1) / 2, (pool - 1) / 2, 0.0])
-    ijk += np.array([box[2].start, box[1].start, box[0].start], float)
+    ijk += np.array([box[2].start, box[1].start, box[0].start], float) + offset
     return Mesh(index_to_lps(image, ijk), mesh.faces, name=name)
+
+
+def _index_box(bbox_xyz: tuple[int, ...], margin: int, shape_zyx: tuple[int, ...]) -> tuple[slice, slice, slice]:
+    """A SimpleITK bounding box (x, y, z index, then sizes) as (z, y, x) slices grown by ``margin``."""
+    x0, y0, z0, nx, ny, nz = bbox_xyz
+    lo, n = (z0, y0, x0), (nz, ny, nx)
+    return tuple(  # type: ignore[return-value]
+        slice(max(0, lo[i] - margin), min(shape_zyx[i], lo[i] + n[i] + margin)) for i in range(3)
+    )
+
+
+def _start(box: tuple[slice, slice, slice]) -> tuple[int, int, int]:
+    return box[0].start, box[1].start, box[2].start
 
 
 class ExtractParams(Params):
@@ -143,10 +166,11 @@ class ExtractParams(Params):
         0.01, ge=0, le=1, description="Pieces of a bone part smaller than this fraction of its largest are dropped."
     )
     pooled_resolution_mm: float = Field(
-        0.8,
+        1.4,
         ge=0,
-        description="Skin and cranium on grids finer than this in-plane are extracted from 2 x 2 averaged "
-        "voxels (0: never); smaller parts always at full resolution.",
+        description="Skin and cranium on grids finer than this in-plane are extracted from p x p averaged "
+        "voxels, p the whole number of voxels that fits in it (3 at 0.47 mm; 0: never); smaller parts always "
+        "at full resolution.",
     )
 
 
@@ -155,7 +179,7 @@ PART_SURFACES = ("cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower",
 
 @stage(
     name="extract_surfaces",
-    version="2",
+    version="3",
     params=ExtractParams,
     consumes={"volume": "ct_volume", "labels": "labels"},
     produces=("surfaces_raw",),
@@ -182,20 +206,33 @@ def extract_surfaces(volume: Volume, labels: LabelMap, params: ExtractParams) ->
     out: dict[str, Mesh] = {}
     # the skin is the outer envelope of everything that is not background
     sx, sy = volume.image.GetSpacing()[:2]
-    pool = 2 if params.pooled_resolution_mm > 0 and 2 * max(sx, sy) <= params.pooled_resolution_mm + 0.2 else 1
-    skin = isosurface(hu, lab > 0, skin_thr, volume.image, "skin", pool=pool)
+    # working voxels of about pooled_resolution_mm in-plane for the two big surfaces (3 x 3 at 0.47 mm)
+    r = params.pooled_resolution_mm
+    pool = max(1, int((r + 0.1) / max(sx, sy))) if r > 0 else 1
+    # every label's box in one pass: each surface is contoured in its own box
+    stats = sitk.LabelShapeStatisticsImageFilter()
+    stats.SetComputePerimeter(False)  # on by default: 3x the cost, and unused
+    stats.Execute(labels.image)
+    boxes = {v: _index_box(stats.GetBoundingBox(v), 2 * pool + 1, lab.shape) for v in stats.GetLabels()}
+    if not boxes:
+        raise StageError("extract_surfaces", "labels", "the label map is empty: nothing to contour")
+    ub = tuple(slice(min(b[i].start for b in boxes.values()), max(b[i].stop for b in boxes.values())) for i in range(3))
+    skin = isosurface(hu[ub], lab[ub] > 0, skin_thr, volume.image, "skin", pool=pool, offset_zyx=_start(ub))
     skin, dropped = keep_large_pieces(skin, min_faces=params.min_piece_faces)
     skin, dropped2 = keep_large_pieces(skin, min_fraction=0.5)  # the head is one closed envelope
     log.info("skin: %d faces (%d debris pieces dropped)", skin.n_faces, dropped + dropped2)
     out["skin"] = skin
-    jobs = [(v, n) for v, n in sorted(labels.labels.items()) if n in PART_SURFACES and (lab == v).any()]
+    jobs = [(v, n) for v, n in sorted(labels.labels.items()) if n in PART_SURFACES and v in boxes]
 
     def part(job: tuple[int, str]) -> Mesh:
         value, name = job
         thr = params.teeth_surface_hu if name.startswith("teeth") else bone_thr
         big = name in ("cranium", "bone")
         out_name = "skull" if name == "bone" else name
-        mesh = isosurface(hu, lab == value, thr, volume.image, out_name, pool=pool if big else 1)
+        b = boxes[value]
+        mesh = isosurface(
+            hu[b], lab[b] == value, thr, volume.image, out_name, pool=pool if big else 1, offset_zyx=_start(b)
+        )
         mesh, dropped = keep_large_pieces(
             mesh, min_fraction=params.min_bone_piece_fraction, min_faces=params.min_piece_faces // 4
         )
