@@ -501,9 +501,13 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
     same = work is img
     img = _roi(img, box)
     work = img if same else _roi(work, box)
-    tissue = _np(body).astype(bool)
-    filled = _np(fill_body(body)).astype(bool)
-    a = _np(work)
+    # views, not copies (GetArrayFromImage copies, then astype again); a view does not keep its
+    # image alive, so every viewed image is held in a variable; `a` is only read
+    tissue = sitk.GetArrayViewFromImage(body).astype(bool)
+    filled_img = fill_body(body)
+    filled = sitk.GetArrayViewFromImage(filled_img).astype(bool)
+    del filled_img
+    a = sitk.GetArrayViewFromImage(work)
     metal = (a >= params.metal_min_hu) & filled
     bone = a >= params.bone_min_hu
     if metal.any():
@@ -535,7 +539,8 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
     bone[bb] = fill_small_holes(b, voxel_mm3, params.max_marrow_hole_mm3) & ~metal[bb]
     labels = np.zeros(a.shape, np.uint8)
     labels[filled] = SOFT
-    labels[filled & ~tissue & ~bone] = AIR
+    air = np.greater(filled, tissue)  # filled and not tissue (bool > bool): no temporaries
+    labels[np.greater(air, bone, out=air)] = AIR
     table = {0: TISSUE_LABELS[0], SOFT: TISSUE_LABELS[SOFT], AIR: TISSUE_LABELS[AIR]}
     if params.split_parts:
         teeth = _teeth_mask(a, bone, params)
