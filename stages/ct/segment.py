@@ -372,10 +372,15 @@ def _separate_mandible(hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low
         # integer sums over each working voxel's cell (a float mean of the full grid costs 3x more)
         return np.pad(a, pad, mode=mode).reshape(cells).sum(axis=(1, 3, 5), dtype=np.int32)
 
+    def touched(a: np.ndarray) -> np.ndarray:
+        # working voxels holding any voxel of a small mask (teeth): from its voxels' indices
+        hit = np.zeros(shape_s, bool)
+        hit[tuple(i // k for i, k in zip(np.nonzero(a), f, strict=True))] = True
+        return hit
+
     bone_count = pooled(sub)
     small = 2 * bone_count >= int(np.prod(f))
-    lowt = pooled(t_low[box]) > 0
-    upt = pooled(t_up[box]) > 0
+    lowt, upt = touched(t_low[box]), touched(t_up[box])
     spacing_s = np.array(hu.GetSpacing())[::-1] * f
     for r in (1, 2, 3):
         er = binary_erosion(small, iterations=r)
@@ -416,10 +421,9 @@ def _separate_mandible(hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low
         markers = sitk.GetImageFromArray(seeds)
         ws = sitk.MorphologicalWatershedFromMarkers(feature, markers, markWatershedLine=False, fullyConnected=False)
         nearest = sitk.GetArrayFromImage(ws)
-        # back to full resolution: each voxel takes its working voxel's side
-        full = np.repeat(np.repeat(np.repeat(nearest == 2, f[0], 0), f[1], 1), f[2], 2)
-        full = full[: sub.shape[0], : sub.shape[1], : sub.shape[2]]
-        out[box] = full & sub
+        # back to full resolution: each voxel takes its working voxel's side (one gather)
+        full = (nearest == 2)[np.ix_(*(np.arange(n) // k for n, k in zip(sub.shape, f, strict=True)))]
+        out[box] = np.logical_and(full, sub, out=full)
         return out, r
     return out, 0
 
