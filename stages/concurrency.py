@@ -23,6 +23,7 @@ import numpy as np
 __all__ = [
     "FAST_SIMPLIFICATION_LOCK",
     "PYMESHLAB_LOCK",
+    "in_background",
     "map_threads",
     "simplify",
     "simplify_processes",
@@ -44,6 +45,17 @@ def thread_budget() -> int:
     """Cores this run may use: ``$HEADMODEL_THREADS`` (set by cohort runs), else all."""
     env = os.environ.get("HEADMODEL_THREADS")
     return max(1, int(env) if env else (os.cpu_count() or 1))
+
+
+def in_background(fn: Callable[..., R], *args: Any) -> Callable[[], R]:
+    """Start ``fn(*args)`` on a thread (when the budget has two cores) and return a function that
+    waits for its result (re-raising its exception); with one core it runs when asked."""
+    if thread_budget() < 2:
+        return lambda: fn(*args)
+    ex = ThreadPoolExecutor(max_workers=1)
+    fut = ex.submit(fn, *args)
+    ex.shutdown(wait=False)  # the thread ends with its one task
+    return fut.result
 
 
 def map_threads(fn: Callable[[T], R], items: Iterable[T], workers: int | None = None) -> list[R]:

@@ -57,6 +57,7 @@ from pydantic import Field
 from pipeline.data import TISSUE_LABELS, LabelMap, Volume
 from pipeline.errors import InputError
 from pipeline.stage import Params, stage
+from stages.concurrency import in_background
 from stages.ct.arrays import bounding_box, index_to_lps
 
 log = logging.getLogger("headmodel.stages.ct.segment")
@@ -226,7 +227,7 @@ def _no_bone(params: SegmentParams) -> InputError:
 def noise_sigma_hu(img: sitk.Image) -> float:
     """Robust σ of the HU in clear air (below −900 HU), by the median absolute deviation."""
     a = sitk.GetArrayViewFromImage(img)
-    sample = a[::2, ::4, ::4]
+    sample = a[::4, ::4, ::4]  # ~1 M samples: the MAD's error is ~0.1 %
     air = sample[sample < -900].astype(np.float64)
     if air.size < 1000:
         return 0.0
@@ -507,13 +508,16 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
     work = img if same else _roi(work, box)
     # views, not copies (GetArrayFromImage copies, then astype again); a view does not keep its
     # image alive, so every viewed image is held in a variable; `a` is only read
+    # the hole filling (one ITK thread) runs beside the thresholds (numpy, also without the GIL)
+    filled_result = in_background(fill_body, body)
     tissue = sitk.GetArrayViewFromImage(body).astype(bool)
-    filled_img = fill_body(body)
+    a = sitk.GetArrayViewFromImage(work)
+    metal = a >= params.metal_min_hu
+    bone = a >= params.bone_min_hu
+    filled_img = filled_result()
     filled = sitk.GetArrayViewFromImage(filled_img).astype(bool)
     del filled_img
-    a = sitk.GetArrayViewFromImage(work)
-    metal = (a >= params.metal_min_hu) & filled
-    bone = a >= params.bone_min_hu
+    metal &= filled
     if metal.any():
         zone = _metal_zone(metal, img, params.metal_streak_radius_mm)
         bone[zone] &= a[zone] >= params.metal_bone_min_hu
