@@ -32,7 +32,7 @@ from pipeline.toolkit_logs import vtk_errors_raise
 from stages.concurrency import map_threads, simplify, simplify_processes
 from stages.mesh.geometry import face_areas
 from stages.mesh.repair import repair_surface
-from stages.mesh.topology import compact, keep_large_pieces, mesh_report
+from stages.mesh.topology import compact, keep_large_pieces
 from stages.tolerances import DECIMATION_TARGET_SLACK
 
 __all__ = ["DecimateParams", "decimate", "decimate_mesh", "region_masks"]
@@ -330,10 +330,6 @@ def decimate(
             dec = decimate_mesh(mesh, target, backend, params.aggressiveness)
             if dec is not mesh:
                 entry["error"] = _region_error(dec, mesh, np.zeros(mesh.n_faces, bool))
-        # collapses on thin structures can pinch a vertex or an edge, or leave a shred behind:
-        # drop shreds (< 0.2 % of the largest piece, and < 50 faces); the check here, in the threads
-        dec, _ = keep_large_pieces(dec, min_fraction=0.002, min_faces=50)
-        entry["clean"] = mesh_report(dec).ok
         return dec, entry
 
     # the biggest surfaces first, so the threads finish together; fast-simplification (global state)
@@ -346,10 +342,11 @@ def decimate(
     report: dict[str, Any] = {}
     for name in surfaces:
         dec, entry = results[name]
-        # mend what little a collapse left; in this (main) thread: pymeshlab corrupts memory when
-        # called from worker threads
-        if not entry.pop("clean"):
-            dec = repair_surface(dec)
+        # collapses on thin structures can pinch a vertex or an edge, or leave a shred behind:
+        # drop shreds (< 0.2 % of the largest piece, and < 50 faces), mend what little is left.
+        # In this (main) thread: pymeshlab corrupts memory when called from worker threads.
+        dec, _ = keep_large_pieces(dec, min_fraction=0.002, min_faces=50)
+        dec = repair_surface(dec)
         src = surfaces[name]
         if src.point_arrays and dec.n_vertices:  # colours, flags: from the nearest undecimated vertex
             from scipy.spatial import cKDTree
