@@ -290,9 +290,6 @@ class _Surgery:
     #: voxel 4 mm vs 3 mm (issue 7: "within 0.5 mm"): measured mean 0.10, p95 0.55, p99 1.12, max 1.9 mm (at the
     #: lips, where the mouth cut is one voxel layer): guarded at p99 and documented as not met at the max
     mesh_convergence_mm = 1.2
-    #: skin vertices > 0.5 mm inside a moved bone after a 6 mm setback (measured 2 of 5000, at the chin
-    #: where the tissue is thinner than a 4 mm voxel; the issue asks for none: not met, documented)
-    skin_inside_bone_max = 5
     #: the deformed mesh's worst tet (mean-ratio quality; 0.33 measured at 6 mm)
     min_post_quality = 0.1
 

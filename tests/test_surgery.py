@@ -89,9 +89,9 @@ def test_no_inverted_tets_and_no_skin_inside_bone(setback_run):
     assert fem["mesh"]["inverted"] == 0 and fem["post_inverted_tets"] == 0
     assert fem["post_min_quality"] > SURGERY.min_post_quality
     before, after = doc["skin_vertices_inside_bone_before"], doc["skin_vertices_inside_bone"]
-    # the 4 mm voxel mesh cannot resolve the chin's 2-3 mm of tissue over the bone's edge: 2 of 5000 skin
-    # vertices are measured > 0.5 mm inside the moved mandible (documented); no more than that
-    assert sum(after.values()) - sum(before.values()) <= SURGERY.skin_inside_bone_max, (before, after)
+    # no skin vertex more than 0.5 mm inside any bone, before or after the move (inside by ray casting:
+    # the closest face's normal had counted 2 cheek vertices 10 mm outside the split mandible as inside)
+    assert sum(after.values()) == 0 and sum(before.values()) == 0, (before, after)
 
 
 def test_zero_move_gives_zero_displacement(model, tissue):

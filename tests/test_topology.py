@@ -128,3 +128,21 @@ def test_decimation_in_worker_processes_equals_the_serial_one(monkeypatch) -> No
         assert np.array_equal(parallel[n].faces, serial[n].faces)
         assert np.array_equal(parallel[n].vertices_mm, serial[n].vertices_mm)
         assert 4500 <= parallel[n].n_faces <= 5000 and mesh_report(parallel[n]).ok
+
+
+def test_depth_inside_a_closed_surface_by_ray_casting() -> None:
+    """Points inside a sphere (r = 20 mm) are as deep as 20 - r; points outside are 0."""
+    from stages.mesh.distance import depth_inside_mm
+
+    sphere = _sphere(20.0, (0.0, 0.0, 0.0), 120)
+    rng = np.random.default_rng(1)
+    d = rng.normal(size=(300, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    r = rng.uniform(0.0, 40.0, 300)
+    r = r[np.abs(r - 20.0) > 0.1]
+    depth = depth_inside_mm(d[: len(r)] * r[:, None], sphere)
+    inside = r < 20.0
+    # the faceted sphere lies within 0.007 mm inside r = 20 (120 facets)
+    assert np.allclose(depth[inside], 20.0 - r[inside], atol=0.01)
+    assert np.all(depth[~inside] == 0.0)
+    assert depth_inside_mm(np.zeros((0, 3)), sphere).shape == (0,)

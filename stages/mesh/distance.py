@@ -8,8 +8,9 @@ from vtkmodules.vtkCommonCore import vtkPoints
 from vtkmodules.vtkFiltersCore import vtkImplicitPolyDataDistance
 
 from pipeline.data import Mesh
+from pipeline.toolkit_logs import vtk_errors_raise
 
-__all__ = ["closest_points", "point_to_surface_mm", "surface_distance_stats"]
+__all__ = ["closest_points", "depth_inside_mm", "point_to_surface_mm", "surface_distance_stats"]
 
 
 def point_to_surface_mm(points_mm: np.ndarray, surface: Mesh, signed: bool = False) -> np.ndarray:
@@ -25,6 +26,36 @@ def point_to_surface_mm(points_mm: np.ndarray, surface: Mesh, signed: bool = Fal
     f.FunctionValue(pts.GetData(), out)
     d = ns.vtk_to_numpy(out).copy()
     return d if signed else np.abs(d)
+
+
+def depth_inside_mm(points_mm: np.ndarray, surface: Mesh) -> np.ndarray:
+    """How deep (mm) each point (N, 3) lies inside the closed ``surface``; 0 outside.
+
+    Inside is decided by ray casting (vtkSelectEnclosedPoints), not by the sign of
+    :func:`point_to_surface_mm`, which follows the closest face's normal and flips near sharp
+    edges and where a moved mesh overlaps itself (a skin vertex 10 mm outside a split mandible
+    came out 11.8 mm "inside" it).
+    """
+    from vtkmodules.vtkCommonDataModel import vtkPolyData
+    from vtkmodules.vtkFiltersModeling import vtkSelectEnclosedPoints
+
+    p = np.ascontiguousarray(points_mm, dtype=np.float64).reshape(-1, 3)
+    if not len(p) or not surface.n_faces:
+        return np.zeros(len(p))
+    pts = vtkPoints()
+    pts.SetData(ns.numpy_to_vtk(p, deep=True))
+    pd = vtkPolyData()
+    pd.SetPoints(pts)
+    sel = vtkSelectEnclosedPoints()
+    sel.SetInputData(pd)
+    sel.SetSurfaceData(surface.to_vtk())
+    with vtk_errors_raise(f"inside test against {surface.name or 'a surface'}"):
+        sel.Update()
+    inside = ns.vtk_to_numpy(sel.GetOutput().GetPointData().GetArray("SelectedPoints")).astype(bool)
+    out = np.zeros(len(p))
+    if inside.any():
+        out[inside] = point_to_surface_mm(p[inside], surface)
+    return out
 
 
 def surface_distance_stats(a: Mesh, b: Mesh) -> dict[str, float]:

@@ -39,7 +39,7 @@ from scipy.spatial import cKDTree
 from pipeline.data import HeadModel, Mesh, TetMesh
 from pipeline.errors import ConfigError, ConfigProblem, StageError
 from pipeline.stage import Params, stage
-from stages.mesh.distance import point_to_surface_mm
+from stages.mesh.distance import depth_inside_mm
 from stages.mesh.geometry import vertex_normals
 from stages.physics.build import PhysicsParams, build_network
 from stages.physics.fem import (
@@ -583,8 +583,7 @@ def _skin_in_bone(post_skin_mm: np.ndarray, bones_post: dict[str, Mesh], tol_mm:
         lo, hi = mesh.vertices_mm.min(0), mesh.vertices_mm.max(0)
         near = np.all((post_skin_mm >= lo) & (post_skin_mm <= hi), axis=1)
         if near.any():
-            sd = point_to_surface_mm(post_skin_mm[near], mesh, signed=True)
-            out[part] = int((sd < -tol_mm).sum())
+            out[part] = int((depth_inside_mm(post_skin_mm[near], mesh) > tol_mm).sum())
         else:
             out[part] = 0
     return out
@@ -592,7 +591,7 @@ def _skin_in_bone(post_skin_mm: np.ndarray, bones_post: dict[str, Mesh], tol_mm:
 
 @stage(
     name="simulate_surgery",
-    version="3",
+    version="4",
     params=SurgeryParams,
     consumes={"model": "head_model", "surgery": "plan.surgery", "tets": "tet_mesh"},
     produces=("surgery_meshes", "surgery_report"),

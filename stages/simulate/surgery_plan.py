@@ -34,7 +34,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.data import HeadModel, Mesh
 from pipeline.errors import ConfigError, ConfigProblem
-from stages.mesh.distance import point_to_surface_mm
+from stages.mesh.distance import depth_inside_mm
 from stages.physics.loads import apply_rigid, condylar_axis, frame_axes, head_coords
 
 __all__ = [
@@ -289,8 +289,7 @@ def check_collisions(
                 if not near.any():
                     depth.append(0.0)
                     continue
-                sd = point_to_surface_mm(va[near], mb, signed=True)
-                depth.append(float(max(0.0, -sd.min())))
+                depth.append(float(depth_inside_mm(va[near], mb).max()))
             teeth = a.startswith("teeth") and b.startswith("teeth")
             allowed = teeth_contact_mm if teeth else bone_contact_mm
             new = depth[1] - depth[0]
