@@ -119,8 +119,10 @@ def test_setback_ratios_in_clinical_ranges(model, tissue, setback_mm):
     from stages.simulate.surgery import landmark_table
 
     x, info, plan, labels = _fem(model, tissue, {"setback_mm": setback_mm})
-    if setback_mm <= 6.0:  # at 9 mm, 26 tets at the osteotomy invert (reported in the docs)
-        assert info["post_inverted_tets"] == 0
+    # no tet inverts: the tissue within max(4.5 mm, 0.8 x the move) of the osteotomy is released
+    # (at 9 mm with 4.5 mm, 33 tets inverted there)
+    assert info["post_inverted_tets"] == 0
+    assert info["release_mm"] == pytest.approx(max(4.5, 0.8 * setback_mm), abs=0.3)
     ratio = {r["name"]: r["ratio"] for r in landmark_table(model, plan, labels, x)}
     for soft, (lo, hi) in SURGERY.ratio_ranges.items():
         assert lo <= ratio[soft] <= hi, f"{soft}: {ratio[soft]:.3f} not in [{lo}, {hi}] at {setback_mm} mm"

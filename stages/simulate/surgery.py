@@ -144,6 +144,12 @@ class FemParams(Params):
         "an osteotomy, where the periosteum is stripped; the opposing teeth) is released from the bone: a jump "
         "in the bone's motion under one element would invert it.",
     )
+    osteotomy_release_per_mm: float = Field(
+        0.8,
+        ge=0,
+        description="...and at least this many mm per mm of the largest bone move: a larger jump needs a wider "
+        "release (9 mm setback: 7.2 mm; at 4.5 mm, 33 of 132 k tets inverted).",
+    )
     sliding: Literal["none", "teeth"] = Field(
         "none", description="'teeth': tissue on the teeth follows only their normal motion (slides along them)."
     )
@@ -360,9 +366,11 @@ def _node_motion(
     points: np.ndarray,
     part_code: np.ndarray,
     release_mm: float = 0.0,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    release_per_mm: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """Displacement (K, 3) of bone-contact points by the piece of their nearest vertex, the piece names,
-    and (K,) True where bone that moves differently (any part) is within ``release_mm``."""
+    (K,) True where bone that moves differently (any part) is within the release distance, and that
+    distance: ``release_mm``, or ``release_per_mm`` times the largest move when that is more."""
     names = bone_part_names(model.skull)
     u = np.zeros((len(points), 3))
     piece = np.empty(len(points), dtype=object)
@@ -374,6 +382,8 @@ def _node_motion(
         _, j = cKDTree(model.skull[part].vertices_mm).query(points[sel])
         piece[sel] = labels[part][j]
         u[sel] = apply_rigid(plan.vertex_motion(piece[sel]), points[sel]) - points[sel]
+    if len(points):
+        release_mm = max(release_mm, release_per_mm * float(np.linalg.norm(u, axis=1).max()))
     if release_mm > 0 and len(points):
         # group every bone vertex by the motion it gets; a node near a vertex of another group is released
         verts = np.vstack([model.skull[p].vertices_mm for p in names])
@@ -396,7 +406,7 @@ def _node_motion(
             mine = nkey == key
             d, _ = cKDTree(verts[others]).query(points[mine])
             release[np.flatnonzero(mine)] = d < release_mm
-    return u, piece, release
+    return u, piece, release, release_mm
 
 
 @dataclasses.dataclass(frozen=True)
@@ -407,7 +417,7 @@ class FemBoundary:
     fixed: np.ndarray
     u_fixed_mm: np.ndarray
     slide: dict[str, np.ndarray]
-    counts: dict[str, int]
+    counts: dict[str, float]
 
 
 def fem_boundary(
@@ -418,8 +428,8 @@ def fem_boundary(
     bone = tm.surface_tags["bone"]
     part_code = tm.surface_tags["bone_part"]
     crop = np.setdiff1d(tm.surface_tags.get("crop", np.zeros(0, np.int64)), bone)
-    u_bone, piece, release = _node_motion(
-        model, plan, labels, tm.nodes_mm[bone], part_code, params.osteotomy_release_mm
+    u_bone, piece, release, release_mm = _node_motion(
+        model, plan, labels, tm.nodes_mm[bone], part_code, params.osteotomy_release_mm, params.osteotomy_release_per_mm
     )
     bone, part_code, u_bone, piece = bone[~release], part_code[~release], u_bone[~release], piece[~release]
     held = np.ones(len(bone), bool)
@@ -441,6 +451,7 @@ def fem_boundary(
     counts = {
         "bone_nodes": len(bone),
         "released_at_osteotomy": int(release.sum()),
+        "release_mm": round(release_mm, 2),
         "moved_bone_nodes": int(np.isin(piece, plan.moving_pieces).sum()),
         "crop_nodes": len(crop),
         "sliding_nodes": int((~held).sum()),
@@ -591,7 +602,7 @@ def _skin_in_bone(post_skin_mm: np.ndarray, bones_post: dict[str, Mesh], tol_mm:
 
 @stage(
     name="simulate_surgery",
-    version="4",
+    version="5",
     params=SurgeryParams,
     consumes={"model": "head_model", "surgery": "plan.surgery", "tets": "tet_mesh"},
     produces=("surgery_meshes", "surgery_report"),
