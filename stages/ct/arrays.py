@@ -9,7 +9,7 @@ import numpy as np
 if TYPE_CHECKING:
     import SimpleITK as sitk
 
-__all__ = ["bounding_box", "index_to_lps"]
+__all__ = ["bounding_box", "index_box", "index_to_lps"]
 
 
 def bounding_box(mask: np.ndarray, margin: int = 2) -> tuple[slice, slice, slice] | None:
@@ -25,6 +25,15 @@ def bounding_box(mask: np.ndarray, margin: int = 2) -> tuple[slice, slice, slice
         nz = np.nonzero(mask.any(axis=other))[0]
         out.append(slice(max(0, int(nz[0]) - margin), min(mask.shape[ax], int(nz[-1]) + margin + 1)))
     return out[0], out[1], out[2]
+
+
+def index_box(bbox_xyz: tuple[int, ...], margin: int, shape_zyx: tuple[int, ...]) -> tuple[slice, slice, slice]:
+    """A SimpleITK bounding box (x, y, z start index, then x, y, z sizes) as (z, y, x) slices grown by
+    ``margin`` voxels, within an array of ``shape_zyx``."""
+    x0, y0, z0, nx, ny, nz = bbox_xyz
+    lo, n = (z0, y0, x0), (nz, ny, nx)
+    sl = [slice(max(0, lo[i] - margin), min(shape_zyx[i], lo[i] + n[i] + margin)) for i in range(3)]
+    return sl[0], sl[1], sl[2]
 
 
 def index_to_lps(image: sitk.Image, ijk: np.ndarray) -> np.ndarray:

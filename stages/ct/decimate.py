@@ -333,7 +333,7 @@ def decimate(
         return dec, entry
 
     # the biggest surfaces first, so the threads finish together; fast-simplification (global state)
-    # in forked processes, so that two surfaces decimate at once (2.9 -> 2.0 s at 512 x 512 x 300)
+    # in forked processes, so that two surfaces decimate at once (2.85 -> 2.5 s at 512 x 512 x 300)
     names = sorted(surfaces, key=lambda k: -surfaces[k].n_faces)
     big = sum(surfaces[k].n_faces > params.target_for(k) and surfaces[k].n_faces > 100_000 for k in names)
     with simplify_processes(big if backend == "fast-simplification" else 0):

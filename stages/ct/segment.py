@@ -58,7 +58,7 @@ from pipeline.data import TISSUE_LABELS, LabelMap, Volume
 from pipeline.errors import InputError
 from pipeline.stage import Params, stage
 from stages.concurrency import in_background
-from stages.ct.arrays import bounding_box, index_to_lps
+from stages.ct.arrays import bounding_box, index_box, index_to_lps
 
 log = logging.getLogger("headmodel.stages.ct.segment")
 
@@ -112,11 +112,7 @@ def _largest_component(mask: sitk.Image, margin: int) -> tuple[sitk.Image, tuple
     stats.Execute(cc)
     labels = stats.GetLabels()
     big = max(labels, key=stats.GetNumberOfPixels)
-    x0, y0, z0, nx, ny, nz = stats.GetBoundingBox(big)
-    size = mask.GetSize()
-    lo = [max(0, v - margin) for v in (z0, y0, x0)]
-    hi = [min(n, v + w + margin) for v, w, n in zip((z0, y0, x0), (nz, ny, nx), size[::-1], strict=True)]
-    box = (slice(lo[0], hi[0]), slice(lo[1], hi[1]), slice(lo[2], hi[2]))
+    box = index_box(stats.GetBoundingBox(big), margin, mask.GetSize()[::-1])
     return sitk.Equal(_roi(cc, box), big), box, len(labels)
 
 
@@ -227,7 +223,7 @@ def _no_bone(params: SegmentParams) -> InputError:
 def noise_sigma_hu(img: sitk.Image) -> float:
     """Robust σ of the HU in clear air (below −900 HU), by the median absolute deviation."""
     a = sitk.GetArrayViewFromImage(img)
-    sample = a[::4, ::4, ::4]  # ~1 M samples: the MAD's error is ~0.1 %
+    sample = a[::4, ::4, ::4]  # 1 in 64 voxels: ~10^6 at 512 x 512 x 300, plenty for a median
     air = sample[sample < -900].astype(np.float64)
     if air.size < 1000:
         return 0.0

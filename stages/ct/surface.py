@@ -31,7 +31,7 @@ from pipeline.errors import StageError
 from pipeline.stage import Params, stage
 from pipeline.toolkit_logs import vtk_errors_raise
 from stages.concurrency import map_threads
-from stages.ct.arrays import bounding_box, index_to_lps
+from stages.ct.arrays import bounding_box, index_box, index_to_lps
 from stages.mesh.topology import flip_faces, keep_large_pieces, signed_volume_mm3
 
 log = logging.getLogger("headmodel.stages.ct.surface")
@@ -140,15 +140,6 @@ def _pooled_isosurface(
     return Mesh(index_to_lps(image, ijk), mesh.faces, name=name)
 
 
-def _index_box(bbox_xyz: tuple[int, ...], margin: int, shape_zyx: tuple[int, ...]) -> tuple[slice, slice, slice]:
-    """A SimpleITK bounding box (x, y, z index, then sizes) as (z, y, x) slices grown by ``margin``."""
-    x0, y0, z0, nx, ny, nz = bbox_xyz
-    lo, n = (z0, y0, x0), (nz, ny, nx)
-    return tuple(  # type: ignore[return-value]
-        slice(max(0, lo[i] - margin), min(shape_zyx[i], lo[i] + n[i] + margin)) for i in range(3)
-    )
-
-
 def _start(box: tuple[slice, slice, slice]) -> tuple[int, int, int]:
     return box[0].start, box[1].start, box[2].start
 
@@ -213,7 +204,7 @@ def extract_surfaces(volume: Volume, labels: LabelMap, params: ExtractParams) ->
     stats = sitk.LabelShapeStatisticsImageFilter()
     stats.SetComputePerimeter(False)  # on by default: 3x the cost, and unused
     stats.Execute(labels.image)
-    boxes = {v: _index_box(stats.GetBoundingBox(v), 2 * pool + 1, lab.shape) for v in stats.GetLabels()}
+    boxes = {v: index_box(stats.GetBoundingBox(v), 2 * pool + 1, lab.shape) for v in stats.GetLabels()}
     if not boxes:
         raise StageError("extract_surfaces", "labels", "the label map is empty: nothing to contour")
     ub = tuple(slice(min(b[i].start for b in boxes.values()), max(b[i].stop for b in boxes.values())) for i in range(3))

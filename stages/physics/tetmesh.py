@@ -45,6 +45,7 @@ from vtkmodules.vtkCommonDataModel import vtkImageData
 from vtkmodules.vtkImagingStencil import vtkImageStencilToImage, vtkPolyDataToImageStencil
 
 from pipeline.data import Mesh, TetMesh
+from stages.concurrency import simplify  # fast-simplification has global state: under its lock
 from stages.mesh.distance import point_to_surface_mm
 from stages.physics.fem import tet_quality, tet_volumes_mm3
 
@@ -144,11 +145,9 @@ def voxel_tet_mesh(
 
 
 def _coarsen(mesh: Mesh, faces: int) -> tuple[np.ndarray, np.ndarray]:
-    import fast_simplification
-
     if len(mesh.faces) <= faces:
         return mesh.vertices_mm, mesh.faces
-    v, f = fast_simplification.simplify(
+    v, f = simplify(
         mesh.vertices_mm.astype(np.float32), mesh.faces.astype(np.int32), target_reduction=1.0 - faces / len(mesh.faces)
     )
     return v.astype(np.float64), f.astype(np.int64)
