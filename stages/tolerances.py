@@ -279,17 +279,18 @@ class _Surgery:
         "Ls": (-0.1, 0.3),
     }
     #: mass-spring vs FEM (issue 7: "within 1 mm"): met at the profile landmarks below and on average
-    #: (measured mean 0.26 mm; B' 0.76 mm); not everywhere: p95 1.6 mm, max 5.4 mm over the cheeks above the
-    #: mandibular body (the mass-spring model ties skin to its nearest bone, the FEM lets the thick cheek
-    #: shear) and at the lower lip (Li 2.3 mm: FEM 0.81, mass-spring 1.0 of the incisor's move)
+    #: (measured mean 0.24 mm; B' 0.62 mm); not everywhere: p95 1.45 mm, max 5.4 mm under the chin (the
+    #: mass-spring model ties that skin to the mandible, the FEM holds it with the neck) and at the lower
+    #: lip (Li 1.6 mm: FEM 0.86, mass-spring 1.0 of the incisor's move)
     solver_agreement_mean_mm = 0.5
     solver_agreement_landmark_mm = 1.0
-    #: (Ls differs by 1.06 mm: the FEM upper lip moves 0.16 of the setback back and 1 mm down, the
+    #: (Ls differs by 1.09 mm: the FEM upper lip moves 0.16 of the setback back and 1 mm down, the
     #: mass-spring one 0.09 and less down)
     solver_agreement_landmarks = ("Pog'", "B'", "Me'", "Sn", "Prn")
-    #: voxel 4 mm vs 3 mm (issue 7: "within 0.5 mm"): measured mean 0.10, p95 0.55, p99 1.12, max 1.9 mm (at the
-    #: lips, where the mouth cut is one voxel layer): guarded at p99 and documented as not met at the max
-    mesh_convergence_mm = 1.2
+    #: voxel 4 mm vs 3 mm (issue 7: "within 0.5 mm"): measured mean 0.06, p95 0.37, p99 0.64, max 1.17 mm (the
+    #: cheek over the osteotomy, where the 4 mm mesh is not converged: 3 vs 2 mm there 0.2 mm, 0.70 mm at most
+    #: anywhere): guarded at p99 with 0.16 mm of room and documented as not met at the max
+    mesh_convergence_mm = 0.8
     #: the deformed mesh's worst tet (mean-ratio quality; 0.33 measured at 6 mm)
     min_post_quality = 0.1
 

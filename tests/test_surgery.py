@@ -219,3 +219,27 @@ def _box_surface(a: float) -> tuple[np.ndarray, np.ndarray]:
     quads = [(0, 2, 3, 1), (4, 5, 7, 6), (0, 1, 5, 4), (2, 6, 7, 3), (0, 4, 6, 2), (1, 3, 7, 5)]
     f = [t for q in quads for t in ((q[0], q[1], q[2]), (q[0], q[2], q[3]))]
     return v, np.array(f)
+
+
+def test_skin_points_outside_the_mesh_follow_its_skin_faces_and_stay_beyond_it():
+    """locate(): a point outside the tet mesh takes the closest point of its skin faces, never of a bone
+    face (which would tie the skin to the bone it lies over); a point beyond the mesh's box (skin
+    outside the region of interest) gets no weight, so it stays like the crop it lies beyond."""
+    from pipeline.data import Mesh, TetMesh
+    from stages.physics.tetmesh import voxel_tet_mesh
+    from stages.simulate.surgery import locate
+
+    box = Mesh(*_box_surface(4.0))
+    tm = voxel_tet_mesh(box, {}, (np.zeros(3), np.eye(3)), np.full(3, -4.0), np.full(3, 4.0), 2.0)
+    z = tm.nodes_mm[:, 2]
+    bone = np.flatnonzero(z <= z.min() + 1e-9)  # the bottom face lies on bone, the rest is skin
+    skin = np.setdiff1d(np.flatnonzero(np.abs(tm.nodes_mm).max(axis=1) >= 4.0 - 1e-9), bone)
+    tm = TetMesh(tm.nodes_mm, tm.tets, tm.region, {"skin": skin, "bone": bone, "crop": np.zeros(0, np.int64)})
+    pts = np.array([[0.5, 0.5, 4.3], [0.5, 0.5, -4.3], [30.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    idx, w = locate(tm, pts, (np.zeros(3), np.eye(3)))
+    at = np.einsum("pk,pkj->pj", w, tm.nodes_mm[idx])
+    np.testing.assert_allclose(at[0], [0.5, 0.5, 4.0], atol=1e-9)  # above the top: onto the top face
+    assert not np.isin(idx[1][w[1] > 0], bone).any()  # under the bone face: onto skin faces only
+    assert np.all(w[2] == 0)  # 26 mm beyond the box (> one 2 mm element): no weight
+    np.testing.assert_allclose(w[3].sum(), 1.0)  # inside: barycentric
+    np.testing.assert_allclose(at[3], pts[3], atol=1e-9)

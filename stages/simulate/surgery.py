@@ -41,7 +41,7 @@ from pipeline.errors import ConfigError, ConfigProblem, StageError
 from pipeline.stage import Params, stage
 from stages.mesh.distance import depth_inside_mm
 from stages.mesh.geometry import vertex_normals
-from stages.physics.build import PhysicsParams, build_network
+from stages.physics.build import PhysicsParams, build_network, fissure_path
 from stages.physics.fem import (
     lumped_body_force,
     solve_corotational,
@@ -290,12 +290,18 @@ def tissue_mesh(model: HeadModel, params: MeshParams) -> TetMesh:
     return tm
 
 
-def locate(tm: TetMesh, points_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(node indices (P, 4), barycentric weights (P, 4)) of each point in the tet mesh.
+def locate(
+    tm: TetMesh, points_mm: np.ndarray, frame: tuple[np.ndarray, np.ndarray] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(node indices (P, 4), barycentric weights (P, 4)) of each skin point in the tet mesh.
 
     A point outside the mesh (the voxel mesh's staircase lies up to half a
-    voxel inside the skin) takes the closest point of the mesh's boundary
-    (weights on that face's three nodes, the fourth 0).
+    voxel inside the skin) takes the closest point of the mesh's skin or crop
+    faces (weights on that face's three nodes, the fourth 0) — not of a bone
+    face or the mouth cut, which would tie it to tissue it is not part of.
+    With the head ``frame`` (origin, rows = axes), a point beyond the mesh's
+    head-frame box by more than one element (skin outside the region of
+    interest) gets all weights 0: it stays, as the crop it lies beyond does.
     """
     from vtkmodules.util import numpy_support as ns
     from vtkmodules.vtkCommonCore import mutable, vtkPoints
@@ -331,8 +337,22 @@ def locate(tm: TetMesh, points_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             continue
         idx[i] = tm.tets[c]
         w[i] = wt
+    if outside and frame is not None:
+        o, R = frame
+        h_nodes = (tm.nodes_mm - o) @ R.T
+        edge_mm = float(np.median(np.linalg.norm(tm.nodes_mm[tm.tets[:, 0]] - tm.nodes_mm[tm.tets[:, 1]], axis=1)))
+        lo_h, hi_h = h_nodes.min(axis=0) - edge_mm, h_nodes.max(axis=0) + edge_mm
+        h = (np.asarray(points_mm, float)[outside] - o) @ R.T
+        beyond = np.any((h < lo_h) | (h > hi_h), axis=1)
+        outside = [i for i, b in zip(outside, beyond, strict=True) if not b]  # weights stay 0
     if outside:
         faces = boundary_faces(tm.tets)
+        free = np.zeros(len(tm.nodes_mm), bool)
+        for k in ("skin", "crop"):
+            free[tm.surface_tags.get(k, np.zeros(0, np.int64))] = True
+        on_skin = free[faces].all(axis=1)
+        if on_skin.any():  # an untagged mesh (tests' toy meshes) projects onto its whole boundary
+            faces = faces[on_skin]
         surf = Mesh(tm.nodes_mm, faces)
         sl = vtkStaticCellLocator()
         pd = surf.to_vtk()
@@ -356,6 +376,27 @@ def locate(tm: TetMesh, points_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             idx[i, 3] = f[0]
             w[i, :3] = ww / ww.sum()
             w[i, 3] = 0.0
+    return idx, w
+
+
+def skin_weights(model: HeadModel, tm: TetMesh) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`locate` for the model's skin vertices, the lips' fissure on the upper lip's side.
+
+    The skin's fissure vertices (Ch_R -> Sto -> Ch_L) lie on the mouth cut, where the mesh has two
+    sides: which one a vertex falls on changed with the voxel size (a 2.7 mm difference between the
+    2 and 4 mm meshes at a mouth corner). They follow the upper lip, as in the mass-spring model,
+    whose opened fissure gives the lower lip the copies.
+    """
+    frame = frame_axes(model)
+    skin = model.skin
+    idx, w = locate(tm, skin.vertices_mm, frame)
+    plane = _mouth_plane(model)
+    path = fissure_path(model, skin.vertices_mm, skin.faces)
+    if plane is None or not len(path) or "mouth_cut" not in tm.surface_tags:
+        return idx, w
+    upper = head_coords(model, tm.nodes_mm)[tm.tets, 2].mean(axis=1) > plane[0]
+    sub = TetMesh(tm.nodes_mm, tm.tets[upper], tm.region[upper], tm.surface_tags)
+    idx[path], w[path] = locate(sub, skin.vertices_mm[path], frame)
     return idx, w
 
 
@@ -487,7 +528,7 @@ def solve_fem(
         res = solve_linear(K, bc.fixed, bc.u_fixed_mm, force, **bc.slide)
         if params.model == "corotational":
             res.notes.append("corotational with sliding is not implemented: solved linear")
-    idx, w = locate(tm, model.skin.vertices_mm)
+    idx, w = skin_weights(model, tm)
     u_skin = np.einsum("pk,pkj->pj", w, res.u_mm[idx])
     q = tet_quality(tm.nodes_mm + res.u_mm, tm.tets)
     info = {
@@ -602,7 +643,7 @@ def _skin_in_bone(post_skin_mm: np.ndarray, bones_post: dict[str, Mesh], tol_mm:
 
 @stage(
     name="simulate_surgery",
-    version="5",
+    version="6",
     params=SurgeryParams,
     consumes={"model": "head_model", "surgery": "plan.surgery", "tets": "tet_mesh"},
     produces=("surgery_meshes", "surgery_report"),
