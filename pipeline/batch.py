@@ -20,7 +20,8 @@
 Design (no scheduler of our own):
 
 - **Isolation**: every subject runs in its own process (``python -m pipeline.batch worker``), which
-  writes its summary row; a subject that fails is recorded (error class, message, log path) and
+  writes its summary row; a subject that fails is recorded (error class, message, log path; no
+  input path: see ``pipeline.privacy``) and
   the others go on; a worker killed mid-run (out of memory, a signal) loses that subject only,
   recorded as ``killed``. With ``dask`` the same worker process is launched from a Dask task, so the
   results are the same either way.
@@ -237,23 +238,26 @@ def run_one(run_file: Path, row_path: Path, subject: str) -> dict[str, Any]:
     """Run one subject in this process; write and return its summary row (never raises a HeadmodelError)."""
     from pipeline.config import load_run_file
     from pipeline.errors import HeadmodelError
+    from pipeline.privacy import Redactor, config_paths
     from pipeline.progress import Progress
     from pipeline.runner import execute, failed_dir
 
     t0 = time.perf_counter()
     row: dict[str, Any] = {"subject": subject, "status": "failed", "skipped": False}
     out = None
+    red = Redactor()
     try:
         cfg = load_run_file(run_file)
         out = Path(cfg.output)
+        red = Redactor() if cfg.record_paths else Redactor(config_paths(cfg))
         execute(cfg, progress=Progress("quiet"))
         row.update(_row_from_run(out))
         row["status"] = "ok"
-        row["log"] = str(out / "log.txt")
+        row["log"] = f"{out.name}/log.txt"  # relative to the cohort's output folder (paths name patients)
     except HeadmodelError as exc:
-        row.update(error_class=type(exc).__name__, message=exc.user_message().splitlines()[0])
+        row.update(error_class=type(exc).__name__, message=red.text(exc.user_message().splitlines()[0]))
         if out is not None:
-            row["log"] = str(failed_dir(out) / "log.txt")
+            row["log"] = f"{failed_dir(out).name}/log.txt"
     row["wall_s"] = round(time.perf_counter() - t0, 2)
     row["peak_rss_mib"] = round(_peak_rss_mib(), 1)
     _write_json(row_path, row)

@@ -264,6 +264,12 @@ class RunConfigBase(Strict):
     )
     simulate: Simulate = Field(default_factory=Simulate)
     cache: Cache = Field(default_factory=Cache)
+    record_paths: bool = Field(
+        False,
+        description="Write the inputs' and the run folder's paths into run.json, log.txt and the report. By "
+        "default they are withheld (<inputs.ct>, <output>): clinics name folders after patients. run.json "
+        "records each input's content hash and file count instead.",
+    )
 
 
 # The concrete model adds `stages` from the registry.

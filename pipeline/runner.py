@@ -47,6 +47,7 @@ from pipeline.config import RunConfigBase
 from pipeline.data import InputPath, content_hash, hash_json
 from pipeline.errors import HeadmodelError, InputError, StageError
 from pipeline.planner import Plan, Step, make_plan
+from pipeline.privacy import Redactor, config_paths
 from pipeline.progress import Progress
 from pipeline.report import write_report
 from pipeline.stage import StageSpec, load_stages
@@ -327,10 +328,11 @@ class RunResult:
 class _LogFile:
     """Route headmodel, VTK and ITK logging into the run's log.txt for the run's duration."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, redactor: Redactor | None = None):
         self.path = path
         self.handler = logging.FileHandler(path, encoding="utf-8")
-        self.handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)-7s %(name)s: %(message)s"))
+        fmt = "%(asctime)s %(levelname)-7s %(name)s: %(message)s"
+        self.handler.setFormatter(redactor.formatter(fmt) if redactor else logging.Formatter(fmt))
         self.handler.setLevel(logging.DEBUG)
 
     def __enter__(self) -> _LogFile:
@@ -510,6 +512,8 @@ def execute(
     output.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{output.name}.tmp-", dir=output.parent))
     result = RunResult(output=output, plan=plan)
+    # paths name patients (folders named after them): withheld from run.json, log.txt and the report
+    red = Redactor() if config.record_paths else Redactor([(staging, "<output>"), *config_paths(config)])
     run_doc: dict[str, Any] = {
         "headmodel_run": 1,
         "status": "running",
@@ -517,10 +521,11 @@ def execute(
         "plan": plan.to_dict(),
         "environment": environment(),
         "cache_dir": str(cache.root) if cache.enabled else None,
+        "inputs": {},
         "stages": result.provenance,
     }
     try:
-        with _LogFile(staging / "log.txt"):
+        with _LogFile(staging / "log.txt", red):
             log.info("headmodel run -> %s", output)
             log.info("route %s (%s)", plan.route.name, plan.route.title)
             for row in plan.table:
@@ -530,6 +535,8 @@ def execute(
             for name, p in plan.inputs.items():
                 ip = InputPath(p.resolve(), name)
                 store[f"input.{name}"] = _Entry(ip.content_hash(), value=ip, loaded=True)
+                # what the input was, without where: its content hash and size identify the data
+                run_doc["inputs"][name] = {"content_hash": store[f"input.{name}"].hash, "files": len(ip.files())}
             _set_route(store, plan)
             # what to simulate, for the simulation stages (None when the run file asks for nothing)
             for key in ("expression", "surgery", "estimate"):
@@ -571,10 +578,10 @@ def execute(
             run_doc["wall_s"] = round(result.seconds, 3)
             log.info("run finished in %.2f s", result.seconds)
             try:  # a report that cannot be written must not cost the run
-                write_report(staging, run_doc)
+                write_report(staging, red.doc(run_doc))
             except Exception as exc:
                 log.warning("report.html not written: %s", exc)
-        _write_json(staging / "run.json", run_doc)
+        _write_json(staging / "run.json", red.doc(run_doc))
         _replace_dir(staging, output)
         stale = failed_dir(output)
         if stale.exists():  # an earlier failure's log no longer describes this output
@@ -585,7 +592,7 @@ def execute(
             "type": type(exc).__name__,
             "message": exc.user_message() if isinstance(exc, HeadmodelError) else str(exc),
         }
-        _keep_failure(staging, output, run_doc)
+        _keep_failure(staging, output, red.doc(run_doc))
         progress.finished(str(output), time.perf_counter() - t_start, ok=False, message=run_doc["error"]["message"])
         raise
     progress.finished(str(output), result.seconds, ok=True)

@@ -89,7 +89,9 @@ def test_local_batch_runs_every_subject_and_the_corrupt_one_fails_alone(local_ro
         assert (cohort_dir / "runs" / "local" / v / "model" / "skin.vtp").is_file()
     b = rows["broken"]
     assert b["status"] == "failed" and b["error_class"] == "InputError" and "DICOM" in b["message"]
-    assert b["log"].endswith("broken.failed/log.txt") and Path(b["log"]).is_file()
+    # the log relative to the cohort's output folder; no input path in the message (paths name patients)
+    assert b["log"] == "broken.failed/log.txt" and (cohort_dir / "runs" / "local" / b["log"]).is_file()
+    assert str(cohort_dir) not in b["message"] and "<inputs.ct>" in b["message"], b["message"]
     summary = json.loads((cohort_dir / "runs" / "local" / "summary.json").read_text())
     assert [r["subject"] for r in summary["subjects"]] == [*VARIANTS, "broken"] and not summary["pending"]
     csv_rows = (cohort_dir / "runs" / "local" / "summary.csv").read_text().splitlines()

@@ -66,7 +66,9 @@ def test_decimation_report_is_in_run_json(ct_run) -> None:
 def test_run_json_has_config_plan_environment_and_per_stage_provenance(ct_run) -> None:
     doc = json.loads((ct_run.output / "run.json").read_text())
     assert doc["status"] == "ok"
-    assert doc["config"]["inputs"]["ct"].endswith("normal/ct")
+    # the input's path is withheld (pipeline.privacy); its content hash and size stand for it
+    assert doc["config"]["inputs"]["ct"] == "<inputs.ct>" and doc["config"]["output"] == "<output>"
+    assert doc["inputs"]["ct"]["files"] > 10 and len(doc["inputs"]["ct"]["content_hash"]) >= 32
     assert doc["plan"]["route"] == "ct"
     assert doc["environment"]["packages"]["SimpleITK"] and doc["environment"]["python"]
     stages = {s["stage"]: s for s in doc["stages"]}
@@ -190,15 +192,50 @@ def test_no_patient_identifier_reaches_outputs_or_logs(tmp_path: Path) -> None:
         "InstitutionName": "St Example Hospital",
         "ReferringPhysicianName": "HOUSE^GREGORY",
     }
-    write_ct_series(img, tmp_path / "dicom", identity=ident, series_description="HEAD", uid_salt="ident")
+    # clinics name folders after patients: the input's and the run's folder carry the name too
+    dicom = tmp_path / "DOE_JANE_MRN-99887766" / "CT"
+    write_ct_series(img, dicom, identity=ident, series_description="HEAD", uid_salt="ident")
     cache = StageCache(tmp_path / "cache")
-    out = tmp_path / "run"
-    execute(load_run_file(CONFIGS / "ct.yaml", [f"output={out}", f"inputs.ct={tmp_path / 'dicom'}"]), cache=cache)
+    out = tmp_path / "runs" / "DOE_JANE_MRN-99887766"
+    execute(load_run_file(CONFIGS / "ct.yaml", [f"output={out}", f"inputs.ct={dicom}"]), cache=cache)
+    # a failing run (a file that is not DICOM in a patient's folder) keeps its log and run.json
+    bad = tmp_path / "DOE_JANE_MRN-99887766" / "CT2"
+    bad.mkdir()
+    (bad / "IM0001.dcm").write_bytes(b"not a DICOM file" * 64)
+    bad_out = tmp_path / "runs" / "DOE_JANE_MRN-99887766_2"
+    with pytest.raises(InputError, match="DOE_JANE_MRN"):  # the console's error names the file to fix
+        execute(load_run_file(CONFIGS / "ct.yaml", [f"output={bad_out}", f"inputs.ct={bad}"]), cache=cache)
+    failed = bad_out.with_name(bad_out.name + ".failed")
+    assert "<inputs.ct>" in (failed / "log.txt").read_text()
     # whole values only: 3-byte fragments occur by chance in binary mesh files
-    needles = [v.encode() for v in ident.values()] + [b"99887766", b"DOE^JANE"]
-    for root in (out, tmp_path / "cache"):
+    needles = [v.encode() for v in ident.values()] + [b"99887766", b"DOE^JANE", b"DOE_JANE"]
+    for root in (out, failed, tmp_path / "cache"):
         for f in root.rglob("*"):
             if f.is_file():
                 data = f.read_bytes()
                 for n in needles:
                     assert n not in data, (f, n)
+
+
+def test_record_paths_keeps_the_paths(tmp_path: Path, ct_run, session_cache: Path) -> None:
+    """``record_paths: true`` (anonymised research data) writes the paths as given."""
+    out = tmp_path / "run"
+    config = load_run_file(CONFIGS / "ct.yaml", [f"output={out}", "record_paths=true"])
+    execute(config, cache=StageCache(session_cache))
+    doc = json.loads((out / "run.json").read_text())
+    assert doc["config"]["inputs"]["ct"] == str(config.inputs.ct) and str(out) in (out / "log.txt").read_text()
+
+
+def test_redactor_replaces_paths_and_keeps_what_lies_inside_them(tmp_path: Path) -> None:
+    import logging
+
+    from pipeline.privacy import Redactor
+
+    ct = tmp_path / "SMITH_J" / "ct"
+    red = Redactor([(ct, "<inputs.ct>"), (tmp_path / "runs" / "SMITH_J", "<output>")])
+    msg = f"{ct / 'IM0005.dcm'}: truncated; output {tmp_path / 'runs' / 'SMITH_J'}"
+    assert red.text(msg) == "<inputs.ct>/IM0005.dcm: truncated; output <output>"
+    assert red.doc({"a": [str(ct), 3, {"b": ct}]}) == {"a": ["<inputs.ct>", 3, {"b": "<inputs.ct>"}]}
+    rec = logging.LogRecord("x", logging.ERROR, __file__, 1, "reading %s", (ct,), None)
+    assert red.formatter("%(message)s").format(rec) == "reading <inputs.ct>"
+    assert rec.getMessage() == f"reading {ct}"  # the console's handler still sees the path

@@ -1,0 +1,89 @@
+"""No patient identifier in what a run writes: the inputs' and output's paths are withheld.
+
+The DICOM reader already keeps only what the pipeline needs (no names, IDs or
+dates), but clinics name folders after patients (``/data/DOE_JOHN_0042/CT``),
+so a path is an identifier too. Everything a run writes about itself —
+``run.json``, ``log.txt``, ``report.html``, a cohort's ``summary.csv`` /
+``summary.json`` — goes through a :class:`Redactor`, which replaces each
+input's path with ``<inputs.NAME>`` and the run folder's with ``<output>``
+(files inside them keep their relative part: ``<inputs.ct>/IM0005.dcm``).
+Provenance does not need the paths: ``run.json`` records each input's content
+hash and file count, which identify the data without naming anyone.
+
+Messages on the console are not redacted: the user who typed the paths sees
+them in the errors that name the file to fix. ``record_paths: true`` in the
+run file keeps the paths everywhere (for anonymised research data).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+__all__ = ["Redactor", "config_paths"]
+
+
+class Redactor:
+    """Replace known paths in text, JSON-like documents and log records.
+
+    Parameters
+    ----------
+    paths : iterable of (path, placeholder)
+        Each path (absolute; its resolved form is added) is replaced by its
+        placeholder wherever it appears; longer paths first, so a file inside
+        an input keeps its relative part.
+    """
+
+    def __init__(self, paths: Iterable[tuple[Path | str, str]] = ()) -> None:
+        pairs: dict[str, str] = {}
+        for p, placeholder in paths:
+            for form in {str(p), str(Path(p).expanduser().resolve())}:
+                # only absolute forms: a relative "ct" would match ordinary words
+                if Path(form).is_absolute() and form != Path(form).anchor:
+                    pairs.setdefault(form, placeholder)
+        self._pairs = sorted(pairs.items(), key=lambda kv: -len(kv[0]))
+
+    def __bool__(self) -> bool:
+        return bool(self._pairs)
+
+    def text(self, s: str) -> str:
+        """``s`` with every known path replaced."""
+        for form, placeholder in self._pairs:
+            if form in s:
+                s = s.replace(form, placeholder)
+        return s
+
+    def doc(self, obj: Any) -> Any:
+        """A copy of a JSON-like document (dicts, lists, strings) with every string redacted."""
+        if isinstance(obj, str):
+            return self.text(obj)
+        if isinstance(obj, dict):
+            return {self.text(k) if isinstance(k, str) else k: self.doc(v) for k, v in obj.items()}
+        if isinstance(obj, list | tuple):
+            return [self.doc(v) for v in obj]
+        if isinstance(obj, Path):
+            return self.text(str(obj))
+        return obj
+
+    def formatter(self, fmt: str) -> logging.Formatter:
+        """A log formatter whose lines (message and traceback) are redacted. A formatter, not a filter:
+        a filter would change the record for the console's handler too."""
+        red = self
+
+        class _Formatter(logging.Formatter):
+            def format(self, record: logging.LogRecord) -> str:
+                return red.text(super().format(record))
+
+        return _Formatter(fmt)
+
+
+def config_paths(config: Any) -> list[tuple[Path, str]]:
+    """(path, placeholder) of every input path of a run configuration and of its output folder."""
+    out: list[tuple[Path, str]] = [(Path(p), f"<inputs.{name}>") for name, p in config.inputs.present().items()]
+    est = getattr(config.simulate, "estimate", None)
+    if est is not None and getattr(est, "targets", None) is not None:
+        out.append((Path(est.targets), "<simulate.estimate.targets>"))
+    out.append((Path(config.output), "<output>"))
+    return out
