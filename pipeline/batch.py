@@ -249,7 +249,7 @@ def run_one(run_file: Path, row_path: Path, subject: str) -> dict[str, Any]:
     try:
         cfg = load_run_file(run_file)
         out = Path(cfg.output)
-        red = Redactor() if cfg.record_paths else Redactor(config_paths(cfg))
+        red = Redactor() if cfg.record_paths else Redactor(config_paths(cfg.model_dump(mode="json")))
         execute(cfg, progress=Progress("quiet"))
         row.update(_row_from_run(out))
         row["status"] = "ok"

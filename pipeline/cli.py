@@ -320,6 +320,8 @@ def main(argv: list[str] | None = None) -> int:
         lp = getattr(exc, "log_path", None)
         if lp is not None:
             msg += f"\nThe run's log (with details) is {lp}"
+            if (Path(lp).parent / "report.html").is_file():
+                msg += f", its report {Path(lp).parent / 'report.html'}"
         if as_json:
             print(
                 json.dumps({"event": "error", "type": type(exc).__name__, "exit_code": exc.exit_code, "message": msg})

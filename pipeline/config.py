@@ -266,9 +266,9 @@ class RunConfigBase(Strict):
     cache: Cache = Field(default_factory=Cache)
     record_paths: bool = Field(
         False,
-        description="Write the inputs' and the run folder's paths into run.json, log.txt and the report. By "
-        "default they are withheld (<inputs.ct>, <output>): clinics name folders after patients. run.json "
-        "records each input's content hash and file count instead.",
+        description="Write the inputs' and the run folder's paths into run.json and log.txt (the report never "
+        "shows them). By default they are withheld (<inputs.ct>, <output>): clinics name folders after "
+        "patients. run.json records each input's content hash and file count instead.",
     )
 
 

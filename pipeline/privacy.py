@@ -12,12 +12,14 @@ hash and file count, which identify the data without naming anyone.
 
 Messages on the console are not redacted: the user who typed the paths sees
 them in the errors that name the file to fix. ``record_paths: true`` in the
-run file keeps the paths everywhere (for anonymised research data).
+run file keeps the paths in ``run.json`` and ``log.txt`` (for anonymised
+research data); the report, the document most often passed on, never shows them.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -47,6 +49,10 @@ class Redactor:
 
     def __bool__(self) -> bool:
         return bool(self._pairs)
+
+    def __call__(self, value: Any) -> str:
+        """``str(value)`` redacted (``None``: the empty string)."""
+        return self.text("" if value is None else str(value))
 
     def text(self, s: str) -> str:
         """``s`` with every known path replaced."""
@@ -79,11 +85,28 @@ class Redactor:
         return _Formatter(fmt)
 
 
-def config_paths(config: Any) -> list[tuple[Path, str]]:
-    """(path, placeholder) of every input path of a run configuration and of its output folder."""
-    out: list[tuple[Path, str]] = [(Path(p), f"<inputs.{name}>") for name, p in config.inputs.present().items()]
-    est = getattr(config.simulate, "estimate", None)
-    if est is not None and getattr(est, "targets", None) is not None:
-        out.append((Path(est.targets), "<simulate.estimate.targets>"))
-    out.append((Path(config.output), "<output>"))
+def _string_leaves(obj: Any, prefix: str) -> Iterable[tuple[str, str]]:
+    """(dotted key, value) of every string in a nested dict/list."""
+    if isinstance(obj, str):
+        yield prefix, obj
+    elif isinstance(obj, dict):
+        for k, v in obj.items():
+            yield from _string_leaves(v, f"{prefix}.{k}" if prefix else str(k))
+    elif isinstance(obj, list | tuple):
+        for i, v in enumerate(obj):
+            yield from _string_leaves(v, f"{prefix}[{i}]")
+
+
+def config_paths(config_doc: dict[str, Any]) -> list[tuple[str, str]]:
+    """(path, placeholder) of a run configuration's input paths, simulation files and run folder.
+
+    ``config_doc`` is the configuration's JSON form (``config.model_dump(mode="json")``, or
+    ``run.json``'s ``config``); placeholders are the keys: ``<inputs.ct>``,
+    ``<inputs.photos.frontal>``, ``<simulate.estimate.targets>``, ``<output>``.
+    """
+    out = [(v, f"<{k}>") for k, v in _string_leaves(config_doc.get("inputs") or {}, "inputs")]
+    sim = _string_leaves(config_doc.get("simulate") or {}, "simulate")
+    out += [(v, f"<{k}>") for k, v in sim if "/" in v or os.sep in v]
+    if isinstance(config_doc.get("output"), str):
+        out.append((config_doc["output"], "<output>"))
     return out

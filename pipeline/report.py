@@ -29,6 +29,8 @@ from html import escape
 from pathlib import Path
 from typing import Any
 
+from pipeline.privacy import Redactor, config_paths
+
 __all__ = ["write_report"]
 
 REPORT_NAME = "report.html"
@@ -55,6 +57,8 @@ td.num { text-align: right; font-variant-numeric: tabular-nums; }
 tr.chosen td { background: #e3f4e8; font-weight: 600; }
 .fallback { border: 3px solid #d9822b; background: #fff4e5; border-radius: 8px; padding: 10px 18px; margin: 16px 0; }
 .fallback h2 { border: 0; margin: 4px 0 8px; color: #8a4b08; }
+.failure { border: 3px solid #b3261e; background: #fdecea; border-radius: 8px; padding: 10px 18px; margin: 16px 0; }
+.failure h2 { border: 0; margin: 4px 0 8px; color: #b3261e; } .failure .msg { white-space: pre-wrap; }
 .warnings li { margin: 3px 0; }
 .none { color: #5a6272; font-style: italic; }
 .gallery { display: flex; flex-wrap: wrap; gap: 14px; }
@@ -69,54 +73,13 @@ code { background: #eef2f8; padding: 0 4px; border-radius: 3px; }
 # ---------------------------------------------------------------- redaction
 
 
-def _string_leaves(obj: Any, prefix: str) -> Iterable[tuple[str, str]]:
-    """(dotted key, value) of every string in a nested dict/list."""
-    if isinstance(obj, str):
-        yield prefix, obj
-    elif isinstance(obj, dict):
-        for k, v in obj.items():
-            yield from _string_leaves(v, f"{prefix}.{k}" if prefix else str(k))
-    elif isinstance(obj, list | tuple):
-        for i, v in enumerate(obj):
-            yield from _string_leaves(v, f"{prefix}[{i}]")
-
-
-class _Redactor:
-    """Replaces input and output paths in free text with placeholders (longest first)."""
-
-    def __init__(self, run_doc: dict[str, Any], run_dir: Path):
-        pairs: dict[str, str] = {}
-        config = run_doc.get("config") or {}
-        plan = run_doc.get("plan") or {}
-
-        def add(path: str, label: str) -> None:
-            if len(path.strip().rstrip("/\\")) < 3:  # never "", "/", "." or ".."
-                return
-            for p in {path, path.rstrip("/\\"), os.path.realpath(path), os.path.abspath(path)}:
-                if len(p) >= 3:
-                    pairs.setdefault(p, label)
-
-        # the config's names first (inputs.photos.frontal), then the plan's (inputs.photo_frontal)
-        for key, value in _string_leaves(config.get("inputs") or {}, "inputs"):
-            add(value, f"<{key}>")
-        for key, value in _string_leaves(plan.get("inputs") or {}, "inputs"):
-            add(value, f"<{key}>")
-        out = config.get("output")
-        if isinstance(out, str):
-            add(out, "<run folder>")
-        add(str(run_dir), "<run folder>")
-        # the simulations' files (e.g. an estimate's targets)
-        for key, value in _string_leaves(config.get("simulate") or {}, "simulate"):
-            if os.sep in value or "/" in value:
-                add(value, f"<{key}>")
-        self._pairs = sorted(pairs.items(), key=lambda kv: -len(kv[0]))
-
-    def __call__(self, text: Any) -> str:
-        s = "" if text is None else str(text)
-        for needle, label in self._pairs:
-            if needle in s:
-                s = s.replace(needle, label)
-        return s
+def _redactor(run_doc: dict[str, Any], run_dir: Path) -> Redactor:
+    """Input and output paths in free text -> placeholders (run.json is already redacted by the
+    runner; a run document given otherwise, or with ``record_paths``, is redacted here)."""
+    plan_inputs = (run_doc.get("plan") or {}).get("inputs") or {}
+    pairs = [*config_paths(run_doc.get("config") or {}), (run_dir, "<output>")]
+    pairs += [(v, f"<inputs.{k}>") for k, v in plan_inputs.items() if isinstance(v, str)]
+    return Redactor(pairs)
 
 
 # ---------------------------------------------------------------- html bits
@@ -258,6 +221,19 @@ def _header(run_doc: dict[str, Any]) -> str:
         "<h1>headmodel run report</h1>"
         f'<p class="sub">Route <b>{_e(plan.get("route", "–"))}</b> — {_e(plan.get("route_title", ""))}</p>'
         '<div class="facts">' + "".join(f'<div class="fact"><b>{_e(k)}</b>{v}</div>' for k, v in facts) + "</div>"
+    )
+
+
+def _failure(run_doc: dict[str, Any], red: Any) -> str:
+    err = run_doc.get("error")
+    if run_doc.get("status") != "failed" or not isinstance(err, dict):
+        return ""
+    done = [s.get("stage") for s in run_doc.get("stages") or [] if isinstance(s, dict)]
+    return (
+        '<section class="failure" id="failure"><h2>&#9888; This run failed</h2>'
+        f'<p class="msg"><b>{_e(err.get("type", "error"))}</b>: {_e(red(err.get("message", "")))}</p>'
+        f"<p>Stages finished before: {_e(', '.join(map(str, done)) or 'none')}. The previous output, if any, "
+        "is untouched; this folder keeps only the log, run.json and this report.</p></section>"
     )
 
 
@@ -417,12 +393,13 @@ def render_report(run_dir: Path, run_doc: dict[str, Any]) -> str:
         A complete HTML document with inline CSS and embedded images.
     """
     run_dir = Path(run_dir)
-    red = _Redactor(run_doc, run_dir)
+    red = _redactor(run_doc, run_dir)
     plan = run_doc.get("plan") or {}
     title = f"headmodel report — route {plan.get('route', '?')}"
     body = "".join(
         [
             _header(run_doc),
+            _failure(run_doc, red),
             _fallback(run_doc, red),
             _route(run_doc, red),
             _warnings(run_doc, red),

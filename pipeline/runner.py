@@ -13,7 +13,7 @@ How a run goes
 4. On success the staging folder replaces the output folder atomically
    (``renameat2(RENAME_EXCHANGE)`` where the kernel has it). On failure the
    previous output stays untouched and ``<output>.failed/`` receives only
-   ``log.txt`` and ``run.json`` (never a half-written model).
+   ``log.txt``, ``run.json`` and ``report.html`` (never a half-written model).
 
 Inputs are only ever read. An output folder that exists but is not a headmodel
 run folder is refused rather than replaced.
@@ -513,7 +513,8 @@ def execute(
     staging = Path(tempfile.mkdtemp(prefix=f".{output.name}.tmp-", dir=output.parent))
     result = RunResult(output=output, plan=plan)
     # paths name patients (folders named after them): withheld from run.json, log.txt and the report
-    red = Redactor() if config.record_paths else Redactor([(staging, "<output>"), *config_paths(config)])
+    paths = [(staging, "<output>"), *config_paths(config.model_dump(mode="json"))]
+    red = Redactor() if config.record_paths else Redactor(paths)
     run_doc: dict[str, Any] = {
         "headmodel_run": 1,
         "status": "running",
@@ -655,12 +656,17 @@ def failed_dir(output: Path) -> Path:
 
 
 def _keep_failure(staging: Path, output: Path, run_doc: dict[str, Any]) -> None:
-    """Keep only log.txt and run.json of a failed run in <output>.failed/."""
+    """Keep only log.txt, run.json and report.html (what failed, and what ran before) of a failed run
+    in <output>.failed/."""
     with contextlib.suppress(OSError):
         for child in staging.iterdir():
             if child.name != "log.txt":
                 shutil.rmtree(child) if child.is_dir() else child.unlink()
         _write_json(staging / "run.json", run_doc)
+        try:  # the report of a failure must not hide the failure
+            write_report(staging, run_doc)
+        except Exception as exc:
+            log.warning("report.html of the failed run not written: %s", exc)
         dest = failed_dir(output)
         if dest.exists():
             shutil.rmtree(dest)

@@ -134,8 +134,10 @@ def test_failed_run_keeps_the_last_good_output_and_leaves_no_half_model(
         execute(_config(out, "stages.decimate.target_faces=30000"))
     assert (out / "model" / "skin.vtp").read_bytes() == good
     failed = tmp_path / "run.failed"
-    assert sorted(p.name for p in failed.iterdir()) == ["log.txt", "run.json"]
+    assert sorted(p.name for p in failed.iterdir()) == ["log.txt", "report.html", "run.json"]
     assert "disk on fire" in (failed / "log.txt").read_text()
+    report = (failed / "report.html").read_text()
+    assert "This run failed" in report and "StageError" in report and "disk on fire" in report
     assert json.loads((failed / "run.json").read_text())["status"] == "failed"
     leftovers = [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]
     assert leftovers == []
