@@ -113,8 +113,6 @@ class _Fit:
     icp_converged_mm = 0.01
     #: patient surface within this of the field-of-view box is the cap closing the cut (mm)
     fov_cap_mm = 2.0
-    #: threads for closest-point queries (the machine has 2 cores)
-    workers = 2
     #: pairs whose normals disagree more than ~70° are not the same side of a thin plate
     #: (inner and outer table of the vault, the two faces of a lip)
     normal_agreement = 0.35
