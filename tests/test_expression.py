@@ -233,3 +233,38 @@ def test_inverse_from_frontal_photo_points(model):
     est = np.array([res.contractions[m] for m in muscles])
     assert res.units == "px"
     assert np.sqrt(np.mean((est - truth) ** 2)) < 0.02
+
+
+def test_expression_renders_are_in_the_head_frame(model, tmp_path):
+    """A model turned 25° in its scanner frame (a tilted CT) renders the same upright pictures: the
+    frames are drawn in the head frame, as the model's renders are."""
+    import dataclasses
+
+    from PIL import Image
+    from scipy.spatial.transform import Rotation
+
+    from pipeline.data import Trajectory
+    from stages.io.simulation_files import WriteExpressionParams, write_expression
+
+    Q = Rotation.from_euler("xz", [25, -15], degrees=True).as_matrix()
+    t = np.array([12.0, -30.0, 7.0])
+    f = model.frame
+    turned = dataclasses.replace(
+        model,
+        frame={
+            **f,
+            "origin_mm": list(Q @ np.asarray(f["origin_mm"]) + t),
+            **{k: list(Q @ np.asarray(f[k])) for k in "xyz"},
+        },
+    )
+    rest = model.skin.vertices_mm
+    smile = rest + np.where(rest[:, 2:3] > rest[:, 2].mean(), 0.0, 2.0) * np.array([0.0, 0.0, 1.0])
+    images = []
+    for m, frames in ((model, np.stack([rest, smile])), (turned, np.stack([rest, smile]) @ Q.T + t)):
+        mo = Trajectory("check", np.array([0.0, 1.0]), frames, model.skin.faces, np.arange(len(rest)))
+        out = tmp_path / str(len(images))
+        out.mkdir()
+        write_expression(mo, m, params=WriteExpressionParams(frames=False, size_px=200), out_dir=out)
+        images.append(np.asarray(Image.open(out / "simulation" / "expression-check" / "before_after.png"), float))
+    assert images[0].shape == images[1].shape
+    assert np.abs(images[0] - images[1]).mean() < 1.0  # grey levels: rasterisation of rounded coordinates

@@ -17,7 +17,7 @@ from pipeline.data import HeadModel, Mesh, Trajectory
 from pipeline.stage import Params, stage
 from stages.io.meshes import write_mesh
 from stages.io.model_files import mesh_filename
-from stages.physics.loads import apply_rigid
+from stages.physics.loads import apply_rigid, head_coords
 
 __all__ = ["WriteExpressionParams", "WriteSurgeryParams", "safe_name", "write_expression", "write_pvd", "write_surgery"]
 
@@ -61,7 +61,7 @@ def _moved_parts(model: HeadModel, motion: Trajectory, i: int) -> dict[str, Mesh
 
 @stage(
     name="write_expression",
-    version="1",
+    version="2",
     params=WriteExpressionParams,
     consumes={"motion": "expression_motion", "model": "head_model"},
     produces=("written.expression",),
@@ -108,26 +108,28 @@ def write_expression(
     if params.render:
         size = (params.size_px, params.size_px)
         fps = float(motion.info.get("fps", 30))
-        pngs = render_frames(motion.skin_faces, motion.skin_mm, folder / "png", view=params.view, size=size, fps=fps)
+        # drawn in the head frame, as the model's renders: a model in a scanner's frame (a rotated CT) upright
+        skin_h = head_coords(model, motion.skin_mm)
+        pngs = render_frames(motion.skin_faces, skin_h, folder / "png", view=params.view, size=size, fps=fps)
         files += [f"png/{p.name}" for p in pngs] + ["png/expression.gif"]
-        _before_after(motion, folder / "before_after.png", params.size_px)
+        _before_after(motion.skin_faces, skin_h[[0, -1]], folder / "before_after.png", params.size_px)
         files.append("before_after.png")
     log.info("expression %s: %d frames written to %s", motion.name, n, folder)
     return {"folder": str(folder.relative_to(out_dir)), "files": files}
 
 
-def _before_after(motion: Trajectory, path: Path, size_px: int) -> None:
-    """Rest and final face, front and left, in one image (top: rest, bottom: final)."""
+def _before_after(faces: np.ndarray, pair_mm: np.ndarray, path: Path, size_px: int) -> None:
+    """Rest and final face (``pair_mm`` (2, N, 3), head frame), front and left, in one image (top: rest,
+    bottom: final)."""
     from PIL import Image
 
     from stages.report.render import render_frames
 
-    pair = motion.skin_mm[[0, -1]]
     tiles = []
     tmp = Path(tempfile.mkdtemp(prefix="before-after-"))
     try:
         for view in ("front", "left"):
-            pngs = render_frames(motion.skin_faces, pair, tmp / view, view=view, size=(size_px, size_px), gif=None)
+            pngs = render_frames(faces, pair_mm, tmp / view, view=view, size=(size_px, size_px), gif=None)
             tiles.append([Image.open(p).copy() for p in pngs])
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -148,7 +150,6 @@ class WriteSurgeryParams(Params):
 def _profile(mesh: Mesh, model: HeadModel) -> list[np.ndarray]:
     """The mid-sagittal section (x = 0 in the head frame) of a surface, as (y, z) head-frame polylines."""
     from stages.mesh.query import MeshQuery
-    from stages.physics.loads import head_coords
 
     h = Mesh(head_coords(model, mesh.vertices_mm), mesh.faces)
     lo, hi = h.vertices_mm.min(0), h.vertices_mm.max(0)
@@ -196,7 +197,7 @@ def _profile_overlay(model: HeadModel, meshes: dict[str, Mesh], path: Path, size
 
 @stage(
     name="write_surgery",
-    version="1",
+    version="2",
     params=WriteSurgeryParams,
     consumes={"meshes": "surgery_meshes", "report": "surgery_report", "model": "head_model"},
     produces=("written.surgery",),
@@ -233,8 +234,9 @@ def write_surgery(
         from stages.report.render import render_scalar_map
 
         skin = meshes["postop_skin"]
+        skin_h = Mesh(head_coords(model, skin.vertices_mm), skin.faces, name=skin.name)  # upright, as above
         render_scalar_map(
-            skin, np.asarray(skin.point_arrays["displacement_magnitude_mm"]), folder / "displacement_map.png",
+            skin_h, np.asarray(skin.point_arrays["displacement_magnitude_mm"]), folder / "displacement_map.png",
             size_px=params.size_px, views=("front", "left", "oblique"),
         )  # fmt: skip
         _profile_overlay(model, meshes, folder / "profile_overlay.png", params.size_px)
