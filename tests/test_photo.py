@@ -154,7 +154,7 @@ def test_profile_landmarks_by_curvature_match_the_truth(photo_dir: Path) -> None
 
 @pytest.mark.xdist_group("prognathic")
 def test_photo_run_builds_a_low_class_model_close_to_the_truth(photo_run, photo_dir: Path) -> None:
-    from tests.test_xray_route import _distances
+    from tests.route_truth import surface_distances as _distances
 
     model = photo_run.output / "model"
     meta = json.loads((model / "model.json").read_text())
@@ -426,7 +426,7 @@ def test_a_nodding_head_on_the_profile_is_levelled(photo_run, photo_dir: Path, t
     the fitted skin is as good as from the level photo (within 0.1 mm mean)."""
     from PIL import Image
 
-    from tests.test_xray_route import _distances
+    from tests.route_truth import surface_distances as _distances
 
     im = Image.open(photo_dir / "photos" / "profile.png").convert("RGB")
     turned = tmp_path / "profile_turned.png"

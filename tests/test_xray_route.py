@@ -21,9 +21,9 @@ from pipeline.config import load_run_file
 from pipeline.errors import InputError
 from pipeline.runner import StageCache, execute
 from stages.io.meshes import read_mesh
-from stages.mesh.distance import point_to_surface_mm
 from stages.tolerances import CEPH
 from tests.conftest import CONFIGS, ct_case, exact_truth_surface, jitter_landmark_csv
+from tests.route_truth import model_file, surface_distances
 
 pytestmark = pytest.mark.xdist_group("prognathic")
 PARTS = ("cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower")
@@ -53,12 +53,16 @@ def xray_run(phantom_dir: Path, session_cache: Path):
     return execute(config, cache=StageCache(session_cache))
 
 
-def _distances(mesh, truth) -> np.ndarray:
-    """Symmetric point-to-surface distances above the compared height (tolerances.CEPH)."""
-    z = CEPH.compare_above_z_mm
-    a = mesh.vertices_mm[mesh.vertices_mm[:, 2] > z]
-    b = truth.vertices_mm[truth.vertices_mm[:, 2] > z]
-    return np.concatenate([point_to_surface_mm(a, truth), point_to_surface_mm(b[::2], mesh)])
+def _frankfort() -> tuple[np.ndarray, np.ndarray]:
+    """The truth's head frame -> the X-ray model's: the Frankfort frame of the phantom's own Po and Or
+    (the films fix the model's frame by them; the phantom's design frame is pitched 0.6 deg from it on
+    prognathic), as ``tests/bench/bench_routes.py`` compares."""
+    from sample_volumes.truth_landmarks import phantom_landmarks
+    from stages.ceph.cephalometry import frankfort_frame
+
+    lms_head, _ = phantom_landmarks(ct_case("prognathic").phantom.anatomy)
+    R, o, _how = frankfort_frame({p.name: np.asarray(p.position_mm) for p in lms_head.points})
+    return R, -R @ o
 
 
 def test_xray_run_builds_the_model_folder_with_route_and_class(xray_run) -> None:
@@ -82,15 +86,15 @@ def test_xray_run_builds_the_model_folder_with_route_and_class(xray_run) -> None
 def test_fitted_skull_and_skin_match_the_truth(xray_run) -> None:
     """Mean ≤ 2 mm and p95 ≤ 5 mm for the skull (all parts pooled) and the skin (issue 8)."""
     model = xray_run.output / "model"
+    R, t = _frankfort()
     skull = []
     per_part = {}
     for part in PARTS:
-        f = model / (f"skull_{part}.vtp" if part in ("cranium", "maxilla", "mandible") else f"{part}.vtp")
-        d = _distances(read_mesh(f), exact_truth_surface("prognathic", part))
+        d = surface_distances(read_mesh(model_file(model, part)), exact_truth_surface("prognathic", part), R, t)
         per_part[part] = round(float(d.mean()), 2)
         skull.append(d)
     d_skull = np.concatenate(skull)
-    d_skin = _distances(read_mesh(model / "skin.vtp"), exact_truth_surface("prognathic", "skin"))
+    d_skin = surface_distances(read_mesh(model / "skin.vtp"), exact_truth_surface("prognathic", "skin"), R, t)
     figures = {
         "skull": (round(float(d_skull.mean()), 2), round(float(np.percentile(d_skull, 95)), 2)),
         "skin": (round(float(d_skin.mean()), 2), round(float(np.percentile(d_skin, 95)), 2)),
