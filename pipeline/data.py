@@ -72,7 +72,8 @@ def hash_array(h: Any, a: np.ndarray) -> None:
     """Feed dtype, shape and bytes of an array into hash ``h``."""
     a = np.ascontiguousarray(a)
     h.update(f"{a.dtype.str}{a.shape}".encode())
-    h.update(memoryview(a).cast("B"))
+    if a.size:  # memoryview cannot cast an empty array (an empty mesh part): its shape says it all
+        h.update(memoryview(a).cast("B"))
 
 
 def hash_json(obj: Any) -> str:

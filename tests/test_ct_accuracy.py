@@ -69,3 +69,61 @@ def test_surface_distance_and_closed_manifold_parts(run) -> None:
         mean_vox, p95_vox = d.mean() / voxel, np.percentile(d, 95) / voxel
         mean_t, p95_t = targets["surface"][name]
         assert mean_vox <= mean_t and p95_vox <= p95_t, (preset, name, round(mean_vox, 3), round(p95_vox, 3))
+
+
+def test_a_ct_without_the_jaws_gives_one_skull_part(caplog: pytest.LogCaptureFixture) -> None:
+    """The bundled phantom cut above the orbit floors (no teeth in the field of view): no maxilla,
+    mandible or teeth are invented; the skull is one part, 'cranium', and the log says why (on the real
+    brain-only CT below, a few voxels of dense bone above the enamel threshold had made 'teeth', and
+    from them a maxilla and a mandible)."""
+    import logging
+
+    from pipeline.data import InputPath, Volume
+    from stages.ct.segment import segment_ct
+    from stages.io.dicom import read_dicom
+    from tests.conftest import BUNDLED
+
+    vol = read_dicom(InputPath(BUNDLED / "ct", "ct"))
+    img = vol.image
+    z_mm = np.array([img.TransformIndexToPhysicalPoint((0, 0, k))[2] for k in range(img.GetSize()[2])])
+    keep = np.flatnonzero(z_mm > 0.0)  # the phantom's orbit floors lie ~4 mm below its Frankfort plane (z = 0)
+    top = Volume(img[:, :, int(keep.min()) : int(keep.max()) + 1])
+    with caplog.at_level(logging.WARNING, logger="headmodel"):
+        labels = segment_ct(top)
+    present = {labels.labels[v] for v in np.unique(labels.array_zyx()) if v in labels.labels}
+    assert "cranium" in present and not present & {"maxilla", "mandible", "teeth_upper", "teeth_lower"}, present
+    assert "no dentition found" in caplog.text
+
+
+def test_hash_of_an_empty_mesh() -> None:
+    """An empty part (a label of a few voxels) hashes like any other artefact (it crashed the cache)."""
+    from pipeline.data import content_hash
+
+    empty = Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64), name="teeth_upper")
+    one = Mesh(np.eye(3), np.array([[0, 1, 2]]), name="teeth_upper")
+    assert content_hash(empty) != content_hash(one) and content_hash(empty) == content_hash(empty)
+
+
+@pytest.mark.real_data
+def test_ct_route_on_a_real_brain_only_ct(real_data, tmp_path, session_cache) -> None:
+    """The real GE head CT (brain and vault only, tilted gantry, uneven slices) through the whole CT route:
+    a model of skin and cranium, no invented jaws (before: 'teeth' of 0.005 cm3, a maxilla of 23 cm3 and
+    a mandible of 55 cm3 from the vault, then a crash on the empty teeth mesh), the landmarks outside the
+    field of view reported."""
+    import json
+
+    from pipeline.config import load_run_file
+    from pipeline.runner import StageCache, execute
+    from tests.conftest import CONFIGS
+
+    out = tmp_path / "ge"
+    config = load_run_file(CONFIGS / "ct.yaml", [f"inputs.ct={real_data / 'ge_tilted_head_ct'}", f"output={out}"])
+    execute(config, cache=StageCache(session_cache))
+    meta = json.loads((out / "model" / "model.json").read_text())
+    assert set(meta["meshes"]) == {"skin", "cranium"}, list(meta["meshes"])
+    log = (out / "log.txt").read_text()
+    assert "no dentition found" in log and "outside the CT's field of view" in log
+    from stages.io.meshes import read_mesh
+
+    for f in ("skin.vtp", "skull_cranium.vtp"):
+        assert mesh_report(read_mesh(out / "model" / f)).ok, f

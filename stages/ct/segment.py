@@ -11,7 +11,7 @@ of cortical bone (≥ 1200). It decides *what* is bone; surfaces are placed at
 the 50 % points (see ``stages/ct/surface.py``).
 ``skin_min_hu = -500``: half-way between air (−1000) and skin (≈ 0–40), the
 50 % partial-volume point of the air/skin boundary; fat (≈ −100) stays inside.
-``enamel_min_hu = 2000``: enamel is 2500–3000 HU, cortical bone ≤ 1900.
+``enamel_min_hu = 2100``: enamel is 2500–3000 HU, cortical bone ≤ 1900 (real vaults reach ~2100).
 ``metal_min_hu = 3000``: amalgam, titanium and gold read ≥ 3000 HU (and clip).
 
 Adaptivity and artefacts
@@ -42,8 +42,10 @@ the skull), so the cut runs through the middle of the joint space, and the
 mandible is the largest face-connected piece of its side. The maxilla is cut
 from the rest of the skull geometrically: bone within the height of the upper
 alveolus up to the orbit floors, medial to the zygomas and anterior to the
-pterygoid plates, measured from the upper teeth (a first rule; a registered
-template refines it in the model stages).
+pterygoid plates, measured from the upper teeth (a convention: the border is
+fused bone without contrast). With less than ``min_teeth_mm3`` of tooth (no
+jaws in the field of view, or no teeth) no part is split off: the skull is one
+part, ``cranium``.
 """
 
 from __future__ import annotations
@@ -100,6 +102,14 @@ class SegmentParams(Params):
     )
     split_parts: bool = Field(
         True, description="Separate cranium, maxilla, mandible and teeth (else one 'bone' label)."
+    )
+    min_teeth_mm3: float = Field(
+        500.0,
+        ge=0,
+        description="Less tooth than this (about one molar crown) is no dentition: the jaws are not in the "
+        "field of view (or the patient has no teeth) and the skull stays one part, 'cranium'. A few voxels "
+        "of dense cortical bone above enamel_min_hu had made 'teeth', and from them a maxilla and a mandible, "
+        "on a brain-only CT.",
     )
 
 
@@ -454,7 +464,7 @@ def _split_maxilla(skull: np.ndarray, teeth_up: np.ndarray, img: sitk.Image) -> 
 
 @stage(
     name="segment_ct",
-    version="3",
+    version="4",
     params=SegmentParams,
     consumes={"volume": "ct_volume"},
     produces=("labels",),
@@ -548,8 +558,16 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
     table = {0: TISSUE_LABELS[0], SOFT: TISSUE_LABELS[SOFT], AIR: TISSUE_LABELS[AIR]}
     if params.split_parts:
         teeth = _teeth_mask(a, bone, params)
+        teeth_mm3 = float(np.count_nonzero(teeth)) * voxel_mm3
+        if teeth_mm3 < params.min_teeth_mm3:
+            log.warning(
+                "no dentition found (%.0f mm3 at >= %d HU, under min_teeth_mm3 %.0f): the jaws are not in the "
+                "field of view or the patient has no teeth; the skull is one part, 'cranium' (no maxilla, "
+                "mandible or teeth)", teeth_mm3, params.enamel_min_hu, params.min_teeth_mm3,
+            )  # fmt: skip
+            teeth[:] = False
         t_up, t_low = _split_arches(teeth, a, img)
-        mand, radius = _separate_mandible(work, bone, t_up, t_low)
+        mand, radius = _separate_mandible(work, bone, t_up, t_low) if teeth.any() else (np.zeros_like(bone), 0)
         if mand.any():
             # the mandible is one bone: islands the split handed it (bits of the skull base
             # near the condyles, noise) go back to the skull
@@ -560,10 +578,10 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
             )
             mand = np.zeros(mand.shape, mand.dtype)
             mand[mb] = _np(cc) == 1
-        if not mand.any():
+        if not mand.any() and teeth.any():
             log.warning("the mandible could not be separated from the skull (no gap found): it stays in 'cranium'")
         skull = bone & ~teeth & ~mand
-        maxilla = _split_maxilla(skull, t_up, img)
+        maxilla = _split_maxilla(skull, t_up, img)  # nothing without upper teeth
         labels[skull] = CRANIUM
         labels[maxilla] = MAXILLA
         labels[mand] = MANDIBLE

@@ -170,7 +170,7 @@ PART_SURFACES = ("cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower",
 
 @stage(
     name="extract_surfaces",
-    version="3",
+    version="4",
     params=ExtractParams,
     consumes={"volume": "ct_volume", "labels": "labels"},
     produces=("surfaces_raw",),
@@ -231,7 +231,10 @@ def extract_surfaces(volume: Volume, labels: LabelMap, params: ExtractParams) ->
         return mesh
 
     for mesh in map_threads(part, jobs):
-        out[mesh.name] = mesh
+        if mesh.n_faces:  # a part of a few voxels leaves nothing after the debris filter: no empty mesh
+            out[mesh.name] = mesh
+        else:
+            log.warning("%s: no surface left after dropping debris pieces: the part is left out", mesh.name)
     return out
 
 
