@@ -117,7 +117,10 @@ def test_ct_route_on_a_real_brain_only_ct(real_data, tmp_path, session_cache) ->
     from tests.conftest import CONFIGS
 
     out = tmp_path / "ge"
-    config = load_run_file(CONFIGS / "ct.yaml", [f"inputs.ct={real_data / 'ge_tilted_head_ct'}", f"output={out}"])
+    # 10 000 faces (the expression config's): the 4 mm-slice vault came out of the collapses with 275
+    # boundary edges that repair could not mend, and was decimated again with topology preserved
+    sets = [f"inputs.ct={real_data / 'ge_tilted_head_ct'}", f"output={out}", "stages.decimate.target_faces=10000"]
+    config = load_run_file(CONFIGS / "ct.yaml", sets)
     execute(config, cache=StageCache(session_cache))
     meta = json.loads((out / "model" / "model.json").read_text())
     assert set(meta["meshes"]) == {"skin", "cranium"}, list(meta["meshes"])
@@ -127,3 +130,18 @@ def test_ct_route_on_a_real_brain_only_ct(real_data, tmp_path, session_cache) ->
 
     for f in ("skin.vtp", "skull_cranium.vtp"):
         assert mesh_report(read_mesh(out / "model" / f)).ok, f
+    run = json.loads((out / "run.json").read_text())
+    dec = next(s for s in run["stages"] if s["stage"] == "decimate")["summary"]["report.decimation"]
+    assert dec["cranium"]["topology_fallback"]["backend"] == "pymeshlab", dec["cranium"]
+
+
+def test_decimation_that_opens_a_surface_is_redone_with_topology_preserved() -> None:
+    """``_topology_safe``: the surface decimated again (pymeshlab, topology preserved) comes out closed."""
+    from stages.ct.decimate import _topology_safe
+    from stages.mesh.topology import compact
+
+    mandible = _exact_surface(ct_case("normal").phantom, "mandible")
+    holed = compact(mandible, np.arange(mandible.n_faces) % 50 != 0)  # every 50th face gone: open
+    entry: dict = {}
+    out = _topology_safe(mandible, 3000, holed, entry)
+    assert mesh_report(out).ok and out.n_faces <= 6000 and entry["topology_fallback"]["boundary_edges"] > 0

@@ -268,3 +268,21 @@ def test_expression_renders_are_in_the_head_frame(model, tmp_path):
         images.append(np.asarray(Image.open(out / "simulation" / "expression-check" / "before_after.png"), float))
     assert images[0].shape == images[1].shape
     assert np.abs(images[0] - images[1]).mean() < 1.0  # grey levels: rasterisation of rounded coordinates
+
+
+def test_a_preset_on_a_model_without_its_muscles(model, caplog):
+    """A model of part of the head (a brain-only CT) lacks the face's muscles: a preset with none of its
+    muscles is refused, one with some of them runs those and says which are missing."""
+    import dataclasses
+    import logging
+
+    from pipeline.errors import ConfigError
+    from stages.simulate.expression import resolve_contractions
+
+    upper = dataclasses.replace(model, muscles=[m for m in model.muscles if m.name.startswith("frontalis")])
+    with pytest.raises(ConfigError, match="none of the muscles of 'smile'"):
+        resolve_contractions(upper, {"preset": "smile"})
+    with caplog.at_level(logging.WARNING, logger="headmodel"):
+        c, _ = resolve_contractions(upper, {"preset": "sadness"})
+    assert set(c) == {"frontalis_L", "frontalis_R"}
+    assert "sadness without corrugator_supercilii, depressor_anguli_oris, mentalis" in caplog.text

@@ -122,6 +122,19 @@ def resolve_contractions(model: HeadModel, expression: dict[str, Any]) -> tuple[
         for kind, c in spec["contractions"].items():  # type: ignore[union-attr]
             for n in kinds.get(kind, []):
                 out[n] = float(c)
+        absent = sorted(k for k in spec["contractions"] if k not in kinds)  # type: ignore[union-attr]
+        if absent and len(absent) == len(spec["contractions"]):  # type: ignore[arg-type]
+            problems.append(
+                ConfigProblem(
+                    "simulate.expression.preset",
+                    f"the model has none of the muscles of '{preset}' ({', '.join(absent)}; a model of part of "
+                    "the head: see model.json 'missing')",
+                )
+            )
+        elif absent:
+            # a scan of part of the head lacks the muscles outside it: the expression would be partial
+            log.warning("%s without %s (not in the model): only %s contract", preset, ", ".join(absent),
+                        ", ".join(sorted(set(spec["contractions"]) - set(absent))))  # type: ignore[arg-type]  # fmt: skip
         if not jaw["opening_deg"]:
             jaw["opening_deg"] = float(spec.get("jaw_opening_deg", 0.0))  # type: ignore[arg-type]
     for au, c in (expression.get("action_units") or {}).items():
@@ -175,7 +188,7 @@ def _loads_at(
 
 @stage(
     name="simulate_expression",
-    version="2",
+    version="3",
     params=ExpressionParams,
     consumes={"model": "head_model", "expression": "plan.expression"},
     produces=("expression_motion",),
