@@ -296,9 +296,10 @@ def locate(
     """(node indices (P, 4), barycentric weights (P, 4)) of each skin point in the tet mesh.
 
     A point outside the mesh (the voxel mesh's staircase lies up to half a
-    voxel inside the skin) takes the closest point of the mesh's skin or crop
-    faces (weights on that face's three nodes, the fourth 0) — not of a bone
-    face or the mouth cut, which would tie it to tissue it is not part of.
+    voxel inside the skin) takes the closest point of the mesh's boundary faces
+    whose three nodes are tagged skin or crop (weights on them, the fourth 0):
+    not a face on bone nor an inner face of the mouth cut, which would tie it
+    to tissue it is not part of.
     With the head ``frame`` (origin, rows = axes), a point beyond the mesh's
     head-frame box by more than one element (skin outside the region of
     interest) gets all weights 0: it stays, as the crop it lies beyond does.
