@@ -143,5 +143,5 @@ def test_decimation_that_opens_a_surface_is_redone_with_topology_preserved() -> 
     mandible = _exact_surface(ct_case("normal").phantom, "mandible")
     holed = compact(mandible, np.arange(mandible.n_faces) % 50 != 0)  # every 50th face gone: open
     entry: dict = {}
-    out = _topology_safe(mandible, 3000, holed, entry)
+    out = _topology_safe(mandible, 3000, mesh_report(holed), entry)
     assert mesh_report(out).ok and out.n_faces <= 6000 and entry["topology_fallback"]["boundary_edges"] > 0

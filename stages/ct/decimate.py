@@ -31,8 +31,8 @@ from pipeline.stage import Params, module_backend, stage
 from pipeline.toolkit_logs import vtk_errors_raise
 from stages.concurrency import map_threads, simplify, simplify_processes
 from stages.mesh.geometry import face_areas
-from stages.mesh.repair import repair_surface
-from stages.mesh.topology import compact, keep_large_pieces, mesh_report
+from stages.mesh.repair import repair_and_report
+from stages.mesh.topology import MeshReport, compact, keep_large_pieces
 from stages.tolerances import DECIMATION_TARGET_SLACK
 
 __all__ = ["DecimateParams", "decimate", "decimate_mesh", "region_masks"]
@@ -288,14 +288,13 @@ def _region_error(dec: Mesh, ref: Mesh, detail_ref: np.ndarray, n_samples: int =
     return out
 
 
-def _topology_safe(src: Mesh, target: int, failed: Mesh, entry: dict[str, Any]) -> Mesh:
+def _topology_safe(src: Mesh, target: int, rep: MeshReport, entry: dict[str, Any]) -> Mesh:
     """Decimate again where collapses opened a thin surface beyond repair (a vault of 4 mm slices at
     10 000 faces had 275 boundary edges left): pymeshlab's quadric collapse with topology preserved,
     at the target and then at twice it. Raises when even that leaves it open."""
-    rep = mesh_report(failed)
     for t in (target, 2 * target):
-        dec = repair_surface(decimate_mesh(src, t, "pymeshlab"))
-        if mesh_report(dec).ok:
+        dec, now = repair_and_report(decimate_mesh(src, t, "pymeshlab"))
+        if now.ok:
             log.warning(
                 "%s: decimation to %d faces left %d boundary and %d non-manifold edges that repair could not "
                 "mend; decimated again with topology preserved (pymeshlab) to %d faces",
@@ -369,11 +368,10 @@ def decimate(
         # drop shreds (< 0.2 % of the largest piece, and < 50 faces), mend what little is left.
         # In this (main) thread: pymeshlab corrupts memory when called from worker threads.
         dec, _ = keep_large_pieces(dec, min_fraction=0.002, min_faces=50)
-        mended = repair_surface(dec)  # the same object when it was already closed and manifold
+        dec, rep = repair_and_report(dec)
         src = surfaces[name]
-        if mended is not dec and not mesh_report(mended).ok:
-            mended = _topology_safe(src, params.target_for(name), mended, entry)
-        dec = mended
+        if not rep.ok:
+            dec = _topology_safe(src, params.target_for(name), rep, entry)
         if src.point_arrays and dec.n_vertices:  # colours, flags: from the nearest undecimated vertex
             from scipy.spatial import cKDTree
 

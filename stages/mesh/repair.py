@@ -7,9 +7,16 @@ import logging
 import numpy as np
 
 from pipeline.data import Mesh
-from stages.mesh.topology import close_small_holes, flip_faces, keep_large_pieces, mesh_report, orient_coherently
+from stages.mesh.topology import (
+    MeshReport,
+    close_small_holes,
+    flip_faces,
+    keep_large_pieces,
+    mesh_report,
+    orient_coherently,
+)
 
-__all__ = ["repair_surface"]
+__all__ = ["repair_and_report", "repair_surface"]
 
 log = logging.getLogger("headmodel.stages.mesh.repair")
 
@@ -22,8 +29,14 @@ def repair_surface(mesh: Mesh, max_hole_edges: int = 40) -> Mesh:
     re-orients faces coherently and outward. Meant for the few defects a decimation
     seam or a collapse can leave, not for broken meshes.
     """
-    if mesh_report(mesh).ok:
-        return mesh
+    return repair_and_report(mesh, max_hole_edges)[0]
+
+
+def repair_and_report(mesh: Mesh, max_hole_edges: int = 40) -> tuple[Mesh, MeshReport]:
+    """:func:`repair_surface` and the topology report of what it returns (computed on the way)."""
+    rep = mesh_report(mesh)
+    if rep.ok:
+        return mesh, rep
     import pymeshlab
 
     from stages.concurrency import PYMESHLAB_LOCK
@@ -60,7 +73,7 @@ def _cut_twists(mesh: Mesh) -> Mesh:
     return Mesh(mesh.vertices_mm, f[~drop], name=mesh.name)
 
 
-def _repair_locked(mesh: Mesh, max_hole_edges: int, pymeshlab) -> Mesh:
+def _repair_locked(mesh: Mesh, max_hole_edges: int, pymeshlab) -> tuple[Mesh, MeshReport]:
     out = mesh
     for _ in range(4):
         out = _pymeshlab_pass(out, max_hole_edges, pymeshlab)
@@ -93,4 +106,4 @@ def _repair_locked(mesh: Mesh, max_hole_edges: int, pymeshlab) -> Mesh:
         mesh.n_faces,
         out.n_faces,
     )
-    return out
+    return out, rep
