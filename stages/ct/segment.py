@@ -60,7 +60,7 @@ from pipeline.data import TISSUE_LABELS, LabelMap, Volume
 from pipeline.errors import InputError
 from pipeline.stage import Params, stage
 from stages.concurrency import in_background
-from stages.ct.arrays import bounding_box, index_box, index_to_lps
+from stages.ct.arrays import bounding_box, index_box, index_to_lps, index_to_lps_axes
 
 log = logging.getLogger("headmodel.stages.ct.segment")
 
@@ -343,7 +343,7 @@ def _separate_mandible(hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low
     upper as skull), so the cut runs through the middle of the joint space.
     Returns the mask and the erosion radius in working voxels (0: none separated).
     """
-    from scipy.ndimage import binary_erosion, label
+    from scipy.ndimage import binary_erosion
 
     out = np.zeros(bone.shape, bone.dtype)
     sign = np.sign(np.array(hu.GetDirection()).reshape(3, 3)[2, 2]) or 1.0
@@ -391,11 +391,17 @@ def _separate_mandible(hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low
     spacing_s = np.array(hu.GetSpacing())[::-1] * f
     for r in (1, 2, 3):
         er = binary_erosion(small, iterations=r)
-        lab, n = label(er)
+        # face-connected pieces numbered by size (1: the largest) with their sizes, in one C++ pass
+        # (scipy's label and a bincount of its labels took 3x longer)
+        rc = sitk.RelabelComponentImageFilter()
+        lab = sitk.GetArrayFromImage(
+            rc.Execute(sitk.ConnectedComponent(sitk.GetImageFromArray(er.view(np.uint8)), False))
+        )
+        n = rc.GetNumberOfObjects()
         if n < 2:
             continue
-        sizes = np.bincount(lab.ravel().astype(np.intp))[1:]  # intp: bincount of int32 is 4x slower
-        order = np.argsort(-sizes) + 1
+        sizes = np.array(rc.GetSizeOfObjectsInPixels())
+        order = np.arange(1, n + 1)
         skull = order[0]
         cand = []
         for c in order[1:6]:
@@ -451,7 +457,7 @@ def _split_maxilla(skull: np.ndarray, teeth_up: np.ndarray, img: sitk.Image) -> 
     m = int(np.ceil(45.0 / min(img.GetSpacing())))
     box = tuple(slice(max(0, b.start - m), min(n, b.stop + m)) for b, n in zip(tb, skull.shape, strict=True))
     zz, yy, xx = (i + b.start for i, b in zip(np.nonzero(skull[box]), box, strict=True))
-    P = index_to_lps(img, np.stack([xx, yy, zz], 1))
+    P = index_to_lps_axes(img, zz, yy, xx)
     # the maxilla rises ~37 mm above the occlusal plane at the front (nasal floor, sinus
     # walls) and ~20 mm at the tuberosity; above lie the orbit floors and the skull base
     y_front = pts[:, 1].min()
