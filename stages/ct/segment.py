@@ -520,16 +520,15 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
     work = img if same else _roi(work, box)
     # views, not copies (GetArrayFromImage copies, then astype again); a view does not keep its
     # image alive, so every viewed image is held in a variable; `a` is only read
-    # the hole filling (one ITK thread) runs beside the thresholds (numpy, also without the GIL)
+    # the hole filling (one ITK thread) runs beside the thresholds and the bone's clean-up, which need
+    # only the body: bone and metal are above the skin threshold, so inside the filled body only where
+    # they are body
     filled_result = in_background(fill_body, body)
     tissue = sitk.GetArrayViewFromImage(body).astype(bool)
     a = sitk.GetArrayViewFromImage(work)
     metal = a >= params.metal_min_hu
     bone = a >= params.bone_min_hu
-    filled_img = filled_result()
-    filled = sitk.GetArrayViewFromImage(filled_img).astype(bool)
-    del filled_img
-    metal &= filled
+    metal &= tissue
     if metal.any():
         zone = _metal_zone(metal, img, params.metal_streak_radius_mm)
         bone[zone] &= a[zone] >= params.metal_bone_min_hu
@@ -539,7 +538,7 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
             params.metal_bone_min_hu,
             params.metal_streak_radius_mm,
         )
-    bone &= filled & ~metal
+    bone &= tissue & ~metal
     # the bone's clean-up in the bone's box (the same result, on about half of the head's box)
     bb = bounding_box(bone, margin=2)
     if bb is None:
@@ -557,6 +556,9 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
     voxel_mm3 = float(np.prod(img.GetSpacing()))
     bone = np.zeros(a.shape, bool)
     bone[bb] = fill_small_holes(b, voxel_mm3, params.max_marrow_hole_mm3) & ~metal[bb]
+    filled_img = filled_result()
+    filled = sitk.GetArrayViewFromImage(filled_img).astype(bool)
+    del filled_img
     labels = np.zeros(a.shape, np.uint8)
     labels[filled] = SOFT
     air = np.greater(filled, tissue)  # filled and not tissue (bool > bool): no temporaries
