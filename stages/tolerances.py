@@ -111,6 +111,15 @@ class _Fit:
     icp_sample_mm = 4.0
     icp_coarse_sample_mm = 7.0
     icp_converged_mm = 0.01
+    #: a multi-start search whose best start scores worse than this (mean pair distance / matched
+    #: fraction after 8 coarse iterations, mm) searches again around it; upright and 20 deg-nodded
+    #: phantom CTs score 0.3-1.5, a 40 deg nod with a 25 deg turn 9.9
+    retry_start_score = 3.0
+    #: a global fit farther than this (mean pair distance, mm) is reported as poor (warning):
+    #: well-fitted phantom CTs and scans end at 0.16-0.4 mm; a 40 deg nod + 25 deg turn without the
+    #: retry ended at 2.0 mm, the real brain-only CT at 3.9. (The matched fraction is no measure:
+    #: a face scan matches 61 % of the template.)
+    poor_global_mean_mm = 1.0
     #: patient surface within this of the field-of-view box is the cap closing the cut (mm)
     fov_cap_mm = 2.0
     #: pairs whose normals disagree more than ~70° are not the same side of a thin plate

@@ -211,3 +211,21 @@ def test_user_landmarks_override_per_landmark(tmp_path) -> None:
     lms = locate_landmarks(case.smooth, fit, rep, labels=case.labels, user=InputPath(f, "landmarks"))
     assert lms["Pog"].source == "user" and np.allclose(lms["Pog"].position_mm, pog, atol=1e-3)  # CSV: 4 decimals
     assert np.allclose(lms["N"].position_mm, auto["N"].position_mm, atol=1e-6)
+
+
+def test_a_head_turned_and_nodded_together_is_found() -> None:
+    """A pose beyond the single-axis starts (40° nod with a 25° turn): no start comes close, so the
+    search goes on around the best one, and the fit ends at the pose (without that second search it
+    ended 11° off at 2 mm mean distance on a CT of this pose)."""
+    from scipy.spatial.transform import Rotation
+
+    from stages.model.register import fit_template as register_template
+
+    g = load_generic()
+    R = Rotation.from_euler("xyz", [40.0, 0.0, 25.0], degrees=True).as_matrix()
+    true = Similarity(1.0, R, np.array([3.0, -8.0, 5.0]))
+    patient = {k: Mesh(true.apply(m.vertices_mm), m.faces, name=k) for k, m in g.surfaces.items()}
+    res = register_template(g.surfaces, patient)
+    glob = res.report["global"]
+    angle = np.degrees(Rotation.from_matrix(np.asarray(glob["rotation"]) @ R.T).magnitude())
+    assert angle < 1.0 and glob["mean_distance_mm"] < 0.5, glob

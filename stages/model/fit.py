@@ -43,7 +43,7 @@ class FitParams(Params):
 
 @stage(
     name="fit_template",
-    version="1",
+    version="2",
     params=FitParams,
     consumes={"surfaces": "surfaces_smooth", "labels": "labels?"},
     produces=("template_fit", "report.fit"),

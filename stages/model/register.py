@@ -209,6 +209,11 @@ def similarity_icp(
     return T, mean_d, frac
 
 
+def _turned(T: Similarity, R: np.ndarray, c: np.ndarray) -> Similarity:
+    """``T`` after turning the template by ``R`` about its point ``c`` (mm): p -> T(R (p - c) + c)."""
+    return Similarity(T.scale, T.rotation @ R, T.apply((c - R @ c).reshape(1, 3))[0])
+
+
 def _initial_guesses(template: dict[str, Mesh], patient: dict[str, Mesh]) -> list[Similarity]:
     """Centroid-aligned starts with head tilts about x (nodding) and z (turning) and y (rolling)."""
     common = [k for k in template if k in patient]
@@ -399,22 +404,43 @@ def fit_template(
     best = None
     coarse = {k: m for k, m in template.items() if k in ("skin", "cranium", "maxilla", "mandible")}
     starts = _initial_guesses(template, patient)
+    c = template["skin"].vertices_mm.mean(axis=0) if "skin" in template else np.zeros(3)
     if init is not None:  # and nods about it: a face-only surface leaves the nod least determined
-        c = template["skin"].vertices_mm.mean(axis=0) if "skin" in template else np.zeros(3)
         for a in (0.0, -4.0, 4.0, -8.0, 8.0):
-            Rx = Rotation.from_euler("x", a, degrees=True).as_matrix()
-            # template -> nod about its centre -> init
-            starts.insert(0, Similarity(init.scale, init.rotation @ Rx, init.apply((c - Rx @ c).reshape(1, 3))[0]))
-    for g in starts:
-        T, d, frac = similarity_icp(coarse, targets, g, iterations=8, sample_mm=FIT.icp_coarse_sample_mm)
-        score = d / max(frac, 1e-3)
-        if best is None or score < best[0]:
-            best = (score, T, d, frac)
-    assert best is not None
+            starts.insert(0, _turned(init, Rotation.from_euler("x", a, degrees=True).as_matrix(), c))
+
+    def search(cands: list[Similarity], best: tuple | None) -> tuple:
+        for g in cands:
+            T, d, frac = similarity_icp(coarse, targets, g, iterations=8, sample_mm=FIT.icp_coarse_sample_mm)
+            score = d / max(frac, 1e-3)
+            if best is None or score < best[0]:
+                best = (score, T, d, frac)
+        assert best is not None
+        return best
+
+    best = search(starts, None)
+    log.info("global fit: best of %d starts scores %.2f (mean distance / matched fraction, mm)", len(starts), best[0])
+    if best[0] > FIT.retry_start_score:
+        # no start came close (a head turned and nodded together, beyond the single-axis starts): search
+        # again around the best, turned about each axis (a CT at 40 deg nod and 25 deg turn ended 11 deg
+        # off, 2 mm mean distance, without this)
+        around = [
+            _turned(best[1], Rotation.from_euler(ax, a, degrees=True).as_matrix(), c)
+            for ax, angles in (("x", (-25, 25)), ("z", (-25, 25)), ("y", (-20, 20)))
+            for a in angles
+        ]
+        best = search(around, best)
+        log.info("global fit: %d more starts around the best: %.2f", len(around), best[0])
     T, d, frac = similarity_icp(template, targets, best[1], iterations=25)
     report: dict[str, Any] = {
         "global": {**T.to_dict(), "mean_distance_mm": round(d, 3), "matched_fraction": round(frac, 3)}
     }
+    if d > FIT.poor_global_mean_mm:  # not by the matched fraction: a face scan matches 60 % of the template
+        log.warning(
+            "the template's global fit is poor (mean distance %.1f mm, %.0f %% of it matched): the head may be "
+            "turned far from upright, cut by the field of view, or not a head; landmarks and muscles may be off",
+            d, 100 * frac,
+        )  # fmt: skip
     t1 = time.perf_counter()
     # 2. per part, in the patient frame
     part_sim, similar, fitted = {}, {}, {}

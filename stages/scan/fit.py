@@ -231,7 +231,7 @@ def _with_user(
 
 @stage(
     name="fit_scan_ceph",
-    version="3",
+    version="4",
     params=ScanFitParams,
     consumes={
         "scan": "scan_surface",
@@ -308,7 +308,7 @@ def fit_scan_ceph(
 
 @stage(
     name="fit_scan",
-    version="3",
+    version="4",
     params=ScanFitParams,
     consumes={"scan": "scan_surface", "scan_report": "report.scan", "user": "input.landmarks?"},
     produces=("surfaces_smooth", "landmarks", "report.fit"),
