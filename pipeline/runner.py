@@ -578,11 +578,12 @@ def execute(
             run_doc["status"] = "ok"
             run_doc["wall_s"] = round(result.seconds, 3)
             log.info("run finished in %.2f s", result.seconds)
+            public = red.doc(run_doc)  # what run.json and the report may say (no paths)
             try:  # a report that cannot be written must not cost the run
-                write_report(staging, red.doc(run_doc))
+                write_report(staging, public)
             except Exception as exc:
                 log.warning("report.html not written: %s", exc)
-        _write_json(staging / "run.json", red.doc(run_doc))
+        _write_json(staging / "run.json", public)
         _replace_dir(staging, output)
         stale = failed_dir(output)
         if stale.exists():  # an earlier failure's log no longer describes this output

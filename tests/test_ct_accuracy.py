@@ -72,11 +72,12 @@ def test_surface_distance_and_closed_manifold_parts(run) -> None:
 
 
 def test_a_ct_without_the_jaws_gives_one_skull_part(caplog: pytest.LogCaptureFixture) -> None:
-    """The bundled phantom cut above the orbit floors (no teeth in the field of view): no maxilla,
-    mandible or teeth are invented; the skull is one part, 'cranium', and the log says why (on the real
-    brain-only CT below, a few voxels of dense bone above the enamel threshold had made 'teeth', and
-    from them a maxilla and a mandible)."""
+    """The bundled phantom cut above the orbit floors (no teeth in the field of view), with a speck of
+    vault as dense as enamel, as the real brain-only CT below has: no maxilla, mandible or teeth are
+    invented from it; the skull is one part, 'cranium', and the log says why."""
     import logging
+
+    import SimpleITK as sitk
 
     from pipeline.data import InputPath, Volume
     from stages.ct.segment import segment_ct
@@ -87,7 +88,14 @@ def test_a_ct_without_the_jaws_gives_one_skull_part(caplog: pytest.LogCaptureFix
     img = vol.image
     z_mm = np.array([img.TransformIndexToPhysicalPoint((0, 0, k))[2] for k in range(img.GetSize()[2])])
     keep = np.flatnonzero(z_mm > 0.0)  # the phantom's orbit floors lie ~4 mm below its Frankfort plane (z = 0)
-    top = Volume(img[:, :, int(keep.min()) : int(keep.max()) + 1])
+    cut = img[:, :, int(keep.min()) : int(keep.max()) + 1]
+    a = sitk.GetArrayFromImage(cut)
+    vault = np.argwhere(a > 1000)
+    k, j, i = vault[len(vault) // 2]  # a voxel of cortical vault
+    a[k, j : j + 2, i : i + 2] = 2500  # 4 voxels (20 mm3) above enamel_min_hu: not a dentition
+    top_img = sitk.GetImageFromArray(a)
+    top_img.CopyInformation(cut)
+    top = Volume(top_img)
     with caplog.at_level(logging.WARNING, logger="headmodel"):
         labels = segment_ct(top)
     present = {labels.labels[v] for v in np.unique(labels.array_zyx()) if v in labels.labels}

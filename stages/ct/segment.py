@@ -347,15 +347,13 @@ def _separate_mandible(hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low
 
     out = np.zeros(bone.shape, bone.dtype)
     sign = np.sign(np.array(hu.GetDirection()).reshape(3, 3)[2, 2]) or 1.0
-    z_bone = bone.any(axis=(1, 2))
-    if not z_bone.any():
+    if not bone.any():
         return out, 0
     z_teeth = np.nonzero(t_up.any(axis=(1, 2)) | t_low.any(axis=(1, 2)))[0]
-    if len(z_teeth):
-        reach = int(np.ceil(65.0 / hu.GetSpacing()[2]))
-        z_top = z_teeth.max() + reach if sign > 0 else z_teeth.min() - reach
-    else:
-        z_top = int(np.median(np.nonzero(z_bone)[0]))
+    if not len(z_teeth):  # the caller has a dentition (segment_ct's min_teeth_mm3)
+        return out, 0
+    reach = int(np.ceil(65.0 / hu.GetSpacing()[2]))
+    z_top = z_teeth.max() + reach if sign > 0 else z_teeth.min() - reach
     zsel = slice(0, min(len(bone), z_top + 1)) if sign > 0 else slice(max(0, z_top), len(bone))
     outer = bounding_box(bone[zsel], margin=0)
     if outer is None:
@@ -567,7 +565,8 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
     if params.split_parts:
         teeth = _teeth_mask(a, bone, params)
         teeth_mm3 = float(np.count_nonzero(teeth)) * voxel_mm3
-        if teeth_mm3 < params.min_teeth_mm3:
+        dentition = teeth_mm3 >= params.min_teeth_mm3
+        if not dentition:
             log.warning(
                 "no dentition found (%.0f mm3 at >= %d HU, under min_teeth_mm3 %.0f): the jaws are not in the "
                 "field of view or the patient has no teeth; the skull is one part, 'cranium' (no maxilla, "
@@ -575,7 +574,8 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
             )  # fmt: skip
             teeth[:] = False
         t_up, t_low = _split_arches(teeth, a, img)
-        mand, radius = _separate_mandible(work, bone, t_up, t_low) if teeth.any() else (np.zeros_like(bone), 0)
+        # the mandible is found from the lower teeth up: without teeth there is no telling it from the vault
+        mand, radius = _separate_mandible(work, bone, t_up, t_low) if dentition else (np.zeros(bone.shape, bool), 0)
         if mand.any():
             # the mandible is one bone: islands the split handed it (bits of the skull base
             # near the condyles, noise) go back to the skull
@@ -586,7 +586,7 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
             )
             mand = np.zeros(mand.shape, mand.dtype)
             mand[mb] = _np(cc) == 1
-        if not mand.any() and teeth.any():
+        if dentition and not mand.any():
             log.warning("the mandible could not be separated from the skull (no gap found): it stays in 'cranium'")
         skull = bone & ~teeth & ~mand
         maxilla = _split_maxilla(skull, t_up, img)  # nothing without upper teeth

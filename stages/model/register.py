@@ -401,7 +401,6 @@ def fit_template(
     if "skin" not in targets:
         raise ValueError("the patient has no skin surface to fit the template to")
     # 1. global similarity, several starts
-    best = None
     coarse = {k: m for k, m in template.items() if k in ("skin", "cranium", "maxilla", "mandible")}
     starts = _initial_guesses(template, patient)
     c = template["skin"].vertices_mm.mean(axis=0) if "skin" in template else np.zeros(3)

@@ -119,11 +119,14 @@ def resolve_contractions(model: HeadModel, expression: dict[str, Any]) -> tuple[
     preset = expression.get("preset")
     if preset:
         spec = EXPRESSIONS[preset]
-        for kind, c in spec["contractions"].items():  # type: ignore[union-attr]
+        wanted: dict[str, float] = spec["contractions"]  # type: ignore[assignment]
+        for kind, c in wanted.items():
             for n in kinds.get(kind, []):
                 out[n] = float(c)
-        absent = sorted(k for k in spec["contractions"] if k not in kinds)  # type: ignore[union-attr]
-        if absent and len(absent) == len(spec["contractions"]):  # type: ignore[arg-type]
+        # a model of part of the head (a brain-only CT) lacks the muscles outside it
+        present = sorted(k for k in wanted if k in kinds)
+        absent = sorted(k for k in wanted if k not in kinds)
+        if not present:
             problems.append(
                 ConfigProblem(
                     "simulate.expression.preset",
@@ -132,9 +135,8 @@ def resolve_contractions(model: HeadModel, expression: dict[str, Any]) -> tuple[
                 )
             )
         elif absent:
-            # a scan of part of the head lacks the muscles outside it: the expression would be partial
             log.warning("%s without %s (not in the model): only %s contract", preset, ", ".join(absent),
-                        ", ".join(sorted(set(spec["contractions"]) - set(absent))))  # type: ignore[arg-type]  # fmt: skip
+                        ", ".join(present))  # fmt: skip
         if not jaw["opening_deg"]:
             jaw["opening_deg"] = float(spec.get("jaw_opening_deg", 0.0))  # type: ignore[arg-type]
     for au, c in (expression.get("action_units") or {}).items():
