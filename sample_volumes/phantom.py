@@ -55,6 +55,14 @@ class PhantomParams(BaseModel):
     metal: bool = Field(False, description="dental metal (>= 3000 HU) on two molars, with streak artefacts")
     streak_hu: float = Field(450.0, ge=0, description="amplitude of the metal streaks")
     table: bool = Field(False, description="a CT head-rest (300 HU) under the occiput, 3 mm from the skin")
+    trabecular_hu: float = Field(
+        0.0,
+        ge=0,
+        le=500,
+        description="standard deviation (HU, before the voxel's averaging) of a trabecular texture in the "
+        "cancellous bone (diploe, jaws); 0: uniform cancellous HU",
+    )
+    trabecular_mm: float = Field(2.0, gt=0.5, le=10.0, description="mean wavelength of the trabecular texture")
     supersample: int = Field(2, ge=1, le=5, description="sub-samples per axis for partial volume (2: 8 per voxel)")
 
     def anatomy_shape(self) -> AnatomyShape:
@@ -182,6 +190,39 @@ def metal_streaks(raster: Raster, amplitude_hu: float) -> np.ndarray:
     return out
 
 
+def trabecular_texture(raster: Raster, params: PhantomParams, to_scan: np.ndarray) -> np.ndarray:
+    """HU to add (z, y, x) to the interior cancellous voxels: a trabecular texture.
+
+    A sum of 48 random plane waves in the head frame (wavelengths 0.6-1.6 x
+    ``trabecular_mm``, random directions and phases; nearly Gaussian, standard deviation
+    ``trabecular_hu``), each damped by the voxel's box average (the sinc of its wave number
+    times the spacing, per scanner axis), so coarse grids see it smoothed as a CT would. With
+    350 HU cancellous bone and 250 HU of texture, about a third of the fine-grid cancellous
+    voxels fall below a 226 HU bone threshold: the marrow spaces that make a real CT's
+    thresholded bone a sponge of internal surfaces. Interior cancellous voxels only (those
+    rasterised at exactly ``HU.cancellous``): cortex and partial-volume surfaces are unchanged.
+    """
+    rng = np.random.default_rng(params.seed + 7919)
+    n_waves = 48
+    dirs = rng.normal(size=(n_waves, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    k_head = dirs / (params.trabecular_mm * rng.uniform(0.6, 1.6, n_waves))[:, None]  # cycles per mm
+    phase = rng.uniform(0.0, 2 * np.pi, n_waves)
+    g = raster.grid
+    sp = np.asarray(g.spacing_mm, float)
+    k_scan = k_head @ to_scan.T  # the waves' vectors in scanner axes (the voxels' box is there)
+    damp = np.prod(np.sinc(k_scan * sp), axis=1)  # box average of cos over one voxel, per axis
+    amp = params.trabecular_hu * np.sqrt(2.0 / n_waves) * damp
+    out = np.zeros(raster.hu_zyx.shape, np.float32)
+    zz, yy, xx = np.nonzero(raster.hu_zyx == np.float32(HU().cancellous))
+    for lo in range(0, len(zz), 2_000_000):  # in chunks: (points x waves) stays small
+        sl = slice(lo, lo + 2_000_000)
+        p_scan = np.asarray(g.origin_mm) + np.stack([xx[sl], yy[sl], zz[sl]], axis=1) * sp
+        p_head = p_scan @ to_scan  # rows: R^T p (the head sits at the scanner origin)
+        out[zz[sl], yy[sl], xx[sl]] = (np.cos(2 * np.pi * p_head @ k_head.T + phase) @ amp).astype(np.float32)
+    return out
+
+
 def make_phantom(params: PhantomParams | None = None) -> Phantom:
     """Generate a phantom (deterministic for given parameters)."""
     params = params or PhantomParams()
@@ -194,6 +235,8 @@ def make_phantom(params: PhantomParams | None = None) -> Phantom:
         extra["table"] = head_rest(anatomy)
     raster = rasterize(anatomy, params.grid(), to_head=to_scan, supersample=params.supersample, extra_parts=extra)
     hu = raster.hu_zyx
+    if params.trabecular_hu > 0:
+        hu = hu + trabecular_texture(raster, params, to_scan)
     if params.metal:
         hu = hu + metal_streaks(raster, params.streak_hu)
     rng = np.random.default_rng(params.seed)

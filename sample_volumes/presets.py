@@ -25,6 +25,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     "no-vault": {"z_to_mm": 70.0},
     "no-chin": {"z_from_mm": -80.0},
     "low-dose": {"noise_hu": 60.0},
+    # cancellous bone with marrow spaces (a real CT's diploe and jaws; thresholded, a sponge)
+    "trabecular": {"trabecular_hu": 250.0},
 }
 
 

@@ -2,12 +2,13 @@
 
 Run on demand (not part of the test suite)::
 
-    python tests/bench/bench_ct.py [--out DIR] [--skip-reference]
+    python tests/bench/bench_ct.py [--variant normal|trabecular] [--out DIR] [--skip-reference]
 
 It generates (once, cached in ``$HEADMODEL_BENCH_DIR`` or ``~/.cache/headmodel/bench``)
-the ``normal`` phantom on a 512 × 512 × 300 grid (0.469 × 0.469 × 0.9 mm) as
-DICOM, then, each in a fresh subprocess so that wall time and peak memory are
-its own:
+the ``normal`` phantom (or ``trabecular``: the same head, its cancellous bone
+with marrow spaces, as a real CT's; the exact surfaces are the same) on a
+512 × 512 × 300 grid (0.469 × 0.469 × 0.9 mm) as DICOM, then, each in a fresh
+subprocess so that wall time and peak memory are its own:
 
 * **ours**: ``read_dicom -> segment_ct -> extract_surfaces -> smooth_surfaces ->
   decimate`` (DICOM folder to decimated skin and every skull part); then, timed
@@ -50,12 +51,16 @@ def bench_dir() -> Path:
     return d
 
 
-def ensure_phantom() -> Path:
+#: presets whose anatomy (and so exact surfaces) is the normal head's: only their HU differ
+VARIANTS = ("normal", "trabecular")
+
+
+def ensure_phantom(variant: str = "normal") -> Path:
     """The cached 512 phantom, regenerated when the generator's version changed since it was made."""
     from sample_volumes.phantom import GENERATOR_VERSION, make_phantom, write_phantom
     from sample_volumes.presets import preset_params
 
-    out = bench_dir() / "normal_512x512x300"
+    out = bench_dir() / f"{variant}_512x512x300"
     if (out / "ct").is_dir() and (out / "phantom.json").exists():
         made_by = json.loads((out / "phantom.json").read_text()).get("generator_version")
         if made_by == GENERATOR_VERSION:
@@ -64,9 +69,9 @@ def ensure_phantom() -> Path:
         import shutil
 
         shutil.rmtree(out)
-    print("generating the 512 x 512 x 300 phantom (once; cached) ...", flush=True)
+    print(f"generating the 512 x 512 x 300 {variant} phantom (once; cached) ...", flush=True)
     t = time.perf_counter()
-    ph = make_phantom(preset_params("normal", **GRID))
+    ph = make_phantom(preset_params(variant, **GRID))
     write_phantom(ph, out, truth=False, modalities=False)
     print(f"  {time.perf_counter() - t:.0f} s -> {out}", flush=True)
     return out
@@ -211,8 +216,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=None, help="folder for the meshes and bench.json")
     ap.add_argument("--skip-reference", action="store_true")
+    ap.add_argument("--variant", choices=VARIANTS, default="normal", help="the phantom (default: normal)")
     args = ap.parse_args()
-    ph = ensure_phantom()
+    ph = ensure_phantom(args.variant)
     out = args.out or Path(tempfile.mkdtemp(prefix="bench-ct-"))
     out.mkdir(parents=True, exist_ok=True)
     voxel = float(np.prod([GRID["pixel_mm"], GRID["pixel_mm"], GRID["slice_mm"]]) ** (1 / 3))
