@@ -20,7 +20,7 @@ from stages.mesh.topology import mesh_report
 from stages.tolerances import accuracy_targets
 from tests.conftest import ct_case, exact_truth_surface
 
-PRESETS = ["normal", "prognathic", "asymmetric", "thick-slices", "metal", "table", "low-dose"]
+PRESETS = ["normal", "prognathic", "asymmetric", "thick-slices", "metal", "table", "low-dose", "trabecular"]
 LABELS = {"soft_tissue": 1, "cranium": 2, "maxilla": 3, "mandible": 4, "teeth_upper": 5, "teeth_lower": 6}
 
 
@@ -101,6 +101,26 @@ def test_a_ct_without_the_jaws_gives_one_skull_part(caplog: pytest.LogCaptureFix
     present = {labels.labels[v] for v in np.unique(labels.array_zyx()) if v in labels.labels}
     assert "cranium" in present and not present & {"maxilla", "mandible", "teeth_upper", "teeth_lower"}, present
     assert "no dentition found" in caplog.text
+
+
+def test_enclosed_holes_filled_by_volume_or_by_width() -> None:
+    """A solid block (0.5 mm voxels) holding three enclosed holes: a 1 mm3 speck and a 2 mm wide slab of
+    7.7 cm3 (a marrow network) are filled, a 10 mm wide cavity of 2.5 cm3 (a sinus) is kept; with the width
+    rule off the slab stays open (the trabecular phantom's diploe at 0.47 mm: 6 such networks, 5-38 cm3)."""
+    from stages.ct.segment import fill_small_holes
+
+    sp = (0.5, 0.5, 0.5)  # (z, y, x) mm
+    mask = np.ones((60, 160, 160), bool)  # 30 x 80 x 80 mm
+    mask[5:7, 5:7, 5:7] = False  # 1 mm3
+    mask[10:14, 10:150, 10:120] = False  # 2 x 70 x 55 mm slab: 7.7 cm3, nowhere wider than 2 mm
+    mask[10:30, 60:100, 125:150] = False  # 10 x 20 x 12.5 mm: 2.5 cm3, 10 mm wide
+    vox = float(np.prod(sp))
+    out = fill_small_holes(mask, vox, 2000.0, spacing_zyx_mm=sp, max_width_mm=4.0)
+    assert out[5:7, 5:7, 5:7].all() and out[10:14, 10:150, 10:120].all()
+    assert not out[10:30, 60:100, 125:150].any()
+    off = fill_small_holes(mask, vox, 2000.0, spacing_zyx_mm=sp, max_width_mm=0.0)
+    assert off[5:7, 5:7, 5:7].all() and not off[10:14, 10:150, 10:120].any()
+    assert not mask[10:14, 10:150, 10:120].any()  # the input is not modified
 
 
 def test_hash_of_an_empty_mesh() -> None:

@@ -100,6 +100,14 @@ class SegmentParams(Params):
     max_marrow_hole_mm3: float = Field(
         2000.0, ge=0, description="Enclosed non-bone holes inside bone up to this volume are filled."
     )
+    max_marrow_width_mm: float = Field(
+        4.0,
+        ge=0,
+        description="Enclosed holes inside bone of any volume are filled when nowhere wider than this: the "
+        "marrow networks of trabecular bone (at 0.47 mm, the phantom's diploe: 5-38 cm3 each, at most 3.2 mm "
+        "wide; unfilled, the cranium's surface had 1650 inner pieces and could not be decimated closed); "
+        "sinuses and the cranial cavity are far wider. 0: volume rule only.",
+    )
     split_parts: bool = Field(
         True, description="Separate cranium, maxilla, mandible and teeth (else one 'bone' label)."
     )
@@ -185,9 +193,19 @@ def fill_body(mask: sitk.Image) -> sitk.Image:
     return out
 
 
-def fill_small_holes(mask: np.ndarray, voxel_mm3: float, max_volume_mm3: float) -> np.ndarray:
-    """Fill the enclosed holes of a (z, y, x) bool mask up to ``max_volume_mm3`` each (marrow, noise
-    in cancellous bone): the face-connected background pieces that do not reach the mask's box.
+def fill_small_holes(
+    mask: np.ndarray,
+    voxel_mm3: float,
+    max_volume_mm3: float,
+    *,
+    spacing_zyx_mm: tuple[float, float, float] | None = None,
+    max_width_mm: float = 0.0,
+) -> np.ndarray:
+    """Fill the enclosed holes of a (z, y, x) bool mask: the face-connected background pieces that do
+    not reach the mask's box, up to ``max_volume_mm3`` each (marrow, noise in cancellous bone) and,
+    given the grid's spacing, of any volume when nowhere wider than ``max_width_mm`` (no cube of that
+    side fits in them: the marrow spaces of trabecular bone join into networks of tens of cm3
+    that are ~3 mm wide at most; sinuses and the cranial cavity are far wider).
 
     Works in the mask's bounding box only (one labelling of the background there).
     """
@@ -195,17 +213,58 @@ def fill_small_holes(mask: np.ndarray, voxel_mm3: float, max_volume_mm3: float) 
     if max_volume_mm3 <= 0 or box is None:
         return mask
     relabel = sitk.RelabelComponentImageFilter()  # its sizes: np.bincount of the labels costs 8x more
-    cc = relabel.Execute(sitk.ConnectedComponent(sitk.GetImageFromArray((~mask[box]).astype(np.uint8)), False))
+    background = sitk.GetImageFromArray((~mask[box]).astype(np.uint8))
+    cc = relabel.Execute(sitk.ConnectedComponent(background, False))
     lab = sitk.GetArrayViewFromImage(cc)
-    hole = np.array([0, *relabel.GetSizeOfObjectsInPixels()], float) * voxel_mm3 <= max_volume_mm3
-    hole[0] = False  # the mask itself
+    enclosed = np.ones(relabel.GetNumberOfObjects() + 1, bool)
+    enclosed[0] = False  # the mask itself
     for face in (lab[0], lab[-1], lab[:, 0], lab[:, -1], lab[:, :, 0], lab[:, :, -1]):
-        hole[np.unique(face)] = False  # open to the outside
+        enclosed[np.unique(face)] = False  # open to the outside
+    size_mm3 = np.array([0, *relabel.GetSizeOfObjectsInPixels()], float) * voxel_mm3
+    hole = enclosed & (size_mm3 <= max_volume_mm3)
+    big = enclosed & ~hole
+    if big.any() and max_width_mm > 0 and spacing_zyx_mm is not None:
+        thin = big & ~_fits_cube(lab, big, spacing_zyx_mm, max_width_mm)
+        if thin.any():
+            log.info(
+                "bone: %d marrow network(s) of %.0f cm3 filled (enclosed, nowhere wider than %.1f mm)",
+                int(thin.sum()),
+                float(size_mm3[thin].sum()) / 1000.0,
+                max_width_mm,
+            )
+        hole |= thin
     if not hole.any():
         return mask
     out = mask.copy()
     out[box] |= hole[lab]
     return out
+
+
+def _fits_cube(
+    lab: np.ndarray, candidates: np.ndarray, spacing_zyx_mm: tuple[float, float, float], side_mm: float
+) -> np.ndarray:
+    """(L,) True for the labels among ``candidates`` (L,) of the (z, y, x) label array ``lab`` whose
+    piece holds a cube of about ``side_mm`` (its cells of ~1 mm wholly inside, eroded by half the side).
+
+    On ~1 mm cells (a minimum over each cell, then a separable minimum filter): 0.4 s at 512^2 x 300
+    where an ITK ball erosion of the full grid took 1.5-2.6 s. A cell wholly inside holds one piece
+    only (its voxels are face-connected), so its first voxel's label names it.
+    """
+    from scipy.ndimage import minimum_filter
+
+    inside = candidates[lab]
+    box = bounding_box(inside, margin=0)
+    if box is None:
+        return np.zeros(len(candidates), bool)
+    sub, lab_sub = inside[box], lab[box]
+    f = [max(1, round(1.0 / s)) for s in spacing_zyx_mm]  # (z, y, x) voxels per cell
+    # the cell's mean of 0/100 (integer means round: 0/1 would call a 3/4-full cell full)
+    cells_img = sitk.BinShrink(sitk.GetImageFromArray(sub.view(np.uint8) * np.uint8(100)), f[::-1])
+    cells = sitk.GetArrayFromImage(cells_img) >= 100
+    size = [2 * max(1, round(0.5 * side_mm / (s * k))) + 1 for s, k in zip(spacing_zyx_mm, f, strict=True)]
+    core = minimum_filter(cells, size=size, mode="constant", cval=False)
+    first = lab_sub[:: f[0], :: f[1], :: f[2]][: cells.shape[0], : cells.shape[1], : cells.shape[2]]
+    return np.bincount(first[core], minlength=len(candidates)) > 0
 
 
 def keep_pieces(mask: np.ndarray, min_fraction: float) -> tuple[np.ndarray, int, int]:
@@ -468,7 +527,7 @@ def _split_maxilla(skull: np.ndarray, teeth_up: np.ndarray, img: sitk.Image) -> 
 
 @stage(
     name="segment_ct",
-    version="4",
+    version="5",
     params=SegmentParams,
     consumes={"volume": "ct_volume"},
     produces=("labels",),
@@ -542,6 +601,18 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
     if bb is None:
         raise _no_bone(params)
     b, ab = bone[bb], a[bb]
+    # marrow spaces first: enclosed holes (cancellous bone below the threshold) are bone, so that
+    # the rim below is the bone's outer surface only (with the holes still open, the cancellous
+    # walls of every marrow space were rim below 700 HU and were peeled off: a trabecular
+    # phantom's cranium lost 8 % of its voxels, its maxilla 22 %)
+    voxel_mm3 = float(np.prod(img.GetSpacing()))
+    b = fill_small_holes(
+        b,
+        voxel_mm3,
+        params.max_marrow_hole_mm3,
+        spacing_zyx_mm=img.GetSpacing()[::-1],
+        max_width_mm=params.max_marrow_width_mm,
+    )
     # 50 % rule at the boundary: a rim voxel of the bone mask is bone only when it holds at
     # least half bone (HU at least the soft/cortical mid-point); interior voxels (marrow,
     # diploe) are bone whatever their HU
@@ -551,9 +622,8 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
         raise _no_bone(params)
     b, kept, dropped = keep_pieces(b, params.min_bone_piece_fraction)
     log.info("bone: kept %d piece(s), dropped %d small piece(s)", kept, dropped)
-    voxel_mm3 = float(np.prod(img.GetSpacing()))
     bone = np.zeros(a.shape, bool)
-    bone[bb] = fill_small_holes(b, voxel_mm3, params.max_marrow_hole_mm3) & ~metal[bb]
+    bone[bb] = b & ~metal[bb]
     filled_img = filled_result()
     filled = sitk.GetArrayViewFromImage(filled_img).astype(bool)
     del filled_img
