@@ -123,6 +123,21 @@ def test_enclosed_holes_filled_by_volume_or_by_width() -> None:
     assert not mask[10:14, 10:150, 10:120].any()  # the input is not modified
 
 
+@pytest.mark.parametrize("radius_xyz", [(1, 1, 1), (2, 2, 1), (3, 3, 2), (5, 3, 1), (1, 1, 0)])
+def test_itk_ball_is_simpleitks_kernel(radius_xyz) -> None:
+    """The scipy structuring element stands in for sitkBall (the segmentation's masks must not change):
+    eroding a one-voxel hole with SimpleITK's ball grows it into exactly that kernel."""
+    import SimpleITK as sitk
+
+    from stages.ct.arrays import itk_ball
+
+    rx, ry, rz = radius_xyz
+    probe = np.ones((2 * rz + 3, 2 * ry + 3, 2 * rx + 3), np.uint8)
+    probe[rz + 1, ry + 1, rx + 1] = 0
+    grown = sitk.GetArrayFromImage(sitk.GrayscaleErode(sitk.GetImageFromArray(probe), radius_xyz, sitk.sitkBall)) == 0
+    assert np.array_equal(grown[1:-1, 1:-1, 1:-1], itk_ball(radius_xyz))
+
+
 def test_hash_of_an_empty_mesh() -> None:
     """An empty part (a label of a few voxels) hashes like any other artefact (it crashed the cache)."""
     from pipeline.data import content_hash

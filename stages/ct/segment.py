@@ -60,7 +60,7 @@ from pipeline.data import TISSUE_LABELS, LabelMap, Volume
 from pipeline.errors import InputError
 from pipeline.stage import Params, stage
 from stages.concurrency import in_background
-from stages.ct.arrays import bounding_box, index_box, index_to_lps, index_to_lps_axes
+from stages.ct.arrays import bounding_box, index_box, index_to_lps, index_to_lps_axes, itk_ball
 
 log = logging.getLogger("headmodel.stages.ct.segment")
 
@@ -150,9 +150,14 @@ def _cut_thin_bridges(mask: sitk.Image, cut_mm: float) -> sitk.Image:
     # < 100 voxels can average in [49.5, 50) whichever way the shrink rounds)
     small = sitk.BinaryThreshold(sitk.BinShrink(sitk.Cast(mask, sitk.sitkUInt8) * 100, f), 50, 255, 1, 0)
     r = [max(1, int(v)) for v in np.round(cut_mm / np.array(small.GetSpacing()))]
-    er = sitk.BinaryErode(small, r)
-    if not np.any(sitk.GetArrayViewFromImage(er)):
+    from scipy.ndimage import binary_erosion
+
+    # ITK's ball, by scipy (7x faster than sitk.BinaryErode; outside the grid counts as body, as there)
+    er_zyx = binary_erosion(sitk.GetArrayViewFromImage(small), structure=itk_ball(r), border_value=1)
+    if not er_zyx.any():
         return mask
+    er = sitk.GetImageFromArray(er_zyx.view(np.uint8))
+    er.CopyInformation(small)
     cores = sitk.RelabelComponent(sitk.ConnectedComponent(er, True), sortByObjectSize=True)
     c = sitk.GetArrayFromImage(cores)
     if c.max() <= 1:
