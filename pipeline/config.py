@@ -87,7 +87,9 @@ class Photos(Strict):
 class Inputs(Strict):
     """What data exists for this subject. All optional; the planner picks the route."""
 
-    ct: Path | None = Field(None, description="Folder with a head CT DICOM series.")
+    ct: Path | None = Field(
+        None, description="Folder with a head CT DICOM series, or one CT volume file in HU (.nrrd, .nii.gz, .mha)."
+    )
     scan: Path | None = Field(None, description="Surface scan of the face/head (PLY, OBJ, STL, VTP).")
     cephalograms: Cephalograms = Field(default_factory=Cephalograms)
     photos: Photos = Field(default_factory=Photos)

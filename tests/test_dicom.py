@@ -108,3 +108,44 @@ def test_ge_tilted_real_series_is_refused_in_strict_mode_with_both_problems(real
         _read(real_data / "ge_tilted_head_ct", irregular="refuse")
     msg = ei.value.user_message()
     assert "GantryDetectorTilt +18.5" in msg and "uneven" in msg
+
+
+@pytest.mark.parametrize("suffix", [".nrrd", ".nii.gz", ".mha"])
+def test_a_volume_file_in_hu_reads_as_the_series_does(tmp_path: Path, suffix: str) -> None:
+    """The bundled CT saved as a volume file (what 3D Slicer and dcm2niix make) reads to the same HU and
+    geometry as its DICOM series, without any of the file's metadata; the file is left as it was."""
+    vol = _read(BUNDLED / "ct")
+    f = tmp_path / f"ct{suffix}"
+    src = sitk.Image(vol.image)
+    src.SetMetaData("PatientName", "Doe^Jane")  # NRRD/MetaImage keep free key-value fields
+    sitk.WriteImage(src, str(f))
+    before = f.read_bytes()
+    got = _read(f)
+    np.testing.assert_array_equal(got.array_zyx(), vol.array_zyx())
+    np.testing.assert_allclose(got.image.GetOrigin(), vol.image.GetOrigin(), atol=1e-4)
+    np.testing.assert_allclose(got.image.GetSpacing(), vol.image.GetSpacing(), rtol=1e-6)
+    np.testing.assert_allclose(got.image.GetDirection(), vol.image.GetDirection(), atol=1e-6)
+    assert got.image.GetPixelID() == sitk.sitkInt16
+    assert not got.image.GetMetaDataKeys() and "Doe" not in json.dumps(got.info.to_dict())
+    assert f.read_bytes() == before
+
+
+def test_volume_files_that_are_not_a_ct_in_hu_are_refused_naming_the_file(tmp_path: Path) -> None:
+    vol = _read(BUNDLED / "ct")
+    # a cone-beam CT's uncalibrated grey values (air at 0, not -1000 HU)
+    raw = sitk.Cast(sitk.Cast(vol.image, sitk.sitkInt32) + 1024, sitk.sitkUInt16)
+    sitk.WriteImage(raw, str(tmp_path / "cbct.nrrd"))
+    with pytest.raises(InputError, match="not in Hounsfield units") as e:
+        _read(tmp_path / "cbct.nrrd")
+    assert e.value.file == str(tmp_path / "cbct.nrrd") and "HU" in e.value.fix
+    sitk.WriteImage(vol.image[:, :, 60], str(tmp_path / "slice.nrrd"))  # one 2-D slice
+    with pytest.raises(InputError, match="2-D"):
+        _read(tmp_path / "slice.nrrd")
+    sitk.WriteImage(vol.image, str(tmp_path / "cut.nrrd"))
+    data = (tmp_path / "cut.nrrd").read_bytes()
+    (tmp_path / "cut.nrrd").write_bytes(data[: len(data) // 3])  # truncated
+    with pytest.raises(InputError, match="cannot read"):
+        _read(tmp_path / "cut.nrrd")
+    (tmp_path / "notes.txt").write_text("not a volume")
+    with pytest.raises(InputError, match="folder of DICOM files or a CT volume file"):
+        _read(tmp_path / "notes.txt")

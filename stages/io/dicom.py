@@ -10,6 +10,14 @@ SimpleITK (GDCM) from the exact, sorted file list.
 What leaves the reader: voxels in HU (int16), spacing, origin, direction, and
 a :class:`SeriesInfo` with modality, scanner model, kernel, slice thickness,
 patient position. Never names, IDs, dates or UIDs.
+
+``inputs.ct`` may also be one CT volume file already in HU (NRRD, NIfTI,
+MetaImage: what 3D Slicer saves and dcm2niix makes of series this reader
+refuses, such as multi-frame enhanced DICOM): SimpleITK reads it (LPS, as
+ITK does for every format), only its voxels and geometry are kept (no
+header field: NRRD and NIfTI headers can carry free text), and it must hold
+air at about -1000 HU (a cone-beam CT's uncalibrated grey values would
+otherwise segment as a head of bone).
 """
 
 from __future__ import annotations
@@ -244,7 +252,8 @@ def _slice_geometry(folder: Path, hs: list[_Header], params: ReadDicomParams) ->
         raise InputError(
             hs[0].path,
             "multi-frame (enhanced) DICOM is not supported yet.",
-            "Convert it to single-frame files (e.g. with dcm2niix or gdcmconv --split) first.",
+            "Convert it to a volume file (dcm2niix -z y FOLDER makes a .nii.gz; 3D Slicer saves .nrrd) and "
+            "give that file as inputs.ct.",
         )
     if len(hs) < 2:
         raise InputError(
@@ -309,7 +318,8 @@ def read_dicom(ct: InputPath, params: ReadDicomParams) -> Volume:
 
     Parameters
     ----------
-    ct : the run input ``inputs.ct`` (a folder).
+    ct : the run input ``inputs.ct``: a folder of DICOM files, or a volume file in HU
+        (``VOLUME_SUFFIXES``; see the module docstring).
     params : :class:`ReadDicomParams`.
 
     Returns
@@ -326,8 +336,13 @@ def read_dicom(ct: InputPath, params: ReadDicomParams) -> Volume:
     if not folder.exists():
         raise InputError(folder, "the CT folder does not exist.", "Check inputs.ct.")
     if not folder.is_dir():
+        if folder.name.lower().endswith(VOLUME_SUFFIXES):
+            return _read_volume_file(folder)
         raise InputError(
-            folder, "inputs.ct must be a folder of DICOM files, not a file.", "Give the folder that holds the series."
+            folder,
+            "inputs.ct must be a folder of DICOM files or a CT volume file "
+            f"({', '.join(VOLUME_SUFFIXES)}), not this kind of file.",
+            "Give the folder that holds the series, or the volume file.",
         )
     headers, skipped, truncated = _scan_folder(folder)
     for f, why in skipped:
@@ -366,7 +381,7 @@ def read_dicom(ct: InputPath, params: ReadDicomParams) -> Volume:
             folder,
             "this series cannot be read as one regular volume: " + "; and ".join(problems) + ".",
             "Set stages.read_dicom.irregular=resample to resample it onto a regular grid, or resample it "
-            "yourself (e.g. dcm2niix) and give the result.",
+            "yourself (e.g. 3D Slicer) and give the volume file (.nrrd, .nii.gz) as inputs.ct.",
         )
     img = _read_pixels(folder, hs)
     h0 = hs[0]
@@ -412,6 +427,66 @@ def read_dicom(ct: InputPath, params: ReadDicomParams) -> Volume:
         *img.GetSpacing(),
         int(a.min()),
         int(a.max()),
+    )
+    return Volume(img, info)
+
+
+#: volume files inputs.ct may name instead of a DICOM folder (SimpleITK reads them)
+VOLUME_SUFFIXES = (".nrrd", ".nhdr", ".nii", ".nii.gz", ".mha", ".mhd")
+#: a head CT in HU has air (the room, the airway) at about -1000 HU: at least this fraction of
+#: voxels below -900 HU (the bundled phantom: 40 %; a CT cropped to the skull still has its airway
+#: and the air between the skin and the crop's corners, > 1 %)
+MIN_AIR_FRACTION = 0.001
+
+
+def _read_volume_file(path: Path) -> Volume:
+    """A CT volume file (``VOLUME_SUFFIXES``) in HU as a Volume: voxels and geometry only."""
+    try:
+        src = sitk.ReadImage(str(path))
+    except RuntimeError:
+        raise InputError(
+            path,
+            "SimpleITK cannot read this volume file (truncated, or not the format its name says).",
+            "Check that the file is complete, or save the volume again.",
+        ) from None
+    if src.GetDimension() != 3 or src.GetNumberOfComponentsPerPixel() != 1:
+        raise InputError(
+            path,
+            f"the volume is {src.GetDimension()}-D with {src.GetNumberOfComponentsPerPixel()} value(s) per voxel; "
+            "a CT is 3-D with one.",
+            "Give the CT volume itself (not a 2-D image, a time series or a colour rendering).",
+        )
+    a = sitk.GetArrayFromImage(src)  # (z, y, x), any pixel type
+    if not np.issubdtype(a.dtype, np.number) or a.size == 0:
+        raise InputError(path, "the volume has no numeric voxels.", "Give the CT volume in HU.")
+    lo, hi = float(np.min(a)), float(np.max(a))
+    air = float(np.count_nonzero(a < -900)) / a.size
+    if air < MIN_AIR_FRACTION:
+        raise InputError(
+            path,
+            f"the volume holds no air at about -1000 HU (values {lo:.0f} to {hi:.0f}; {100 * air:.2f} % below "
+            "-900): it is not in Hounsfield units (a cone-beam CT's uncalibrated grey values, or a scaled export).",
+            "Convert it to HU first (the scanner's rescale slope and intercept, or a CBCT's HU calibration), "
+            "or give the DICOM series.",
+        )
+    if lo < -32768 or hi > 32767:
+        raise InputError(path, f"HU values {lo:.0f} to {hi:.0f} do not fit 16 bits.", "Give the CT volume in HU.")
+    img = sitk.GetImageFromArray(np.rint(a).astype(np.int16) if a.dtype.kind == "f" else a.astype(np.int16))
+    img.SetSpacing(src.GetSpacing())
+    img.SetOrigin(src.GetOrigin())
+    img.SetDirection(src.GetDirection())  # a fresh image: none of the file's metadata comes along
+    info = SeriesInfo(
+        modality="CT",
+        series_description="",
+        n_files=1,
+        notes=(f"read from a {path.name.lower().split('.', 1)[1]} volume file (no DICOM header)",),
+    )
+    log.info(
+        "read a volume file: %s voxels, spacing %.3f x %.3f x %.3f mm, HU %d..%d",
+        "x".join(str(n) for n in img.GetSize()),
+        *img.GetSpacing(),
+        int(lo),
+        int(hi),
     )
     return Volume(img, info)
 
