@@ -61,6 +61,7 @@ TISSUE_LABELS: dict[int, str] = {
     7: "air_cavity",
     8: "metal",
     9: "bone",
+    10: "neck_bones",
 }
 
 

@@ -20,7 +20,7 @@ import SimpleITK as sitk
 from pydantic import BaseModel, ConfigDict, Field
 
 from pipeline.data import Landmarks
-from sample_volumes.anatomy import Anatomy, AnatomyShape, build_anatomy
+from sample_volumes.anatomy import Anatomy, AnatomyShape, Scaled, build_anatomy
 from sample_volumes.raster import HU, Raster, rasterize
 from sample_volumes.sdf import SDF, Ellipsoid, Grid, RoundCone, Shell, Subtraction, Union, rotation_matrix
 
@@ -55,6 +55,7 @@ class PhantomParams(BaseModel):
     metal: bool = Field(False, description="dental metal (>= 3000 HU) on two molars, with streak artefacts")
     streak_hu: float = Field(450.0, ge=0, description="amplitude of the metal streaks")
     table: bool = Field(False, description="a CT head-rest (300 HU) under the occiput, 3 mm from the skin")
+    neck_bones: bool = Field(False, description="cervical vertebrae C1-C6 and the hyoid (truth label 10)")
     trabecular_hu: float = Field(
         0.0,
         ge=0,
@@ -143,6 +144,7 @@ class Phantom:
                 "6": "teeth_lower",
                 "7": "air_cavity",
                 "8": "metal",
+                "10": "neck_bones",
             },
         }
 
@@ -156,6 +158,42 @@ def metal_fillings(anatomy: Anatomy) -> SDF:
             Ellipsoid(np.array((19.5, -47.8, -52.5)) * f, (2.6, 2.6, 2.0)),
         ]
     )
+
+
+def neck_bones(anatomy: Anatomy) -> SDF:
+    """Cervical vertebrae C1-C6 (in the field of view) and the hyoid, as a head CT shows them.
+
+    The atlas is a ring 1.8 mm under the skull base (the atlanto-occipital joint space) around the
+    foramen magnum, the axis' dens rising into it; C3 and below every 17 mm (13 mm bodies, 4 mm
+    discs), each with its arch and spinous process, behind the pharynx; the hyoid a U-shaped bar
+    below the floor of the mouth, 20 mm from the mandible. Not a model part: its truth label is
+    ``neck_bones`` (10) and it has no exact surface. Scaled with the head.
+    """
+
+    def ring(c: tuple[float, float, float], outer: tuple, inner: tuple) -> SDF:
+        return Subtraction(Ellipsoid(c, outer), Ellipsoid(np.asarray(c, float) + (0, 2, 0), inner), k=1.0)
+
+    parts: list[SDF] = [ring((0, 34, -40), (36, 22, 5), (16, 15, 12))]  # C1, the atlas
+    parts += [  # C2: body and dens, posterior arch, spinous process
+        Union([Ellipsoid((0, 30, -63), (9, 8, 9)), RoundCone((0, 28, -56), (0, 26, -42), 5, 4)], k=2),
+        ring((0, 42, -62), (21, 19, 4), (12, 12, 10)),
+        RoundCone((0, 58, -62), (0, 70, -67), 4, 3),
+    ]
+    for z in (-82.0, -99.0, -116.0, -133.0):
+        parts += [
+            Union([Ellipsoid((0, 30, z), (10, 8, 6.5)), ring((0, 42, z + 1), (20, 18, 3.5), (11, 11, 10))], k=2),
+            RoundCone((0, 58, z + 1), (0, 68, z - 4), 3.5, 2.5),
+        ]
+    parts.append(
+        Union(
+            [RoundCone((-11, -24, -106), (11, -24, -106), 3.5)]
+            + [RoundCone((s * 11, -24, -106), (s * 22, -6, -102), 2.5, 1.5) for s in (1, -1)],
+            k=2,
+        )
+    )
+    sdf: SDF = Union(parts, k=0)
+    f = anatomy.shape.scale * np.array([anatomy.shape.width, anatomy.shape.depth, anatomy.shape.height])
+    return sdf if np.allclose(f, 1.0) else Scaled(sdf, f)
 
 
 def head_rest(anatomy: Anatomy) -> SDF:
@@ -233,6 +271,8 @@ def make_phantom(params: PhantomParams | None = None) -> Phantom:
         extra["metal"] = metal_fillings(anatomy)
     if params.table:
         extra["table"] = head_rest(anatomy)
+    if params.neck_bones:
+        extra["neck_bones"] = neck_bones(anatomy)
     raster = rasterize(anatomy, params.grid(), to_head=to_scan, supersample=params.supersample, extra_parts=extra)
     hu = raster.hu_zyx
     if params.trabecular_hu > 0:

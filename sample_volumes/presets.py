@@ -27,6 +27,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     "low-dose": {"noise_hu": 60.0},
     # cancellous bone with marrow spaces (a real CT's diploe and jaws; thresholded, a sponge)
     "trabecular": {"trabecular_hu": 250.0},
+    # the cervical spine and the hyoid in the field of view, as in nearly every head CT
+    "neck": {"neck_bones": True},
 }
 
 

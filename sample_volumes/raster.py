@@ -30,6 +30,7 @@ LABEL_OF = {
     "mandible": 4,
     "maxilla": 3,
     "cranium": 2,
+    "neck_bones": 10,
     "air_cavity": 7,
     "skin": 1,
 }
@@ -79,7 +80,14 @@ def _hu_at(d: dict[str, np.ndarray], cortical_mm: float, hu: HU) -> np.ndarray:
     out[inside & (depth > hu.fat_from_mm) & (depth < hu.fat_to_mm)] = hu.fat
     # later assignments override earlier ones: lowest priority first
     out[d["air_cavity"] < 0] = hu.air
-    for part, cort in (("cranium", hu.cortical_cranium), ("maxilla", hu.cortical_jaw), ("mandible", hu.cortical_jaw)):
+    for part, cort in (
+        ("neck_bones", hu.cortical_jaw),  # an extra part, only in the 'neck' variant
+        ("cranium", hu.cortical_cranium),
+        ("maxilla", hu.cortical_jaw),
+        ("mandible", hu.cortical_jaw),
+    ):
+        if part not in d:
+            continue
         m = d[part] < 0
         out[m] = np.where(d[part][m] > -cortical_mm, cort, hu.cancellous)
     for part in ("teeth_lower", "teeth_upper"):
@@ -102,7 +110,7 @@ def _levels(part: str, cortical_mm: float, hu: HU) -> np.ndarray:
     """The distance values at which a part's HU or label changes."""
     if part == "skin":
         return np.array([0.0, -hu.fat_from_mm, -hu.fat_to_mm])
-    if part in ("cranium", "maxilla", "mandible"):
+    if part in ("cranium", "maxilla", "mandible", "neck_bones"):
         return np.array([0.0, -cortical_mm])
     return np.array([0.0])
 

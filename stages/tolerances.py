@@ -53,6 +53,10 @@ DICE_BONE_PART = 0.90
 # * thick-slices (5 mm): partial volume over 5 mm along z blurs every nearly
 #   horizontal boundary (vertex, palate, orbit floors, occlusal plane).
 TEETH_DICE_BUNDLED_GRID = 0.86
+#: The ``neck`` phantom's cervical vertebrae and hyoid (label ``neck_bones``) on the bundled grid:
+#: 0.90 measured; spinous processes and the hyoid's horns are 3-7 mm thick, 2-4 voxels, and lose
+#: their rims to the 50 % rule as the teeth do.
+NECK_BONES_DICE_BUNDLED_GRID = 0.85
 MAXILLA_SURFACE_VOXELS = (0.75, 3.5)
 THICK_SLICES = {
     "dice": {"soft_tissue": 0.97, "cranium": 0.89, "maxilla": 0.75, "mandible": 0.92, "teeth": 0.86},
@@ -70,6 +74,8 @@ def accuracy_targets(preset: str) -> dict[str, dict[str, object]]:
         "mandible": DICE_BONE_PART,
     }
     dice.update(teeth_upper=TEETH_DICE_BUNDLED_GRID, teeth_lower=TEETH_DICE_BUNDLED_GRID)
+    if preset == "neck":
+        dice["neck_bones"] = NECK_BONES_DICE_BUNDLED_GRID
     surface: dict[str, tuple[float, float]] = {
         k: (SURFACE_MEAN_VOXELS, SURFACE_P95_VOXELS)
         for k in ("skin", "cranium", "mandible", "teeth_upper", "teeth_lower")

@@ -1,5 +1,9 @@
 """CT route accuracy against the phantom's ground truth, on every preset (issue 4).
 
+``trabecular`` (marrow spaces in the cancellous bone) and ``neck`` (the cervical spine and the hyoid)
+stand for what real head CTs have and the smooth phantom lacks; on the code before them the
+trabecular maxilla had Dice 0.84 and the neck's vertebrae came out as 'cranium' (its Dice 0.95).
+
 Each preset is generated on the bundled grid (1.6 × 1.6 × 2.0 mm; 5 mm slices
 for ``thick-slices``), run through read-free stages (segment, extract,
 smooth, decimate with defaults), and compared with the exact labels (Dice)
@@ -20,8 +24,9 @@ from stages.mesh.topology import mesh_report
 from stages.tolerances import accuracy_targets
 from tests.conftest import ct_case, exact_truth_surface
 
-PRESETS = ["normal", "prognathic", "asymmetric", "thick-slices", "metal", "table", "low-dose", "trabecular"]
+PRESETS = ["normal", "prognathic", "asymmetric", "thick-slices", "metal", "table", "low-dose", "trabecular", "neck"]
 LABELS = {"soft_tissue": 1, "cranium": 2, "maxilla": 3, "mandible": 4, "teeth_upper": 5, "teeth_lower": 6}
+LABELS_IF_PRESENT = {"neck_bones": 10}  # the 'neck' variant's cervical vertebrae and hyoid
 
 
 def _exact_surface(ph, part: str) -> Mesh:
@@ -42,10 +47,13 @@ def test_label_dice(run) -> None:
     preset, ph, labels, _ = run
     a, b = labels.array_zyx(), ph.raster.labels_zyx
     targets = accuracy_targets(preset)
-    for name, v in LABELS.items():
+    for name, v in {**LABELS, **{k: v for k, v in LABELS_IF_PRESENT.items() if k in targets["dice"]}}.items():
         x, y = a == v, b == v
         dice = 2 * (x & y).sum() / (x.sum() + y.sum())
         assert dice >= targets["dice"][name], (preset, name, round(float(dice), 3))
+    for name, v in LABELS_IF_PRESENT.items():
+        if name not in targets["dice"]:  # none invented where there are none (a loose bit of maxilla)
+            assert not (a == v).any(), (preset, name, int((a == v).sum()))
 
 
 def test_surface_distance_and_closed_manifold_parts(run) -> None:

@@ -64,7 +64,7 @@ from stages.ct.arrays import bounding_box, index_box, index_to_lps, index_to_lps
 
 log = logging.getLogger("headmodel.stages.ct.segment")
 
-SOFT, CRANIUM, MAXILLA, MANDIBLE, TEETH_UP, TEETH_LOW, AIR, METAL = 1, 2, 3, 4, 5, 6, 7, 8
+SOFT, CRANIUM, MAXILLA, MANDIBLE, TEETH_UP, TEETH_LOW, AIR, METAL, NECK = 1, 2, 3, 4, 5, 6, 7, 8, 10
 
 
 class SegmentParams(Params):
@@ -503,6 +503,51 @@ def _separate_mandible(hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low
     return out, 0
 
 
+def _neck_bones(skull: np.ndarray, mand: np.ndarray, teeth_up: np.ndarray, img: sitk.Image) -> np.ndarray:
+    """The cervical vertebrae and the hyoid: skull-bone pieces apart from the skull's largest piece
+    that lie behind the upper teeth's reach and 15 mm below the condyles' tops (the atlas, the axis),
+    or wholly 25 mm below the upper crowns' occlusal level (C3 and lower, the hyoid).
+
+    A real head CT shows them (the phantom's ``neck`` variant too); as 'cranium' they bent its
+    Dice and surface. A piece joined to the skull (the atlas fused by partial volume on a coarse
+    grid) stays cranium; a loose piece of the maxilla or a zygomatic arch (in front of, or above,
+    those limits) too.
+    """
+    out = np.zeros(skull.shape, bool)
+    tb, mb = bounding_box(teeth_up, margin=0), bounding_box(mand, margin=0)
+    sb = bounding_box(skull, margin=1)
+    if tb is None or mb is None or sb is None:
+        return out
+    rc = sitk.RelabelComponentImageFilter()  # sorted by size: 1 is the skull itself
+    lab = _np(rc.Execute(sitk.ConnectedComponent(sitk.GetImageFromArray(skull[sb].view(np.uint8)), True)))
+    if rc.GetNumberOfObjects() < 2:
+        return out
+    t_idx = np.argwhere(teeth_up[tb]) + [s.start for s in tb]
+    t_pts = index_to_lps(img, t_idx[:: max(1, len(t_idx) // 2000), ::-1].astype(float))
+    m_idx = np.argwhere(mand[mb]) + [s.start for s in mb]
+    m_pts = index_to_lps(img, m_idx[:: max(1, len(m_idx) // 4000), ::-1].astype(float))
+    z_occ, y_back = t_pts[:, 2].min(), t_pts[:, 1].max() + 10.0
+    z_condyles = m_pts[:, 2].max()
+    zz, yy, xx = np.nonzero(lab > 1)
+    P = index_to_lps_axes(img, zz + sb[0].start, yy + sb[1].start, xx + sb[2].start)
+    piece = lab[zz, yy, xx]
+    neck = []
+    for k in range(2, rc.GetNumberOfObjects() + 1):
+        q = P[piece == k]
+        behind = q[:, 1].min() > y_back and q[:, 2].max() < z_condyles - 15.0
+        below = q[:, 2].max() < z_occ - 25.0
+        if behind or below:
+            neck.append(k)
+    if neck:
+        out[sb] = np.isin(lab, neck)
+        log.info(
+            "neck bones: %d piece(s), %.1f cm3 (cervical vertebrae, hyoid)",
+            len(neck),
+            out.sum() * float(np.prod(img.GetSpacing())) / 1000,
+        )
+    return out
+
+
 def _split_maxilla(skull: np.ndarray, teeth_up: np.ndarray, img: sitk.Image) -> np.ndarray:
     """Maxilla: skull bone above the upper teeth up to the orbit floors, medial and anterior (see module docstring)."""
     out = np.zeros(skull.shape, skull.dtype)
@@ -664,8 +709,14 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
         if dentition and not mand.any():
             log.warning("the mandible could not be separated from the skull (no gap found): it stays in 'cranium'")
         skull = bone & ~teeth & ~mand
+        # separate bone pieces are what the neck's bones are: with one piece, none to look for
+        neck = _neck_bones(skull, mand, t_up, img) if kept > 1 else np.zeros(skull.shape, bool)
+        skull &= ~neck
         maxilla = _split_maxilla(skull, t_up, img)  # nothing without upper teeth
         labels[skull] = CRANIUM
+        if neck.any():
+            labels[neck] = NECK
+            table[NECK] = TISSUE_LABELS[NECK]
         labels[maxilla] = MAXILLA
         labels[mand] = MANDIBLE
         labels[t_up] = TEETH_UP
