@@ -69,7 +69,7 @@ def test_bad_ct_input_exits_2_with_a_clear_message(tmp_path: Path, case: str) ->
         "empty": "is empty",
         "not_dicom": "none is a readable DICOM image",
         "missing": "does not exist",
-        "file": "not a file",
+        "file": "not this kind of file",
     }[case] in p.stderr
     assert not (tmp_path / "out").exists()
 
