@@ -175,6 +175,8 @@ def test_ct_route_on_a_real_brain_only_ct(real_data, tmp_path, session_cache) ->
     execute(config, cache=StageCache(session_cache))
     meta = json.loads((out / "model" / "model.json").read_text())
     assert set(meta["meshes"]) == {"skin", "cranium"}, list(meta["meshes"])
+    # the model says what it lacks (its accuracy class is the route's)
+    assert {"part:maxilla", "part:mandible", "part:teeth_upper", "part:teeth_lower"} <= set(meta["missing"])
     log = (out / "log.txt").read_text()
     assert "no dentition found" in log and "outside the CT's field of view" in log
     from stages.io.meshes import read_mesh

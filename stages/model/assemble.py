@@ -301,7 +301,7 @@ def muscle_lines(model: HeadModel) -> list[np.ndarray]:
 
 @stage(
     name="assemble_model",
-    version="2",
+    version="3",
     params=AssembleParams,
     consumes={
         "surfaces": "surfaces",
@@ -334,8 +334,12 @@ def assemble_model(
     skin = surfaces["skin"]
     report: dict[str, Any] = {}
     missing: dict[str, str] = {}
+    if "skull" not in skull:  # a skull split into parts: say which the route could not give
+        for part in ("maxilla", "mandible", "teeth_upper", "teeth_lower"):
+            if part not in skull:
+                missing[f"part:{part}"] = "no surface (outside the CT's field of view, or no dentition)"
     if landmarks is None:
-        missing = {"landmarks": "the route produced no landmarks", "muscles": "need landmarks"}
+        missing.update({"landmarks": "the route produced no landmarks", "muscles": "need landmarks"})
         return (
             HeadModel(skin, skull, str(route["name"]), str(route["accuracy_class"]), missing=missing),
             report,
