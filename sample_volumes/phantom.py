@@ -19,9 +19,9 @@ import numpy as np
 import SimpleITK as sitk
 from pydantic import BaseModel, ConfigDict, Field
 
-from pipeline.data import Landmarks
+from pipeline.data import TISSUE_LABELS, Landmarks
 from sample_volumes.anatomy import Anatomy, AnatomyShape, Scaled, build_anatomy
-from sample_volumes.raster import HU, Raster, rasterize
+from sample_volumes.raster import HU, LABEL_OF, Raster, rasterize
 from sample_volumes.sdf import SDF, Ellipsoid, Grid, RoundCone, Shell, Subtraction, Union, rotation_matrix
 
 __all__ = ["Phantom", "PhantomParams", "make_phantom", "write_phantom"]
@@ -134,18 +134,8 @@ class Phantom:
             "anatomy_shape": asdict(self.anatomy.shape),
             "hu": asdict(HU()),
             "grid": asdict(self.raster.grid),
-            "labels": {
-                "0": "background",
-                "1": "soft_tissue",
-                "2": "cranium",
-                "3": "maxilla",
-                "4": "mandible",
-                "5": "teeth_upper",
-                "6": "teeth_lower",
-                "7": "air_cavity",
-                "8": "metal",
-                "10": "neck_bones",
-            },
+            # the truth's labels: the pipeline's table, for the values the raster writes
+            "labels": {str(k): v for k, v in TISSUE_LABELS.items() if k == 0 or k in LABEL_OF.values()},
         }
 
 
@@ -235,10 +225,11 @@ def trabecular_texture(raster: Raster, params: PhantomParams, to_scan: np.ndarra
     ``trabecular_mm``, random directions and phases; nearly Gaussian, standard deviation
     ``trabecular_hu``), each damped by the voxel's box average (the sinc of its wave number
     times the spacing, per scanner axis), so coarse grids see it smoothed as a CT would. With
-    350 HU cancellous bone and 250 HU of texture, about a third of the fine-grid cancellous
-    voxels fall below a 226 HU bone threshold: the marrow spaces that make a real CT's
-    thresholded bone a sponge of internal surfaces. Interior cancellous voxels only (those
-    rasterised at exactly ``HU.cancellous``): cortex and partial-volume surfaces are unchanged.
+    350 HU cancellous bone and 250 HU of texture, at 0.47 mm voxels (averaged spread 205 HU)
+    27 % of the cancellous voxels fall below a 226 HU bone threshold (bundled 1.6 mm grid: 8 %):
+    the marrow spaces that make a real CT's thresholded bone a sponge of internal surfaces.
+    Interior cancellous voxels only (those rasterised at exactly ``HU.cancellous``): cortex and
+    partial-volume surfaces are unchanged.
     """
     rng = np.random.default_rng(params.seed + 7919)
     n_waves = 48

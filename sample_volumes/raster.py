@@ -35,6 +35,9 @@ LABEL_OF = {
     "skin": 1,
 }
 PRIORITY = list(LABEL_OF)
+# parts with a cortex over cancellous bone, in the order their HU are written (later wins); neck_bones
+# is an extra part, only in the 'neck' variant
+CORTICAL_PARTS = ("neck_bones", "cranium", "maxilla", "mandible")
 # Blended, warped and variably offset SDFs are not exact distances: their values change
 # up to ~1.8 mm per mm (the soft-tissue depth field alone adds up to 0.8): margin on every bound.
 LIPSCHITZ = 2.0
@@ -80,14 +83,10 @@ def _hu_at(d: dict[str, np.ndarray], cortical_mm: float, hu: HU) -> np.ndarray:
     out[inside & (depth > hu.fat_from_mm) & (depth < hu.fat_to_mm)] = hu.fat
     # later assignments override earlier ones: lowest priority first
     out[d["air_cavity"] < 0] = hu.air
-    for part, cort in (
-        ("neck_bones", hu.cortical_jaw),  # an extra part, only in the 'neck' variant
-        ("cranium", hu.cortical_cranium),
-        ("maxilla", hu.cortical_jaw),
-        ("mandible", hu.cortical_jaw),
-    ):
+    for part in CORTICAL_PARTS:
         if part not in d:
             continue
+        cort = hu.cortical_cranium if part == "cranium" else hu.cortical_jaw
         m = d[part] < 0
         out[m] = np.where(d[part][m] > -cortical_mm, cort, hu.cancellous)
     for part in ("teeth_lower", "teeth_upper"):
@@ -110,7 +109,7 @@ def _levels(part: str, cortical_mm: float, hu: HU) -> np.ndarray:
     """The distance values at which a part's HU or label changes."""
     if part == "skin":
         return np.array([0.0, -hu.fat_from_mm, -hu.fat_to_mm])
-    if part in ("cranium", "maxilla", "mandible", "neck_bones"):
+    if part in CORTICAL_PARTS:
         return np.array([0.0, -cortical_mm])
     return np.array([0.0])
 

@@ -72,6 +72,19 @@ def test_generic_model_is_clean_and_complete() -> None:
         assert 0 <= v < m.n_vertices
 
 
+def test_a_skull_without_its_jaws_lists_the_missing_parts() -> None:
+    """Skin and cranium only (a brain-only CT): the model says which skull parts it lacks; a full
+    skull lacks none, and an unsplit 'skull' is not a missing split."""
+    g = load_generic()
+    jawless, _ = assemble_model({k: g.surfaces[k] for k in ("skin", "cranium")}, ROUTE)
+    assert {k for k in jawless.missing if k.startswith("part:")} == {
+        "part:maxilla", "part:mandible", "part:teeth_upper", "part:teeth_lower"
+    }  # fmt: skip
+    full, _ = assemble_model(dict(g.surfaces), ROUTE)
+    unsplit, _ = assemble_model({"skin": g.surfaces["skin"], "skull": g.surfaces["cranium"]}, ROUTE)
+    assert not any(k.startswith("part:") for k in (*full.missing, *unsplit.missing))
+
+
 def test_muscle_table_covers_the_paper() -> None:
     specs = muscle_specs()
     radial = {m.name for m in MUSCLES if m.kind == "radial"}

@@ -16,8 +16,8 @@ def itk_ball(radius_xyz: tuple[int, int, int] | list[int]) -> np.ndarray:
     """The (z, y, x) bool structuring element of ITK's ``FlatStructuringElement::Ball`` (SimpleITK's
     ``sitkBall``) of radius (x, y, z) voxels: the ellipsoid of semi-axes r + 0.5.
 
-    For scipy.ndimage morphology with SimpleITK's kernel: the same masks 3-7x faster on two cores
-    (ITK's binary erosion took 0.3 s on a 4 M-voxel grid at radius 1, scipy 0.04 s).
+    For scipy.ndimage morphology with SimpleITK's kernel: the same masks 2-7x faster on two cores
+    (sitk.BinaryErode on a 4 M-voxel grid: 0.29 s at radius 1, 0.30 s at (3, 3, 2); scipy 0.04, 0.13 s).
     """
     rx, ry, rz = (int(v) for v in radius_xyz)
     z, y, x = np.ogrid[-rz : rz + 1, -ry : ry + 1, -rx : rx + 1]

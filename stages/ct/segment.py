@@ -503,6 +503,19 @@ def _separate_mandible(hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low
     return out, 0
 
 
+def _upper_teeth_reach(
+    teeth_up: np.ndarray, img: sitk.Image
+) -> tuple[tuple[slice, slice, slice], np.ndarray, float, float] | None:
+    """The upper crowns' (z, y, x) box, up to 4000 of their LPS points (N, 3), their occlusal level
+    (lowest z, mm) and the tuberosity's depth (the last molar's back + 10 mm, y); None without them."""
+    tb = bounding_box(teeth_up, margin=0)
+    if tb is None:
+        return None
+    idx = np.argwhere(teeth_up[tb]) + [s.start for s in tb]  # (z, y, x)
+    pts = index_to_lps(img, idx[:: max(1, len(idx) // 4000), ::-1].astype(float))
+    return tb, pts, float(pts[:, 2].min()), float(pts[:, 1].max()) + 10.0
+
+
 def _neck_bones(skull: np.ndarray, mand: np.ndarray, teeth_up: np.ndarray, img: sitk.Image) -> np.ndarray:
     """The cervical vertebrae and the hyoid: skull-bone pieces apart from the skull's largest piece
     that lie behind the upper teeth's reach and 15 mm below the condyles' tops (the atlas, the axis),
@@ -514,20 +527,16 @@ def _neck_bones(skull: np.ndarray, mand: np.ndarray, teeth_up: np.ndarray, img: 
     those limits) too.
     """
     out = np.zeros(skull.shape, bool)
-    tb, mb = bounding_box(teeth_up, margin=0), bounding_box(mand, margin=0)
-    sb = bounding_box(skull, margin=1)
-    if tb is None or mb is None or sb is None:
+    reach, mb, sb = _upper_teeth_reach(teeth_up, img), bounding_box(mand, margin=0), bounding_box(skull, margin=1)
+    if reach is None or mb is None or sb is None:
         return out
     rc = sitk.RelabelComponentImageFilter()  # sorted by size: 1 is the skull itself
     lab = _np(rc.Execute(sitk.ConnectedComponent(sitk.GetImageFromArray(skull[sb].view(np.uint8)), True)))
     if rc.GetNumberOfObjects() < 2:
         return out
-    t_idx = np.argwhere(teeth_up[tb]) + [s.start for s in tb]
-    t_pts = index_to_lps(img, t_idx[:: max(1, len(t_idx) // 2000), ::-1].astype(float))
+    _, _, z_occ, y_back = reach
     m_idx = np.argwhere(mand[mb]) + [s.start for s in mb]
-    m_pts = index_to_lps(img, m_idx[:: max(1, len(m_idx) // 4000), ::-1].astype(float))
-    z_occ, y_back = t_pts[:, 2].min(), t_pts[:, 1].max() + 10.0
-    z_condyles = m_pts[:, 2].max()
+    z_condyles = index_to_lps(img, m_idx[:: max(1, len(m_idx) // 4000), ::-1].astype(float))[:, 2].max()
     zz, yy, xx = np.nonzero(lab > 1)
     P = index_to_lps_axes(img, zz + sb[0].start, yy + sb[1].start, xx + sb[2].start)
     piece = lab[zz, yy, xx]
@@ -551,15 +560,12 @@ def _neck_bones(skull: np.ndarray, mand: np.ndarray, teeth_up: np.ndarray, img: 
 def _split_maxilla(skull: np.ndarray, teeth_up: np.ndarray, img: sitk.Image) -> np.ndarray:
     """Maxilla: skull bone above the upper teeth up to the orbit floors, medial and anterior (see module docstring)."""
     out = np.zeros(skull.shape, skull.dtype)
-    tb = bounding_box(teeth_up, margin=0)
-    if tb is None:
+    reach = _upper_teeth_reach(teeth_up, img)
+    if reach is None:
         return out
-    idx = np.argwhere(teeth_up[tb]) + [s.start for s in tb]  # (z, y, x)
-    pts = index_to_lps(img, idx[:: max(1, len(idx) // 4000), ::-1].astype(float))
-    z_occ = pts[:, 2].min()  # incisal/occlusal level of the upper crowns
+    tb, pts, z_occ, y_back = reach  # the upper crowns, their incisal/occlusal level, the tuberosity
     x_c = np.median(pts[:, 0])
     x_half = np.percentile(np.abs(pts[:, 0] - x_c), 99) + 8.0
-    y_back = pts[:, 1].max() + 10.0  # the tuberosity, just behind the last molar
     # only skull voxels in the box of the upper teeth's reach can be maxilla
     m = int(np.ceil(45.0 / min(img.GetSpacing())))
     box = tuple(slice(max(0, b.start - m), min(n, b.stop + m)) for b, n in zip(tb, skull.shape, strict=True))

@@ -456,9 +456,7 @@ def _read_volume_file(path: Path) -> Volume:
             "a CT is 3-D with one.",
             "Give the CT volume itself (not a 2-D image, a time series or a colour rendering).",
         )
-    a = sitk.GetArrayFromImage(src)  # (z, y, x), any pixel type
-    if not np.issubdtype(a.dtype, np.number) or a.size == 0:
-        raise InputError(path, "the volume has no numeric voxels.", "Give the CT volume in HU.")
+    a = sitk.GetArrayFromImage(src)  # (z, y, x), any scalar pixel type
     lo, hi = float(np.min(a)), float(np.max(a))
     air = float(np.count_nonzero(a < -900)) / a.size
     if air < MIN_AIR_FRACTION:
@@ -479,7 +477,7 @@ def _read_volume_file(path: Path) -> Volume:
         modality="CT",
         series_description="",
         n_files=1,
-        notes=(f"read from a {path.name.lower().split('.', 1)[1]} volume file (no DICOM header)",),
+        notes=(f"read from a {next(s for s in VOLUME_SUFFIXES if path.name.lower().endswith(s))} volume file",),
     )
     log.info(
         "read a volume file: %s voxels, spacing %.3f x %.3f x %.3f mm, HU %d..%d",
