@@ -292,10 +292,16 @@ class _Surgery:
         "Ls": (-0.1, 0.3),
     }
     #: mass-spring vs FEM (issue 7: "within 1 mm"): met at the profile landmarks below and on average
-    #: (measured mean 0.24 mm; B' 0.62 mm); not everywhere: p95 1.45 mm, max 5.4 mm under the chin (the
-    #: mass-spring model ties that skin to the mandible, the FEM holds it with the neck) and at the lower
-    #: lip (Li 1.6 mm: FEM 0.86, mass-spring 1.0 of the incisor's move)
+    #: (measured mean 0.22 mm; B' 0.61 mm); not everywhere: p95 1.35 mm, max 3.93 mm under the chin along
+    #: the mandible's lower border (the mass-spring model ties that skin to the mandible, the FEM also to
+    #: the neck) and at the lower lip (Li 1.6 mm: FEM 0.86, mass-spring 1.0 of the incisor's move)
     solver_agreement_mean_mm = 0.5
+    #: the largest difference, measured 3.93 mm; 5.43 before the mass-spring model held its far filled
+    #: skin (far_tissue_hold), which moved the submental skin with the mandible: guarded with 0.6 mm of room
+    solver_agreement_max_mm = 4.5
+    #: mass-spring skin 20-35 mm from bone under the mandible, 6 mm setback: measured 0.60 mm at most
+    #: (FEM 1.9; 5.8 without far_tissue_hold); a tissue column held by the neck moves well under the bone
+    submental_move_max_mm = 2.5
     solver_agreement_landmark_mm = 1.0
     #: (Ls differs by 1.09 mm: the FEM upper lip moves 0.16 of the setback back and 1 mm down, the
     #: mass-spring one 0.09 and less down)

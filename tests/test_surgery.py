@@ -132,6 +132,7 @@ def test_the_two_solvers_agree(setback_run, model):
     doc = json.loads((setback_run.output / "simulation" / "surgery-setback_6mm" / "surgery.json").read_text())
     agree = doc["solver_agreement_mm"]
     assert agree["mean"] <= SURGERY.solver_agreement_mean_mm, agree
+    assert agree["max"] <= SURGERY.solver_agreement_max_mm, agree
     from stages.io.meshes import read_mesh
 
     folder = setback_run.output / "simulation" / "surgery-setback_6mm"
@@ -141,6 +142,27 @@ def test_the_two_solvers_agree(setback_run, model):
     for name in SURGERY.solver_agreement_landmarks:
         v = model.landmarks[name].vertex
         assert np.linalg.norm(a[v] - b[v]) <= SURGERY.solver_agreement_landmark_mm, (name, lm[name])
+
+
+def test_mass_spring_submental_skin_does_not_follow_the_mandible(setback_run, model):
+    """Skin 20-35 mm from any bone, below the mandible, is held by the neck more than tied to the bone.
+
+    Measured (6 mm setback): at most 0.60 mm with ``far_tissue_hold`` (the FEM: 1.9 mm), 5.8 mm without
+    it (all of the bone's move: the fill tied it to the mandible up to fill_max_depth_mm).
+    """
+    from scipy.spatial import cKDTree
+
+    from stages.io.meshes import read_mesh
+    from stages.physics.loads import head_coords
+
+    x0 = model.skin.vertices_mm
+    post = read_mesh(setback_run.output / "simulation" / "surgery-setback_6mm" / "postop_skin_mass_spring.vtp")
+    d_bone, _ = cKDTree(np.vstack([m.vertices_mm for m in model.skull.values()])).query(x0)
+    below = head_coords(model, x0)[:, 2] < head_coords(model, model.skull["mandible"].vertices_mm)[:, 2].min()
+    deep = below & (d_bone >= 20.0) & (d_bone < 35.0)
+    assert deep.sum() > 20
+    moved = np.linalg.norm(post.vertices_mm[deep] - x0[deep], axis=1)
+    assert moved.max() <= SURGERY.submental_move_max_mm, moved.max()
 
 
 def test_coarse_and_fine_tet_meshes_agree(model, tissue):

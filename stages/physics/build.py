@@ -15,6 +15,16 @@ on (kinematic: they move rigidly with their skull part). Springs:
   bone while skin vertices are 1-3 mm apart; spreading them supports every
   skin vertex over bone instead of one in five, so no vertex is held by the
   skin membrane alone (whose out-of-plane stiffness is near zero);
+* **fill**: skin no support reaches (lips, nose, ears, under the chin) is
+  tied to the nearest bone at its depth L (stiffness ∝ 1/L); skin beyond
+  ``fill_max_depth_mm`` (the lower neck) is held. With ``far_tissue_hold``
+  the filled skin is also tied to its rest place on the head, in the ratio
+  (L / L_held)² (L_held its distance to the held skin), so it follows its
+  bone the less the nearer the held neck is, instead of switching from
+  "with the bone" to "held" at one depth (squared, not the 1-D column's
+  L / L_held: the neck reaches skin through tissue that spreads in 3-D, and
+  with the linear ratio a smile's mouth corners, filled skin 60-80 mm from
+  the neck, lost 12 % of their motion; squared 2 %);
 * **muscles**: a radial muscle pulls every skin vertex of its zone of
   influence (within ``influence_radius_mm`` of the insertion) toward the mean
   of its origin vertices (bone) by a tension-only spring of stiffness
@@ -128,6 +138,12 @@ class PhysicsParams(Params):
     )
     fill_max_depth_mm: float = Field(
         35.0, gt=0, description="Skin farther than this from any bone (the lower neck) is held in place."
+    )
+    far_tissue_hold: bool = Field(
+        True,
+        description="Skin filled to a bone at depth L is also held, in the ratio (L / its distance to the held "
+        "skin)², so it follows the bone the less the nearer the held neck (off: fully up to fill_max_depth_mm, "
+        "not at all beyond).",
     )
     bending_ratio: float = Field(
         0.3, ge=0, description="Flexion springs (across each edge) relative to the skin's edge springs."
@@ -529,6 +545,24 @@ def build_network(model: HeadModel, params: PhysicsParams | None = None, *, jaw_
             r_rest=0.0, r_k1=kt, r_k2=kt, r_kind=KIND_SHEAR,
         )  # fmt: skip
 
+    # --- far tissue: skin filled at depth L from its bone is also held, with stiffness in the ratio
+    # (L / L_held)² (L_held: the distance to the held skin; see the module docstring), instead of following
+    # the bone fully up to fill_max_depth_mm and not at all beyond (the hard switch moved submental skin
+    # 20-30 mm under the mandible with it: 5-6 mm in a 6 mm setback, where the FEM gives 0.3-3 mm)
+    n_far = 0
+    if params.far_tissue_hold and len(held) and n_filled and "cranium" in parts:
+        d_held, _ = cKDTree(verts[held]).query(verts[fill])
+        kh = k_sum[fill] * (1.0 + params.shear_ratio) * (lengths / np.maximum(d_held, 1.0)) ** 2
+        anchors = np.array([bone_node("cranium", -(2_000_000 + int(n))) for n in fill])
+        for a_node, n in zip(anchors, fill, strict=True):
+            virtual[int(a_node)] = verts[n]
+        rr = np.arange(n_filled)
+        add(
+            np.r_[fill, anchors], np.r_[rr, rr], np.r_[np.ones(n_filled), -np.ones(n_filled)], n_filled,
+            r_rest=0.0, r_k1=kh, r_k2=kh, r_kind=KIND_SHEAR,
+        )  # fmt: skip
+        n_far = n_filled
+
     n_nodes = n_skin + len(bone_keys)
     trip = np.vstack(rows_i)
     G = sp.csr_matrix((trip[:, 2], (trip[:, 0].astype(np.int64), trip[:, 1].astype(np.int64))), (n_rows, n_nodes))
@@ -608,6 +642,7 @@ def build_network(model: HeadModel, params: PhysicsParams | None = None, *, jaw_
         "mouth_opened_vertices": int(n_skin - skin.n_vertices),
         "skin_vertices_filled_to_nearest_bone": n_filled,
         "skin_vertices_held_far_from_bone": len(held),
+        "filled_skin_vertices_also_held": n_far,
         "floating_skin_vertices": len(floating),
         "mass_g": round(float(mass.sum()) * 1e6, 1),
     }

@@ -190,7 +190,7 @@ def _loads_at(
 
 @stage(
     name="simulate_expression",
-    version="3",
+    version="4",
     params=ExpressionParams,
     consumes={"model": "head_model", "expression": "plan.expression"},
     produces=("expression_motion",),
