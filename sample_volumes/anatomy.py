@@ -55,6 +55,7 @@ class AnatomyShape:
     soft_tissue_scale: float = 1.0
     joint_gap_mm: float = 2.0
     cortical_mm: float = 1.8
+    teeth: bool = True  # False: an edentulous head (no crowns, no sockets; the jaws where they were)
 
 
 class Warped(SDF):
@@ -193,9 +194,10 @@ def build_anatomy(shape: AnatomyShape = AnatomyShape()) -> Anatomy:
     teeth_upper = crowns(up_teeth_arch, occlusal_z + crown_r[2] - 1.0)  # 1 mm overbite
     low_teeth_arch = _arch(23, -75, -37, 0.0, n=14)
     teeth_lower_raw = crowns(low_teeth_arch, occlusal_z - crown_r[2])
-    maxilla = Subtraction(
-        maxilla, teeth_upper, k=0.8
-    )  # rounded sockets: no crease sharper than the truth mesh can follow
+    if shape.teeth:
+        maxilla = Subtraction(
+            maxilla, teeth_upper, k=0.8
+        )  # rounded sockets: no crease sharper than the truth mesh can follow
 
     # ---------------------------------------------------------------- mandible
     # the alveolar crest lies ~4.5 mm above the crowns' base (cervical line): crowns stand
@@ -217,7 +219,8 @@ def build_anatomy(shape: AnatomyShape = AnatomyShape()) -> Anatomy:
     condyles = [Ellipsoid(c, condyle_r) for c in condyle_c]
     necks = [RoundCone(c - (0, 0, 4), c + (0, -2, -20), 5, 6) for c in condyle_c]
     mandible_raw = Union([body, chin, *rami, *condyles, *necks], k=4)
-    mandible_raw = Subtraction(mandible_raw, teeth_lower_raw, k=0.8)
+    if shape.teeth:
+        mandible_raw = Subtraction(mandible_raw, teeth_lower_raw, k=0.8)
     warp = _mandible_warp(shape)
     pad = abs(shape.prognathism_mm) + abs(shape.asymmetry_mm) + 1
     mandible = Warped(mandible_raw, warp, pad)
@@ -239,7 +242,8 @@ def build_anatomy(shape: AnatomyShape = AnatomyShape()) -> Anatomy:
     )
     oral = Ellipsoid((0, -52, -55), (20, 22, 2.5))
     air = Union([nasal_cavity, sinuses, airway], k=0)
-    air = Subtraction(Union([air, oral]), Union([cranium, maxilla, mandible, teeth_upper, teeth_lower]), k=0)
+    solids = [cranium, maxilla, mandible] + ([teeth_upper, teeth_lower] if shape.teeth else [])
+    air = Subtraction(Union([air, oral]), Union(solids), k=0)
 
     # ---------------------------------------------------------------- skin
     # The skin is an offset of a smooth envelope of the skeleton (not of the bones
@@ -339,6 +343,8 @@ def build_anatomy(shape: AnatomyShape = AnatomyShape()) -> Anatomy:
         "teeth_lower": teeth_lower,
         "air_cavity": air,
     }
+    if not shape.teeth:
+        del parts["teeth_upper"], parts["teeth_lower"]
     f = shape.scale * np.array([shape.width, shape.depth, shape.height])
     if not np.allclose(f, 1.0):
         parts = {k: Scaled(v, f) for k, v in parts.items()}

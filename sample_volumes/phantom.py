@@ -56,6 +56,7 @@ class PhantomParams(BaseModel):
     streak_hu: float = Field(450.0, ge=0, description="amplitude of the metal streaks")
     table: bool = Field(False, description="a CT head-rest (300 HU) under the occiput, 3 mm from the skin")
     neck_bones: bool = Field(False, description="cervical vertebrae C1-C6 and the hyoid (truth label 10)")
+    edentulous: bool = Field(False, description="no teeth (no crowns, no sockets; the jaws where they were)")
     trabecular_hu: float = Field(
         0.0,
         ge=0,
@@ -75,6 +76,7 @@ class PhantomParams(BaseModel):
             prognathism_mm=self.prognathism_mm,
             asymmetry_mm=self.asymmetry_mm,
             soft_tissue_scale=self.soft_tissue_scale,
+            teeth=not self.edentulous,
         )
 
     def grid(self) -> Grid:
@@ -342,6 +344,8 @@ def write_truth(phantom: Phantom, out: Path, surface_step_mm: float = 1.0, modal
     )
     meshes_head = {}
     for part in ("skin", "cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower", "air_cavity"):
+        if part not in an.parts:  # no teeth in an edentulous head
+            continue
         m = exact_surface(an.parts[part], part, step_mm=surface_step_mm)
         # sub-millimetre bridges sample into specks of a few faces: not anatomy
         m, _ = keep_large_pieces(m, min_faces=50)

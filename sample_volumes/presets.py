@@ -29,6 +29,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     "trabecular": {"trabecular_hu": 250.0},
     # the cervical spine and the hyoid in the field of view, as in nearly every head CT
     "neck": {"neck_bones": True},
+    # no teeth (an edentulous patient): the mandible must be told from the skull without them
+    "edentulous": {"edentulous": True},
 }
 
 

@@ -90,7 +90,8 @@ def _hu_at(d: dict[str, np.ndarray], cortical_mm: float, hu: HU) -> np.ndarray:
         m = d[part] < 0
         out[m] = np.where(d[part][m] > -cortical_mm, cort, hu.cancellous)
     for part in ("teeth_lower", "teeth_upper"):
-        out[d[part] < 0] = hu.enamel
+        if part in d:  # none in an edentulous head
+            out[d[part] < 0] = hu.enamel
     if "metal" in d:
         out[d["metal"] < 0] = hu.metal
     return out

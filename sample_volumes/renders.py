@@ -63,6 +63,7 @@ def render_phantom_folder(folder: str | Path) -> list[Path]:
         meshes = {
             k: read_mesh(truth / f"{k}.vtp", k)
             for k in ("cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower")
+            if (truth / f"{k}.vtp").exists()  # no teeth in an edentulous head
         }
         import csv
 

@@ -111,6 +111,67 @@ def test_a_ct_without_the_jaws_gives_one_skull_part(caplog: pytest.LogCaptureFix
     assert "no dentition found" in caplog.text
 
 
+@pytest.mark.xdist_group("edentulous")
+def test_an_edentulous_ct_gives_a_separate_mandible(caplog: pytest.LogCaptureFixture) -> None:
+    """The ``edentulous`` preset (no teeth; the jaws where they were): the mandible is found by its shape,
+    a horseshoe hanging below the skull (before: no dentition, so the skull stayed one part), with the
+    Dice and surface targets of the dentate presets; the maxilla stays in 'cranium' (its cut is measured
+    from the upper teeth), so cranium is compared with the truth's cranium and maxilla together."""
+    import logging
+
+    from stages.ct.segment import segment_ct
+
+    case = ct_case("edentulous")
+    with caplog.at_level(logging.WARNING, logger="headmodel"):
+        labels = segment_ct(case.volume)  # again, for its log (the case's labels are the same)
+    assert "found by its shape" in caplog.text
+    a, b = labels.array_zyx(), case.phantom.raster.labels_zyx
+    targets = accuracy_targets("edentulous")
+    present = {labels.labels[v] for v in np.unique(a) if v in labels.labels}
+    assert not present & {"maxilla", "teeth_upper", "teeth_lower"}, present
+    for name, ours, truth in (
+        ("mandible", a == LABELS["mandible"], b == LABELS["mandible"]),
+        ("cranium", a == LABELS["cranium"], np.isin(b, [LABELS["cranium"], LABELS["maxilla"]])),
+    ):
+        dice = 2 * (ours & truth).sum() / (ours.sum() + truth.sum())
+        assert dice >= targets["dice"][name], (name, round(float(dice), 3))
+    surfaces, _ = case.derived("decimated", lambda: decimate(case.smooth))
+    assert set(surfaces) >= {"skin", "cranium", "mandible"} and not set(surfaces) & {"maxilla", "teeth_upper"}
+    mesh = surfaces["mandible"]
+    rep = mesh_report(mesh)
+    assert rep.ok and rep.n_components == 1, rep
+    voxel = float(np.prod(case.phantom.raster.grid.spacing_mm)) ** (1 / 3)
+    truth = _exact_surface(case.phantom, "mandible")
+    d = np.concatenate([point_to_surface_mm(mesh.vertices_mm, truth), point_to_surface_mm(truth.vertices_mm, mesh)])
+    mean_t, p95_t = targets["surface"]["mandible"]
+    assert d.mean() / voxel <= mean_t and np.percentile(d, 95) / voxel <= p95_t, (
+        d.mean() / voxel,
+        np.percentile(d, 95) / voxel,
+    )
+
+
+def test_mandible_shape_test_on_analytic_shapes() -> None:
+    """``_mandible_shaped`` (the edentulous mandible's test), on point clouds in LPS mm (+y posterior):
+    a horseshoe open to the back hanging below the skull passes; a ring of vault, a horseshoe open to
+    the front, a horseshoe level with the skull's bottom (a frontal arc of the vault) and a plate fail."""
+    from stages.ct.segment import _mandible_shaped
+
+    t = np.linspace(-0.75 * np.pi, 0.75 * np.pi, 400)  # 270 degrees, the gap at +y
+    arc = np.column_stack([45 * np.sin(t), -45 * np.cos(t)])
+    z = np.linspace(-95.0, -60.0, 8)
+
+    def cloud(xy: np.ndarray) -> np.ndarray:
+        return np.array([(x, y, zz) for x, y in xy for zz in z])
+
+    assert _mandible_shaped(cloud(arc), skull_bottom_z=-45.0)
+    full = np.linspace(-np.pi, np.pi, 500)
+    assert not _mandible_shaped(cloud(np.column_stack([70 * np.sin(full), 70 * np.cos(full)])), -45.0)
+    assert not _mandible_shaped(cloud(arc * [1, -1]), -45.0)  # open to the front
+    assert not _mandible_shaped(cloud(arc), skull_bottom_z=-100.0)  # does not hang below the skull
+    g = np.mgrid[-40:40:2.0, -40:40:2.0].reshape(2, -1).T
+    assert not _mandible_shaped(cloud(g), -45.0)  # a plate: its centre is bone
+
+
 def test_enclosed_holes_filled_by_volume_or_by_width() -> None:
     """A solid block (0.5 mm voxels) holding three enclosed holes: a 1 mm3 speck and a 2 mm wide slab of
     7.7 cm3 (a marrow network) are filled, a 10 mm wide cavity of 2.5 cm3 (a sinus) is kept; with the width

@@ -397,7 +397,9 @@ def _split_arches(teeth: np.ndarray, a: np.ndarray, img: sitk.Image) -> tuple[np
     return up, low
 
 
-def _separate_mandible(hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low: np.ndarray) -> tuple[np.ndarray, int]:
+def _separate_mandible(
+    hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low: np.ndarray, *, toothless: bool = False
+) -> tuple[np.ndarray, int]:
     """Mandible mask: the large bone piece below the skull once thin bridges are opened.
 
     Works on the lower part of the skull (up to 65 mm above the teeth) at
@@ -405,6 +407,10 @@ def _separate_mandible(hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low
     piece wider than 50 mm separates below the skull; every bone voxel then goes
     to the nearer of the two cores (the lower teeth count as mandible, the
     upper as skull), so the cut runs through the middle of the joint space.
+    ``toothless`` (no dentition): up to ``TOOTHLESS_REACH_MM`` above the lowest
+    large bone, and the piece must also be shaped as a mandible
+    (:func:`_mandible_shaped`): without teeth nothing else tells it from a piece
+    of the vault.
     Returns the mask and the erosion radius in working voxels (0: none separated).
     """
     from scipy.ndimage import binary_erosion
@@ -413,11 +419,16 @@ def _separate_mandible(hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low
     sign = np.sign(np.array(hu.GetDirection()).reshape(3, 3)[2, 2]) or 1.0
     if not bone.any():
         return out, 0
-    z_teeth = np.nonzero(t_up.any(axis=(1, 2)) | t_low.any(axis=(1, 2)))[0]
-    if not len(z_teeth):  # the caller has a dentition (segment_ct's min_teeth_mm3)
-        return out, 0
-    reach = int(np.ceil(65.0 / hu.GetSpacing()[2]))
-    z_top = z_teeth.max() + reach if sign > 0 else z_teeth.min() - reach
+    if toothless:
+        z_low = _lowest_large_bone(bone, sign)
+        reach = int(np.ceil(TOOTHLESS_REACH_MM / hu.GetSpacing()[2]))
+        z_top = z_low + reach if sign > 0 else z_low - reach
+    else:
+        z_teeth = np.nonzero(t_up.any(axis=(1, 2)) | t_low.any(axis=(1, 2)))[0]
+        if not len(z_teeth):  # the caller has a dentition (segment_ct's min_teeth_mm3)
+            return out, 0
+        reach = int(np.ceil(65.0 / hu.GetSpacing()[2]))
+        z_top = z_teeth.max() + reach if sign > 0 else z_teeth.min() - reach
     zsel = slice(0, min(len(bone), z_top + 1)) if sign > 0 else slice(max(0, z_top), len(bone))
     outer = bounding_box(bone[zsel], margin=0)
     if outer is None:
@@ -473,6 +484,19 @@ def _separate_mandible(hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low
             width_mm = (where[2].max() - where[2].min()) * spacing_s[2]
             zc = where[0].mean() * sign
             if width_mm > 50 and zc <= np.median(np.nonzero(er)[0]) * sign:
+                if toothless:
+                    lps = index_to_lps_axes(
+                        hu,
+                        *(
+                            w[:: max(1, len(w) // 20000)] * k + b.start + k // 2
+                            for w, k, b in zip(where, f, box, strict=True)
+                        ),
+                    )
+                    skull_z = index_to_lps_axes(
+                        hu, *(w * k + b.start for w, k, b in zip(np.nonzero(lab == skull), f, box, strict=True))
+                    )[:, 2]
+                    if not _mandible_shaped(lps, float(skull_z.min())):
+                        continue
                 cand.append((sizes[c - 1], c))
         if not cand:
             continue
@@ -501,6 +525,49 @@ def _separate_mandible(hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low
         out[box] = np.logical_and(full, sub, out=full)
         return out, r
     return out, 0
+
+
+#: without teeth, the mandible is looked for up to this far above the lowest large bone (its lower
+#: border): menton to the top of the glenoid fossa is ~95 mm on the phantom, ~105 mm scaled by 1.1
+TOOTHLESS_REACH_MM = 120.0
+
+
+def _lowest_large_bone(bone: np.ndarray, sign: float) -> int:
+    """The lowest slice index of the bone pieces with >= 5 % of the largest's voxels (the skull, the
+    mandible if already apart; not the vertebrae or the hyoid below it), on a 2x subsampled mask."""
+    sub = np.ascontiguousarray(bone[::2, ::2, ::2]).view(np.uint8)
+    rc = sitk.RelabelComponentImageFilter()
+    lab = sitk.GetArrayFromImage(rc.Execute(sitk.ConnectedComponent(sitk.GetImageFromArray(sub), True)))
+    sizes = np.array(rc.GetSizeOfObjectsInPixels())
+    if not len(sizes):
+        return 0
+    big = np.flatnonzero(sizes >= 0.05 * sizes[0]) + 1
+    z = np.nonzero(np.isin(lab, big).any(axis=(1, 2)))[0] * 2
+    return int(z.min() if sign > 0 else z.max())
+
+
+def _mandible_shaped(points_lps: np.ndarray, skull_bottom_z: float) -> bool:
+    """Whether a bone piece (its voxels' LPS points (N, 3)) is shaped as a mandible: it hangs >= 15 mm
+    below the rest of the skull, and seen from above it is a horseshoe open to the back — its centre
+    is not bone, it covers at most 85 % of the directions around that centre (a ring of the vault: all;
+    the phantom's mandible 78 %, a 270-degree arc 81 %, the real brain-only CT's lower vault 92 %), and
+    the directions it leaves open point posterior (+y in LPS; a frontal arc's too, but that does not
+    hang below the skull)."""
+    if points_lps[:, 2].min() > skull_bottom_z - 15.0:
+        return False
+    xy = points_lps[:, :2]
+    cells = np.unique(np.floor(xy / 2.0).astype(np.int64), axis=0)  # 2 mm occupancy seen from above
+    centre = cells.mean(axis=0)
+    if (np.abs(cells - np.floor(centre)).max(axis=1) <= 1).any():
+        return False
+    ang = np.arctan2(cells[:, 1] - centre[1], cells[:, 0] - centre[0])
+    bins = np.zeros(36, bool)
+    bins[((ang + np.pi) / (2 * np.pi) * 36).astype(int) % 36] = True
+    if bins.mean() > 0.85:
+        return False
+    open_ang = (np.flatnonzero(~bins) + 0.5) / 36 * 2 * np.pi - np.pi
+    gap = np.array([np.cos(open_ang).mean(), np.sin(open_ang).mean()])
+    return bool(gap[1] > 0.7 * np.linalg.norm(gap))
 
 
 def _upper_teeth_reach(
@@ -693,15 +760,20 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
         teeth_mm3 = float(np.count_nonzero(teeth)) * voxel_mm3
         dentition = teeth_mm3 >= params.min_teeth_mm3
         if not dentition:
-            log.warning(
-                "no dentition found (%.0f mm3 at >= %d HU, under min_teeth_mm3 %.0f): the jaws are not in the "
-                "field of view or the patient has no teeth; the skull is one part, 'cranium' (no maxilla, "
-                "mandible or teeth)", teeth_mm3, params.enamel_min_hu, params.min_teeth_mm3,
-            )  # fmt: skip
             teeth[:] = False
         t_up, t_low = _split_arches(teeth, a, img)
-        # the mandible is found from the lower teeth up: without teeth there is no telling it from the vault
-        mand, radius = _separate_mandible(work, bone, t_up, t_low) if dentition else (np.zeros(bone.shape, bool), 0)
+        # the mandible is found from the lower teeth up; without them by its shape (a horseshoe hanging
+        # below the skull: an edentulous patient), which a brain-only CT's vault does not have
+        mand, radius = _separate_mandible(work, bone, t_up, t_low, toothless=not dentition)
+        if not dentition:
+            log.warning(
+                "no dentition found (%.0f mm3 at >= %d HU, under min_teeth_mm3 %.0f): %s", teeth_mm3,
+                params.enamel_min_hu, params.min_teeth_mm3,
+                "the mandible was found by its shape (an edentulous patient); the maxilla is not split from the "
+                "cranium (its cut is measured from the upper teeth)" if mand.any() else
+                "the jaws are not in the field of view (or the mandible could not be told from the skull "
+                "without teeth); the skull is one part, 'cranium' (no maxilla, mandible or teeth)",
+            )  # fmt: skip
         if mand.any():
             # the mandible is one bone: islands the split handed it (bits of the skull base
             # near the condyles, noise) go back to the skull
