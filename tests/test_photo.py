@@ -147,8 +147,6 @@ def test_profile_landmarks_by_curvature_match_the_truth(photo_dir: Path) -> None
     print("profile landmark errors (mm):", {k: round(v, 2) for k, v in err.items()})
     for n, e in err.items():
         tol = PHOTO.stomion_mm if n == "Sto" else PHOTO.profile_landmark_mm
-        if n == "Ls":
-            continue  # measured and reported (README): the prognathic upper lip is the one miss
         assert e <= tol, (n, round(e, 2))
 
 

@@ -58,13 +58,15 @@ class SurfaceQuery(Protocol):
 class Rule:
     """Where and how to find one landmark (see module docstring).
 
-    kind : ``extreme`` (max p·direction), ``deepest`` (profile seen from
-    ``facing``, binned along ``bin_axis``: the bin whose most-facing point lies
-    deepest), ``chord`` (farthest from the chord between ``refs`` on the side
-    of ``direction``), ``corner`` (sharpest turn of the contour), ``centre``
-    (centroid of the bowl the contour forms in the box, closed by its chord), ``nearest``
-    (nearest point of ``part`` to landmark ``refs[0]``), ``ray`` (first surface
-    crossing from the seed along ``direction``, within the section plane).
+    kind : ``extreme`` (max p·direction; with ``plateau_mm`` the middle of the
+    near-maximal points), ``deepest`` (profile seen from ``facing``, binned
+    along ``bin_axis``: the bin whose most-facing point lies deepest),
+    ``chord`` (farthest from the chord between ``refs`` on the side of
+    ``direction``), ``corner`` (sharpest turn of the contour), ``centre``
+    (centroid of the bowl the contour forms in the box, closed by its chord),
+    ``nearest`` (nearest point of ``part`` to landmark ``refs[0]``), ``ray``
+    (first surface crossing from the seed along ``direction``, within the
+    section plane).
     """
 
     name: str
@@ -80,6 +82,11 @@ class Rule:
     on_surface: bool = True
     description: str = ""
     isbi: int | None = None
+    #: ``extreme`` only: the middle of the points within this (mm) of the extreme, not the extreme itself.
+    #: The soft profile's "most anterior point" of a flat front (the prognathic phantom's upper lip is
+    #: flat within 0.2 mm over 6 mm of height) is otherwise anywhere on it: its pick was 4 mm below the
+    #: profile photo's. The profile tracer takes the same middle (``stages.photo.profile``).
+    plateau_mm: float = 0.0
 
 
 def _mirror_rule(r: Rule, **changes: object) -> list[Rule]:
@@ -97,6 +104,10 @@ def _mirror_rule(r: Rule, **changes: object) -> list[Rule]:
 
 
 _UP, _DOWN, _FRONT, _BACK = (0.0, 0.0, 1.0), (0.0, 0.0, -1.0), (0.0, -1.0, 0.0), (0.0, 1.0, 0.0)
+#: the soft profile's extreme landmarks (G', Prn, Ls, Li, Pog'): the middle of their front within this
+#: (see Rule.plateau_mm); on the normal, prognathic and retrognathic phantoms only the prognathic Ls
+#: moves by more than 0.2 mm (3.5 mm, up to the middle of its flat front)
+PROFILE_PLATEAU_MM = 0.25
 
 # Seeds are positions on the generic (normal phantom) head; boxes are generous
 # enough for ±10 % head size and the phantom variants once seeds are mapped.
@@ -370,6 +381,7 @@ LANDMARKS: list[Rule] = [
         "extreme",
         (0, -92, 38),
         half_box=(1, 12, 12),
+        plateau_mm=PROFILE_PLATEAU_MM,
         description="soft glabella: most anterior point of the forehead",
     ),
     Rule(
@@ -386,6 +398,7 @@ LANDMARKS: list[Rule] = [
         "extreme",
         (0, -119, -14),
         half_box=(1, 12, 12),
+        plateau_mm=PROFILE_PLATEAU_MM,
         description="pronasale: nose tip, most anterior point",
     ),
     Rule(
@@ -403,6 +416,7 @@ LANDMARKS: list[Rule] = [
         "extreme",
         (0, -100, -42),
         half_box=(1, 8, 5),
+        plateau_mm=PROFILE_PLATEAU_MM,
         description="labrale superius: most anterior point of the upper lip",
         isbi=13,
     ),
@@ -420,6 +434,7 @@ LANDMARKS: list[Rule] = [
         "extreme",
         (0, -99, -56),
         half_box=(1, 8, 5),
+        plateau_mm=PROFILE_PLATEAU_MM,
         description="labrale inferius: most anterior point of the lower lip",
         isbi=14,
     ),
@@ -437,6 +452,7 @@ LANDMARKS: list[Rule] = [
         "extreme",
         (0, -96, -87),
         half_box=(1, 8, 8),
+        plateau_mm=PROFILE_PLATEAU_MM,
         description="soft pogonion: most anterior point of the soft chin",
         isbi=16,
     ),
@@ -571,7 +587,12 @@ def _locate(rule: Rule, ctx: _Ctx) -> LocateResult:
     p = pts[inside]
     d = np.asarray(rule.direction, float)
     if rule.kind == "extreme":
-        best = p[np.argmax(p @ d)]
+        s_d = p @ d
+        if rule.plateau_mm > 0:
+            top = p[s_d >= s_d.max() - rule.plateau_mm]
+            best = top[np.argmin(np.linalg.norm(top - top.mean(axis=0), axis=1))]
+        else:
+            best = p[np.argmax(s_d)]
     elif rule.kind == "deepest":
         front = _profile(polys, np.asarray(rule.facing, float), _AXIS[rule.bin_axis], lo, hi)
         if len(front) < 3:

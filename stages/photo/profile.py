@@ -40,6 +40,7 @@ import numpy as np
 from scipy import ndimage
 
 from pipeline.errors import InputError
+from stages.model.landmarks import PROFILE_PLATEAU_MM
 
 __all__ = [
     "ProfileTrace",
@@ -211,8 +212,11 @@ def profile_landmarks(
     def refine(c: tuple[int, int, int, int], kind: str) -> int:
         lo, hi = max(0, c[2] - pad), min(len(a), c[3] + pad)
         seg = a[lo:hi] if kind == "extreme" else -a[lo:hi]
-        # the middle of the plateau: a rounded tip spans several samples within a fraction of a pixel
-        top = np.nonzero(seg >= seg.max() - 0.3)[0]
+        # the middle of the plateau: a rounded tip spans several samples within a fraction of a pixel; a
+        # flat front (an upper lip) is read as the landmark rules read it, the middle of what lies within
+        # PROFILE_PLATEAU_MM of its extreme
+        tol = max(0.3, PROFILE_PLATEAU_MM / px_mm) if kind == "extreme" else 0.3
+        top = np.nonzero(seg >= seg.max() - tol)[0]
         return lo + round(float(np.median(top)))
 
     def walk(cs: list, wanted: list[tuple[str, int]]) -> None:
