@@ -11,6 +11,7 @@
     pattern:                       # ... and/or every sub-folder of a directory
       root: data/ct                # each sub-folder is one subject (its name is the id) ...
       input: ct                    # ... given as this input (ct or scan)
+      ids: folder                  # or hashed: pseudonyms (an id naming its patient is refused)
     executor:
       kind: local                  # local (a pool of worker processes) or dask (dask.distributed)
       jobs: 2
@@ -85,11 +86,17 @@ class Subject(_Strict):
 
 
 class Pattern(_Strict):
-    """Every sub-folder of ``root`` (matching ``glob``) is a subject; its name is the id."""
+    """Every sub-folder of ``root`` (matching ``glob``) is a subject; its name is the id (or a pseudonym)."""
 
     root: Path
     input: Literal["ct", "scan"] = "ct"
     glob: str = "*"
+    ids: Literal["folder", "hashed"] = Field(
+        "folder",
+        description="'folder': the sub-folder's name is the subject id; 'hashed': 's-' and 10 hex digits of "
+        "its SHA-256, for folders named after patients (ids name the run folders and the summary). A "
+        "folder-name id holding the patient's name or ID from its DICOM header is refused.",
+    )
 
 
 class Executor(_Strict):
@@ -191,11 +198,21 @@ def subject_specs(cohort: Cohort, folder: Path) -> list[SubjectSpec]:
         if not pr.is_dir():
             raise ConfigError([ConfigProblem("pattern.root", f"not a folder: {pr}")])
         known = {s.id for s in subjects}
+        hashed = cohort.pattern.ids == "hashed"
         for d in sorted(q for q in pr.glob(cohort.pattern.glob) if q.is_dir() and not q.name.startswith(".")):
-            if d.name not in known:
-                subjects.append(Subject(id=d.name, inputs={cohort.pattern.input: str(d)}))
+            sid = "s-" + hashlib.sha256(d.name.encode()).hexdigest()[:10] if hashed else d.name
+            if sid in known:
+                continue
+            try:
+                subjects.append(Subject(id=sid, inputs={cohort.pattern.input: str(d)}))
+            except ValidationError:
+                raise ConfigError([ConfigProblem(
+                    "pattern", f"the folder name '{d.name}' is not a subject id (letters, digits, '.', '_', '-'; "
+                    "it names the run folder): rename the folder, or set pattern.ids: hashed",
+                )]) from None  # fmt: skip
     if not subjects:
         raise ConfigError([ConfigProblem("subjects", "the cohort has no subjects (give `subjects` or `pattern`)")])
+    _refuse_identifying_ids(subjects, folder)
     sdir = root / ".subjects"
     sdir.mkdir(parents=True, exist_ok=True)
     specs = []
@@ -223,6 +240,28 @@ def subject_specs(cohort: Cohort, folder: Path) -> list[SubjectSpec]:
             tmp.write_text(yaml.safe_dump(cfg.model_dump(mode="json", exclude_none=True), sort_keys=True))
             os.replace(tmp, run_file)
     return specs
+
+
+def _refuse_identifying_ids(subjects: list[Subject], folder: Path) -> None:
+    """ConfigError for subjects whose id holds their patient's name or ID (from the DICOM header of their
+    ``ct`` input): the id names the run folder and the summary's rows (``pipeline.privacy``)."""
+    from pipeline.privacy import patient_identifier_in
+
+    problems = []
+    for s in subjects:
+        ct = s.inputs.get("ct")
+        if not isinstance(ct, str):
+            continue
+        what = patient_identifier_in(s.id, Path(_absolute(ct, folder)))
+        if what:
+            problems.append(ConfigProblem(
+                f"subjects.{s.id}",
+                f"the subject id holds the patient's {what} from its CT's DICOM header; ids name the run folders "
+                "and the summary, which must not identify patients: give the subject an id that does not "
+                "(subjects: [{id: ..., inputs: ...}]), or for a folder pattern set pattern.ids: hashed",
+            ))  # fmt: skip
+    if problems:
+        raise ConfigError(problems)
 
 
 # ------------------------------------------------------------------------------------ the worker

@@ -10,6 +10,10 @@ input's path with ``<inputs.NAME>`` and the run folder's with ``<output>``
 Provenance does not need the paths: ``run.json`` records each input's content
 hash and file count, which identify the data without naming anyone.
 
+A cohort's subject ids name run folders and summary rows, and a folder pattern takes them from
+folder names: :func:`patient_identifier_in` tells whether an id holds the patient's name or ID
+from its DICOM header (the batch then refuses it; ``pattern.ids: hashed`` gives pseudonyms).
+
 Messages on the console are not redacted: the user who typed the paths sees
 them in the errors that name the file to fix. ``record_paths: true`` in the
 run file keeps the paths in ``run.json`` and ``log.txt`` (for anonymised
@@ -20,11 +24,12 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["Redactor", "config_paths"]
+__all__ = ["Redactor", "config_paths", "patient_identifier_in"]
 
 
 class Redactor:
@@ -110,3 +115,43 @@ def config_paths(config_doc: dict[str, Any]) -> list[tuple[str, str]]:
     if isinstance(config_doc.get("output"), str):
         out.append((config_doc["output"], "<output>"))
     return out
+
+
+_TOKEN = re.compile(r"[^A-Z0-9]+")
+
+
+def patient_identifier_in(label: str, dicom_folder: Path, max_files: int = 20) -> str | None:
+    """Whether ``label`` (a subject id) holds the patient's name or ID from a DICOM header in the folder.
+
+    Returns ``"name"``, ``"ID"`` or None (also when no header there carries them). Matching ignores case
+    and separators: a name component (family, given, middle; 3 letters or more) or the patient ID
+    (3 characters or more) equal to one of the label's words, or, from 4 (name) / 5 (ID) characters on,
+    anywhere inside it ("JohnDoe0042"). The values are not returned: they must not reach a message.
+    """
+    import pydicom
+
+    folder = Path(dicom_folder)
+    if not folder.is_dir():
+        return None
+    words = [w for w in _TOKEN.split(label.upper()) if w]
+    joined = "".join(words)
+    tried = 0
+    for f in sorted(q for q in folder.rglob("*") if q.is_file()):
+        if tried >= max_files:
+            break
+        tried += 1
+        try:
+            ds = pydicom.dcmread(f, stop_before_pixels=True, specific_tags=["PatientName", "PatientID"])
+        except Exception:  # not DICOM, truncated: the reader reports those; here only the names matter
+            continue
+        name, pid = str(ds.get("PatientName", "") or ""), str(ds.get("PatientID", "") or "")
+        if not name and not pid:
+            continue
+        parts = [w for w in _TOKEN.split(name.upper()) if len(w) >= 3]
+        if any(w in words or (len(w) >= 4 and w in joined) for w in parts):
+            return "name"
+        key = "".join(_TOKEN.split(pid.upper()))
+        if len(key) >= 3 and (key in words or (len(key) >= 5 and key in joined)):
+            return "ID"
+        return None
+    return None

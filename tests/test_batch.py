@@ -229,3 +229,53 @@ def test_a_folder_pattern_makes_one_subject_per_sub_folder(tmp_path: Path) -> No
     p1 = yaml.safe_load(specs["p1"].run_file.read_text())
     assert p1["inputs"]["ct"] == str((tmp_path / "dicoms" / "p1").resolve())
     assert yaml.safe_load(specs["p2"].run_file.read_text())["stages"]["decimate"]["target_faces"] == 5000
+
+
+def _named_dicoms(folder: Path, name: str, pid: str, n: int = 3) -> Path:
+    """``n`` of the bundled phantom's slices with a patient name and ID in their headers."""
+    import pydicom
+
+    from tests.conftest import BUNDLED
+
+    folder.mkdir(parents=True)
+    for f in sorted((BUNDLED / "ct").iterdir())[:n]:
+        ds = pydicom.dcmread(f)
+        ds.PatientName, ds.PatientID = name, pid
+        ds.save_as(folder / f.name)
+    return folder
+
+
+def test_subject_ids_holding_the_patients_name_or_id_are_refused(tmp_path: Path) -> None:
+    """A folder pattern over folders named after patients (``DOE_JOHN``) would put the names in the run
+    folders and the summary: refused, naming the subject and the fix; ``pattern.ids: hashed`` runs them
+    under pseudonyms with no trace of the name in the plan; an explicit id holding the patient ID is
+    refused too; a folder name that is no id at all (a space) is a clear error, not a traceback."""
+    from pipeline.batch import load_cohort, subject_specs
+    from pipeline.errors import ConfigError
+    from tests.conftest import CONFIGS
+
+    _named_dicoms(tmp_path / "dicoms" / "DOE_JOHN", "Doe^John", "QX-771")
+    _named_dicoms(tmp_path / "dicoms" / "case7", "Roe^Jane", "QX-772")
+    doc = {"base": str(CONFIGS / "ct.yaml"), "output": "runs", "pattern": {"root": "dicoms", "input": "ct"}}
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump(doc))
+    with pytest.raises(ConfigError) as ei:
+        subject_specs(*load_cohort(tmp_path / "c.yaml"))
+    msg = ei.value.user_message()
+    assert "subjects.DOE_JOHN" in msg and "patient's name" in msg and "pattern.ids: hashed" in msg, msg
+    assert "case7" not in msg  # only the subject that names its patient
+    doc["pattern"]["ids"] = "hashed"
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump(doc))
+    specs = subject_specs(*load_cohort(tmp_path / "c.yaml"))
+    assert len(specs) == 2 and all(s.id.startswith("s-") and len(s.id) == 12 for s in specs)
+    assert not any("DOE" in s.id.upper() or "DOE" in s.output.name.upper() for s in specs)
+    explicit = {**doc, "pattern": None, "subjects": [{"id": "qx771", "inputs": {"ct": "dicoms/DOE_JOHN"}}]}
+    (tmp_path / "e.yaml").write_text(yaml.safe_dump(explicit))
+    with pytest.raises(ConfigError) as ei:
+        subject_specs(*load_cohort(tmp_path / "e.yaml"))
+    assert "patient's ID" in ei.value.user_message()
+    (tmp_path / "dicoms" / "DOE_JOHN").rename(tmp_path / "dicoms" / "Doe John")
+    doc["pattern"]["ids"] = "folder"
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump(doc))
+    with pytest.raises(ConfigError) as ei:
+        subject_specs(*load_cohort(tmp_path / "c.yaml"))
+    assert "'Doe John' is not a subject id" in ei.value.user_message()
