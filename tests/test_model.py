@@ -85,6 +85,22 @@ def test_a_skull_without_its_jaws_lists_the_missing_parts() -> None:
     assert not any(k.startswith("part:") for k in (*full.missing, *unsplit.missing))
 
 
+def test_an_edentulous_skull_hangs_the_maxillary_muscles_on_the_cranium() -> None:
+    """Skin, cranium and mandible without a maxilla (an edentulous CT: no upper teeth to cut it by):
+    the maxilla is inside the cranium, so the muscles that arise from it (levator anguli oris) arise
+    from the cranium there instead of going missing; a skull without jaws (no mandible) keeps them
+    missing: its cranium has no maxilla in it."""
+    g = load_generic()
+    keep = {"skin", "cranium", "mandible"}
+    lms = Landmarks(tuple(p for p in g.landmarks.points if p.source in keep))
+    model, _ = assemble_model({k: g.surfaces[k] for k in keep}, ROUTE, landmarks=lms)
+    lao = {m.name: m for m in model.muscles if m.name.startswith("levator_anguli_oris")}
+    assert set(lao) == {"levator_anguli_oris_L", "levator_anguli_oris_R"}, sorted(model.missing)
+    assert all(m.origin_part == "cranium" for m in lao.values()) and "part:maxilla" in model.missing
+    jawless, _ = assemble_model({k: g.surfaces[k] for k in ("skin", "cranium")}, ROUTE, landmarks=lms)
+    assert "muscle:levator_anguli_oris_L" in jawless.missing
+
+
 def test_muscle_table_covers_the_paper() -> None:
     specs = muscle_specs()
     radial = {m.name for m in MUSCLES if m.kind == "radial"}

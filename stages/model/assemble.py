@@ -107,6 +107,9 @@ def attach_muscles(
             missing[f"muscle:{spec.name}"] = f"needs landmarks {', '.join(lacking)} ({why})"
             continue
         part = spec.origin.part
+        if part == "maxilla" and part not in skull and {"cranium", "mandible"} <= set(skull):
+            # a split skull without a maxilla (no upper teeth: an edentulous CT): the maxilla is in the cranium
+            part = "cranium"
         if part not in skull:
             missing[f"muscle:{spec.name}"] = f"the model has no {part} surface"
             continue
@@ -301,7 +304,7 @@ def muscle_lines(model: HeadModel) -> list[np.ndarray]:
 
 @stage(
     name="assemble_model",
-    version="3",
+    version="4",
     params=AssembleParams,
     consumes={
         "surfaces": "surfaces",
