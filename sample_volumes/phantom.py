@@ -20,7 +20,7 @@ import SimpleITK as sitk
 from pydantic import BaseModel, ConfigDict, Field
 
 from pipeline.data import TISSUE_LABELS, Landmarks
-from sample_volumes.anatomy import Anatomy, AnatomyShape, Scaled, build_anatomy
+from sample_volumes.anatomy import Anatomy, AnatomyShape, Scaled, Warped, _arch, _mandible_warp, build_anatomy
 from sample_volumes.raster import HU, LABEL_OF, Raster, rasterize
 from sample_volumes.sdf import SDF, Ellipsoid, Grid, RoundCone, Shell, Subtraction, Union, rotation_matrix
 
@@ -53,6 +53,9 @@ class PhantomParams(BaseModel):
     noise_hu: float = Field(15.0, ge=0)
     pose_deg: tuple[float, float, float] = Field((0.0, 0.0, 0.0), description="head rotation about x, y, z")
     metal: bool = Field(False, description="dental metal (>= 3000 HU) on two molars, with streak artefacts")
+    braces: bool = Field(
+        False, description="fixed orthodontic braces: a metal bracket on every crown and an archwire, with streaks"
+    )
     streak_hu: float = Field(450.0, ge=0, description="amplitude of the metal streaks")
     table: bool = Field(False, description="a CT head-rest (300 HU) under the occiput, 3 mm from the skin")
     neck_bones: bool = Field(False, description="cervical vertebrae C1-C6 and the hyoid (truth label 10)")
@@ -142,14 +145,45 @@ class Phantom:
 
 
 def metal_fillings(anatomy: Anatomy) -> SDF:
-    """Amalgam fillings in the upper right and lower left first molars (occlusal, 2 mm deep)."""
-    f = anatomy.shape.scale * np.array([anatomy.shape.width, anatomy.shape.depth, anatomy.shape.height])
-    return Union(
-        [
-            Ellipsoid(np.array((-21.3, -49.4, -51.5)) * f, (2.6, 2.6, 2.0)),
-            Ellipsoid(np.array((19.5, -47.8, -52.5)) * f, (2.6, 2.6, 2.0)),
-        ]
-    )
+    """Amalgam fillings in the upper right and lower left first molars (occlusal, 2 mm deep); the lower one
+    follows the mandible's warp (prognathism, asymmetry) as its crown does."""
+    shape = anatomy.shape
+    f = shape.scale * np.array([shape.width, shape.depth, shape.height])
+    lower = Ellipsoid((19.5, -47.8, -52.5), (2.6, 2.6, 2.0))
+    if shape.prognathism_mm or shape.asymmetry_mm:
+        lower = Warped(lower, _mandible_warp(shape), abs(shape.prognathism_mm) + abs(shape.asymmetry_mm) + 1)
+    sdf: SDF = Union([Ellipsoid((-21.3, -49.4, -51.5), (2.6, 2.6, 2.0)), lower])
+    return sdf if np.allclose(f, 1.0) else Scaled(sdf, f)
+
+
+def braces(anatomy: Anatomy) -> SDF:
+    """Fixed orthodontic appliances, as pre-surgical orthodontic patients wear them: a 3 mm steel bracket
+    on the labial face of each of the 28 crowns (on the lower ones they follow the mandible's warp) and a
+    0.8 mm archwire through each arch's brackets; metal (3500 HU), with the metal streaks.
+
+    The crowns' positions are the anatomy's (``build_anatomy``: upper arch ``_arch(25, -78, -38)`` at
+    z -47.5, lower ``_arch(23, -75, -37)`` at z -57.5, 14 each, crowns 4.0-4.2 mm in radius).
+    """
+
+    def arch_appliance(x_half: float, y_front: float, y_back: float, z: float) -> SDF:
+        c = _arch(x_half, y_front, y_back, z, n=14)
+        a = (y_back - y_front) / x_half**2
+        n = np.stack([2 * a * c[:, 0], -np.ones(len(c)), np.zeros(len(c))], axis=1)
+        n /= np.linalg.norm(n, axis=1, keepdims=True)  # labial: out of the arch
+        b = c + 5.0 * n  # on the crown's face (its radius 4.1 mm), standing 0.9 mm proud
+        w = c + 5.6 * n
+        return Union(
+            [Ellipsoid(p, (1.5, 1.5, 1.5)) for p in b] + [RoundCone(w[i], w[i + 1], 0.4) for i in range(len(w) - 1)],
+            k=0,
+        )
+
+    shape = anatomy.shape
+    upper = arch_appliance(25, -78, -38, -47.5)
+    pad = abs(shape.prognathism_mm) + abs(shape.asymmetry_mm) + 1
+    lower = Warped(arch_appliance(23, -75, -37, -57.5), _mandible_warp(shape), pad)
+    sdf: SDF = Union([upper, lower], k=0)
+    f = shape.scale * np.array([shape.width, shape.depth, shape.height])
+    return sdf if np.allclose(f, 1.0) else Scaled(sdf, f)
 
 
 def neck_bones(anatomy: Anatomy) -> SDF:
@@ -260,8 +294,9 @@ def make_phantom(params: PhantomParams | None = None) -> Phantom:
     anatomy = build_anatomy(params.anatomy_shape())
     to_scan = params.head_rotation()
     extra: dict[str, SDF] = {}
-    if params.metal:
-        extra["metal"] = metal_fillings(anatomy)
+    metal = ([metal_fillings(anatomy)] if params.metal else []) + ([braces(anatomy)] if params.braces else [])
+    if metal:
+        extra["metal"] = metal[0] if len(metal) == 1 else Union(metal, k=0)
     if params.table:
         extra["table"] = head_rest(anatomy)
     if params.neck_bones:
@@ -270,7 +305,7 @@ def make_phantom(params: PhantomParams | None = None) -> Phantom:
     hu = raster.hu_zyx
     if params.trabecular_hu > 0:
         hu = hu + trabecular_texture(raster, params, to_scan)
-    if params.metal:
+    if metal:
         hu = hu + metal_streaks(raster, params.streak_hu)
     rng = np.random.default_rng(params.seed)
     noisy = hu + rng.normal(0.0, params.noise_hu, hu.shape).astype(np.float32)

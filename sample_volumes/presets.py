@@ -31,6 +31,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     "neck": {"neck_bones": True},
     # no teeth (an edentulous patient): the mandible must be told from the skull without them
     "edentulous": {"edentulous": True},
+    # fixed orthodontic braces on every tooth (pre-surgical orthodontics, as orthognathic patients have)
+    "braces": {"braces": True},
 }
 
 

@@ -24,7 +24,18 @@ from stages.mesh.topology import mesh_report
 from stages.tolerances import accuracy_targets
 from tests.conftest import ct_case, exact_truth_surface
 
-PRESETS = ["normal", "prognathic", "asymmetric", "thick-slices", "metal", "table", "low-dose", "trabecular", "neck"]
+PRESETS = [
+    "normal",
+    "prognathic",
+    "asymmetric",
+    "thick-slices",
+    "metal",
+    "braces",
+    "table",
+    "low-dose",
+    "trabecular",
+    "neck",
+]
 LABELS = {"soft_tissue": 1, "cranium": 2, "maxilla": 3, "mandible": 4, "teeth_upper": 5, "teeth_lower": 6}
 LABELS_IF_PRESENT = {"neck_bones": 10}  # the 'neck' variant's cervical vertebrae and hyoid
 
