@@ -125,9 +125,10 @@ def test_a_ct_without_the_jaws_gives_one_skull_part(caplog: pytest.LogCaptureFix
 @pytest.mark.xdist_group("edentulous")
 def test_an_edentulous_ct_gives_a_separate_mandible(caplog: pytest.LogCaptureFixture) -> None:
     """The ``edentulous`` preset (no teeth; the jaws where they were): the mandible is found by its shape,
-    a horseshoe hanging below the skull (before: no dentition, so the skull stayed one part), with the
-    Dice and surface targets of the dentate presets; the maxilla stays in 'cranium' (its cut is measured
-    from the upper teeth), so cranium is compared with the truth's cranium and maxilla together."""
+    a horseshoe hanging below the skull (before: no dentition, so the skull stayed one part), and the
+    maxilla by the rule measured from the upper alveolar ridge, with the Dice and surface targets of the
+    dentate presets (measured: Dice mandible 0.978, maxilla 0.936, cranium 0.978; the maxilla's surface
+    0.57 / 3.3 voxels, its documented exception 0.75 / 3.5)."""
     import logging
 
     from stages.ct.segment import segment_ct
@@ -139,26 +140,23 @@ def test_an_edentulous_ct_gives_a_separate_mandible(caplog: pytest.LogCaptureFix
     a, b = labels.array_zyx(), case.phantom.raster.labels_zyx
     targets = accuracy_targets("edentulous")
     present = {labels.labels[v] for v in np.unique(a) if v in labels.labels}
-    assert not present & {"maxilla", "teeth_upper", "teeth_lower"}, present
-    for name, ours, truth in (
-        ("mandible", a == LABELS["mandible"], b == LABELS["mandible"]),
-        ("cranium", a == LABELS["cranium"], np.isin(b, [LABELS["cranium"], LABELS["maxilla"]])),
-    ):
-        dice = 2 * (ours & truth).sum() / (ours.sum() + truth.sum())
+    assert not present & {"teeth_upper", "teeth_lower"}, present
+    for name in ("cranium", "maxilla", "mandible"):
+        x, y = a == LABELS[name], b == LABELS[name]
+        dice = 2 * (x & y).sum() / (x.sum() + y.sum())
         assert dice >= targets["dice"][name], (name, round(float(dice), 3))
     surfaces, _ = case.derived("decimated", lambda: decimate(case.smooth))
-    assert set(surfaces) >= {"skin", "cranium", "mandible"} and not set(surfaces) & {"maxilla", "teeth_upper"}
-    mesh = surfaces["mandible"]
-    rep = mesh_report(mesh)
-    assert rep.ok and rep.n_components == 1, rep
+    assert set(surfaces) >= {"skin", "cranium", "maxilla", "mandible"} and not set(surfaces) & {"teeth_upper"}
     voxel = float(np.prod(case.phantom.raster.grid.spacing_mm)) ** (1 / 3)
-    truth = _exact_surface(case.phantom, "mandible")
-    d = np.concatenate([point_to_surface_mm(mesh.vertices_mm, truth), point_to_surface_mm(truth.vertices_mm, mesh)])
-    mean_t, p95_t = targets["surface"]["mandible"]
-    assert d.mean() / voxel <= mean_t and np.percentile(d, 95) / voxel <= p95_t, (
-        d.mean() / voxel,
-        np.percentile(d, 95) / voxel,
-    )
+    for name in ("cranium", "maxilla", "mandible"):
+        mesh = surfaces[name]
+        rep = mesh_report(mesh)
+        assert rep.ok and (name != "mandible" or rep.n_components == 1), (name, rep)
+        truth = _exact_surface(case.phantom, name)
+        d = np.concatenate([point_to_surface_mm(mesh.vertices_mm, truth), point_to_surface_mm(truth.vertices_mm, mesh)])
+        mean_vox, p95_vox = d.mean() / voxel, np.percentile(d, 95) / voxel
+        mean_t, p95_t = targets["surface"][name]
+        assert mean_vox <= mean_t and p95_vox <= p95_t, (name, round(mean_vox, 3), round(p95_vox, 3))
 
 
 def test_mandible_shape_test_on_analytic_shapes() -> None:

@@ -44,8 +44,10 @@ from the rest of the skull geometrically: bone within the height of the upper
 alveolus up to the orbit floors, medial to the zygomas and anterior to the
 pterygoid plates, measured from the upper teeth (a convention: the border is
 fused bone without contrast). With less than ``min_teeth_mm3`` of tooth (no
-jaws in the field of view, or no teeth) no part is split off: the skull is one
-part, ``cranium``.
+jaws in the field of view, or no teeth) the mandible is looked for by its shape
+(a horseshoe hanging below the skull, open to the back: an edentulous patient)
+and the maxilla measured from the upper alveolar ridge; with no such piece (a
+brain-only CT) the skull is one part, ``cranium``.
 """
 
 from __future__ import annotations
@@ -115,9 +117,9 @@ class SegmentParams(Params):
         500.0,
         ge=0,
         description="Less tooth than this (about one molar crown) is no dentition: the jaws are not in the "
-        "field of view (or the patient has no teeth) and the skull stays one part, 'cranium'. A few voxels "
-        "of dense cortical bone above enamel_min_hu had made 'teeth', and from them a maxilla and a mandible, "
-        "on a brain-only CT.",
+        "field of view (the skull stays one part, 'cranium') or the patient has no teeth (the mandible is "
+        "then found by its shape, the maxilla from the upper ridge). A few voxels of dense cortical bone "
+        "above enamel_min_hu had made 'teeth', and from them a maxilla and a mandible, on a brain-only CT.",
     )
 
 
@@ -624,10 +626,50 @@ def _neck_bones(skull: np.ndarray, mand: np.ndarray, teeth_up: np.ndarray, img: 
     return out
 
 
-def _split_maxilla(skull: np.ndarray, teeth_up: np.ndarray, img: sitk.Image) -> np.ndarray:
-    """Maxilla: skull bone above the upper teeth up to the orbit floors, medial and anterior (see module docstring)."""
+#: an edentulous upper jaw's crest lies this far above where the crowns' occlusal level would be (the
+#: phantom's crowns stand ~6.5 mm clear of the bone): the maxilla's rule is measured from that level
+RIDGE_TO_OCCLUSAL_MM = 6.5
+
+
+def _upper_ridge_reach(
+    skull: np.ndarray, mand: np.ndarray, img: sitk.Image
+) -> tuple[tuple[slice, slice, slice], np.ndarray, float, float] | None:
+    """:func:`_upper_teeth_reach` for a jaw without teeth (an edentulous CT whose mandible was found by its
+    shape): the upper alveolar ridge, the skull's lowest bone within 55 mm behind the mandible's front
+    and 40 mm of its midline (the crest's 4 mm; 45 mm cut the ridge's back off: the maxilla surface's
+    p95 4.0 voxels instead of 3.3), its occlusal level ``RIDGE_TO_OCCLUSAL_MM`` below the crest, the
+    tuberosity 10 mm behind the ridge's back. None without a mandible or such bone."""
+    mb = bounding_box(mand, margin=0)
+    if mb is None:
+        return None
+    m_idx = np.argwhere(mand[mb]) + [s.start for s in mb]
+    mp = index_to_lps(img, m_idx[:: max(1, len(m_idx) // 4000), ::-1].astype(float))
+    y_front, x_c = float(mp[:, 1].min()), float(np.median(mp[:, 0]))
+    sb = bounding_box(skull, margin=0)
+    if sb is None:
+        return None
+    idx = np.argwhere(skull[sb]) + [s.start for s in sb]
+    idx = idx[:: max(1, len(idx) // 200000)]
+    P = index_to_lps(img, idx[:, ::-1].astype(float))
+    front = (P[:, 1] < y_front + 55.0) & (np.abs(P[:, 0] - x_c) < 40.0)
+    if not front.any():
+        return None
+    crest = front & (P[:, 2] < P[front, 2].min() + 4.0)
+    pts = P[crest]
+    sel = idx[crest]
+    box = tuple(slice(int(sel[:, k].min()), int(sel[:, k].max()) + 1) for k in range(3))
+    return box, pts, float(pts[:, 2].min()) - RIDGE_TO_OCCLUSAL_MM, float(pts[:, 1].max()) + 10.0
+
+
+def _split_maxilla(
+    skull: np.ndarray, teeth_up: np.ndarray, img: sitk.Image, mand: np.ndarray | None = None
+) -> np.ndarray:
+    """Maxilla: skull bone above the upper teeth up to the orbit floors, medial and anterior (see module
+    docstring); without upper teeth, given the mandible (``mand``), measured from the upper alveolar ridge."""
     out = np.zeros(skull.shape, skull.dtype)
     reach = _upper_teeth_reach(teeth_up, img)
+    if reach is None and mand is not None and not teeth_up.any():
+        reach = _upper_ridge_reach(skull, mand, img)
     if reach is None:
         return out
     tb, pts, z_occ, y_back = reach  # the upper crowns, their incisal/occlusal level, the tuberosity
@@ -650,7 +692,7 @@ def _split_maxilla(skull: np.ndarray, teeth_up: np.ndarray, img: sitk.Image) -> 
 
 @stage(
     name="segment_ct",
-    version="5",
+    version="6",
     params=SegmentParams,
     consumes={"volume": "ct_volume"},
     produces=("labels",),
@@ -763,14 +805,15 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
             teeth[:] = False
         t_up, t_low = _split_arches(teeth, a, img)
         # the mandible is found from the lower teeth up; without them by its shape (a horseshoe hanging
-        # below the skull: an edentulous patient), which a brain-only CT's vault does not have
+        # below the skull: an edentulous patient), which a brain-only CT's vault does not have, and the
+        # maxilla then from the upper ridge
         mand, radius = _separate_mandible(work, bone, t_up, t_low, toothless=not dentition)
         if not dentition:
             log.warning(
                 "no dentition found (%.0f mm3 at >= %d HU, under min_teeth_mm3 %.0f): %s", teeth_mm3,
                 params.enamel_min_hu, params.min_teeth_mm3,
-                "the mandible was found by its shape (an edentulous patient); the maxilla is not split from the "
-                "cranium (its cut is measured from the upper teeth)" if mand.any() else
+                "the mandible was found by its shape (an edentulous patient), the maxilla's cut measured from "
+                "the upper alveolar ridge" if mand.any() else
                 "the jaws are not in the field of view (or the mandible could not be told from the skull "
                 "without teeth); the skull is one part, 'cranium' (no maxilla, mandible or teeth)",
             )  # fmt: skip
@@ -790,7 +833,8 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
         # separate bone pieces are what the neck's bones are: with one piece, none to look for
         neck = _neck_bones(skull, mand, t_up, img) if kept > 1 else np.zeros(skull.shape, bool)
         skull &= ~neck
-        maxilla = _split_maxilla(skull, t_up, img)  # nothing without upper teeth
+        # measured from the upper teeth; without a dentition from the upper ridge above the mandible
+        maxilla = _split_maxilla(skull, t_up, img, mand if not dentition else None)
         labels[skull] = CRANIUM
         if neck.any():
             labels[neck] = NECK
