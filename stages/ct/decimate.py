@@ -181,13 +181,16 @@ def _vertex_curvature(m: Mesh, smoothing_passes: int = 30) -> np.ndarray:
     return k
 
 
-def _clean_regions(m: Mesh, detail: np.ndarray, min_fraction: float = 0.01) -> np.ndarray:
-    """Drop detail islands and fill smooth holes smaller than ``min_fraction`` of the area."""
+def _clean_regions(
+    m: Mesh, detail: np.ndarray, min_fraction: float = 0.01, area: np.ndarray | None = None
+) -> np.ndarray:
+    """Drop detail islands and fill smooth holes smaller than ``min_fraction`` of the area (``area``: the
+    face areas (F,) mm², when the caller has them)."""
     import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components
 
     f = m.faces
-    area = face_areas(m)
+    area = face_areas(m) if area is None else area
     # faces sharing an edge
     e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
     fid = np.tile(np.arange(len(f)), 3)
@@ -209,8 +212,8 @@ def _clean_regions(m: Mesh, detail: np.ndarray, min_fraction: float = 0.01) -> n
 
 def region_masks(mesh: Mesh, params: DecimateParams, landmarks: Landmarks | None) -> tuple[np.ndarray, str]:
     """Boolean per face: True in the detail region; and how it was chosen."""
-    centres = mesh.vertices_mm[mesh.faces].mean(1)
     if params.adaptive == "landmarks" and landmarks is not None:
+        centres = mesh.vertices_mm[mesh.faces].mean(1)
         names = set(landmarks.names())
         detail = np.zeros(mesh.n_faces, bool)
         used = []
@@ -229,7 +232,7 @@ def region_masks(mesh: Mesh, params: DecimateParams, landmarks: Landmarks | None
     cum = np.cumsum(area[order]) / area.sum()
     detail = np.zeros(mesh.n_faces, bool)
     detail[order[cum <= params.detail_fraction]] = True
-    detail = _clean_regions(mesh, detail)
+    detail = _clean_regions(mesh, detail, area=area)
     return detail, f"curvature (most curved {params.detail_fraction:.0%} of the area)"
 
 
