@@ -29,8 +29,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     "trabecular": {"trabecular_hu": 250.0},
     # the cervical spine and the hyoid in the field of view, as in nearly every head CT
     "neck": {"neck_bones": True},
-    # no teeth (an edentulous patient): the mandible must be told from the skull without them
-    "edentulous": {"edentulous": True},
+    # no teeth (an edentulous patient): the mandible must be told from the skull without them; with the
+    # neck's bones in view (as in nearly every head CT), whose rule then measures from the upper ridge
+    "edentulous": {"edentulous": True, "neck_bones": True},
     # fixed orthodontic braces on every tooth (pre-surgical orthodontics, as orthognathic patients have)
     "braces": {"braces": True},
 }

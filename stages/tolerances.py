@@ -74,7 +74,7 @@ def accuracy_targets(preset: str) -> dict[str, dict[str, object]]:
         "mandible": DICE_BONE_PART,
     }
     dice.update(teeth_upper=TEETH_DICE_BUNDLED_GRID, teeth_lower=TEETH_DICE_BUNDLED_GRID)
-    if preset == "neck":
+    if preset in ("neck", "edentulous"):  # the presets with the cervical spine and the hyoid in view
         dice["neck_bones"] = NECK_BONES_DICE_BUNDLED_GRID
     surface: dict[str, tuple[float, float]] = {
         k: (SURFACE_MEAN_VOXELS, SURFACE_P95_VOXELS)

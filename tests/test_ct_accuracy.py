@@ -124,11 +124,12 @@ def test_a_ct_without_the_jaws_gives_one_skull_part(caplog: pytest.LogCaptureFix
 
 @pytest.mark.xdist_group("edentulous")
 def test_an_edentulous_ct_gives_a_separate_mandible(caplog: pytest.LogCaptureFixture) -> None:
-    """The ``edentulous`` preset (no teeth; the jaws where they were): the mandible is found by its shape,
-    a horseshoe hanging below the skull (before: no dentition, so the skull stayed one part), and the
-    maxilla by the rule measured from the upper alveolar ridge, with the Dice and surface targets of the
-    dentate presets (measured: Dice mandible 0.978, maxilla 0.936, cranium 0.978; the maxilla's surface
-    0.57 / 3.3 voxels, its documented exception 0.75 / 3.5)."""
+    """The ``edentulous`` preset (no teeth, the jaws where they were; the neck's bones in view): the mandible
+    is found by its shape, a horseshoe hanging below the skull (before: no dentition, so the skull stayed
+    one part), the maxilla and the neck bones by their rules measured from the upper alveolar ridge, with
+    the Dice and surface targets of the dentate presets (measured: Dice mandible 0.978, maxilla 0.936,
+    cranium 0.978, neck bones 0.903; the maxilla's surface 0.57 / 3.3 voxels, its documented exception
+    0.75 / 3.5)."""
     import logging
 
     from stages.ct.segment import segment_ct
@@ -141,8 +142,8 @@ def test_an_edentulous_ct_gives_a_separate_mandible(caplog: pytest.LogCaptureFix
     targets = accuracy_targets("edentulous")
     present = {labels.labels[v] for v in np.unique(a) if v in labels.labels}
     assert not present & {"teeth_upper", "teeth_lower"}, present
-    for name in ("cranium", "maxilla", "mandible"):
-        x, y = a == LABELS[name], b == LABELS[name]
+    for name, v in (*((n, LABELS[n]) for n in ("cranium", "maxilla", "mandible")), ("neck_bones", 10)):
+        x, y = a == v, b == v
         dice = 2 * (x & y).sum() / (x.sum() + y.sum())
         assert dice >= targets["dice"][name], (name, round(float(dice), 3))
     surfaces, _ = case.derived("decimated", lambda: decimate(case.smooth))

@@ -572,9 +572,12 @@ def _mandible_shaped(points_lps: np.ndarray, skull_bottom_z: float) -> bool:
     return bool(gap[1] > 0.7 * np.linalg.norm(gap))
 
 
-def _upper_teeth_reach(
-    teeth_up: np.ndarray, img: sitk.Image
-) -> tuple[tuple[slice, slice, slice], np.ndarray, float, float] | None:
+#: the upper dentition's reach: its (z, y, x) box, up to 4000 LPS points (N, 3), its occlusal level (z, mm)
+#: and the tuberosity's depth (y, mm) — from the crowns, or from the ridge of a jaw without teeth
+Reach = tuple[tuple[slice, slice, slice], np.ndarray, float, float]
+
+
+def _upper_teeth_reach(teeth_up: np.ndarray, img: sitk.Image) -> Reach | None:
     """The upper crowns' (z, y, x) box, up to 4000 of their LPS points (N, 3), their occlusal level
     (lowest z, mm) and the tuberosity's depth (the last molar's back + 10 mm, y); None without them."""
     tb = bounding_box(teeth_up, margin=0)
@@ -585,10 +588,10 @@ def _upper_teeth_reach(
     return tb, pts, float(pts[:, 2].min()), float(pts[:, 1].max()) + 10.0
 
 
-def _neck_bones(skull: np.ndarray, mand: np.ndarray, teeth_up: np.ndarray, img: sitk.Image) -> np.ndarray:
+def _neck_bones(skull: np.ndarray, mand: np.ndarray, reach: Reach | None, img: sitk.Image) -> np.ndarray:
     """The cervical vertebrae and the hyoid: skull-bone pieces apart from the skull's largest piece
-    that lie behind the upper teeth's reach and 15 mm below the condyles' tops (the atlas, the axis),
-    or wholly 25 mm below the upper crowns' occlusal level (C3 and lower, the hyoid).
+    that lie behind the upper dentition's ``reach`` and 15 mm below the condyles' tops (the atlas, the
+    axis), or wholly 25 mm below its occlusal level (C3 and lower, the hyoid).
 
     A real head CT shows them (the phantom's ``neck`` variant too); as 'cranium' they bent its
     Dice and surface. A piece joined to the skull (the atlas fused by partial volume on a coarse
@@ -596,7 +599,7 @@ def _neck_bones(skull: np.ndarray, mand: np.ndarray, teeth_up: np.ndarray, img: 
     those limits) too.
     """
     out = np.zeros(skull.shape, bool)
-    reach, mb, sb = _upper_teeth_reach(teeth_up, img), bounding_box(mand, margin=0), bounding_box(skull, margin=1)
+    mb, sb = bounding_box(mand, margin=0), bounding_box(skull, margin=1)
     if reach is None or mb is None or sb is None:
         return out
     rc = sitk.RelabelComponentImageFilter()  # sorted by size: 1 is the skull itself
@@ -631,14 +634,13 @@ def _neck_bones(skull: np.ndarray, mand: np.ndarray, teeth_up: np.ndarray, img: 
 RIDGE_TO_OCCLUSAL_MM = 6.5
 
 
-def _upper_ridge_reach(
-    skull: np.ndarray, mand: np.ndarray, img: sitk.Image
-) -> tuple[tuple[slice, slice, slice], np.ndarray, float, float] | None:
+def _upper_ridge_reach(skull: np.ndarray, mand: np.ndarray, img: sitk.Image) -> Reach | None:
     """:func:`_upper_teeth_reach` for a jaw without teeth (an edentulous CT whose mandible was found by its
-    shape): the upper alveolar ridge, the skull's lowest bone within 55 mm behind the mandible's front
-    and 40 mm of its midline (the crest's 4 mm; 45 mm cut the ridge's back off: the maxilla surface's
-    p95 4.0 voxels instead of 3.3), its occlusal level ``RIDGE_TO_OCCLUSAL_MM`` below the crest, the
-    tuberosity 10 mm behind the ridge's back. None without a mandible or such bone."""
+    shape): the upper alveolar ridge, the skull's lowest bone within 55 mm behind the mandible's front,
+    40 mm of its midline and above its median height (not the hyoid below it) — the crest's 4 mm (45 mm
+    cut the ridge's back off: the maxilla surface's p95 4.0 voxels instead of 3.3) — its occlusal level
+    ``RIDGE_TO_OCCLUSAL_MM`` below the crest, the tuberosity 10 mm behind the ridge's back. None without
+    a mandible or such bone."""
     mb = bounding_box(mand, margin=0)
     if mb is None:
         return None
@@ -651,7 +653,7 @@ def _upper_ridge_reach(
     idx = np.argwhere(skull[sb]) + [s.start for s in sb]
     idx = idx[:: max(1, len(idx) // 200000)]
     P = index_to_lps(img, idx[:, ::-1].astype(float))
-    front = (P[:, 1] < y_front + 55.0) & (np.abs(P[:, 0] - x_c) < 40.0)
+    front = (P[:, 1] < y_front + 55.0) & (np.abs(P[:, 0] - x_c) < 40.0) & (P[:, 2] > np.median(mp[:, 2]))
     if not front.any():
         return None
     crest = front & (P[:, 2] < P[front, 2].min() + 4.0)
@@ -661,18 +663,13 @@ def _upper_ridge_reach(
     return box, pts, float(pts[:, 2].min()) - RIDGE_TO_OCCLUSAL_MM, float(pts[:, 1].max()) + 10.0
 
 
-def _split_maxilla(
-    skull: np.ndarray, teeth_up: np.ndarray, img: sitk.Image, mand: np.ndarray | None = None
-) -> np.ndarray:
-    """Maxilla: skull bone above the upper teeth up to the orbit floors, medial and anterior (see module
-    docstring); without upper teeth, given the mandible (``mand``), measured from the upper alveolar ridge."""
+def _split_maxilla(skull: np.ndarray, reach: Reach | None, img: sitk.Image) -> np.ndarray:
+    """Maxilla: skull bone above the upper dentition's ``reach`` up to the orbit floors, medial and anterior
+    (see module docstring); nothing without a reach."""
     out = np.zeros(skull.shape, skull.dtype)
-    reach = _upper_teeth_reach(teeth_up, img)
-    if reach is None and mand is not None and not teeth_up.any():
-        reach = _upper_ridge_reach(skull, mand, img)
     if reach is None:
         return out
-    tb, pts, z_occ, y_back = reach  # the upper crowns, their incisal/occlusal level, the tuberosity
+    tb, pts, z_occ, y_back = reach  # the upper crowns (or ridge), their occlusal level, the tuberosity
     x_c = np.median(pts[:, 0])
     x_half = np.percentile(np.abs(pts[:, 0] - x_c), 99) + 8.0
     # only skull voxels in the box of the upper teeth's reach can be maxilla
@@ -830,11 +827,15 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
         if dentition and not mand.any():
             log.warning("the mandible could not be separated from the skull (no gap found): it stays in 'cranium'")
         skull = bone & ~teeth & ~mand
+        # the neck bones and the maxilla are told by the upper teeth's reach; without a dentition by the
+        # upper ridge's above the mandible
+        reach = _upper_teeth_reach(t_up, img)
+        if reach is None and not dentition and mand.any():
+            reach = _upper_ridge_reach(skull, mand, img)
         # separate bone pieces are what the neck's bones are: with one piece, none to look for
-        neck = _neck_bones(skull, mand, t_up, img) if kept > 1 else np.zeros(skull.shape, bool)
+        neck = _neck_bones(skull, mand, reach, img) if kept > 1 else np.zeros(skull.shape, bool)
         skull &= ~neck
-        # measured from the upper teeth; without a dentition from the upper ridge above the mandible
-        maxilla = _split_maxilla(skull, t_up, img, mand if not dentition else None)
+        maxilla = _split_maxilla(skull, reach, img)
         labels[skull] = CRANIUM
         if neck.any():
             labels[neck] = NECK
