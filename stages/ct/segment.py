@@ -650,7 +650,9 @@ def _upper_ridge_reach(skull: np.ndarray, mand: np.ndarray, img: sitk.Image) -> 
     sb = bounding_box(skull, margin=0)
     if sb is None:
         return None
-    idx = np.argwhere(skull[sb]) + [s.start for s in sb]
+    # every ~1 mm: the voxels' indices of a 512-grid skull cost 0.5 s and 190 MB
+    k = [max(1, int(v)) for v in np.round(1.0 / np.array(img.GetSpacing())[::-1])]  # (z, y, x)
+    idx = np.argwhere(skull[sb][:: k[0], :: k[1], :: k[2]]) * k + [s.start for s in sb]
     idx = idx[:: max(1, len(idx) // 200000)]
     P = index_to_lps(img, idx[:, ::-1].astype(float))
     front = (P[:, 1] < y_front + 55.0) & (np.abs(P[:, 0] - x_c) < 40.0) & (P[:, 2] > np.median(mp[:, 2]))
