@@ -130,13 +130,15 @@ def patient_identifier_in(label: str, dicom_folder: Path, max_files: int = 20) -
     """
     import pydicom
 
+    from pipeline.data import InputPath
+
     folder = Path(dicom_folder)
     if not folder.is_dir():
         return None
     words = [w for w in _TOKEN.split(label.upper()) if w]
     joined = "".join(words)
     tried = 0
-    for f in sorted(q for q in folder.rglob("*") if q.is_file()):
+    for f in InputPath(folder, "ct").files():
         if tried >= max_files:
             break
         tried += 1

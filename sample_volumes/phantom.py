@@ -144,16 +144,21 @@ class Phantom:
         }
 
 
+def _head_scaled(anatomy: Anatomy, sdf: SDF) -> SDF:
+    """An extra solid built in the generic head's frame, scaled with the head (as the anatomy's parts)."""
+    shape = anatomy.shape
+    f = shape.scale * np.array([shape.width, shape.depth, shape.height])
+    return sdf if np.allclose(f, 1.0) else Scaled(sdf, f)
+
+
 def metal_fillings(anatomy: Anatomy) -> SDF:
     """Amalgam fillings in the upper right and lower left first molars (occlusal, 2 mm deep); the lower one
     follows the mandible's warp (prognathism, asymmetry) as its crown does."""
     shape = anatomy.shape
-    f = shape.scale * np.array([shape.width, shape.depth, shape.height])
     lower = Ellipsoid((19.5, -47.8, -52.5), (2.6, 2.6, 2.0))
     if shape.prognathism_mm or shape.asymmetry_mm:
         lower = Warped(lower, _mandible_warp(shape), abs(shape.prognathism_mm) + abs(shape.asymmetry_mm) + 1)
-    sdf: SDF = Union([Ellipsoid((-21.3, -49.4, -51.5), (2.6, 2.6, 2.0)), lower])
-    return sdf if np.allclose(f, 1.0) else Scaled(sdf, f)
+    return _head_scaled(anatomy, Union([Ellipsoid((-21.3, -49.4, -51.5), (2.6, 2.6, 2.0)), lower]))
 
 
 def braces(anatomy: Anatomy) -> SDF:
@@ -181,9 +186,7 @@ def braces(anatomy: Anatomy) -> SDF:
     upper = arch_appliance(25, -78, -38, -47.5)
     pad = abs(shape.prognathism_mm) + abs(shape.asymmetry_mm) + 1
     lower = Warped(arch_appliance(23, -75, -37, -57.5), _mandible_warp(shape), pad)
-    sdf: SDF = Union([upper, lower], k=0)
-    f = shape.scale * np.array([shape.width, shape.depth, shape.height])
-    return sdf if np.allclose(f, 1.0) else Scaled(sdf, f)
+    return _head_scaled(anatomy, Union([upper, lower], k=0))
 
 
 def neck_bones(anatomy: Anatomy) -> SDF:
@@ -217,9 +220,7 @@ def neck_bones(anatomy: Anatomy) -> SDF:
             k=2,
         )
     )
-    sdf: SDF = Union(parts, k=0)
-    f = anatomy.shape.scale * np.array([anatomy.shape.width, anatomy.shape.depth, anatomy.shape.height])
-    return sdf if np.allclose(f, 1.0) else Scaled(sdf, f)
+    return _head_scaled(anatomy, Union(parts, k=0))
 
 
 def head_rest(anatomy: Anatomy) -> SDF:

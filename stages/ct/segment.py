@@ -478,6 +478,7 @@ def _separate_mandible(
         sizes = np.array(rc.GetSizeOfObjectsInPixels())
         order = np.arange(1, n + 1)
         skull = order[0]
+        skull_bottom_z: float | None = None  # the skull piece's lowest point (LPS z), for a toothless test
         cand = []
         for c in order[1:6]:
             if sizes[c - 1] < 0.02 * sizes[skull - 1]:
@@ -494,10 +495,14 @@ def _separate_mandible(
                             for w, k, b in zip(where, f, box, strict=True)
                         ),
                     )
-                    skull_z = index_to_lps_axes(
-                        hu, *(w * k + b.start for w, k, b in zip(np.nonzero(lab == skull), f, box, strict=True))
-                    )[:, 2]
-                    if not _mandible_shaped(lps, float(skull_z.min())):
+                    if skull_bottom_z is None:
+                        skull_bottom_z = float(
+                            index_to_lps_axes(
+                                hu,
+                                *(w * k + b.start for w, k, b in zip(np.nonzero(lab == skull), f, box, strict=True)),
+                            )[:, 2].min()
+                        )
+                    if not _mandible_shaped(lps, skull_bottom_z):
                         continue
                 cand.append((sizes[c - 1], c))
         if not cand:
@@ -552,7 +557,7 @@ def _mandible_shaped(points_lps: np.ndarray, skull_bottom_z: float) -> bool:
     """Whether a bone piece (its voxels' LPS points (N, 3)) is shaped as a mandible: it hangs >= 15 mm
     below the rest of the skull, and seen from above it is a horseshoe open to the back — its centre
     is not bone, it covers at most 85 % of the directions around that centre (a ring of the vault: all;
-    the phantom's mandible 78 %, a 270-degree arc 81 %, the real brain-only CT's lower vault 92 %), and
+    the phantom's mandible 78 %, a 270-degree arc 83 %, the real brain-only CT's lower vault 92 %), and
     the directions it leaves open point posterior (+y in LPS; a frontal arc's too, but that does not
     hang below the skull)."""
     if points_lps[:, 2].min() > skull_bottom_z - 15.0:

@@ -533,17 +533,20 @@ def build_network(model: HeadModel, params: PhysicsParams | None = None, *, jaw_
     # pushed onto it; a zero-length spring to the node's rest position carried by that bone, of
     # stiffness G·A/L = k_support · shear_ratio (G = E/3 for incompressible tissue)
     tethered = np.flatnonzero((k_sum > 0) & (part_best >= 0))
-    if params.shear_ratio > 0 and len(tethered):
-        anchors = np.array([bone_node(parts[part_best[n]], -(1_000_000 + int(n))) for n in tethered])
-        for a_node, n in zip(anchors, tethered, strict=True):
+
+    def rest_tethers(nodes: np.ndarray, carriers: list[str], key: int, k: np.ndarray) -> None:
+        # zero-length springs from skin nodes to their rest positions, carried by the named parts
+        anchors = np.array([bone_node(c, -(key + int(n))) for c, n in zip(carriers, nodes, strict=True)])
+        for a_node, n in zip(anchors, nodes, strict=True):
             virtual[int(a_node)] = verts[n]
-        cnt = len(tethered)
-        rr = np.arange(cnt)
-        kt = params.shear_ratio * k_sum[tethered]
+        rr = np.arange(len(nodes))
         add(
-            np.r_[tethered, anchors], np.r_[rr, rr], np.r_[np.ones(cnt), -np.ones(cnt)], cnt,
-            r_rest=0.0, r_k1=kt, r_k2=kt, r_kind=KIND_SHEAR,
+            np.r_[nodes, anchors], np.r_[rr, rr], np.r_[np.ones(len(nodes)), -np.ones(len(nodes))], len(nodes),
+            r_rest=0.0, r_k1=k, r_k2=k, r_kind=KIND_SHEAR,
         )  # fmt: skip
+
+    if params.shear_ratio > 0 and len(tethered):
+        rest_tethers(tethered, [parts[part_best[n]] for n in tethered], 1_000_000, params.shear_ratio * k_sum[tethered])
 
     # --- far tissue: skin filled at depth L from its bone is also held, with stiffness in the ratio
     # (L / L_held)² (L_held: the distance to the held skin; see the module docstring), instead of following
@@ -553,14 +556,7 @@ def build_network(model: HeadModel, params: PhysicsParams | None = None, *, jaw_
     if params.far_tissue_hold and len(held) and n_filled and "cranium" in parts:
         d_held, _ = cKDTree(verts[held]).query(verts[fill])
         kh = k_sum[fill] * (1.0 + params.shear_ratio) * (lengths / np.maximum(d_held, 1.0)) ** 2
-        anchors = np.array([bone_node("cranium", -(2_000_000 + int(n))) for n in fill])
-        for a_node, n in zip(anchors, fill, strict=True):
-            virtual[int(a_node)] = verts[n]
-        rr = np.arange(n_filled)
-        add(
-            np.r_[fill, anchors], np.r_[rr, rr], np.r_[np.ones(n_filled), -np.ones(n_filled)], n_filled,
-            r_rest=0.0, r_k1=kh, r_k2=kh, r_kind=KIND_SHEAR,
-        )  # fmt: skip
+        rest_tethers(fill, ["cranium"] * n_filled, 2_000_000, kh)
         n_far = n_filled
 
     n_nodes = n_skin + len(bone_keys)
