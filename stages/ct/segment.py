@@ -52,6 +52,7 @@ brain-only CT) the skull is one part, ``cranium``.
 
 from __future__ import annotations
 
+import itertools
 import logging
 
 import numpy as np
@@ -448,11 +449,16 @@ def _separate_mandible(
     f = [max(1, int(v)) for v in np.round(1.0 / np.array(hu.GetSpacing())[::-1])]  # (z, y, x) to ~1 mm
     shape_s = tuple(-(-n // k) for n, k in zip(sub.shape, f, strict=True))
     pad = [(0, s * k - n) for s, k, n in zip(shape_s, f, sub.shape, strict=True)]
-    cells = (shape_s[0], f[0], shape_s[1], f[1], shape_s[2], f[2])
 
     def pooled(a: np.ndarray, mode: str = "constant") -> np.ndarray:
-        # integer sums over each working voxel's cell (a float mean of the full grid costs 3x more)
-        return np.pad(a, pad, mode=mode).reshape(cells).sum(axis=(1, 3, 5), dtype=np.int32)
+        # integer sums over each working voxel's cell, one strided add per offset in the cell (4x
+        # faster than a reshaped sum, which converts every voxel; a float mean costs 3x more again)
+        if any(p for _, p in pad):
+            a = np.pad(a, pad, mode=mode)
+        sums = np.zeros(shape_s, np.int32)
+        for o in itertools.product(*(range(k) for k in f)):
+            sums += a[tuple(slice(i, None, k) for i, k in zip(o, f, strict=True))]
+        return sums
 
     def touched(a: np.ndarray) -> np.ndarray:
         # working voxels holding any voxel of a small mask (teeth): from its voxels' indices
@@ -794,11 +800,11 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
     bone = np.zeros(a.shape, bool)
     bone[bb] = b & ~metal[bb]
     filled_img = filled_result()
-    filled = sitk.GetArrayViewFromImage(filled_img).astype(bool)
-    del filled_img
-    labels = np.zeros(a.shape, np.uint8)
-    labels[filled] = SOFT
+    filled = sitk.GetArrayViewFromImage(filled_img).view(bool)  # 0/1: a view of filled_img, held until here
+    # labels by arithmetic on the masks, not masked assignments (each of which costs ~3x a pass)
+    labels = np.multiply(filled, SOFT, dtype=np.uint8)
     air = np.greater(filled, tissue)  # filled and not tissue (bool > bool): no temporaries
+    del filled, filled_img
     labels[np.greater(air, bone, out=air)] = AIR
     table = {0: TISSUE_LABELS[0], SOFT: TISSUE_LABELS[SOFT], AIR: TISSUE_LABELS[AIR]}
     if params.split_parts:
