@@ -217,6 +217,23 @@ def test_itk_ball_is_simpleitks_kernel(radius_xyz) -> None:
     assert np.array_equal(grown[1:-1, 1:-1, 1:-1], itk_ball(radius_xyz))
 
 
+@pytest.mark.parametrize("factors", [(1, 2, 2), (1, 3, 3), (2, 2, 2), (1, 1, 1)])
+@pytest.mark.parametrize("dtype", [bool, np.int16])
+def test_block_sums_are_block_sums(factors, dtype) -> None:
+    """The strided block sums equal a plain reshaped sum over whole blocks (trailing voxels left out),
+    exactly, for masks and for HU (int16 in, int32 out: 3 x 3 blocks of 3000 HU do not overflow)."""
+    from stages.ct.arrays import block_sums
+
+    rng = np.random.default_rng(3)
+    a = rng.integers(-1024, 3000, size=(7, 11, 13)).astype(dtype)
+    n = [s // k for s, k in zip(a.shape, factors, strict=True)]
+    whole = a[: n[0] * factors[0], : n[1] * factors[1], : n[2] * factors[2]]
+    expect = whole.reshape(n[0], factors[0], n[1], factors[1], n[2], factors[2]).sum(axis=(1, 3, 5), dtype=np.int64)
+    got = block_sums(a, factors)
+    assert got.dtype == np.int32 and got.shape == tuple(n)
+    assert np.array_equal(got, expect)
+
+
 def test_hash_of_an_empty_mesh() -> None:
     """An empty part (a label of a few voxels) hashes like any other artefact (it crashed the cache)."""
     from pipeline.data import content_hash

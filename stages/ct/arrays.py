@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -9,7 +11,7 @@ import numpy as np
 if TYPE_CHECKING:
     import SimpleITK as sitk
 
-__all__ = ["bounding_box", "index_box", "index_to_lps", "itk_ball"]
+__all__ = ["block_sums", "bounding_box", "index_box", "index_to_lps", "itk_ball"]
 
 
 def itk_ball(radius_xyz: tuple[int, int, int] | list[int]) -> np.ndarray:
@@ -22,6 +24,20 @@ def itk_ball(radius_xyz: tuple[int, int, int] | list[int]) -> np.ndarray:
     rx, ry, rz = (int(v) for v in radius_xyz)
     z, y, x = np.ogrid[-rz : rz + 1, -ry : ry + 1, -rx : rx + 1]
     return (z / (rz + 0.5)) ** 2 + (y / (ry + 0.5)) ** 2 + (x / (rx + 0.5)) ** 2 <= 1.0
+
+
+def block_sums(a: np.ndarray, factors: Sequence[int]) -> np.ndarray:
+    """Integer sums of ``a`` over blocks of ``factors`` voxels (one per axis): shape ``a.shape // factors``.
+
+    Trailing voxels that fill no whole block are left out (pad ``a`` first to keep them). One strided
+    add per offset within the block: 3-4x faster than summing a reshaped view, which converts every
+    voxel to the sum's type first (0.19 vs 0.05 s for 26 M bool voxels in blocks of 1 x 2 x 2).
+    """
+    n = [s // k for s, k in zip(a.shape, factors, strict=True)]
+    sums = np.zeros(n, np.int32)
+    for o in itertools.product(*(range(k) for k in factors)):
+        sums += a[tuple(slice(i, i + m * k, k) for i, m, k in zip(o, n, factors, strict=True))]
+    return sums
 
 
 def bounding_box(mask: np.ndarray, margin: int = 2) -> tuple[slice, slice, slice] | None:

@@ -52,7 +52,6 @@ brain-only CT) the skull is one part, ``cranium``.
 
 from __future__ import annotations
 
-import itertools
 import logging
 
 import numpy as np
@@ -63,7 +62,7 @@ from pipeline.data import TISSUE_LABELS, LabelMap, Volume
 from pipeline.errors import InputError
 from pipeline.stage import Params, stage
 from stages.concurrency import in_background
-from stages.ct.arrays import bounding_box, index_box, index_to_lps, index_to_lps_axes, itk_ball
+from stages.ct.arrays import block_sums, bounding_box, index_box, index_to_lps, index_to_lps_axes, itk_ball
 
 log = logging.getLogger("headmodel.stages.ct.segment")
 
@@ -451,14 +450,8 @@ def _separate_mandible(
     pad = [(0, s * k - n) for s, k, n in zip(shape_s, f, sub.shape, strict=True)]
 
     def pooled(a: np.ndarray, mode: str = "constant") -> np.ndarray:
-        # integer sums over each working voxel's cell, one strided add per offset in the cell (4x
-        # faster than a reshaped sum, which converts every voxel; a float mean costs 3x more again)
-        if any(p for _, p in pad):
-            a = np.pad(a, pad, mode=mode)
-        sums = np.zeros(shape_s, np.int32)
-        for o in itertools.product(*(range(k) for k in f)):
-            sums += a[tuple(slice(i, None, k) for i, k in zip(o, f, strict=True))]
-        return sums
+        # integer sums over each working voxel's cell (a float mean costs 3x more)
+        return block_sums(np.pad(a, pad, mode=mode) if any(p for _, p in pad) else a, f)
 
     def touched(a: np.ndarray) -> np.ndarray:
         # working voxels holding any voxel of a small mask (teeth): from its voxels' indices

@@ -31,7 +31,7 @@ from pipeline.errors import StageError
 from pipeline.stage import Params, stage
 from pipeline.toolkit_logs import vtk_errors_raise
 from stages.concurrency import map_threads
-from stages.ct.arrays import bounding_box, index_box, index_to_lps
+from stages.ct.arrays import block_sums, bounding_box, index_box, index_to_lps
 from stages.mesh.topology import flip_faces, keep_large_pieces, signed_volume_mm3
 
 log = logging.getLogger("headmodel.stages.ct.surface")
@@ -122,12 +122,10 @@ def _pooled_isosurface(
     if box is None:
         return Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int32), name=name)
     hu, m = hu_zyx[box], mask_zyx[box]
-    ny, nx = (n // pool * pool for n in hu.shape[1:])
-    hu, m = hu[:, :ny, :nx], m[:, :ny, :nx]
-    shp = (hu.shape[0], ny // pool, pool, nx // pool, pool)
-    # integer sums (a float64 mean of the box costs 3x more); the mean truncated as before
-    hu_p = (hu.reshape(shp).sum(axis=(2, 4), dtype=np.int32) / np.float32(pool * pool)).astype(np.int16)
-    m_p = 2 * m.reshape(shp).sum(axis=(2, 4), dtype=np.int32) >= pool * pool
+    f = (1, pool, pool)
+    # integer sums over whole blocks (a float64 mean of the box costs 3x more); the mean truncated as before
+    hu_p = (block_sums(hu, f) / np.float32(pool * pool)).astype(np.int16)
+    m_p = 2 * block_sums(m, f) >= pool * pool
     mesh = isosurface(hu_p, m_p, threshold, image, name, crop=False)
     # pooled index (i, j, k) is the centre of a pool x pool block of original voxels
     v = mesh.vertices_mm
