@@ -101,6 +101,29 @@ def test_an_edentulous_skull_hangs_the_maxillary_muscles_on_the_cranium() -> Non
     assert "muscle:levator_anguli_oris_L" in jawless.missing
 
 
+def test_an_edentulous_mandible_keeps_its_buccinators() -> None:
+    """Without lower molars (an edentulous CT: no tooth surfaces, no tooth landmarks) the buccinator arises
+    where the table's fallback puts it, from infradentale, gonion and the coronoid tip: on the mandible,
+    its origin patch within 2.5 mm of the one the molars give (0.4-1.8 mm measured on six head shapes
+    when the offset was chosen; the origin patch has a 4 mm radius), and the report says so."""
+    g = load_generic()
+    full, _ = assemble_model(dict(g.surfaces), ROUTE, landmarks=g.landmarks)
+    keep = {"skin", "cranium", "maxilla", "mandible"}
+    lms = Landmarks(tuple(p for p in g.landmarks.points if p.source in keep))
+    assert "L6_L" not in lms.names() and {"Id", "Go_L", "Cor_L"} <= set(lms.names())
+    model, rep = assemble_model({k: g.surfaces[k] for k in keep}, ROUTE, landmarks=lms)
+    for side in ("L", "R"):
+        name = f"buccinator_{side}"
+        got = {m.name: m for m in model.muscles}[name]
+        ref = {m.name: m for m in full.muscles}[name]
+        assert got.origin_part == "mandible", name
+        c_got = model.skull["mandible"].vertices_mm[list(got.origin_vertices)].mean(axis=0)
+        c_ref = full.skull["mandible"].vertices_mm[list(ref.origin_vertices)].mean(axis=0)
+        assert np.linalg.norm(c_got - c_ref) <= 2.5, (name, np.round(c_got - c_ref, 2))
+        assert f"muscle:{name}" not in model.missing and rep["muscles"][name]["bone_crossings"] == 0
+        assert rep["muscles"][name]["origin_from"].startswith("Id+Go_"), rep["muscles"][name]
+
+
 def test_muscle_table_covers_the_paper() -> None:
     specs = muscle_specs()
     radial = {m.name for m in MUSCLES if m.kind == "radial"}
@@ -109,9 +132,13 @@ def test_muscle_table_covers_the_paper() -> None:
     assert len(specs) >= 26
     vocab = {r.name for r in LANDMARKS}
     for s in specs:
-        for a in (s.origin, s.insertion, s.ring_centre):
+        for a in (s.origin, s.origin_fallback, s.insertion, s.ring_centre):
             if a is not None:
                 assert set(a.landmarks) <= vocab, s.name
+        if s.origin_fallback is not None:  # the same bone, from landmarks the origin does not need
+            assert s.origin_fallback.part == s.origin.part and not set(s.origin_fallback.landmarks) & set(
+                s.origin.landmarks
+            )
         assert s.stiffness_n_per_mm > 0 and 0 < s.max_shortening < 1 and s.action_units, s.name
     kinds = {m.name for m in MUSCLES}
     for name, e in EXPRESSIONS.items():
@@ -198,8 +225,13 @@ def test_field_of_view_cut_lists_missing_never_invents(preset: str) -> None:
     for p in lms.points:  # what is reported lies in the field of view and is right
         assert _inside(np.asarray(p.position_mm), box, 0.0)
         assert np.linalg.norm(np.asarray(p.position_mm) - case.truth[p.name]) <= LANDMARK_TARGETS.max_mm, p.name
-    needing = {s.name for s in muscle_specs() if any(set(a.landmarks) & set(outside)
-               for a in (s.origin, s.insertion, s.ring_centre) if a is not None)}  # fmt: skip
+
+    def cut(a) -> bool:
+        return a is not None and bool(set(a.landmarks) & set(outside))
+
+    # a muscle needs its insertion (and ring) landmarks, and its origin's or, without them, its fallback's
+    needing = {s.name for s in muscle_specs() if cut(s.insertion) or cut(s.ring_centre)
+               or (cut(s.origin) and (s.origin_fallback is None or cut(s.origin_fallback)))}  # fmt: skip
     for name in needing:
         assert f"muscle:{name}" in model.missing
     assert model.muscles  # the rest is still built

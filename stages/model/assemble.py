@@ -100,23 +100,28 @@ def attach_muscles(
     missing: dict[str, str] = {}
     checks: dict[str, Any] = {}
     for spec in muscle_specs():
-        anchors = [a for a in (spec.origin, spec.insertion, spec.ring_centre) if a is not None]
+        o_spec = spec.origin
+        if placer.lacks(o_spec) and spec.origin_fallback is not None and not placer.lacks(spec.origin_fallback):
+            o_spec = spec.origin_fallback  # e.g. no molars (edentulous): the same place from other landmarks
+        anchors = [a for a in (o_spec, spec.insertion, spec.ring_centre) if a is not None]
         lacking = sorted({k for a in anchors for k in placer.lacks(a)})
         if lacking:
             why = "; ".join(f"{k}: {placer.missing.get(k, 'not located')}" for k in lacking)
             missing[f"muscle:{spec.name}"] = f"needs landmarks {', '.join(lacking)} ({why})"
             continue
-        part = spec.origin.part
+        part = o_spec.part
         if part == "maxilla" and part not in skull and {"cranium", "mandible"} <= set(skull):
             # a split skull without a maxilla (no upper teeth: an edentulous CT): the maxilla is in the cranium
             part = "cranium"
         if part not in skull:
             missing[f"muscle:{spec.name}"] = f"the model has no {part} surface"
             continue
-        o_anchor = placer.point(spec.origin)
+        o_anchor = placer.point(o_spec)
         o_point = queries[part].project(o_anchor)
         origin = _near(skull[part], trees[part], o_point, spec.origin_radius_mm * scale)
         check: dict[str, Any] = {"origin_anchor_to_bone_mm": round(float(np.linalg.norm(o_point - o_anchor)), 2)}
+        if o_spec is not spec.origin:
+            check["origin_from"] = "+".join(o_spec.landmarks) + f" (no {', '.join(placer.lacks(spec.origin))})"
         if spec.kind == "radial":
             assert spec.insertion is not None
             i_anchor = placer.point(spec.insertion)
@@ -304,7 +309,7 @@ def muscle_lines(model: HeadModel) -> list[np.ndarray]:
 
 @stage(
     name="assemble_model",
-    version="4",
+    version="5",
     params=AssembleParams,
     consumes={
         "surfaces": "surfaces",

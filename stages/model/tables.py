@@ -80,7 +80,9 @@ class MuscleSpec:
     kind ``radial``: origin anchor on bone, insertion anchor on the skin;
     ``sphincter``: an elliptic ring on the skin around ``ring_centre`` with
     semi-axes ``ring_axes_mm`` (head-frame x and z), the origin anchor its
-    bony attachment.
+    bony attachment. ``origin_fallback``: where the origin's landmarks are
+    missing (teeth: an edentulous jaw), the same place from other landmarks
+    of the same bone.
     """
 
     name: str
@@ -98,6 +100,7 @@ class MuscleSpec:
     ring_points: int = 16
     insertion_radius_mm: float = 5.0
     origin_radius_mm: float = 4.0
+    origin_fallback: Anchor | None = None
 
     def sides(self) -> list[MuscleSpec]:
         """The left and right copies (names ``<name>_L``/``_R``), or the midline muscle itself."""
@@ -108,6 +111,7 @@ class MuscleSpec:
                 **self.__dict__,
                 "name": self.name + "_R",
                 "origin": self.origin.mirrored(),
+                "origin_fallback": None if self.origin_fallback is None else self.origin_fallback.mirrored(),
                 "insertion": None if self.insertion is None else self.insertion.mirrored(),
                 "ring_centre": None if self.ring_centre is None else self.ring_centre.mirrored(),
             }
@@ -192,6 +196,10 @@ MUSCLES: tuple[MuscleSpec, ...] = (
         _a("skin", (3, 5, 0), Ch_L=1.0),
         0.5, 0.20, 16.0, (14,),
         "outer alveolar process at the molars and the pterygomandibular raphe -> modiolus",
+        # without lower molars (edentulous): the mean of infradentale, gonion and the coronoid tip, moved to
+        # the molar's place; on six head shapes with teeth 0.4-1.8 mm from the anchor the molar gives (the
+        # origin patch's radius is 4 mm)
+        origin_fallback=_a("mandible", (-4, -14, -8.5), Id=1.0, Go_L=1.0, Cor_L=1.0),
     ),
     MuscleSpec(
         "depressor_anguli_oris", "radial",
