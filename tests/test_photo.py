@@ -375,6 +375,14 @@ def test_a_photo_without_a_head_or_points_off_the_photo_are_refused(tmp_path: Pa
     far.write_text("name,x_px,y_px\neye_R_01,10,10\nnose_03,900,20\n")
     with pytest.raises(InputError, match="off the 400 x 400 photo"):
         read_frontal_points(far, (400, 400, 3))
+    # a file that is no point list: the error gives the frontal formats and key, not a cephalogram's
+    wrong = tmp_path / "wrong.csv"
+    wrong.write_bytes(b"\x89PNG\r\n")
+    with pytest.raises(InputError) as ei:
+        read_frontal_points(wrong, (400, 400, 3))
+    assert "wrong.csv" in str(ei.value) and ".pts" in str(ei.value) and "ISBI" not in str(ei.value)
+    with pytest.raises(InputError, match=r"inputs\.photos\.frontal_points"):
+        read_frontal_points(tmp_path / "absent.csv", (400, 400, 3))
     p = _synthetic_68()
     pts = tmp_path / "face.pts"
     pts.write_text("version: 1\nn_points: 68\n{\n" + "".join(f"{x} {y}\n" for x, y in p) + "}\n")

@@ -195,19 +195,28 @@ def _add(points: dict, unknown: list, label: str, xy: Any, p: Path, names: Calla
     points[name] = (x, y)
 
 
-def read_image_points(path: str | Path, names: Callable[[str], str | None] | None = None) -> PointFile:
+def read_image_points(
+    path: str | Path,
+    names: Callable[[str], str | None] | None = None,
+    *,
+    run_key: str = "inputs.cephalograms.*_landmarks",
+    formats_fix: str | None = None,
+) -> PointFile:
     """2D landmarks (and contours) from an ISBI txt, labelme JSON, CSV or our sidecar JSON.
 
     ``names`` maps a label to our name or None (unknown); default: the
-    landmark vocabulary with ISBI numbers and names.
+    landmark vocabulary with ISBI numbers and names. ``run_key`` (the run-file
+    key that named the file) and ``formats_fix`` (the formats the caller
+    accepts) go into the errors; defaults: a cephalogram's.
 
     Raises :class:`InputError` naming the file when it is missing, malformed
     or holds no landmark.
     """
     p = Path(path)
     names = names or vocabulary_name
+    fix = formats_fix or _FORMATS_FIX
     if not p.is_file():
-        raise InputError(p, "the landmark file does not exist.", "Check inputs.cephalograms.*_landmarks.")
+        raise InputError(p, "the landmark file does not exist.", f"Check {run_key}.")
     text = p.read_text(errors="replace")
     points: dict[str, tuple[float, float]] = {}
     contours: dict[str, list[tuple[float, float]]] = {}
@@ -237,9 +246,7 @@ def read_image_points(path: str | Path, names: Callable[[str], str | None] | Non
                 contours[label] = [tuple(map(float, q)) for q in pl]  # type: ignore[misc]
             geometry = doc.get("geometry")
         else:
-            raise InputError(
-                p, "is JSON but neither labelme (shapes) nor a headmodel sidecar (landmarks_px).", _FORMATS_FIX
-            )
+            raise InputError(p, "is JSON but neither labelme (shapes) nor a headmodel sidecar (landmarks_px).", fix)
     elif _looks_isbi(text):
         fmt = "ISBI 2015"
         rows = [ln.strip() for ln in text.splitlines() if ln.strip()]
@@ -252,21 +259,21 @@ def read_image_points(path: str | Path, names: Callable[[str], str | None] | Non
         try:
             rows = list(csv.reader(text.splitlines()))
         except csv.Error as exc:
-            raise InputError(p, f"is not a CSV file ({exc}).", _FORMATS_FIX) from None
+            raise InputError(p, f"is not a CSV file ({exc}).", fix) from None
         header = [h.strip().lower() for h in rows[0]] if rows else []
         if header[:1] != ["name"] or len(header) < 3:
-            raise InputError(p, f"has header {rows[0] if rows else '(empty)'}, not name,x_px,y_px.", _FORMATS_FIX)
+            raise InputError(p, f"has header {rows[0] if rows else '(empty)'}, not name,x_px,y_px.", fix)
         for r in rows[1:]:
             if not r or not r[0].strip():
                 continue
             if len(r) < 3:
-                raise InputError(p, f"row {r} has fewer than 3 columns.", _FORMATS_FIX)
+                raise InputError(p, f"row {r} has fewer than 3 columns.", fix)
             if r[0].startswith("contour:"):
                 contours.setdefault(r[0][len("contour:") :], []).append((float(r[1]), float(r[2])))
             else:
                 _add(points, unknown, r[0], r[1:3], p, names)
     if not points:
-        raise InputError(p, f"holds no landmark we know ({fmt}; unknown: {unknown[:5]}).", _FORMATS_FIX)
+        raise InputError(p, f"holds no landmark we know ({fmt}; unknown: {unknown[:5]}).", fix)
     if unknown:
         log.warning("%s: labels not in the landmark vocabulary, ignored: %s", p.name, ", ".join(unknown))
     return PointFile(points, {k: np.asarray(v, float) for k, v in contours.items()}, unknown, fmt, geometry)

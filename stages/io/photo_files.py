@@ -142,7 +142,9 @@ def read_frontal_points(path: Path, shape: tuple[int, ...]) -> tuple[dict[str, t
     if path.suffix.lower() == ".pts":
         pts, fmt = from_ibug68(read_pts(path)), "iBUG 68-point .pts"
     else:
-        pf = read_image_points(path, names=frontal_name)
+        pf = read_image_points(path, names=frontal_name, run_key="inputs.photos.frontal_points", formats_fix=(
+            "Use a CSV with header name,x_px,y_px (our 63 names), labelme JSON (a point shape per name) or an "
+            "iBUG 68-point .pts file."))  # fmt: skip
         pts, fmt = dict(pf.points_px), pf.format
     _check_on_image(path, pts, shape)
     missing = [n for n in FRONTAL_NAMES if n not in pts]
@@ -289,7 +291,11 @@ def read_profile_photo(
     tr = trace_profile(arr, px_mm, photo.path, user_mask, params.facing, params.sigma_mm)
     lms, src = tr.landmarks_px, "curvature (eq. 2)"
     if points is not None:
-        pf = read_image_points(points.path, names=lambda s: s.strip() if s.strip() in RULES else None)
+        pf = read_image_points(
+            points.path, names=lambda s: s.strip() if s.strip() in RULES else None,
+            run_key="inputs.photos.profile_points",
+            formats_fix="Use a CSV with header name,x_px,y_px (profile landmark names) or labelme JSON.",
+        )  # fmt: skip
         _check_on_image(points.path, dict(pf.points_px), arr.shape)
         lms = {**lms, **{n: p for n, p in pf.points_px.items() if n in PROFILE_NAMES}}
         src = f"given ({pf.format}), the rest by curvature"
