@@ -78,7 +78,7 @@ def test_setback_run_writes_the_design_outputs(setback_run):
         img = np.asarray(Image.open(folder / png).convert("L"), float)
         assert img.std() > 10, f"{png} is blank"
     doc = json.loads((folder / "surgery.json").read_text())
-    assert not [c for c in doc["collisions"] if c["collision"]]
+    assert not [c for c in doc["collisions"] if c["collision"]] and doc["warnings"] == []
     assert set(doc["solvers"]) == {"fem", "mass-spring"} and "solver_agreement_mm" in doc
     assert (folder / "postop_skin_mass_spring.vtp").is_file()
 
@@ -181,6 +181,18 @@ def test_whole_mandible_setback_collides_with_the_skull(model):
     plan = {"name": "whole", "moves": [{"segment": "mandible", "translation_mm": (0.0, 6.0, 0.0)}], "solver": "fem"}
     with pytest.raises(ConfigError, match="mandible enters cranium"):
         simulate_surgery(model, plan, None, params=SurgeryParams())
+
+
+def test_a_move_beyond_orthognathic_ranges_is_warned_about(model, caplog):
+    """A 20 mm advancement (no collision: the mandible leaves the maxilla) is simulated but warned about,
+    in the log and in surgery.json's warnings: 20 mm is past what the linear models are made for."""
+    from stages.simulate.surgery import SurgeryParams, simulate_surgery
+
+    plan = {"name": "far", "setback_mm": -20.0, "solver": "mass-spring"}
+    with caplog.at_level("WARNING", logger="headmodel"):
+        _, report = simulate_surgery(model, plan, None, params=SurgeryParams())
+    assert report["warnings"] and "mandible moves up to 20.0 mm" in report["warnings"][0]
+    assert "beyond large_move_mm" in caplog.text
 
 
 def test_plan_errors_name_the_problem(model):

@@ -162,6 +162,13 @@ class SurgeryParams(Params):
         "error", description="A moved segment entering another bone: stop with an error, or warn and go on."
     )
     teeth_contact_mm: float = Field(0.5, ge=0, description="Teeth may enter each other this deep (contact).")
+    large_move_mm: float = Field(
+        15.0,
+        gt=0,
+        description="A bone moving farther than this is warned about (run log and surgery.json 'warnings'): "
+        "beyond orthognathic moves (mandibular setback or advancement, Le Fort I: up to ~10-12 mm) and the "
+        "small-strain range the linear FEM and the mass-spring tethers are made for.",
+    )
     bone_contact_mm: float = Field(0.5, ge=0, description="Other bones may enter each other this deep.")
     posture: Literal["capture", "upright", "supine", "none"] = Field(
         "capture", description="Gravity relative to the capture posture (as for expressions): 'capture' adds none."
@@ -644,7 +651,7 @@ def _skin_in_bone(post_skin_mm: np.ndarray, bones_post: dict[str, Mesh], tol_mm:
 
 @stage(
     name="simulate_surgery",
-    version="7",
+    version="8",
     params=SurgeryParams,
     consumes={"model": "head_model", "surgery": "plan.surgery", "tets": "tet_mesh"},
     produces=("surgery_meshes", "surgery_report"),
@@ -671,6 +678,17 @@ def simulate_surgery(
                                "on_collision: warn to simulate it anyway")]
             )  # fmt: skip
         log.warning("collision: %s", msg)
+    bones_post = moved_parts(model, plan, labels)
+    warnings = []
+    for part, m in bones_post.items():
+        moved_mm = float(np.linalg.norm(m.vertices_mm - model.skull[part].vertices_mm, axis=1).max())
+        if moved_mm > params.large_move_mm:
+            warnings.append(
+                f"{part} moves up to {moved_mm:.1f} mm, beyond large_move_mm ({params.large_move_mm:g} mm): past "
+                "orthognathic moves and the small-strain range of the models; for a planned large move use "
+                "stages.simulate_surgery.fem.model: corotational and check the result"
+            )
+            log.warning("%s", warnings[-1])
     solver = str(surgery.get("solver", "fem"))
     g = None if params.posture == "capture" else gravity_lps(model, params.posture)
     t_check = time.perf_counter() - t0
@@ -700,7 +718,6 @@ def simulate_surgery(
     pieces = piece_meshes(model, plan, labels)
     for k, m in pieces.items():
         meshes[f"bone:{k}"] = m
-    bones_post = moved_parts(model, plan, labels)
     table = landmark_table(model, plan, labels, post_skin)
     mag = np.linalg.norm(d, axis=1)
     report: dict[str, Any] = {
@@ -710,6 +727,7 @@ def simulate_surgery(
         "moves": plan.moves,
         "moving_pieces": list(plan.moving_pieces),
         "collisions": collisions,
+        "warnings": warnings,
         # skin vertices > 0.5 mm inside a bone, after the move and in the model itself (its thin chin tissue)
         "skin_vertices_inside_bone": _skin_in_bone(post_skin, bones_post, 0.5),
         "skin_vertices_inside_bone_before": _skin_in_bone(model.skin.vertices_mm, dict(model.skull), 0.5),
