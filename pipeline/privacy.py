@@ -107,13 +107,16 @@ def config_paths(config_doc: dict[str, Any]) -> list[tuple[str, str]]:
 
     ``config_doc`` is the configuration's JSON form (``config.model_dump(mode="json")``, or
     ``run.json``'s ``config``); placeholders are the keys: ``<inputs.ct>``,
-    ``<inputs.photos.frontal>``, ``<simulate.estimate.targets>``, ``<output>``.
+    ``<inputs.photos.frontal>``, ``<simulate.estimate.targets>``, ``<output>``, ``<cache.dir>``.
     """
     out = [(v, f"<{k}>") for k, v in _string_leaves(config_doc.get("inputs") or {}, "inputs")]
     sim = _string_leaves(config_doc.get("simulate") or {}, "simulate")
     out += [(v, f"<{k}>") for k, v in sim if "/" in v or os.sep in v]
     if isinstance(config_doc.get("output"), str):
         out.append((config_doc["output"], "<output>"))
+    cache_dir = (config_doc.get("cache") or {}).get("dir")
+    if isinstance(cache_dir, str):  # a cache kept beside a patient's data names them as its folder does
+        out.append((cache_dir, "<cache.dir>"))
     return out
 
 

@@ -513,7 +513,7 @@ def execute(
     staging = Path(tempfile.mkdtemp(prefix=f".{output.name}.tmp-", dir=output.parent))
     result = RunResult(output=output, plan=plan)
     # paths name patients (folders named after them): withheld from run.json, log.txt and the report
-    paths = [(staging, "<output>"), *config_paths(config.model_dump(mode="json"))]
+    paths = [(staging, "<output>"), *config_paths(config.model_dump(mode="json")), (cache.root, "<cache.dir>")]
     red = Redactor() if config.record_paths else Redactor(paths)
     run_doc: dict[str, Any] = {
         "headmodel_run": 1,

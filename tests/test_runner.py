@@ -63,11 +63,13 @@ def test_decimation_report_is_in_run_json(ct_run) -> None:
     assert skin["error"]["p95_mm"] < 0.5 and skin["error"]["detail_p95_mm"] < 0.5
 
 
-def test_run_json_has_config_plan_environment_and_per_stage_provenance(ct_run) -> None:
+def test_run_json_has_config_plan_environment_and_per_stage_provenance(ct_run, session_cache: Path) -> None:
     doc = json.loads((ct_run.output / "run.json").read_text())
     assert doc["status"] == "ok"
     # the input's path is withheld (pipeline.privacy); its content hash and size stand for it
     assert doc["config"]["inputs"]["ct"] == "<inputs.ct>" and doc["config"]["output"] == "<output>"
+    # so is the cache's (one kept beside a patient's data is named as its folder is)
+    assert doc["cache_dir"] == "<cache.dir>" and str(session_cache) not in json.dumps(doc)
     assert doc["inputs"]["ct"]["files"] > 10 and len(doc["inputs"]["ct"]["content_hash"]) >= 32
     assert doc["plan"]["route"] == "ct"
     assert doc["environment"]["packages"]["SimpleITK"] and doc["environment"]["python"]
@@ -238,6 +240,11 @@ def test_redactor_replaces_paths_and_keeps_what_lies_inside_them(tmp_path: Path)
     msg = f"{ct / 'IM0005.dcm'}: truncated; output {tmp_path / 'runs' / 'SMITH_J'}"
     assert red.text(msg) == "<inputs.ct>/IM0005.dcm: truncated; output <output>"
     assert red.doc({"a": [str(ct), 3, {"b": ct}]}) == {"a": ["<inputs.ct>", 3, {"b": "<inputs.ct>"}]}
+    # a run file's cache folder is one of the paths withheld
+    from pipeline.privacy import config_paths
+
+    cache = str(tmp_path / "SMITH_J" / "cache")
+    assert (cache, "<cache.dir>") in config_paths({"inputs": {}, "cache": {"dir": cache}})
     rec = logging.LogRecord("x", logging.ERROR, __file__, 1, "reading %s", (ct,), None)
     assert red.formatter("%(message)s").format(rec) == "reading <inputs.ct>"
     assert rec.getMessage() == f"reading {ct}"  # the console's handler still sees the path
