@@ -195,6 +195,29 @@ def test_a_move_beyond_orthognathic_ranges_is_warned_about(model, caplog):
     assert "beyond large_move_mm" in caplog.text
 
 
+def test_without_tooth_landmarks_the_lips_are_measured_against_the_alveolar_crest(model, tissue):
+    """An edentulous model has no incisor tips: the lower lip's ratio is then taken against infradentale
+    (Id, the crest where the incisors stood) and the 'incisors' pivot is the crest too. Under the BSSO's
+    translation both points move alike, so on the prognathic model without its tooth landmarks the Li
+    ratio is the one against the incisor tip, to round-off."""
+    import dataclasses
+
+    from stages.simulate.surgery import landmark_table
+    from stages.simulate.surgery_plan import resolve_plan
+
+    x, _, plan, labels = _fem(model, tissue, {"setback_mm": 6.0})
+    teeth = {"UIT", "LIT", "U6_L", "U6_R", "L6_L", "L6_R"}
+    toothless = dataclasses.replace(model, landmarks={k: v for k, v in model.landmarks.items() if k not in teeth})
+    full = {r["name"]: r for r in landmark_table(model, plan, labels, x)}
+    bare = {r["name"]: r for r in landmark_table(toothless, plan, labels, x)}
+    assert full["Li"]["ratio_to"] == "LIT" and bare["Li"]["ratio_to"] == "Id"
+    assert bare["Li"]["ratio"] == pytest.approx(full["Li"]["ratio"], abs=1e-6)
+    assert bare["Ls"]["ratio_to"] == "Id"  # the maxilla does not move: Pr gives no ratio, the crest below does
+    moved = resolve_plan(toothless, {"moves": [{"segment": "mandible_distal", "rotation_deg": (0.0, 0.0, 0.0),
+                                                "translation_mm": (0.0, 2.0, 0.0), "pivot": "incisors"}]})  # fmt: skip
+    assert moved.moves[0]["pivot_lps_mm"] == pytest.approx(list(model.landmarks["Id"].position_mm), abs=1e-3)
+
+
 def test_plan_errors_name_the_problem(model):
     from stages.simulate.surgery_plan import resolve_plan
 

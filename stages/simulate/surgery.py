@@ -88,18 +88,19 @@ __all__ = [
 log = logging.getLogger("headmodel.stages.simulate")
 
 #: soft landmark -> the hard landmarks whose movement it follows (the ratio is taken against the first
-#: that moves): the pairs of the setback literature (soft/bony pogonion, B, lower lip/lower incisor,
-#: upper lip against the upper incisor, else the lower incisor that drives it in a mandibular move)
+#: the model has that moves): the pairs of the setback literature (soft/bony pogonion, B, lower lip/lower
+#: incisor, upper lip against the upper incisor, else the lower incisor that drives it in a mandibular
+#: move); without teeth (edentulous) the alveolar crest in their place (infradentale Id, prosthion Pr)
 SOFT_HARD_PAIRS: dict[str, tuple[str, ...]] = {
     "Pog'": ("Pog",),
     "B'": ("B",),
     "Me'": ("Me",),
     "Gn'": ("Gn",),
-    "Li": ("LIT",),
-    "Sto": ("LIT",),
-    "Ls": ("UIT", "LIT"),
-    "Sn": ("A", "LIT"),
-    "Prn": ("ANS", "LIT"),
+    "Li": ("LIT", "Id"),
+    "Sto": ("LIT", "Id"),
+    "Ls": ("UIT", "Pr", "LIT", "Id"),
+    "Sn": ("A", "LIT", "Id"),
+    "Prn": ("ANS", "LIT", "Id"),
 }
 #: a hard landmark moving less than this (mm) does not define a ratio
 RATIO_MIN_MOVE_MM = 0.1
@@ -651,7 +652,7 @@ def _skin_in_bone(post_skin_mm: np.ndarray, bones_post: dict[str, Mesh], tol_mm:
 
 @stage(
     name="simulate_surgery",
-    version="8",
+    version="9",
     params=SurgeryParams,
     consumes={"model": "head_model", "surgery": "plan.surgery", "tets": "tet_mesh"},
     produces=("surgery_meshes", "surgery_report"),

@@ -130,10 +130,13 @@ def _pivot_lps(model: HeadModel, seg: str, pivot: object, labels: dict[str, np.n
     if pivot == "condyles":
         return condylar_axis(model)[0]
     if pivot == "incisors":
-        name = {"maxilla": "UIT", "chin": "Pog"}.get(seg, "LIT")
-        lm = model.landmarks.get(name)
+        # without teeth (edentulous) the alveolar crest where they stood: prosthion, infradentale
+        names = {"maxilla": ("UIT", "Pr"), "chin": ("Pog",)}.get(seg, ("LIT", "Id"))
+        lm = next((model.landmarks.get(n) for n in names if model.landmarks.get(n) is not None), None)
         if lm is None:
-            raise ConfigError([ConfigProblem("simulate.surgery.moves.pivot", f"the model has no landmark {name}")])
+            raise ConfigError(
+                [ConfigProblem("simulate.surgery.moves.pivot", f"the model has no landmark {' or '.join(names)}")]
+            )
         return np.asarray(lm.position_mm, float)
     # centroid of the segment's bone vertices
     pts = [model.skull[p].vertices_mm[np.isin(labels[p], _SEGMENT_PIECES[seg])] for p in model.skull if p in labels]
