@@ -56,6 +56,9 @@ class AnatomyShape:
     joint_gap_mm: float = 2.0
     cortical_mm: float = 1.8
     teeth: bool = True  # False: an edentulous head (no crowns, no sockets; the jaws where they were)
+    #: without teeth, the alveolar ridges' loss of height (the mandible's; the maxilla's 0.6 of it:
+    #: the mandible resorbs faster, Tallgren 1972), mm; 0: the ridges stand where the sockets were
+    ridge_resorption_mm: float = 0.0
 
 
 class Warped(SDF):
@@ -198,6 +201,14 @@ def build_anatomy(shape: AnatomyShape = AnatomyShape()) -> Anatomy:
         maxilla = Subtraction(
             maxilla, teeth_upper, k=0.8
         )  # rounded sockets: no crease sharper than the truth mesh can follow
+    # a resorbed edentulous ridge: the alveolar process lower by the loss, in front of the rami (y < -36)
+    ridge_front = HalfSpace((0, 1, 0), -36.0)
+    resorb = 0.0 if shape.teeth else shape.ridge_resorption_mm
+    if resorb > 0:
+        up_crest_z = -47.0  # the upper alveolar arch's lowest point (its round cone: z -40, radius 7)
+        maxilla = Subtraction(
+            maxilla, Intersection(HalfSpace((0, 0, 1), up_crest_z + 0.6 * resorb), ridge_front), k=1.5
+        )
 
     # ---------------------------------------------------------------- mandible
     # the alveolar crest lies ~4.5 mm above the crowns' base (cervical line): crowns stand
@@ -221,6 +232,11 @@ def build_anatomy(shape: AnatomyShape = AnatomyShape()) -> Anatomy:
     mandible_raw = Union([body, chin, *rami, *condyles, *necks], k=4)
     if shape.teeth:
         mandible_raw = Subtraction(mandible_raw, teeth_lower_raw, k=0.8)
+    if resorb > 0:
+        low_crest_z = -58.5  # the body's top ribbon: z -64, radius 5.5
+        mandible_raw = Subtraction(
+            mandible_raw, Intersection(HalfSpace((0, 0, -1), -(low_crest_z - resorb)), ridge_front), k=1.5
+        )
     warp = _mandible_warp(shape)
     pad = abs(shape.prognathism_mm) + abs(shape.asymmetry_mm) + 1
     mandible = Warped(mandible_raw, warp, pad)

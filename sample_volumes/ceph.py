@@ -188,19 +188,23 @@ def write_landmark_files(
 ) -> None:
     """``<view>_landmarks.csv`` (name,x_px,y_px) with what a clinician marks on the view (and is on
     the film); for the lateral view also ``lateral_isbi.txt``, the 19 ISBI 2015 landmarks in the
-    challenge's format."""
+    challenge's format (when the head has all 19)."""
     import csv
 
     from stages.model.landmarks import ISBI_LATERAL
 
     view = geom.view
-    keep = [n for n in points_px if (n in bony or n in LATERAL_SOFT)] if view == "lateral" else list(PA_VISIBLE)
+    keep = [n for n in points_px if (n in bony or n in LATERAL_SOFT)] if view == "lateral" else [
+        n for n in PA_VISIBLE if n in points_px  # an edentulous head has no incisal tips or molars
+    ]  # fmt: skip
     keep = [n for n in keep if 0 <= points_px[n][0] <= geom.width_px - 1 and 0 <= points_px[n][1] <= geom.height_px - 1]
     with open(cdir / f"{view}_landmarks.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["name", "x_px", "y_px"])
         for n in keep:
             w.writerow([n, f"{points_px[n][0]:.3f}", f"{points_px[n][1]:.3f}"])
-    if view == "lateral":
+    # the ISBI file has exactly 19 lines: without all 19 points (an edentulous head has no incisal tips,
+    # a resorbed ridge no B point) it is not written; the CSV holds the rest
+    if view == "lateral" and all(ISBI_LATERAL[i] in points_px for i in range(1, 20)):
         lines = [f"{points_px[ISBI_LATERAL[i]][0]:.0f},{points_px[ISBI_LATERAL[i]][1]:.0f}" for i in range(1, 20)]
         (cdir / "lateral_isbi.txt").write_text("\n".join(lines) + "\n")

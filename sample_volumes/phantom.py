@@ -60,6 +60,9 @@ class PhantomParams(BaseModel):
     table: bool = Field(False, description="a CT head-rest (300 HU) under the occiput, 3 mm from the skin")
     neck_bones: bool = Field(False, description="cervical vertebrae C1-C6 and the hyoid (truth label 10)")
     edentulous: bool = Field(False, description="no teeth (no crowns, no sockets; the jaws where they were)")
+    ridge_resorption_mm: float = Field(
+        0.0, ge=0, le=15, description="edentulous: the alveolar ridges' loss of height (mandible; maxilla 0.6 of it)"
+    )
     trabecular_hu: float = Field(
         0.0,
         ge=0,
@@ -80,6 +83,7 @@ class PhantomParams(BaseModel):
             asymmetry_mm=self.asymmetry_mm,
             soft_tissue_scale=self.soft_tissue_scale,
             teeth=not self.edentulous,
+            ridge_resorption_mm=self.ridge_resorption_mm,
         )
 
     def grid(self) -> Grid:

@@ -32,6 +32,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     # no teeth (an edentulous patient): the mandible must be told from the skull without them; with the
     # neck's bones in view (as in nearly every head CT), whose rule then measures from the upper ridge
     "edentulous": {"edentulous": True, "neck_bones": True},
+    # the same with resorbed ridges (8 mm of the mandible's height, 4.8 of the maxilla's), as a denture
+    # wearer's years after the teeth were lost
+    "edentulous-resorbed": {"edentulous": True, "neck_bones": True, "ridge_resorption_mm": 8.0},
     # fixed orthodontic braces on every tooth (pre-surgical orthodontics, as orthognathic patients have)
     "braces": {"braces": True},
 }

@@ -369,3 +369,23 @@ def test_written_phantom_folder(phantom_dir) -> None:
         assert (out / name).exists()
     img = sitk.ReadImage(str(out / "ct.nrrd"))
     assert img.GetSpacing() == (PIXEL_MM, PIXEL_MM, PIXEL_MM)
+
+
+def test_cephalogram_landmark_files_of_a_head_without_incisors(tmp_path) -> None:
+    """An edentulous head has no incisal tips or molars: the landmark CSVs list what it has, and the
+    19-line ISBI file, which cannot be complete, is not written (writing the edentulous phantom with
+    its modalities crashed with a KeyError)."""
+    import csv
+
+    from sample_volumes.ceph import CephGeometry, write_landmark_files
+    from stages.model.landmarks import ISBI_LATERAL
+
+    names = [ISBI_LATERAL[i] for i in range(1, 20) if ISBI_LATERAL[i] not in ("UIT", "LIT")]
+    pts = {n: (100.0 + i, 200.0 + i) for i, n in enumerate(names)}
+    for view in ("lateral", "pa"):
+        geom = CephGeometry(view, pixel_mm=0.5, width_px=600, height_px=640, center_px=(300.0, 320.0))
+        write_landmark_files(tmp_path, geom, pts, set(names))
+        with open(tmp_path / f"{view}_landmarks.csv") as fh:
+            got = {r["name"] for r in csv.DictReader(fh)}
+        assert got and got <= set(names) and not got & {"UIT", "LIT"}
+    assert not (tmp_path / "lateral_isbi.txt").exists()
