@@ -124,6 +124,23 @@ def test_an_edentulous_mandible_keeps_its_buccinators() -> None:
         assert rep["muscles"][name]["origin_from"].startswith("Id+Go_"), rep["muscles"][name]
 
 
+def test_absent_teeth_are_left_out_with_their_landmarks() -> None:
+    """``absent_parts`` (an edentulous patient on a route that fits the template's dentate skull): the
+    teeth and the landmarks on them leave the model, say why in ``missing``, and the buccinators take
+    their fallback origin; without it the template's teeth stay."""
+    from stages.model.assemble import AssembleParams
+
+    g = load_generic()
+    params = AssembleParams(absent_parts=["teeth_upper", "teeth_lower"])
+    model, rep = assemble_model(dict(g.surfaces), ROUTE, landmarks=g.landmarks, params=params)
+    assert not set(model.skull) & {"teeth_upper", "teeth_lower"}
+    assert not set(model.landmarks) & {"UIT", "LIT", "U6_L", "U6_R", "L6_L", "L6_R"}
+    assert "absent_parts" in model.missing["part:teeth_lower"] and "absent_parts" in model.missing["landmark:LIT"]
+    assert rep["muscles"]["buccinator_L"]["origin_from"].startswith("Id+Go_L")
+    full, _ = assemble_model(dict(g.surfaces), ROUTE, landmarks=g.landmarks)
+    assert {"teeth_upper", "teeth_lower"} <= set(full.skull) and "LIT" in full.landmarks
+
+
 def test_muscle_table_covers_the_paper() -> None:
     specs = muscle_specs()
     radial = {m.name for m in MUSCLES if m.kind == "radial"}

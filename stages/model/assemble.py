@@ -19,7 +19,7 @@ Shared by every route:
 from __future__ import annotations
 
 import logging
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import Field
@@ -57,6 +57,12 @@ class AssembleParams(Params):
     muscles: bool = Field(True, description="Attach the muscle table's muscles (needs landmarks).")
     springs: bool = Field(True, description="Build soft-tissue springs from bone to skin.")
     snap_landmarks: bool = Field(True, description="Move each landmark's nearest vertex onto the landmark.")
+    absent_parts: list[Literal["teeth_upper", "teeth_lower"]] = Field(
+        default_factory=list,
+        description="Skull parts the patient does not have, left out with their landmarks: the teeth of an "
+        "edentulous patient on a route that fits the template's dentate skull (cephalograms, scan, photos; "
+        "a CT finds none by itself).",
+    )
 
 
 class _Placer:
@@ -309,7 +315,7 @@ def muscle_lines(model: HeadModel) -> list[np.ndarray]:
 
 @stage(
     name="assemble_model",
-    version="5",
+    version="6",
     params=AssembleParams,
     consumes={
         "surfaces": "surfaces",
@@ -336,6 +342,19 @@ def assemble_model(
     """
     if "skin" not in surfaces:
         raise StageError("assemble_model", None, "the route produced no skin surface")
+    absent = {p for p in params.absent_parts if p in surfaces}
+    if absent:
+        # the patient has no such part (an edentulous patient, the template's teeth fitted): leave it
+        # out, and its landmarks, so that nothing (a ratio, a muscle) is measured on what is not there
+        why = "the patient has none (stages.assemble_model.absent_parts)"
+        surfaces = {k: m for k, m in surfaces.items() if k not in absent}
+        if landmarks is not None:
+            gone = [p.name for p in landmarks.points if p.name in RULES and RULES[p.name].part in absent]
+            landmarks = Landmarks(
+                tuple(p for p in landmarks.points if p.name not in gone),
+                {**landmarks.missing, **dict.fromkeys(gone, why)},
+            )
+        log.info("left out (absent_parts): %s", ", ".join(sorted(absent)))
     skull = {k: m for k, m in surfaces.items() if k in SKULL_PARTS}
     if not skull:
         raise StageError("assemble_model", None, "the route produced no skull surface")
@@ -344,7 +363,9 @@ def assemble_model(
     missing: dict[str, str] = {}
     if "skull" not in skull:  # a skull split into parts: say which the route could not give
         for part in ("maxilla", "mandible", "teeth_upper", "teeth_lower"):
-            if part not in skull:
+            if part in params.absent_parts:
+                missing[f"part:{part}"] = "the patient has none (stages.assemble_model.absent_parts)"
+            elif part not in skull:
                 missing[f"part:{part}"] = "no surface (outside the CT's field of view, or no dentition)"
     if landmarks is None:
         missing.update({"landmarks": "the route produced no landmarks", "muscles": "need landmarks"})
