@@ -175,8 +175,10 @@ def build_anatomy(shape: AnatomyShape = AnatomyShape()) -> Anatomy:
 
     # ---------------------------------------------------------------- maxilla
     maxilla_block = Ellipsoid((0, -58, -27), (36, 24, 18))
-    upper_arch = _arch(26, -77, -36, -40)
-    alveolar_up = Union([RoundCone(upper_arch[i], upper_arch[i + 1], 7) for i in range(len(upper_arch) - 1)], k=3)
+    upper_arch, alveolar_up_r = _arch(26, -77, -36, -40), 7.0
+    alveolar_up = Union(
+        [RoundCone(upper_arch[i], upper_arch[i + 1], alveolar_up_r) for i in range(len(upper_arch) - 1)], k=3
+    )
     palate = Ellipsoid((0, -50, -37), (22, 28, 4))
     ans = RoundCone((0, -78, -28), (0, -89, -29), 3.0, 1.2)  # anterior nasal spine
     maxilla = Union([maxilla_block, alveolar_up, palate, ans], k=4)
@@ -202,10 +204,10 @@ def build_anatomy(shape: AnatomyShape = AnatomyShape()) -> Anatomy:
             maxilla, teeth_upper, k=0.8
         )  # rounded sockets: no crease sharper than the truth mesh can follow
     # a resorbed edentulous ridge: the alveolar process lower by the loss, in front of the rami (y < -36)
-    ridge_front = HalfSpace((0, 1, 0), -36.0)
     resorb = 0.0 if shape.teeth else shape.ridge_resorption_mm
+    ridge_front = HalfSpace((0, 1, 0), -36.0)
     if resorb > 0:
-        up_crest_z = -47.0  # the upper alveolar arch's lowest point (its round cone: z -40, radius 7)
+        up_crest_z = upper_arch[:, 2].min() - alveolar_up_r  # the upper alveolar arch's lowest point
         maxilla = Subtraction(
             maxilla, Intersection(HalfSpace((0, 0, 1), up_crest_z + 0.6 * resorb), ridge_front), k=1.5
         )
@@ -218,7 +220,8 @@ def build_anatomy(shape: AnatomyShape = AnatomyShape()) -> Anatomy:
     body_bot = _arch(46, -78, 2, -94, n=15)
     body_mid[:, 2] += np.abs(body_mid[:, 0]) / 45.0 * 6.0
     body_bot[:, 2] += np.abs(body_bot[:, 0]) / 46.0 * 12.0  # lower border rises toward the angle
-    body = Union([Ribbon(body_top, body_mid, 5.5), Ribbon(body_mid, body_bot, 5.5)], k=2)
+    body_r = 5.5
+    body = Union([Ribbon(body_top, body_mid, body_r), Ribbon(body_mid, body_bot, body_r)], k=2)
     chin = Ellipsoid((0, -80, -86), (14, 7, 9))
     rami = []
     for s in (1, -1):
@@ -233,7 +236,7 @@ def build_anatomy(shape: AnatomyShape = AnatomyShape()) -> Anatomy:
     if shape.teeth:
         mandible_raw = Subtraction(mandible_raw, teeth_lower_raw, k=0.8)
     if resorb > 0:
-        low_crest_z = -58.5  # the body's top ribbon: z -64, radius 5.5
+        low_crest_z = body_top[:, 2].max() + body_r  # the body's top ribbon's highest point
         mandible_raw = Subtraction(
             mandible_raw, Intersection(HalfSpace((0, 0, -1), -(low_crest_z - resorb)), ridge_front), k=1.5
         )

@@ -234,6 +234,15 @@ def test_block_sums_are_block_sums(factors, dtype) -> None:
     assert np.array_equal(got, expect)
 
 
+def test_cell_factors_are_whole_voxels_per_cell() -> None:
+    """Voxels per working cell: rounded, never 0, in the spacing's own axis order."""
+    from stages.ct.arrays import cell_factors
+
+    assert cell_factors((0.9, 0.46875, 0.46875), 1.0) == [1, 2, 2]
+    assert cell_factors((0.46875, 0.46875, 0.9), 1.5) == [3, 3, 2]
+    assert cell_factors((2.0, 1.6, 1.6), 1.0) == [1, 1, 1]
+
+
 def test_hash_of_an_empty_mesh() -> None:
     """An empty part (a label of a few voxels) hashes like any other artefact (it crashed the cache)."""
     from pipeline.data import content_hash

@@ -104,7 +104,7 @@ def test_an_edentulous_skull_hangs_the_maxillary_muscles_on_the_cranium() -> Non
 def test_an_edentulous_mandible_keeps_its_buccinators() -> None:
     """Without lower molars (an edentulous CT: no tooth surfaces, no tooth landmarks) the buccinator arises
     where the table's fallback puts it, from infradentale, gonion and the coronoid tip: on the mandible,
-    its origin patch within 2.5 mm of the one the molars give (0.4-1.8 mm measured on six head shapes
+    its origin patch within 2.5 mm of the one the molars give (0.3-2.1 mm measured on six head shapes
     when the offset was chosen; the origin patch has a 4 mm radius), and the report says so."""
     g = load_generic()
     full, _ = assemble_model(dict(g.surfaces), ROUTE, landmarks=g.landmarks)

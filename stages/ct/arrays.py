@@ -11,7 +11,7 @@ import numpy as np
 if TYPE_CHECKING:
     import SimpleITK as sitk
 
-__all__ = ["block_sums", "bounding_box", "index_box", "index_to_lps", "itk_ball"]
+__all__ = ["block_sums", "bounding_box", "cell_factors", "index_box", "index_to_lps", "itk_ball"]
 
 
 def itk_ball(radius_xyz: tuple[int, int, int] | list[int]) -> np.ndarray:
@@ -24,6 +24,12 @@ def itk_ball(radius_xyz: tuple[int, int, int] | list[int]) -> np.ndarray:
     rx, ry, rz = (int(v) for v in radius_xyz)
     z, y, x = np.ogrid[-rz : rz + 1, -ry : ry + 1, -rx : rx + 1]
     return (z / (rz + 0.5)) ** 2 + (y / (ry + 0.5)) ** 2 + (x / (rx + 0.5)) ** 2 <= 1.0
+
+
+def cell_factors(spacing_mm: Sequence[float], cell_mm: float) -> list[int]:
+    """Whole voxels per axis in a working cell of about ``cell_mm`` (at least 1), in the order of
+    ``spacing_mm`` ((z, y, x) for numpy arrays, (x, y, z) for SimpleITK)."""
+    return [max(1, int(v)) for v in np.round(cell_mm / np.asarray(spacing_mm, float))]
 
 
 def block_sums(a: np.ndarray, factors: Sequence[int]) -> np.ndarray:

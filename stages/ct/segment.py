@@ -62,7 +62,15 @@ from pipeline.data import TISSUE_LABELS, LabelMap, Volume
 from pipeline.errors import InputError
 from pipeline.stage import Params, stage
 from stages.concurrency import in_background
-from stages.ct.arrays import block_sums, bounding_box, index_box, index_to_lps, index_to_lps_axes, itk_ball
+from stages.ct.arrays import (
+    block_sums,
+    bounding_box,
+    cell_factors,
+    index_box,
+    index_to_lps,
+    index_to_lps_axes,
+    itk_ball,
+)
 
 log = logging.getLogger("headmodel.stages.ct.segment")
 
@@ -146,12 +154,11 @@ def _cut_thin_bridges(mask: sitk.Image, cut_mm: float) -> sitk.Image:
     """
     if cut_mm <= 0:
         return mask
-    spacing = np.array(mask.GetSpacing())
-    f = [max(1, int(v)) for v in np.round(1.5 / spacing)]
+    f = cell_factors(mask.GetSpacing(), 1.5)
     # cells at least half body (0/100 in uint8: a quarter of float32's memory traffic; no cell of
     # < 100 voxels can average in [49.5, 50) whichever way the shrink rounds)
     small = sitk.BinaryThreshold(sitk.BinShrink(sitk.Cast(mask, sitk.sitkUInt8) * 100, f), 50, 255, 1, 0)
-    r = [max(1, int(v)) for v in np.round(cut_mm / np.array(small.GetSpacing()))]
+    r = cell_factors(small.GetSpacing(), cut_mm)
     from scipy.ndimage import binary_erosion
 
     # ITK's ball, by scipy (7x faster than sitk.BinaryErode; outside the grid counts as body, as there)
@@ -264,7 +271,7 @@ def _fits_cube(
     if box is None:
         return np.zeros(len(candidates), bool)
     sub, lab_sub = inside[box], lab[box]
-    f = [max(1, round(1.0 / s)) for s in spacing_zyx_mm]  # (z, y, x) voxels per cell
+    f = cell_factors(spacing_zyx_mm, 1.0)  # (z, y, x) voxels per cell
     # the cell's mean of 0/100 (integer means round: 0/1 would call a 3/4-full cell full)
     cells_img = sitk.BinShrink(sitk.GetImageFromArray(sub.view(np.uint8) * np.uint8(100)), f[::-1])
     cells = sitk.GetArrayFromImage(cells_img) >= 100
@@ -445,7 +452,7 @@ def _separate_mandible(
         for o, i, (lo, hi) in zip(outer, inner, lim, strict=True)
     )
     sub = bone[box] & ~t_up[box] & ~t_low[box]
-    f = [max(1, int(v)) for v in np.round(1.0 / np.array(hu.GetSpacing())[::-1])]  # (z, y, x) to ~1 mm
+    f = cell_factors(hu.GetSpacing()[::-1], 1.0)  # (z, y, x) to ~1 mm
     shape_s = tuple(-(-n // k) for n, k in zip(sub.shape, f, strict=True))
     pad = [(0, s * k - n) for s, k, n in zip(shape_s, f, sub.shape, strict=True)]
 
@@ -655,7 +662,7 @@ def _upper_ridge_reach(skull: np.ndarray, mand: np.ndarray, img: sitk.Image) -> 
     if sb is None:
         return None
     # every ~1 mm: the voxels' indices of a 512-grid skull cost 0.5 s and 190 MB
-    k = [max(1, int(v)) for v in np.round(1.0 / np.array(img.GetSpacing())[::-1])]  # (z, y, x)
+    k = cell_factors(img.GetSpacing()[::-1], 1.0)  # (z, y, x)
     idx = np.argwhere(skull[sb][:: k[0], :: k[1], :: k[2]]) * k + [s.start for s in sb]
     idx = idx[:: max(1, len(idx) // 200000)]
     P = index_to_lps(img, idx[:, ::-1].astype(float))

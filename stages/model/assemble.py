@@ -343,16 +343,16 @@ def assemble_model(
     if "skin" not in surfaces:
         raise StageError("assemble_model", None, "the route produced no skin surface")
     absent = {p for p in params.absent_parts if p in surfaces}
+    why_absent = "the patient has none (stages.assemble_model.absent_parts)"
     if absent:
         # the patient has no such part (an edentulous patient, the template's teeth fitted): leave it
         # out, and its landmarks, so that nothing (a ratio, a muscle) is measured on what is not there
-        why = "the patient has none (stages.assemble_model.absent_parts)"
         surfaces = {k: m for k, m in surfaces.items() if k not in absent}
         if landmarks is not None:
             gone = [p.name for p in landmarks.points if p.name in RULES and RULES[p.name].part in absent]
             landmarks = Landmarks(
                 tuple(p for p in landmarks.points if p.name not in gone),
-                {**landmarks.missing, **dict.fromkeys(gone, why)},
+                {**landmarks.missing, **dict.fromkeys(gone, why_absent)},
             )
         log.info("left out (absent_parts): %s", ", ".join(sorted(absent)))
     skull = {k: m for k, m in surfaces.items() if k in SKULL_PARTS}
@@ -364,7 +364,7 @@ def assemble_model(
     if "skull" not in skull:  # a skull split into parts: say which the route could not give
         for part in ("maxilla", "mandible", "teeth_upper", "teeth_lower"):
             if part in params.absent_parts:
-                missing[f"part:{part}"] = "the patient has none (stages.assemble_model.absent_parts)"
+                missing[f"part:{part}"] = why_absent
             elif part not in skull:
                 missing[f"part:{part}"] = "no surface (outside the CT's field of view, or no dentition)"
     if landmarks is None:

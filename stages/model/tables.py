@@ -197,7 +197,7 @@ MUSCLES: tuple[MuscleSpec, ...] = (
         0.5, 0.20, 16.0, (14,),
         "outer alveolar process at the molars and the pterygomandibular raphe -> modiolus",
         # without lower molars (edentulous): the mean of infradentale, gonion and the coronoid tip, moved to
-        # the molar's place; on six head shapes with teeth 0.4-1.8 mm from the anchor the molar gives (the
+        # the molar's place; on six head shapes with teeth 0.3-2.1 mm from the anchor the molar gives (the
         # origin patch's radius is 4 mm)
         origin_fallback=_a("mandible", (-4, -14, -8.5), Id=1.0, Go_L=1.0, Cor_L=1.0),
     ),

@@ -68,6 +68,7 @@ from stages.simulate.surgery_plan import (
     piece_meshes,
     resolve_plan,
     segment_labels,
+    with_crest_stand_ins,
 )
 
 __all__ = [
@@ -90,17 +91,20 @@ log = logging.getLogger("headmodel.stages.simulate")
 #: soft landmark -> the hard landmarks whose movement it follows (the ratio is taken against the first
 #: the model has that moves): the pairs of the setback literature (soft/bony pogonion, B, lower lip/lower
 #: incisor, upper lip against the upper incisor, else the lower incisor that drives it in a mandibular
-#: move); without teeth (edentulous) the alveolar crest in their place (infradentale Id, prosthion Pr)
+#: move); without teeth (edentulous) each incisor tip's alveolar crest point in its place
 SOFT_HARD_PAIRS: dict[str, tuple[str, ...]] = {
-    "Pog'": ("Pog",),
-    "B'": ("B",),
-    "Me'": ("Me",),
-    "Gn'": ("Gn",),
-    "Li": ("LIT", "Id"),
-    "Sto": ("LIT", "Id"),
-    "Ls": ("UIT", "Pr", "LIT", "Id"),
-    "Sn": ("A", "LIT", "Id"),
-    "Prn": ("ANS", "LIT", "Id"),
+    soft: with_crest_stand_ins(hard)
+    for soft, hard in {
+        "Pog'": ("Pog",),
+        "B'": ("B",),
+        "Me'": ("Me",),
+        "Gn'": ("Gn",),
+        "Li": ("LIT",),
+        "Sto": ("LIT",),
+        "Ls": ("UIT", "LIT"),
+        "Sn": ("A", "LIT"),
+        "Prn": ("ANS", "LIT"),
+    }.items()
 }
 #: a hard landmark moving less than this (mm) does not define a ratio
 RATIO_MIN_MOVE_MM = 0.1

@@ -123,6 +123,16 @@ class SurgicalPlan:
         return tuple(sorted(self.piece_motion))
 
 
+#: an incisor tip -> the alveolar crest point where it stands, which stands in for it without teeth
+#: (an edentulous model): infradentale for the lower, prosthion for the upper
+CREST_STAND_IN = {"LIT": "Id", "UIT": "Pr"}
+
+
+def with_crest_stand_ins(names: tuple[str, ...]) -> tuple[str, ...]:
+    """``names`` with each incisor tip followed by its crest stand-in (:data:`CREST_STAND_IN`)."""
+    return tuple(m for n in names for m in (n, CREST_STAND_IN.get(n)) if m is not None)
+
+
 def _pivot_lps(model: HeadModel, seg: str, pivot: object, labels: dict[str, np.ndarray]) -> np.ndarray:
     o, R = frame_axes(model)
     if isinstance(pivot, list | tuple):
@@ -130,9 +140,8 @@ def _pivot_lps(model: HeadModel, seg: str, pivot: object, labels: dict[str, np.n
     if pivot == "condyles":
         return condylar_axis(model)[0]
     if pivot == "incisors":
-        # without teeth (edentulous) the alveolar crest where they stood: prosthion, infradentale
-        names = {"maxilla": ("UIT", "Pr"), "chin": ("Pog",)}.get(seg, ("LIT", "Id"))
-        lm = next((model.landmarks.get(n) for n in names if model.landmarks.get(n) is not None), None)
+        names = with_crest_stand_ins(({"maxilla": "UIT", "chin": "Pog"}.get(seg, "LIT"),))
+        lm = next((model.landmarks[n] for n in names if n in model.landmarks), None)
         if lm is None:
             raise ConfigError(
                 [ConfigProblem("simulate.surgery.moves.pivot", f"the model has no landmark {' or '.join(names)}")]
