@@ -105,6 +105,24 @@ def _hash_image(h: Any, img: sitk.Image) -> None:
     hash_array(h, sitk.GetArrayViewFromImage(img))
 
 
+class _ImageVoxels:
+    """The voxel buffer of an image, holding the image: numpy arrays made from it keep it alive.
+
+    SimpleITK's ``GetArrayViewFromImage`` does not: its view reads freed memory once the image is
+    garbage (``segment_ct(v).array_zyx()`` returned labels that later allocations overwrote).
+    """
+
+    def __init__(self, image: sitk.Image):
+        view = sitk.GetArrayViewFromImage(image)
+        self.image = image
+        self.__array_interface__ = {**view.__array_interface__, "data": (view.__array_interface__["data"][0], True)}
+
+
+def image_view_zyx(image: sitk.Image) -> np.ndarray:
+    """A read-only numpy view of an image's voxels, indexed (z, y, x), that keeps the image alive."""
+    return np.asarray(_ImageVoxels(image))
+
+
 # --------------------------------------------------------------------- inputs
 
 
@@ -200,8 +218,7 @@ class Volume:
 
     def array_zyx(self) -> np.ndarray:
         """A read-only numpy view of the voxels, indexed (z, y, x)."""
-        a = sitk.GetArrayViewFromImage(self.image)
-        return a
+        return image_view_zyx(self.image)
 
     def geometry(self) -> dict[str, Any]:
         return _image_geometry(self.image)
@@ -230,7 +247,7 @@ class LabelMap:
 
     def array_zyx(self) -> np.ndarray:
         """A read-only numpy view of the labels, indexed (z, y, x)."""
-        return sitk.GetArrayViewFromImage(self.image)
+        return image_view_zyx(self.image)
 
     def value(self, name: str) -> int:
         """Label value of a tissue name; ``KeyError`` if it is not in the table."""

@@ -122,6 +122,27 @@ def test_a_ct_without_the_jaws_gives_one_skull_part(caplog: pytest.LogCaptureFix
     assert "no dentition found" in caplog.text
 
 
+@pytest.mark.xdist_group("edentulous-resorbed")
+def test_resorbed_edentulous_ridges_keep_the_mandible_and_shift_the_maxillas_cut() -> None:
+    """``edentulous-resorbed`` (the ridges 8 mm lower in the mandible, 4.8 mm in the maxilla, as years
+    after the teeth were lost): the mandible is still found by its shape, as well as on the unresorbed
+    preset (measured Dice 0.978). The maxilla's cut is measured from the upper ridge's crest (the occlusal
+    level 6.5 mm below it), so it rises with the resorbed crest and takes bone of the cranium: Dice 0.770
+    (documented; no landmark that does not resorb is used yet). Guarded so that it gets no worse.
+    (It once failed with Dice 0: it read ``segment_ct(...).array_zyx()``, a view of a freed image, fixed
+    in ``pipeline.data.image_view_zyx``.)"""
+    from stages.ct.segment import segment_ct
+
+    case = ct_case("edentulous-resorbed")
+    a, b = segment_ct(case.volume).array_zyx(), case.phantom.raster.labels_zyx
+    dice = {}
+    for name in ("cranium", "maxilla", "mandible"):
+        x, y = a == LABELS[name], b == LABELS[name]
+        dice[name] = 2 * (x & y).sum() / (x.sum() + y.sum())
+    assert dice["mandible"] >= accuracy_targets("edentulous")["dice"]["mandible"], dice
+    assert dice["maxilla"] >= 0.74 and dice["cranium"] >= 0.95, dice
+
+
 @pytest.mark.xdist_group("edentulous")
 def test_an_edentulous_ct_gives_a_separate_mandible(caplog: pytest.LogCaptureFixture) -> None:
     """The ``edentulous`` preset (no teeth, the jaws where they were; the neck's bones in view): the mandible

@@ -88,3 +88,25 @@ def test_artifacts_round_trip_through_the_cache_format(tmp_path: Path) -> None:
         save_artifact(obj, tmp_path / str(i))
         back = load_artifact(tmp_path / str(i))
         assert content_hash(back) == content_hash(obj)
+
+
+def test_a_volumes_and_a_label_maps_arrays_outlive_the_object() -> None:
+    """``array_zyx()`` of an object nobody holds (``segment_ct(v).array_zyx()``) keeps its image alive.
+
+    SimpleITK's array view does not: once the image was collected, the next allocations of its size
+    overwrote the 'labels' (a resorbed-ridge Dice test read maxilla and mandible Dice 0 in one CI run).
+    """
+    import gc
+
+    import SimpleITK as sitk
+
+    from pipeline.data import LabelMap, Volume
+
+    labels = LabelMap(sitk.GetImageFromArray(np.full((40, 100, 100), 7, np.uint8)), {0: "air", 7: "x"}).array_zyx()
+    hu = Volume(sitk.GetImageFromArray(np.full((40, 100, 100), -1000, np.int16))).array_zyx()
+    gc.collect()
+    overwrite = [np.full((40, 100, 100), 3, np.uint8) for _ in range(20)] + [
+        np.full((40, 100, 100), 5, np.int16) for _ in range(20)
+    ]
+    assert np.all(labels == 7) and np.all(hu == -1000), len(overwrite)
+    assert not labels.flags.writeable and not hu.flags.writeable

@@ -58,7 +58,7 @@ import numpy as np
 import SimpleITK as sitk
 from pydantic import Field
 
-from pipeline.data import TISSUE_LABELS, LabelMap, Volume
+from pipeline.data import TISSUE_LABELS, LabelMap, Volume, image_view_zyx
 from pipeline.errors import InputError
 from pipeline.stage import Params, stage
 from stages.concurrency import in_background
@@ -162,7 +162,7 @@ def _cut_thin_bridges(mask: sitk.Image, cut_mm: float) -> sitk.Image:
     from scipy.ndimage import binary_erosion
 
     # ITK's ball, by scipy (7x faster than sitk.BinaryErode; outside the grid counts as body, as there)
-    er_zyx = binary_erosion(sitk.GetArrayViewFromImage(small), structure=itk_ball(r), border_value=1)
+    er_zyx = binary_erosion(image_view_zyx(small), structure=itk_ball(r), border_value=1)
     if not er_zyx.any():
         return mask
     er = sitk.GetImageFromArray(er_zyx.view(np.uint8))
@@ -229,7 +229,7 @@ def fill_small_holes(
     relabel = sitk.RelabelComponentImageFilter()  # its sizes: np.bincount of the labels costs 8x more
     background = sitk.GetImageFromArray((~mask[box]).astype(np.uint8))
     cc = relabel.Execute(sitk.ConnectedComponent(background, False))
-    lab = sitk.GetArrayViewFromImage(cc)
+    lab = image_view_zyx(cc)
     enclosed = np.ones(relabel.GetNumberOfObjects() + 1, bool)
     enclosed[0] = False  # the mask itself
     for face in (lab[0], lab[-1], lab[:, 0], lab[:, -1], lab[:, :, 0], lab[:, :, -1]):
@@ -291,7 +291,7 @@ def keep_pieces(mask: np.ndarray, min_fraction: float) -> tuple[np.ndarray, int,
     if not sizes:
         return mask, 0, 0
     keep = [i + 1 for i, s in enumerate(sizes) if s >= min_fraction * sizes[0]]
-    lab = sitk.GetArrayViewFromImage(cc)  # relabelled by size: the kept ones are 1..k
+    lab = image_view_zyx(cc)  # relabelled by size: the kept ones are 1..k
     return (lab >= 1) & (lab <= max(keep)), len(keep), len(sizes) - len(keep)
 
 
@@ -305,7 +305,7 @@ def _no_bone(params: SegmentParams) -> InputError:
 
 def noise_sigma_hu(img: sitk.Image) -> float:
     """Robust σ of the HU in clear air (below −900 HU), by the median absolute deviation."""
-    a = sitk.GetArrayViewFromImage(img)
+    a = image_view_zyx(img)
     sample = a[::4, ::4, ::4]  # 1 in 64 voxels: ~10^6 at 512 x 512 x 300, plenty for a median
     air = sample[sample < -900].astype(np.float64)
     if air.size < 1000:
@@ -527,8 +527,8 @@ def _separate_mandible(
         # working voxels farther than 2 from any bone are a third marker, so the flood runs only
         # through bone and the spaces between (joints, contacts): ~3x faster, the same split
         near = sitk.BinaryDilate(sitk.GetImageFromArray((bone_count > 0).astype(np.uint8)), [2, 2, 2])
-        seeds[(sitk.GetArrayViewFromImage(near) == 0) & (seeds == 0)] = 3
-        hu_s = pooled(sitk.GetArrayViewFromImage(hu)[box], "edge").astype(np.float32) / float(np.prod(f))
+        seeds[(image_view_zyx(near) == 0) & (seeds == 0)] = 3
+        hu_s = pooled(image_view_zyx(hu)[box], "edge").astype(np.float32) / float(np.prod(f))
         feature = sitk.GetImageFromArray(-hu_s)
         markers = sitk.GetImageFromArray(seeds)
         ws = sitk.MorphologicalWatershedFromMarkers(feature, markers, markWatershedLine=False, fullyConnected=False)
@@ -734,7 +734,7 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
         )
         log.info("noise sigma %.0f HU in air: smoothing before thresholding", sigma)
     body = sitk.BinaryThreshold(work, params.skin_min_hu + 1, 32767, 1, 0)
-    if not np.any(sitk.GetArrayViewFromImage(body)):
+    if not np.any(image_view_zyx(body)):
         raise InputError(
             None,
             f"no voxel of the CT is above {params.skin_min_hu} HU: it is empty, not in Hounsfield units, or not a CT.",
@@ -743,21 +743,21 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
     body = _cut_thin_bridges(body, params.bridge_cut_mm)
     # the rest runs in the head's box (the table and the air around the head are most of a field
     # of view): the same result, every filter on a third to a half of the voxels
-    full_shape = sitk.GetArrayViewFromImage(body).shape
+    full_shape = image_view_zyx(body).shape
     body, box, n_body = _largest_component(body, margin=2)
     if n_body > 1:
         log.info("soft tissue: kept the largest of %d pieces (table, head-rest, noise dropped)", n_body)
     same = work is img
     img = _roi(img, box)
     work = img if same else _roi(work, box)
-    # views, not copies (GetArrayFromImage copies, then astype again); a view does not keep its
-    # image alive, so every viewed image is held in a variable; `a` is only read
+    # views, not copies (GetArrayFromImage copies, then astype again); each holds its image
+    # (image_view_zyx); `a` is only read
     # the hole filling (one ITK thread) runs beside the thresholds and the bone's clean-up, which need
     # only the body: bone and metal are above the skin threshold, so inside the filled body only where
     # they are body
     filled_result = in_background(fill_body, body)
-    tissue = sitk.GetArrayViewFromImage(body).astype(bool)
-    a = sitk.GetArrayViewFromImage(work)
+    tissue = image_view_zyx(body).astype(bool)
+    a = image_view_zyx(work)
     metal = a >= params.metal_min_hu
     bone = a >= params.bone_min_hu
     metal &= tissue
@@ -800,7 +800,7 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
     bone = np.zeros(a.shape, bool)
     bone[bb] = b & ~metal[bb]
     filled_img = filled_result()
-    filled = sitk.GetArrayViewFromImage(filled_img).view(bool)  # 0/1: a view of filled_img, held until here
+    filled = image_view_zyx(filled_img).view(bool)  # 0/1: a view of filled_img
     # labels by arithmetic on the masks, not masked assignments (each of which costs ~3x a pass)
     labels = np.multiply(filled, SOFT, dtype=np.uint8)
     air = np.greater(filled, tissue)  # filled and not tissue (bool > bool): no temporaries

@@ -31,7 +31,7 @@ import numpy as np
 import SimpleITK as sitk
 from pydantic import Field
 
-from pipeline.data import InputPath, SeriesInfo, Volume
+from pipeline.data import InputPath, SeriesInfo, Volume, image_view_zyx
 from pipeline.errors import InputError
 from pipeline.stage import Params, stage
 
@@ -417,7 +417,7 @@ def read_dicom(ct: InputPath, params: ReadDicomParams) -> Volume:
         gantry_tilt_deg=geo["tilt_tag_deg"],
         notes=tuple(notes),
     )
-    a = sitk.GetArrayViewFromImage(img)
+    a = image_view_zyx(img)
     log.info(
         "read %d slices %dx%d -> %s voxels, spacing %.3f x %.3f x %.3f mm, HU %d..%d",
         len(hs),
