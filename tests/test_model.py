@@ -141,6 +141,22 @@ def test_absent_teeth_are_left_out_with_their_landmarks() -> None:
     assert {"teeth_upper", "teeth_lower"} <= set(full.skull) and "LIT" in full.landmarks
 
 
+def test_template_teeth_no_cephalogram_showed_are_warned_about() -> None:
+    """An X-ray/scan fit whose cephalograms show no incisor tip of an arch (an edentulous patient's)
+    keeps the template's teeth there: the assembly warns, naming ``absent_parts``; not for an arch
+    whose tip was measured, nor for one left out, nor on routes that do not say (CT, photos)."""
+    from stages.model.assemble import unseen_teeth
+
+    skull = dict(load_generic().surfaces)
+    got = unseen_teeth(skull, {"skull": {"incisor_tips_measured": ["UIT"]}})
+    assert len(got) == 1 and "no LIT" in got[0] and "absent_parts: [teeth_lower]" in got[0], got
+    (both,) = unseen_teeth(skull, {"skull": {"incisor_tips_measured": []}})
+    assert "no UIT, LIT" in both and "absent_parts: [teeth_upper, teeth_lower]" in both, both
+    no_lower = {k: m for k, m in skull.items() if k != "teeth_lower"}
+    assert unseen_teeth(no_lower, {"skull": {"incisor_tips_measured": ["UIT"]}}) == []
+    assert unseen_teeth(skull, None) == [] and unseen_teeth(skull, {"global": {}}) == []
+
+
 def test_muscle_table_covers_the_paper() -> None:
     specs = muscle_specs()
     radial = {m.name for m in MUSCLES if m.kind == "radial"}

@@ -42,6 +42,7 @@ from pipeline.data import Cephalogram, Landmark, Landmarks, Mesh, Photo
 from pipeline.errors import StageError
 from pipeline.stage import Params, stage
 from stages.model.register import umeyama
+from stages.model.tables import INCISOR_TIPS
 from stages.photo.features import photo_landmarks
 
 __all__ = ["LOWER", "UPPER", "SkinTargets", "bone_group", "correct_skin", "fit_ceph_model", "fit_skull", "follow_bone"]
@@ -553,12 +554,15 @@ def skull_from_ceph(
         sk = fit_skull(g.surfaces, tl, bony_all, method, smoothing)
     except ValueError as exc:
         raise StageError(stage_name, None, str(exc)) from None
+    # which arches the cephalograms show (an edentulous patient's have no incisor tips): the assembly
+    # warns about template teeth placed where none was seen
+    sk.report["incisor_tips_measured"] = [n for n in INCISOR_TIPS.values() if n in meas]
     return CephSkull(tl, meas, bony_all, mirrored, sk)
 
 
 @stage(
     name="fit_ceph_model",
-    version="2",
+    version="3",
     params=CephFitParams,
     consumes={
         "ceph_landmarks": "ceph_landmarks",

@@ -33,7 +33,7 @@ from stages.mesh.query import MeshQuery
 from stages.model.fit import model_frame
 from stages.model.landmarks import RULES
 from stages.model.register import Similarity
-from stages.model.tables import OTHER_REGION, REGIONS, SPRINGS, Anchor, muscle_specs
+from stages.model.tables import INCISOR_TIPS, OTHER_REGION, REGIONS, SPRINGS, Anchor, muscle_specs
 from stages.tolerances import LANDMARK_SNAP
 
 __all__ = [
@@ -313,9 +313,29 @@ def muscle_lines(model: HeadModel) -> list[np.ndarray]:
     return out
 
 
+def unseen_teeth(skull: dict[str, Mesh], fit_report: dict[str, Any] | None) -> list[str]:
+    """Warnings for the template's teeth kept in a model whose cephalograms show no incisor tip of that arch.
+
+    An X-ray or scan route fits the dentate template: without UIT (LIT) nothing measured the upper (lower)
+    teeth, which an edentulous patient does not have (``absent_parts`` leaves them out). Empty for
+    the routes that do not report which tips were measured (CT, photos).
+    """
+    seen = ((fit_report or {}).get("skull") or {}).get("incisor_tips_measured")
+    if seen is None:
+        return []
+    parts = [part for part, tip in INCISOR_TIPS.items() if part in skull and tip not in seen]
+    if not parts:
+        return []
+    tips = ", ".join(INCISOR_TIPS[p] for p in parts)
+    return [
+        f"no {tips} on the cephalograms: {', '.join(parts)} {'is' if len(parts) == 1 else 'are'} the template's, "
+        f"placed by the fit; if the patient has none, set stages.assemble_model.absent_parts: [{', '.join(parts)}]"
+    ]
+
+
 @stage(
     name="assemble_model",
-    version="6",
+    version="7",
     params=AssembleParams,
     consumes={
         "surfaces": "surfaces",
@@ -360,6 +380,11 @@ def assemble_model(
         raise StageError("assemble_model", None, "the route produced no skull surface")
     skin = surfaces["skin"]
     report: dict[str, Any] = {}
+    unseen = unseen_teeth(skull, fit_report)
+    if unseen:
+        report["warnings"] = unseen
+        for w in unseen:
+            log.warning("%s", w)
     missing: dict[str, str] = {}
     if "skull" not in skull:  # a skull split into parts: say which the route could not give
         for part in ("maxilla", "mandible", "teeth_upper", "teeth_lower"):

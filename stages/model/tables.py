@@ -289,6 +289,9 @@ REGIONS: tuple[RegionSpec, ...] = (
 #: the region of skin no seed reaches, and its stiffness
 OTHER_REGION = ("scalp_neck", 2.0)
 
+#: each dental arch's incisor tip (lateral cephalogram): without it nothing measured that arch's teeth
+INCISOR_TIPS = {"teeth_upper": "UIT", "teeth_lower": "LIT"}
+
 
 @dataclass(frozen=True)
 class SpringRules:

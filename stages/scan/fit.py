@@ -231,7 +231,7 @@ def _with_user(
 
 @stage(
     name="fit_scan_ceph",
-    version="4",
+    version="5",
     params=ScanFitParams,
     consumes={
         "scan": "scan_surface",
