@@ -94,9 +94,15 @@ def test_pts_files_are_read_and_bad_ones_refused(tmp_path: Path) -> None:
         read_pts(other)
 
 
-@pytest.mark.skipif(_has_mediapipe(), reason="the photo extra is installed: detection is available")
-def test_without_points_and_without_the_extra_planning_says_what_to_add(tmp_path: Path) -> None:
+def test_without_points_and_without_the_extra_planning_says_what_to_add(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import sys
+
     from PIL import Image
+
+    # as if the extra were not installed (a None entry makes the import fail)
+    monkeypatch.setitem(sys.modules, "mediapipe.python.solutions.face_mesh", None)
 
     for n in ("f.png", "p.png"):
         Image.new("RGB", (200, 200), (230, 230, 230)).save(tmp_path / n)
