@@ -16,6 +16,30 @@ BUNDLED = ROOT / "sample_volumes" / "normal"
 REAL_DATA = Path(os.environ.get("HEADMODEL_REAL_DATA", ROOT.parent / "shared" / "real_data"))
 
 
+def _share_the_cores_between_workers() -> None:
+    """Each xdist worker gets its share of the cores for its thread pools (ours, VTK's, ITK's, BLAS's).
+
+    With two workers on two cores, every library's pool of one thread per core fights the other
+    worker's; OpenBLAS's threads spin while they wait, which costs most: a corotational surgery solve
+    took 10.5 s alone, 20.4 s beside one busy core, and 10.5 s beside it with one BLAS thread. As
+    ``headmodel batch`` does for its subjects (``pipeline.batch._thread_env``), plus BLAS.
+    """
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    if workers < 2 or "PYTEST_XDIST_WORKER" not in os.environ:
+        return
+    n = max(1, (os.cpu_count() or 1) // workers)
+    os.environ.setdefault("HEADMODEL_THREADS", str(n))
+    os.environ.setdefault("VTK_SMP_MAX_THREADS", str(n))
+    import SimpleITK as sitk
+    from threadpoolctl import threadpool_limits
+
+    sitk.ProcessObject.SetGlobalDefaultNumberOfThreads(n)
+    threadpool_limits(n)
+
+
+_share_the_cores_between_workers()
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """Grouped (long, phantom-making) tests first, so that with two xdist workers the many short
     ungrouped tests fill the gaps at the end instead of one worker finishing a long group alone."""

@@ -131,10 +131,14 @@ def test_resorbed_edentulous_ridges_keep_the_mandible_and_shift_the_maxillas_cut
     (documented; no landmark that does not resorb is used yet). Guarded so that it gets no worse.
     (It once failed with Dice 0: it read ``segment_ct(...).array_zyx()``, a view of a freed image, fixed
     in ``pipeline.data.image_view_zyx``.)"""
+    from pipeline.data import Volume
+    from sample_volumes.phantom import make_phantom
+    from sample_volumes.presets import preset_params
     from stages.ct.segment import segment_ct
 
-    case = ct_case("edentulous-resorbed")
-    a, b = segment_ct(case.volume).array_zyx(), case.phantom.raster.labels_zyx
+    # the labels only (no CtCase: its surfaces are not needed here)
+    ph = make_phantom(preset_params("edentulous-resorbed", pixel_mm=1.6, slice_mm=2.0))
+    a, b = segment_ct(Volume(ph.ct_image())).array_zyx(), ph.raster.labels_zyx
     dice = {}
     for name in ("cranium", "maxilla", "mandible"):
         x, y = a == LABELS[name], b == LABELS[name]
