@@ -334,11 +334,15 @@ def _worker_command(spec: SubjectSpec, row_path: Path) -> list[str]:
 
 def _thread_env(jobs: int) -> dict[str, str]:
     """The cores shared out between the subjects at once: each run's own thread pools (per-part loops,
-    VTK's SMP filters) get ``cores // jobs`` threads, so that two subjects do not fight over two cores.
-    Neither changes results (the threads work on independent parts; VTK's SMP filters used here are
-    deterministic); BLAS/OpenMP are left alone (their thread count changes the last bits)."""
+    VTK's SMP filters, BLAS and OpenMP) get ``cores // jobs`` threads, so that two subjects do not fight
+    over two cores. BLAS matters most: OpenBLAS's idle threads spin, so two FEM surgery solves at once
+    took 8.7 s (linear) and 32 s (corotational) each with its default threads, 3.4 and 9.3 s with one
+    each (2 cores, 2026-12-17). Our loops and VTK's SMP filters here do not change results with the
+    thread count; BLAS's changes the last bits (the FEM answer by ~5e-9 mm), the same for every subject
+    of a cohort."""
     n = str(max(1, (os.cpu_count() or 1) // max(1, jobs)))
-    return {"HEADMODEL_THREADS": n, "VTK_SMP_MAX_THREADS": n}
+    blas = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+    return {"HEADMODEL_THREADS": n, "VTK_SMP_MAX_THREADS": n, **dict.fromkeys(blas, n)}
 
 
 def _run_subprocess(cmd: list[str], env: dict[str, str] | None = None) -> int:

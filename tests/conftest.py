@@ -17,22 +17,26 @@ REAL_DATA = Path(os.environ.get("HEADMODEL_REAL_DATA", ROOT.parent / "shared" / 
 
 
 def _share_the_cores_between_workers() -> None:
-    """Each xdist worker gets its share of the cores for its thread pools (ours, VTK's, ITK's, BLAS's).
+    """Each xdist worker gets its share of the cores for its thread pools (ours, VTK's, ITK's, BLAS's),
+    as ``headmodel batch`` gives its subjects (``pipeline.batch._thread_env``).
 
     With two workers on two cores, every library's pool of one thread per core fights the other
     worker's; OpenBLAS's threads spin while they wait, which costs most: a corotational surgery solve
-    took 10.5 s alone, 20.4 s beside one busy core, and 10.5 s beside it with one BLAS thread. As
-    ``headmodel batch`` does for its subjects (``pipeline.batch._thread_env``), plus BLAS.
+    took 10.5 s alone, 20.4 s beside one busy core, and 10.5 s beside it with one BLAS thread (the
+    suite: 17:55 -> 12:49). numpy may be loaded already, so BLAS is limited by threadpoolctl.
     """
     workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
     if workers < 2 or "PYTEST_XDIST_WORKER" not in os.environ:
         return
-    n = max(1, (os.cpu_count() or 1) // workers)
-    os.environ.setdefault("HEADMODEL_THREADS", str(n))
-    os.environ.setdefault("VTK_SMP_MAX_THREADS", str(n))
     import SimpleITK as sitk
     from threadpoolctl import threadpool_limits
 
+    from pipeline.batch import _thread_env
+
+    env = _thread_env(workers)
+    for k, v in env.items():
+        os.environ.setdefault(k, v)
+    n = int(env["HEADMODEL_THREADS"])
     sitk.ProcessObject.SetGlobalDefaultNumberOfThreads(n)
     threadpool_limits(n)
 

@@ -279,3 +279,17 @@ def test_subject_ids_holding_the_patients_name_or_id_are_refused(tmp_path: Path)
     with pytest.raises(ConfigError) as ei:
         subject_specs(*load_cohort(tmp_path / "c.yaml"))
     assert "'Doe John' is not a subject id" in ei.value.user_message()
+
+
+def test_subjects_at_once_share_the_cores_for_every_thread_pool(monkeypatch) -> None:
+    """Each of ``jobs`` subjects gets ``cores // jobs`` threads in our loops, VTK's SMP filters and BLAS
+    (OpenBLAS's spinning threads made two FEM solves at once 2.5-3.5x slower), at least one."""
+    import os
+
+    from pipeline.batch import _thread_env
+
+    monkeypatch.setattr(os, "cpu_count", lambda: 8)
+    env = _thread_env(2)
+    assert set(env) == {"HEADMODEL_THREADS", "VTK_SMP_MAX_THREADS", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS",
+                        "MKL_NUM_THREADS"}  # fmt: skip
+    assert set(env.values()) == {"4"} and set(_thread_env(16).values()) == {"1"}
