@@ -76,6 +76,11 @@ def test_xray_run_builds_the_model_folder_with_route_and_class(xray_run) -> None
     run = json.loads((xray_run.output / "run.json").read_text())
     stages = [s["stage"] for s in run["stages"]]
     assert stages[:4] == ["read_cephalograms", "cephalometry", "read_frontal_photo", "fit_ceph_model"]
+    # both incisor tips are on the dentate phantom's cephalograms: no template-teeth warning
+    fit = next(s for s in run["stages"] if s["stage"] == "fit_ceph_model")
+    assert fit["summary"]["report.fit"]["skull"]["incisor_tips_measured"] == ["UIT", "LIT"]
+    assembly = next(s for s in run["stages"] if s["stage"] == "assemble_model")
+    assert not [w for w in assembly.get("warnings", []) if "on the cephalograms" in w], assembly["warnings"]
     # the skin was fitted to the traced profile, the PA outline and the photo, not to the landmarks alone
     fit_line = next(ln for ln in (xray_run.output / "log.txt").read_text().splitlines() if "ceph fit (" in ln)
     assert "profile: traced on the image" in fit_line and "PA outline: traced on the PA image" in fit_line
