@@ -270,6 +270,34 @@ def test_corotational_is_exact_for_a_rigid_rotation():
     assert np.abs(lin.u_mm - exact).max() > 0.1
 
 
+def test_element_matrices_by_shape_equal_the_direct_ones(monkeypatch):
+    """A voxel mesh's tets have six shapes, whose matrices are computed once each: in a rotated frame
+    (positions not exact, so the shapes agree only to rounding) they equal the per-tet ones to 1e-12;
+    a jittered mesh (every tet its own shape) takes the direct path, with the same answer."""
+    from scipy.spatial.transform import Rotation
+
+    from pipeline.data import Mesh
+    from stages.physics import fem
+    from stages.physics.tetmesh import voxel_tet_mesh
+
+    R = Rotation.from_euler("xyz", [10, 20, 30], degrees=True).as_matrix()
+    tm = voxel_tet_mesh(Mesh(*_box_surface(10.0)), {}, (np.array([3.0, -2.0, 7.0]), R), np.full(3, -12.0),
+                        np.full(3, 12.0), 2.0)  # fmt: skip
+    jittered = tm.nodes_mm + np.random.default_rng(0).normal(0.0, 0.05, tm.nodes_mm.shape)
+    lam, mu = fem.lame(0.003, 0.45)
+    by_shape = {}
+    for name, nodes in (("voxel", tm.nodes_mm), ("jittered", jittered)):
+        g, vol = fem.shape_gradients(nodes, tm.tets)
+        by_shape[name] = fem.element_matrices(g, vol, lam, mu)
+        with monkeypatch.context() as m:
+            m.setattr(fem, "SHAPES_MIN_TETS", 10**12)
+            direct = fem.element_matrices(g, vol, lam, mu)
+        assert len(tm.tets) > fem.SHAPES_MIN_TETS
+        np.testing.assert_allclose(by_shape[name], direct, rtol=0, atol=1e-12 * np.abs(direct).max(), err_msg=name)
+    # the voxel mesh's matrices are its six shapes' (the jittered mesh's are all different)
+    assert len(np.unique(np.round(by_shape["voxel"].reshape(len(tm.tets), -1), 12), axis=0)) == 6
+
+
 def _box_surface(a: float) -> tuple[np.ndarray, np.ndarray]:
     """A closed, outward-oriented cube surface [-a, a]³ (8 vertices, 12 triangles)."""
     v = np.array([[x, y, z] for z in (-a, a) for y in (-a, a) for x in (-a, a)], float)

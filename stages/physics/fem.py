@@ -90,12 +90,25 @@ def lame(youngs_mpa: float, poisson: float) -> tuple[float, float]:
     return lam, mu
 
 
+#: below this many tets the element matrices are computed directly (the shape search would not pay)
+SHAPES_MIN_TETS = 1000
+
+
 def element_matrices(g: np.ndarray, vol: np.ndarray, lam: float, mu: float) -> np.ndarray:
     """Element stiffness matrices (T, 12, 12), dof order (node a, axis i) -> 3a + i.
 
     K[a i, b j] = V (λ g_ai g_bj + μ g_aj g_bi + μ δ_ij g_a·g_b).
     """
     T = len(vol)
+    if T > SHAPES_MIN_TETS:
+        # a voxel mesh has six tet shapes (the Kuhn cut of one cube): each distinct one's matrix once
+        # (its gradients agree to 1e-9 of their size; 312 k tets: 2.8 s of products -> ~0.3 s)
+        key = np.round(np.column_stack([g.reshape(T, 12), vol]) / max(np.abs(g).max(), 1e-300), 9)
+        # rows grouped by one random projection (a sort of T numbers, not of T rows), then checked
+        proj = key @ np.random.default_rng(0).standard_normal(key.shape[1])
+        _, first, inv = np.unique(proj, return_index=True, return_inverse=True)
+        if len(first) <= T // 4 and np.array_equal(key[first][inv], key):
+            return element_matrices(g[first], vol[first], lam, mu)[inv]
     gg = np.einsum("tak,tbk->tab", g, g)  # g_a · g_b
     Ke = lam * np.einsum("tai,tbj->taibj", g, g) + mu * np.einsum("taj,tbi->taibj", g, g)
     Ke += mu * np.einsum("tab,ij->taibj", gg, np.eye(3))
@@ -103,6 +116,8 @@ def element_matrices(g: np.ndarray, vol: np.ndarray, lam: float, mu: float) -> n
 
 
 def _assemble(tets: np.ndarray, Ke: np.ndarray, n_nodes: int) -> sp.csr_matrix:
+    # (summing by 3 x 3 node blocks, 16 pairs per tet instead of 144, was tried: 0.42 against 0.46 s
+    # at 132 k tets, 1.02 against 0.91 s at 312 k; not kept)
     dofs = (3 * tets[:, :, None] + np.arange(3)).reshape(len(tets), 12).astype(np.int32)
     rows = np.repeat(dofs, 12, axis=1).ravel()
     cols = np.tile(dofs, (1, 12)).ravel()
