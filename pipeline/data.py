@@ -100,11 +100,6 @@ def _image_geometry(img: sitk.Image) -> dict[str, Any]:
     }
 
 
-def _hash_image(h: Any, img: sitk.Image) -> None:
-    h.update(json.dumps(_image_geometry(img), sort_keys=True).encode())
-    hash_array(h, sitk.GetArrayViewFromImage(img))
-
-
 class _ImageVoxels:
     """The voxel buffer of an image, holding the image: numpy arrays made from it keep it alive.
 
@@ -121,6 +116,11 @@ class _ImageVoxels:
 def image_view_zyx(image: sitk.Image) -> np.ndarray:
     """A read-only numpy view of an image's voxels, indexed (z, y, x), that keeps the image alive."""
     return np.asarray(_ImageVoxels(image))
+
+
+def _hash_image(h: Any, img: sitk.Image) -> None:
+    h.update(json.dumps(_image_geometry(img), sort_keys=True).encode())
+    hash_array(h, image_view_zyx(img))
 
 
 # --------------------------------------------------------------------- inputs

@@ -194,9 +194,10 @@ def write_landmark_files(
     from stages.model.landmarks import ISBI_LATERAL
 
     view = geom.view
-    keep = [n for n in points_px if (n in bony or n in LATERAL_SOFT)] if view == "lateral" else [
-        n for n in PA_VISIBLE if n in points_px  # an edentulous head has no incisal tips or molars
-    ]  # fmt: skip
+    if view == "lateral":
+        keep = [n for n in points_px if n in bony or n in LATERAL_SOFT]
+    else:
+        keep = [n for n in PA_VISIBLE if n in points_px]  # an edentulous head has no incisal tips or molars
     keep = [n for n in keep if 0 <= points_px[n][0] <= geom.width_px - 1 and 0 <= points_px[n][1] <= geom.height_px - 1]
     with open(cdir / f"{view}_landmarks.csv", "w", newline="") as f:
         w = csv.writer(f)

@@ -12,6 +12,8 @@ from pathlib import Path
 import numpy as np
 import SimpleITK as sitk
 
+from pipeline.data import image_view_zyx
+
 __all__ = ["render_phantom_folder"]
 
 
@@ -47,7 +49,7 @@ def render_phantom_folder(folder: str | Path) -> list[Path]:
     out.mkdir(exist_ok=True)
     files = []
     ct = sitk.ReadImage(str(folder / "ct.nrrd"))
-    a = sitk.GetArrayViewFromImage(ct)
+    a = image_view_zyx(ct)
     sp = ct.GetSpacing()
     sag = a[::-1, :, a.shape[2] // 2]
     # resample rows so pixels are square (slices may be thicker than pixels)

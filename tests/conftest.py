@@ -94,6 +94,15 @@ def copy_tree(src: Path, dst: Path) -> Path:
     return dst
 
 
+def bundled_grid_phantom(preset: str):
+    """A preset's phantom on the bundled grid (1.6 x 1.6 x 2.0 mm; its own 5 mm slices for ``thick-slices``)."""
+    from sample_volumes.phantom import make_phantom
+    from sample_volumes.presets import preset_params
+
+    slice_mm = preset_params(preset).slice_mm if preset == "thick-slices" else 2.0
+    return make_phantom(preset_params(preset, pixel_mm=1.6, slice_mm=slice_mm))
+
+
 class CtCase:
     """A phantom preset through the CT route's first stages, shared by the accuracy and model tests.
 
@@ -106,14 +115,11 @@ class CtCase:
         import numpy as np
 
         from pipeline.data import Volume
-        from sample_volumes.phantom import make_phantom
-        from sample_volumes.presets import preset_params
         from stages.ct.segment import segment_ct
         from stages.ct.surface import extract_surfaces, smooth_surfaces
 
         self.preset = preset
-        slice_mm = preset_params(preset).slice_mm if preset == "thick-slices" else 2.0
-        self.phantom = make_phantom(preset_params(preset, pixel_mm=1.6, slice_mm=slice_mm))
+        self.phantom = bundled_grid_phantom(preset)
         self.volume = Volume(self.phantom.ct_image())
         self.labels = segment_ct(self.volume)
         self.smooth = smooth_surfaces(extract_surfaces(self.volume, self.labels))

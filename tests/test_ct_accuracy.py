@@ -22,7 +22,7 @@ from stages.ct.decimate import decimate
 from stages.mesh.distance import point_to_surface_mm
 from stages.mesh.topology import mesh_report
 from stages.tolerances import accuracy_targets
-from tests.conftest import ct_case, exact_truth_surface
+from tests.conftest import bundled_grid_phantom, ct_case, exact_truth_surface
 
 PRESETS = [
     "normal",
@@ -132,12 +132,10 @@ def test_resorbed_edentulous_ridges_keep_the_mandible_and_shift_the_maxillas_cut
     (It once failed with Dice 0: it read ``segment_ct(...).array_zyx()``, a view of a freed image, fixed
     in ``pipeline.data.image_view_zyx``.)"""
     from pipeline.data import Volume
-    from sample_volumes.phantom import make_phantom
-    from sample_volumes.presets import preset_params
     from stages.ct.segment import segment_ct
 
     # the labels only (no CtCase: its surfaces are not needed here)
-    ph = make_phantom(preset_params("edentulous-resorbed", pixel_mm=1.6, slice_mm=2.0))
+    ph = bundled_grid_phantom("edentulous-resorbed")
     a, b = segment_ct(Volume(ph.ct_image())).array_zyx(), ph.raster.labels_zyx
     dice = {}
     for name in ("cranium", "maxilla", "mandible"):

@@ -294,8 +294,9 @@ def test_element_matrices_by_shape_equal_the_direct_ones(monkeypatch):
             direct = fem.element_matrices(g, vol, lam, mu)
         assert len(tm.tets) > fem.SHAPES_MIN_TETS
         np.testing.assert_allclose(by_shape[name], direct, rtol=0, atol=1e-12 * np.abs(direct).max(), err_msg=name)
-    # the voxel mesh's matrices are its six shapes' (the jittered mesh's are all different)
-    assert len(np.unique(np.round(by_shape["voxel"].reshape(len(tm.tets), -1), 12), axis=0)) == 6
+    # the voxel mesh's matrices are exact copies of its six shapes' (computed per tet, the rotated frame's
+    # rounding makes 3480 of 4182 differ in their last bits)
+    assert len(np.unique(by_shape["voxel"].reshape(len(tm.tets), -1), axis=0)) == 6
 
 
 def _box_surface(a: float) -> tuple[np.ndarray, np.ndarray]:
