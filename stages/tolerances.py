@@ -58,6 +58,11 @@ TEETH_DICE_BUNDLED_GRID = 0.86
 #: their rims to the 50 % rule as the teeth do.
 NECK_BONES_DICE_BUNDLED_GRID = 0.85
 MAXILLA_SURFACE_VOXELS = (0.75, 3.5)
+#: ``edentulous-resorbed``'s maxilla on the bundled grid: 0.889 measured. Its cut is the unresorbed
+#: preset's (the same voxels cross it), but the resorption leaves a flat bone face at z = -42.2 mm,
+#: 0.2 mm from a row of 2 mm slices' centres: those voxels hold ~60 % bone, read just under the 50 %
+#: rule's HU (median 665) and are lost (1065 voxels against 449 unresorbed). 0.924 at 0.8 x 0.8 x 1 mm.
+RESORBED_MAXILLA_DICE_BUNDLED_GRID = 0.88
 THICK_SLICES = {
     "dice": {"soft_tissue": 0.97, "cranium": 0.89, "maxilla": 0.75, "mandible": 0.92, "teeth": 0.86},
     "surface": (0.40, 1.3),
@@ -74,8 +79,10 @@ def accuracy_targets(preset: str) -> dict[str, dict[str, object]]:
         "mandible": DICE_BONE_PART,
     }
     dice.update(teeth_upper=TEETH_DICE_BUNDLED_GRID, teeth_lower=TEETH_DICE_BUNDLED_GRID)
-    if preset in ("neck", "edentulous"):  # the presets with the cervical spine and the hyoid in view
+    if preset in ("neck", "edentulous", "edentulous-resorbed"):  # the cervical spine and the hyoid in view
         dice["neck_bones"] = NECK_BONES_DICE_BUNDLED_GRID
+    if preset == "edentulous-resorbed":
+        dice["maxilla"] = RESORBED_MAXILLA_DICE_BUNDLED_GRID
     surface: dict[str, tuple[float, float]] = {
         k: (SURFACE_MEAN_VOXELS, SURFACE_P95_VOXELS)
         for k in ("skin", "cranium", "mandible", "teeth_upper", "teeth_lower")

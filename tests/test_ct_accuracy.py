@@ -123,12 +123,14 @@ def test_a_ct_without_the_jaws_gives_one_skull_part(caplog: pytest.LogCaptureFix
 
 
 @pytest.mark.xdist_group("edentulous-resorbed")
-def test_resorbed_edentulous_ridges_keep_the_mandible_and_shift_the_maxillas_cut() -> None:
-    """``edentulous-resorbed`` (the ridges 8 mm lower in the mandible, 4.8 mm in the maxilla, as years
-    after the teeth were lost): the mandible is still found by its shape, as well as on the unresorbed
-    preset (measured Dice 0.978). The maxilla's cut is measured from the upper ridge's crest (the occlusal
-    level 6.5 mm below it), so it rises with the resorbed crest and takes bone of the cranium: Dice 0.770
-    (documented; no landmark that does not resorb is used yet). Guarded so that it gets no worse.
+def test_resorbed_edentulous_ridges_keep_the_mandible_and_the_maxillas_cut() -> None:
+    """``edentulous-resorbed`` (the ridges 8 mm lower in the mandible, 4.8 mm higher in the maxilla's front,
+    as years after the teeth were lost; the tuberosity behind stands): the mandible is still found by its
+    shape, and the maxilla's cut is the unresorbed preset's — its box and front come from the crest along
+    the whole arch (before, from the lowest 4 mm of the ridge, which was only the tuberosity: the box missed
+    the front and took 3024 voxels of the cranium, Dice 0.770). Measured: cut errors (voxels either way
+    across the cut) 644, as on ``edentulous``; Dice maxilla 0.889 (its tolerance in
+    ``stages/tolerances.py``: the resorbed face's partial volume), mandible 0.978, cranium 0.978.
     (It once failed with Dice 0: it read ``segment_ct(...).array_zyx()``, a view of a freed image, fixed
     in ``pipeline.data.image_view_zyx``.)"""
     from pipeline.data import Volume
@@ -137,12 +139,15 @@ def test_resorbed_edentulous_ridges_keep_the_mandible_and_shift_the_maxillas_cut
     # the labels only (no CtCase: its surfaces are not needed here)
     ph = bundled_grid_phantom("edentulous-resorbed")
     a, b = segment_ct(Volume(ph.ct_image())).array_zyx(), ph.raster.labels_zyx
+    targets = accuracy_targets("edentulous-resorbed")["dice"]
     dice = {}
-    for name in ("cranium", "maxilla", "mandible"):
-        x, y = a == LABELS[name], b == LABELS[name]
+    for name, v in (*((n, LABELS[n]) for n in ("cranium", "maxilla", "mandible")), ("neck_bones", 10)):
+        x, y = a == v, b == v
         dice[name] = 2 * (x & y).sum() / (x.sum() + y.sum())
-    assert dice["mandible"] >= accuracy_targets("edentulous")["dice"]["mandible"], dice
-    assert dice["maxilla"] >= 0.74 and dice["cranium"] >= 0.95, dice
+        assert dice[name] >= targets[name], (name, dice)
+    # across the cut: 7.7 % of the truth's maxilla measured (37 % before)
+    cut = ((a == LABELS["maxilla"]) & (b == LABELS["cranium"])) | ((a == LABELS["cranium"]) & (b == LABELS["maxilla"]))
+    assert cut.sum() <= 0.10 * (b == LABELS["maxilla"]).sum(), int(cut.sum())
 
 
 @pytest.mark.xdist_group("edentulous")

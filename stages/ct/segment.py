@@ -643,15 +643,20 @@ def _neck_bones(skull: np.ndarray, mand: np.ndarray, reach: Reach | None, img: s
 #: an edentulous upper jaw's crest lies this far above where the crowns' occlusal level would be (the
 #: phantom's crowns stand ~6.5 mm clear of the bone): the maxilla's rule is measured from that level
 RIDGE_TO_OCCLUSAL_MM = 6.5
+#: a ridge resorbed in one part stands up to this much higher there than where it is not (the phantom's
+#: front stands 4-6 mm above its unresorbed tuberosity; a severely resorbed maxilla loses ~10 mm); the
+#: nasal bones above the front stand > 40 mm higher
+RIDGE_SLAB_MAX_RISE_MM = 15.0
 
 
 def _upper_ridge_reach(skull: np.ndarray, mand: np.ndarray, img: sitk.Image) -> Reach | None:
     """:func:`_upper_teeth_reach` for a jaw without teeth (an edentulous CT whose mandible was found by its
     shape): the upper alveolar ridge, the skull's lowest bone within 55 mm behind the mandible's front,
-    40 mm of its midline and above its median height (not the hyoid below it) — the crest's 4 mm (45 mm
-    cut the ridge's back off: the maxilla surface's p95 4.0 voxels instead of 3.3) — its occlusal level
-    ``RIDGE_TO_OCCLUSAL_MM`` below the crest, the tuberosity 10 mm behind the ridge's back. None without
-    a mandible or such bone."""
+    40 mm of its midline and above its median height (not the hyoid below it) — the crest, the bone within
+    4 mm of the lowest in each 4 mm slab of depth along the arch (a 45 mm reach cut the ridge's back off:
+    the maxilla surface's p95 4.0 voxels instead of 3.3) — its occlusal level ``RIDGE_TO_OCCLUSAL_MM``
+    below the lowest crest, the tuberosity 10 mm behind the ridge's back. None without a mandible or such
+    bone."""
     mb = bounding_box(mand, margin=0)
     if mb is None:
         return None
@@ -669,9 +674,17 @@ def _upper_ridge_reach(skull: np.ndarray, mand: np.ndarray, img: sitk.Image) -> 
     front = (P[:, 1] < y_front + 55.0) & (np.abs(P[:, 0] - x_c) < 40.0) & (P[:, 2] > np.median(mp[:, 2]))
     if not front.any():
         return None
-    crest = front & (P[:, 2] < P[front, 2].min() + 4.0)
-    pts = P[crest]
-    sel = idx[crest]
+    # the crest along the arch: within 4 mm of the lowest bone of its 4 mm slab of depth (y), not of the
+    # lowest bone overall — a ridge resorbed in front (and not behind, where the tuberosity stands) had
+    # left only the back as 'crest', and the maxilla's box then missed its front (Dice 0.770); slabs whose
+    # lowest bone stands > RIDGE_SLAB_MAX_RISE_MM above the ridge's lowest are not ridge (the nasal bones)
+    Pf, idx_f = P[front], idx[front]
+    slab = np.floor((Pf[:, 1] - Pf[:, 1].min()) / 4.0).astype(int)
+    slab_low = np.full(slab.max() + 1, np.inf)
+    np.minimum.at(slab_low, slab, Pf[:, 2])
+    crest = (Pf[:, 2] < slab_low[slab] + 4.0) & (slab_low[slab] < Pf[:, 2].min() + RIDGE_SLAB_MAX_RISE_MM)
+    pts = Pf[crest]
+    sel = idx_f[crest]
     box = tuple(slice(int(sel[:, k].min()), int(sel[:, k].max()) + 1) for k in range(3))
     return box, pts, float(pts[:, 2].min()) - RIDGE_TO_OCCLUSAL_MM, float(pts[:, 1].max()) + 10.0
 
@@ -702,7 +715,7 @@ def _split_maxilla(skull: np.ndarray, reach: Reach | None, img: sitk.Image) -> n
 
 @stage(
     name="segment_ct",
-    version="6",
+    version="7",
     params=SegmentParams,
     consumes={"volume": "ct_volume"},
     produces=("labels",),
