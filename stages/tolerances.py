@@ -313,9 +313,11 @@ class _Surgery:
     #: (Ls differs by 1.09 mm: the FEM upper lip moves 0.16 of the setback back and 1 mm down, the
     #: mass-spring one 0.09 and less down)
     solver_agreement_landmarks = ("Pog'", "B'", "Me'", "Sn", "Prn")
-    #: voxel 4 mm vs 3 mm (issue 7: "within 0.5 mm"): measured mean 0.06, p95 0.37, p99 0.64, max 1.17 mm (the
-    #: cheek over the osteotomy, where the 4 mm mesh is not converged: 3 vs 2 mm there 0.2 mm, 0.70 mm at most
-    #: anywhere): guarded at p99 with 0.16 mm of room and documented as not met at the max
+    #: voxel 4 mm vs 3 mm (issue 7: "within 0.5 mm"), both with the tissue released 5.8 mm around the osteotomy
+    #: (no tet inverts; 2026-12-17): measured mean 0.06, p95 0.39, p99 0.70, max 1.67 mm (the cheek over the
+    #: osteotomy, where the 4 mm mesh is not converged; 3 vs 2 mm: p99 0.46, max 0.72): guarded at p99 with
+    #: 0.1 mm of room and documented as not met at the max. (The 0.64 / 1.17 measured before compared the
+    #: 4 mm mesh with a 3 mm solution that had a tet inverted at the 4.8 mm release, unreported then.)
     mesh_convergence_mm = 0.8
     #: the deformed mesh's worst tet (mean-ratio quality; 0.33 measured at 6 mm)
     min_post_quality = 0.1

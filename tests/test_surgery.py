@@ -166,13 +166,28 @@ def test_mass_spring_submental_skin_does_not_follow_the_mandible(setback_run, mo
 
 
 def test_coarse_and_fine_tet_meshes_agree(model, tissue):
+    """The default 4 mm mesh against a 3 mm one, with the same boundary conditions: a release of 5.8 mm
+    around the osteotomy, which no tet of either inverts with (the 3 mm mesh inverts one at the default
+    4.8 mm, and its solve then widens the release to 5.8: test below)."""
     from stages.simulate.surgery import MeshParams, tissue_mesh
 
     fine = tissue_mesh(model, MeshParams(voxel_mm=3.0))
-    xc, *_ = _fem(model, tissue, {"setback_mm": 6.0})
-    xf, *_ = _fem(model, fine, {"setback_mm": 6.0})
+    same = {"osteotomy_release_mm": 5.8, "osteotomy_release_per_mm": 0.0, "release_widenings": 0}
+    xc, ic, *_ = _fem(model, tissue, {"setback_mm": 6.0}, same)
+    xf, if_, *_ = _fem(model, fine, {"setback_mm": 6.0}, same)
+    assert ic["post_inverted_tets"] == 0 and if_["post_inverted_tets"] == 0
     d = np.linalg.norm(xc - xf, axis=1)
     assert np.percentile(d, 99) <= SURGERY.mesh_convergence_mm, f"max {d.max():.2f}, p99 {np.percentile(d, 99):.2f}"
+    # the fine mesh with the default release: one tet inverts, so the release is widened by 1 mm, once
+    _, info, *_ = _fem(model, fine, {"setback_mm": 6.0})
+    assert info["post_inverted_tets"] == 0 and info["release_widened_mm"] == pytest.approx(1.0)
+    # without widening it is warned about (log and surgery.json), not passed silently
+    from stages.simulate.surgery import FemParams, SurgeryParams, simulate_surgery
+
+    params = SurgeryParams(fem=FemParams(release_widenings=0))
+    _, report = simulate_surgery(model, {"name": "s", "setback_mm": 6.0, "solver": "fem"}, fine, params=params)
+    assert report["solvers"]["fem"]["post_inverted_tets"] > 0
+    assert any("inverted after the move" in w and "release_widenings" in w for w in report["warnings"])
 
 
 def test_whole_mandible_setback_collides_with_the_skull(model):
@@ -297,6 +312,64 @@ def test_element_matrices_by_shape_equal_the_direct_ones(monkeypatch):
     # the voxel mesh's matrices are exact copies of its six shapes' (computed per tet, the rotated frame's
     # rounding makes 3480 of 4182 differ in their last bits)
     assert len(np.unique(by_shape["voxel"].reshape(len(tm.tets), -1), axis=0)) == 6
+
+
+def test_stiffness_by_node_blocks_equals_a_plain_assembly(monkeypatch):
+    """K summed by 3 x 3 node blocks (per shape on a voxel mesh, per tet on a jittered one, and the
+    corotational path's per-tet matrices) equals the textbook assembly: every tet's 144 entries added at
+    their dofs (to rounding: 1e-13 of K's largest entry)."""
+    import scipy.sparse as sp
+    from scipy.spatial.transform import Rotation
+
+    from pipeline.data import Mesh
+    from stages.physics import fem
+    from stages.physics.tetmesh import voxel_tet_mesh
+
+    R = Rotation.from_euler("xyz", [10, 20, 30], degrees=True).as_matrix()
+    tm = voxel_tet_mesh(Mesh(*_box_surface(10.0)), {}, (np.zeros(3), R), np.full(3, -12.0), np.full(3, 12.0), 2.0)
+    jittered = tm.nodes_mm + np.random.default_rng(1).normal(0.0, 0.05, tm.nodes_mm.shape)
+    lam, mu = fem.lame(0.003, 0.45)
+    for nodes in (tm.nodes_mm, jittered):
+        g, vol = fem.shape_gradients(nodes, tm.tets)
+        Ke = fem._element_matrices(g, vol, lam, mu)
+        dofs = (3 * tm.tets[:, :, None] + np.arange(3)).reshape(-1, 12)
+        rows, cols = np.repeat(dofs, 12, axis=1).ravel(), np.tile(dofs, (1, 12)).ravel()
+        plain = sp.coo_matrix((Ke.ravel(), (rows, cols)), shape=(3 * len(nodes),) * 2).tocsr()
+        tol = 1e-13 * abs(plain).max()
+        K = fem.stiffness_matrix(nodes, tm.tets, 0.003, 0.45)
+        assert abs(K - plain).max() <= tol and abs(K - K.T).max() == 0.0
+        per_tet = fem._assemble(fem._Pattern.of(tm.tets, len(nodes)), Ke)
+        assert abs(per_tet - plain).max() <= tol
+
+
+def test_cg_products_on_threads_give_the_same_answer(monkeypatch):
+    """The FEM's CG with its products cut into row blocks on two threads gives the one-thread answer
+    (each row's sum is the same; only BLAS's dot products may round differently)."""
+    from scipy.spatial.transform import Rotation
+
+    from pipeline.data import Mesh
+    from stages.physics import fem
+    from stages.physics.tetmesh import voxel_tet_mesh
+
+    R = Rotation.from_euler("xyz", [10, 20, 30], degrees=True).as_matrix()
+    tm = voxel_tet_mesh(Mesh(*_box_surface(10.0)), {}, (np.zeros(3), R), np.full(3, -12.0), np.full(3, 12.0), 1.0)
+    K = fem.stiffness_matrix(tm.nodes_mm, tm.tets, 0.003, 0.45)
+    held = np.flatnonzero(tm.nodes_mm[:, 2] < tm.nodes_mm[:, 2].min() + 1e-6)
+    top = np.flatnonzero(tm.nodes_mm[:, 2] > tm.nodes_mm[:, 2].max() - 1e-6)
+    fixed = np.r_[held, top]
+    u_fixed = np.r_[np.zeros((len(held), 3)), np.tile([1.0, 0.0, -0.5], (len(top), 1))]
+    monkeypatch.setattr(fem, "THREADED_MATVEC_MIN_NNZ", 0)
+    monkeypatch.setattr(fem, "DIRECT_MAX_DOF", 0)
+    x = np.random.default_rng(0).standard_normal(K.shape[0])
+    answers = {}
+    for threads in ("1", "2"):
+        monkeypatch.setenv("HEADMODEL_THREADS", threads)
+        with fem._threaded_matvec(K) as op:
+            assert (threads == "1") == (op is K)
+            np.testing.assert_array_equal(op @ x, K @ x)
+        answers[threads] = fem.solve_linear(K, fixed, u_fixed)
+    assert answers["2"].solver == "cg-jacobi"
+    np.testing.assert_allclose(answers["2"].u_mm, answers["1"].u_mm, rtol=0, atol=1e-7)
 
 
 def _box_surface(a: float) -> tuple[np.ndarray, np.ndarray]:

@@ -21,13 +21,19 @@ displacements (N, 3); degrees of freedom ordered node-major (3n + axis).
 
 from __future__ import annotations
 
+import itertools
 import logging
 import time
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+
+from stages.concurrency import thread_budget
 
 __all__ = [
     "FemResult",
@@ -94,43 +100,98 @@ def lame(youngs_mpa: float, poisson: float) -> tuple[float, float]:
 SHAPES_MIN_TETS = 1000
 
 
+def tet_shapes(g: np.ndarray, vol: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The distinct tet shapes of a mesh, when it has few (a voxel mesh has six: the Kuhn cut of one
+    cube): (the index of one tet of each shape (S,), each tet's shape (T,)), or None.
+
+    Shapes are equal when their gradients and volumes agree to 1e-9 of the gradients' size; rows are
+    grouped by one random projection (a sort of T numbers, not of T rows), then checked exactly.
+    """
+    T = len(vol)
+    if T <= SHAPES_MIN_TETS:
+        return None
+    key = np.round(np.column_stack([g.reshape(T, 12), vol]) / max(np.abs(g).max(), 1e-300), 9)
+    proj = key @ np.random.default_rng(0).standard_normal(key.shape[1])
+    _, first, which = np.unique(proj, return_index=True, return_inverse=True)
+    if len(first) <= T // 4 and np.array_equal(key[first][which], key):
+        return first, which
+    return None
+
+
 def element_matrices(g: np.ndarray, vol: np.ndarray, lam: float, mu: float) -> np.ndarray:
     """Element stiffness matrices (T, 12, 12), dof order (node a, axis i) -> 3a + i.
 
-    K[a i, b j] = V (λ g_ai g_bj + μ g_aj g_bi + μ δ_ij g_a·g_b).
+    K[a i, b j] = V (λ g_ai g_bj + μ g_aj g_bi + μ δ_ij g_a·g_b). A mesh of few shapes
+    (:func:`tet_shapes`) has each distinct one's matrix computed once (312 k tets: 2.4 -> 0.12 s).
     """
+    shapes = tet_shapes(g, vol)
+    if shapes is not None:
+        first, which = shapes
+        return _element_matrices(g[first], vol[first], lam, mu)[which]
+    return _element_matrices(g, vol, lam, mu)
+
+
+def _element_matrices(g: np.ndarray, vol: np.ndarray, lam: float, mu: float) -> np.ndarray:
     T = len(vol)
-    if T > SHAPES_MIN_TETS:
-        # a voxel mesh has six tet shapes (the Kuhn cut of one cube): each distinct one's matrix once
-        # (its gradients agree to 1e-9 of their size; 312 k tets: 2.4 -> 0.12 s)
-        key = np.round(np.column_stack([g.reshape(T, 12), vol]) / max(np.abs(g).max(), 1e-300), 9)
-        # rows grouped by one random projection (a sort of T numbers, not of T rows), then checked
-        proj = key @ np.random.default_rng(0).standard_normal(key.shape[1])
-        _, first, inv = np.unique(proj, return_index=True, return_inverse=True)
-        if len(first) <= T // 4 and np.array_equal(key[first][inv], key):
-            return element_matrices(g[first], vol[first], lam, mu)[inv]
     gg = np.einsum("tak,tbk->tab", g, g)  # g_a · g_b
     Ke = lam * np.einsum("tai,tbj->taibj", g, g) + mu * np.einsum("taj,tbi->taibj", g, g)
     Ke += mu * np.einsum("tab,ij->taibj", gg, np.eye(3))
     return (Ke * vol[:, None, None, None, None]).reshape(T, 12, 12)
 
 
-def _assemble(tets: np.ndarray, Ke: np.ndarray, n_nodes: int) -> sp.csr_matrix:
-    # (summing by 3 x 3 node blocks, 16 pairs per tet instead of 144, was tried: 0.42 against 0.46 s
-    # at 132 k tets, 1.02 against 0.91 s at 312 k; not kept)
-    dofs = (3 * tets[:, :, None] + np.arange(3)).reshape(len(tets), 12).astype(np.int32)
-    rows = np.repeat(dofs, 12, axis=1).ravel()
-    cols = np.tile(dofs, (1, 12)).ravel()
-    K = sp.csr_matrix((Ke.ravel(), (rows, cols)), shape=(3 * n_nodes, 3 * n_nodes))  # sums duplicates
-    K.sum_duplicates()
-    return K
+# the 16 (a, b) node pairs of a tet, a-major
+_PAIR_A, _PAIR_B = np.repeat(np.arange(4), 4), np.tile(np.arange(4), 4)
+
+
+@dataclass
+class _Pattern:
+    """A tet mesh's stiffness pattern by 3 x 3 node blocks: the distinct node pairs (row-major), which
+    pair each tet's 16 (a, b) pairs add to, and the block rows' pointers."""
+
+    n_nodes: int
+    pair_of: np.ndarray  # (T * 16,) index into the pairs
+    cols: np.ndarray  # (P,) the pairs' column nodes
+    indptr: np.ndarray  # (N + 1,)
+
+    @classmethod
+    def of(cls, tets: np.ndarray, n_nodes: int) -> _Pattern:
+        key = (tets[:, _PAIR_A].astype(np.int64) * n_nodes + tets[:, _PAIR_B]).ravel()
+        pairs, pair_of = np.unique(key, return_inverse=True)
+        indptr = np.zeros(n_nodes + 1, np.int64)
+        np.cumsum(np.bincount(pairs // n_nodes, minlength=n_nodes), out=indptr[1:])
+        return cls(n_nodes, pair_of.astype(np.intp), (pairs % n_nodes).astype(np.int32), indptr)
+
+
+def _assemble(pattern: _Pattern, Ke: np.ndarray, which: np.ndarray | None = None) -> sp.csr_matrix:
+    """K (3N x 3N CSR) from element matrices ``Ke`` (T, 12, 12), or from one per shape (S, 12, 12) and
+    each tet's shape ``which`` (T,) without expanding them per tet.
+
+    Summed by 3 x 3 node blocks (16 pairs per tet, one weighted count per block entry) instead of a
+    COO of 144 entries per tet: its 45 M entries at 312 k tets were ~1 GB of temporaries, and the
+    assembly in a fresh process took 5.2 s against 0.9 s now (the same matrix to rounding).
+    """
+    Kb = Ke.reshape(-1, 4, 3, 4, 3)[:, _PAIR_A, :, _PAIR_B, :]  # (16, S or T, 3, 3): advanced indices first
+    n_pairs = len(pattern.cols)
+    blocks = np.empty((n_pairs, 3, 3))
+    for i in range(3):
+        for j in range(3):
+            w = Kb[:, :, i, j].T  # (S or T, 16)
+            w = (w if which is None else w[which]).ravel()  # tet-major, as pair_of
+            blocks[:, i, j] = np.bincount(pattern.pair_of, weights=w, minlength=n_pairs)
+    n3 = 3 * pattern.n_nodes
+    return sp.bsr_matrix((blocks, pattern.cols, pattern.indptr), shape=(n3, n3)).tocsr()
 
 
 def stiffness_matrix(nodes_mm: np.ndarray, tets: np.ndarray, youngs_mpa: float, poisson: float) -> sp.csr_matrix:
     """The global linear-elastic stiffness K (3N × 3N) in N/mm, symmetric positive semi-definite."""
     g, vol = shape_gradients(nodes_mm, tets)
     lam, mu = lame(youngs_mpa, poisson)
-    return _assemble(tets, element_matrices(g, vol, lam, mu), len(nodes_mm))
+    pattern = _Pattern.of(tets, len(nodes_mm))
+    shapes = tet_shapes(g, vol)
+    if shapes is None:
+        return _assemble(pattern, _element_matrices(g, vol, lam, mu))
+    first, which = shapes
+    return _assemble(pattern, _element_matrices(g[first], vol[first], lam, mu), which)
 
 
 def lumped_body_force(
@@ -182,6 +243,39 @@ def _sliding_penalty(
     return P, f
 
 
+#: CG's products run on the run's cores from this many stored entries (below, threads do not pay)
+THREADED_MATVEC_MIN_NNZ = 2_000_000
+
+
+@contextmanager
+def _threaded_matvec(A: sp.csr_matrix) -> Iterator[sp.csr_matrix | spla.LinearOperator]:
+    """A, or an operator whose product runs its row blocks on the run's cores (``thread_budget``).
+
+    scipy's CSR product runs in one thread and releases the GIL: on 2 cores a 3 mm head mesh's
+    product (191 k rows, 7.8 M entries) took 12.2 ms in one thread and 8.4 ms in two. BLAS is held
+    to one thread meanwhile. The rows are cut
+    where the entries are shared out evenly; each block's product is the same sum as the whole's, so
+    the answer does not change with the thread count.
+    """
+    k = min(thread_budget(), 8)
+    if k < 2 or A.nnz < THREADED_MATVEC_MIN_NNZ:
+        yield A
+        return
+    from threadpoolctl import threadpool_limits
+
+    cuts = np.searchsorted(A.indptr, np.linspace(0, A.nnz, k + 1)[1:-1])
+    bounds = [0, *map(int, cuts), A.shape[0]]
+    blocks = [A[a:b] for a, b in itertools.pairwise(bounds)]
+    # BLAS (CG's dot products) in one thread: OpenBLAS's idle threads spin, and beside the product's
+    # threads they made CG slower than without them (3 mm mesh: 4.8-6.6 s, one thread 4.3 s, now 3.2-3.6)
+    with ThreadPoolExecutor(max_workers=k) as ex, threadpool_limits(1, user_api="blas"):
+
+        def matvec(x: np.ndarray) -> np.ndarray:
+            return np.concatenate(list(ex.map(lambda B: B @ x, blocks)))
+
+        yield spla.LinearOperator(A.shape, matvec=matvec, dtype=A.dtype)
+
+
 def _solve_free(A: sp.csr_matrix, b: np.ndarray, x0: np.ndarray | None) -> tuple[np.ndarray, str, int, float]:
     """Solve the SPD system A x = b: sparse LU when small, else Jacobi-preconditioned CG.
 
@@ -204,7 +298,8 @@ def _solve_free(A: sp.csr_matrix, b: np.ndarray, x0: np.ndarray | None) -> tuple
 
     d = A.diagonal()
     M = sp.diags(1.0 / np.where(d > 0, d, 1.0))
-    x, _ = spla.cg(A, b, x0=x0, rtol=CG_RTOL, maxiter=20 * int(np.sqrt(n)) + 2000, M=M, callback=count)
+    with _threaded_matvec(A) as op:
+        x, _ = spla.cg(op, b, x0=x0, rtol=CG_RTOL, maxiter=20 * int(np.sqrt(n)) + 2000, M=M, callback=count)
     res = float(np.linalg.norm(A @ x - b)) / nb
     if res > 100 * CG_RTOL:
         raise RuntimeError(f"CG did not converge ({its} iterations, relative residual {res:.2g})")
@@ -295,7 +390,8 @@ def solve_corotational(
     g, vol = shape_gradients(nodes_mm, tets)
     lam, mu = lame(youngs_mpa, poisson)
     Ke = element_matrices(g, vol, lam, mu)
-    K0 = _assemble(tets, Ke, n)
+    pattern = _Pattern.of(tets, n)  # the same for every iteration
+    K0 = _assemble(pattern, Ke)
     if u_start is None:
         u = solve_linear(K0, fixed_nodes, fixed_u_mm, force_n).u_mm
     else:
@@ -322,7 +418,7 @@ def solve_corotational(
         for a in range(4):
             Rb[:, 3 * a : 3 * a + 3, 3 * a : 3 * a + 3] = R
         Kr = Rb @ Ke @ Rb.transpose(0, 2, 1)
-        K = _assemble(tets, Kr, n)
+        K = _assemble(pattern, Kr)
         residual = (f_ext - f_int.reshape(-1)).reshape(n, 3)
         du = solve_linear(K, fixed_nodes, zero, residual).u_mm
         u = u + du

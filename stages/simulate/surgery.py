@@ -108,6 +108,9 @@ SOFT_HARD_PAIRS: dict[str, tuple[str, ...]] = {
 }
 #: a hard landmark moving less than this (mm) does not define a ratio
 RATIO_MIN_MOVE_MM = 0.1
+#: each widening of the osteotomy's release (FemParams.release_widenings) adds this much: about a third of
+#: the default 4 mm voxel, so the band grows by less than an element per step
+RELEASE_WIDEN_STEP_MM = 1.0
 
 
 class MeshParams(Params):
@@ -154,6 +157,15 @@ class FemParams(Params):
         ge=0,
         description="...and at least this many mm per mm of the largest bone move: a larger jump needs a wider "
         "release (9 mm setback: 7.2 mm; at 4.5 mm, 33 of 132 k tets inverted).",
+    )
+    release_widenings: int = Field(
+        3,
+        ge=0,
+        le=10,
+        description="While a tet inverts after the move, the release is widened by 1 mm and the FEM solved "
+        "again, up to this many times (a finer mesh resolves the strain at the osteotomy's jump better: 3 mm "
+        "voxels at a 6 mm setback invert one tet with 4.8 mm released, none with 5.8); 0: never. Tets still "
+        "inverted after them are warned about.",
     )
     sliding: Literal["none", "teeth"] = Field(
         "none", description="'teeth': tissue on the teeth follows only their normal motion (slides along them)."
@@ -421,10 +433,12 @@ def _node_motion(
     part_code: np.ndarray,
     release_mm: float = 0.0,
     release_per_mm: float = 0.0,
+    widen_mm: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """Displacement (K, 3) of bone-contact points by the piece of their nearest vertex, the piece names,
     (K,) True where bone that moves differently (any part) is within the release distance, and that
-    distance: ``release_mm``, or ``release_per_mm`` times the largest move when that is more."""
+    distance: ``release_mm``, or ``release_per_mm`` times the largest move when that is more, plus
+    ``widen_mm``."""
     names = bone_part_names(model.skull)
     u = np.zeros((len(points), 3))
     piece = np.empty(len(points), dtype=object)
@@ -437,7 +451,7 @@ def _node_motion(
         piece[sel] = labels[part][j]
         u[sel] = apply_rigid(plan.vertex_motion(piece[sel]), points[sel]) - points[sel]
     if len(points):
-        release_mm = max(release_mm, release_per_mm * float(np.linalg.norm(u, axis=1).max()))
+        release_mm = max(release_mm, release_per_mm * float(np.linalg.norm(u, axis=1).max())) + widen_mm
     if release_mm > 0 and len(points):
         # group every bone vertex by the motion it gets; a node near a vertex of another group is released
         verts = np.vstack([model.skull[p].vertices_mm for p in names])
@@ -475,16 +489,23 @@ class FemBoundary:
 
 
 def fem_boundary(
-    model: HeadModel, tm: TetMesh, plan: SurgicalPlan, labels: dict[str, np.ndarray], params: FemParams
+    model: HeadModel,
+    tm: TetMesh,
+    plan: SurgicalPlan,
+    labels: dict[str, np.ndarray],
+    params: FemParams,
+    widen_mm: float = 0.0,
 ) -> FemBoundary:
     """Nodes on moved bone follow their piece, on fixed bone and crop faces stay, near differently moving
-    bone are released; with ``sliding='teeth'`` nodes on the teeth keep only the teeth's normal motion."""
+    bone are released (the release ``widen_mm`` wider than the parameters say, when widened); with
+    ``sliding='teeth'`` nodes on the teeth keep only the teeth's normal motion."""
     bone = tm.surface_tags["bone"]
     part_code = tm.surface_tags["bone_part"]
     crop = np.setdiff1d(tm.surface_tags.get("crop", np.zeros(0, np.int64)), bone)
     u_bone, piece, release, release_mm = _node_motion(
-        model, plan, labels, tm.nodes_mm[bone], part_code, params.osteotomy_release_mm, params.osteotomy_release_per_mm
-    )
+        model, plan, labels, tm.nodes_mm[bone], part_code, params.osteotomy_release_mm,
+        params.osteotomy_release_per_mm, widen_mm,
+    )  # fmt: skip
     bone, part_code, u_bone, piece = bone[~release], part_code[~release], u_bone[~release], piece[~release]
     held = np.ones(len(bone), bool)
     slide: dict[str, np.ndarray] = {}
@@ -525,29 +546,48 @@ def solve_fem(
 ) -> tuple[np.ndarray, dict[str, Any]]:
     """The post-operative skin (V, 3) of the model's skin vertices by FEM on ``tm``, and solver facts."""
     t0 = time.perf_counter()
-    bc = fem_boundary(model, tm, plan, labels, params)
     force = None
     if gravity_mm_s2 is not None and np.any(gravity_mm_s2):
         force = lumped_body_force(tm.nodes_mm, tm.tets, density_g_cm3 * 1e-9, gravity_mm_s2)
     E = params.youngs_kpa * 1e-3  # kPa -> N/mm²
-    t_setup = time.perf_counter() - t0
-    t_assemble = 0.0
-    if params.model == "corotational" and not bc.slide:
-        res = solve_corotational(tm.nodes_mm, tm.tets, E, params.poisson, bc.fixed, bc.u_fixed_mm, force)
-    else:
+    t_setup = t_assemble = 0.0
+    K = None
+    widen_mm, u_prev = 0.0, None
+    for attempt in range(params.release_widenings + 1):
         t1 = time.perf_counter()
-        K = stiffness_matrix(tm.nodes_mm, tm.tets, E, params.poisson)
-        t_assemble = time.perf_counter() - t1
-        res = solve_linear(K, bc.fixed, bc.u_fixed_mm, force, **bc.slide)
-        if params.model == "corotational":
-            res.notes.append("corotational with sliding is not implemented: solved linear")
+        bc = fem_boundary(model, tm, plan, labels, params, widen_mm)
+        t_setup += time.perf_counter() - t1
+        if params.model == "corotational" and not bc.slide:
+            res = solve_corotational(
+                tm.nodes_mm, tm.tets, E, params.poisson, bc.fixed, bc.u_fixed_mm, force, u_start=u_prev
+            )
+        else:
+            if K is None:
+                t1 = time.perf_counter()
+                K = stiffness_matrix(tm.nodes_mm, tm.tets, E, params.poisson)
+                t_assemble = time.perf_counter() - t1
+            res = solve_linear(K, bc.fixed, bc.u_fixed_mm, force, **bc.slide, x0=u_prev)
+            if params.model == "corotational":
+                res.notes.append("corotational with sliding is not implemented: solved linear")
+        q = tet_quality(tm.nodes_mm + res.u_mm, tm.tets)
+        n_inverted = int((q <= 0).sum())
+        if n_inverted == 0 or attempt == params.release_widenings:
+            break
+        # a finer mesh resolves the strain at the osteotomy's jump better, and a tet there can then invert
+        # (3 mm voxels, 6 mm setback: 1 at 4.8 mm, none at 5.8 mm): free a wider band of tissue and solve again
+        log.info(
+            "FEM: %d tet(s) inverted with the tissue released %.1f mm around the osteotomy: widening it by %.1f mm",
+            n_inverted, bc.counts["release_mm"], RELEASE_WIDEN_STEP_MM,
+        )  # fmt: skip
+        widen_mm += RELEASE_WIDEN_STEP_MM
+        u_prev = res.u_mm
     idx, w = skin_weights(model, tm)
     u_skin = np.einsum("pk,pkj->pj", w, res.u_mm[idx])
-    q = tet_quality(tm.nodes_mm + res.u_mm, tm.tets)
     info = {
         "mesh": mesh_quality(tm),
         "post_min_quality": round(float(q.min()), 4),
-        "post_inverted_tets": int((q <= 0).sum()),
+        "post_inverted_tets": n_inverted,
+        "release_widened_mm": round(widen_mm, 2),
         **bc.counts,
         "linear_solve": res.to_dict(),
         "wall_s": {
@@ -656,7 +696,7 @@ def _skin_in_bone(post_skin_mm: np.ndarray, bones_post: dict[str, Mesh], tol_mm:
 
 @stage(
     name="simulate_surgery",
-    version="9",
+    version="10",
     params=SurgeryParams,
     consumes={"model": "head_model", "surgery": "plan.surgery", "tets": "tet_mesh"},
     produces=("surgery_meshes", "surgery_report"),
@@ -706,6 +746,20 @@ def simulate_surgery(
         results["mass-spring"] = solve_mass_spring(
             model, plan, labels, params.physics, g, tol_mm=params.static_tol_mm, load_steps=params.load_steps
         )
+    if "fem" in results:
+        fem_info = results["fem"][1]
+        if fem_info["post_inverted_tets"]:
+            warnings.append(
+                f"{fem_info['post_inverted_tets']} tet(s) of the FEM mesh inverted after the move, with the tissue "
+                f"released {fem_info['release_mm']:.1f} mm around the osteotomy (widened "
+                f"{fem_info['release_widened_mm']:g} mm): the skin near them is not reliable; raise "
+                "stages.simulate_surgery.fem.osteotomy_release_per_mm or release_widenings, or use a coarser "
+                "stages.mesh_soft_tissue.voxel_mm"
+            )
+            log.warning("%s", warnings[-1])
+        elif fem_info["release_widened_mm"]:
+            log.info("FEM: the osteotomy's release was widened by %g mm (no tet inverted after)",
+                     fem_info["release_widened_mm"])  # fmt: skip
     main = "fem" if "fem" in results else "mass-spring"
     post_skin = results[main][0]
     d = post_skin - model.skin.vertices_mm
