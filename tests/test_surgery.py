@@ -338,7 +338,7 @@ def test_stiffness_by_node_blocks_equals_a_plain_assembly(monkeypatch):
         tol = 1e-13 * abs(plain).max()
         K = fem.stiffness_matrix(nodes, tm.tets, 0.003, 0.45)
         assert abs(K - plain).max() <= tol and abs(K - K.T).max() == 0.0
-        per_tet = fem._assemble(fem._Pattern.of(tm.tets, len(nodes)), Ke)
+        per_tet = fem._assemble(fem._Pattern.of(tm.tets, len(nodes)), fem._pair_blocks(Ke))
         assert abs(per_tet - plain).max() <= tol
 
 

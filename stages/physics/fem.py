@@ -162,24 +162,30 @@ class _Pattern:
         return cls(n_nodes, pair_of.astype(np.intp), (pairs % n_nodes).astype(np.int32), indptr)
 
 
-def _assemble(pattern: _Pattern, Ke: np.ndarray, which: np.ndarray | None = None) -> sp.csr_matrix:
-    """K (3N x 3N CSR) from element matrices ``Ke`` (T, 12, 12), or from one per shape (S, 12, 12) and
-    each tet's shape ``which`` (T,) without expanding them per tet.
+def _pair_blocks(Ke: np.ndarray) -> np.ndarray:
+    """Element matrices (X, 12, 12) as their 3 x 3 blocks per node pair (X, 16, 3, 3), a-major."""
+    X = len(Ke)
+    return np.ascontiguousarray(Ke.reshape(X, 4, 3, 4, 3).transpose(0, 1, 3, 2, 4)).reshape(X, 16, 3, 3)
+
+
+def _assemble(pattern: _Pattern, blocks: np.ndarray, which: np.ndarray | None = None) -> sp.csr_matrix:
+    """K (3N x 3N CSR) from the element matrices' node-pair blocks (:func:`_pair_blocks`): one per tet
+    (T, 16, 3, 3), or one per shape (S, 16, 3, 3) and each tet's shape ``which`` (T,) without expanding
+    them per tet.
 
     Summed by 3 x 3 node blocks (16 pairs per tet, one weighted count per block entry) instead of a
     COO of 144 entries per tet: its 45 M entries at 312 k tets were ~1 GB of temporaries, and the
     assembly in a fresh process took 5.2 s against 0.9 s now (the same matrix to rounding).
     """
-    Kb = Ke.reshape(-1, 4, 3, 4, 3)[:, _PAIR_A, :, _PAIR_B, :]  # (16, S or T, 3, 3): advanced indices first
     n_pairs = len(pattern.cols)
-    blocks = np.empty((n_pairs, 3, 3))
+    out = np.empty((n_pairs, 3, 3))
     for i in range(3):
         for j in range(3):
-            w = Kb[:, :, i, j].T  # (S or T, 16)
+            w = blocks[:, :, i, j]  # (T or S, 16)
             w = (w if which is None else w[which]).ravel()  # tet-major, as pair_of
-            blocks[:, i, j] = np.bincount(pattern.pair_of, weights=w, minlength=n_pairs)
+            out[:, i, j] = np.bincount(pattern.pair_of, weights=w, minlength=n_pairs)
     n3 = 3 * pattern.n_nodes
-    return sp.bsr_matrix((blocks, pattern.cols, pattern.indptr), shape=(n3, n3)).tocsr()
+    return sp.bsr_matrix((out, pattern.cols, pattern.indptr), shape=(n3, n3)).tocsr()
 
 
 def stiffness_matrix(nodes_mm: np.ndarray, tets: np.ndarray, youngs_mpa: float, poisson: float) -> sp.csr_matrix:
@@ -189,9 +195,9 @@ def stiffness_matrix(nodes_mm: np.ndarray, tets: np.ndarray, youngs_mpa: float, 
     pattern = _Pattern.of(tets, len(nodes_mm))
     shapes = tet_shapes(g, vol)
     if shapes is None:
-        return _assemble(pattern, _element_matrices(g, vol, lam, mu))
+        return _assemble(pattern, _pair_blocks(_element_matrices(g, vol, lam, mu)))
     first, which = shapes
-    return _assemble(pattern, _element_matrices(g[first], vol[first], lam, mu), which)
+    return _assemble(pattern, _pair_blocks(_element_matrices(g[first], vol[first], lam, mu)), which)
 
 
 def lumped_body_force(
@@ -373,7 +379,7 @@ def solve_corotational(
     fixed_u_mm: np.ndarray,
     force_n: np.ndarray | None = None,
     *,
-    tol_mm: float = 1e-3,
+    tol_mm: float = 1e-2,
     max_iterations: int = 20,
     u_start: np.ndarray | None = None,
 ) -> FemResult:
@@ -384,6 +390,8 @@ def solve_corotational(
     R Kₑ Rᵀ (the derivative of R is neglected, the usual quasi-Newton
     corotational scheme). Iterates until the largest update is below
     ``tol_mm``; a rigid motion of the whole mesh gives zero stress exactly.
+    The scheme converges linearly (each update ~0.8 of the last on a 6 mm setback): 0.01 mm takes 12
+    iterations there and its skin lies within 0.003 mm of 0.001 mm's, which took 24.
     """
     t0 = time.perf_counter()
     n = len(nodes_mm)
@@ -391,7 +399,8 @@ def solve_corotational(
     lam, mu = lame(youngs_mpa, poisson)
     Ke = element_matrices(g, vol, lam, mu)
     pattern = _Pattern.of(tets, n)  # the same for every iteration
-    K0 = _assemble(pattern, Ke)
+    blocks = _pair_blocks(Ke)  # (T, 16, 3, 3)
+    K0 = _assemble(pattern, blocks)
     if u_start is None:
         u = solve_linear(K0, fixed_nodes, fixed_u_mm, force_n).u_mm
     else:
@@ -413,11 +422,10 @@ def solve_corotational(
         fe = np.einsum("tij,taj->tai", R, fe)
         f_int = np.zeros((n, 3))
         np.add.at(f_int, tets, fe)
-        # rotated element stiffness: blockdiag(R) Kₑ blockdiag(R)ᵀ
-        Rb = np.zeros((len(tets), 12, 12))
-        for a in range(4):
-            Rb[:, 3 * a : 3 * a + 3, 3 * a : 3 * a + 3] = R
-        Kr = Rb @ Ke @ Rb.transpose(0, 2, 1)
+        # rotated element stiffness blockdiag(R) Kₑ blockdiag(R)ᵀ: R B Rᵀ for each node pair's block B
+        # (a 12 x 12 block-diagonal product per tet did 4x the work on zeros)
+        Rt = R[:, None]
+        Kr = Rt @ blocks @ Rt.transpose(0, 1, 3, 2)
         K = _assemble(pattern, Kr)
         residual = (f_ext - f_int.reshape(-1)).reshape(n, 3)
         du = solve_linear(K, fixed_nodes, zero, residual).u_mm
