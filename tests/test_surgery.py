@@ -314,6 +314,37 @@ def test_element_matrices_by_shape_equal_the_direct_ones(monkeypatch):
     assert len(np.unique(by_shape["voxel"].reshape(len(tm.tets), -1), axis=0)) == 6
 
 
+def test_anderson_acceleration_of_the_corotational_iterations():
+    """A cube twisted 90° between its held faces: the plain corotational scheme converges slowly there
+    (measured: 17 iterations to 1e-6 mm, its updates shrinking by ~0.6 each), the accelerated one in 12,
+    to the same answer; at 30° (fast plain steps, not mixed) both take 7."""
+    from scipy.spatial.transform import Rotation
+
+    from pipeline.data import Mesh
+    from stages.physics.fem import solve_corotational
+    from stages.physics.tetmesh import voxel_tet_mesh
+
+    box = (np.full(3, -12.0), np.full(3, 12.0))
+    tm = voxel_tet_mesh(Mesh(*_box_surface(10.0)), {}, (np.zeros(3), np.eye(3)), *box, 2.0)
+    z = tm.nodes_mm[:, 2]
+    bottom, top = np.flatnonzero(z <= z.min() + 1e-9), np.flatnonzero(z >= z.max() - 1e-9)
+    held = np.r_[bottom, top]
+    for angle_deg, fewer in ((90.0, True), (30.0, False)):
+        R = Rotation.from_euler("z", angle_deg, degrees=True).as_matrix()
+        u = np.zeros((len(held), 3))
+        u[len(bottom) :] = tm.nodes_mm[top] @ R.T - tm.nodes_mm[top]
+        runs = {
+            acc: solve_corotational(
+                tm.nodes_mm, tm.tets, 0.003, 0.45, held, u, tol_mm=1e-6, max_iterations=60, accelerate=acc
+            )
+            for acc in (False, True)
+        }
+        assert not runs[True].notes and not runs[False].notes
+        np.testing.assert_allclose(runs[True].u_mm, runs[False].u_mm, rtol=0, atol=1e-4)
+        its = (runs[True].iterations, runs[False].iterations)
+        assert (its[0] < its[1]) if fewer else (its[0] == its[1]), (angle_deg, its)
+
+
 def test_stiffness_by_node_blocks_equals_a_plain_assembly(monkeypatch):
     """K summed by 3 x 3 node blocks (per shape on a voxel mesh, per tet on a jittered one, and the
     corotational path's per-tet matrices) equals the textbook assembly: every tet's 144 entries added at
