@@ -3,7 +3,9 @@
     python tests/bench/bench_surgery.py --model runs/surgery_setback/model [--tetwild]
 
 Prints wall times and ratios measured in the same run: the voxel mesher against fTetWild (with
---tetwild, ~100 s), Jacobi-preconditioned CG against plain CG on the same system.
+--tetwild, ~100 s), Jacobi-preconditioned CG against plain CG on the same system, K by node blocks
+against the textbook COO assembly, and (with --corotational) the corotational FEM with and without
+Anderson acceleration.
 """
 
 from __future__ import annotations
@@ -19,6 +21,11 @@ def main() -> None:
     ap.add_argument("--model", required=True)
     ap.add_argument("--setback-mm", type=float, default=6.0)
     ap.add_argument("--tetwild", action="store_true", help="also time fTetWild (slow)")
+    ap.add_argument(
+        "--corotational",
+        action="store_true",
+        help="also time the corotational FEM, with and without Anderson acceleration (~45 s)",
+    )
     a = ap.parse_args()
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
@@ -69,6 +76,26 @@ def main() -> None:
     spla.cg(A, b, rtol=1e-8, M=sp.diags(1.0 / A.diagonal()))
     tj = time.perf_counter() - t
     print(f"CG on the same system: Jacobi {tj:.2f} s, no preconditioner {t0:.2f} s ({t0 / tj:.1f}x)")
+    # baseline: K as a COO of every tet's 144 entries (the textbook assembly, used until 2026-12-17)
+    from stages.physics import fem
+
+    t = time.perf_counter()
+    g, vol = fem.shape_gradients(tm.nodes_mm, tm.tets)
+    Ke = fem._element_matrices(g, vol, *fem.lame(0.003, 0.45))
+    dofs = (3 * tm.tets[:, :, None] + np.arange(3)).reshape(-1, 12).astype(np.int32)
+    K_coo = sp.csr_matrix((Ke.ravel(), (np.repeat(dofs, 12, axis=1).ravel(), np.tile(dofs, (1, 12)).ravel())), K.shape)
+    t_coo = time.perf_counter() - t
+    t = time.perf_counter()
+    K = stiffness_matrix(tm.nodes_mm, tm.tets, 0.003, 0.45)
+    t_blocks = time.perf_counter() - t
+    print(f"K by node blocks {t_blocks:.2f} s, as a COO of 144 entries per tet {t_coo:.2f} s "
+          f"({t_coo / t_blocks:.1f}x; same matrix to {abs(K - K_coo).max() / abs(K).max():.1e})")  # fmt: skip
+    if a.corotational:
+        for acc in (True, False):
+            t = time.perf_counter()
+            r = fem.solve_corotational(tm.nodes_mm, tm.tets, 0.003, 0.45, bc.fixed, bc.u_fixed_mm, accelerate=acc)
+            print(f"corotational, {'Anderson-accelerated' if acc else 'plain'}: {time.perf_counter() - t:.1f} s, "
+                  f"{r.iterations} iterations")  # fmt: skip
     t = time.perf_counter()
     _, ms = solve_mass_spring(model, plan, labels, SurgeryParams().physics)
     print(f"mass-spring solve: {time.perf_counter() - t:.2f} s ({ms['solver']})")
