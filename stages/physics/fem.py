@@ -10,13 +10,15 @@ positive orientation (the signed volume of (p1−p0, p2−p0, p3−p0) > 0);
 displacements (N, 3); degrees of freedom ordered node-major (3n + axis).
 
 * :func:`stiffness_matrix` assembles K (3N × 3N, CSR) from per-tet
-  gradients without a Python loop over tets;
+  gradients without a Python loop over tets, summed by 3 × 3 node blocks
+  (a voxel mesh's six tet shapes' matrices computed once each);
 * :func:`solve_linear` solves K u = f with prescribed displacements on some
-  dofs (eliminated) and optional normal-only constraints (sliding);
+  dofs (eliminated) and optional normal-only constraints (sliding), by
+  Jacobi-preconditioned CG whose products run on the run's cores;
 * :func:`solve_corotational` is the large-deformation option: stiffness
   warping with per-tet rotations from the polar decomposition of F,
-  iterated to equilibrium (exact for rigid motions, unlike the linear model,
-  which stretches tissue that rotates).
+  iterated to equilibrium with Anderson acceleration (exact for rigid motions,
+  unlike the linear model, which stretches tissue that rotates).
 """
 
 from __future__ import annotations
