@@ -108,7 +108,7 @@ SOFT_HARD_PAIRS: dict[str, tuple[str, ...]] = {
 }
 #: a hard landmark moving less than this (mm) does not define a ratio
 RATIO_MIN_MOVE_MM = 0.1
-#: each widening of the osteotomy's release (FemParams.release_widenings) adds this much: about a third of
+#: each widening of the osteotomy's release (FemParams.release_widenings) adds this much: a quarter of
 #: the default 4 mm voxel, so the band grows by less than an element per step
 RELEASE_WIDEN_STEP_MM = 1.0
 
