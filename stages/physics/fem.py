@@ -52,6 +52,9 @@ log = logging.getLogger("headmodel.stages.physics")
 
 #: CG's relative residual: far below a micrometre on a head (accepted up to 100x, else an error)
 CG_RTOL = 1e-8
+#: the corotational iterations' corrections need less: the next iteration corrects what CG leaves
+#: (6 mm setback: 17.9 -> 14.2 s, the same 8 iterations, the skin within 1e-7 mm of the 1e-8 solves')
+CORRECTION_RTOL = 1e-5
 #: the direct sparse LU is used up to this many free dofs (small meshes, e.g. tests); above, the fill-in
 #: of a 3D factorisation grows fast (MEASURED.md: scipy spsolve 184 s at 129 k dofs) and CG is used
 DIRECT_MAX_DOF = 6_000
@@ -284,7 +287,9 @@ def _threaded_matvec(A: sp.csr_matrix) -> Iterator[sp.csr_matrix | spla.LinearOp
         yield spla.LinearOperator(A.shape, matvec=matvec, dtype=A.dtype)
 
 
-def _solve_free(A: sp.csr_matrix, b: np.ndarray, x0: np.ndarray | None) -> tuple[np.ndarray, str, int, float]:
+def _solve_free(
+    A: sp.csr_matrix, b: np.ndarray, x0: np.ndarray | None, rtol: float = CG_RTOL
+) -> tuple[np.ndarray, str, int, float]:
     """Solve the SPD system A x = b: sparse LU when small, else Jacobi-preconditioned CG.
 
     (Single-precision CG was tried: 0.7-0.8 s against 1.1-1.5 s on a 132 k-tet head to the same
@@ -307,9 +312,9 @@ def _solve_free(A: sp.csr_matrix, b: np.ndarray, x0: np.ndarray | None) -> tuple
     d = A.diagonal()
     M = sp.diags(1.0 / np.where(d > 0, d, 1.0))
     with _threaded_matvec(A) as op:
-        x, _ = spla.cg(op, b, x0=x0, rtol=CG_RTOL, maxiter=20 * int(np.sqrt(n)) + 2000, M=M, callback=count)
+        x, _ = spla.cg(op, b, x0=x0, rtol=rtol, maxiter=20 * int(np.sqrt(n)) + 2000, M=M, callback=count)
     res = float(np.linalg.norm(A @ x - b)) / nb
-    if res > 100 * CG_RTOL:
+    if res > 100 * rtol:
         raise RuntimeError(f"CG did not converge ({its} iterations, relative residual {res:.2g})")
     return x, "cg-jacobi", its, res
 
@@ -324,6 +329,7 @@ def solve_linear(
     slide_normals: np.ndarray | None = None,
     slide_u_mm: np.ndarray | None = None,
     x0: np.ndarray | None = None,
+    rtol: float = CG_RTOL,
 ) -> FemResult:
     """Solve K u = f with u prescribed on ``fixed_nodes`` (K, 3) and normal-only on ``slide_nodes``.
 
@@ -335,6 +341,7 @@ def solve_linear(
     slide_nodes, slide_normals, slide_u_mm : nodes that follow a surface's normal motion
         (unit normals (S, 3), the surface's displacement (S, 3)) and slide freely along it.
     x0 : (N, 3) a starting guess for the iterative solver.
+    rtol : CG's relative residual (``CG_RTOL``; the corotational corrections use ``CORRECTION_RTOL``).
     """
     t0 = time.perf_counter()
     n = K.shape[0] // 3
@@ -355,7 +362,7 @@ def solve_linear(
     b = f[free] - A_full[free][:, fixed_dof] @ uc[fixed_dof]
     A = A_full[free][:, free]
     guess = None if x0 is None else np.asarray(x0, float).reshape(-1)[free]
-    xf, name, its, res = _solve_free(A.tocsr(), b, guess)
+    xf, name, its, res = _solve_free(A.tocsr(), b, guess, rtol)
     uc = uc.copy()
     uc[free] = xf
     return FemResult(uc.reshape(n, 3), name, its, res, time.perf_counter() - t0)
@@ -436,7 +443,8 @@ def solve_corotational(
     ``tol_mm``; a rigid motion of the whole mesh gives zero stress exactly.
     The plain scheme converges linearly (each update ~0.8 of the last on a 6 mm setback: 12 iterations
     to 0.01 mm, whose skin lies within 0.003 mm of the converged one); ``accelerate`` (Anderson
-    mixing, :class:`_Anderson`) takes 8 there (131 k tets: 17.8 s against 25.5 s).
+    mixing, :class:`_Anderson`) takes 8 there (131 k tets: 14.8 s against 21.1 s, the corrections solved to
+    ``CORRECTION_RTOL``).
     """
     t0 = time.perf_counter()
     n = len(nodes_mm)
@@ -474,7 +482,7 @@ def solve_corotational(
         Kr = Rt @ blocks @ Rt.transpose(0, 1, 3, 2)
         K = _assemble(pattern, Kr)
         residual = (f_ext - f_int.reshape(-1)).reshape(n, 3)
-        du = solve_linear(K, fixed_nodes, zero, residual).u_mm
+        du = solve_linear(K, fixed_nodes, zero, residual, rtol=CORRECTION_RTOL).u_mm
         step = float(np.abs(du).max())
         if step < tol_mm:
             u = u + du
