@@ -164,7 +164,7 @@ class _Pattern:
         pairs, pair_of = np.unique(key, return_inverse=True)
         indptr = np.zeros(n_nodes + 1, np.int64)
         np.cumsum(np.bincount(pairs // n_nodes, minlength=n_nodes), out=indptr[1:])
-        return cls(n_nodes, pair_of.astype(np.intp), (pairs % n_nodes).astype(np.int32), indptr)
+        return cls(n_nodes, pair_of.astype(np.intp, copy=False), (pairs % n_nodes).astype(np.int32), indptr)
 
 
 def _pair_blocks(Ke: np.ndarray) -> np.ndarray:
@@ -390,7 +390,7 @@ class _Anderson:
 
     The next iterate mixes the last ``depth`` plain steps so that their updates cancel in the
     least-squares sense — where the plain steps converge slowly (a 6 mm setback's updates each ~0.8 of
-    the last: 12 iterations to 0.01 mm, 8 mixed; 21 to 1e-5 mm, ~50 plain). When an update grows the
+    the last: 12 iterations to 0.01 mm, 8 mixed; 20 to 1e-5 mm, 52 plain). When an update grows the
     history is dropped and the plain step taken (a safeguard). ``depth`` 0: plain steps.
     """
 
@@ -450,9 +450,8 @@ def solve_corotational(
     n = len(nodes_mm)
     g, vol = shape_gradients(nodes_mm, tets)
     lam, mu = lame(youngs_mpa, poisson)
-    Ke = element_matrices(g, vol, lam, mu)
     pattern = _Pattern.of(tets, n)  # the same for every iteration
-    blocks = _pair_blocks(Ke)  # (T, 16, 3, 3)
+    blocks = _pair_blocks(element_matrices(g, vol, lam, mu))  # Kₑ by node pairs (T, 16, 3, 3)
     K0 = _assemble(pattern, blocks)
     if u_start is None:
         u = solve_linear(K0, fixed_nodes, fixed_u_mm, force_n).u_mm
@@ -470,9 +469,9 @@ def solve_corotational(
         x = nodes_mm + u
         F = np.einsum("tai,taj->tij", x[tets], g)  # F = Σ x_a ⊗ ∇φ_a
         R = _polar_rotations(F)
-        # element forces f = R Kₑ (Rᵀ x − X), with x, X per node (12,)
+        # element forces f = R Kₑ (Rᵀ x − X), per node
         xr = np.einsum("tji,taj->tai", R, x[tets]) - X  # Rᵀ x − X per node
-        fe = np.einsum("tij,tj->ti", Ke, xr.reshape(-1, 12)).reshape(-1, 4, 3)
+        fe = np.einsum("tabij,tbj->tai", blocks.reshape(-1, 4, 4, 3, 3), xr)
         fe = np.einsum("tij,taj->tai", R, fe)
         f_int = np.zeros((n, 3))
         np.add.at(f_int, tets, fe)
