@@ -28,10 +28,25 @@ def point_to_surface_mm(points_mm: np.ndarray, surface: Mesh, signed: bool = Fal
     return d if signed else np.abs(d)
 
 
+#: the inside test is cast in three frames and decided by majority: one ray through an edge or a vertex
+#: of the mesh miscounts its crossings (the upper teeth, unmoved, held a lower incisor's vertex "2.92 mm
+#: inside" at a 6.5 mm setback, 0.61 and 0.51 mm at 6.4 and 6.6)
+_VOTE_ROTATIONS = (
+    np.eye(3),
+    *(
+        np.array(m)
+        for m in (
+            [[0.36, 0.48, -0.8], [-0.8, 0.6, 0.0], [0.48, 0.64, 0.6]],
+            [[0.6, 0.0, 0.8], [0.64, 0.6, -0.48], [-0.48, 0.8, 0.36]],
+        )
+    ),
+)
+
+
 def depth_inside_mm(points_mm: np.ndarray, surface: Mesh) -> np.ndarray:
     """How deep (mm) each point (N, 3) lies inside the closed ``surface``; 0 outside.
 
-    Inside is decided by ray casting (vtkSelectEnclosedPoints), not by the sign of
+    Inside is decided by ray casting (vtkSelectEnclosedPoints, in three frames by majority), not by the sign of
     :func:`point_to_surface_mm`, which follows the closest face's normal and flips near sharp
     edges and where a moved mesh overlaps itself (a skin vertex 10 mm outside a split mandible
     came out 11.8 mm "inside" it).
@@ -42,16 +57,19 @@ def depth_inside_mm(points_mm: np.ndarray, surface: Mesh) -> np.ndarray:
     p = np.ascontiguousarray(points_mm, dtype=np.float64).reshape(-1, 3)
     if not len(p) or not surface.n_faces:
         return np.zeros(len(p))
-    pts = vtkPoints()
-    pts.SetData(ns.numpy_to_vtk(p, deep=True))
-    pd = vtkPolyData()
-    pd.SetPoints(pts)
-    sel = vtkSelectEnclosedPoints()
-    sel.SetInputData(pd)
-    sel.SetSurfaceData(surface.to_vtk())
-    with vtk_errors_raise(f"inside test against {surface.name or 'a surface'}"):
-        sel.Update()
-    inside = ns.vtk_to_numpy(sel.GetOutput().GetPointData().GetArray("SelectedPoints")).astype(bool)
+    votes = np.zeros(len(p), int)
+    for R in _VOTE_ROTATIONS:
+        pts = vtkPoints()
+        pts.SetData(ns.numpy_to_vtk(np.ascontiguousarray(p @ R.T), deep=True))
+        pd = vtkPolyData()
+        pd.SetPoints(pts)
+        sel = vtkSelectEnclosedPoints()
+        sel.SetInputData(pd)
+        sel.SetSurfaceData(Mesh(surface.vertices_mm @ R.T, surface.faces, name=surface.name).to_vtk())
+        with vtk_errors_raise(f"inside test against {surface.name or 'a surface'}"):
+            sel.Update()
+        votes += ns.vtk_to_numpy(sel.GetOutput().GetPointData().GetArray("SelectedPoints")).astype(bool)
+    inside = 2 * votes > len(_VOTE_ROTATIONS)
     out = np.zeros(len(p))
     if inside.any():
         out[inside] = point_to_surface_mm(p[inside], surface)

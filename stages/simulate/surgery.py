@@ -64,6 +64,7 @@ from stages.physics.tetmesh import (
 from stages.simulate.surgery_plan import (
     SurgicalPlan,
     check_collisions,
+    depth_inside_moved_mm,
     moved_parts,
     piece_meshes,
     resolve_plan,
@@ -681,22 +682,30 @@ def landmark_table(
     return list(rows.values())
 
 
-def _skin_in_bone(post_skin_mm: np.ndarray, bones_post: dict[str, Mesh], tol_mm: float) -> dict[str, int]:
-    """Skin vertices more than ``tol_mm`` inside each moved bone surface."""
+def _skin_in_bone(
+    skin_mm: np.ndarray,
+    bones: dict[str, Mesh],
+    tol_mm: float,
+    moved: tuple[HeadModel, SurgicalPlan, dict[str, np.ndarray]] | None = None,
+) -> dict[str, int]:
+    """Skin vertices more than ``tol_mm`` inside each bone: the model's ``bones``, or with ``moved``
+    (model, plan, labels) each part after the move (:func:`depth_inside_moved_mm`, piece by piece)."""
     out = {}
-    for part, mesh in bones_post.items():
+    for part, mesh in bones.items():
         lo, hi = mesh.vertices_mm.min(0), mesh.vertices_mm.max(0)
-        near = np.all((post_skin_mm >= lo) & (post_skin_mm <= hi), axis=1)
-        if near.any():
-            out[part] = int((depth_inside_mm(post_skin_mm[near], mesh) > tol_mm).sum())
-        else:
+        near = np.all((skin_mm >= lo) & (skin_mm <= hi), axis=1)
+        if not near.any():
             out[part] = 0
+            continue
+        p = skin_mm[near]
+        depth = depth_inside_mm(p, mesh) if moved is None else depth_inside_moved_mm(p, *moved, part)
+        out[part] = int((depth > tol_mm).sum())
     return out
 
 
 @stage(
     name="simulate_surgery",
-    version="10",
+    version="11",
     params=SurgeryParams,
     consumes={"model": "head_model", "surgery": "plan.surgery", "tets": "tet_mesh"},
     produces=("surgery_meshes", "surgery_report"),
@@ -757,9 +766,6 @@ def simulate_surgery(
                 "stages.mesh_soft_tissue.voxel_mm"
             )
             log.warning("%s", warnings[-1])
-        elif fem_info["release_widened_mm"]:
-            log.info("FEM: the osteotomy's release was widened by %g mm (no tet inverted after)",
-                     fem_info["release_widened_mm"])  # fmt: skip
     main = "fem" if "fem" in results else "mass-spring"
     post_skin = results[main][0]
     d = post_skin - model.skin.vertices_mm
@@ -788,7 +794,7 @@ def simulate_surgery(
         "collisions": collisions,
         "warnings": warnings,
         # skin vertices > 0.5 mm inside a bone, after the move and in the model itself (its thin chin tissue)
-        "skin_vertices_inside_bone": _skin_in_bone(post_skin, bones_post, 0.5),
+        "skin_vertices_inside_bone": _skin_in_bone(post_skin, bones_post, 0.5, (model, plan, labels)),
         "skin_vertices_inside_bone_before": _skin_in_bone(model.skin.vertices_mm, dict(model.skull), 0.5),
         "max_displacement_mm": round(float(mag.max()), 3),
         "landmarks": [

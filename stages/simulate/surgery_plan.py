@@ -245,6 +245,38 @@ def moved_parts(model: HeadModel, plan: SurgicalPlan, labels: dict[str, np.ndarr
     return out
 
 
+def depth_inside_moved_mm(
+    points_mm: np.ndarray, model: HeadModel, plan: SurgicalPlan, labels: dict[str, np.ndarray], part: str
+) -> np.ndarray:
+    """How deep (mm) each point (N, 3) lies inside ``part`` after the move; 0 outside.
+
+    Piece by piece: a point is inside a piece when, moved back by the piece's motion, it lies inside the
+    part's own (closed) mesh nearest a vertex of that piece. The moved mesh of a split part
+    (:func:`moved_parts`) stretches across its cut and, once the distal segment slides past the ramus,
+    overlaps itself, so a ray-casting inside test on it was wrong at random: setbacks of 6.8, 6.9 and
+    7.5 mm on the prognathic phantom found the maxilla or the cranium "11-31 mm inside" the mandible and
+    refused the plan, while 6.75, 7 and 9 mm passed.
+    """
+    from scipy.spatial import cKDTree
+
+    mesh, lab = model.skull[part], labels[part]
+    out = np.zeros(len(points_mm))
+    if not len(points_mm) or not mesh.n_faces:
+        return out
+    tree = None
+    for piece in np.unique(lab):
+        T = plan.piece_motion.get(piece, np.eye(4))
+        q = apply_rigid(np.linalg.inv(T), points_mm)
+        d = depth_inside_mm(q, mesh)
+        inside = np.flatnonzero(d > 0)
+        if len(np.unique(lab)) > 1 and len(inside):
+            tree = tree or cKDTree(mesh.vertices_mm)
+            _, j = tree.query(q[inside])
+            inside = inside[lab[j] == piece]
+        out[inside] = np.maximum(out[inside], d[inside])
+    return out
+
+
 def piece_meshes(model: HeadModel, plan: SurgicalPlan, labels: dict[str, np.ndarray]) -> dict[str, Mesh]:
     """The moved pieces as separate meshes (faces by the majority label of their vertices), named by piece."""
     from stages.mesh.topology import compact
@@ -301,7 +333,12 @@ def check_collisions(
                 if not near.any():
                     depth.append(0.0)
                     continue
-                depth.append(float(depth_inside_mm(va[near], mb).max()))
+                inside = (
+                    depth_inside_mm(va[near], mb)
+                    if meshes is pre
+                    else depth_inside_moved_mm(va[near], model, plan, labels, b)
+                )
+                depth.append(float(inside.max()))
             teeth = a.startswith("teeth") and b.startswith("teeth")
             allowed = teeth_contact_mm if teeth else bone_contact_mm
             new = depth[1] - depth[0]
