@@ -299,26 +299,29 @@ class _Surgery:
         "Ls": (-0.1, 0.3),
     }
     #: mass-spring vs FEM (issue 7: "within 1 mm"): met at the profile landmarks below and on average
-    #: (measured mean 0.22 mm; B' 0.61 mm); not everywhere: p95 1.35 mm, max 3.93 mm under the chin along
-    #: the mandible's lower border (the mass-spring model ties that skin to the mandible, the FEM also to
-    #: the neck) and at the lower lip (Li 1.6 mm: FEM 0.86, mass-spring 1.0 of the incisor's move)
+    #: (measured mean 0.23 mm; B' 0.80 mm; 2026-12-17); not everywhere: p95 1.55 mm, max 3.83 mm under the
+    #: chin along the mandible's lower border (the mass-spring model ties that skin to the mandible, the FEM
+    #: also to the neck) and at the lower lip (Li 2.2 mm: FEM 0.81, mass-spring 1.0 of the incisor's move)
     solver_agreement_mean_mm = 0.5
-    #: the largest difference, measured 3.93 mm; 5.43 before the mass-spring model held its far filled
-    #: skin (far_tissue_hold), which moved the submental skin with the mandible: guarded with 0.6 mm of room
+    #: the largest difference, measured 3.83 mm (3.93 before the FEM's boundary fixes); 5.43 before the
+    #: mass-spring model held its far filled skin (far_tissue_hold), which moved the submental skin with
+    #: the mandible: guarded with 0.7 mm of room
     solver_agreement_max_mm = 4.5
     #: mass-spring skin 20-35 mm from bone under the mandible, 6 mm setback: measured 0.60 mm at most
     #: (FEM 1.9; 5.8 without far_tissue_hold); a tissue column held by the neck moves well under the bone
     submental_move_max_mm = 2.5
     solver_agreement_landmark_mm = 1.0
-    #: (Ls differs by 1.09 mm: the FEM upper lip moves 0.16 of the setback back and 1 mm down, the
-    #: mass-spring one 0.09 and less down)
+    #: (Ls is left out: it differed by 1.09 mm when the FEM's release was decided at the staircase's nodes,
+    #: its upper lip then moving 0.16 of the setback back and 1 mm down; 0.43 mm since 2026-12-17)
     solver_agreement_landmarks = ("Pog'", "B'", "Me'", "Sn", "Prn")
-    #: voxel 4 mm vs 3 mm (issue 7: "within 0.5 mm"), both with the tissue released 5.8 mm around the osteotomy
-    #: (no tet inverts; 2026-12-17): measured mean 0.06, p95 0.39, p99 0.70, max 1.67 mm (the cheek over the
-    #: osteotomy, where the 4 mm mesh is not converged; 3 vs 2 mm: p99 0.46, max 0.72): guarded at p99 with
-    #: 0.1 mm of room and documented as not met at the max. (The 0.64 / 1.17 measured before compared the
-    #: 4 mm mesh with a 3 mm solution that had a tet inverted at the 4.8 mm release, unreported then.)
-    mesh_convergence_mm = 0.8
+    #: voxel 4 mm vs 2 mm (issue 7: "within 0.5 mm"), both with the tissue released 5.8 mm around the
+    #: osteotomy (no tet inverts; 2026-12-17, tenth session): measured mean 0.05, p95 0.27, p99 0.49, max 0.71
+    #: (4 vs 3 mm: p99 0.59, max 0.73; 3 vs 2: p99 0.27, max 0.64), since the release is measured from the
+    #: nodes' feet on the bone and the skin outside the staircase takes a moving least-squares fit (before:
+    #: p99 0.75, max 1.61): the p99 guarded with 0.1 mm of room and the max with 0.2, the max documented
+    #: as not met (the back of the neck near the crop, under the chin, the cheek over the split)
+    mesh_convergence_p99_mm = 0.6
+    mesh_convergence_max_mm = 0.9
     #: the deformed mesh's worst tet (mean-ratio quality; 0.33 measured at 6 mm)
     min_post_quality = 0.1
 

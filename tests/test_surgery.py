@@ -166,26 +166,38 @@ def test_mass_spring_submental_skin_does_not_follow_the_mandible(setback_run, mo
 
 
 def test_coarse_and_fine_tet_meshes_agree(model, tissue):
-    """The default 4 mm mesh against a 3 mm one, with the same boundary conditions: a release of 5.8 mm
-    around the osteotomy, which no tet of either inverts with (the 3 mm mesh inverts one at the default
-    4.8 mm, and its solve then widens the release to 5.8: test below)."""
+    """The default 4 mm mesh against a 2 mm one (8x the tets), with the same boundary conditions: a release
+    of 5.8 mm around the osteotomy, with which neither inverts a tet (the 2 mm mesh inverts three at the
+    default 4.8 mm)."""
     from stages.simulate.surgery import MeshParams, tissue_mesh
 
-    fine = tissue_mesh(model, MeshParams(voxel_mm=3.0))
+    fine = tissue_mesh(model, MeshParams(voxel_mm=2.0))
+    assert len(fine.tets) > 6 * len(tissue.tets)
     same = {"osteotomy_release_mm": 5.8, "osteotomy_release_per_mm": 0.0, "release_widenings": 0}
     xc, ic, *_ = _fem(model, tissue, {"setback_mm": 6.0}, same)
     xf, if_, *_ = _fem(model, fine, {"setback_mm": 6.0}, same)
     assert ic["post_inverted_tets"] == 0 and if_["post_inverted_tets"] == 0
     d = np.linalg.norm(xc - xf, axis=1)
-    assert np.percentile(d, 99) <= SURGERY.mesh_convergence_mm, f"max {d.max():.2f}, p99 {np.percentile(d, 99):.2f}"
-    # the fine mesh with the default release: one tet inverts, so the release is widened by 1 mm, once
-    _, info, *_ = _fem(model, fine, {"setback_mm": 6.0})
-    assert info["post_inverted_tets"] == 0 and info["release_widened_mm"] == pytest.approx(1.0)
-    # without widening it is warned about (log and surgery.json), not passed silently
+    msg = f"max {d.max():.2f}, p99 {np.percentile(d, 99):.2f}"
+    assert np.percentile(d, 99) <= SURGERY.mesh_convergence_p99_mm, msg
+    assert d.max() <= SURGERY.mesh_convergence_max_mm, msg
+
+
+def test_the_release_is_widened_while_tets_invert(model, tissue):
+    """A 9 mm setback with the release held at 4.5 mm inverts 25 tets of the 4 mm mesh: the solve widens
+    the release by 1 mm at a time until none is; with 3 mm (and three widenings) one stays inverted, and
+    that is warned about (log and surgery.json), not passed silently."""
     from stages.simulate.surgery import FemParams, SurgeryParams, simulate_surgery
 
-    params = SurgeryParams(fem=FemParams(release_widenings=0))
-    _, report = simulate_surgery(model, {"name": "s", "setback_mm": 6.0, "solver": "fem"}, fine, params=params)
+    narrow = {"osteotomy_release_mm": 4.5, "osteotomy_release_per_mm": 0.0}
+    _, info, *_ = _fem(model, tissue, {"setback_mm": 9.0}, {**narrow, "release_widenings": 0})
+    assert info["post_inverted_tets"] > 0 and info["release_widened_mm"] == 0.0
+    _, info, *_ = _fem(model, tissue, {"setback_mm": 9.0}, narrow)
+    assert info["post_inverted_tets"] == 0 and info["release_widened_mm"] >= 1.0
+    assert info["release_mm"] == pytest.approx(4.5 + info["release_widened_mm"])
+    fem = FemParams(osteotomy_release_mm=3.0, osteotomy_release_per_mm=0.0, release_widenings=3)
+    surgery = {"name": "s", "setback_mm": 9.0, "solver": "fem"}
+    _, report = simulate_surgery(model, surgery, tissue, params=SurgeryParams(fem=fem))
     assert report["solvers"]["fem"]["post_inverted_tets"] > 0
     assert any("inverted after the move" in w and "release_widenings" in w for w in report["warnings"])
 
@@ -448,3 +460,42 @@ def test_skin_points_outside_the_mesh_follow_its_skin_faces_and_stay_beyond_it()
     assert np.all(w[2] == 0)  # 26 mm beyond the box (> one 2 mm element): no weight
     np.testing.assert_allclose(w[3].sum(), 1.0)  # inside: barycentric
     np.testing.assert_allclose(at[3], pts[3], atol=1e-9)
+
+
+def test_skin_points_outside_the_mesh_take_a_fit_of_the_skin_nodes_that_does_not_depend_on_the_step():
+    """_smooth_outside(): a point outside a voxel mesh's staircase takes a moving least-squares fit of the
+    nearby skin nodes' displacements, not the closest step's face: a linear field comes out exactly (to
+    the fit's regularisation) wherever the point lies over the steps, where the closest face is off by
+    the field's change over the step; points near the mouth's cut keep the closest face (a fit there
+    would mix the lips)."""
+    from pipeline.data import Mesh, TetMesh
+    from stages.physics.tetmesh import boundary_faces, voxel_tet_mesh
+    from stages.simulate.surgery import _smooth_outside, locate
+
+    c, s_ = np.cos(np.radians(30)), np.sin(np.radians(30))
+    rot = np.array([[c, 0, s_], [0, 1, 0], [-s_, 0, c]])  # a box turned 30 degrees: its faces are stairs
+    v, f = _box_surface(10.0)
+    frame = (np.zeros(3), np.eye(3))
+    tm = voxel_tet_mesh(Mesh(v @ rot.T, f), {}, frame, np.full(3, -16.0), np.full(3, 16.0), 2.0)
+    faces_nodes = np.unique(boundary_faces(tm.tets))
+    top = faces_nodes[(tm.nodes_mm[faces_nodes] @ rot[:, 2]) > 6.0]  # nodes on the top face's stairs
+    cut = top[tm.nodes_mm[top, 1] > 6.0]  # a strip along one edge stands for the mouth's cut
+    tags = {"skin": faces_nodes, "crop": np.zeros(0, np.int64), "mouth_cut": cut}
+    tm = TetMesh(tm.nodes_mm, tm.tets, tm.region, tags)
+    # points 1.8 mm above the true (turned) top face (a voxel kept by its centre sticks out up to 1.7 mm),
+    # over the steps; the last one by the "mouth"
+    local = np.array([[0, 0, 11.8], [1.3, -2.1, 11.8], [-3.7, 1.1, 11.8], [2.9, -4.6, 11.8], [0, 9, 11.8]])
+    pts = local @ rot.T
+    idx, w = locate(tm, pts, frame)
+    assert np.all(w[:, 3] == 0)  # all outside the staircase: closest-face weights
+    idx2, w2 = _smooth_outside(tm, pts, idx, w)
+    np.testing.assert_allclose(w2.sum(axis=1), 1.0, atol=1e-12)  # constants exactly
+    u = tm.nodes_mm @ np.array([[0.1, 0.0, 0.02], [-0.05, 0.03, 0.0], [0.08, 0.0, -0.04]])  # a linear field
+    want = pts @ np.array([[0.1, 0.0, 0.02], [-0.05, 0.03, 0.0], [0.08, 0.0, -0.04]])
+    err_fit = np.linalg.norm(np.einsum("pk,pkj->pj", w2, u[idx2]) - want, axis=1)
+    err_face = np.linalg.norm(np.einsum("pk,pkj->pj", w, u[idx]) - want, axis=1)
+    assert err_fit[:4].max() < 0.01 < err_face[:4].max(), (err_fit, err_face)
+    # the point by the cut keeps its closest-face weights
+    np.testing.assert_array_equal(idx2[4, :4], idx[4])
+    np.testing.assert_array_equal(w2[4, :4], w[4])
+    assert np.all(w2[4, 4:] == 0)

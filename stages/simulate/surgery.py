@@ -39,7 +39,7 @@ from scipy.spatial import cKDTree
 from pipeline.data import HeadModel, Mesh, TetMesh
 from pipeline.errors import ConfigError, ConfigProblem, StageError
 from pipeline.stage import Params, stage
-from stages.mesh.distance import depth_inside_mm
+from stages.mesh.distance import closest_points, depth_inside_mm
 from stages.mesh.geometry import vertex_normals
 from stages.physics.build import PhysicsParams, build_network, fissure_path
 from stages.physics.fem import (
@@ -164,8 +164,8 @@ class FemParams(Params):
         ge=0,
         le=10,
         description="While a tet inverts after the move, the release is widened by 1 mm and the FEM solved "
-        "again, up to this many times (a finer mesh resolves the strain at the osteotomy's jump better: 3 mm "
-        "voxels at a 6 mm setback invert one tet with 4.8 mm released, none with 5.8); 0: never. Tets still "
+        "again, up to this many times (a finer mesh resolves the strain at the osteotomy's jump better: 2 mm "
+        "voxels at a 6 mm setback invert three tets with 4.8 mm released, none with 5.8); 0: never. Tets still "
         "inverted after them are warned about.",
     )
     sliding: Literal["none", "teeth"] = Field(
@@ -406,7 +406,8 @@ def locate(
 
 
 def skin_weights(model: HeadModel, tm: TetMesh) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`locate` for the model's skin vertices, the lips' fissure on the upper lip's side.
+    """:func:`locate` for the model's skin vertices (those outside the mesh by :func:`_smooth_outside`),
+    the lips' fissure on the upper lip's side.
 
     The skin's fissure vertices (Ch_R -> Sto -> Ch_L) lie on the mouth cut, where the mesh has two
     sides: which one a vertex falls on changed with the voxel size (a 2.7 mm difference between the
@@ -415,15 +416,64 @@ def skin_weights(model: HeadModel, tm: TetMesh) -> tuple[np.ndarray, np.ndarray]
     """
     frame = frame_axes(model)
     skin = model.skin
-    idx, w = locate(tm, skin.vertices_mm, frame)
+    idx, w = _smooth_outside(tm, skin.vertices_mm, *locate(tm, skin.vertices_mm, frame))
     plane = _mouth_plane(model)
     path = fissure_path(model, skin.vertices_mm, skin.faces)
     if plane is None or not len(path) or "mouth_cut" not in tm.surface_tags:
         return idx, w
     upper = head_coords(model, tm.nodes_mm)[tm.tets, 2].mean(axis=1) > plane[0]
     sub = TetMesh(tm.nodes_mm, tm.tets[upper], tm.region[upper], tm.surface_tags)
-    idx[path], w[path] = locate(sub, skin.vertices_mm[path], frame)
+    w[path] = 0.0
+    idx[path, :4], w[path, :4] = locate(sub, skin.vertices_mm[path], frame)
     return idx, w
+
+
+#: skin nodes whose displacements a skin point outside the mesh takes (a linear moving least-squares fit)
+SMOOTH_NEIGHBOURS = 24
+#: ...from this many element sizes away from the mouth's cut (nearer, the lips' two sides would mix)
+SMOOTH_MOUTH_CLEARANCE = 2.0
+
+
+def _smooth_outside(
+    tm: TetMesh, points_mm: np.ndarray, idx: np.ndarray, w: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Weights (P, k) over nodes (P, k) for skin points: :func:`locate`'s, except for the points outside
+    the mesh (closest-face weights), which take a linear moving least-squares fit of the displacements of
+    their ``SMOOTH_NEIGHBOURS`` nearest skin nodes (Gaussian weights of width one element).
+
+    A voxel mesh's skin is a staircase up to 0.87 of a voxel inside the skin, and the closest face of
+    the staircase changed with the grid: under the chin the 4 mm mesh moved the skin 1.9-2.0 mm where
+    the 3 and 2 mm meshes moved it 2.9 (its mirror side 3.7 against 3.1). The fit reproduces a linear
+    field exactly and does not depend on which step is closest (6 mm setback, 4 vs 2 mm meshes: max
+    difference 1.03 -> 0.71 mm). Points near the mouth's cut keep the closest face: a fit there would
+    mix the lips' sides.
+    """
+    out = (w[:, 3] == 0) & (w.sum(axis=1) > 0)
+    skin_nodes = np.unique(tm.surface_tags.get("skin", np.zeros(0, np.int64)))
+    cut = tm.surface_tags.get("mouth_cut", np.zeros(0, np.int64))
+    skin_nodes = np.setdiff1d(skin_nodes, cut)
+    k = SMOOTH_NEIGHBOURS
+    if not out.any() or len(skin_nodes) < k:
+        return idx, w
+    edge_mm = float(np.median(np.linalg.norm(tm.nodes_mm[tm.tets[:, 0]] - tm.nodes_mm[tm.tets[:, 1]], axis=1)))
+    p = np.asarray(points_mm, float)
+    if len(cut):
+        d_cut, _ = cKDTree(tm.nodes_mm[cut]).query(p)
+        out &= d_cut > SMOOTH_MOUTH_CLEARANCE * edge_mm
+    rows = np.flatnonzero(out)
+    d, j = cKDTree(tm.nodes_mm[skin_nodes]).query(p[rows], k=k)
+    nodes = skin_nodes[j]  # (R, k)
+    g = np.exp(-((d / edge_mm) ** 2))  # (R, k)
+    B = np.concatenate([np.ones((len(rows), k, 1)), (tm.nodes_mm[nodes] - p[rows, None]) / edge_mm], axis=2)
+    # moment matrix, the linear terms regularised (a flat patch of nodes leaves its normal undetermined)
+    A = np.einsum("rki,rk,rkj->rij", B, g, B) + 1e-3 * np.diag([0.0, 1.0, 1.0, 1.0])
+    a = np.linalg.solve(A, np.broadcast_to(np.eye(4)[:, :1], (len(rows), 4, 1)))[..., 0]  # A^-1 e0, (R, 4)
+    phi = np.einsum("ri,rki->rk", a, B) * g  # reproduces constants and linear fields
+    nodes_out = np.zeros((len(p), k), np.int64)
+    W = np.zeros((len(p), k))
+    nodes_out[:, :4], W[:, :4] = idx, w
+    nodes_out[rows], W[rows] = nodes, phi
+    return nodes_out, W
 
 
 def _node_motion(
@@ -436,19 +486,28 @@ def _node_motion(
     release_per_mm: float = 0.0,
     widen_mm: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """Displacement (K, 3) of bone-contact points by the piece of their nearest vertex, the piece names,
-    (K,) True where bone that moves differently (any part) is within the release distance, and that
-    distance: ``release_mm``, or ``release_per_mm`` times the largest move when that is more, plus
-    ``widen_mm``."""
+    """Displacement (K, 3) of bone-contact points by the piece of their foot's nearest vertex, the piece
+    names, (K,) True where bone that moves differently (any part) is within the release distance of the
+    foot, and that distance: ``release_mm``, or ``release_per_mm`` times the largest move when that is
+    more, plus ``widen_mm``.
+
+    A point's foot is its closest point on its own part's surface: a voxel mesh's bone nodes stand up
+    to 0.87 of a voxel off the bone (its staircase), and measured from the nodes the release's edge
+    moved with the grid (4 mm voxels, 6 mm setback: the cheek over the split moved 3.5 mm with a 5.8 mm
+    release, 2.4 mm with 6.8, against 2.2 on the 3 and 2 mm meshes; from the feet the 4 and 2 mm
+    meshes' skins differ by at most 1.03 mm instead of 1.61).
+    """
     names = bone_part_names(model.skull)
     u = np.zeros((len(points), 3))
     piece = np.empty(len(points), dtype=object)
     release = np.zeros(len(points), bool)
+    feet = np.asarray(points, float).copy()
     for i, part in enumerate(names):
         sel = np.flatnonzero(part_code == i)
         if not len(sel):
             continue
-        _, j = cKDTree(model.skull[part].vertices_mm).query(points[sel])
+        feet[sel] = closest_points(points[sel], model.skull[part])[1]
+        _, j = cKDTree(model.skull[part].vertices_mm).query(feet[sel])
         piece[sel] = labels[part][j]
         u[sel] = apply_rigid(plan.vertex_motion(piece[sel]), points[sel]) - points[sel]
     if len(points):
@@ -473,7 +532,7 @@ def _node_motion(
             if not others.any():
                 continue
             mine = nkey == key
-            d, _ = cKDTree(verts[others]).query(points[mine])
+            d, _ = cKDTree(verts[others]).query(feet[mine])
             release[np.flatnonzero(mine)] = d < release_mm
     return u, piece, release, release_mm
 
@@ -575,7 +634,7 @@ def solve_fem(
         if n_inverted == 0 or attempt == params.release_widenings:
             break
         # a finer mesh resolves the strain at the osteotomy's jump better, and a tet there can then invert
-        # (3 mm voxels, 6 mm setback: 1 at 4.8 mm, none at 5.8 mm): free a wider band of tissue and solve again
+        # (2 mm voxels, 6 mm setback: 3 at 4.8 mm, none at 5.8 mm): free a wider band of tissue and solve again
         log.info(
             "FEM: %d tet(s) inverted with the tissue released %.1f mm around the osteotomy: widening it by %.1f mm",
             n_inverted, bc.counts["release_mm"], RELEASE_WIDEN_STEP_MM,
@@ -705,7 +764,7 @@ def _skin_in_bone(
 
 @stage(
     name="simulate_surgery",
-    version="11",
+    version="12",
     params=SurgeryParams,
     consumes={"model": "head_model", "surgery": "plan.surgery", "tets": "tet_mesh"},
     produces=("surgery_meshes", "surgery_report"),
