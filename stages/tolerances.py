@@ -315,8 +315,8 @@ class _Surgery:
     #: its upper lip then moving 0.16 of the setback back and 1 mm down; 0.43 mm since 2026-12-17)
     solver_agreement_landmarks = ("Pog'", "B'", "Me'", "Sn", "Prn")
     #: voxel 4 mm vs 2 mm (issue 7: "within 0.5 mm"), both with the tissue released 5.8 mm around the
-    #: osteotomy (no tet inverts; 2026-12-17, tenth session): measured mean 0.05, p95 0.27, p99 0.49, max 0.71
-    #: (4 vs 3 mm: p99 0.59, max 0.73; 3 vs 2: p99 0.27, max 0.64), since the release is measured from the
+    #: osteotomy (no tet inverts; 2026-12-17, tenth session): measured mean 0.05, p95 0.27, p99 0.49, max 0.66
+    #: (4 vs 3 mm: p99 0.59, max 0.73; 3 vs 2: p99 0.27, max 0.62), since the release is measured from the
     #: nodes' feet on the bone and the skin outside the staircase takes a moving least-squares fit (before:
     #: p99 0.75, max 1.61): the p99 guarded with 0.1 mm of room and the max with 0.2, the max documented
     #: as not met (the back of the neck near the crop, under the chin, the cheek over the split)

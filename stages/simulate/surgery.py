@@ -416,7 +416,7 @@ def skin_weights(model: HeadModel, tm: TetMesh) -> tuple[np.ndarray, np.ndarray]
     """
     frame = frame_axes(model)
     skin = model.skin
-    idx, w = _smooth_outside(tm, skin.vertices_mm, *locate(tm, skin.vertices_mm, frame))
+    idx, w = _smooth_outside(tm, skin.vertices_mm, *locate(tm, skin.vertices_mm, frame), frame)
     plane = _mouth_plane(model)
     path = fissure_path(model, skin.vertices_mm, skin.faces)
     if plane is None or not len(path) or "mouth_cut" not in tm.surface_tags:
@@ -435,7 +435,11 @@ SMOOTH_MOUTH_CLEARANCE = 2.0
 
 
 def _smooth_outside(
-    tm: TetMesh, points_mm: np.ndarray, idx: np.ndarray, w: np.ndarray
+    tm: TetMesh,
+    points_mm: np.ndarray,
+    idx: np.ndarray,
+    w: np.ndarray,
+    frame: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Weights (P, k) over nodes (P, k) for skin points: :func:`locate`'s, except for the points outside
     the mesh (closest-face weights), which take a linear moving least-squares fit of the displacements of
@@ -445,12 +449,15 @@ def _smooth_outside(
     the staircase changed with the grid: under the chin the 4 mm mesh moved the skin 1.9-2.0 mm where
     the 3 and 2 mm meshes moved it 2.9 (its mirror side 3.7 against 3.1). The fit reproduces a linear
     field exactly and does not depend on which step is closest (6 mm setback, 4 vs 2 mm meshes: max
-    difference 1.03 -> 0.71 mm). Points near the mouth's cut keep the closest face: a fit there would
-    mix the lips' sides.
+    difference 1.03 -> 0.66 mm). Points near the mouth's cut keep the closest face: a fit there would
+    mix the lips' sides; so do points beyond the mesh's head-frame box (``frame`` (origin, rows = axes)),
+    which lie past a crop: a fit would carry the tissue's motion past the held crop.
     """
     out = (w[:, 3] == 0) & (w.sum(axis=1) > 0)
-    skin_nodes = np.unique(tm.surface_tags.get("skin", np.zeros(0, np.int64)))
-    cut = tm.surface_tags.get("mouth_cut", np.zeros(0, np.int64))
+    # the skin's nodes and the crop's (held), as for the closest face: a point by a crop leans on it
+    none = np.zeros(0, np.int64)
+    skin_nodes = np.unique(np.r_[tm.surface_tags.get("skin", none), tm.surface_tags.get("crop", none)])
+    cut = tm.surface_tags.get("mouth_cut", none)
     skin_nodes = np.setdiff1d(skin_nodes, cut)
     k = SMOOTH_NEIGHBOURS
     if not out.any() or len(skin_nodes) < k:
@@ -460,7 +467,13 @@ def _smooth_outside(
     if len(cut):
         d_cut, _ = cKDTree(tm.nodes_mm[cut]).query(p)
         out &= d_cut > SMOOTH_MOUTH_CLEARANCE * edge_mm
+    if frame is not None:
+        o, R = frame
+        h_nodes, h = (tm.nodes_mm - o) @ R.T, (p - o) @ R.T
+        out &= np.all((h >= h_nodes.min(axis=0)) & (h <= h_nodes.max(axis=0)), axis=1)
     rows = np.flatnonzero(out)
+    if not len(rows):
+        return idx, w
     d, j = cKDTree(tm.nodes_mm[skin_nodes]).query(p[rows], k=k)
     nodes = skin_nodes[j]  # (R, k)
     g = np.exp(-((d / edge_mm) ** 2))  # (R, k)
@@ -764,7 +777,7 @@ def _skin_in_bone(
 
 @stage(
     name="simulate_surgery",
-    version="12",
+    version="13",
     params=SurgeryParams,
     consumes={"model": "head_model", "surgery": "plan.surgery", "tets": "tet_mesh"},
     produces=("surgery_meshes", "surgery_report"),
