@@ -55,22 +55,31 @@ def depth_inside_mm(points_mm: np.ndarray, surface: Mesh) -> np.ndarray:
     from vtkmodules.vtkFiltersModeling import vtkSelectEnclosedPoints
 
     p = np.ascontiguousarray(points_mm, dtype=np.float64).reshape(-1, 3)
+    out = np.zeros(len(p))
     if not len(p) or not surface.n_faces:
-        return np.zeros(len(p))
+        return out
+    # only points in the surface's box can be inside; a frame's vote is cast only where the earlier
+    # frames have not already made a majority (the third frame: where the first two disagree)
+    v = surface.vertices_mm
+    todo = np.flatnonzero(np.all((p >= v.min(axis=0)) & (p <= v.max(axis=0)), axis=1))
     votes = np.zeros(len(p), int)
-    for R in _VOTE_ROTATIONS:
+    need = len(_VOTE_ROTATIONS) // 2 + 1
+    for k, R in enumerate(_VOTE_ROTATIONS):
+        left = len(_VOTE_ROTATIONS) - k
+        todo = todo[(votes[todo] < need) & (votes[todo] + left >= need)]
+        if not len(todo):
+            break
         pts = vtkPoints()
-        pts.SetData(ns.numpy_to_vtk(np.ascontiguousarray(p @ R.T), deep=True))
+        pts.SetData(ns.numpy_to_vtk(np.ascontiguousarray(p[todo] @ R.T), deep=True))
         pd = vtkPolyData()
         pd.SetPoints(pts)
         sel = vtkSelectEnclosedPoints()
         sel.SetInputData(pd)
-        sel.SetSurfaceData(Mesh(surface.vertices_mm @ R.T, surface.faces, name=surface.name).to_vtk())
+        sel.SetSurfaceData(Mesh(v @ R.T, surface.faces, name=surface.name).to_vtk())
         with vtk_errors_raise(f"inside test against {surface.name or 'a surface'}"):
             sel.Update()
-        votes += ns.vtk_to_numpy(sel.GetOutput().GetPointData().GetArray("SelectedPoints")).astype(bool)
-    inside = 2 * votes > len(_VOTE_ROTATIONS)
-    out = np.zeros(len(p))
+        votes[todo] += ns.vtk_to_numpy(sel.GetOutput().GetPointData().GetArray("SelectedPoints")).astype(bool)
+    inside = votes >= need
     if inside.any():
         out[inside] = point_to_surface_mm(p[inside], surface)
     return out
