@@ -114,7 +114,15 @@ class StageCache:
     def load(self, stage: str, key: str, artifact: str) -> Any:
         return load_artifact(self._dir(stage, key) / artifact)
 
-    def store(self, stage: str, key: str, outputs: dict[str, Any], meta: dict[str, Any]) -> None:
+    def store(
+        self,
+        stage: str,
+        key: str,
+        outputs: dict[str, Any],
+        meta: dict[str, Any],
+        files: tuple[Path, list[str]] | None = None,
+    ) -> None:
+        """Store a stage's outputs and meta; ``files`` (a folder, paths relative to it): a sink's files."""
         if not self.enabled:
             return
         final = self._dir(stage, key)
@@ -125,12 +133,30 @@ class StageCache:
         try:
             for name, obj in outputs.items():
                 save_artifact(obj, tmp / name)
+            if files is not None:
+                src, rel = files
+                for r in rel:
+                    (tmp / "files" / r).parent.mkdir(parents=True, exist_ok=True)
+                    shutil.copy2(src / r, tmp / "files" / r)
+                meta = {**meta, "files": rel}
             (tmp / "meta.json").write_text(json.dumps(meta, indent=1, default=str))
             os.rename(tmp, final)
         except OSError as exc:
             # a full disk or a race with another run: the result is still valid, only not cached
             log.warning("could not cache %s (%s); continuing without caching it", stage, exc)
             shutil.rmtree(tmp, ignore_errors=True)
+
+    def restore_files(self, stage: str, key: str, rel: list[str], dest: Path) -> bool:
+        """Copy a sink's cached files into ``dest``; False (nothing copied, the entry dropped) when one is
+        missing."""
+        src = self._dir(stage, key) / "files"
+        if not all((src / r).is_file() for r in rel):
+            shutil.rmtree(self._dir(stage, key), ignore_errors=True)  # so that the next run stores it anew
+            return False
+        for r in rel:
+            (dest / r).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src / r, dest / r)
+        return True
 
     def clear(self) -> int:
         """Delete every cache entry; returns the number of bytes freed."""
@@ -389,7 +415,10 @@ def _run_step(
     }
     progress.stage_start(index, total, spec.name)
     t0 = time.perf_counter()
-    meta = None if spec.sink else cache.lookup(spec.name, key)
+    cache_files = spec.sink and spec.cache_files
+    meta = None if spec.sink and not cache_files else cache.lookup(spec.name, key)
+    if meta is not None and cache_files and not cache.restore_files(spec.name, key, meta.get("files", []), staging):
+        meta = None  # a damaged entry: make the files again
     if meta is not None and all(o in meta["outputs"] for o in spec.produces):
         for out in spec.produces:
             store[out] = _Entry(meta["outputs"][out], loader=lambda o=out: cache.load(spec.name, key, o))
@@ -410,6 +439,7 @@ def _run_step(
 
     log.info("stage %s: running (backend %s, key %s)", spec.name, step.backend or "-", key[:12])
     collector = _WarningCollector()
+    before = _listing(staging) if cache_files else {}
     try:
         with collector.collecting(), _PeakMemory() as mem:
             args = {arg: (store[art].get() if art else None) for arg, art in step.inputs.items()}
@@ -441,8 +471,12 @@ def _run_step(
         out_hashes[name] = h
         store[name] = _Entry(h, value=obj, loaded=True)
     summary = _summary(out_objs)
-    cache_state = "off" if (spec.sink or not cache.enabled) else "miss"
+    cache_state = "off" if ((spec.sink and not cache_files) or not cache.enabled) else "miss"
     if cache_state == "miss":
+        written = None
+        if cache_files:
+            after = _listing(staging)
+            written = (staging, sorted(r for r, stat in after.items() if before.get(r) != stat))
         cache.store(
             spec.name,
             key,
@@ -455,6 +489,7 @@ def _run_step(
                 "warnings": collector.messages,
                 "summary": summary,
             },
+            files=written,
         )
     record.update(
         cache=cache_state,
@@ -467,6 +502,21 @@ def _run_step(
     log.info("stage %s: done in %.2f s, peak %.0f MiB", spec.name, wall, mem.peak_mib)
     progress.stage_end(index, total, spec.name, wall, cached=False)
     return record
+
+
+#: the run folder's own files, written by the runner while stages run (never a sink's)
+_RUNNER_FILES = frozenset({"log.txt", "run.json", "report.html"})
+
+
+def _listing(folder: Path) -> dict[str, tuple[int, int]]:
+    """Every file under ``folder`` (relative POSIX path) with its size and modification time (ns), but
+    the runner's own (``log.txt`` grows while a stage runs)."""
+    out = {}
+    for f in folder.rglob("*"):
+        if f.is_file() and f.relative_to(folder).as_posix() not in _RUNNER_FILES:
+            st = f.stat()
+            out[f.relative_to(folder).as_posix()] = (st.st_size, st.st_mtime_ns)
+    return out
 
 
 def _summary(outputs: dict[str, Any]) -> dict[str, Any]:

@@ -128,6 +128,9 @@ class StageSpec:
     rank: int = 0
     route: str | None = None
     sink: bool = False
+    #: a sink whose files follow from its inputs and parameters alone (renders): they are cached with its
+    #: result and copied into the run folder on a hit instead of being made again
+    cache_files: bool = False
     domain: str = ""
     summary: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
@@ -161,6 +164,7 @@ class StageSpec:
             "rank": self.rank,
             "route": self.route,
             "sink": self.sink,
+            "cache_files": self.cache_files,
         }
 
 
@@ -192,12 +196,17 @@ def stage(
     rank: int = 0,
     route: str | None = None,
     sink: bool = False,
+    cache_files: bool = False,
 ) -> Callable[[F], F]:
     """Declare and register a stage function.
 
     The decorated function keeps its signature; in addition it accepts its
     parameters as keywords (``decimate(surfaces, target_faces=5000)``).
+    ``cache_files`` (sinks only): the files the sink writes depend on nothing but its inputs and
+    parameters, so the runner caches them and copies them on a hit.
     """
+    if cache_files and not sink:
+        raise TypeError(f"stage '{name}': cache_files is for sinks (stages that write files)")
 
     def deco(func: F) -> F:
         sig = inspect.signature(func)
@@ -219,6 +228,7 @@ def stage(
             rank=rank,
             route=route,
             sink=sink,
+            cache_files=cache_files,
             domain=domain,
             summary=doc.splitlines()[0] if doc else "",
         )

@@ -90,13 +90,37 @@ def test_second_identical_run_is_served_from_cache(tmp_path: Path, caplog: pytes
     cache = StageCache(tmp_path / "cache")
     first = execute(_config(tmp_path / "a"), cache=cache)
     assert first.cached_stages == []
+    renders = {p.name: p.read_bytes() for p in (tmp_path / "a" / "renders").glob("*.png")}
+    assert len(renders) >= 3
     second = execute(_config(tmp_path / "a"), cache=cache)
     cacheable = [p["stage"] for p in second.provenance if p["cache"] != "off"]
-    sinks = {"write_model", "export_meshes", "render_model"}
+    sinks = {"write_model", "export_meshes"}  # render_model's files are cached (cache_files)
     assert second.cached_stages == cacheable and set(cacheable) == {p["stage"] for p in second.provenance} - sinks
-    assert "served from cache" in (tmp_path / "a" / "log.txt").read_text()
-    # the cached run rebuilds identical outputs
+    assert "render_model" in second.cached_stages
+    log = (tmp_path / "a" / "log.txt").read_text()
+    assert "served from cache" in log and "stage render_model: served from cache" in log
+    # the cached run rebuilds identical outputs, the renders copied from the cache
     assert (tmp_path / "a" / "model" / "skin.vtp").read_bytes() == _bytes_of_first(first)
+    assert {p.name: p.read_bytes() for p in (tmp_path / "a" / "renders").glob("*.png")} == renders
+    # the cache holds the sink's files only, not the runner's own (the growing log)
+    meta = json.loads(next((tmp_path / "cache" / "render_model").glob("*/meta.json")).read_text())
+    assert sorted(meta["files"]) == sorted(f"renders/{n}" for n in renders)
+    # a damaged entry (a file gone) is not served: the renders are made again
+    next((tmp_path / "cache" / "render_model").glob("*/files/renders/model.png")).unlink()
+    third = execute(_config(tmp_path / "a"), cache=cache)
+    assert "render_model" in third.executed_stages
+    assert {p.name: p.read_bytes() for p in (tmp_path / "a" / "renders").glob("*.png")}.keys() == renders.keys()
+    assert "render_model" in execute(_config(tmp_path / "a"), cache=cache).cached_stages  # and stored anew
+
+
+def test_cache_files_is_only_for_sinks() -> None:
+    from pipeline.stage import Params, stage
+
+    with pytest.raises(TypeError, match="cache_files is for sinks"):
+
+        @stage(name="t_not_a_sink", version="1", params=Params, consumes={}, produces=("x",), cache_files=True)
+        def _t(params: Params) -> int:
+            return 1
 
 
 def _bytes_of_first(result) -> bytes:

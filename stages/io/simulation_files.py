@@ -66,6 +66,7 @@ def _moved_parts(model: HeadModel, motion: Trajectory, i: int) -> dict[str, Mesh
     consumes={"motion": "expression_motion", "model": "head_model"},
     produces=("written.expression",),
     sink=True,
+    cache_files=True,
 )
 def write_expression(
     motion: Trajectory, model: HeadModel, params: WriteExpressionParams, out_dir: Path
@@ -202,6 +203,7 @@ def _profile_overlay(model: HeadModel, meshes: dict[str, Mesh], path: Path, size
     consumes={"meshes": "surgery_meshes", "report": "surgery_report", "model": "head_model"},
     produces=("written.surgery",),
     sink=True,
+    cache_files=True,
 )
 def write_surgery(
     meshes: dict[str, Mesh], report: dict[str, Any], model: HeadModel, params: WriteSurgeryParams, out_dir: Path

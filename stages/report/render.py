@@ -317,6 +317,7 @@ class RenderParams(Params):
     consumes={"model": "head_model"},
     produces=("written.renders",),
     sink=True,
+    cache_files=True,
 )
 def render_model(model: HeadModel, params: RenderParams, out_dir: Path) -> dict[str, Any]:
     """``renders/model.png``: translucent skin over the skull parts with the muscles drawn (the paper's
