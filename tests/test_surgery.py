@@ -499,3 +499,41 @@ def test_skin_points_outside_the_mesh_take_a_fit_of_the_skin_nodes_that_does_not
     np.testing.assert_array_equal(idx2[4, :4], idx[4])
     np.testing.assert_array_equal(w2[4, :4], w[4])
     assert np.all(w2[4, 4:] == 0)
+
+
+def test_tetwild_meshes_the_tissue_between_skin_and_bone_as_the_fem_needs_it():
+    """fTetWild (the optional mesher) on a toy head: a sphere of skin around an off-centre sphere of bone.
+    Its mesh has the bone as a cavity, no slivers (the optimisation is on), the nodes tagged skin / bone /
+    crop, and it is a valid FE mesh: the bone translated by 1 mm with nothing else held moves the tissue
+    rigidly with it (the exact answer, to CG's tolerance). The run takes ~1-2 s (in a child process)."""
+    pytest.importorskip("pytetwild")
+    from pipeline.data import Mesh
+    from stages.physics.fem import solve_linear, stiffness_matrix, tet_quality, tet_volumes_mm3
+    from stages.physics.tetmesh import classify_boundary, tetwild_tet_mesh
+
+    def sphere(r: float, c: tuple[float, float, float], n: int) -> Mesh:
+        import pyvista as pv
+
+        s = pv.Sphere(radius=r, center=c, theta_resolution=n, phi_resolution=n).triangulate()
+        return Mesh(np.asarray(s.points, float), s.faces.reshape(-1, 4)[:, 1:])
+
+    skin, bone = sphere(30.0, (0, 0, 0), 40), sphere(15.0, (0, 0, -5), 24)
+    frame, lo, hi = (np.zeros(3), np.eye(3)), np.full(3, -40.0), np.full(3, 40.0)
+    tm = tetwild_tet_mesh(skin, {"mandible": bone}, frame, lo, hi, 6.0, skin_faces=1000, bone_faces=500)
+    assert len(tm.tets) > 1000 and np.all(tet_volumes_mm3(tm.nodes_mm, tm.tets) > 0)
+    assert tet_quality(tm.nodes_mm, tm.tets).min() > 0.1  # optimised: no slivers
+    centroids = tm.nodes_mm[tm.tets].mean(axis=1)
+    assert np.linalg.norm(centroids - (0, 0, -5), axis=1).min() > 14.0  # the bone is a cavity
+    vol = tet_volumes_mm3(tm.nodes_mm, tm.tets).sum()
+    shell = 4 / 3 * np.pi * (30.0**3 - 15.0**3)
+    assert abs(vol - shell) < 0.03 * shell, (vol, shell)  # the tissue's volume, facetted spheres aside
+    tm = classify_boundary(tm, skin, {"mandible": bone}, frame, lo, hi, 2.0)
+    r_bone = np.linalg.norm(tm.nodes_mm[tm.surface_tags["bone"]] - (0, 0, -5), axis=1)
+    r_skin = np.linalg.norm(tm.nodes_mm[tm.surface_tags["skin"]], axis=1)
+    assert len(r_bone) > 100 and np.all(np.abs(r_bone - 15.0) < 1.0) and np.all(np.abs(r_skin - 30.0) < 1.0)
+    assert len(tm.surface_tags["crop"]) == 0  # the box lies outside the head
+    K = stiffness_matrix(tm.nodes_mm, tm.tets, 0.003, 0.45)
+    t = np.array([0.0, 1.0, 0.0])
+    bone_nodes = tm.surface_tags["bone"]
+    res = solve_linear(K, bone_nodes, np.tile(t, (len(bone_nodes), 1)))
+    np.testing.assert_allclose(res.u_mm, np.tile(t, (len(tm.nodes_mm), 1)), atol=1e-4)
