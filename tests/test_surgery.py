@@ -537,3 +537,28 @@ def test_tetwild_meshes_the_tissue_between_skin_and_bone_as_the_fem_needs_it():
     bone_nodes = tm.surface_tags["bone"]
     res = solve_linear(K, bone_nodes, np.tile(t, (len(bone_nodes), 1)))
     np.testing.assert_allclose(res.u_mm, np.tile(t, (len(tm.nodes_mm), 1)), atol=1e-4)
+
+
+def test_tissue_on_the_teeth_slides_along_them(model, tissue):
+    """``fem.sliding: teeth``: the tissue on the teeth keeps only the teeth's normal motion (a penalty
+    1000x the stiffest diagonal: the normal gap under 1e-2 of the move) and slides along them, not
+    carried with them; the skin changes little (the lips rest on the teeth either way)."""
+    from stages.physics.fem import solve_linear, stiffness_matrix
+    from stages.simulate.surgery import FemParams, fem_boundary
+    from stages.simulate.surgery_plan import resolve_plan, segment_labels
+
+    labels = segment_labels(model)
+    plan = resolve_plan(model, {"setback_mm": 6.0})
+    bc = fem_boundary(model, tissue, plan, labels, FemParams(sliding="teeth"))
+    assert bc.counts["sliding_nodes"] > 50 and len(bc.slide["slide_nodes"]) == bc.counts["sliding_nodes"]
+    K = stiffness_matrix(tissue.nodes_mm, tissue.tets, 0.003, 0.45)
+    u = solve_linear(K, bc.fixed, bc.u_fixed_mm, **bc.slide).u_mm
+    nodes, n, target = bc.slide["slide_nodes"], bc.slide["slide_normals"], bc.slide["slide_u_mm"]
+    gap = np.einsum("ij,ij->i", u[nodes] - target, n)
+    assert np.abs(gap).max() < 1e-2 * np.linalg.norm(target, axis=1).max(), np.abs(gap).max()
+    tangential = (u[nodes] - target) - gap[:, None] * n
+    assert np.percentile(np.linalg.norm(tangential, axis=1), 90) > 0.2  # they slide
+    held, *_ = _fem(model, tissue, {"setback_mm": 6.0})
+    slid, info_s, *_ = _fem(model, tissue, {"setback_mm": 6.0}, {"sliding": "teeth"})
+    assert info_s["post_inverted_tets"] == 0 and info_s["sliding_nodes"] == bc.counts["sliding_nodes"]
+    assert np.linalg.norm(slid - held, axis=1).max() < 1.0
