@@ -562,3 +562,41 @@ def test_tissue_on_the_teeth_slides_along_them(model, tissue):
     slid, info_s, *_ = _fem(model, tissue, {"setback_mm": 6.0}, {"sliding": "teeth"})
     assert info_s["post_inverted_tets"] == 0 and info_s["sliding_nodes"] == bc.counts["sliding_nodes"]
     assert np.linalg.norm(slid - held, axis=1).max() < 1.0
+
+
+def test_gravity_sags_the_tissue_along_the_posture_change_in_proportion_to_its_compliance(model, tissue):
+    """The FEM with gravity (``posture``, relative to the CT's supine capture): with no move, upright
+    sags the face along the change of gravity (3.9 mm at most at E = 3 kPa, measured), half as far at twice
+    the stiffness (linear elasticity), and not at all in the capture posture."""
+    from stages.physics.loads import gravity_lps
+    from stages.simulate.surgery import FemParams, solve_fem
+    from stages.simulate.surgery_plan import resolve_plan, segment_labels
+
+    labels = segment_labels(model)
+    plan = resolve_plan(model, {"setback_mm": 0.0})
+    g = gravity_lps(model, "upright")
+    x0 = model.skin.vertices_mm
+    sag = {E: solve_fem(model, tissue, plan, labels, FemParams(youngs_kpa=E), g)[0] - x0 for E in (3.0, 6.0)}
+    mean = sag[3.0].mean(axis=0)
+    assert mean @ g / (np.linalg.norm(mean) * np.linalg.norm(g)) > 0.9  # along the change of gravity
+    assert 1.0 < np.linalg.norm(sag[3.0], axis=1).max() < 10.0
+    np.testing.assert_allclose(sag[6.0], sag[3.0] / 2, atol=1e-4)
+    still = solve_fem(model, tissue, plan, labels, FemParams(), gravity_lps(model, "supine"))[0] - x0
+    assert np.abs(still).max() < 1e-6  # the capture posture: no change of gravity
+
+
+def test_the_auto_mesher_falls_back_to_voxels_when_tetwild_fails(model, monkeypatch):
+    """``mesher: auto`` uses the voxel mesh when fTetWild fails (or times out), and says so; ``tetwild``
+    alone stops with an error that names the stage."""
+    import stages.simulate.surgery as surgery
+    from pipeline.errors import StageError
+    from stages.physics.tetmesh import TetMeshError
+
+    def failing(*a, **k):
+        raise TetMeshError("pytetwild took longer than 1 s")
+
+    monkeypatch.setattr(surgery, "tetwild_tet_mesh", failing)
+    tm = surgery.tissue_mesh(model, surgery.MeshParams(mesher="auto"))
+    assert len(tm.tets) > 10_000 and len(tm.surface_tags["skin"]) > 0
+    with pytest.raises(StageError, match="longer than 1 s"):
+        surgery.tissue_mesh(model, surgery.MeshParams(mesher="tetwild"))
