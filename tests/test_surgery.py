@@ -499,6 +499,12 @@ def test_skin_points_outside_the_mesh_take_a_fit_of_the_skin_nodes_that_does_not
     np.testing.assert_array_equal(idx2[4, :4], idx[4])
     np.testing.assert_array_equal(w2[4, :4], w[4])
     assert np.all(w2[4, 4:] == 0)
+    # so does a point more than two elements from every skin node (over tissue the mesh left out)
+    far = np.array([[0.0, 0.0, 17.5]]) @ rot.T
+    idx_f, w_f = locate(tm, far, frame)
+    idx_f2, w_f2 = _smooth_outside(tm, far, idx_f, w_f)
+    np.testing.assert_array_equal(idx_f2, idx_f)
+    np.testing.assert_array_equal(w_f2, w_f)
 
 
 def test_tetwild_meshes_the_tissue_between_skin_and_bone_as_the_fem_needs_it():

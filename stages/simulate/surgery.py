@@ -450,7 +450,8 @@ def _smooth_outside(
     the 3 and 2 mm meshes moved it 2.9 (its mirror side 3.7 against 3.1). The fit reproduces a linear
     field exactly and does not depend on which step is closest (6 mm setback, 4 vs 2 mm meshes: max
     difference 1.03 -> 0.66 mm). Points near the mouth's cut keep the closest face: a fit there would
-    mix the lips' sides; so do points beyond the mesh's head-frame box (``frame`` (origin, rows = axes)),
+    mix the lips' sides; so do points more than two elements from every skin node, and points beyond the
+    mesh's head-frame box (``frame`` (origin, rows = axes)),
     which lie past a crop: a fit would carry the tissue's motion past the held crop.
     """
     out = (w[:, 3] == 0) & (w.sum(axis=1) > 0)
@@ -472,11 +473,14 @@ def _smooth_outside(
         h_nodes, h = (tm.nodes_mm - o) @ R.T, (p - o) @ R.T
         out &= np.all((h >= h_nodes.min(axis=0)) & (h <= h_nodes.max(axis=0)), axis=1)
     rows = np.flatnonzero(out)
+    d, j = cKDTree(tm.nodes_mm[skin_nodes]).query(p[rows], k=k)
+    # a point far from every skin node (skin over tissue the mesh left out) keeps the closest face
+    near = d[:, 0] <= 2.0 * edge_mm
+    rows, d, j = rows[near], d[near], j[near]
     if not len(rows):
         return idx, w
-    d, j = cKDTree(tm.nodes_mm[skin_nodes]).query(p[rows], k=k)
     nodes = skin_nodes[j]  # (R, k)
-    g = np.exp(-((d / edge_mm) ** 2))  # (R, k)
+    g = np.exp(-((d**2 - d[:, :1] ** 2) / edge_mm**2))  # (R, k), the nearest node's weight 1
     B = np.concatenate([np.ones((len(rows), k, 1)), (tm.nodes_mm[nodes] - p[rows, None]) / edge_mm], axis=2)
     # moment matrix, the linear terms regularised (a flat patch of nodes leaves its normal undetermined)
     A = np.einsum("rki,rk,rkj->rij", B, g, B) + 1e-3 * np.diag([0.0, 1.0, 1.0, 1.0])
@@ -777,7 +781,7 @@ def _skin_in_bone(
 
 @stage(
     name="simulate_surgery",
-    version="13",
+    version="14",
     params=SurgeryParams,
     consumes={"model": "head_model", "surgery": "plan.surgery", "tets": "tet_mesh"},
     produces=("surgery_meshes", "surgery_report"),
