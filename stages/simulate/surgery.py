@@ -432,6 +432,8 @@ def skin_weights(model: HeadModel, tm: TetMesh) -> tuple[np.ndarray, np.ndarray]
 SMOOTH_NEIGHBOURS = 24
 #: ...from this many element sizes away from the mouth's cut (nearer, the lips' two sides would mix)
 SMOOTH_MOUTH_CLEARANCE = 2.0
+#: ...and within this many element sizes of a skin node (farther lies skin over tissue left unmeshed)
+SMOOTH_MAX_GAP = 2.0
 
 
 def _smooth_outside(
@@ -450,9 +452,9 @@ def _smooth_outside(
     the 3 and 2 mm meshes moved it 2.9 (its mirror side 3.7 against 3.1). The fit reproduces a linear
     field exactly and does not depend on which step is closest (6 mm setback, 4 vs 2 mm meshes: max
     difference 1.03 -> 0.66 mm). Points near the mouth's cut keep the closest face: a fit there would
-    mix the lips' sides; so do points more than two elements from every skin node, and points beyond the
-    mesh's head-frame box (``frame`` (origin, rows = axes)),
-    which lie past a crop: a fit would carry the tissue's motion past the held crop.
+    mix the lips' sides; so do points more than ``SMOOTH_MAX_GAP`` elements from every skin node, and
+    points beyond the mesh's head-frame box (``frame``: origin, rows = axes), which lie past a crop: a
+    fit would carry the tissue's motion past the held crop.
     """
     out = (w[:, 3] == 0) & (w.sum(axis=1) > 0)
     # the skin's nodes and the crop's (held), as for the closest face: a point by a crop leans on it
@@ -475,7 +477,7 @@ def _smooth_outside(
     rows = np.flatnonzero(out)
     d, j = cKDTree(tm.nodes_mm[skin_nodes]).query(p[rows], k=k)
     # a point far from every skin node (skin over tissue the mesh left out) keeps the closest face
-    near = d[:, 0] <= 2.0 * edge_mm
+    near = d[:, 0] <= SMOOTH_MAX_GAP * edge_mm
     rows, d, j = rows[near], d[near], j[near]
     if not len(rows):
         return idx, w
