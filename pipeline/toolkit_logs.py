@@ -26,6 +26,7 @@ _installed = False
 _lock = threading.Lock()
 _sink_lock = threading.Lock()  # VTK may report from several worker threads at once
 _keepalive: list[object] = []  # the toolkits hold raw pointers to these observers
+_window: list[object] = []  # our VTK output window (one, once installed)
 _error_sinks: list[list[str]] = []  # stacks of open vtk_errors_raise blocks
 
 
@@ -63,6 +64,7 @@ def _install_vtk() -> None:
     window.AddObserver("ErrorEvent", err)
     window.AddObserver("WarningEvent", warn)
     _keepalive.extend([window, err, warn])
+    _window.append(window)
 
 
 def _install_itk() -> None:
@@ -89,11 +91,28 @@ def _install_itk() -> None:
     _keepalive.append(logger)
 
 
+def _vtk_window_is_ours() -> bool:
+    from vtkmodules.vtkCommonCore import vtkOutputWindow
+
+    current, ours = vtkOutputWindow.GetInstance(), _window[0]
+    return current is not None and current.GetAddressAsString("vtkObject") == ours.GetAddressAsString("vtkObject")
+
+
 def install_toolkit_log_routing() -> None:
-    """Redirect VTK and ITK output into Python logging (idempotent, process-wide)."""
+    """Redirect VTK and ITK output into Python logging (idempotent, process-wide).
+
+    Another library may put its own VTK output window in ours' place (``import pyvista`` does, and then
+    logs VTK's errors to the root logger: they no longer raised in :func:`vtk_errors_raise`); ours is put
+    back, here and so at every :func:`vtk_errors_raise`.
+    """
     global _installed
     with _lock:
         if _installed:
+            if not _vtk_window_is_ours():
+                from vtkmodules.vtkCommonCore import vtkOutputWindow
+
+                vtkOutputWindow.SetInstance(_window[0])
+                _vtk_log.debug("another library had replaced VTK's output window: ours is back")
             return
         _install_vtk()
         _install_itk()

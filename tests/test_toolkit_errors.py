@@ -43,3 +43,25 @@ def test_vtk_and_itk_warnings_reach_logging_not_stderr(tmp_path: Path, capfd, ca
     assert "vtkXMLPolyDataReader" not in err and "sampling" not in err.lower()
     assert any(rec.name == "headmodel.vtk" for rec in caplog.records)
     assert any(rec.name == "headmodel.itk" and "sampling" in rec.getMessage().lower() for rec in caplog.records)
+
+
+def test_vtk_errors_still_raise_after_another_library_replaces_the_output_window(tmp_path: Path) -> None:
+    """``import pyvista`` puts its own VTK output window in ours' place (it then logs VTK's errors to the
+    root logger): ours is put back at the next vtk_errors_raise, so errors raise and warnings are ours."""
+    from vtkmodules.vtkCommonCore import vtkOutputWindow
+    from vtkmodules.vtkIOXML import vtkXMLPolyDataReader
+
+    install_toolkit_log_routing()
+    other = vtkOutputWindow()
+    other.SetDisplayModeToNever()
+    vtkOutputWindow.SetInstance(other)  # as pyvista does on import
+    r = vtkXMLPolyDataReader()
+    r.SetFileName(str(tmp_path / "missing.vtp"))
+    with pytest.raises(ToolkitError, match="Error opening file"), vtk_errors_raise("reading"):
+        r.Update()
+    import pyvista  # noqa: F401  (the real thing, wherever it is first imported in this process)
+
+    r = vtkXMLPolyDataReader()
+    r.SetFileName(str(tmp_path / "missing2.vtp"))
+    with pytest.raises(ToolkitError, match="Error opening file"), vtk_errors_raise("reading"):
+        r.Update()
