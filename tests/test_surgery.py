@@ -606,3 +606,22 @@ def test_the_auto_mesher_falls_back_to_voxels_when_tetwild_fails(model, monkeypa
     assert len(tm.tets) > 10_000 and len(tm.surface_tags["skin"]) > 0
     with pytest.raises(StageError, match="longer than 1 s"):
         surgery.tissue_mesh(model, surgery.MeshParams(mesher="tetwild"))
+
+
+def test_polar_rotations_by_newton_equal_the_svd_ones():
+    """The corotational FEM's rotations by Higham's Newton iteration equal the SVD's (to rounding) for
+    strained rotations, and tets inverted (det F < 0) or degenerate (det F = 0) take the SVD's rotation:
+    every one a proper rotation (det +1)."""
+    from stages.physics.fem import _polar_rotations, _polar_rotations_svd
+
+    rng = np.random.default_rng(3)
+    Q, _ = np.linalg.qr(rng.standard_normal((2000, 3, 3)))
+    Q[np.linalg.det(Q) < 0, :, 0] *= -1
+    F = Q @ (np.eye(3) + 0.2 * rng.standard_normal((2000, 3, 3)))
+    F[:20, :, 0] *= -1  # inverted
+    F[20:30] = 0.0  # degenerate
+    F[30:40, :, 2] = F[30:40, :, 1]  # flat
+    R = _polar_rotations(F)
+    np.testing.assert_allclose(R, _polar_rotations_svd(F), atol=1e-10)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-10)
+    np.testing.assert_allclose(R @ R.transpose(0, 2, 1), np.broadcast_to(np.eye(3), R.shape), atol=1e-10)

@@ -368,7 +368,41 @@ def solve_linear(
     return FemResult(uc.reshape(n, 3), name, its, res, time.perf_counter() - t0)
 
 
+#: the polar decomposition's Newton iterations: at most this many, to this largest change
+POLAR_ITERATIONS = 12
+POLAR_TOL = 1e-13
+
+
 def _polar_rotations(F: np.ndarray) -> np.ndarray:
+    """The rotation of each deformation gradient (T, 3, 3): the orthogonal factor of its polar decomposition.
+
+    By Higham's scaled Newton iteration R <- (g R + R^-T / g) / 2 (inverse by cofactors, no LAPACK call),
+    which converges quadratically from a deformation gradient (5 iterations for strains of ~10 %; 0.21 s
+    against 0.39 s by SVD for 131 k tets); a tet inverted (det F <= 0) or not converged takes the SVD's
+    rotation (:func:`_polar_rotations_svd`), whose reflection is removed.
+    """
+    R = np.array(F, dtype=np.float64, copy=True)
+    change = np.full(len(R), np.inf)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # det F ~ 0: the SVD below
+        for _ in range(POLAR_ITERATIONS):
+            c0 = np.cross(R[:, :, 1], R[:, :, 2])
+            c1 = np.cross(R[:, :, 2], R[:, :, 0])
+            c2 = np.cross(R[:, :, 0], R[:, :, 1])
+            det = np.einsum("ti,ti->t", R[:, :, 0], c0)
+            inv_t = np.stack([c0, c1, c2], axis=2) / det[:, None, None]  # R^-T: the cofactors over det
+            g = np.sqrt(np.sqrt((inv_t**2).sum(axis=(1, 2)) / (R**2).sum(axis=(1, 2))))[:, None, None]
+            Rn = 0.5 * (g * R + inv_t / g)
+            change = np.abs(Rn - R).max(axis=(1, 2))
+            R = Rn
+            if not np.any(change >= POLAR_TOL):  # the finite ones converged (NaN: degenerate, SVD below)
+                break
+    bad = ~(change < POLAR_TOL) | (np.linalg.det(F) <= 0)
+    if bad.any():
+        R[bad] = _polar_rotations_svd(F[bad])
+    return R
+
+
+def _polar_rotations_svd(F: np.ndarray) -> np.ndarray:
     """The rotation of each deformation gradient (T, 3, 3), from its SVD (reflections removed)."""
     U, _, Vt = np.linalg.svd(F)
     R = U @ Vt
