@@ -513,9 +513,10 @@ def _listing(folder: Path) -> dict[str, tuple[int, int]]:
     the runner's own (``log.txt`` grows while a stage runs)."""
     out = {}
     for f in folder.rglob("*"):
-        if f.is_file() and f.relative_to(folder).as_posix() not in _RUNNER_FILES:
+        rel = f.relative_to(folder).as_posix()
+        if rel not in _RUNNER_FILES and f.is_file():
             st = f.stat()
-            out[f.relative_to(folder).as_posix()] = (st.st_size, st.st_mtime_ns)
+            out[rel] = (st.st_size, st.st_mtime_ns)
     return out
 
 

@@ -364,12 +364,7 @@ def locate(
         idx[i] = tm.tets[c]
         w[i] = wt
     if outside and frame is not None:
-        o, R = frame
-        h_nodes = (tm.nodes_mm - o) @ R.T
-        edge_mm = float(np.median(np.linalg.norm(tm.nodes_mm[tm.tets[:, 0]] - tm.nodes_mm[tm.tets[:, 1]], axis=1)))
-        lo_h, hi_h = h_nodes.min(axis=0) - edge_mm, h_nodes.max(axis=0) + edge_mm
-        h = (np.asarray(points_mm, float)[outside] - o) @ R.T
-        beyond = np.any((h < lo_h) | (h > hi_h), axis=1)
+        beyond = _beyond_box_mm(tm, frame, np.asarray(points_mm, float)[outside]) > _element_size_mm(tm)
         outside = [i for i, b in zip(outside, beyond, strict=True) if not b]  # weights stay 0
     if outside:
         faces = boundary_faces(tm.tets)
@@ -403,6 +398,18 @@ def locate(
             w[i, :3] = ww / ww.sum()
             w[i, 3] = 0.0
     return idx, w
+
+
+def _element_size_mm(tm: TetMesh) -> float:
+    """The median length of the tets' first edges (a voxel mesh's: its voxel size), mm."""
+    return float(np.median(np.linalg.norm(tm.nodes_mm[tm.tets[:, 0]] - tm.nodes_mm[tm.tets[:, 1]], axis=1)))
+
+
+def _beyond_box_mm(tm: TetMesh, frame: tuple[np.ndarray, np.ndarray], points_mm: np.ndarray) -> np.ndarray:
+    """How far (P,) mm each point lies beyond the mesh nodes' head-frame box, along the farthest axis; 0 in it."""
+    o, R = frame
+    h_nodes, h = (tm.nodes_mm - o) @ R.T, (points_mm - o) @ R.T
+    return np.maximum(h_nodes.min(axis=0) - h, h - h_nodes.max(axis=0)).max(axis=1).clip(min=0.0)
 
 
 def skin_weights(model: HeadModel, tm: TetMesh) -> tuple[np.ndarray, np.ndarray]:
@@ -465,15 +472,13 @@ def _smooth_outside(
     k = SMOOTH_NEIGHBOURS
     if not out.any() or len(skin_nodes) < k:
         return idx, w
-    edge_mm = float(np.median(np.linalg.norm(tm.nodes_mm[tm.tets[:, 0]] - tm.nodes_mm[tm.tets[:, 1]], axis=1)))
+    edge_mm = _element_size_mm(tm)
     p = np.asarray(points_mm, float)
     if len(cut):
         d_cut, _ = cKDTree(tm.nodes_mm[cut]).query(p)
         out &= d_cut > SMOOTH_MOUTH_CLEARANCE * edge_mm
     if frame is not None:
-        o, R = frame
-        h_nodes, h = (tm.nodes_mm - o) @ R.T, (p - o) @ R.T
-        out &= np.all((h >= h_nodes.min(axis=0)) & (h <= h_nodes.max(axis=0)), axis=1)
+        out &= _beyond_box_mm(tm, frame, p) == 0.0
     rows = np.flatnonzero(out)
     d, j = cKDTree(tm.nodes_mm[skin_nodes]).query(p[rows], k=k)
     # a point far from every skin node (skin over tissue the mesh left out) keeps the closest face

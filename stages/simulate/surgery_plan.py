@@ -263,14 +263,14 @@ def depth_inside_moved_mm(
     out = np.zeros(len(points_mm))
     if not len(points_mm) or not mesh.n_faces:
         return out
-    tree = None
-    for piece in np.unique(lab):
+    pieces = np.unique(lab)
+    tree = cKDTree(mesh.vertices_mm) if len(pieces) > 1 else None
+    for piece in pieces:
         T = plan.piece_motion.get(piece, np.eye(4))
         q = apply_rigid(np.linalg.inv(T), points_mm)
         d = depth_inside_mm(q, mesh)
         inside = np.flatnonzero(d > 0)
-        if len(np.unique(lab)) > 1 and len(inside):
-            tree = tree or cKDTree(mesh.vertices_mm)
+        if tree is not None and len(inside):
             _, j = tree.query(q[inside])
             inside = inside[lab[j] == piece]
         out[inside] = np.maximum(out[inside], d[inside])
