@@ -81,6 +81,7 @@ def save_artifact(obj: Any, d: Path) -> None:
             nodes_mm=obj.nodes_mm,
             tets=obj.tets,
             region=obj.region,
+            hanging=obj.hanging,
             **{f"t_{k}": v for k, v in obj.surface_tags.items()},
         )
     elif isinstance(obj, Landmarks):
@@ -142,7 +143,8 @@ def load_artifact(d: Path) -> Any:
     if kind == "TetMesh":
         with np.load(d / "tet.npz") as z:
             tags = {k[2:]: z[k] for k in z.files if k.startswith("t_")}
-            return TetMesh(z["nodes_mm"], z["tets"], z["region"], tags)
+            hanging = z["hanging"] if "hanging" in z.files else np.zeros((0, 3), np.int64)
+            return TetMesh(z["nodes_mm"], z["tets"], z["region"], tags, hanging)
     if kind == "Landmarks":
         return Landmarks.from_dict(json.loads((d / "landmarks.json").read_text()))
     if kind == "HeadModel":

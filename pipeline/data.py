@@ -388,25 +388,32 @@ class TetMesh:
     """A tetrahedral mesh in LPS millimetres.
 
     nodes_mm : (N, 3) float64; tets : (T, 4) int32 (positive orientation);
-    region : (T,) int32 region label per tet; surface_tags : name -> node indices.
+    region : (T,) int32 region label per tet; surface_tags : name -> node indices;
+    hanging : (H, 3) int64 rows (node, a, b): a node in the middle of the edge a-b of a larger tet (a
+    locally refined mesh), whose displacement is the mean of a's and b's (keeps the mesh conforming).
     """
 
     nodes_mm: np.ndarray
     tets: np.ndarray
     region: np.ndarray
     surface_tags: dict[str, np.ndarray] = field(default_factory=dict)
+    hanging: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "nodes_mm", _frozen(self.nodes_mm, np.float64).reshape(-1, 3))
         object.__setattr__(self, "tets", _frozen(self.tets, np.int32).reshape(-1, 4))
         object.__setattr__(self, "region", _frozen(self.region, np.int32).reshape(-1))
         object.__setattr__(self, "surface_tags", {k: _frozen(v, np.int64) for k, v in self.surface_tags.items()})
+        object.__setattr__(self, "hanging", _frozen(self.hanging, np.int64).reshape(-1, 3))
 
     def content_hash(self) -> str:
         h = _new_hash()
         h.update(b"TetMesh")
         for a in (self.nodes_mm, self.tets, self.region):
             hash_array(h, a)
+        if len(self.hanging):  # (an unrefined mesh hashes as before)
+            h.update(b"hanging")
+            hash_array(h, self.hanging)
         for k in sorted(self.surface_tags):
             h.update(k.encode())
             hash_array(h, self.surface_tags[k])

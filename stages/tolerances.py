@@ -314,16 +314,17 @@ class _Surgery:
     #: (Ls is left out: it differed by 1.09 mm when the FEM's release was decided at the staircase's nodes,
     #: its upper lip then moving 0.16 of the setback back and 1 mm down; 0.43 mm since 2026-12-17)
     solver_agreement_landmarks = ("Pog'", "B'", "Me'", "Sn", "Prn")
-    #: voxel 4 mm vs 2 mm (issue 7: "within 0.5 mm"), both with the tissue released 5.8 mm around the
-    #: osteotomy (no tet inverts; 2026-12-17, tenth session): measured mean 0.05, p95 0.27, p99 0.49, max 0.66
-    #: (4 vs 3 mm: p99 0.59, max 0.73; 3 vs 2: p99 0.27, max 0.62), since the release is measured from the
-    #: nodes' feet on the bone and the skin outside the staircase takes a moving least-squares fit (before:
-    #: p99 0.75, max 1.61): the p99 guarded with 0.1 mm of room and the max with 0.2, the max documented
-    #: as not met (the back of the neck near the crop, under the chin, the cheek over the split)
-    mesh_convergence_p99_mm = 0.6
-    mesh_convergence_max_mm = 0.9
-    #: the deformed mesh's worst tet (mean-ratio quality; 0.33 measured at 6 mm)
-    min_post_quality = 0.1
+    #: the default mesh (4 mm voxels, halved within 10 mm of the osteotomy) vs 2 mm voxels (issue 7: "within
+    #: 0.5 mm"), both with the tissue released 5.8 mm around the osteotomy (no tet inverts; 2026-12-17,
+    #: eleventh session): measured mean 0.02, p95 0.12, p99 0.21, max 0.48. Unrefined 4 mm voxels: p99 0.38,
+    #: max 0.69 (the cheek over the split: the release's edge placed to 4 mm). The max is the issue's target
+    #: itself (0.02 mm of room: the solve is deterministic, CG to 1e-8); the p99 has 0.09 mm of room.
+    mesh_convergence_p99_mm = 0.3
+    mesh_convergence_max_mm = 0.5
+    #: the deformed mesh's worst tet (mean-ratio quality): 0.028-0.033 measured at 6 mm on the default mesh,
+    #: 0.037 on 2 mm voxels (a mesh fine at the release's edge resolves its strain; unrefined 4 mm voxels
+    #: smeared it: 0.33-0.46); > 0 is "not inverted", the rest is room for the phantom's variants
+    min_post_quality = 0.02
 
 
 SURGERY = _Surgery()

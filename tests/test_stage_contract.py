@@ -84,10 +84,18 @@ def test_ct_stages_are_deterministic_and_outputs_finite(tmp_path: Path) -> None:
 def test_artifacts_round_trip_through_the_cache_format(tmp_path: Path) -> None:
     m = _sphere()
     m2 = Mesh(m.vertices_mm, m.faces, {"w": np.arange(m.n_vertices, dtype=float)}, {}, "sphere")
-    for i, obj in enumerate([m2, {"a": m2, "b": m}, {"files": ["x"], "n": 3}]):
+    from pipeline.data import TetMesh
+
+    nodes = np.array([[0, 0, 0], [2, 0, 0], [0, 2, 0], [0, 0, 2], [1, 0, 0]], float)
+    tets = np.array([[0, 4, 2, 3], [4, 1, 2, 3]])
+    refined = TetMesh(nodes, tets, np.zeros(2), {"skin": np.array([1, 2])}, np.array([[4, 0, 1]]))
+    plain = TetMesh(nodes, tets, np.zeros(2), {"skin": np.array([1, 2])})
+    assert content_hash(refined) != content_hash(plain)  # (the hanging nodes are part of the mesh)
+    for i, obj in enumerate([m2, {"a": m2, "b": m}, {"files": ["x"], "n": 3}, refined, plain]):
         save_artifact(obj, tmp_path / str(i))
         back = load_artifact(tmp_path / str(i))
         assert content_hash(back) == content_hash(obj)
+    np.testing.assert_array_equal(load_artifact(tmp_path / "3").hanging, [[4, 0, 1]])
 
 
 def test_a_volumes_and_a_label_maps_arrays_outlive_the_object() -> None:

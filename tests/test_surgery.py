@@ -6,6 +6,7 @@ Thresholds and their sources are in stages/tolerances.py (SURGERY).
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 
 import numpy as np
@@ -114,15 +115,23 @@ def test_small_moves_scale_linearly(model, tissue):
     assert np.abs(c1 - x1).max() < SURGERY.corotational_linearity_mm
 
 
+def _plan_mesh(model, setback_mm, **mesh):
+    """The default mesh of a setback's plan (refined near its osteotomy), as the pipeline makes it."""
+    from stages.simulate.surgery import MeshParams, tissue_mesh
+    from stages.simulate.surgery_plan import resolve_plan
+
+    return tissue_mesh(model, MeshParams(**mesh), resolve_plan(model, {"setback_mm": setback_mm}))
+
+
 @pytest.mark.parametrize("setback_mm", [3.0, 6.0, 9.0])
-def test_setback_ratios_in_clinical_ranges(model, tissue, setback_mm):
+def test_setback_ratios_in_clinical_ranges(model, setback_mm):
     from stages.simulate.surgery import landmark_table
 
-    x, info, plan, labels = _fem(model, tissue, {"setback_mm": setback_mm})
-    # no tet inverts: the tissue within max(4.5 mm, 0.8 x the move) of the osteotomy is released
-    # (at 9 mm with 4.5 mm, 33 tets inverted there)
+    x, info, plan, labels = _fem(model, _plan_mesh(model, setback_mm), {"setback_mm": setback_mm})
+    # no tet inverts: the tissue within max(4.5 mm, 0.8 x the move) of the osteotomy is released, widened
+    # 1 mm at a time while a tet inverts (measured: 3 mm none, 6 mm by 1, 9 mm by 6 to 13.2 mm)
     assert info["post_inverted_tets"] == 0
-    assert info["release_mm"] == pytest.approx(max(4.5, 0.8 * setback_mm), abs=0.3)
+    assert info["release_mm"] == pytest.approx(max(4.5, 0.8 * setback_mm) + info["release_widened_mm"], abs=0.01)
     ratio = {r["name"]: r["ratio"] for r in landmark_table(model, plan, labels, x)}
     for soft, (lo, hi) in SURGERY.ratio_ranges.items():
         assert lo <= ratio[soft] <= hi, f"{soft}: {ratio[soft]:.3f} not in [{lo}, {hi}] at {setback_mm} mm"
@@ -166,15 +175,17 @@ def test_mass_spring_submental_skin_does_not_follow_the_mandible(setback_run, mo
 
 
 def test_coarse_and_fine_tet_meshes_agree(model, tissue):
-    """The default 4 mm mesh against a 2 mm one (8x the tets), with the same boundary conditions: a release
-    of 5.8 mm around the osteotomy, with which neither inverts a tet (the 2 mm mesh inverts three at the
-    default 4.8 mm)."""
+    """The default mesh (4 mm voxels halved within 10 mm of the osteotomy) against 2 mm voxels everywhere
+    (4.4x its tets), with the same boundary conditions: a release of 5.8 mm around the osteotomy, with
+    which neither inverts a tet (both invert three at the default 4.8 mm)."""
     from stages.simulate.surgery import MeshParams, tissue_mesh
 
+    coarse = _plan_mesh(model, 6.0)
+    assert len(coarse.hanging) and len(coarse.tets) > 1.5 * len(tissue.tets)  # (refined near the split)
     fine = tissue_mesh(model, MeshParams(voxel_mm=2.0))
-    assert len(fine.tets) > 6 * len(tissue.tets)
+    assert len(fine.tets) > 4 * len(coarse.tets) and not len(fine.hanging)
     same = {"osteotomy_release_mm": 5.8, "osteotomy_release_per_mm": 0.0, "release_widenings": 0}
-    xc, ic, *_ = _fem(model, tissue, {"setback_mm": 6.0}, same)
+    xc, ic, *_ = _fem(model, coarse, {"setback_mm": 6.0}, same)
     xf, if_, *_ = _fem(model, fine, {"setback_mm": 6.0}, same)
     assert ic["post_inverted_tets"] == 0 and if_["post_inverted_tets"] == 0
     d = np.linalg.norm(xc - xf, axis=1)
@@ -184,9 +195,9 @@ def test_coarse_and_fine_tet_meshes_agree(model, tissue):
 
 
 def test_the_release_is_widened_while_tets_invert(model, tissue):
-    """A 9 mm setback with the release held at 4.5 mm inverts 25 tets of the 4 mm mesh: the solve widens
-    the release by 1 mm at a time until none is; with 3 mm (and three widenings) one stays inverted, and
-    that is warned about (log and surgery.json), not passed silently."""
+    """A 9 mm setback with the release held at 4.5 mm inverts 84 tets of the unrefined 4 mm mesh: the solve
+    widens the release by 1 mm at a time until none is (once); with 3 mm and one widening 190 stay
+    inverted, and that is warned about (log and surgery.json), not passed silently."""
     from stages.simulate.surgery import FemParams, SurgeryParams, simulate_surgery
 
     narrow = {"osteotomy_release_mm": 4.5, "osteotomy_release_per_mm": 0.0}
@@ -195,7 +206,7 @@ def test_the_release_is_widened_while_tets_invert(model, tissue):
     _, info, *_ = _fem(model, tissue, {"setback_mm": 9.0}, narrow)
     assert info["post_inverted_tets"] == 0 and info["release_widened_mm"] >= 1.0
     assert info["release_mm"] == pytest.approx(4.5 + info["release_widened_mm"])
-    fem = FemParams(osteotomy_release_mm=3.0, osteotomy_release_per_mm=0.0, release_widenings=3)
+    fem = FemParams(osteotomy_release_mm=3.0, osteotomy_release_per_mm=0.0, release_widenings=1)
     surgery = {"name": "s", "setback_mm": 9.0, "solver": "fem"}
     _, report = simulate_surgery(model, surgery, tissue, params=SurgeryParams(fem=fem))
     assert report["solvers"]["fem"]["post_inverted_tets"] > 0
@@ -436,6 +447,96 @@ def _box_surface(a: float) -> tuple[np.ndarray, np.ndarray]:
     quads = [(0, 2, 3, 1), (4, 5, 7, 6), (0, 1, 5, 4), (2, 6, 7, 3), (0, 4, 6, 2), (1, 3, 7, 5)]
     f = [t for q in quads for t in ((q[0], q[1], q[2]), (q[0], q[2], q[3]))]
     return v, np.array(f)
+
+
+def _half_refined_box():
+    """Tissue in a 21 mm cube around a 5 mm bone cube, 4 mm voxels, those with x < 0 halved."""
+    from pipeline.data import Mesh
+    from stages.physics.tetmesh import voxel_grid_shape, voxel_tet_mesh
+
+    lo, hi = np.full(3, -12.0), np.full(3, 12.0)
+    shape = voxel_grid_shape(lo, hi, 4.0)
+    centres = lo + (np.indices(shape).reshape(3, -1).T + 0.5) * 4.0
+    refine = (centres[:, 0] < 0).reshape(shape)
+    skin, bone = Mesh(*_box_surface(10.5)), Mesh(*_box_surface(2.5))
+    return voxel_tet_mesh(skin, {"bone": bone}, (np.zeros(3), np.eye(3)), lo, hi, 4.0, refine)
+
+
+def _patch_error(tm, hanging):
+    """Largest error (mm) of the FEM's answer when the boundary follows a linear field (the patch test:
+    a conforming mesh reproduces it exactly)."""
+    from stages.physics.fem import solve_linear, stiffness_matrix
+    from stages.physics.tetmesh import boundary_faces
+
+    A = np.array([[0.01, 0.02, -0.03], [0.0, 0.015, 0.01], [0.02, -0.01, 0.005]])
+    exact = tm.nodes_mm @ A.T + np.array([0.1, -0.2, 0.3])
+    bnd = np.unique(boundary_faces(tm.tets, tm.hanging))
+    K = stiffness_matrix(tm.nodes_mm, tm.tets, 0.003, 0.45)
+    return np.abs(solve_linear(K, bnd, exact[bnd], hanging=hanging).u_mm - exact).max()
+
+
+def test_a_locally_refined_voxel_mesh_is_conforming_through_its_hanging_nodes():
+    """Halved voxels beside whole ones: every half-size node on a whole voxel's face or edge is the midpoint
+    of one of its tets' edges (hanging); tied to it, the mesh passes the patch test (a linear field exactly),
+    untied it does not (0.19 mm off: the halves' nodes would open gaps in the whole voxels' faces); the
+    boundary is closed (its vector area vanishes) and is the staircase's (3136 mm² outside, 288 mm² round
+    the bone: the interface between halves and wholes is inside)."""
+    from stages.physics.fem import tet_volumes_mm3
+    from stages.physics.tetmesh import boundary_faces
+
+    tm = _half_refined_box()
+    H, X = tm.hanging, tm.nodes_mm
+    assert len(H) > 50
+    np.testing.assert_array_equal(X[H[:, 0]], 0.5 * (X[H[:, 1]] + X[H[:, 2]]))
+    edges = {tuple(sorted(e)) for t in tm.tets for e in itertools.combinations(t, 2)}
+    assert all((a, b) in edges for a, b in H[:, 1:]) and not np.isin(H[:, 0], H[:, 1:]).any()
+    assert (tet_volumes_mm3(X, tm.tets) > 0).all()
+    # whole voxels x in [0, 12] (bone [0, 4] x [-4, 4]^2); halves x in [-10, 0] within |y|, |z| <= 10 (bone
+    # [-2, 0] x [-2, 2]^2), and the halves against a whole voxel's face, x in [-2, 0], out to 12
+    volume = 12 * 24**2 - 4 * 8**2 + 8 * 20**2 + 2 * (24**2 - 4**2)
+    assert tet_volumes_mm3(X, tm.tets).sum() == pytest.approx(volume)
+    F = boundary_faces(tm.tets, H)
+    n = 0.5 * np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]])
+    np.testing.assert_allclose(n.sum(axis=0), 0.0, atol=1e-9)
+    assert np.linalg.norm(n, axis=1).sum() == pytest.approx(3136 + 288)
+    assert _patch_error(tm, H) < 1e-9
+    assert _patch_error(tm, None) > 0.1
+
+
+def test_a_refined_mesh_cut_at_the_mouth_stays_conforming_and_moves_rigidly_without_stress():
+    """split_mouth on a refined mesh: a hanging node on the lower side hangs on the lower side's copies,
+    so both sides still pass the patch test; the corotational solve of a rigid rotation, hanging nodes
+    tied, is exact."""
+    from scipy.spatial.transform import Rotation
+
+    from stages.physics.fem import solve_corotational
+    from stages.physics.tetmesh import boundary_faces, split_mouth
+
+    tm = _half_refined_box()
+    X = tm.nodes_mm
+    zone = (np.abs(X[:, 2]) < 1e-9) & (X[:, 1] < 0)  # a cut on z = 0 through both halves and wholes
+    upper = X[tm.tets, 2].mean(axis=1) > 0
+    cut, origin = split_mouth(tm, zone, upper)
+    np.testing.assert_array_equal(cut.nodes_mm, tm.nodes_mm[origin])
+    assert len(cut.surface_tags["mouth_cut"]) > 0 and len(cut.hanging) > len(tm.hanging)
+    on_lower, on_upper = set(cut.tets[~upper].ravel()), set(cut.tets[upper].ravel())
+    for h, a, b in cut.hanging:  # a hanging node of one side only hangs on an edge of that side
+        for side, other in ((on_lower, on_upper), (on_upper, on_lower)):
+            if h in side and h not in other:
+                assert a in side and b in side, (h, a, b)
+    np.testing.assert_array_equal(
+        cut.nodes_mm[cut.hanging[:, 0]], 0.5 * (cut.nodes_mm[cut.hanging[:, 1]] + cut.nodes_mm[cut.hanging[:, 2]])
+    )
+    assert len(boundary_faces(cut.tets, cut.hanging)) > len(boundary_faces(tm.tets, tm.hanging))  # opened
+    assert _patch_error(cut, cut.hanging) < 1e-9
+    z = cut.nodes_mm[:, 2]
+    held = np.flatnonzero((z <= z.min() + 1e-9) | (z >= z.max() - 1e-9))
+    R = Rotation.from_euler("x", 30, degrees=True).as_matrix()
+    exact = cut.nodes_mm @ R.T - cut.nodes_mm
+    co = solve_corotational(
+        cut.nodes_mm, cut.tets, 0.003, 0.45, held, exact[held], tol_mm=1e-7, max_iterations=50, hanging=cut.hanging
+    )
+    assert np.abs(co.u_mm - exact).max() < 1e-4
 
 
 def test_skin_points_outside_the_mesh_follow_its_skin_faces_and_stay_beyond_it():

@@ -39,6 +39,7 @@ from stages.concurrency import thread_budget
 
 __all__ = [
     "FemResult",
+    "hanging_map",
     "lame",
     "shape_gradients",
     "solve_corotational",
@@ -319,6 +320,20 @@ def _solve_free(
     return x, "cg-jacobi", its, res
 
 
+def hanging_map(n_nodes: int, hanging: np.ndarray) -> sp.csr_matrix:
+    """T (3N × 3N): u = T u' gives each hanging node (``hanging`` rows (node, a, b)) the mean of a and b
+    and every other node its own value; the hanging nodes' columns are empty."""
+    H = np.asarray(hanging, np.int64).reshape(-1, 3)
+    free = np.ones(n_nodes, bool)
+    free[H[:, 0]] = False
+    keep = np.flatnonzero(free)
+    rows = np.r_[keep, H[:, 0], H[:, 0]]
+    cols = np.r_[keep, H[:, 1], H[:, 2]]
+    vals = np.r_[np.ones(len(keep)), np.full(2 * len(H), 0.5)]
+    T1 = sp.csr_matrix((vals, (rows, cols)), shape=(n_nodes, n_nodes))
+    return sp.kron(T1, sp.identity(3), format="csr")
+
+
 def solve_linear(
     K: sp.csr_matrix,
     fixed_nodes: np.ndarray,
@@ -330,6 +345,7 @@ def solve_linear(
     slide_u_mm: np.ndarray | None = None,
     x0: np.ndarray | None = None,
     rtol: float = CG_RTOL,
+    hanging: np.ndarray | None = None,
 ) -> FemResult:
     """Solve K u = f with u prescribed on ``fixed_nodes`` (K, 3) and normal-only on ``slide_nodes``.
 
@@ -342,9 +358,21 @@ def solve_linear(
         (unit normals (S, 3), the surface's displacement (S, 3)) and slide freely along it.
     x0 : (N, 3) a starting guess for the iterative solver.
     rtol : CG's relative residual (``CG_RTOL``; the corotational corrections use ``CORRECTION_RTOL``).
+    hanging : (H, 3) rows (node, a, b) of a locally refined mesh (:class:`pipeline.data.TetMesh`):
+        each such node takes the mean of a and b (K and f become Tᵀ K T and Tᵀ f, :func:`hanging_map`);
+        a hanging node among ``fixed_nodes`` or ``slide_nodes`` follows its edge instead.
     """
     t0 = time.perf_counter()
     n = K.shape[0] // 3
+    fixed_nodes = np.asarray(fixed_nodes, np.int64)
+    fixed_u_mm = np.asarray(fixed_u_mm, float).reshape(-1, 3)
+    hang = np.zeros((0, 3), np.int64) if hanging is None else np.asarray(hanging, np.int64).reshape(-1, 3)
+    if len(hang):
+        keep = ~np.isin(fixed_nodes, hang[:, 0])
+        fixed_nodes, fixed_u_mm = fixed_nodes[keep], fixed_u_mm[keep]
+        if slide_nodes is not None and len(slide_nodes):
+            keep = ~np.isin(slide_nodes, hang[:, 0])
+            slide_nodes, slide_normals, slide_u_mm = slide_nodes[keep], slide_normals[keep], slide_u_mm[keep]
     u = np.zeros((n, 3))
     u[fixed_nodes] = fixed_u_mm
     f = np.zeros(3 * n) if force_n is None else np.asarray(force_n, float).reshape(-1).copy()
@@ -356,7 +384,13 @@ def solve_linear(
         A_full = K + P
         f = f + fp
     fixed_dof = np.zeros(3 * n, bool)
-    fixed_dof[(3 * np.asarray(fixed_nodes)[:, None] + np.arange(3)).ravel()] = True
+    fixed_dof[(3 * fixed_nodes[:, None] + np.arange(3)).ravel()] = True
+    T = None
+    if len(hang):
+        # the hanging dofs leave the system (held at 0 in it) and come back as their edges' means
+        T = hanging_map(n, hang)
+        A_full, f = (T.T @ A_full @ T).tocsr(), T.T @ f
+        fixed_dof[(3 * hang[:, :1] + np.arange(3)).ravel()] = True
     free = np.flatnonzero(~fixed_dof)
     uc = u.reshape(-1)
     b = f[free] - A_full[free][:, fixed_dof] @ uc[fixed_dof]
@@ -365,6 +399,8 @@ def solve_linear(
     xf, name, its, res = _solve_free(A.tocsr(), b, guess, rtol)
     uc = uc.copy()
     uc[free] = xf
+    if T is not None:
+        uc = T @ uc
     return FemResult(uc.reshape(n, 3), name, its, res, time.perf_counter() - t0)
 
 
@@ -467,6 +503,7 @@ def solve_corotational(
     max_iterations: int = 20,
     u_start: np.ndarray | None = None,
     accelerate: bool = True,
+    hanging: np.ndarray | None = None,
 ) -> FemResult:
     """Large-deformation (corotational) elasticity: iterate stiffness warping to equilibrium.
 
@@ -488,10 +525,12 @@ def solve_corotational(
     blocks = _pair_blocks(element_matrices(g, vol, lam, mu))  # Kₑ by node pairs (T, 16, 3, 3)
     K0 = _assemble(pattern, blocks)
     if u_start is None:
-        u = solve_linear(K0, fixed_nodes, fixed_u_mm, force_n).u_mm
+        u = solve_linear(K0, fixed_nodes, fixed_u_mm, force_n, hanging=hanging).u_mm
     else:
         u = np.asarray(u_start, float).copy()
         u[fixed_nodes] = fixed_u_mm
+        if hanging is not None and len(hanging):  # (the hanging nodes follow their edges)
+            u = (hanging_map(n, hanging) @ u.reshape(-1)).reshape(n, 3)
     f_ext = np.zeros(3 * n) if force_n is None else np.asarray(force_n, float).reshape(-1)
     X = nodes_mm[tets]  # (T, 4, 3)
     step = np.inf
@@ -515,7 +554,7 @@ def solve_corotational(
         Kr = Rt @ blocks @ Rt.transpose(0, 1, 3, 2)
         K = _assemble(pattern, Kr)
         residual = (f_ext - f_int.reshape(-1)).reshape(n, 3)
-        du = solve_linear(K, fixed_nodes, zero, residual, rtol=CORRECTION_RTOL).u_mm
+        du = solve_linear(K, fixed_nodes, zero, residual, rtol=CORRECTION_RTOL, hanging=hanging).u_mm
         step = float(np.abs(du).max())
         if step < tol_mm:
             u = u + du

@@ -57,6 +57,7 @@ __all__ = [
     "inside_mask",
     "split_mouth",
     "tetwild_tet_mesh",
+    "voxel_grid_shape",
     "voxel_tet_mesh",
 ]
 
@@ -100,6 +101,40 @@ def _to_head(mesh: Mesh, origin: np.ndarray, R: np.ndarray) -> Mesh:
     return Mesh((mesh.vertices_mm - origin) @ R.T, mesh.faces, name=mesh.name)
 
 
+def voxel_grid_shape(roi_lo_h: np.ndarray, roi_hi_h: np.ndarray, spacing_mm: float) -> tuple[int, int, int]:
+    """Voxels per axis (x, y, z) of :func:`voxel_tet_mesh`'s grid: the box [lo, hi] rounded up to whole voxels
+    (the grid ends at ``lo + shape * spacing_mm``, at ``hi`` when the box is a whole number of voxels)."""
+    n = np.ceil((np.asarray(roi_hi_h, float) - np.asarray(roi_lo_h, float)) / spacing_mm - 1e-9)
+    return tuple(int(v) for v in np.maximum(n, 1))
+
+
+def _tissue_mask(
+    skin: Mesh, bones: dict[str, Mesh], frame: tuple[np.ndarray, np.ndarray], c0: np.ndarray, s: float, shape: tuple
+) -> np.ndarray:
+    """(nx, ny, nz) voxels, first centre ``c0`` (head frame), inside the skin and outside every bone."""
+    o, R = frame
+    tissue = inside_mask(_to_head(skin, o, R), c0, s, shape)
+    for m in bones.values():
+        if m.n_vertices:
+            tissue &= ~inside_mask(_to_head(m, o, R), c0, s, shape)
+    return tissue
+
+
+def _up2(a: np.ndarray) -> np.ndarray:
+    """Each voxel of a (nx, ny, nz) array as its 2 x 2 x 2 halves."""
+    return a.repeat(2, 0).repeat(2, 1).repeat(2, 2)
+
+
+def _shift(a: np.ndarray, axis: int, step: int) -> np.ndarray:
+    """``a`` moved by ``step`` (+-1) voxels along ``axis``, the vacated layer False."""
+    out = np.zeros_like(a)
+    src = [slice(None)] * 3
+    dst = [slice(None)] * 3
+    src[axis], dst[axis] = (slice(None, -1), slice(1, None)) if step > 0 else (slice(1, None), slice(None, -1))
+    out[tuple(dst)] = a[tuple(src)]
+    return out
+
+
 def voxel_tet_mesh(
     skin: Mesh,
     bones: dict[str, Mesh],
@@ -107,41 +142,82 @@ def voxel_tet_mesh(
     roi_lo_h: np.ndarray,
     roi_hi_h: np.ndarray,
     spacing_mm: float,
+    refine: np.ndarray | None = None,
 ) -> TetMesh:
     """Six tets per tissue voxel inside the head-frame box [roi_lo_h, roi_hi_h] (mm).
 
     ``frame`` is (origin (3,), R (3, 3) rows = head axes in LPS). The largest
     connected piece of tissue is kept. Nodes come back in LPS.
+
+    ``refine`` (nx, ny, nz) bool over the grid (:func:`voxel_grid_shape`) marks voxels cut into eight
+    halves, each kept where its own centre is tissue (the staircase follows the surfaces twice as
+    closely there). The halves' Kuhn cuts nest in the whole voxels' (every cube is cut along the same
+    diagonal direction), so a half-size node on a whole voxel's face or edge lies in the middle of one
+    of its tets' edges: it is returned in ``hanging`` with that edge's ends, and the solver ties its
+    displacement to their mean, which keeps the mesh conforming (one level of refinement, 2:1).
     """
-    o, R = frame
     lo = np.asarray(roi_lo_h, float)
-    shape = tuple(int(v) for v in np.maximum(np.ceil((np.asarray(roi_hi_h) - lo) / spacing_mm), 1))
-    c0 = lo + 0.5 * spacing_mm
-    tissue = inside_mask(_to_head(skin, o, R), c0, spacing_mm, shape)
-    for m in bones.values():
-        if m.n_vertices:
-            tissue &= ~inside_mask(_to_head(m, o, R), c0, spacing_mm, shape)
+    s = float(spacing_mm)
+    shape = voxel_grid_shape(lo, roi_hi_h, s)
+    tissue = _tissue_mask(skin, bones, frame, lo + 0.5 * s, s, shape)
+    if refine is not None and not np.any(refine):
+        refine = None
+    if refine is None:
+        occ, scale = tissue, 1  # the lattice: whole voxels
+    else:
+        refine = np.asarray(refine, bool)
+        if refine.shape != shape:
+            raise ValueError(f"refine has shape {refine.shape}, the grid {shape}")
+        fine_shape = tuple(2 * n for n in shape)
+        fine = _tissue_mask(skin, bones, frame, lo + 0.25 * s, 0.5 * s, fine_shape)
+        ref2, whole2 = _up2(refine), _up2(tissue & ~refine)
+        # the four halves against a whole voxel's face are kept, so that they cover it: a face half
+        # covered would leave part of it neither inside nor on the boundary (the halves differ from the
+        # whole voxel by at most a half voxel there, as the staircase does)
+        touch = np.zeros_like(whole2)
+        for axis in range(3):
+            for step in (1, -1):
+                touch |= _shift(whole2, axis, step)
+        occ, scale = np.where(ref2, fine | touch, whole2), 2  # the lattice: half voxels
     from scipy import ndimage
 
-    lab, n = ndimage.label(tissue)
+    lab, n = ndimage.label(occ)
     if n == 0:
         raise TetMeshError("no soft tissue inside the region of interest: is the skin closed and around the bones?")
     if n > 1:
         sizes = np.bincount(lab.ravel())
         sizes[0] = 0
-        tissue = lab == int(sizes.argmax())
-    vox = np.argwhere(tissue)  # (V, 3) voxel (i, j, k) = (x, y, z) indices
-    corner_ijk = (vox[:, None, :] + _CORNER[None]).reshape(-1, 3)
-    dims = np.array(shape) + 1
-    flat = np.ravel_multi_index(corner_ijk.T, dims)
+        occ = lab == int(sizes.argmax())
+    if scale == 1:
+        corner_ijk = [(np.argwhere(occ)[:, None, :] + _CORNER[None]).reshape(-1, 3)]
+        n_whole = int(occ.sum())
+    else:
+        whole = (tissue & ~refine) & occ[::2, ::2, ::2]  # (a whole voxel's eight halves share one label)
+        vox, half = np.argwhere(whole), np.argwhere(occ & ref2)
+        corner_ijk = [(2 * vox[:, None, :] + 2 * _CORNER[None]).reshape(-1, 3),
+                      (half[:, None, :] + _CORNER[None]).reshape(-1, 3)]  # fmt: skip
+        n_whole = len(vox)
+    dims = scale * np.array(shape) + 1
+    flat = np.ravel_multi_index(np.vstack(corner_ijk).T, dims)
     uniq, inv = np.unique(flat, return_inverse=True)
     corners = inv.reshape(-1, 8)
     tets = corners[:, _KUHN].reshape(-1, 4)
-    nodes_h = lo + np.array(np.unravel_index(uniq, dims)).T * spacing_mm
+    nodes_h = lo + np.array(np.unravel_index(uniq, dims)).T * (s / scale)
+    hanging = np.zeros((0, 3), np.int64)
+    if scale == 2:
+        # a node in the middle of an edge of a whole voxel's tet hangs on that edge
+        ct = tets[: 6 * n_whole]
+        a, b = (ct[:, [0, 0, 0, 1, 1, 2]].ravel(), ct[:, [1, 2, 3, 2, 3, 3]].ravel())
+        ijk = np.array(np.unravel_index(uniq, dims)).T
+        mid = np.ravel_multi_index(((ijk[a] + ijk[b]) // 2).T, dims)
+        pos = np.clip(np.searchsorted(uniq, mid), 0, len(uniq) - 1)
+        hit = uniq[pos] == mid
+        hanging = np.unique(np.column_stack([pos[hit], np.minimum(a, b)[hit], np.maximum(a, b)[hit]]), axis=0)
+    o, R = frame
     nodes = o + nodes_h @ R
     vol = tet_volumes_mm3(nodes, tets)
     tets[vol < 0] = tets[vol < 0][:, [0, 2, 1, 3]]
-    return TetMesh(nodes, tets, np.zeros(len(tets), np.int32), {})
+    return TetMesh(nodes, tets, np.zeros(len(tets), np.int32), {}, hanging)
 
 
 def _coarsen(mesh: Mesh, faces: int) -> tuple[np.ndarray, np.ndarray]:
@@ -231,12 +307,55 @@ def bone_part_names(bones: dict[str, Mesh]) -> list[str]:
     return sorted(k for k, m in bones.items() if m.n_vertices)
 
 
-def boundary_faces(tets: np.ndarray) -> np.ndarray:
-    """(B, 3) faces that belong to one tet only, oriented outward."""
+def boundary_faces(tets: np.ndarray, hanging: np.ndarray | None = None) -> np.ndarray:
+    """(B, 3) faces that belong to one tet only, oriented outward.
+
+    With ``hanging`` ((H, 3) node, edge ends: a locally refined mesh), the faces between a whole voxel
+    and its neighbour's halves are inside, not boundary: of a large face whose three edge midpoints are
+    nodes, the small faces (corners and midpoints) that the halves cover are dropped with it, and those
+    they leave open take its place (same orientation); a large face with a midpoint missing stays, less
+    the small faces that cover it.
+    """
     f = np.concatenate([tets[:, [1, 2, 3]], tets[:, [0, 3, 2]], tets[:, [0, 1, 3]], tets[:, [0, 2, 1]]])
-    key = np.sort(f, axis=1)
-    _, idx, cnt = np.unique(key, axis=0, return_index=True, return_counts=True)
-    return f[idx[cnt == 1]]
+    n = int(max(tets.max(initial=0), 0 if hanging is None or not len(hanging) else hanging.max())) + 1
+
+    def code(tri: np.ndarray) -> np.ndarray:
+        """One int64 per triangle, its sorted nodes (a sort of numbers: np.unique by rows took 0.7 s at 231 k tets)."""
+        t = np.sort(tri, axis=1).astype(np.int64)
+        return (t[:, 0] * n + t[:, 1]) * n + t[:, 2]
+
+    if n**3 < 2**62:
+        _, idx, cnt = np.unique(code(f), return_index=True, return_counts=True)
+    else:  # (more than 1.6 M nodes)
+        _, idx, cnt = np.unique(np.sort(f, axis=1), axis=0, return_index=True, return_counts=True)
+    faces = f[idx[cnt == 1]]
+    if hanging is None or not len(hanging):
+        return faces
+
+    order = np.argsort(hanging[:, 1] * n + hanging[:, 2])  # (a < b)
+    edge_code, mid_node = (hanging[order, 1] * n + hanging[order, 2]), hanging[order, 0]
+
+    def midpoint(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        c = np.minimum(a, b).astype(np.int64) * n + np.maximum(a, b)
+        pos = np.clip(np.searchsorted(edge_code, c), 0, len(edge_code) - 1)
+        return np.where(edge_code[pos] == c, mid_node[pos], -1)
+
+    a, b, c = faces.T
+    mab, mbc, mca = midpoint(a, b), midpoint(b, c), midpoint(c, a)
+    fcode = code(faces)
+    sorted_codes = np.sort(fcode)
+    split = (mab >= 0) & (mbc >= 0) & (mca >= 0)  # large faces cut into four
+    drop = split.copy()
+    open_subs = []
+    for sub in ((a, mab, mca), (mab, b, mbc), (mca, mbc, c), (mab, mbc, mca)):
+        tri = np.column_stack(sub)
+        ok = (tri >= 0).all(axis=1)
+        sc = code(np.where(tri >= 0, tri, 0))
+        pos = np.clip(np.searchsorted(sorted_codes, sc), 0, len(sorted_codes) - 1)
+        present = ok & (sorted_codes[pos] == sc)  # a half voxel's face covers this quarter
+        drop |= np.isin(fcode, sc[present])
+        open_subs.append(tri[split & ~present])
+    return np.vstack([faces[~drop], *open_subs])
 
 
 def classify_boundary(
@@ -252,7 +371,7 @@ def classify_boundary(
     the skin) or ``skin``; ``surface_tags['bone_part']`` gives each ``bone`` node's part as an index into
     :func:`bone_part_names`."""
     o, R = frame
-    faces = boundary_faces(tm.tets)
+    faces = boundary_faces(tm.tets, tm.hanging)
     bnd = np.unique(faces)
     p = tm.nodes_mm[bnd]
     h = (p - o) @ R.T
@@ -274,7 +393,7 @@ def classify_boundary(
         "bone_part": part[is_bone],
         "crop": bnd[is_crop],
     }
-    return TetMesh(tm.nodes_mm, tm.tets, tm.region, tags)
+    return TetMesh(tm.nodes_mm, tm.tets, tm.region, tags, tm.hanging)
 
 
 def split_mouth(tm: TetMesh, zone: np.ndarray, upper_tet: np.ndarray) -> tuple[TetMesh, np.ndarray]:
@@ -308,7 +427,18 @@ def split_mouth(tm: TetMesh, zone: np.ndarray, upper_tet: np.ndarray) -> tuple[T
             if k == "bone" and "bone_part" in tags:
                 tags["bone_part"] = np.r_[tags["bone_part"], tags["bone_part"][m]]
     tags["mouth_cut"] = np.r_[split, new_id[split]]
-    return TetMesh(nodes, tets, tm.region, tags), origin
+    hanging = tm.hanging
+    if len(hanging):
+        # a hanging node of the lower side hangs on the lower side's copies of its edge's ends
+        h = hanging[:, 0]
+        is_split = np.isin(h, split)
+        lower = is_split | (used_lo[h] & ~used_up[h])
+        rows = hanging[lower].copy()
+        rows[:, 0] = new_id[rows[:, 0]]
+        ends = new_id[rows[:, 1:]]
+        rows[:, 1:] = np.sort(ends, axis=1)
+        hanging = np.vstack([hanging[~lower | is_split], rows])
+    return TetMesh(nodes, tets, tm.region, tags, hanging), origin
 
 
 def mesh_quality(tm: TetMesh) -> dict[str, float]:

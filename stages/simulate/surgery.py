@@ -48,6 +48,7 @@ from stages.physics.fem import (
     solve_linear,
     stiffness_matrix,
     tet_quality,
+    tet_volumes_mm3,
 )
 from stages.physics.integrate import static_equilibrium
 from stages.physics.loads import Loads, apply_rigid, frame_axes, gravity_lps, head_coords
@@ -59,6 +60,7 @@ from stages.physics.tetmesh import (
     mesh_quality,
     split_mouth,
     tetwild_tet_mesh,
+    voxel_grid_shape,
     voxel_tet_mesh,
 )
 from stages.simulate.surgery_plan import (
@@ -134,6 +136,13 @@ class MeshParams(Params):
         10.0, ge=0, description="Region of interest: from this far above the skin's lowest point (the neck's cut)."
     )
     cut_mouth: bool = Field(True, description="Cut the tissue along the oral fissure so the lips slide apart.")
+    refine_osteotomy_mm: float = Field(
+        10.0,
+        ge=0,
+        description="Voxel mesher: voxels within this distance of bone lying within this distance of bone "
+        "that the plan moves differently (the osteotomies' edges, the opposing teeth) are halved, so the "
+        "edge of the released tissue is placed twice as finely (see docs for the measured convergence); 0: off.",
+    )
 
 
 class FemParams(Params):
@@ -160,13 +169,14 @@ class FemParams(Params):
         "release (9 mm setback: 7.2 mm; at 4.5 mm, 33 of 132 k tets inverted).",
     )
     release_widenings: int = Field(
-        3,
+        6,
         ge=0,
         le=10,
         description="While a tet inverts after the move, the release is widened by 1 mm and the FEM solved "
-        "again, up to this many times (a finer mesh resolves the strain at the osteotomy's jump better: 2 mm "
-        "voxels at a 6 mm setback invert three tets with 4.8 mm released, none with 5.8); 0: never. Tets still "
-        "inverted after them are warned about.",
+        "again, up to this many times (a mesh fine at the osteotomy resolves the strain at the release's edge: "
+        "the default refined mesh and a 2 mm one invert three tets at a 6 mm setback with 4.8 mm released, none "
+        "with 5.8; at 9 mm some up to 12.2 mm, none with 13.2); 0: never. Tets still inverted after them are "
+        "warned about.",
     )
     sliding: Literal["none", "teeth"] = Field(
         "none", description="'teeth': tissue on the teeth follows only their normal motion (slides along them)."
@@ -257,20 +267,25 @@ def _mouth_zone(model: HeadModel, tm: TetMesh) -> tuple[np.ndarray, np.ndarray] 
 
 @stage(
     name="mesh_soft_tissue",
-    version="2",
+    version="3",
     params=MeshParams,
-    consumes={"model": "head_model", "solver": "plan.surgery_solver"},
+    consumes={"model": "head_model", "solver": "plan.surgery_solver", "surgery": "plan.surgery"},
     produces=("tet_mesh",),
 )
-def mesh_soft_tissue(model: HeadModel, solver: str | None, params: MeshParams) -> TetMesh | None:
-    """The tet mesh of the lower face's soft tissue (FEM surgery only; None for the mass-spring solver)."""
+def mesh_soft_tissue(
+    model: HeadModel, solver: str | None, surgery: dict[str, Any] | None, params: MeshParams
+) -> TetMesh | None:
+    """The tet mesh of the lower face's soft tissue (FEM surgery only; None for the mass-spring solver),
+    refined near the plan's osteotomies."""
     if solver not in ("fem", "both"):
         return None
-    return tissue_mesh(model, params)
+    plan = resolve_plan(model, surgery) if surgery else None
+    return tissue_mesh(model, params, plan)
 
 
-def tissue_mesh(model: HeadModel, params: MeshParams) -> TetMesh:
-    """The tagged, mouth-cut tet mesh of a model (the function behind ``mesh_soft_tissue``)."""
+def tissue_mesh(model: HeadModel, params: MeshParams, plan: SurgicalPlan | None = None) -> TetMesh:
+    """The tagged, mouth-cut tet mesh of a model (the function behind ``mesh_soft_tissue``); with a
+    ``plan``, the voxel mesh is refined near its osteotomies (``refine_osteotomy_mm``)."""
     t0 = time.perf_counter()
     frame = frame_axes(model)
     bones = {k: m for k, m in model.skull.items() if m.n_vertices}
@@ -292,12 +307,25 @@ def tissue_mesh(model: HeadModel, params: MeshParams) -> TetMesh:
             notes.append(f"tetwild failed: {e}; voxel mesh used")
     if tm is None:
         plane = _mouth_plane(model) if params.cut_mouth else None
+        lo = np.array(lo, float)
         if plane is not None:
             # a node layer exactly at the fissure's height: the cut then runs between the lips, not up to
             # half a voxel above or below them (which tied a lip to the other jaw)
-            lo = np.array(lo, float)
             lo[2] = plane[0] - np.ceil((plane[0] - lo[2]) / params.voxel_mm) * params.voxel_mm
-        tm = voxel_tet_mesh(model.skin, bones, frame, lo, hi, params.voxel_mm)
+        # the back's cut exactly on a node plane (the front is free space, the grid may start earlier)
+        lo[1] = hi[1] - np.ceil((hi[1] - lo[1]) / params.voxel_mm - 1e-9) * params.voxel_mm
+        refine = None
+        if plan is not None and params.refine_osteotomy_mm > 0:
+            shape = voxel_grid_shape(lo, hi, params.voxel_mm)
+            centres_h = lo + (np.indices(shape).reshape(3, -1).T + 0.5) * params.voxel_mm
+            near = near_osteotomy(
+                model, plan, segment_labels(model), frame[0] + centres_h @ frame[1], params.refine_osteotomy_mm
+            )
+            refine = near.reshape(shape)
+        tm = voxel_tet_mesh(model.skin, bones, frame, lo, hi, params.voxel_mm, refine)
+        # the crop is where the grid ends, up to a voxel past the box asked for (not within half a voxel
+        # of the box: the 2 mm grid ended 1.9 mm past the back's cut and left that cut face free)
+        hi = lo + np.array(voxel_grid_shape(lo, hi, params.voxel_mm)) * params.voxel_mm
         mesher = "voxel"
     crop_tol = 0.5 * params.voxel_mm if mesher == "voxel" else 0.35 * params.tetwild_edge_mm
     tm = classify_boundary(tm, model.skin, bones, frame, lo, hi, crop_tol)
@@ -367,7 +395,7 @@ def locate(
         beyond = _beyond_box_mm(tm, frame, np.asarray(points_mm, float)[outside]) > _element_size_mm(tm)
         outside = [i for i, b in zip(outside, beyond, strict=True) if not b]  # weights stay 0
     if outside:
-        faces = boundary_faces(tm.tets)
+        faces = boundary_faces(tm.tets, tm.hanging)
         free = np.zeros(len(tm.nodes_mm), bool)
         for k in ("skin", "crop"):
             free[tm.surface_tags.get(k, np.zeros(0, np.int64))] = True
@@ -401,8 +429,16 @@ def locate(
 
 
 def _element_size_mm(tm: TetMesh) -> float:
-    """The median length of the tets' first edges (a voxel mesh's: its voxel size), mm."""
-    return float(np.median(np.linalg.norm(tm.nodes_mm[tm.tets[:, 0]] - tm.nodes_mm[tm.tets[:, 1]], axis=1)))
+    """The edge of the cube six tets of the median volume (by volume) would fill, mm: a voxel mesh's voxel
+    size (a refined one's whole voxels', which fill most of it).
+
+    (It was the median of the tets' first edges, which half a Kuhn cut's tets, reoriented, have on a
+    face diagonal: 4.83 mm for 4 mm voxels.)
+    """
+    vol = np.abs(tet_volumes_mm3(tm.nodes_mm, tm.tets))
+    order = np.argsort(vol)
+    w = np.cumsum(vol[order])
+    return float(np.cbrt(6.0 * vol[order][min(np.searchsorted(w, 0.5 * w[-1]), len(vol) - 1)]))
 
 
 def _beyond_box_mm(tm: TetMesh, frame: tuple[np.ndarray, np.ndarray], points_mm: np.ndarray) -> np.ndarray:
@@ -429,7 +465,7 @@ def skin_weights(model: HeadModel, tm: TetMesh) -> tuple[np.ndarray, np.ndarray]
     if plane is None or not len(path) or "mouth_cut" not in tm.surface_tags:
         return idx, w
     upper = head_coords(model, tm.nodes_mm)[tm.tets, 2].mean(axis=1) > plane[0]
-    sub = TetMesh(tm.nodes_mm, tm.tets[upper], tm.region[upper], tm.surface_tags)
+    sub = TetMesh(tm.nodes_mm, tm.tets[upper], tm.region[upper], tm.surface_tags, tm.hanging)
     w[path] = 0.0
     idx[path, :4], w[path, :4] = locate(sub, skin.vertices_mm[path], frame)
     return idx, w
@@ -500,6 +536,49 @@ def _smooth_outside(
     return nodes_out, W
 
 
+def _motion_groups(
+    model: HeadModel, plan: SurgicalPlan, labels: dict[str, np.ndarray]
+) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
+    """Every bone vertex (V, 3) LPS with the group (V,) of the motion it gets (-1: still), and piece -> group.
+
+    Pieces that move alike are one group (the distal segment, its chin and the lower teeth).
+    """
+    names = bone_part_names(model.skull)
+    verts = np.vstack([model.skull[p].vertices_mm for p in names])
+    vlab = np.concatenate([labels[p] for p in names])
+    groups: list[np.ndarray] = []
+    group_of: dict[str, int] = {}
+    for name, T in plan.piece_motion.items():
+        g = next((i for i, G in enumerate(groups) if np.allclose(G, T)), None)
+        if g is None:
+            groups.append(T)
+            g = len(groups) - 1
+        group_of[name] = g
+    return verts, np.array([group_of.get(v, -1) for v in vlab]), group_of
+
+
+def near_osteotomy(
+    model: HeadModel, plan: SurgicalPlan, labels: dict[str, np.ndarray], points_mm: np.ndarray, radius_mm: float
+) -> np.ndarray:
+    """(P,) True for points within ``radius_mm`` of bone that lies within ``radius_mm`` of bone moving
+    differently under the plan (the osteotomies' edges, the opposing teeth): where the release's edge
+    lies, whose place the mesh resolves only to its element size."""
+    if radius_mm <= 0 or not len(points_mm):
+        return np.zeros(len(points_mm), bool)
+    verts, vkey, _ = _motion_groups(model, plan, labels)
+    near = np.zeros(len(verts), bool)
+    for key in np.unique(vkey):
+        mine, others = vkey == key, vkey != key
+        if not others.any():
+            continue
+        d, _ = cKDTree(verts[others]).query(verts[mine], distance_upper_bound=radius_mm)
+        near[np.flatnonzero(mine)] = np.isfinite(d)
+    if not near.any():
+        return np.zeros(len(points_mm), bool)
+    d, _ = cKDTree(verts[near]).query(np.asarray(points_mm, float), distance_upper_bound=radius_mm)
+    return np.isfinite(d)
+
+
 def _node_motion(
     model: HeadModel,
     plan: SurgicalPlan,
@@ -538,18 +617,7 @@ def _node_motion(
         release_mm = max(release_mm, release_per_mm * float(np.linalg.norm(u, axis=1).max())) + widen_mm
     if release_mm > 0 and len(points):
         # group every bone vertex by the motion it gets; a node near a vertex of another group is released
-        verts = np.vstack([model.skull[p].vertices_mm for p in names])
-        vlab = np.concatenate([labels[p] for p in names])
-        # pieces that move alike are one group (the distal segment, its chin and the lower teeth)
-        groups: list[np.ndarray] = []
-        group_of: dict[str, int] = {}
-        for name, T in plan.piece_motion.items():
-            g = next((i for i, G in enumerate(groups) if np.allclose(G, T)), None)
-            if g is None:
-                groups.append(T)
-                g = len(groups) - 1
-            group_of[name] = g
-        vkey = np.array([group_of.get(v, -1) for v in vlab])
+        verts, vkey, group_of = _motion_groups(model, plan, labels)
         nkey = np.array([group_of.get(v, -1) for v in piece])
         for key in set(nkey):
             others = vkey != key
@@ -643,14 +711,15 @@ def solve_fem(
         t_setup += time.perf_counter() - t1
         if params.model == "corotational" and not bc.slide:
             res = solve_corotational(
-                tm.nodes_mm, tm.tets, E, params.poisson, bc.fixed, bc.u_fixed_mm, force, u_start=u_prev
-            )
+                tm.nodes_mm, tm.tets, E, params.poisson, bc.fixed, bc.u_fixed_mm, force, u_start=u_prev,
+                hanging=tm.hanging,
+            )  # fmt: skip
         else:
             if K is None:
                 t1 = time.perf_counter()
                 K = stiffness_matrix(tm.nodes_mm, tm.tets, E, params.poisson)
                 t_assemble = time.perf_counter() - t1
-            res = solve_linear(K, bc.fixed, bc.u_fixed_mm, force, **bc.slide, x0=u_prev)
+            res = solve_linear(K, bc.fixed, bc.u_fixed_mm, force, **bc.slide, x0=u_prev, hanging=tm.hanging)
             if params.model == "corotational":
                 res.notes.append("corotational with sliding is not implemented: solved linear")
         q = tet_quality(tm.nodes_mm + res.u_mm, tm.tets)

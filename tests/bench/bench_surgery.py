@@ -2,8 +2,8 @@
 
     python tests/bench/bench_surgery.py --model runs/surgery_setback/model [--tetwild]
 
-Prints wall times and ratios measured in the same run: the voxel mesher against fTetWild (with
---tetwild, ~100 s), Jacobi-preconditioned CG against plain CG on the same system, K by node blocks
+Prints wall times and ratios measured in the same run: the default voxel mesh (refined near the
+osteotomy) against the unrefined one and, with --tetwild (~100 s), against fTetWild, Jacobi-preconditioned CG against plain CG on the same system, K by node blocks
 against the textbook COO assembly, and (with --corotational) the corotational FEM with and without
 Anderson acceleration.
 """
@@ -47,9 +47,13 @@ def main() -> None:
     labels = segment_labels(model)
     plan = resolve_plan(model, {"setback_mm": a.setback_mm})
     t = time.perf_counter()
-    tm = tissue_mesh(model, MeshParams())
+    tm = tissue_mesh(model, MeshParams(), plan)
+    t_ref = time.perf_counter() - t
+    t = time.perf_counter()
+    tm0 = tissue_mesh(model, MeshParams(refine_osteotomy_mm=0.0))
     t_vox = time.perf_counter() - t
-    print(f"voxel mesh 4 mm: {len(tm.tets)} tets in {t_vox:.2f} s")
+    print(f"voxel mesh 4 mm, refined near the osteotomy (the default): {len(tm.tets)} tets in {t_ref:.2f} s; "
+          f"unrefined: {len(tm0.tets)} tets in {t_vox:.2f} s ({t_ref / t_vox:.1f}x)")  # fmt: skip
     if a.tetwild:
         t = time.perf_counter()
         tw = tissue_mesh(model, MeshParams(mesher="tetwild"))
@@ -58,9 +62,14 @@ def main() -> None:
     t = time.perf_counter()
     _, info = solve_fem(model, tm, plan, labels, FemParams())
     t_fem = time.perf_counter() - t
-    print(f"FEM solve: {t_fem:.2f} s  ({info['linear_solve']})")
-    # baseline: the same system by CG without the Jacobi preconditioner
-    bc = fem_boundary(model, tm, plan, labels, FemParams())
+    t = time.perf_counter()
+    _, info0 = solve_fem(model, tm0, plan, labels, FemParams())
+    t_fem0 = time.perf_counter() - t
+    print(f"FEM solve, default mesh: {t_fem:.2f} s, release widened {info['release_widened_mm']} mm "
+          f"({info['linear_solve']}); unrefined: {t_fem0:.2f} s, widened {info0['release_widened_mm']} mm")  # fmt: skip
+    # baselines on the unrefined mesh (no hanging nodes): CG without the Jacobi preconditioner
+    bc = fem_boundary(model, tm0, plan, labels, FemParams())
+    tm_ref, tm = tm, tm0
     K = stiffness_matrix(tm.nodes_mm, tm.tets, 0.003, 0.45)
     n = len(tm.nodes_mm)
     fd = np.zeros(3 * n, bool)
@@ -94,8 +103,14 @@ def main() -> None:
         for acc in (True, False):
             t = time.perf_counter()
             r = fem.solve_corotational(tm.nodes_mm, tm.tets, 0.003, 0.45, bc.fixed, bc.u_fixed_mm, accelerate=acc)
-            print(f"corotational, {'Anderson-accelerated' if acc else 'plain'}: {time.perf_counter() - t:.1f} s, "
-                  f"{r.iterations} iterations")  # fmt: skip
+            print(f"corotational (unrefined mesh), {'Anderson-accelerated' if acc else 'plain'}: "
+                  f"{time.perf_counter() - t:.1f} s, {r.iterations} iterations")  # fmt: skip
+        bc_ref = fem_boundary(model, tm_ref, plan, labels, FemParams(), info["release_widened_mm"])
+        t = time.perf_counter()
+        r = fem.solve_corotational(
+            tm_ref.nodes_mm, tm_ref.tets, 0.003, 0.45, bc_ref.fixed, bc_ref.u_fixed_mm, hanging=tm_ref.hanging
+        )
+        print(f"corotational (default mesh): {time.perf_counter() - t:.1f} s, {r.iterations} iterations")
     t = time.perf_counter()
     _, ms = solve_mass_spring(model, plan, labels, SurgeryParams().physics)
     print(f"mass-spring solve: {time.perf_counter() - t:.2f} s ({ms['solver']})")
