@@ -299,20 +299,21 @@ class _Surgery:
         "Ls": (-0.1, 0.3),
     }
     #: mass-spring vs FEM (issue 7: "within 1 mm"): met at the profile landmarks below and on average
-    #: (measured mean 0.23 mm; B' 0.80 mm; 2026-12-17); not everywhere: p95 1.55 mm, max 3.83 mm under the
-    #: chin along the mandible's lower border (the mass-spring model ties that skin to the mandible, the FEM
-    #: also to the neck) and at the lower lip (Li 2.2 mm: FEM 0.81, mass-spring 1.0 of the incisor's move)
+    #: (measured mean 0.25 mm; B' 0.78 mm; 2026-12-17, eleventh session, the FEM on the default refined
+    #: mesh); not everywhere: p95 1.65 mm, max 4.42 mm under the chin along the mandible's lower border (the
+    #: mass-spring model ties that skin to the mandible, the FEM also to the neck) and at the lower lip (Li
+    #: 2.56 mm: FEM 0.74, mass-spring 1.0 of the incisor's move)
     solver_agreement_mean_mm = 0.5
-    #: the largest difference, measured 3.83 mm (3.93 before the FEM's boundary fixes); 5.43 before the
-    #: mass-spring model held its far filled skin (far_tissue_hold), which moved the submental skin with
-    #: the mandible: guarded with 0.7 mm of room
-    solver_agreement_max_mm = 4.5
+    #: the largest difference, measured 4.42 mm (3.83 on the unrefined 4 mm mesh: the FEM moved toward its
+    #: finer meshes' answer; 5.43 before the mass-spring model held its far filled skin): 0.4 mm of room
+    solver_agreement_max_mm = 4.8
     #: mass-spring skin 20-35 mm from bone under the mandible, 6 mm setback: measured 0.60 mm at most
     #: (FEM 1.9; 5.8 without far_tissue_hold); a tissue column held by the neck moves well under the bone
     submental_move_max_mm = 2.5
     solver_agreement_landmark_mm = 1.0
     #: (Ls is left out: it differed by 1.09 mm when the FEM's release was decided at the staircase's nodes,
-    #: its upper lip then moving 0.16 of the setback back and 1 mm down; 0.43 mm since 2026-12-17)
+    #: its upper lip then moving 0.16 of the setback back and 1 mm down; 0.43 mm since 2026-12-17, 0.33 on
+    #: the refined mesh)
     solver_agreement_landmarks = ("Pog'", "B'", "Me'", "Sn", "Prn")
     #: the default mesh (4 mm voxels, halved within 10 mm of the osteotomy) vs 2 mm voxels (issue 7: "within
     #: 0.5 mm"), both with the tissue released 5.8 mm around the osteotomy (no tet inverts; 2026-12-17,

@@ -114,6 +114,9 @@ RATIO_MIN_MOVE_MM = 0.1
 #: each widening of the osteotomy's release (FemParams.release_widenings) adds this much: a quarter of
 #: the default 4 mm voxel, so the band grows by less than an element per step
 RELEASE_WIDEN_STEP_MM = 1.0
+#: CG's relative residual of the solves that only screen a release for inverted tets (the answer kept is
+#: solved to ``CG_RTOL``)
+SCREEN_RTOL = 1e-3
 
 
 class MeshParams(Params):
@@ -580,19 +583,11 @@ def near_osteotomy(
 
 
 def _node_motion(
-    model: HeadModel,
-    plan: SurgicalPlan,
-    labels: dict[str, np.ndarray],
-    points: np.ndarray,
-    part_code: np.ndarray,
-    release_mm: float = 0.0,
-    release_per_mm: float = 0.0,
-    widen_mm: float = 0.0,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    model: HeadModel, plan: SurgicalPlan, labels: dict[str, np.ndarray], points: np.ndarray, part_code: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Displacement (K, 3) of bone-contact points by the piece of their foot's nearest vertex, the piece
-    names, (K,) True where bone that moves differently (any part) is within the release distance of the
-    foot, and that distance: ``release_mm``, or ``release_per_mm`` times the largest move when that is
-    more, plus ``widen_mm``.
+    names (K,), and the distance (K,) mm from the foot to the nearest bone that moves differently (any
+    part; inf when none does): the tissue is released from the bone where it is within the release.
 
     A point's foot is its closest point on its own part's surface: a voxel mesh's bone nodes stand up
     to 0.87 of a voxel off the bone (its staircase), and measured from the nodes the release's edge
@@ -603,7 +598,7 @@ def _node_motion(
     names = bone_part_names(model.skull)
     u = np.zeros((len(points), 3))
     piece = np.empty(len(points), dtype=object)
-    release = np.zeros(len(points), bool)
+    d_other = np.full(len(points), np.inf)
     feet = np.asarray(points, float).copy()
     for i, part in enumerate(names):
         sel = np.flatnonzero(part_code == i)
@@ -614,19 +609,15 @@ def _node_motion(
         piece[sel] = labels[part][j]
         u[sel] = apply_rigid(plan.vertex_motion(piece[sel]), points[sel]) - points[sel]
     if len(points):
-        release_mm = max(release_mm, release_per_mm * float(np.linalg.norm(u, axis=1).max())) + widen_mm
-    if release_mm > 0 and len(points):
-        # group every bone vertex by the motion it gets; a node near a vertex of another group is released
+        # group every bone vertex by the motion it gets: the distance to a vertex of another group
         verts, vkey, group_of = _motion_groups(model, plan, labels)
         nkey = np.array([group_of.get(v, -1) for v in piece])
         for key in set(nkey):
             others = vkey != key
-            if not others.any():
-                continue
-            mine = nkey == key
-            d, _ = cKDTree(verts[others]).query(feet[mine])
-            release[np.flatnonzero(mine)] = d < release_mm
-    return u, piece, release, release_mm
+            if others.any():
+                mine = np.flatnonzero(nkey == key)
+                d_other[mine] = cKDTree(verts[others]).query(feet[mine])[0]
+    return u, piece, d_other
 
 
 @dataclasses.dataclass(frozen=True)
@@ -647,17 +638,24 @@ def fem_boundary(
     labels: dict[str, np.ndarray],
     params: FemParams,
     widen_mm: float = 0.0,
+    motion: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> FemBoundary:
     """Nodes on moved bone follow their piece, on fixed bone and crop faces stay, near differently moving
-    bone are released (the release ``widen_mm`` wider than the parameters say, when widened); with
-    ``sliding='teeth'`` nodes on the teeth keep only the teeth's normal motion."""
+    bone are released: within ``osteotomy_release_mm``, or ``osteotomy_release_per_mm`` times the largest
+    move when that is more, plus ``widen_mm`` (when widened); with ``sliding='teeth'`` nodes on the teeth
+    keep only the teeth's normal motion. ``motion``: :func:`_node_motion` of the bone nodes, when known
+    (the widenings reuse it)."""
     bone = tm.surface_tags["bone"]
     part_code = tm.surface_tags["bone_part"]
     crop = np.setdiff1d(tm.surface_tags.get("crop", np.zeros(0, np.int64)), bone)
-    u_bone, piece, release, release_mm = _node_motion(
-        model, plan, labels, tm.nodes_mm[bone], part_code, params.osteotomy_release_mm,
-        params.osteotomy_release_per_mm, widen_mm,
-    )  # fmt: skip
+    if motion is None:
+        motion = _node_motion(model, plan, labels, tm.nodes_mm[bone], part_code)
+    u_bone, piece, d_other = motion
+    release_mm = params.osteotomy_release_mm
+    if len(bone):
+        release_mm = max(release_mm, params.osteotomy_release_per_mm * float(np.linalg.norm(u_bone, axis=1).max()))
+        release_mm += widen_mm
+    release = d_other < release_mm
     bone, part_code, u_bone, piece = bone[~release], part_code[~release], u_bone[~release], piece[~release]
     held = np.ones(len(bone), bool)
     slide: dict[str, np.ndarray] = {}
@@ -702,12 +700,17 @@ def solve_fem(
     if gravity_mm_s2 is not None and np.any(gravity_mm_s2):
         force = lumped_body_force(tm.nodes_mm, tm.tets, density_g_cm3 * 1e-9, gravity_mm_s2)
     E = params.youngs_kpa * 1e-3  # kPa -> N/mm²
-    t_setup = t_assemble = 0.0
+    t_assemble = 0.0
     K = None
     widen_mm, u_prev = 0.0, None
+    t1 = time.perf_counter()
+    bone = tm.surface_tags["bone"]
+    motion = _node_motion(model, plan, labels, tm.nodes_mm[bone], tm.surface_tags["bone_part"])
+    t_setup = time.perf_counter() - t1
     for attempt in range(params.release_widenings + 1):
+        last = attempt == params.release_widenings
         t1 = time.perf_counter()
-        bc = fem_boundary(model, tm, plan, labels, params, widen_mm)
+        bc = fem_boundary(model, tm, plan, labels, params, widen_mm, motion)
         t_setup += time.perf_counter() - t1
         if params.model == "corotational" and not bc.slide:
             res = solve_corotational(
@@ -719,12 +722,23 @@ def solve_fem(
                 t1 = time.perf_counter()
                 K = stiffness_matrix(tm.nodes_mm, tm.tets, E, params.poisson)
                 t_assemble = time.perf_counter() - t1
-            res = solve_linear(K, bc.fixed, bc.u_fixed_mm, force, **bc.slide, x0=u_prev, hanging=tm.hanging)
+            args, kw = (K, bc.fixed, bc.u_fixed_mm, force), {**bc.slide, "hanging": tm.hanging}
+            screen = not last and not bc.slide
+            if screen:
+                # a release that may be widened is screened by a loose solve first: whether a tet inverts
+                # shows long before CG's 1e-8 (9 mm setback, six widenings: FEM 12.4 -> 9.5 s; 7.8 with the
+                # bone motion computed once); only the answer kept is solved fully, from the screen's. (Not
+                # with sliding: its stiff penalty leaves a loose solve's nodes off the teeth, and tets then
+                # "invert" that the full solve does not: the release was widened for nothing.)
+                res = solve_linear(*args, **kw, x0=u_prev, rtol=SCREEN_RTOL)
+                u_prev = res.u_mm
+            if not screen or not (tet_quality(tm.nodes_mm + res.u_mm, tm.tets) <= 0).any():
+                res = solve_linear(*args, **kw, x0=u_prev)
             if params.model == "corotational":
                 res.notes.append("corotational with sliding is not implemented: solved linear")
         q = tet_quality(tm.nodes_mm + res.u_mm, tm.tets)
         n_inverted = int((q <= 0).sum())
-        if n_inverted == 0 or attempt == params.release_widenings:
+        if n_inverted == 0 or last:
             break
         # a finer mesh resolves the strain at the osteotomy's jump better, and a tet there can then invert
         # (2 mm voxels, 6 mm setback: 3 at 4.8 mm, none at 5.8 mm): free a wider band of tissue and solve again
@@ -857,7 +871,7 @@ def _skin_in_bone(
 
 @stage(
     name="simulate_surgery",
-    version="14",
+    version="15",
     params=SurgeryParams,
     consumes={"model": "head_model", "surgery": "plan.surgery", "tets": "tet_mesh"},
     produces=("surgery_meshes", "surgery_report"),
