@@ -58,7 +58,9 @@ def main() -> None:
         t = time.perf_counter()
         tw = tissue_mesh(model, MeshParams(mesher="tetwild"))
         t_tw = time.perf_counter() - t
-        print(f"tetwild mesh: {len(tw.tets)} tets in {t_tw:.1f} s  (the default voxel mesh is {t_tw / t_ref:.0f}x faster)")
+        print(
+            f"tetwild mesh: {len(tw.tets)} tets in {t_tw:.1f} s  (the default voxel mesh is {t_tw / t_ref:.0f}x faster)"
+        )
     t = time.perf_counter()
     _, info = solve_fem(model, tm, plan, labels, FemParams())
     t_fem = time.perf_counter() - t
