@@ -224,26 +224,30 @@ def test_whole_mandible_setback_collides_with_the_skull(model):
 def test_setbacks_in_small_steps_pass_the_collision_check(model):
     """The split mandible's moved mesh overlaps itself once the distal segment slides past the ramus; a
     ray-casting inside test on it found the maxilla or cranium "11-31 mm inside" the mandible at some
-    setbacks (6.8, 6.9, 7.5 mm) and not at their neighbours. Inside is now tested piece by piece on the
-    part's own closed mesh, so every setback from 6 to 8 mm passes, each part's depth changing smoothly."""
+    setbacks (6.8, 6.9, 7.5 mm) and not at their neighbours, and one ray through an edge put a lower incisor
+    2.9 mm into the upper teeth at 6.5. Inside is now tested piece by piece on the part's own closed mesh,
+    so every setback from 6 to 8 mm passes (measured in 0.1 mm steps, 2026-12-17; tested in quarters and at
+    the four that failed, 11 checks instead of 21: 35 -> ~18 s)."""
     from stages.simulate.surgery_plan import check_collisions, resolve_plan, segment_labels
 
     labels = segment_labels(model)
-    for setback in np.arange(6.0, 8.01, 0.1):
+    for setback in sorted({*np.round(np.arange(6.0, 8.01, 0.25), 2), 6.5, 6.8, 6.9, 7.5}):
         plan = resolve_plan(model, {"setback_mm": float(setback)})
         records = check_collisions(model, plan, labels, teeth_contact_mm=0.5, bone_contact_mm=0.5)
         hits = [(r["part"], r["into"], r["depth_after_mm"]) for r in records if r["collision"]]
         assert not hits, (round(float(setback), 1), hits)
 
 
-def test_a_move_beyond_orthognathic_ranges_is_warned_about(model, caplog):
+def test_a_move_beyond_orthognathic_ranges_is_warned_about(model, tissue, caplog):
     """A 20 mm advancement (no collision: the mandible leaves the maxilla) is simulated but warned about,
-    in the log and in surgery.json's warnings: 20 mm is past what the linear models are made for."""
-    from stages.simulate.surgery import SurgeryParams, simulate_surgery
+    in the log and in surgery.json's warnings: 20 mm is past what the linear models are made for. (The
+    FEM with one solve, not widened: its inverted tets are warned about too; the mass-spring solve took
+    ~9 s of the suite.)"""
+    from stages.simulate.surgery import FemParams, SurgeryParams, simulate_surgery
 
-    plan = {"name": "far", "setback_mm": -20.0, "solver": "mass-spring"}
+    plan = {"name": "far", "setback_mm": -20.0, "solver": "fem"}
     with caplog.at_level("WARNING", logger="headmodel"):
-        _, report = simulate_surgery(model, plan, None, params=SurgeryParams())
+        _, report = simulate_surgery(model, plan, tissue, params=SurgeryParams(fem=FemParams(release_widenings=0)))
     assert report["warnings"] and "mandible moves up to 20.0 mm" in report["warnings"][0]
     assert "beyond large_move_mm" in caplog.text
 
