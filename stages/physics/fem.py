@@ -320,10 +320,9 @@ def _solve_free(
     return x, "cg-jacobi", its, res
 
 
-def hanging_map(n_nodes: int, hanging: np.ndarray, transpose: bool = False) -> sp.csr_matrix:
+def hanging_map(n_nodes: int, hanging: np.ndarray) -> sp.csr_matrix:
     """T (3N × 3N): u = T u' gives each hanging node (``hanging`` rows (node, a, b)) the mean of a and b
-    and every other node its own value; the hanging nodes' columns are empty. ``transpose``: Tᵀ, built
-    as CSR (transposing T's CSR gives CSC, whose products convert it first)."""
+    and every other node its own value; the hanging nodes' columns are empty."""
     H = np.asarray(hanging, np.int64).reshape(-1, 3)
     free = np.ones(n_nodes, bool)
     free[H[:, 0]] = False
@@ -331,8 +330,6 @@ def hanging_map(n_nodes: int, hanging: np.ndarray, transpose: bool = False) -> s
     rows = np.r_[keep, H[:, 0], H[:, 0]]
     cols = np.r_[keep, H[:, 1], H[:, 2]]
     vals = np.r_[np.ones(len(keep)), np.full(2 * len(H), 0.5)]
-    if transpose:
-        rows, cols = cols, rows
     T1 = sp.csr_matrix((vals, (rows, cols)), shape=(n_nodes, n_nodes))
     return sp.kron(T1, sp.identity(3), format="csr")
 
@@ -391,7 +388,8 @@ def solve_linear(
     T = None
     if len(hang):
         # the hanging dofs leave the system (held at 0 in it) and come back as their edges' means
-        T, Tt = hanging_map(n, hang), hanging_map(n, hang, transpose=True)
+        T = hanging_map(n, hang)
+        Tt = T.T.tocsr()  # (CSR: a CSC left factor is converted inside every product)
         A_full, f = (Tt @ A_full @ T).tocsr(), Tt @ f
         fixed_dof[(3 * hang[:, :1] + np.arange(3)).ravel()] = True
     free = np.flatnonzero(~fixed_dof)
