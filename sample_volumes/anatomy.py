@@ -21,8 +21,10 @@ nose, lips, eyes and neck.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -102,6 +104,8 @@ class Anatomy:
     points: dict[str, np.ndarray]
     shape: AnatomyShape
     features: dict[str, SDF] = field(default_factory=dict)  # sub-shapes of the skin (lips, nose, slits)
+    # results derived from the parts once (the truth landmarks: ~10 s), by key
+    derived: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
 
     def sdf(self, part: str) -> SDF:
         return self.parts[part]
@@ -125,7 +129,17 @@ def _mandible_warp(shape: AnatomyShape) -> Callable[[np.ndarray], np.ndarray]:
 
 
 def build_anatomy(shape: AnatomyShape = AnatomyShape()) -> Anatomy:
-    """Build the parts of the phantom for a shape (see module docstring)."""
+    """The parts of the phantom for a shape (see module docstring).
+
+    Built once per shape and shared (variants that differ only in imaging share their
+    anatomy, and with it what is derived from it once, such as the truth landmarks):
+    treat the result as read-only.
+    """
+    return _build_anatomy(shape)
+
+
+@functools.lru_cache(maxsize=16)
+def _build_anatomy(shape: AnatomyShape) -> Anatomy:
     pts: dict[str, np.ndarray] = {}
 
     # ---------------------------------------------------------------- cranium

@@ -12,6 +12,7 @@ produces it.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -20,7 +21,7 @@ import numpy as np
 from sample_volumes.anatomy import Anatomy
 from sample_volumes.sdf import SDF, Grid
 
-__all__ = ["HU", "LABEL_OF", "Raster", "rasterize"]
+__all__ = ["HU", "LABEL_OF", "Raster", "clear_raster_cache", "rasterize"]
 
 # label values (pipeline.data.TISSUE_LABELS); earlier in this dict wins where parts overlap
 LABEL_OF = {
@@ -127,11 +128,17 @@ def _hier_eval(
     voxel_diag: float,
     levels: np.ndarray,
     top: int = 8,
+    margin: float | None = None,
 ) -> np.ndarray:
     """Distances of one part at every voxel of a slab, exact where it matters.
 
     ``to_world`` maps continuous (x, y, z) voxel indices to head-frame points.
+    Values are exact wherever they may lie within ``margin`` (default: one
+    voxel diagonal, mm) of a level; elsewhere a voxel gets its cell centre's
+    value, which is on the same side of every level. A single plane
+    (``shape_zyx[0] == 1``) works too.
     """
+    margin = voxel_diag if margin is None else margin
     nz, ny, nx = shape_zyx
     out = np.empty(nz * ny * nx)
     cz, cy, cx = np.meshgrid(np.arange(0, nz, top), np.arange(0, ny, top), np.arange(0, nx, top), indexing="ij")
@@ -146,7 +153,7 @@ def _hier_eval(
         # a cell is resolved further if any of its voxels may lie within one voxel
         # diagonal of a level set: interpolation across a surface needs exact
         # values on both sides of it
-        near = _near(d, levels, LIPSCHITZ * 0.5 * size * voxel_diag + voxel_diag)
+        near = _near(d, levels, LIPSCHITZ * 0.5 * size * voxel_diag + margin)
         far = ~near
         if far.any():
             o = np.stack(np.meshgrid(*[np.arange(size)] * 3, indexing="ij"), -1).reshape(-1, 3)
@@ -161,6 +168,53 @@ def _hier_eval(
         cells = cells[(cells[:, 0] < nx) & (cells[:, 1] < ny) & (cells[:, 2] < nz)]
         size = half
     return out
+
+
+# Per-part slab results kept for reuse: variants of one anatomy on one grid (the artefact variants, a
+# test session) share every anatomy part's distances and sub-samples, and only the variant's own
+# parts (metal, table, neck bones) are evaluated. Keyed by value (anatomy shape, part, grid, pose,
+# supersampling, levels); only for grids up to MAX_CACHED_VOXELS (8 bytes per voxel and part).
+_PART_CACHE: OrderedDict[tuple, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = OrderedDict()
+_PART_CACHE_ENTRIES = 12  # a little more than one anatomy's parts (~30 MB each on the bundled grid)
+MAX_CACHED_VOXELS = 4_000_000
+
+
+def clear_raster_cache() -> None:
+    """Forget the cached part rasters (:func:`rasterize` recomputes everything)."""
+    _PART_CACHE.clear()
+
+
+def _part_slab(
+    sdf: SDF,
+    idx_to_head: Callable[[np.ndarray], np.ndarray],
+    shape_zyx: tuple[int, int, int],
+    z0: int,
+    voxel_diag: float,
+    levels: np.ndarray,
+    offs: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One part on one slab: distances at the voxels (N,), the slab-local indices of the voxels its
+    surface may cut (C,) and its exact distances at their sub-samples (C, len(offs))."""
+    d = _hier_eval(sdf, idx_to_head, shape_zyx, z0, voxel_diag, levels)
+    if len(offs) == 1:
+        return d, np.zeros(0, np.int64), np.zeros((0, 1))
+    # voxels that the part's surface passes through get partial volume (internal boundaries such as
+    # cortical/cancellous are left sharp: cheaper, and no surface is extracted from them)
+    cut = np.nonzero(np.abs(d) <= LIPSCHITZ * 0.5 * voxel_diag)[0]
+    _, ny, nx = shape_zyx
+    zz, rem = np.divmod(cut, ny * nx)
+    yy, xx = np.divmod(rem, nx)
+    # chunks of nearby voxels: most SDF nodes then see all or none of a chunk's points inside their
+    # boxes and skip the per-point masking
+    order = np.lexsort((cut, xx // 16, yy // 16, zz // 8))
+    sub = np.empty((len(cut), len(offs)))
+    for chunk in np.array_split(order, max(1, len(order) // 4000)):
+        if not len(chunk):
+            continue
+        ijk = np.stack([xx[chunk], yy[chunk], zz[chunk] + z0], axis=1).astype(np.float64)
+        pts = idx_to_head((ijk[:, None, :] + offs[None, :, :]).reshape(-1, 3))
+        sub[chunk] = sdf.eval_bounded(pts).reshape(len(chunk), len(offs))
+    return d, cut, sub
 
 
 def rasterize(
@@ -182,6 +236,9 @@ def rasterize(
         pose); identity when None.
     head_shift_mm : position of the head-frame origin in scanner LPS.
     extra_parts : more SDFs (``metal``) evaluated like the anatomy's parts.
+
+    The anatomy's parts are evaluated once per anatomy shape, grid and pose in a
+    process (see ``_PART_CACHE``); the result is the same as without the cache.
     """
     R = np.eye(3) if to_head is None else np.asarray(to_head, float)
     t = np.zeros(3) if head_shift_mm is None else np.asarray(head_shift_mm, float)
@@ -205,34 +262,46 @@ def rasterize(
 
     s = supersample
     offs = (np.stack(np.meshgrid(*[np.arange(s)] * 3, indexing="ij"), -1).reshape(-1, 3) + 0.5) / s - 0.5
-    for z0 in range(0, nz, slab):
-        z1 = min(nz, z0 + slab)
+    slabs = [(z0, min(nz, z0 + slab)) for z0 in range(0, nz, slab)]
+
+    def part_slabs(name: str, sdf: SDF) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        def make() -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+            return [
+                _part_slab(sdf, idx_to_head, (z1 - z0, ny, nx), z0, voxel_diag, levels[name], offs) for z0, z1 in slabs
+            ]
+
+        if name in (extra_parts or {}) or nx * ny * nz > MAX_CACHED_VOXELS:
+            return make()
+        key = (anatomy.shape, name, grid, R.tobytes(), t.tobytes(), s, slab, levels[name].tobytes())
+        if key not in _PART_CACHE:
+            _PART_CACHE[key] = make()
+            while len(_PART_CACHE) > _PART_CACHE_ENTRIES:
+                _PART_CACHE.popitem(last=False)
+        _PART_CACHE.move_to_end(key)
+        return _PART_CACHE[key]
+
+    per_part = {name: part_slabs(name, sdf) for name, sdf in parts.items()}
+    for k, (z0, z1) in enumerate(slabs):
         shape = (z1 - z0, ny, nx)
-        dist = {name: _hier_eval(sdf, idx_to_head, shape, z0, voxel_diag, levels[name]) for name, sdf in parts.items()}
+        dist = {name: per_part[name][k][0] for name in parts}
         lab = _labels_at(dist)
         h = _hu_at(dist, cortical, hu)
         if s > 1:
-            # voxels that a part's surface passes through get partial volume (internal
-            # boundaries such as cortical/cancellous are left sharp: cheaper, and no
-            # surface is extracted from them)
-            cut_by = {name: np.abs(dist[name]) <= LIPSCHITZ * 0.5 * voxel_diag for name in parts}
-            cut = np.logical_or.reduce(list(cut_by.values()))
-            idx = np.nonzero(cut)[0]
+            cuts = {name: per_part[name][k][1] for name in parts}
+            idx = np.unique(np.concatenate(list(cuts.values())))
             for chunk in np.array_split(idx, max(1, len(idx) // 20000)):
                 if not len(chunk):
                     continue
-                zz, rem = np.divmod(chunk, ny * nx)
-                yy, xx = np.divmod(rem, nx)
-                ijk = np.stack([xx, yy, zz + z0], axis=1).astype(np.float64)
-                sub = idx_to_head((ijk[:, None, :] + offs[None, :, :]).reshape(-1, 3))
                 dsub = {}
-                for name, sdf in parts.items():
+                for name in parts:
                     # parts that do not cross this voxel keep their centre value
-                    dd = np.repeat(dist[name][chunk], len(offs))
-                    need = np.repeat(cut_by[name][chunk], len(offs))
-                    if need.any():
-                        dd[need] = sdf.eval_bounded(sub[need])
-                    dsub[name] = dd
+                    dd = np.repeat(dist[name][chunk], len(offs)).reshape(len(chunk), len(offs))
+                    cut, sub = cuts[name], per_part[name][k][2]
+                    if len(cut):
+                        pos = np.minimum(np.searchsorted(cut, chunk), len(cut) - 1)
+                        hit = cut[pos] == chunk
+                        dd[hit] = sub[pos[hit]]
+                    dsub[name] = dd.ravel()
                 h[chunk] = _hu_at(dsub, cortical, hu).reshape(len(chunk), -1).mean(1)
         labels[z0:z1] = lab.reshape(shape)
         hu_out[z0:z1] = h.reshape(shape)

@@ -7,6 +7,7 @@ from vtkmodules.util import numpy_support as ns
 from vtkmodules.vtkCommonDataModel import vtkImageData
 from vtkmodules.vtkFiltersCore import vtkContourFilter, vtkStripper
 
+from sample_volumes.raster import LIPSCHITZ, _hier_eval
 from sample_volumes.sdf import SDF, project_to_surface
 
 __all__ = ["SdfQuery"]
@@ -33,12 +34,22 @@ class SdfQuery:
         # grid lines at multiples of the step, so mirror-image boxes sample mirror-image points
         u = np.arange(np.floor((lo[uv[0]] - m) / self.step), np.ceil((hi[uv[0]] + m) / self.step) + 1) * self.step
         v = np.arange(np.floor((lo[uv[1]] - m) / self.step), np.ceil((hi[uv[1]] + m) / self.step) + 1) * self.step
-        U, V = np.meshgrid(u, v, indexing="xy")  # rows: v, columns: u
-        P = np.empty((U.size, 3))
-        P[:, a] = offset_mm
-        P[:, uv[0]] = U.ravel()
-        P[:, uv[1]] = V.ravel()
-        d = self.sdf(P)
+        k0 = np.array([u[0], v[0]]) / self.step
+
+        def to_plane(ij: np.ndarray) -> np.ndarray:
+            # (k0 + i) * step: the very values np.arange(...) * step gives at whole i
+            P = np.empty((len(ij), 3))
+            P[:, a] = offset_mm
+            P[:, uv[0]] = (np.round(k0[0]) + ij[:, 0]) * self.step
+            P[:, uv[1]] = (np.round(k0[1]) + ij[:, 1]) * self.step
+            return P
+
+        # exact values only where a contour may pass: every corner of a cell that the zero
+        # level crosses lies within a cell diagonal of the surface, so within LIPSCHITZ
+        # diagonals in value; the rest keeps a coarse value of the right sign, so the
+        # contour is the same as from the full grid, at a fraction of the evaluations
+        diag = self.step * np.sqrt(2.0)
+        d = _hier_eval(self.sdf, to_plane, (1, len(v), len(u)), 0, diag, np.zeros(1), margin=1.05 * LIPSCHITZ * diag)
         img = vtkImageData()
         img.SetDimensions(len(u), len(v), 1)
         img.SetOrigin(u[0], v[0], 0.0)

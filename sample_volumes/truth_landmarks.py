@@ -71,7 +71,17 @@ def phantom_landmarks(anatomy: Anatomy) -> tuple[Landmarks, dict[str, str]]:
     -------
     landmarks : head frame, mm; ``source`` is the part name.
     missing : name -> reason, for rules that found nothing.
+
+    Computed once per anatomy (they take ~10 s; the tests and the phantom
+    writer ask for them several times).
     """
+    if "truth_landmarks" not in anatomy.derived:
+        anatomy.derived["truth_landmarks"] = _locate_landmarks(anatomy)
+    lms, missing = anatomy.derived["truth_landmarks"]
+    return lms, dict(missing)
+
+
+def _locate_landmarks(anatomy: Anatomy) -> tuple[Landmarks, dict[str, str]]:
     queries = {k: SdfQuery(v) for k, v in visible_parts(anatomy).items()}
     shape = anatomy.shape
     f = shape.scale * np.array([shape.width, shape.depth, shape.height])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 import shutil
 from collections.abc import Callable
@@ -112,8 +113,6 @@ class CtCase:
     """
 
     def __init__(self, preset: str):
-        import numpy as np
-
         from pipeline.data import Volume
         from stages.ct.segment import segment_ct
         from stages.ct.surface import extract_surfaces, smooth_surfaces
@@ -123,8 +122,14 @@ class CtCase:
         self.volume = Volume(self.phantom.ct_image())
         self.labels = segment_ct(self.volume)
         self.smooth = smooth_surfaces(extract_surfaces(self.volume, self.labels))
-        self.truth = {p.name: np.array(p.position_mm) for p in self.phantom.truth_landmarks().points}
         self._derived: dict[str, object] = {}
+
+    @functools.cached_property
+    def truth(self) -> dict[str, Any]:
+        """name -> exact LPS landmark (made when first asked: the accuracy tests never ask)."""
+        import numpy as np
+
+        return {p.name: np.array(p.position_mm) for p in self.phantom.truth_landmarks().points}
 
     def derived(self, key: str, make: Callable[[], Any]) -> Any:
         """``make()``, computed once per case and key (fits and decimations shared by tests)."""
@@ -135,6 +140,16 @@ class CtCase:
 
 _CASES: dict[str, CtCase] = {}
 
+# presets with the "normal" anatomy that differ from it only in imaging: one xdist worker makes them
+# all, so that they share the anatomy's rasterised parts (on the bundled grid), its exact surfaces and
+# its truth landmarks (sample_volumes.raster, build_anatomy) instead of making each ~30 s again
+NORMAL_ANATOMY = ("normal", "metal", "braces", "table", "low-dose", "trabecular", "neck", "thick-slices")
+
+
+def preset_group(preset: str) -> str:
+    """The xdist group of the tests that use a preset's :func:`ct_case` (made once per worker)."""
+    return "normal" if preset in NORMAL_ANATOMY else preset
+
 
 def ct_case(preset: str) -> CtCase:
     """The shared :class:`CtCase` of a preset (made once per test session)."""
@@ -144,11 +159,15 @@ def ct_case(preset: str) -> CtCase:
 
 
 def exact_truth_surface(preset: str, part: str):
-    """A preset's exact part surface in the head frame (1 mm sampling), made once per session."""
+    """A preset's exact part surface in the head frame (1 mm sampling), made once per anatomy and worker."""
     from sample_volumes.surfaces import exact_surface
 
-    case = ct_case(preset)
-    return case.derived(f"exact:{part}", lambda: exact_surface(case.phantom.anatomy.parts[part], part, step_mm=1.0))
+    # kept with the anatomy: the variants that differ only in imaging share it (build_anatomy)
+    an = ct_case(preset).phantom.anatomy
+    key = f"exact_surface:{part}:1.0"
+    if key not in an.derived:
+        an.derived[key] = exact_surface(an.parts[part], part, step_mm=1.0)
+    return an.derived[key]
 
 
 def jitter_landmark_csv(path: Path, sigma_px: float, seed: int) -> None:

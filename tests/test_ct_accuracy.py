@@ -22,7 +22,7 @@ from stages.ct.decimate import decimate
 from stages.mesh.distance import point_to_surface_mm
 from stages.mesh.topology import mesh_report
 from stages.tolerances import accuracy_targets
-from tests.conftest import bundled_grid_phantom, ct_case, exact_truth_surface
+from tests.conftest import bundled_grid_phantom, ct_case, exact_truth_surface, preset_group
 
 PRESETS = [
     "normal",
@@ -46,7 +46,7 @@ def _exact_surface(ph, part: str) -> Mesh:
     return Mesh(m.vertices_mm @ R.T, m.faces, name=part)
 
 
-@pytest.fixture(scope="module", params=[pytest.param(p, marks=pytest.mark.xdist_group(p)) for p in PRESETS])
+@pytest.fixture(scope="module", params=[pytest.param(p, marks=pytest.mark.xdist_group(preset_group(p))) for p in PRESETS])
 def run(request: pytest.FixtureRequest):
     case = ct_case(request.param)
     # default decimation without landmarks: curvature-adaptive skin, the issue-4 setting
@@ -313,6 +313,7 @@ def test_ct_route_on_a_real_brain_only_ct(real_data, tmp_path, session_cache) ->
     assert dec["cranium"]["topology_fallback"]["backend"] == "pymeshlab", dec["cranium"]
 
 
+@pytest.mark.xdist_group("normal")  # on the worker that has the normal case already
 def test_decimation_that_opens_a_surface_is_redone_with_topology_preserved() -> None:
     """``_topology_safe``: the surface decimated again (pymeshlab, topology preserved) comes out closed."""
     from stages.ct.decimate import _topology_safe

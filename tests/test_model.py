@@ -26,7 +26,7 @@ from stages.model.landmarks import LANDMARKS
 from stages.model.register import Similarity, similarity_icp
 from stages.model.tables import EXPRESSIONS, MUSCLES, muscle_specs
 from stages.tolerances import FIT, LANDMARK, LANDMARK_TARGETS
-from tests.conftest import ct_case
+from tests.conftest import ct_case, preset_group
 
 ACCURACY_PRESETS = ["scaled-up", "scaled-down", "prognathic", "asymmetric", "thick-slices", "rotated"]
 FOV_PRESETS = ["no-vault", "no-chin"]
@@ -34,7 +34,7 @@ FOV_PRESETS = ["no-vault", "no-chin"]
 
 def _grouped(presets: list[str]) -> list:
     """Parameters that keep each preset's tests on one xdist worker (the preset is made once there)."""
-    return [pytest.param(p, marks=pytest.mark.xdist_group(p)) for p in presets]
+    return [pytest.param(p, marks=pytest.mark.xdist_group(preset_group(p))) for p in presets]
 
 
 ROUTE = {"name": "ct", "accuracy_class": "high"}

@@ -2,25 +2,39 @@
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
+import pytest
 import SimpleITK as sitk
 
 from pipeline.data import InputPath
+from sample_volumes import raster
+from sample_volumes.anatomy import build_anatomy
 from sample_volumes.bundled import bundled_params
 from sample_volumes.phantom import make_phantom, write_phantom
 from sample_volumes.presets import preset_params
+from sample_volumes.raster import clear_raster_cache
 from stages.io.dicom import read_dicom
-from tests.conftest import BUNDLED
+from tests.conftest import BUNDLED, ct_case
 
 
 def _coarse(**kw):
     return preset_params("normal", pixel_mm=4.0, slice_mm=4.0, supersample=2, **kw)
 
 
-def test_same_parameters_and_seed_give_identical_volumes() -> None:
-    a, b = make_phantom(_coarse()), make_phantom(_coarse())
+@pytest.fixture
+def private_raster_cache(monkeypatch: pytest.MonkeyPatch) -> None:
+    """An empty part cache for the test (the worker's own, with the bundled grid's parts, is kept)."""
+    monkeypatch.setattr(raster, "_PART_CACHE", OrderedDict())
+
+
+def test_same_parameters_and_seed_give_identical_volumes(private_raster_cache) -> None:
+    # b rasterised again, not served from a's cached parts
+    a = make_phantom(_coarse())
+    clear_raster_cache()
+    b = make_phantom(_coarse())
     assert a.ct_hu_zyx.tobytes() == b.ct_hu_zyx.tobytes()
     assert a.raster.labels_zyx.tobytes() == b.raster.labels_zyx.tobytes()
     c = make_phantom(_coarse(seed=1))
@@ -38,9 +52,11 @@ def test_dicom_files_are_byte_identical_for_the_same_phantom(tmp_path: Path) -> 
     )
 
 
+@pytest.mark.xdist_group("normal")  # the accuracy tests' "normal" case is this phantom: made once
 def test_bundled_phantom_is_current() -> None:
     """sample_volumes/normal is exactly what the generator makes (else: python -m sample_volumes.bundled)."""
-    ph = make_phantom(bundled_params())
+    ph = ct_case("normal").phantom
+    assert ph.params == bundled_params()
     vol = read_dicom(InputPath(BUNDLED / "ct", "ct"))
     np.testing.assert_array_equal(vol.array_zyx(), ph.ct_hu_zyx)
     labels = sitk.GetArrayFromImage(sitk.ReadImage(str(BUNDLED / "labels.nrrd")))
@@ -55,3 +71,53 @@ def test_every_part_is_present_with_plausible_volume() -> None:
     assert 450 < ml[2] < 750 and 60 < ml[4] < 150 and 20 < ml[3] < 120
     assert 2 < ml[5] < 15 and 2 < ml[6] < 15
     assert ml[7] > 20  # airway, sinuses and nasal cavity
+
+
+def test_sdf_sections_sample_exactly_where_the_contour_passes(monkeypatch) -> None:
+    """SdfQuery.section evaluates the SDF finely only near its zero level; the contour must be the
+    very one a full 0.1 mm grid gives (same points, bit for bit), on blended and offset solids."""
+    import sample_volumes.sdf_query as sq
+    from sample_volumes.sdf import SDF, Ellipsoid, Offset, Subtraction, Union
+
+    class Steep(SDF):  # values change 1.9 mm per mm, as the phantom's warped blends nearly do
+        def __init__(self, child: SDF):
+            self.child, self.lo, self.hi = child, child.lo, child.hi
+
+        def _eval(self, p: np.ndarray, pad: float = 0.0) -> np.ndarray:
+            return 1.9 * self.child.eval_bounded(p, pad)
+
+    solid = Steep(
+        Subtraction(
+            Offset(Union([Ellipsoid((0, 0, 0), (30, 20, 25)), Ellipsoid((25, 5, 0), (12, 14, 9))], k=6.0), 1.5),
+            Ellipsoid((-10, 0, 5), (8, 30, 6)),
+            k=2.0,
+        )
+    )
+    lo, hi = np.array([-45.0, -40.0, -40.0]), np.array([50.0, 40.0, 40.0])
+    q = sq.SdfQuery(solid)
+    fast = [q.section(axis, off, lo, hi) for axis, off in (("z", 3.0), ("y", -7.3), ("x", 21.0))]
+
+    def full_grid(sdf, to_plane, shape_zyx, z0, diag, levels, margin=None):  # every point evaluated
+        _, ny, nx = shape_zyx
+        j, i = np.meshgrid(np.arange(ny), np.arange(nx), indexing="ij")
+        return sdf(to_plane(np.stack([i.ravel(), j.ravel(), np.zeros(i.size)], axis=1).astype(float)))
+
+    monkeypatch.setattr(sq, "_hier_eval", full_grid)
+    slow = [q.section(axis, off, lo, hi) for axis, off in (("z", 3.0), ("y", -7.3), ("x", 21.0))]
+    assert [len(s) for s in fast] == [len(s) for s in slow] and all(len(s) for s in fast)
+    for a, b in zip(fast, slow, strict=True):
+        for pa, pb in zip(a, b, strict=True):
+            np.testing.assert_array_equal(pa, pb)
+
+
+def test_variants_of_one_anatomy_share_its_parts_and_get_what_they_would_alone(private_raster_cache) -> None:
+    """rasterize keeps the anatomy's parts per grid: a variant made after another of the same anatomy
+    (the table, the neck bones added) must be voxel for voxel what it is made alone."""
+    make_phantom(_coarse())
+    assert len(raster._PART_CACHE) == len(build_anatomy(_coarse().anatomy_shape()).parts)
+    served = {v: make_phantom(preset_params(v, pixel_mm=4.0, slice_mm=4.0, supersample=2)) for v in ("table", "neck")}
+    for v, ph in served.items():
+        clear_raster_cache()
+        alone = make_phantom(preset_params(v, pixel_mm=4.0, slice_mm=4.0, supersample=2))
+        assert ph.ct_hu_zyx.tobytes() == alone.ct_hu_zyx.tobytes(), v
+        assert ph.raster.labels_zyx.tobytes() == alone.raster.labels_zyx.tobytes(), v
