@@ -46,7 +46,9 @@ def _exact_surface(ph, part: str) -> Mesh:
     return Mesh(m.vertices_mm @ R.T, m.faces, name=part)
 
 
-@pytest.fixture(scope="module", params=[pytest.param(p, marks=pytest.mark.xdist_group(preset_group(p))) for p in PRESETS])
+@pytest.fixture(
+    scope="module", params=[pytest.param(p, marks=pytest.mark.xdist_group(preset_group(p))) for p in PRESETS]
+)
 def run(request: pytest.FixtureRequest):
     case = ct_case(request.param)
     # default decimation without landmarks: curvature-adaptive skin, the issue-4 setting
