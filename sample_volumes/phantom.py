@@ -357,7 +357,7 @@ def write_truth(phantom: Phantom, out: Path, surface_step_mm: float = 1.0, modal
     """Ground truth and simulated modalities; returns what was written (for phantom.json)."""
     from pipeline.data import Mesh
     from sample_volumes.scan import ScanParams, simulate_scan, write_scan
-    from sample_volumes.surfaces import exact_surface
+    from sample_volumes.surfaces import exact_part_surface
     from sample_volumes.truth_landmarks import frame_of, phantom_landmarks, transform_landmarks
     from stages.io.landmark_files import write_landmarks_csv, write_markups_json
     from stages.io.meshes import write_mesh
@@ -386,7 +386,7 @@ def write_truth(phantom: Phantom, out: Path, surface_step_mm: float = 1.0, modal
     for part in ("skin", "cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower", "air_cavity"):
         if part not in an.parts:  # no teeth in an edentulous head
             continue
-        m = exact_surface(an.parts[part], part, step_mm=surface_step_mm)
+        m = exact_part_surface(an, part, step_mm=surface_step_mm)
         # sub-millimetre bridges sample into specks of a few faces: not anatomy
         m, _ = keep_large_pieces(m, min_faces=50)
         meshes_head[part] = m

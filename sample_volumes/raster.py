@@ -175,7 +175,7 @@ def _hier_eval(
 # parts (metal, table, neck bones) are evaluated. Keyed by value (anatomy shape, part, grid, pose,
 # supersampling, levels); only for grids up to MAX_CACHED_VOXELS (8 bytes per voxel and part).
 _PART_CACHE: OrderedDict[tuple, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = OrderedDict()
-_PART_CACHE_ENTRIES = 12  # a little more than one anatomy's parts (~30 MB each on the bundled grid)
+_PART_CACHE_ENTRIES = 20  # two anatomies' or grids' parts (~30 MB each on the bundled grid)
 MAX_CACHED_VOXELS = 4_000_000
 
 

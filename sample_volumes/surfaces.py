@@ -15,10 +15,11 @@ from vtkmodules.vtkCommonDataModel import vtkImageData
 from vtkmodules.vtkFiltersCore import vtkFlyingEdges3D
 
 from pipeline.data import Mesh
+from sample_volumes.anatomy import Anatomy
 from sample_volumes.raster import _hier_eval
 from sample_volumes.sdf import SDF
 
-__all__ = ["exact_surface"]
+__all__ = ["exact_part_surface", "exact_surface"]
 
 
 def exact_surface(
@@ -84,3 +85,16 @@ def exact_surface(
     # inside is negative here: flying edges winds faces toward increasing values,
     # so reverse them to point outward
     return Mesh(pts, faces[:, ::-1], name=name)
+
+
+def exact_part_surface(anatomy: Anatomy, part: str, step_mm: float = 1.0) -> Mesh:
+    """:func:`exact_surface` of one of the anatomy's parts in its head frame, made once per anatomy
+    and step (the phantom writer and the tests ask for the same ones; the skin at 1 mm takes ~15 s).
+    Treat the result as read-only."""
+    key = f"exact_surface:{part}:{float(step_mm)}"
+    if key not in anatomy.derived:
+        m = exact_surface(anatomy.parts[part], part, step_mm=step_mm)
+        m.vertices_mm.setflags(write=False)  # shared: an in-place change would reach every user
+        m.faces.setflags(write=False)
+        anatomy.derived[key] = m
+    return anatomy.derived[key]

@@ -53,7 +53,7 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
         m = item.get_closest_marker("xdist_group")
         if m is None:
             return 2
-        return 0 if m.args and m.args[0] == "phantom_truth" else 1
+        return 0 if m.args and m.args[0] == "normal" else 1  # the longest group
 
     items.sort(key=key)
 
@@ -160,14 +160,10 @@ def ct_case(preset: str) -> CtCase:
 
 def exact_truth_surface(preset: str, part: str):
     """A preset's exact part surface in the head frame (1 mm sampling), made once per anatomy and worker."""
-    from sample_volumes.surfaces import exact_surface
+    from sample_volumes.surfaces import exact_part_surface
 
     # kept with the anatomy: the variants that differ only in imaging share it (build_anatomy)
-    an = ct_case(preset).phantom.anatomy
-    key = f"exact_surface:{part}:1.0"
-    if key not in an.derived:
-        an.derived[key] = exact_surface(an.parts[part], part, step_mm=1.0)
-    return an.derived[key]
+    return exact_part_surface(ct_case(preset).phantom.anatomy, part, step_mm=1.0)
 
 
 def jitter_landmark_csv(path: Path, sigma_px: float, seed: int) -> None:

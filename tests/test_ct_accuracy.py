@@ -24,17 +24,19 @@ from stages.mesh.topology import mesh_report
 from stages.tolerances import accuracy_targets
 from tests.conftest import bundled_grid_phantom, ct_case, exact_truth_surface, preset_group
 
+# the normal anatomy's variants on the bundled grid first, one after another: they share its parts'
+# rasters (tests/conftest.py, NORMAL_ANATOMY)
 PRESETS = [
     "normal",
-    "prognathic",
-    "asymmetric",
-    "thick-slices",
     "metal",
     "braces",
     "table",
     "low-dose",
     "trabecular",
     "neck",
+    "thick-slices",
+    "prognathic",
+    "asymmetric",
 ]
 LABELS = {"soft_tissue": 1, "cranium": 2, "maxilla": 3, "mandible": 4, "teeth_upper": 5, "teeth_lower": 6}
 LABELS_IF_PRESENT = {"neck_bones": 10}  # the 'neck' variant's cervical vertebrae and hyoid

@@ -32,7 +32,7 @@ def _landmarks(path: Path) -> dict[str, np.ndarray]:
         return {r["name"]: np.array([float(r["x_mm"]), float(r["y_mm"]), float(r["z_mm"])]) for r in csv.DictReader(f)}
 
 
-@pytest.mark.xdist_group("phantom_truth")  # one worker builds the folder for all
+@pytest.mark.xdist_group("normal")  # one worker builds the folder for all (and the normal anatomy's cases)
 def test_at_least_40_named_landmarks_lie_on_their_surfaces(phantom_dir) -> None:
     ph, out = phantom_dir
     lms = _landmarks(out / "truth" / "landmarks.csv")
@@ -57,7 +57,7 @@ def test_at_least_40_named_landmarks_lie_on_their_surfaces(phantom_dir) -> None:
         assert lms[soft][1] < lms[bone][1] - 3, (bone, soft)
 
 
-@pytest.mark.xdist_group("phantom_truth")  # one worker builds the folder for all
+@pytest.mark.xdist_group("normal")  # one worker builds the folder for all (and the normal anatomy's cases)
 def test_head_frame_is_the_frankfort_frame(phantom_dir) -> None:
     _, out = phantom_dir
     fr = json.loads((out / "truth" / "head_frame.json").read_text())
@@ -66,7 +66,7 @@ def test_head_frame_is_the_frankfort_frame(phantom_dir) -> None:
     np.testing.assert_allclose(fr["z"], [0, 0, 1], atol=0.03)  # orbitale sits within 1 mm of z = 0
 
 
-@pytest.mark.xdist_group("phantom_truth")  # one worker builds the folder for all
+@pytest.mark.xdist_group("normal")  # one worker builds the folder for all (and the normal anatomy's cases)
 def test_label_map_agrees_with_the_exact_solids(phantom_dir) -> None:
     ph, _ = phantom_dir
     lab = ph.raster.labels_zyx
@@ -85,7 +85,7 @@ def test_label_map_agrees_with_the_exact_solids(phantom_dir) -> None:
     assert np.all((lv > 0) == (d < 0))
 
 
-@pytest.mark.xdist_group("phantom_truth")  # one worker builds the folder for all
+@pytest.mark.xdist_group("normal")  # one worker builds the folder for all (and the normal anatomy's cases)
 def test_mandible_and_cranium_do_not_overlap_and_the_joint_gap_is_visible(phantom_dir) -> None:
     ph, out = phantom_dir
     mand = read_mesh(out / "truth" / "mandible.vtp")
@@ -98,7 +98,7 @@ def test_mandible_and_cranium_do_not_overlap_and_the_joint_gap_is_visible(phanto
     assert ph.anatomy.parts["teeth_upper"].eval_bounded(lower.vertices_mm, 10.0).min() < 1.0
 
 
-@pytest.mark.xdist_group("phantom_truth")  # one worker builds the folder for all
+@pytest.mark.xdist_group("normal")  # one worker builds the folder for all (and the normal anatomy's cases)
 def test_hu_statistics_per_label_match_the_specification(phantom_dir) -> None:
     from scipy.ndimage import binary_erosion
 
@@ -130,7 +130,7 @@ def test_hu_statistics_per_label_match_the_specification(phantom_dir) -> None:
     assert np.median(hu[lab == 5]) >= 1500  # enamel crowns (small: partial volume at 2 mm)
 
 
-@pytest.mark.xdist_group("phantom_truth")  # one worker builds the folder for all
+@pytest.mark.xdist_group("normal")  # one worker builds the folder for all (and the normal anatomy's cases)
 def test_phantom_writes_the_xray_run_file_and_landmark_files(phantom_dir) -> None:
     """``headmodel phantom OUT`` leaves a ready run file for the X-ray route (issue 8) that plans."""
     from pipeline.config import load_run_file
@@ -151,7 +151,7 @@ def test_phantom_writes_the_xray_run_file_and_landmark_files(phantom_dir) -> Non
     assert "S" not in pa.points_px and {"Or_L", "Or_R", "Go_L", "Go_R"} <= set(pa.points_px)
 
 
-@pytest.mark.xdist_group("phantom_truth")  # one worker builds the folder for all
+@pytest.mark.xdist_group("normal")  # one worker builds the folder for all (and the normal anatomy's cases)
 def test_phantom_writes_the_photo_run_file_and_point_files(phantom_dir) -> None:
     """``headmodel phantom OUT`` leaves a ready run file for the photo route (issue 9) that plans,
     with the camera distances of its photos (to the eye corners' plane, to the midline)."""
@@ -172,7 +172,7 @@ def test_phantom_writes_the_photo_run_file_and_point_files(phantom_dir) -> None:
     assert rows[0] == "name,x_px,y_px" and [r.split(",")[0] for r in rows[1:]] == list(FRONTAL_NAMES)
 
 
-@pytest.mark.xdist_group("phantom_truth")  # one worker builds the folder for all
+@pytest.mark.xdist_group("normal")  # one worker builds the folder for all (and the normal anatomy's cases)
 def test_phantom_writes_the_scan_and_all_inputs_run_files(phantom_dir) -> None:
     """``run_scan.yaml`` plans the scan + ceph route; ``run_all.yaml`` (every input) the CT route, with
     every other route possible (the fallbacks)."""
@@ -190,7 +190,7 @@ def test_phantom_writes_the_scan_and_all_inputs_run_files(phantom_dir) -> None:
     assert pose["units"] == "mm" and np.allclose(np.linalg.det(np.array(pose["R_head_to_scanner"])), 1.0)
 
 
-@pytest.mark.xdist_group("phantom_truth")  # one worker builds the folder for all
+@pytest.mark.xdist_group("normal")  # one worker builds the folder for all (and the normal anatomy's cases)
 def test_ceph_landmarks_are_the_projections_of_the_3d_landmarks(phantom_dir) -> None:
     from PIL import Image
 
@@ -229,7 +229,7 @@ def test_ceph_landmarks_are_the_projections_of_the_3d_landmarks(phantom_dir) -> 
         assert img[:10, :10].max() < 0.02 * img.max()  # only the CT noise of air along the ray
 
 
-@pytest.mark.xdist_group("phantom_truth")  # one worker builds the folder for all
+@pytest.mark.xdist_group("normal")  # one worker builds the folder for all (and the normal anatomy's cases)
 def test_photo_points_lie_on_the_face_and_the_camera_model_matches_vtk(phantom_dir) -> None:
     from PIL import Image
 
@@ -278,7 +278,7 @@ def _check_vtk_projection(cam, pts: np.ndarray) -> None:
         assert abs(x - q[0]) < 0.6 and abs((cam.height_px - y) - q[1]) < 0.6
 
 
-@pytest.mark.xdist_group("phantom_truth")  # one worker builds the folder for all
+@pytest.mark.xdist_group("normal")  # one worker builds the folder for all (and the normal anatomy's cases)
 def test_surface_scan_has_noise_holes_colour_and_a_known_pose(phantom_dir) -> None:
     from stages.mesh.topology import mesh_report
 
@@ -296,7 +296,7 @@ def test_surface_scan_has_noise_holes_colour_and_a_known_pose(phantom_dir) -> No
     assert head[:, 2].min() > pose["params"]["neck_cut_z_mm"] - 3
 
 
-@pytest.mark.xdist_group("phantom_truth")  # one worker builds the folder for all
+@pytest.mark.xdist_group("normal")  # one worker builds the folder for all (and the normal anatomy's cases)
 def test_renders_look_like_images(phantom_dir) -> None:
     from PIL import Image
 
@@ -362,7 +362,7 @@ def test_presets_do_what_they_say(preset: str, check: str, tmp_path: Path) -> No
         assert abs(int((lab == 4).sum()) - int((base == 4).sum())) / int((base == 4).sum()) < 0.1
 
 
-@pytest.mark.xdist_group("phantom_truth")  # one worker builds the folder for all
+@pytest.mark.xdist_group("normal")  # one worker builds the folder for all (and the normal anatomy's cases)
 def test_written_phantom_folder(phantom_dir) -> None:
     _, out = phantom_dir
     for name in ("ct", "ct.nrrd", "labels.nrrd", "phantom.json"):
