@@ -24,6 +24,7 @@ __all__ = [
     "FAST_SIMPLIFICATION_LOCK",
     "PYMESHLAB_LOCK",
     "in_background",
+    "kdtree_workers",
     "map_threads",
     "simplify",
     "simplify_processes",
@@ -45,6 +46,18 @@ def thread_budget() -> int:
     """Cores this run may use: ``$HEADMODEL_THREADS`` (set by cohort runs), else all."""
     env = os.environ.get("HEADMODEL_THREADS")
     return max(1, int(env) if env else (os.cpu_count() or 1))
+
+
+#: a KD-tree query splits into threads only from this many points: scipy starts Python threads per
+#: query, which below ~10 k points cost more than they save (2 000 points: 2.8 ms on one thread, 4.1 on
+#: two; 50 000: 69 against 39 ms), and the template fit makes ~500 queries of a few thousand
+#: (fit_template on the bundled phantom, three runs each, alternated: 6.63-6.76 s against 6.65-7.70)
+KDTREE_PARALLEL_MIN_POINTS = 20_000
+
+
+def kdtree_workers(n_points: int) -> int:
+    """``workers`` for a ``cKDTree.query`` of ``n_points`` points: the thread budget, for large queries."""
+    return thread_budget() if n_points >= KDTREE_PARALLEL_MIN_POINTS else 1
 
 
 def in_background(fn: Callable[..., R], *args: Any) -> Callable[[], R]:

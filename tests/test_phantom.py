@@ -113,11 +113,11 @@ def test_sdf_sections_sample_exactly_where_the_contour_passes(monkeypatch) -> No
 def test_variants_of_one_anatomy_share_its_parts_and_get_what_they_would_alone(private_raster_cache) -> None:
     """rasterize keeps the anatomy's parts per grid: a variant made after another of the same anatomy
     (the table, the neck bones added) must be voxel for voxel what it is made alone."""
-    make_phantom(_coarse(pixel_mm=6.0, slice_mm=6.0))
+    make_phantom(_coarse(slice_mm=8.0))
     assert len(raster._PART_CACHE) == len(build_anatomy(_coarse().anatomy_shape()).parts)
-    served = {v: make_phantom(preset_params(v, pixel_mm=6.0, slice_mm=6.0, supersample=2)) for v in ("table", "neck")}
+    served = {v: make_phantom(preset_params(v, pixel_mm=4.0, slice_mm=8.0, supersample=2)) for v in ("table", "neck")}
     for v, ph in served.items():
         clear_raster_cache()
-        alone = make_phantom(preset_params(v, pixel_mm=6.0, slice_mm=6.0, supersample=2))
+        alone = make_phantom(preset_params(v, pixel_mm=4.0, slice_mm=8.0, supersample=2))
         assert ph.ct_hu_zyx.tobytes() == alone.ct_hu_zyx.tobytes(), v
         assert ph.raster.labels_zyx.tobytes() == alone.raster.labels_zyx.tobytes(), v

@@ -35,7 +35,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from pipeline.data import Mesh
-from stages.concurrency import thread_budget
+from stages.concurrency import kdtree_workers
 from stages.mesh.geometry import face_normals, grid_subsample, vertex_normals
 from stages.tolerances import FIT
 
@@ -132,7 +132,7 @@ def _pairs(
     src: np.ndarray, src_n: np.ndarray, tgt: _Target, max_mm: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Trimmed point-to-plane pairs from ``src`` to ``tgt``: (source index, target point, distance)."""
-    d, j = tgt.tree.query(src, distance_upper_bound=max_mm, workers=thread_budget())
+    d, j = tgt.tree.query(src, distance_upper_bound=max_mm, workers=kdtree_workers(len(src)))
     # template points outside the scan's field of view have no partner (the membrane carries them)
     ok = np.isfinite(d) & tgt.sees(src)
     i = np.nonzero(ok)[0]
@@ -341,7 +341,7 @@ def _nonrigid(src: Mesh, tgt: _Target, voxel_mm: float = 2.0) -> np.ndarray:
             # forward pairs miss: a template too small, a chin the template lacks)
             back = cKDTree(x)
             bp, bn = tgt.points[tgt.coarse], tgt.normals[tgt.coarse]
-            db, ib = back.query(bp, distance_upper_bound=reach, workers=thread_budget())
+            db, ib = back.query(bp, distance_upper_bound=reach, workers=kdtree_workers(len(bp)))
             ok = np.isfinite(db)
             ib, q = ib[ok], bp[ok]
             if len(ib):
