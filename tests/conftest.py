@@ -72,7 +72,15 @@ def session_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="session")
-def ct_run(tmp_path_factory: pytest.TempPathFactory, session_cache: Path):
+def bundled_ct_before() -> tuple[str, dict[Path, int]]:
+    """The bundled CT's content hash and files' mtimes (ns), taken before this worker's ct_run."""
+    from pipeline.data import InputPath
+
+    return InputPath(BUNDLED / "ct", "ct").content_hash(), {p: p.stat().st_mtime_ns for p in (BUNDLED / "ct").iterdir()}
+
+
+@pytest.fixture(scope="session")
+def ct_run(tmp_path_factory: pytest.TempPathFactory, session_cache: Path, bundled_ct_before):
     """One run of configs/ct.yaml on the bundled phantom, shared by read-only tests."""
     from pipeline.config import load_run_file
     from pipeline.runner import StageCache, execute

@@ -87,7 +87,10 @@ def test_ge_tilted_series_is_refused_in_strict_mode_and_read_otherwise(tmp_path:
     assert "spacing is uneven" in p.stderr and "7.00 mm" in p.stderr
 
 
-def test_run_json_mode_prints_json_lines(tmp_path: Path) -> None:
+def test_run_json_mode_prints_json_lines(tmp_path: Path, ct_run, session_cache: Path, monkeypatch) -> None:
+    # on the session's cache, which ct_run filled: the stages are served from it (the events and the
+    # model folder are the same; the stages' work has its own tests)
+    monkeypatch.setenv("HEADMODEL_CACHE", str(session_cache))
     p = hm("run", str(CONFIGS / "ct.yaml"), "--set", f"output={tmp_path / 'out'}", "--json")
     assert p.returncode == 0, p.stderr
     events = [json.loads(line) for line in p.stdout.splitlines()]

@@ -142,8 +142,10 @@ def test_changing_a_decimation_parameter_reruns_only_decimation_onward(tmp_path:
 
 
 def test_failed_run_keeps_the_last_good_output_and_leaves_no_half_model(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, ct_run, session_cache: Path
 ) -> None:
+    # on the session's cache (the stages' work is not under test here: the output's atomicity is)
+    monkeypatch.setenv("HEADMODEL_CACHE", str(session_cache))
     out = tmp_path / "run"
     execute(_config(out))
     good = (out / "model" / "skin.vtp").read_bytes()
@@ -155,8 +157,8 @@ def test_failed_run_keeps_the_last_good_output_and_leaves_no_half_model(
         (out_dir / "model" / "skin.vtp").write_bytes(b"half")
         raise RuntimeError("disk on fire")
 
-    monkeypatch.setitem(registry, "write_model", type(spec)(**{**spec.__dict__, "func": exploding}))
-    with pytest.raises(StageError, match="disk on fire"):
+    with pytest.MonkeyPatch.context() as mp, pytest.raises(StageError, match="disk on fire"):
+        mp.setitem(registry, "write_model", type(spec)(**{**spec.__dict__, "func": exploding}))
         execute(_config(out, "stages.decimate.target_faces=30000"))
     assert (out / "model" / "skin.vtp").read_bytes() == good
     failed = tmp_path / "run.failed"
@@ -167,16 +169,15 @@ def test_failed_run_keeps_the_last_good_output_and_leaves_no_half_model(
     assert json.loads((failed / "run.json").read_text())["status"] == "failed"
     leftovers = [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]
     assert leftovers == []
-    # a later successful run clears the stale failure record
-    monkeypatch.undo()
+    # a later successful run (the stage restored) clears the stale failure record
     execute(_config(out))
     assert not failed.exists()
 
 
-def test_inputs_are_never_modified(tmp_path: Path) -> None:
-    before = InputPath(BUNDLED / "ct", "ct").content_hash()
-    mtimes = {p: p.stat().st_mtime_ns for p in (BUNDLED / "ct").iterdir()}
-    execute(_config(tmp_path / "r"))
+def test_inputs_are_never_modified(ct_run, bundled_ct_before) -> None:
+    """The session's CT run (and whatever else ran on this worker since) left the bundled CT as it was."""
+    before, mtimes = bundled_ct_before
+    assert ct_run.output.is_dir()
     assert InputPath(BUNDLED / "ct", "ct").content_hash() == before
     assert {p: p.stat().st_mtime_ns for p in (BUNDLED / "ct").iterdir()} == mtimes
 
