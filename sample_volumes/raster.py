@@ -8,6 +8,13 @@ others are split in eight and evaluated again, down to single voxels. Voxels
 cut by a surface are then supersampled (``supersample``³ points) and their HU
 is the mean over the sub-points: partial volume as a scanner's finite voxel
 produces it.
+
+Each part is evaluated on its own (its distances per slab, and its exact
+sub-samples where its surface may cut a voxel), so a process keeps the
+anatomy's parts per grid and pose and a variant that only adds parts (metal,
+braces, a table, neck bones) or changes the imaging evaluates only its own
+(``_PART_CACHE``); every voxel's value depends only on its own points, so the
+result is the same, voxel for voxel, either way.
 """
 
 from __future__ import annotations
