@@ -507,6 +507,22 @@ def test_a_locally_refined_voxel_mesh_is_conforming_through_its_hanging_nodes():
     assert _patch_error(tm, None) > 0.1
 
 
+def test_a_refine_mask_of_the_wrong_shape_is_refused_even_when_empty():
+    """An all-False mask means "no refinement", but only once it is known to be over the grid."""
+    from pipeline.data import Mesh
+    from stages.physics.tetmesh import voxel_grid_shape, voxel_tet_mesh
+
+    lo, hi = np.full(3, -12.0), np.full(3, 12.0)
+    shape = voxel_grid_shape(lo, hi, 4.0)
+    skin, bone = Mesh(*_box_surface(10.5)), Mesh(*_box_surface(2.5))
+    args = (skin, {"bone": bone}, (np.zeros(3), np.eye(3)), lo, hi, 4.0)
+    for wrong in (np.zeros((2, 2, 2), bool), np.ones((shape[0] + 1, *shape[1:]), bool)):
+        with pytest.raises(ValueError, match="refine has shape"):
+            voxel_tet_mesh(*args, wrong)
+    empty, plain = voxel_tet_mesh(*args, np.zeros(shape, bool)), voxel_tet_mesh(*args)
+    assert len(empty.hanging) == 0 and np.array_equal(empty.tets, plain.tets)
+
+
 def test_a_refined_mesh_cut_at_the_mouth_stays_conforming_and_moves_rigidly_without_stress():
     """split_mouth on a refined mesh: a hanging node on the lower side hangs on the lower side's copies,
     so both sides still pass the patch test; the corotational solve of a rigid rotation, hanging nodes

@@ -160,14 +160,15 @@ def voxel_tet_mesh(
     s = float(spacing_mm)
     shape = voxel_grid_shape(lo, roi_hi_h, s)
     tissue = _tissue_mask(skin, bones, frame, lo + 0.5 * s, s, shape)
-    if refine is not None and not np.any(refine):
-        refine = None
+    if refine is not None:
+        refine = np.asarray(refine, bool)
+        if refine.shape != shape:  # checked before an all-False mask is let go as "none"
+            raise ValueError(f"refine has shape {refine.shape}, the grid {shape}")
+        if not refine.any():
+            refine = None
     if refine is None:
         occ, scale = tissue, 1  # the lattice: whole voxels
     else:
-        refine = np.asarray(refine, bool)
-        if refine.shape != shape:
-            raise ValueError(f"refine has shape {refine.shape}, the grid {shape}")
         fine_shape = tuple(2 * n for n in shape)
         fine = _tissue_mask(skin, bones, frame, lo + 0.25 * s, 0.5 * s, fine_shape)
         ref2, whole2 = _up2(refine), _up2(tissue & ~refine)
