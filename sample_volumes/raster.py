@@ -271,30 +271,32 @@ def rasterize(
     offs = (np.stack(np.meshgrid(*[np.arange(s)] * 3, indexing="ij"), -1).reshape(-1, 3) + 0.5) / s - 0.5
     slabs = [(z0, min(nz, z0 + slab)) for z0 in range(0, nz, slab)]
 
-    def part_slabs(name: str, sdf: SDF) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        def make() -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-            return [
-                _part_slab(sdf, idx_to_head, (z1 - z0, ny, nx), z0, voxel_diag, levels[name], offs) for z0, z1 in slabs
-            ]
+    def slab_of(name: str, sdf: SDF, z0: int, z1: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return _part_slab(sdf, idx_to_head, (z1 - z0, ny, nx), z0, voxel_diag, levels[name], offs)
 
-        if name in (extra_parts or {}) or nx * ny * nz > MAX_CACHED_VOXELS:
-            return make()
-        key = (anatomy.shape, name, grid, R.tobytes(), t.tobytes(), s, slab, levels[name].tobytes())
-        if key not in _PART_CACHE:
-            _PART_CACHE[key] = make()
-            while len(_PART_CACHE) > _PART_CACHE_ENTRIES:
-                _PART_CACHE.popitem(last=False)
-        _PART_CACHE.move_to_end(key)
-        return _PART_CACHE[key]
-
-    per_part = {name: part_slabs(name, sdf) for name, sdf in parts.items()}
+    cached: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
+    if nx * ny * nz <= MAX_CACHED_VOXELS:
+        for name, sdf in anatomy.parts.items():
+            if name in (extra_parts or {}):  # replaced by the caller's own
+                continue
+            key = (anatomy.shape, name, grid, R.tobytes(), t.tobytes(), s, slab, levels[name].tobytes())
+            if key not in _PART_CACHE:
+                _PART_CACHE[key] = [slab_of(name, sdf, z0, z1) for z0, z1 in slabs]
+                while len(_PART_CACHE) > _PART_CACHE_ENTRIES:
+                    _PART_CACHE.popitem(last=False)
+            _PART_CACHE.move_to_end(key)
+            cached[name] = _PART_CACHE[key]
     for k, (z0, z1) in enumerate(slabs):
+        # uncached parts (the variant's own; all of them on a large grid) slab by slab: memory for one slab
+        per_slab = {
+            name: cached[name][k] if name in cached else slab_of(name, sdf, z0, z1) for name, sdf in parts.items()
+        }
         shape = (z1 - z0, ny, nx)
-        dist = {name: per_part[name][k][0] for name in parts}
+        dist = {name: per_slab[name][0] for name in parts}
         lab = _labels_at(dist)
         h = _hu_at(dist, cortical, hu)
         if s > 1:
-            cuts = {name: per_part[name][k][1] for name in parts}
+            cuts = {name: per_slab[name][1] for name in parts}
             idx = np.unique(np.concatenate(list(cuts.values())))
             for chunk in np.array_split(idx, max(1, len(idx) // 20000)):
                 if not len(chunk):
@@ -303,7 +305,7 @@ def rasterize(
                 for name in parts:
                     # parts that do not cross this voxel keep their centre value
                     dd = np.repeat(dist[name][chunk], len(offs)).reshape(len(chunk), len(offs))
-                    cut, sub = cuts[name], per_part[name][k][2]
+                    cut, sub = cuts[name], per_slab[name][2]
                     if len(cut):
                         pos = np.minimum(np.searchsorted(cut, chunk), len(cut) - 1)
                         hit = cut[pos] == chunk
