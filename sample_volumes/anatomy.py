@@ -104,11 +104,17 @@ class Anatomy:
     points: dict[str, np.ndarray]
     shape: AnatomyShape
     features: dict[str, SDF] = field(default_factory=dict)  # sub-shapes of the skin (lips, nose, slits)
-    # results derived from the parts once (the truth landmarks: ~10 s), by key
+    # results derived from the parts once (truth landmarks, exact surfaces), by key: see derive()
     derived: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
 
     def sdf(self, part: str) -> SDF:
         return self.parts[part]
+
+    def derive(self, key: str, make: Callable[[], Any]) -> Any:
+        """``make()``, computed once per anatomy and key (shared by every caller: treat as read-only)."""
+        if key not in self.derived:
+            self.derived[key] = make()
+        return self.derived[key]
 
 
 def _mandible_warp(shape: AnatomyShape) -> Callable[[np.ndarray], np.ndarray]:

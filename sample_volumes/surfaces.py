@@ -91,10 +91,11 @@ def exact_part_surface(anatomy: Anatomy, part: str, step_mm: float = 1.0) -> Mes
     """:func:`exact_surface` of one of the anatomy's parts in its head frame, made once per anatomy
     and step (the phantom writer and the tests ask for the same ones; the skin at 1 mm takes ~15 s).
     Treat the result as read-only."""
-    key = f"exact_surface:{part}:{float(step_mm)}"
-    if key not in anatomy.derived:
+
+    def make() -> Mesh:
         m = exact_surface(anatomy.parts[part], part, step_mm=step_mm)
         m.vertices_mm.setflags(write=False)  # shared: an in-place change would reach every user
         m.faces.setflags(write=False)
-        anatomy.derived[key] = m
-    return anatomy.derived[key]
+        return m
+
+    return anatomy.derive(f"exact_surface:{part}:{float(step_mm)}", make)

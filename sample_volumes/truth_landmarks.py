@@ -72,12 +72,10 @@ def phantom_landmarks(anatomy: Anatomy) -> tuple[Landmarks, dict[str, str]]:
     landmarks : head frame, mm; ``source`` is the part name.
     missing : name -> reason, for rules that found nothing.
 
-    Computed once per anatomy (they take ~10 s; the tests and the phantom
+    Computed once per anatomy (they take ~5 s; the tests and the phantom
     writer ask for them several times).
     """
-    if "truth_landmarks" not in anatomy.derived:
-        anatomy.derived["truth_landmarks"] = _locate_landmarks(anatomy)
-    lms, missing = anatomy.derived["truth_landmarks"]
+    lms, missing = anatomy.derive("truth_landmarks", lambda: _locate_landmarks(anatomy))
     return lms, dict(missing)
 
 
