@@ -56,6 +56,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from pipeline.errors import ConfigError, ConfigProblem
+from pipeline.memory import process_peak_rss_mib
 from pipeline.runner import _write_json  # the atomic JSON write (temporary file, then rename)
 
 __all__ = ["Cohort", "SubjectSpec", "load_cohort", "run_batch", "subject_specs"]
@@ -267,12 +268,6 @@ def _refuse_identifying_ids(subjects: list[Subject], folder: Path) -> None:
 # ------------------------------------------------------------------------------------ the worker
 
 
-def _peak_rss_mib() -> float:
-    import resource
-
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
 def run_one(run_file: Path, row_path: Path, subject: str) -> dict[str, Any]:
     """Run one subject in this process; write and return its summary row (never raises a HeadmodelError)."""
     from pipeline.config import load_run_file
@@ -298,7 +293,9 @@ def run_one(run_file: Path, row_path: Path, subject: str) -> dict[str, Any]:
         if out is not None:
             row["log"] = f"{failed_dir(out).name}/log.txt"
     row["wall_s"] = round(time.perf_counter() - t0, 2)
-    row["peak_rss_mib"] = round(_peak_rss_mib(), 1)
+    # the whole run's (the runner resets the high-water mark per stage), and not the driver's it was started
+    # by, which ru_maxrss reported
+    row["peak_rss_mib"] = round(process_peak_rss_mib(), 1)
     _write_json(row_path, row)
     return row
 

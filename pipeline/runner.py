@@ -28,7 +28,6 @@ import json
 import logging
 import os
 import platform
-import resource
 import shutil
 import sys
 import tempfile
@@ -46,6 +45,7 @@ from pipeline.artifacts import load_artifact, save_artifact
 from pipeline.config import RunConfigBase
 from pipeline.data import InputPath, content_hash, hash_json
 from pipeline.errors import HeadmodelError, InputError, StageError
+from pipeline.memory import peak_rss_mib, reset_peak
 from pipeline.planner import Plan, Step, make_plan
 from pipeline.privacy import Redactor, config_paths
 from pipeline.progress import Progress
@@ -193,29 +193,19 @@ class _Entry:
 
 
 class _PeakMemory:
-    """Peak resident memory (MiB) of this process during a block.
+    """Peak resident memory (MiB) of this process during a block (:mod:`pipeline.memory`).
 
-    Linux lets us reset the high-water mark (``/proc/self/clear_refs``), which
-    gives a true per-stage peak; elsewhere the process-wide maximum is used.
+    Linux lets us reset the high-water mark, which gives a true per-stage peak;
+    elsewhere the process-wide maximum is used.
     """
 
     def __enter__(self) -> _PeakMemory:
-        self.reset = False
-        with contextlib.suppress(OSError):
-            with open("/proc/self/clear_refs", "w") as f:
-                f.write("5")
-            self.reset = True
+        reset_peak()
         self.peak_mib = 0.0
         return self
 
     def __exit__(self, *exc: object) -> None:
-        if self.reset:
-            with contextlib.suppress(OSError), open("/proc/self/status") as f:
-                for line in f:
-                    if line.startswith("VmHWM:"):
-                        self.peak_mib = int(line.split()[1]) / 1024.0
-                        return
-        self.peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        self.peak_mib = peak_rss_mib()
 
 
 class _WarningCollector(logging.Handler):

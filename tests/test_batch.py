@@ -87,6 +87,11 @@ def test_local_batch_runs_every_subject_and_the_corrupt_one_fails_alone(local_ro
         # against the phantom's truth: landmarks within a few voxels (3 mm voxels, coarse rules)
         assert 0.0 < r["truth_landmark_mean_mm"] < 6.0, r
         assert (cohort_dir / "runs" / "local" / v / "model" / "skin.vtp").is_file()
+        # the subject's peak is its whole run's: at least every stage it computed (the runner resets the
+        # high-water mark per stage; the row once read only the last stage's)
+        run = json.loads((cohort_dir / "runs" / "local" / v / "run.json").read_text())
+        computed = [s["peak_rss_mib"] for s in run["stages"] if s["cache"] != "hit"]
+        assert not computed or r["peak_rss_mib"] >= max(computed) - 0.1, (r["peak_rss_mib"], computed)
     b = rows["broken"]
     assert b["status"] == "failed" and b["error_class"] == "InputError" and "DICOM" in b["message"]
     # the log relative to the cohort's output folder; no input path in the message (paths name patients)

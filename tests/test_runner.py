@@ -273,3 +273,28 @@ def test_redactor_replaces_paths_and_keeps_what_lies_inside_them(tmp_path: Path)
     rec = logging.LogRecord("x", logging.ERROR, __file__, 1, "reading %s", (ct,), None)
     assert red.formatter("%(message)s").format(rec) == "reading <inputs.ct>"
     assert rec.getMessage() == f"reading {ct}"  # the console's handler still sees the path
+
+
+def test_peak_memory_is_the_process_own_and_survives_a_reset() -> None:
+    """``pipeline.memory``: a child started by a large process reports its own peak, not its parent's
+    (``ru_maxrss`` survives ``execve``: a CT benchmark child read 2.29 GiB that way, its own being 1.23),
+    and the process's peak holds across the runner's per-stage resets."""
+    import subprocess
+    import sys
+
+    import numpy as np
+
+    from pipeline.memory import peak_rss_mib, process_peak_rss_mib, reset_peak
+
+    if not Path("/proc/self/status").exists():
+        pytest.skip("VmHWM is Linux's; elsewhere the process-wide ru_maxrss is all there is")
+    big = np.ones(400 * 2**20 // 8)  # 400 MiB, every page touched
+    with_big = peak_rss_mib()
+    code = "from pipeline.memory import peak_rss_mib; print(peak_rss_mib())"
+    child = float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout)
+    assert child < with_big - 300, (child, with_big)  # a bare interpreter, not this process's 400+ MiB
+    del big
+    if reset_peak():  # /proc/self/clear_refs writable: the block's peak is measured from here
+        assert peak_rss_mib() < with_big - 300
+    # the kernel updates its high-water mark lazily (at unmaps): a reading may lag by a few pages
+    assert process_peak_rss_mib() >= with_big - 2.0

@@ -78,9 +78,10 @@ def ensure_phantom(variant: str = "normal") -> Path:
 
 
 OURS = r"""
-import json, sys, time, resource
+import json, sys, time
 t0 = time.perf_counter()
 from pipeline.data import InputPath
+from pipeline.memory import peak_rss_mib
 from pipeline.toolkit_logs import install_toolkit_log_routing
 from stages.io.dicom import read_dicom
 from stages.ct.segment import segment_ct
@@ -110,14 +111,15 @@ model_added = model_s["fit_template"] + model_s["locate_landmarks"] + model_s["a
 model_info = {"stages_s": model_s, "added_s": model_added, "landmarks": len(lms.points), "missing": sorted(lms.missing), "muscles": len(model.muscles), "springs": len(model.springs) if model.springs else 0}
 faces = {k: m.n_faces for k, m in dec.items()}
 raw_faces = {k: m.n_faces for k, m in raw.items()}
-peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+peak = peak_rss_mib()  # its own: ru_maxrss would carry the driver's (pipeline/memory.py)
 print(json.dumps({"wall_s": wall, "import_s": t_import, "stages_s": times, "faces": faces, "raw_faces": raw_faces, "peak_mib": peak, "model": model_info}))
 """
 
 REFERENCE = r"""
-import json, sys, time, resource
+import json, sys, time
 import numpy as np
 import SimpleITK as sitk
+from pipeline.memory import peak_rss_mib
 from vtkmodules.util import numpy_support as ns
 from vtkmodules.vtkCommonDataModel import vtkImageData
 from vtkmodules.vtkFiltersCore import vtkQuadricDecimation, vtkWindowedSincPolyDataFilter
@@ -148,7 +150,7 @@ for name, lo in (("skin", -500), ("skull", 226)):
     w = vtkXMLPolyDataWriter(); w.SetFileName(f"{sys.argv[2]}/ref_{name}.vtp"); w.SetInputConnection(dec.GetOutputPort()); w.Write()
     out[name] = dec.GetOutput().GetNumberOfCells()
 wall = time.perf_counter() - t0
-print(json.dumps({"wall_s": wall, "faces": out, "peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+print(json.dumps({"wall_s": wall, "faces": out, "peak_mib": peak_rss_mib()}))
 """
 
 
