@@ -1,13 +1,14 @@
 """The ``headmodel`` command line.
 
-``headmodel run | plan | validate | schema | stages | phantom | batch | cache``
+``headmodel run | plan | validate | schema | stages | phantom | estimate | batch | regress | cache``
 
 Every command that reads a run file accepts ``--set KEY=VALUE`` (repeatable)
 to override any key, e.g. ``--set inputs.ct=DIR --set output=runs/x
 --set stages.decimate.target_faces=20000``.
 
 Errors print one paragraph, no traceback, and exit non-zero (2 bad input or
-run file, 3 planning, 4 a stage failed, 1 internal error); the traceback goes
+run file, 3 planning, 4 a stage failed, 5 a regression check failed, 1 internal
+error); the traceback goes
 to the run's log (or, for errors outside a run, to a file named in the
 message).
 """
@@ -107,6 +108,33 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", "-j", type=int, default=None, help="subjects at once (default: the cohort file's)")
     p.add_argument("--executor", choices=["local", "dask"], default=None, help="default: the cohort file's")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address (default: a LocalCluster)")
+
+    p = sub.add_parser(
+        "regress", help="run a run file on synthetic phantoms and check the models against their ground truth"
+    )
+    p.add_argument("out", type=Path, help="folder for the phantoms, the runs and regress.json (reused when re-run)")
+    p.add_argument(
+        "--run", dest="run_file", type=Path, default=None, help="run file (default: the CT route's defaults)"
+    )
+    p.add_argument("--presets", default=None, help="comma-separated phantom presets (default: normal,prognathic,metal)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a run-file key in every run (repeatable), e.g. --set stages.segment_ct.bone_min_hu=300",
+    )
+    p.add_argument(
+        "--phantom-set",
+        dest="phantom_overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a phantom parameter of every preset, e.g. --phantom-set noise_hu=40",
+    )
+    p.add_argument("--jobs", "-j", type=int, default=1, help="phantoms run at once (default 1)")
+    p.add_argument("--json", action="store_true", help="print the checks as JSON on stdout")
 
     p = sub.add_parser("cache", help="show or clear the stage cache")
     p.add_argument("action", choices=["info", "clear"])
@@ -287,6 +315,25 @@ def _cmd_batch(args: argparse.Namespace) -> int:
     return 0 if all(r["status"] == "ok" for r in rows) else 4
 
 
+def _cmd_regress(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
+    from pipeline.config import parse_overrides
+    from stages.report.regress import DEFAULT_PRESETS, format_checks, regress
+
+    presets = [p.strip() for p in args.presets.split(",") if p.strip()] if args.presets else list(DEFAULT_PRESETS)
+    phantom = {".".join(k): v for k, v, _raw in parse_overrides(args.phantom_overrides)}
+    checks = regress(
+        args.out, args.run_file, presets=presets, overrides=args.overrides, phantom_overrides=phantom, jobs=args.jobs
+    )
+    if args.json:
+        print(json.dumps({"passed": all(c.ok for c in checks), "checks": [asdict(c) for c in checks]}))
+    else:
+        print(format_checks(checks))
+        print(f"wrote {Path(args.out) / 'regress.json'}", file=sys.stderr)
+    return 0 if all(c.ok for c in checks) else 5
+
+
 COMMANDS = {
     "run": _cmd_run,
     "plan": _cmd_plan,
@@ -296,6 +343,7 @@ COMMANDS = {
     "phantom": _cmd_phantom,
     "estimate": _cmd_estimate,
     "batch": _cmd_batch,
+    "regress": _cmd_regress,
     "cache": _cmd_cache,
 }
 

@@ -1,0 +1,87 @@
+"""``headmodel regress``: a run file on synthetic phantoms, checked against their ground truth.
+
+On the bundled grid's ``normal`` phantom (its parts' rasters and exact surfaces shared with the other
+tests of the "normal" group, so the phantom costs seconds): the CT route passes every check the test
+suite holds it to; the same run with the bone surfaces' threshold raised to 1100 HU (shrunken bones)
+fails the surface checks and exits 5; the truth comparison leaves the field of view's caps out and
+measures the labels' Dice.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from stages.report.regress import checks_for, ensure_phantom, regress
+from stages.tolerances import accuracy_targets
+from tests.conftest import CONFIGS
+
+pytestmark = pytest.mark.xdist_group("normal")
+
+
+@pytest.fixture(scope="module")
+def regressed(tmp_path_factory: pytest.TempPathFactory, session_cache: Path):
+    out = tmp_path_factory.mktemp("regress")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("HEADMODEL_CACHE", str(session_cache))
+        checks = regress(out, CONFIGS / "ct.yaml", presets=["normal"])
+    return out, checks
+
+
+def test_the_ct_route_passes_its_checks_on_the_normal_phantom(regressed) -> None:
+    out, checks = regressed
+    assert checks and all(c.ok for c in checks), [c for c in checks if not c.ok]
+    metrics = {c.metric for c in checks}
+    targets = accuracy_targets("normal")
+    assert {f"dice.{k}" for k in targets["dice"]} <= metrics  # every label the tests hold to a target
+    assert {f"surface.{k}.{s}" for k in targets["surface"] for s in ("mean_mm", "p95_mm")} <= metrics
+    assert {"landmarks.mean_mm", "landmarks.max_mm"} <= metrics
+    doc = json.loads((out / "regress.json").read_text())
+    assert doc["passed"] is True and len(doc["checks"]) == len(checks) and doc["presets"] == ["normal"]
+    assert str(CONFIGS) not in json.dumps(doc)  # no path of the user's files (paths name patients)
+    errors = json.loads((out / "runs" / "normal" / "truth_errors.json").read_text())
+    # the skin's cap across the neck, where the CT's field of view ends, is no anatomy: left out (with it
+    # the skin's mean was 0.32 mm, without it 0.09 on this grid)
+    assert errors["surfaces"]["skin"]["fov_cap_vertices_left_out"] > 100
+    assert errors["surfaces"]["skin"]["mean_mm"] < 0.15
+    assert errors["surfaces"]["cranium"]["fov_cap_vertices_left_out"] == 0  # inside the field of view
+    # the labels against the phantom's own, on the CT grid (the accuracy tests' figures: 0.99 / 0.98)
+    assert errors["dice"]["soft_tissue"] > 0.985 and errors["dice"]["cranium"] > 0.97
+    assert errors["voxel_mm"] == [1.6, 1.6, 2.0]
+
+
+def test_a_phantom_is_made_once_and_reused(regressed) -> None:
+    out, _ = regressed
+    meta = out / "phantoms" / "normal" / "phantom.json"
+    before = meta.stat().st_mtime_ns
+    assert ensure_phantom("normal", out / "phantoms") == out / "phantoms" / "normal"
+    assert meta.stat().st_mtime_ns == before
+
+
+def test_worse_figures_fail_their_checks(regressed) -> None:
+    out, _ = regressed
+    errors = json.loads((out / "runs" / "normal" / "truth_errors.json").read_text())
+    errors["dice"]["maxilla"] = 0.85
+    errors["surfaces"]["skin"]["mean_mm"] = 0.9  # 0.52 voxel of 1.72 mm: over the 0.3-voxel target
+    del errors["surfaces"]["mandible"]
+    failed = {c.metric for c in checks_for("normal", errors) if not c.ok}
+    assert failed == {
+        "dice.maxilla", "surface.skin.mean_mm", "surface.mandible.mean_mm", "surface.mandible.p95_mm"
+    }  # fmt: skip
+
+
+def test_shrunken_bones_fail_the_regression_and_the_command_exits_5(
+    regressed, session_cache: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from pipeline.cli import main
+
+    out, _ = regressed
+    monkeypatch.setenv("HEADMODEL_CACHE", str(session_cache))
+    # bone surfaces at 1100 HU instead of the soft/cortical mid-point (700): every bone shrinks by ~0.5 mm
+    code = main(["regress", str(out), "--presets", "normal", "--set", "stages.segment_ct.bone_surface_hu=1100"])
+    table = capsys.readouterr().out
+    assert code == 5, table
+    assert "FAIL normal         surface.cranium.mean_mm" in table and "failed" in table.splitlines()[-1]
+    assert json.loads((out / "regress.json").read_text())["passed"] is False
