@@ -73,11 +73,19 @@ def test_worse_figures_fail_their_checks(regressed) -> None:
 
 
 def test_shrunken_bones_fail_the_regression_and_the_command_exits_5(
-    regressed, session_cache: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+    regressed,
+    session_cache: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
 ) -> None:
+    import shutil
+
     from pipeline.cli import main
 
-    out, _ = regressed
+    # its own folder (the other tests read the fixture's runs), with the fixture's phantom: not made again
+    out = tmp_path / "regress"
+    shutil.copytree(regressed[0] / "phantoms", out / "phantoms")
     monkeypatch.setenv("HEADMODEL_CACHE", str(session_cache))
     # bone surfaces at 1100 HU instead of the soft/cortical mid-point (700): every bone shrinks by ~0.5 mm
     code = main(["regress", str(out), "--presets", "normal", "--set", "stages.segment_ct.bone_surface_hu=1100"])
@@ -85,3 +93,15 @@ def test_shrunken_bones_fail_the_regression_and_the_command_exits_5(
     assert code == 5, table
     assert "FAIL normal         surface.cranium.mean_mm" in table and "failed" in table.splitlines()[-1]
     assert json.loads((out / "regress.json").read_text())["passed"] is False
+
+
+def test_a_run_file_for_another_route_is_refused_before_anything_runs(tmp_path: Path) -> None:
+    from pipeline.errors import ConfigError
+
+    run = tmp_path / "photos.yaml"
+    run.write_text("route: photos\noutput: x\n")
+    with pytest.raises(ConfigError, match="CT route"):
+        regress(tmp_path / "out", run, presets=["normal"])
+    with pytest.raises(ConfigError, match="unknown phantom presets: nope"):
+        regress(tmp_path / "out", None, presets=["nope"])
+    assert not (tmp_path / "out").exists()  # nothing made

@@ -125,6 +125,12 @@ def checks_for(preset: str, errors: dict[str, Any]) -> list[Check]:
     return out
 
 
+def _no_path(override: str) -> str:
+    """``KEY=VALUE`` with a value that names a file or folder replaced (paths name patients)."""
+    key, _, value = override.partition("=")
+    return f"{key}=<path>" if ("/" in value or "\\" in value or Path(value).exists()) else override
+
+
 def _write_json(path: Path, doc: Any) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(doc, indent=1))
@@ -145,7 +151,8 @@ def regress(
     Parameters
     ----------
     out : folder for the phantoms, the runs, the cohort file and ``regress.json``.
-    run_file : the run file to check; its ``inputs`` and ``output`` are replaced per phantom.
+    run_file : the run file to check (the CT route: ``route`` auto or ct); its ``inputs`` and ``output``
+        are replaced per phantom.
     presets : phantom presets (``headmodel phantom --variant`` names).
     overrides : ``KEY=VALUE`` strings applied to every run, as ``--set``.
     phantom_overrides : phantom parameters for every preset, e.g. ``{"pixel_mm": 1.0}``.
@@ -157,7 +164,8 @@ def regress(
 
     Raises
     ------
-    ConfigError : an unknown preset, or an invalid run file (before anything runs).
+    ConfigError : an unknown preset, an invalid run file or override, or a run file for another route
+        (before anything runs).
     """
     from pipeline.batch import run_batch
     from sample_volumes.presets import PRESETS
@@ -167,12 +175,19 @@ def regress(
         raise ConfigError([ConfigProblem("--presets", f"unknown phantom presets: {', '.join(unknown) or '(none)'} "
                                                       f"(known: {', '.join(PRESETS)})")])  # fmt: skip
     out = Path(out).resolve()
-    out.mkdir(parents=True, exist_ok=True)
     if run_file is None:
+        out.mkdir(parents=True, exist_ok=True)
         base = out / "base.yaml"
         base.write_text(yaml.safe_dump(DEFAULT_RUN))
     else:
+        from pipeline.config import load_run_file
+
         base = Path(run_file).resolve()
+        route = load_run_file(base, list(overrides)).route  # invalid files and keys: a ConfigError here
+        if route not in ("auto", "ct"):
+            raise ConfigError([ConfigProblem("route", f"'{route}': the regression runs the CT route on the phantoms' "
+                                             "CT (set route: auto or ct, or leave it out)")], source=base)  # fmt: skip
+        out.mkdir(parents=True, exist_ok=True)
     folders = {p: ensure_phantom(p, out / "phantoms", phantom_overrides) for p in presets}
     cohort = {
         "base": str(base),
@@ -200,7 +215,7 @@ def regress(
         {
             "run_file": "<run file>" if run_file is not None else "the CT route's defaults",
             "presets": list(presets),
-            "overrides": list(overrides),
+            "overrides": [_no_path(o) for o in overrides],
             "phantom_overrides": phantom_overrides or {},
             "passed": all(c.ok for c in checks),
             "checks": [asdict(c) for c in checks],
