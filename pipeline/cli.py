@@ -33,16 +33,14 @@ __all__ = ["main"]
 log = logging.getLogger("headmodel.cli")
 
 
+def _add_overrides(p: argparse.ArgumentParser, help: str, flag: str = "--set", dest: str = "overrides") -> None:
+    """A repeatable ``KEY=VALUE`` option (``pipeline.config.parse_overrides`` reads them)."""
+    p.add_argument(flag, dest=dest, action="append", default=[], metavar="KEY=VALUE", help=help)
+
+
 def _add_run_file(p: argparse.ArgumentParser) -> None:
     p.add_argument("run_file", help="YAML run file (e.g. configs/ct.yaml)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a run-file key (repeatable), e.g. --set inputs.ct=DIR",
-    )
+    _add_overrides(p, "override a run-file key (repeatable), e.g. --set inputs.ct=DIR")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -83,14 +81,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--renders", action="store_true", help="also write renders/*.png (slice, parts, cephalograms, photos)"
     )
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a phantom parameter, e.g. --set pixel_mm=1.0",
-    )
+    _add_overrides(p, "override a phantom parameter, e.g. --set pixel_mm=1.0")
 
     p = sub.add_parser(
         "estimate", help="estimate muscle contractions and the jaw of a built model from observed points"
@@ -117,22 +108,9 @@ def _parser() -> argparse.ArgumentParser:
         "--run", dest="run_file", type=Path, default=None, help="run file (default: the CT route's defaults)"
     )
     p.add_argument("--presets", default=None, help="comma-separated phantom presets (default: normal,prognathic,metal)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a run-file key in every run (repeatable), e.g. --set stages.segment_ct.bone_min_hu=300",
-    )
-    p.add_argument(
-        "--phantom-set",
-        dest="phantom_overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a phantom parameter of every preset, e.g. --phantom-set noise_hu=40",
-    )
+    _add_overrides(p, "override a run-file key in every run (repeatable), e.g. --set stages.segment_ct.bone_min_hu=300")
+    _add_overrides(p, "override a phantom parameter of every preset, e.g. --phantom-set noise_hu=40",
+                   "--phantom-set", "phantom_overrides")  # fmt: skip
     p.add_argument("--jobs", "-j", type=int, default=1, help="phantoms run at once (default 1)")
     p.add_argument("--json", action="store_true", help="print the checks as JSON on stdout")
 
