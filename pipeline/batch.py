@@ -392,10 +392,13 @@ def run_batch(
     executor: Literal["local", "dask"] | None = None,
     scheduler: str | None = None,
     echo: Callable[[str], None] | None = None,
+    resume: bool = True,
 ) -> list[dict[str, Any]]:
     """Run a cohort; returns the summary rows (also written to ``summary.csv``/``summary.json``).
 
-    ``jobs``, ``executor``, ``scheduler`` override the cohort file's ``executor`` section.
+    ``jobs``, ``executor``, ``scheduler`` override the cohort file's ``executor`` section. With
+    ``resume`` False every subject runs again, complete or not (its stages still come from the stage
+    cache where nothing changed): what a regression wants, whose point is the code's current answer.
 
     Raises
     ------
@@ -411,7 +414,7 @@ def run_batch(
     rows: dict[str, dict[str, Any]] = {}
     todo: list[SubjectSpec] = []
     for s in specs:
-        prev = _done(s)
+        prev = _done(s) if resume else None
         if prev is not None:
             rows[s.id] = prev
         else:

@@ -36,7 +36,8 @@ def test_the_ct_route_passes_its_checks_on_the_normal_phantom(regressed) -> None
     metrics = {c.metric for c in checks}
     targets = accuracy_targets("normal")
     assert {f"dice.{k}" for k in targets["dice"]} <= metrics  # every label the tests hold to a target
-    assert {f"surface.{k}.{s}" for k in targets["surface"] for s in ("mean_mm", "p95_mm")} <= metrics
+    stats = ("symmetric_mean_mm", "symmetric_p95_mm")  # the tests' figure, both ways
+    assert {f"surface.{k}.{s}" for k in targets["surface"] for s in stats} <= metrics
     assert {"landmarks.mean_mm", "landmarks.max_mm"} <= metrics
     doc = json.loads((out / "regress.json").read_text())
     assert doc["passed"] is True and len(doc["checks"]) == len(checks) and doc["presets"] == ["normal"]
@@ -64,11 +65,14 @@ def test_worse_figures_fail_their_checks(regressed) -> None:
     out, _ = regressed
     errors = json.loads((out / "runs" / "normal" / "truth_errors.json").read_text())
     errors["dice"]["maxilla"] = 0.85
-    errors["surfaces"]["skin"]["mean_mm"] = 0.9  # 0.52 voxel of 1.72 mm: over the 0.3-voxel target
+    errors["surfaces"]["skin"]["symmetric_mean_mm"] = 0.9  # 0.52 voxel of 1.72 mm: over the 0.3-voxel target
     del errors["surfaces"]["mandible"]
-    failed = {c.metric for c in checks_for("normal", errors) if not c.ok}
+    errors["truth_surfaces"].remove("teeth_upper")  # a phantom without it (edentulous): not checked
+    checks = checks_for("normal", errors)
+    assert not [c for c in checks if c.metric.startswith("surface.teeth_upper")]
+    failed = {c.metric for c in checks if not c.ok}
     assert failed == {
-        "dice.maxilla", "surface.skin.mean_mm", "surface.mandible.mean_mm", "surface.mandible.p95_mm"
+        "dice.maxilla", "surface.skin.symmetric_mean_mm", "surface.mandible.mean_mm", "surface.mandible.p95_mm"
     }  # fmt: skip
 
 
@@ -91,7 +95,7 @@ def test_shrunken_bones_fail_the_regression_and_the_command_exits_5(
     code = main(["regress", str(out), "--presets", "normal", "--set", "stages.segment_ct.bone_surface_hu=1100"])
     table = capsys.readouterr().out
     assert code == 5, table
-    assert "FAIL normal         surface.cranium.mean_mm" in table and "failed" in table.splitlines()[-1]
+    assert "FAIL normal         surface.cranium.symmetric_mean_mm" in table and "failed" in table.splitlines()[-1]
     assert json.loads((out / "regress.json").read_text())["passed"] is False
 
 

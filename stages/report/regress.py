@@ -3,7 +3,8 @@
 For each phantom preset (``sample_volumes.presets``) the phantom is generated once into
 ``OUT/phantoms/<preset>/`` (CT as DICOM, exact labels, ``truth/`` surfaces and landmarks; made again
 only when its parameters or the generator's version change), the run file is run on it as a cohort
-(``headmodel batch``: one process per phantom, resumable, ``OUT/runs/<preset>/``) with
+(``headmodel batch``: one process per phantom, ``OUT/runs/<preset>/``, every phantom run again, its
+unchanged stages from the stage cache) with
 ``inputs.truth``, so that every run writes ``truth_errors.json`` (``stages/report/truth.py``), and its
 figures are checked against the accuracy targets the test suite holds the CT route to
 (``stages/tolerances.py``):
@@ -11,10 +12,11 @@ figures are checked against the accuracy targets the test suite holds the CT rou
 * **Dice** of every label the preset's targets name (``accuracy_targets``: issue 4's 0.98 soft tissue
   and 0.9 per bony part, and the documented exceptions: teeth on the bundled grid, ...), against the
   phantom's labels on the CT grid;
-* **surface distance**, mean and 95th percentile per surface, at most the target in voxels times the
-  CT's voxel size (the geometric mean of its spacing). The figure is one-sided, the model's vertices to
-  the exact surface, with the field of view's caps left out (the tests' symmetric figure also measures
-  the exact surface's distance to the model, so a part can pass here and fail there by a hole);
+* **surface distance**, mean and 95th percentile per surface the phantom has, at most the target in
+  voxels times the CT's voxel size (the geometric mean of its spacing): the tests' symmetric figure (the
+  model's vertices to the exact surface, the field of view's caps left out, and the exact surface's
+  vertices where the CT sees them to the model), of the run's final, landmark-adaptively decimated
+  model (the tests decimate by curvature);
 * **landmarks**: mean and largest error of the automatic landmarks (``LANDMARK_TARGETS``: issue 5's
   1.5 mm mean, 4 mm at most), over those the model has.
 
@@ -111,13 +113,16 @@ def checks_for(preset: str, errors: dict[str, Any]) -> list[Check]:
     voxel = errors.get("voxel_mm")
     voxel_mm = float(np.prod(voxel)) ** (1 / 3) if voxel else None
     surfaces = errors.get("surfaces", {})
+    in_truth = set(errors.get("truth_surfaces", surfaces))
     for name, (mean_vox, p95_vox) in targets["surface"].items():
-        if voxel_mm is None:
-            continue  # the limits are in voxels of a CT grid
-        got = surfaces.get(name)
-        note = "" if got is not None else "surface absent"
-        check(f"surface.{name}.mean_mm", (got or {}).get("mean_mm"), "<=", round(mean_vox * voxel_mm, 4), note)
-        check(f"surface.{name}.p95_mm", (got or {}).get("p95_mm"), "<=", round(p95_vox * voxel_mm, 4), note)
+        if voxel_mm is None or name not in in_truth:
+            continue  # the limits are in voxels of a CT grid; a part the phantom lacks (teeth, edentulous)
+        got = surfaces.get(name) or {}
+        note = "" if got else "surface absent"
+        for stat, limit in (("mean", mean_vox), ("p95", p95_vox)):
+            # the tests' figure (both ways) where the run has it, else the model's side alone
+            key = f"symmetric_{stat}_mm" if f"symmetric_{stat}_mm" in got else f"{stat}_mm"
+            check(f"surface.{name}.{key}", got.get(key), "<=", round(limit * voxel_mm, 4), note)
     lms = list(errors.get("landmarks", {}).values())
     note = f"{len(lms)} landmarks"
     check("landmarks.mean_mm", float(np.mean(lms)) if lms else None, "<=", LANDMARK_TARGETS.mean_mm, note)
@@ -200,7 +205,9 @@ def regress(
     }
     cohort_file = out / "cohort.yaml"
     cohort_file.write_text(yaml.safe_dump(cohort, sort_keys=False))
-    rows = {r["subject"]: r for r in run_batch(cohort_file)}
+    # every phantom runs again (its unchanged stages from the stage cache): a run done by older code is
+    # not this code's answer
+    rows = {r["subject"]: r for r in run_batch(cohort_file, resume=False)}
     checks: list[Check] = []
     for p in presets:
         row = rows[p]

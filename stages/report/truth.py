@@ -8,12 +8,14 @@ per landmark, mm). The frames must agree: they do for the CT route, and for the 
 phantom whose pose is zero (their head frame is then the CT's); a scan route's model is in its
 scanner's frame and is not compared here (the figures would be the scan's pose).
 
-With the CT route's label map (``labels``), two more: the vertices on the caps that close a surface
+With the CT route's label map (``labels``), three more: the vertices on the caps that close a surface
 where it leaves the CT's field of view (within ``FOV_EDGE_VOXELS`` of the grid's faces) are left out
 of the surface figures, as they are no anatomy (the skin's cap across the neck had raised its mean
-from ~0.15 to 0.32 mm on the bundled phantom); and, in a phantom folder (``truth/`` beside
-``labels.nrrd`` and ``phantom.json``, as ``headmodel phantom`` writes it), the Dice of every label
-against the phantom's exact labels on the same grid.
+from 0.09 to 0.32 mm on the bundled phantom); the symmetric figures the test suite holds the CT route
+to (``symmetric_mean_mm``, ``symmetric_p95_mm``: also the exact surface's vertices where the CT sees
+them, every third, to the model); and, in a phantom folder (``truth/`` beside ``labels.nrrd`` and
+``phantom.json``, as ``headmodel phantom`` writes it), the Dice of every label against the phantom's
+exact labels on the same grid.
 """
 
 from __future__ import annotations
@@ -107,13 +109,26 @@ def truth_errors(model: HeadModel, truth_dir: Path, labels: LabelMap | None = No
             pts = pts[keep]
         if not len(pts):
             continue
-        d = point_to_surface_mm(pts, read_mesh(f))
+        truth = read_mesh(f)
+        d = point_to_surface_mm(pts, truth)
         surfaces[name] = {"mean_mm": round(float(d.mean()), 3), "p95_mm": round(float(np.percentile(d, 95)), 3)}
+        if labels is not None:
+            # the test suite's figure (tests/test_ct_accuracy.py): both ways, the exact surface's vertices
+            # (every third) where the CT sees them
+            t_pts = truth.vertices_mm[_in_view(truth.vertices_mm, labels)][::3]
+            if len(t_pts):
+                both = np.concatenate([d, point_to_surface_mm(t_pts, mesh)])
+                entry["symmetric_mean_mm"] = round(float(both.mean()), 3)
+                entry["symmetric_p95_mm"] = round(float(np.percentile(both, 95)), 3)
         surfaces[name].update(entry)
     how = "model vertices to the exact surface (one-sided), mm"
     if labels is not None:
-        how += f"; vertices within {FOV_EDGE_VOXELS} voxels of the CT grid's faces (the field of view's caps) left out"
-    out: dict[str, Any] = {"surfaces": surfaces, "how": how}
+        how += (
+            f"; vertices within {FOV_EDGE_VOXELS} voxels of the CT grid's faces (the field of view's caps) left out; "
+            "symmetric_*: also the exact surface's vertices in the field of view (every third) to the model"
+        )
+    in_truth = sorted(q.stem for q in truth_dir.glob("*.vtp"))
+    out: dict[str, Any] = {"surfaces": surfaces, "truth_surfaces": in_truth, "how": how}
     if labels is not None:
         dice = _label_dice(labels, truth_dir)
         if dice is not None:
@@ -138,7 +153,7 @@ def truth_errors(model: HeadModel, truth_dir: Path, labels: LabelMap | None = No
 
 @stage(
     name="compare_truth",
-    version="2",
+    version="3",
     params=TruthParams,
     consumes={"model": "head_model", "truth": "input.truth", "labels": "labels?"},
     produces=("written.truth",),
