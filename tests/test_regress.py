@@ -53,12 +53,22 @@ def test_the_ct_route_passes_its_checks_on_the_normal_phantom(regressed) -> None
     assert errors["voxel_mm"] == [1.6, 1.6, 2.0]
 
 
-def test_a_phantom_is_made_once_and_reused(regressed) -> None:
-    out, _ = regressed
+def test_a_phantom_is_made_once_and_reused_and_its_run_is_redone(
+    regressed, session_cache: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    out, checks = regressed
     meta = out / "phantoms" / "normal" / "phantom.json"
     before = meta.stat().st_mtime_ns
     assert ensure_phantom("normal", out / "phantoms") == out / "phantoms" / "normal"
     assert meta.stat().st_mtime_ns == before
+    # a second regression runs the phantom again (a complete run of older code is not this code's
+    # answer; batch's resume would have skipped it), its stages from the cache, the same figures
+    run_json = out / "runs" / "normal" / "run.json"
+    was = run_json.stat().st_mtime_ns
+    monkeypatch.setenv("HEADMODEL_CACHE", str(session_cache))
+    again = regress(out, CONFIGS / "ct.yaml", presets=["normal"])
+    assert run_json.stat().st_mtime_ns != was and meta.stat().st_mtime_ns == before
+    assert again == checks
 
 
 def test_worse_figures_fail_their_checks(regressed) -> None:
