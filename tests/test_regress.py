@@ -109,7 +109,7 @@ def test_shrunken_bones_fail_the_regression_and_the_command_exits_5(
     assert json.loads((out / "regress.json").read_text())["passed"] is False
 
 
-def test_a_run_file_for_another_route_is_refused_before_anything_runs(tmp_path: Path) -> None:
+def test_bad_arguments_are_refused_before_any_phantom_is_made(tmp_path: Path) -> None:
     from pipeline.errors import ConfigError
 
     run = tmp_path / "photos.yaml"
@@ -118,4 +118,10 @@ def test_a_run_file_for_another_route_is_refused_before_anything_runs(tmp_path: 
         regress(tmp_path / "out", run, presets=["normal"])
     with pytest.raises(ConfigError, match="unknown phantom presets: nope"):
         regress(tmp_path / "out", None, presets=["nope"])
-    assert not (tmp_path / "out").exists()  # nothing made
+    with pytest.raises(ConfigError, match=r"stages\.nope"):  # a bad override: before the phantom is made
+        regress(tmp_path / "out2", None, presets=["normal"], overrides=["stages.nope.x=1"])
+    with pytest.raises(ConfigError, match="bogus_key"):
+        regress(tmp_path / "out3", None, presets=["normal"], phantom_overrides={"bogus_key": 3})
+    with pytest.raises(ConfigError, match="at least 1"):
+        regress(tmp_path / "out4", None, presets=["normal"], jobs=0)
+    assert not (tmp_path / "out").exists() and not (tmp_path / "out2" / "phantoms").exists()  # nothing made

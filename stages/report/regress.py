@@ -169,8 +169,8 @@ def regress(
 
     Raises
     ------
-    ConfigError : an unknown preset, an invalid run file or override, or a run file for another route
-        (before anything runs).
+    ConfigError : an unknown preset, a bad phantom parameter, an invalid run file or override, a run file
+        for another route, or ``jobs`` < 1 (before any phantom is made).
     """
     from pipeline.batch import run_batch
     from sample_volumes.presets import PRESETS
@@ -179,20 +179,25 @@ def regress(
     if unknown or not presets:
         raise ConfigError([ConfigProblem("--presets", f"unknown phantom presets: {', '.join(unknown) or '(none)'} "
                                                       f"(known: {', '.join(PRESETS)})")])  # fmt: skip
+    from pipeline.config import load_run_file
+    from sample_volumes.presets import preset_params
+
+    if jobs < 1:
+        raise ConfigError([ConfigProblem("--jobs", f"{jobs}: at least 1 phantom runs at a time")])
+    for p in presets:  # bad phantom parameters before any phantom is made
+        preset_params(p, **(phantom_overrides or {}))
     out = Path(out).resolve()
     if run_file is None:
         out.mkdir(parents=True, exist_ok=True)
         base = out / "base.yaml"
         base.write_text(yaml.safe_dump(DEFAULT_RUN))
     else:
-        from pipeline.config import load_run_file
-
         base = Path(run_file).resolve()
-        route = load_run_file(base, list(overrides)).route  # invalid files and keys: a ConfigError here
-        if route not in ("auto", "ct"):
-            raise ConfigError([ConfigProblem("route", f"'{route}': the regression runs the CT route on the phantoms' "
-                                             "CT (set route: auto or ct, or leave it out)")], source=base)  # fmt: skip
-        out.mkdir(parents=True, exist_ok=True)
+    route = load_run_file(base, list(overrides)).route  # invalid files and keys: a ConfigError, before anything
+    if route not in ("auto", "ct"):
+        raise ConfigError([ConfigProblem("route", f"'{route}': the regression runs the CT route on the phantoms' "
+                                         "CT (set route: auto or ct, or leave it out)")], source=base)  # fmt: skip
+    out.mkdir(parents=True, exist_ok=True)
     folders = {p: ensure_phantom(p, out / "phantoms", phantom_overrides) for p in presets}
     cohort = {
         "base": str(base),
