@@ -11,7 +11,7 @@ import numpy as np
 if TYPE_CHECKING:
     import SimpleITK as sitk
 
-__all__ = ["block_sums", "bounding_box", "cell_factors", "index_box", "index_to_lps", "itk_ball"]
+__all__ = ["block_sums", "bounding_box", "cell_factors", "index_box", "index_to_lps", "itk_ball", "lps_to_index"]
 
 
 def itk_ball(radius_xyz: tuple[int, int, int] | list[int]) -> np.ndarray:
@@ -76,6 +76,15 @@ def index_to_lps(image: sitk.Image, ijk: np.ndarray) -> np.ndarray:
     spacing = np.array(image.GetSpacing())
     direction = np.array(image.GetDirection()).reshape(3, 3)
     return origin + (ijk * spacing) @ direction.T
+
+
+def lps_to_index(image: sitk.Image, points_mm: np.ndarray) -> np.ndarray:
+    """LPS mm (N, 3) -> continuous voxel indices (N, 3) in (x, y, z) order: :func:`index_to_lps` undone
+    (the direction matrix is orthonormal)."""
+    origin = np.array(image.GetOrigin())
+    spacing = np.array(image.GetSpacing())
+    direction = np.array(image.GetDirection()).reshape(3, 3)
+    return ((np.asarray(points_mm, float) - origin) @ direction) / spacing
 
 
 def index_to_lps_axes(image: sitk.Image, zz: np.ndarray, yy: np.ndarray, xx: np.ndarray) -> np.ndarray:

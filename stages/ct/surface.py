@@ -31,7 +31,7 @@ from pipeline.errors import StageError
 from pipeline.stage import Params, stage
 from pipeline.toolkit_logs import vtk_errors_raise
 from stages.concurrency import map_threads
-from stages.ct.arrays import block_sums, bounding_box, index_box, index_to_lps
+from stages.ct.arrays import block_sums, bounding_box, index_box, index_to_lps, lps_to_index
 from stages.mesh.topology import flip_faces, keep_large_pieces, signed_volume_mm3
 
 log = logging.getLogger("headmodel.stages.ct.surface")
@@ -128,11 +128,7 @@ def _pooled_isosurface(
     m_p = 2 * block_sums(m, f) >= pool * pool
     mesh = isosurface(hu_p, m_p, threshold, image, name, crop=False)
     # pooled index (i, j, k) is the centre of a pool x pool block of original voxels
-    v = mesh.vertices_mm
-    origin = np.array(image.GetOrigin())
-    spacing = np.array(image.GetSpacing())
-    D = np.array(image.GetDirection()).reshape(3, 3)
-    ijk_pooled = ((v - origin) @ D) / spacing  # what isosurface used: the pooled index in original units
+    ijk_pooled = lps_to_index(image, mesh.vertices_mm)  # what isosurface used: the pooled index in original units
     ijk = ijk_pooled * np.array([pool, pool, 1.0]) + np.array([(pool - 1) / 2, (pool - 1) / 2, 0.0])
     ijk += np.array([box[2].start, box[1].start, box[0].start], float) + offset
     return Mesh(index_to_lps(image, ijk), mesh.faces, name=name)

@@ -136,12 +136,6 @@ def _no_path(override: str) -> str:
     return f"{key}=<path>" if ("/" in value or "\\" in value or Path(value).exists()) else override
 
 
-def _write_json(path: Path, doc: Any) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1))
-    os.replace(tmp, path)
-
-
 def regress(
     out: str | Path,
     run_file: str | Path | None = None,
@@ -173,15 +167,14 @@ def regress(
         for another route, or ``jobs`` < 1 (before any phantom is made).
     """
     from pipeline.batch import run_batch
-    from sample_volumes.presets import PRESETS
+    from pipeline.config import load_run_file
+    from pipeline.runner import _write_json  # the atomic JSON write (temporary file, then rename)
+    from sample_volumes.presets import PRESETS, preset_params
 
     unknown = [p for p in presets if p not in PRESETS]
     if unknown or not presets:
         raise ConfigError([ConfigProblem("--presets", f"unknown phantom presets: {', '.join(unknown) or '(none)'} "
                                                       f"(known: {', '.join(PRESETS)})")])  # fmt: skip
-    from pipeline.config import load_run_file
-    from sample_volumes.presets import preset_params
-
     if jobs < 1:
         raise ConfigError([ConfigProblem("--jobs", f"{jobs}: at least 1 phantom runs at a time")])
     for p in presets:  # bad phantom parameters before any phantom is made
@@ -197,7 +190,7 @@ def regress(
     if route not in ("auto", "ct"):
         raise ConfigError([ConfigProblem("route", f"'{route}': the regression runs the CT route on the phantoms' "
                                          "CT (set route: auto or ct, or leave it out)")], source=base)  # fmt: skip
-    out.mkdir(parents=True, exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)  # (already there for the default run file)
     folders = {p: ensure_phantom(p, out / "phantoms", phantom_overrides) for p in presets}
     cohort = {
         "base": str(base),

@@ -30,6 +30,7 @@ import numpy as np
 from pipeline.data import TISSUE_LABELS, HeadModel, InputPath, LabelMap
 from pipeline.errors import InputError
 from pipeline.stage import Params, stage
+from stages.ct.arrays import lps_to_index
 
 __all__ = ["FOV_EDGE_VOXELS", "TruthParams", "compare_truth", "truth_errors"]
 
@@ -47,11 +48,8 @@ class TruthParams(Params):
 
 def _in_view(points_mm: np.ndarray, labels: LabelMap) -> np.ndarray:
     """(N,) True for the LPS points (N, 3) farther than ``FOV_EDGE_VOXELS`` inside the label grid's faces."""
-    img = labels.image
-    o, sp = np.asarray(img.GetOrigin()), np.asarray(img.GetSpacing())
-    d = np.asarray(img.GetDirection()).reshape(3, 3)
-    ijk = ((points_mm - o) @ d) / sp  # continuous (x, y, z) index: the direction is orthonormal
-    last = np.asarray(img.GetSize()) - 1
+    ijk = lps_to_index(labels.image, points_mm)
+    last = np.asarray(labels.image.GetSize()) - 1
     return np.all((ijk > FOV_EDGE_VOXELS - 0.5) & (ijk < last + 0.5 - FOV_EDGE_VOXELS), axis=1)
 
 
