@@ -26,9 +26,11 @@ Design (no scheduler of our own):
   the others go on; a worker killed mid-run (out of memory, a signal) loses that subject only,
   recorded as ``killed``. With ``dask`` the same worker process is launched from a Dask task, so the
   results are the same either way.
-- **Resumable**: a subject whose run folder is complete (``run.json`` status ok) and whose
+- **Resumable**: a subject whose run folder is complete (``run.json`` status ok), whose
   fingerprint — the hash of its resolved run configuration and of its inputs' content — matches the
-  one recorded when it finished is skipped (``status: ok``, ``skipped: true``); the rest is redone.
+  one recorded when it finished, and whose ``run.json`` was made by the code here (every stage's
+  version and backend version, as the stage cache keys them) is
+  skipped (``status: ok``, ``skipped: true``); the rest is redone.
 - **Memory-aware**: a subject is started only while the running subjects' estimated peak memory
   (its last run's measured peak when known, else from its inputs' size) fits in the budget, so a
   24 GiB machine is not overrun; at least one subject always runs.
@@ -351,8 +353,9 @@ def _run_subprocess(cmd: list[str], env: dict[str, str] | None = None) -> int:
 # ------------------------------------------------------------------------------------ the batch
 
 
-def _done(spec: SubjectSpec) -> dict[str, Any] | None:
-    """The recorded row of a subject whose outputs are complete and current, else None."""
+def _done(spec: SubjectSpec, echo: Callable[[str], None] | None = None) -> dict[str, Any] | None:
+    """The recorded row of a subject whose outputs are complete and current, else None (``echo``: says
+    why a complete subject is not current when its code changed)."""
     mark = spec.run_file.with_suffix(".done.json")
     run = spec.output / "run.json"
     if not (mark.is_file() and run.is_file()):
@@ -364,7 +367,41 @@ def _done(spec: SubjectSpec) -> dict[str, Any] | None:
         return None
     if doc.get("fingerprint") != spec.fingerprint or status != "ok":
         return None
+    changed = _code_changes(run)
+    if changed:
+        (echo or log.info)(f"  {spec.id}: made by other code ({'; '.join(changed)}); it runs again")
+        return None
     return dict(doc["row"], skipped=True)
+
+
+def _code_changes(run_json: Path) -> list[str]:
+    """What differs between the code that made a run (its ``run.json``) and the code here.
+
+    A stage whose version, or whose backend's version, differs from the one
+    recorded: what the stage cache keys on besides parameters and inputs (the
+    fingerprint's part), so a redone subject gets what the cache would give a
+    fresh run. Empty when the run is current; an unreadable record counts as
+    changed. Loads the stage registry (~2 s of imports, once per batch).
+    """
+    from pipeline.stage import load_stages
+
+    try:
+        steps = list(json.loads(run_json.read_text())["stages"])
+    except (OSError, json.JSONDecodeError, KeyError, TypeError):
+        return ["its run.json has no stage record"]
+    registry = load_stages()
+    out = []
+    for step in steps:
+        spec = registry.get(step.get("stage"))
+        if spec is None:
+            out.append(f"stage {step.get('stage')} no longer exists")
+        elif spec.version != step.get("version"):
+            out.append(f"{spec.name} version {step.get('version')} -> {spec.version}")
+        elif step.get("backend"):
+            now = next((b.version() for b in spec.backends if b.name == step["backend"]), None)
+            if now != step.get("backend_version"):
+                out.append(f"{spec.name}'s backend {step['backend']} {step.get('backend_version')} -> {now}")
+    return out
 
 
 def _memory_budget_mib(executor: Executor) -> float:
@@ -414,7 +451,7 @@ def run_batch(
     rows: dict[str, dict[str, Any]] = {}
     todo: list[SubjectSpec] = []
     for s in specs:
-        prev = _done(s) if resume else None
+        prev = _done(s, echo) if resume else None
         if prev is not None:
             rows[s.id] = prev
         else:

@@ -298,3 +298,36 @@ def test_subjects_at_once_share_the_cores_for_every_thread_pool(monkeypatch) -> 
     assert set(env) == {"HEADMODEL_THREADS", "VTK_SMP_MAX_THREADS", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS",
                         "MKL_NUM_THREADS"}  # fmt: skip
     assert set(env.values()) == {"4"} and set(_thread_env(16).values()) == {"1"}
+
+
+def test_a_subject_made_by_another_version_of_a_stage_runs_again(tmp_path: Path) -> None:
+    """Resume skips a complete subject only when its run.json records the stage (and backend) versions
+    installed now: the stage cache's key besides parameters and inputs, which the fingerprint holds."""
+    from pipeline.batch import SubjectSpec, _done
+    from pipeline.stage import load_stages
+
+    reg = load_stages()
+    out, run_file = tmp_path / "s1", tmp_path / "s1.yaml"
+    out.mkdir()
+    dec, vtk_version = reg["decimate"], reg["decimate"].backend("vtk").version()
+    steps = [
+        {"stage": "read_dicom", "version": reg["read_dicom"].version, "backend": None, "backend_version": ""},
+        {"stage": "decimate", "version": dec.version, "backend": "vtk", "backend_version": vtk_version},
+    ]
+    run_file.with_suffix(".done.json").write_text(json.dumps({"fingerprint": "f0", "row": {"subject": "s1"}}))
+    spec = SubjectSpec("s1", run_file, out, "f0", 700.0)
+
+    def done_with(record: list[dict], status: str = "ok") -> tuple[dict | None, list[str]]:
+        (out / "run.json").write_text(json.dumps({"status": status, "stages": record}))
+        said: list[str] = []
+        return _done(spec, said.append), said
+
+    assert done_with(steps) == ({"subject": "s1", "skipped": True}, [])
+    row, said = done_with([{**steps[0], "version": "0"}, steps[1]])
+    assert row is None and f"read_dicom version 0 -> {reg['read_dicom'].version}" in said[0]
+    row, said = done_with([steps[0], {**steps[1], "backend_version": "0.0.1"}])
+    assert row is None and "decimate's backend vtk 0.0.1 ->" in said[0]
+    row, said = done_with([*steps, {"stage": "no_such_stage", "version": "1"}])
+    assert row is None and "no_such_stage no longer exists" in said[0]
+    assert done_with(steps, status="failed")[0] is None
+    assert _done(SubjectSpec("s1", run_file, out, "f1", 700.0)) is None  # another configuration or input

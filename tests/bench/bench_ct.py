@@ -21,7 +21,10 @@ subprocess so that wall time and peak memory are its own:
 
 Both are compared with the phantom's exact surfaces (mean / 95th percentile
 surface distance, in voxels of the geometric-mean voxel size) and checked for
-closed manifold output. Prints both times, both errors, the ratios, and
+closed manifold output. The skull is compared as one surface, the exact bone
+union's outer surface, for both (``envelope_errors``: the reference makes one
+bone surface; our parts' shared faces inside the bone are left out); our
+parts are also compared one by one with their own exact surfaces. Prints both times, both errors, the ratios, and
 whether the issue-4 targets hold (≤ 10 s, ≤ 2.5 GB, ≥ 10× faster, error not
 worse, closed manifold).
 """
@@ -53,6 +56,7 @@ def bench_dir() -> Path:
 
 #: presets whose anatomy (and so exact surfaces) is the normal head's: only their HU differ
 VARIANTS = ("normal", "trabecular")
+BONE_PARTS = ("cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower")
 
 
 def ensure_phantom(variant: str = "normal") -> Path:
@@ -188,13 +192,12 @@ def errors(mesh_files: dict[str, Path], voxel_mm: float) -> dict[str, dict]:
                 exact[part] = m
         return exact[part]
 
-    bone_parts = ("cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower")
     lo = np.array([-119.8, -124.8, -140.0]) + 2
     hi = np.array([119.8, 114.8, 129.1]) - 2
     out = {}
     for name, path in mesh_files.items():
         m = read_mesh(path)
-        parts = bone_parts if name == "skull" else (name,)
+        parts = BONE_PARTS if name == "skull" else (name,)
         d_mesh = np.min([point_to_surface_mm(m.vertices_mm, truth(p)) for p in parts], axis=0)
         t_pts = np.vstack([truth(p).vertices_mm for p in parts])
         t_pts = t_pts[np.all((t_pts > lo) & (t_pts < hi), axis=1)][::4]
@@ -210,6 +213,57 @@ def errors(mesh_files: dict[str, Path], voxel_mm: float) -> dict[str, dict]:
             "pieces": rep.n_components,
             "boundary_edges": rep.boundary_edges,
             "nonmanifold_edges": rep.nonmanifold_edges,
+        }
+    return out
+
+
+def envelope_errors(meshes: dict[str, list[Path]], voxel_mm: float) -> dict[str, dict]:
+    """Each output's bone as one surface against the exact skull's outer surface, in voxels.
+
+    The reference chain makes one bone surface; ours makes one per part, whose
+    faces where two parts meet (the maxilla's border with the cranium, a
+    convention) lie inside the bone. So the two are compared on what both
+    stand for, the bone's outer surface: the exact union of the bone parts
+    (``Union`` of their SDFs, no interfaces), against every vertex of an
+    output except those within one voxel of another of its own parts (the
+    interfaces; the reference has none), and the union's vertices in the
+    field of view against the nearest of the output's meshes. Symmetric mean
+    and p95, as ``errors``.
+    """
+    from pipeline.data import Mesh
+    from sample_volumes.anatomy import build_anatomy
+    from sample_volumes.sdf import Union
+    from sample_volumes.surfaces import exact_surface
+    from stages.io.meshes import read_mesh
+    from stages.mesh.distance import point_to_surface_mm
+
+    f = bench_dir() / "exact" / "bone_envelope.npz"
+    if f.exists():
+        z = np.load(f)
+        env = Mesh(z["v"], z["f"], name="bone")
+    else:
+        an = build_anatomy()
+        env = exact_surface(Union([an.parts[p] for p in BONE_PARTS]), "bone", step_mm=0.5)
+        f.parent.mkdir(exist_ok=True)
+        np.savez(f, v=env.vertices_mm, f=env.faces)
+    lo = np.array([-119.8, -124.8, -140.0]) + 2
+    hi = np.array([119.8, 114.8, 129.1]) - 2
+    t_pts = env.vertices_mm[np.all((env.vertices_mm > lo) & (env.vertices_mm < hi), axis=1)][::4]
+    out = {}
+    for name, paths in meshes.items():
+        ms = [read_mesh(p) for p in paths]
+        d_mesh, n_interface = [], 0
+        for i, m in enumerate(ms):
+            others = [point_to_surface_mm(m.vertices_mm, o) for j, o in enumerate(ms) if j != i]
+            outer = np.min(others, axis=0) > voxel_mm if others else np.ones(m.n_vertices, bool)
+            n_interface += int((~outer).sum())
+            d_mesh.append(point_to_surface_mm(m.vertices_mm[outer], env))
+        d_truth = np.min([point_to_surface_mm(t_pts, m) for m in ms], axis=0)
+        d = np.concatenate([*d_mesh, d_truth])
+        out[name] = {
+            "mean_vox": float(d.mean() / voxel_mm),
+            "p95_vox": float(np.percentile(d, 95) / voxel_mm),
+            "interface_vertices_left_out": n_interface,
         }
     return out
 
@@ -247,6 +301,9 @@ def main() -> int:
         print(f"reference (Slicer-style): {ref['wall_s']:.1f} s wall, peak {ref['peak_mib'] / 1024:.2f} GiB")
         ref_err = errors({k: out / f"ref_{k}.vtp" for k in ref["faces"]}, voxel)
         result.update(reference=ref, reference_error=ref_err, speedup=ref["wall_s"] / ours["wall_s"])
+        bones = {"ours": [out / f"ours_{k}.vtp" for k in BONE_PARTS if k in ours["faces"]],
+                 "reference": [out / "ref_skull.vtp"]}  # fmt: skip
+        result["bone_envelope_error"] = envelope_errors(bones, voxel)
     print("\nsurface error (voxels) and topology")
     print(f"  {'surface':14s} {'mean':>6s} {'p95':>6s} {'faces':>7s} closed manifold pieces")
     for tag, errs in (("ours", ours_err), ("reference", result.get("reference_error", {}))):
@@ -254,15 +311,20 @@ def main() -> int:
             print(
                 f"  {tag + ' ' + k:24s} {e['mean_vox']:6.3f} {e['p95_vox']:6.3f} {e['faces']:7d} {e['closed']!s:6s} {e['manifold']!s:8s} {e['pieces']}"
             )
+    if "bone_envelope_error" in result:
+        print("\nbone as one surface (the exact union's outer surface; our parts' interfaces left out), voxels")
+        for k, e in result["bone_envelope_error"].items():
+            print(f"  {k:14s} mean {e['mean_vox']:.3f}  p95 {e['p95_vox']:.3f}  "
+                  f"({e['interface_vertices_left_out']} interface vertices left out)")  # fmt: skip
     if "speedup" in result:
         print(f"\nspeed-up ours vs reference: {result['speedup']:.1f}x")
-        ours_skull = np.mean([e["mean_vox"] for k, e in ours_err.items() if k != "skin"])
+        ours_skull = result["bone_envelope_error"]["ours"]["mean_vox"]
         checks = {
             "ours <= 10 s": ours["wall_s"] <= 10,
             "ours <= 2.5 GB": ours["peak_mib"] <= 2.5 * 1024,
             ">= 10x faster": result["speedup"] >= 10,
             "skin error <= reference": ours_err["skin"]["mean_vox"] <= result["reference_error"]["skin"]["mean_vox"],
-            "skull error <= reference": ours_skull <= result["reference_error"]["skull"]["mean_vox"],
+            "skull error <= reference": ours_skull <= result["bone_envelope_error"]["reference"]["mean_vox"],
             "ours closed manifold": all(e["closed"] and e["manifold"] for e in ours_err.values()),
             "model adds <= 15 s": ours["model"]["added_s"] <= 15,
         }
