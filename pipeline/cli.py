@@ -107,7 +107,18 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--run", dest="run_file", type=Path, default=None, help="run file (default: the CT route's defaults)"
     )
-    p.add_argument("--presets", default=None, help="comma-separated phantom presets (default: normal,prognathic,metal)")
+    p.add_argument(
+        "--route",
+        choices=["ct", "ceph_photo", "photos", "scan_ceph", "scan"],
+        default=None,
+        help="the route to check on the phantoms' CT, films and photo, photos, or scan (default: the run file's; "
+        "its defaults: ct)",
+    )
+    p.add_argument(
+        "--presets",
+        default=None,
+        help="comma-separated phantom presets (default: normal,prognathic,metal for ct, normal,prognathic otherwise)",
+    )
     _add_overrides(p, "override a run-file key in every run (repeatable), e.g. --set stages.segment_ct.bone_min_hu=300")
     _add_overrides(p, "override a phantom parameter of every preset, e.g. --phantom-set noise_hu=40",
                    "--phantom-set", "phantom_overrides")  # fmt: skip
@@ -297,12 +308,13 @@ def _cmd_regress(args: argparse.Namespace) -> int:
     from dataclasses import asdict
 
     from pipeline.config import parse_overrides
-    from stages.report.regress import DEFAULT_PRESETS, format_checks, regress
+    from stages.report.regress import format_checks, regress
 
-    presets = [p.strip() for p in args.presets.split(",") if p.strip()] if args.presets else list(DEFAULT_PRESETS)
+    presets = [p.strip() for p in args.presets.split(",") if p.strip()] if args.presets else None
     phantom = {".".join(k): v for k, v, _raw in parse_overrides(args.phantom_overrides)}
+    overrides = [*([f"route={args.route}"] if args.route else []), *args.overrides]
     checks = regress(
-        args.out, args.run_file, presets=presets, overrides=args.overrides, phantom_overrides=phantom, jobs=args.jobs
+        args.out, args.run_file, presets=presets, overrides=overrides, phantom_overrides=phantom, jobs=args.jobs
     )
     if args.json:
         print(json.dumps({"passed": all(c.ok for c in checks), "checks": [asdict(c) for c in checks]}))

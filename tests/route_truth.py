@@ -81,3 +81,17 @@ def model_figures(
         landmarks=len(err),
     )
     return out
+
+
+def truth_errors_on(model_dir: Path, folder: Path, preset: str) -> dict:
+    """``compare_truth``'s document for a route's model: the preset's truth folder written into ``folder``
+    (``write_truth``, exact surfaces at 1 mm as the tests'), then :func:`truth_errors` (the model's
+    route picks the frame)."""
+    from sample_volumes.phantom import write_truth
+    from stages.io.model_files import read_model
+    from stages.report.truth import truth_errors
+    from tests.conftest import ct_case
+
+    if not (folder / "truth" / "skin.vtp").is_file():
+        write_truth(ct_case(preset).phantom, folder, surface_step_mm=1.0, modalities=False)
+    return truth_errors(read_model(model_dir), folder / "truth")

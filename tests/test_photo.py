@@ -182,6 +182,22 @@ def test_photo_run_builds_a_low_class_model_close_to_the_truth(photo_run, photo_
 
 
 @pytest.mark.xdist_group("prognathic")
+def test_compare_truth_gives_the_photo_models_figures(photo_run, tmp_path: Path) -> None:
+    """``truth_errors.json`` of the photo route's model is the figure above (the cameras' head frame, above
+    z = -100 mm), and the regression's photo checks (issue 9's targets) pass on it."""
+    from stages.report.regress import checks_for
+    from tests.route_truth import surface_distances as _distances
+    from tests.route_truth import truth_errors_on
+
+    model = photo_run.output / "model"
+    doc = truth_errors_on(model, tmp_path, "prognathic")
+    d_skin = _distances(read_mesh(model / "skin.vtp"), exact_truth_surface("prognathic", "skin"))
+    assert doc["route"] == "photos" and abs(doc["surfaces"]["skin"]["symmetric_mean_mm"] - d_skin.mean()) < 0.05
+    checks = checks_for("prognathic", doc, "photos")
+    assert len(checks) == 6 and all(c.ok for c in checks), checks
+
+
+@pytest.mark.xdist_group("prognathic")
 def test_frontal_points_from_the_truth_are_taken_exactly(photo_dir: Path) -> None:
     from stages.io.photo_files import read_frontal_points
 

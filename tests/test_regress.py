@@ -45,9 +45,9 @@ def test_the_ct_route_passes_its_checks_on_the_normal_phantom(regressed) -> None
     errors = json.loads((out / "runs" / "normal" / "truth_errors.json").read_text())
     # the skin's cap across the neck, where the CT's field of view ends, is no anatomy: left out (with it
     # the skin's mean was 0.32 mm, without it 0.09 on this grid)
-    assert errors["surfaces"]["skin"]["fov_cap_vertices_left_out"] > 100
+    assert errors["surfaces"]["skin"]["vertices_left_out"] > 100
     assert errors["surfaces"]["skin"]["mean_mm"] < 0.15
-    assert errors["surfaces"]["cranium"]["fov_cap_vertices_left_out"] == 0  # inside the field of view
+    assert errors["surfaces"]["cranium"]["vertices_left_out"] == 0  # inside the field of view
     # the labels against the phantom's own, on the CT grid (the accuracy tests' figures: 0.99 / 0.98)
     assert errors["dice"]["soft_tissue"] > 0.985 and errors["dice"]["cranium"] > 0.97
     assert errors["voxel_mm"] == [1.6, 1.6, 2.0]
@@ -112,9 +112,9 @@ def test_shrunken_bones_fail_the_regression_and_the_command_exits_5(
 def test_bad_arguments_are_refused_before_any_phantom_is_made(tmp_path: Path) -> None:
     from pipeline.errors import ConfigError
 
-    run = tmp_path / "photos.yaml"
-    run.write_text("route: photos\noutput: x\n")
-    with pytest.raises(ConfigError, match="CT route"):
+    run = tmp_path / "holo.yaml"
+    run.write_text("route: holography\noutput: x\n")
+    with pytest.raises(ConfigError, match="route"):
         regress(tmp_path / "out", run, presets=["normal"])
     with pytest.raises(ConfigError, match="unknown phantom presets: nope"):
         regress(tmp_path / "out", None, presets=["nope"])
@@ -124,4 +124,49 @@ def test_bad_arguments_are_refused_before_any_phantom_is_made(tmp_path: Path) ->
         regress(tmp_path / "out3", None, presets=["normal"], phantom_overrides={"bogus_key": 3})
     with pytest.raises(ConfigError, match="at least 1"):
         regress(tmp_path / "out4", None, presets=["normal"], jobs=0)
+    from pipeline.cli import main
+
+    assert main(["regress", str(tmp_path / "out5"), "--route", "photos", "--presets", "nope"]) == 2
     assert not (tmp_path / "out").exists() and not (tmp_path / "out2" / "phantoms").exists()  # nothing made
+    assert not (tmp_path / "out5").exists()
+
+
+def test_the_other_routes_take_each_phantoms_own_inputs_and_their_issues_targets(tmp_path: Path) -> None:
+    """Without running anything: a route's inputs and per-phantom settings come from the phantom's own run
+    file (absolute paths; the scan route without the films), and its checks are its tests' targets."""
+    from pipeline.config import parse_overrides
+    from sample_volumes.phantom import RUN_PHOTOS, RUN_SCAN
+    from stages.report.regress import _route_inputs, checks_for
+    from stages.tolerances import CEPH, PHOTO
+
+    (tmp_path / "run_photos.yaml").write_text(RUN_PHOTOS.format(frontal_mm=917.5, profile_mm=1000.0, focal_mm=85.0,
+                                                                sensor_mm=24.0))  # fmt: skip
+    (tmp_path / "run_scan.yaml").write_text(RUN_SCAN)
+    inputs, sets = _route_inputs("photos", tmp_path)
+    assert inputs["photos"]["profile"] == str(tmp_path / "photos" / "profile.png")
+    parsed = {".".join(k): v for k, v, _raw in parse_overrides(sets)}
+    assert parsed["stages.read_frontal_photo.scale"] == {"camera_distance_mm": 917.5, "focal_length_mm": 85.0,
+                                                         "sensor_height_mm": 24.0}  # fmt: skip
+    assert parsed["stages.read_profile_photo.scale"]["camera_distance_mm"] == 1000.0
+    assert set(_route_inputs("scan_ceph", tmp_path)[0]) == {"scan", "cephalograms"}
+    assert _route_inputs("scan", tmp_path) == ({"scan": str(tmp_path / "scan" / "scan.ply")}, [])
+
+    parts = ["cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower"]
+    fig = {"symmetric_mean_mm": 1.0, "symmetric_p95_mm": 3.0}
+    doc = {"surfaces": {p: dict(fig) for p in ["skin", *parts]}, "skull_pooled": dict(fig),
+           "truth_surfaces": ["skin", *parts]}  # fmt: skip
+    xray = checks_for("prognathic", doc, "ceph_photo")
+    assert [c.metric for c in xray] == [
+        "surface.skin.symmetric_mean_mm", "surface.skin.symmetric_p95_mm", "surface.skull_pooled.symmetric_mean_mm",
+        "surface.skull_pooled.symmetric_p95_mm", "surface.mandible.symmetric_mean_mm",
+    ]  # fmt: skip
+    assert all(c.ok for c in xray) and {c.limit for c in xray} == {CEPH.surface_mean_mm, CEPH.surface_p95_mm}
+    doc["surfaces"]["mandible"]["symmetric_mean_mm"] = 4.5  # past the photo route's 4 mm
+    photos = {c.metric: c for c in checks_for("prognathic", doc, "photos")}
+    assert len(photos) == 6 and not photos["surface.mandible.symmetric_mean_mm"].ok
+    assert photos["surface.skin.symmetric_mean_mm"].limit == PHOTO.skin_mean_mm
+    # an edentulous head has no teeth to check; a part the model lacks fails, saying so
+    doc["truth_surfaces"] = ["skin", "cranium", "maxilla", "mandible"]
+    del doc["surfaces"]["maxilla"]
+    photos = {c.metric: c for c in checks_for("edentulous", doc, "photos")}
+    assert len(photos) == 4 and photos["surface.maxilla.symmetric_mean_mm"].note == "surface absent"

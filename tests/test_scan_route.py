@@ -124,6 +124,23 @@ def test_scan_route_skin_is_the_scan_and_the_skull_is_placed_by_the_cephalograms
     assert fig["skin_mean_mm"] <= SCAN.skull_placement_mm, fig
 
 
+def test_compare_truth_puts_the_truth_in_the_scans_frame(ct_fallback_run, scan_dir: Path) -> None:
+    """``truth_errors.json`` of the scan + ceph route's model: the truth in the scan's frame (its pose on the
+    phantom from ``scan/scan.pose.json`` beside ``truth/``), the figures above; the regression's checks pass."""
+    from stages.report.regress import checks_for
+    from tests.route_truth import truth_errors_on
+
+    doc = truth_errors_on(ct_fallback_run.output / "model", scan_dir, "prognathic")
+    R, t, truth, lms = _truth(scan_dir)
+    fig = model_figures(ct_fallback_run.output / "model", truth, lms, R, t)
+    assert doc["route"] == "scan_ceph"
+    assert abs(doc["surfaces"]["skin"]["symmetric_mean_mm"] - fig["skin_mean_mm"]) < 0.05
+    assert abs(doc["skull_pooled"]["symmetric_mean_mm"] - fig["skull_mean_mm"]) < 0.05
+    assert abs(np.mean(list(doc["landmarks"].values())) - fig["landmark_mean_mm"]) < 0.01  # the same landmarks
+    checks = checks_for("prognathic", doc, "scan_ceph")
+    assert len(checks) == 4 and all(c.ok for c in checks), checks
+
+
 def test_unusable_lateral_ceph_falls_back_to_the_scan_only_route(scan_dir: Path, tmp_path: Path, session_cache) -> None:
     """A truncated lateral cephalogram: the scan route without cephalograms (skull by soft-tissue depths)."""
     folder = tmp_path / "case"

@@ -111,6 +111,24 @@ def test_fitted_skull_and_skin_match_the_truth(xray_run) -> None:
     assert per_part["mandible"] <= CEPH.surface_mean_mm
 
 
+def test_compare_truth_puts_the_truth_in_the_xray_models_frame(xray_run, tmp_path: Path) -> None:
+    """``truth_errors.json`` of a model from films (``inputs.truth``, ``headmodel regress --route ceph_photo``)
+    is this file's figure: the truth in the films' Frankfort frame, above z = -100 mm; and the regression's
+    X-ray checks (issue 8's targets) pass on it."""
+    from stages.report.regress import checks_for
+    from tests.route_truth import truth_errors_on
+
+    model = xray_run.output / "model"
+    doc = truth_errors_on(model, tmp_path, "prognathic")
+    R, t = _frankfort()
+    d_skin = surface_distances(read_mesh(model / "skin.vtp"), exact_truth_surface("prognathic", "skin"), R, t)
+    # the same figure up to which of the truth's vertices are sampled (every third here, every second there)
+    assert doc["route"] == "ceph_photo" and abs(doc["surfaces"]["skin"]["symmetric_mean_mm"] - d_skin.mean()) < 0.05
+    checks = checks_for("prognathic", doc, "ceph_photo")
+    assert len(checks) == 5 and all(c.ok for c in checks), checks
+    assert "Frankfort" in doc["how"]
+
+
 def test_lateral_only_run_is_lower_class_with_a_warning(phantom_dir: Path, tmp_path: Path, session_cache) -> None:
     out = tmp_path / "lat"
     config = load_run_file(

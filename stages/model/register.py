@@ -59,6 +59,12 @@ class Similarity:
     def apply(self, p: np.ndarray) -> np.ndarray:
         return self.scale * np.asarray(p, float) @ self.rotation.T + self.translation_mm
 
+    def after(self, other: Similarity) -> Similarity:
+        """``self ∘ other``: p -> self(other(p))."""
+        R = self.rotation @ other.rotation
+        return Similarity(self.scale * other.scale, R, self.scale * self.rotation @ other.translation_mm
+                          + self.translation_mm)  # fmt: skip
+
     def inverse(self) -> Similarity:
         Ri = self.rotation.T
         return Similarity(1.0 / self.scale, Ri, -(Ri @ self.translation_mm) / self.scale)

@@ -22,7 +22,16 @@ figures are checked against the accuracy targets the test suite holds the CT rou
 
 The targets are those of the bundled grid (1.6 × 1.6 × 2.0 mm, the default here); on another grid
 (``phantom_overrides``, e.g. ``pixel_mm``) they are the same numbers, which its documented exceptions
-may not fit. ``OUT/regress.json`` holds every check; :func:`regress` returns them.
+may not fit.
+
+The other routes (the run file's ``route``, or ``--route``: ``ceph_photo``, ``photos``, ``scan_ceph``,
+``scan``) run on the same phantoms' simulated films, photos and scan (made with the phantom, with its
+own run files: ``ROUTE_RUN_FILES``; their inputs, and the photo route's camera distances, are each
+phantom's), compared in each model's own frame (``truth_to_model_frame``) above
+``CEPH.compare_above_z_mm`` of the head frame, and checked against the targets their tests hold
+(:func:`route_targets`: issue 8's skin and pooled skull for the films, issue 9's skin and per-part
+skull for photos, issue 10's placement and landmarks for the scan). ``OUT/regress.json`` holds every
+check; :func:`regress` returns them.
 """
 
 from __future__ import annotations
@@ -42,7 +51,17 @@ import yaml
 
 from pipeline.errors import ConfigError, ConfigProblem
 
-__all__ = ["DEFAULT_PRESETS", "Check", "checks_for", "ensure_phantom", "format_checks", "regress"]
+__all__ = [
+    "DEFAULT_PRESETS",
+    "DEFAULT_PRESETS_OTHER_ROUTES",
+    "ROUTES",
+    "Check",
+    "checks_for",
+    "ensure_phantom",
+    "format_checks",
+    "regress",
+    "route_targets",
+]
 
 log = logging.getLogger("headmodel.stages.report.regress")
 
@@ -51,6 +70,16 @@ DEFAULT_PRESETS = ("normal", "prognathic", "metal")
 
 #: the run file used when none is given: the CT route with every stage's defaults
 DEFAULT_RUN = {"output": "runs/regress", "route": "ct"}
+
+#: presets for the routes from films, photos or a scan: the template's own head and one that is not it
+#: (the CT presets' scanner artefacts — metal, table, noise, slices — do not reach them)
+DEFAULT_PRESETS_OTHER_ROUTES = ("normal", "prognathic")
+
+#: the phantom's own run file per route (``headmodel phantom`` writes them), whose inputs (and the photo
+#: route's camera scales) each phantom's run takes
+ROUTE_RUN_FILES = {"ceph_photo": "run_xray.yaml", "photos": "run_photos.yaml", "scan_ceph": "run_scan.yaml",
+                   "scan": "run_scan.yaml"}  # fmt: skip
+ROUTES = ("ct", *ROUTE_RUN_FILES)
 
 
 @dataclass(frozen=True)
@@ -66,8 +95,9 @@ class Check:
     note: str = ""
 
 
-def ensure_phantom(preset: str, root: Path, overrides: dict[str, Any] | None = None) -> Path:
-    """``root/<preset>``: the phantom with its truth, made (atomically) unless it is there and current."""
+def ensure_phantom(preset: str, root: Path, overrides: dict[str, Any] | None = None, modalities: bool = False) -> Path:
+    """``root/<preset>``: the phantom with its truth, made (atomically) unless it is there and current;
+    ``modalities``: also its cephalograms, photos and scan (and their run files), for the other routes."""
     from sample_volumes.phantom import GENERATOR_VERSION, make_phantom, write_phantom
     from sample_volumes.presets import preset_params
 
@@ -75,7 +105,8 @@ def ensure_phantom(preset: str, root: Path, overrides: dict[str, Any] | None = N
     want = params.model_dump(mode="json")
     folder = root / preset
     meta = folder / "phantom.json"
-    if meta.is_file() and (folder / "truth" / "skin.vtp").is_file():
+    have = meta.is_file() and (folder / "truth" / "skin.vtp").is_file()
+    if have and (not modalities or (folder / ROUTE_RUN_FILES["photos"]).is_file()):
         doc = json.loads(meta.read_text())
         if doc.get("generator_version") == GENERATOR_VERSION and doc.get("params") == want:
             return folder
@@ -83,7 +114,7 @@ def ensure_phantom(preset: str, root: Path, overrides: dict[str, Any] | None = N
     root.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{preset}-", dir=root))
     try:
-        write_phantom(make_phantom(params), tmp, truth=True, modalities=False)
+        write_phantom(make_phantom(params), tmp, truth=True, modalities=modalities)
         if folder.exists():
             shutil.rmtree(folder)
         os.replace(tmp, folder)
@@ -93,16 +124,54 @@ def ensure_phantom(preset: str, root: Path, overrides: dict[str, Any] | None = N
     return folder
 
 
-def checks_for(preset: str, errors: dict[str, Any]) -> list[Check]:
-    """The checks of one phantom's ``truth_errors.json`` document (see module docstring)."""
-    from stages.tolerances import LANDMARK_TARGETS, accuracy_targets
+def route_targets(route: str) -> list[tuple[str, float]]:
+    """The surface targets (``truth_errors.json`` key, limit in mm) of a route other than the CT's, as
+    its tests hold it on a phantom that is not the template (``stages/tolerances.py``)."""
+    from stages.tolerances import CEPH, PHOTO, SCAN
 
-    targets = accuracy_targets(preset)
+    parts = ("cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower")
+    if route == "ceph_photo":  # issue 8: skin and the pooled skull mean <= 2, p95 <= 5; the mandible as its own part
+        return [("skin.symmetric_mean_mm", CEPH.surface_mean_mm), ("skin.symmetric_p95_mm", CEPH.surface_p95_mm),
+                ("skull_pooled.symmetric_mean_mm", CEPH.surface_mean_mm),
+                ("skull_pooled.symmetric_p95_mm", CEPH.surface_p95_mm),
+                ("mandible.symmetric_mean_mm", CEPH.surface_mean_mm)]  # fmt: skip
+    if route == "photos":  # issue 9: skin mean <= 2.5, each skull part's mean <= 4
+        return [("skin.symmetric_mean_mm", PHOTO.skin_mean_mm)] + [
+            (f"{p}.symmetric_mean_mm", PHOTO.skull_mean_mm) for p in parts
+        ]
+    if route == "scan_ceph":  # issue 10: skin and skull placed within 2 mm (mean), the mandible too
+        return [("skin.symmetric_mean_mm", SCAN.skull_placement_mm),
+                ("skull_pooled.symmetric_mean_mm", SCAN.skull_placement_mm),
+                ("mandible.symmetric_mean_mm", SCAN.skull_placement_mm)]  # fmt: skip
+    if route == "scan":  # issue 10 without films: the skull by soft-tissue depths, the photo route's bound
+        return [("skin.symmetric_mean_mm", SCAN.skull_placement_mm),
+                ("skull_pooled.symmetric_mean_mm", PHOTO.skull_mean_mm)]  # fmt: skip
+    raise ValueError(f"no targets for route {route!r}")
+
+
+def checks_for(preset: str, errors: dict[str, Any], route: str = "ct") -> list[Check]:
+    """The checks of one phantom's ``truth_errors.json`` document for a route (see module docstring)."""
+    from stages.tolerances import LANDMARK_TARGETS, SCAN, accuracy_targets
+
     out: list[Check] = []
 
     def check(metric: str, value: float | None, op: str, limit: float, note: str = "") -> None:
         ok = value is not None and (value >= limit if op == ">=" else value <= limit)
         out.append(Check(preset, metric, None if value is None else round(float(value), 4), op, limit, ok, note))
+
+    if route != "ct":
+        in_truth = set(errors.get("truth_surfaces", []))
+        for key, limit in route_targets(route):
+            name, stat = key.split(".")
+            if name in ("skin", "skull_pooled") or name in in_truth:  # no teeth in an edentulous head
+                got = errors.get("skull_pooled", {}) if name == "skull_pooled" else errors["surfaces"].get(name, {})
+                check(f"surface.{key}", got.get(stat), "<=", limit, "" if got else "surface absent")
+        if route == "scan_ceph":
+            lms = list(errors.get("landmarks", {}).values())
+            mean = float(np.mean(lms)) if lms else None
+            check("landmarks.mean_mm", mean, "<=", SCAN.landmark_mean_mm, f"{len(lms)} landmarks")
+        return out
+    targets = accuracy_targets(preset)
 
     dice = errors.get("dice")
     for name, limit in targets["dice"].items():
@@ -136,11 +205,34 @@ def _no_path(override: str) -> str:
     return f"{key}=<path>" if ("/" in value or "\\" in value or Path(value).exists()) else override
 
 
+def _route_inputs(route: str, folder: Path) -> tuple[dict[str, Any], list[str]]:
+    """A phantom's inputs for ``route`` (absolute paths) and the per-phantom settings its own run file
+    makes (the photo route's camera distances), as ``KEY=VALUE`` overrides."""
+    if route == "ct":
+        return {"ct": str(folder / "ct")}, []
+    doc = yaml.safe_load((folder / ROUTE_RUN_FILES[route]).read_text())
+
+    def absolute(v: Any) -> Any:
+        if isinstance(v, dict):
+            return {k: absolute(x) for k, x in v.items()}
+        return str((folder / v).resolve()) if isinstance(v, str) else v
+
+    inputs = absolute(doc["inputs"])
+    if route == "scan":  # the scan alone: its skull by soft-tissue depths
+        inputs = {"scan": inputs["scan"]}
+    sets = [
+        f"stages.{stage}.{key}={yaml.safe_dump(value, default_flow_style=True).strip()}"
+        for stage, values in (doc.get("stages") or {}).items()
+        for key, value in values.items()
+    ]
+    return inputs, sets
+
+
 def regress(
     out: str | Path,
     run_file: str | Path | None = None,
     *,
-    presets: Sequence[str] = DEFAULT_PRESETS,
+    presets: Sequence[str] | None = None,
     overrides: Sequence[str] = (),
     phantom_overrides: dict[str, Any] | None = None,
     jobs: int = 1,
@@ -150,9 +242,11 @@ def regress(
     Parameters
     ----------
     out : folder for the phantoms, the runs, the cohort file and ``regress.json``.
-    run_file : the run file to check (the CT route: ``route`` auto or ct); its ``inputs`` and ``output``
-        are replaced per phantom.
-    presets : phantom presets (``headmodel phantom --variant`` names).
+    run_file : the run file to check; its ``route`` (auto: the CT's, or ``ceph_photo``, ``photos``,
+        ``scan_ceph``, ``scan``; also by ``--set route=...``) picks the phantom's inputs; its ``inputs`` and
+        ``output`` are replaced per phantom.
+    presets : phantom presets (``headmodel phantom --variant`` names); default ``DEFAULT_PRESETS`` for
+        the CT route, ``DEFAULT_PRESETS_OTHER_ROUTES`` for the others.
     overrides : ``KEY=VALUE`` strings applied to every run, as ``--set``.
     phantom_overrides : phantom parameters for every preset, e.g. ``{"pixel_mm": 1.0}``.
     jobs : phantoms run at once.
@@ -163,14 +257,31 @@ def regress(
 
     Raises
     ------
-    ConfigError : an unknown preset, a bad phantom parameter, an invalid run file or override, a run file
-        for another route, or ``jobs`` < 1 (before any phantom is made).
+    ConfigError : an unknown preset, a bad phantom parameter, an invalid run file or override, an unknown
+        route, or ``jobs`` < 1 (before any phantom is made).
     """
     from pipeline.batch import run_batch
     from pipeline.config import load_run_file
     from pipeline.runner import _write_json  # the atomic JSON write (temporary file, then rename)
     from sample_volumes.presets import PRESETS, preset_params
 
+    out = Path(out).resolve()
+    # invalid files and keys: a ConfigError, before anything is written (the default run file is
+    # validated from a temporary copy, and written into OUT once every argument is known good)
+    if run_file is None:
+        with tempfile.TemporaryDirectory() as td:
+            (Path(td) / "base.yaml").write_text(yaml.safe_dump(DEFAULT_RUN))
+            route = load_run_file(Path(td) / "base.yaml", list(overrides)).route
+        base = out / "base.yaml"
+    else:
+        base = Path(run_file).resolve()
+        route = load_run_file(base, list(overrides)).route
+    route = "ct" if route == "auto" else route
+    if route not in ROUTES:
+        raise ConfigError([ConfigProblem("route", f"'{route}': the regression runs one of {', '.join(ROUTES)} "
+                                         "(auto: the CT's)")], source=base)  # fmt: skip
+    if presets is None:
+        presets = DEFAULT_PRESETS if route == "ct" else DEFAULT_PRESETS_OTHER_ROUTES
     unknown = [p for p in presets if p not in PRESETS]
     if unknown or not presets:
         raise ConfigError([ConfigProblem("--presets", f"unknown phantom presets: {', '.join(unknown) or '(none)'} "
@@ -179,28 +290,17 @@ def regress(
         raise ConfigError([ConfigProblem("--jobs", f"{jobs}: at least 1 phantom runs at a time")])
     for p in presets:  # bad phantom parameters before any phantom is made
         preset_params(p, **(phantom_overrides or {}))
-    out = Path(out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
     if run_file is None:
-        out.mkdir(parents=True, exist_ok=True)
-        base = out / "base.yaml"
         base.write_text(yaml.safe_dump(DEFAULT_RUN))
-    else:
-        base = Path(run_file).resolve()
-    route = load_run_file(base, list(overrides)).route  # invalid files and keys: a ConfigError, before anything
-    if route not in ("auto", "ct"):
-        raise ConfigError([ConfigProblem("route", f"'{route}': the regression runs the CT route on the phantoms' "
-                                         "CT (set route: auto or ct, or leave it out)")], source=base)  # fmt: skip
-    out.mkdir(parents=True, exist_ok=True)  # (already there for the default run file)
-    folders = {p: ensure_phantom(p, out / "phantoms", phantom_overrides) for p in presets}
-    cohort = {
-        "base": str(base),
-        "output": "runs",
-        "subjects": [
-            {"id": p, "inputs": {"ct": str(f / "ct"), "truth": str(f / "truth")}, "set": list(overrides)}
-            for p, f in folders.items()
-        ],
-        "executor": {"kind": "local", "jobs": int(jobs)},
-    }
+    folders = {p: ensure_phantom(p, out / "phantoms", phantom_overrides, modalities=route != "ct") for p in presets}
+    subjects = []
+    for p, f in folders.items():
+        inputs, sets = _route_inputs(route, f)
+        # the phantom's own settings first, the user's overrides after them (they win)
+        subjects.append({"id": p, "inputs": {**inputs, "truth": str(f / "truth")}, "set": [*sets, *overrides]})
+    cohort = {"base": str(base), "output": "runs", "subjects": subjects,
+              "executor": {"kind": "local", "jobs": int(jobs)}}  # fmt: skip
     cohort_file = out / "cohort.yaml"
     cohort_file.write_text(yaml.safe_dump(cohort, sort_keys=False))
     # every phantom runs again (its unchanged stages from the stage cache): a run done by older code is
@@ -214,11 +314,12 @@ def regress(
             msg = row.get("message") or "no truth_errors.json"
             checks.append(Check(p, "run", None, "==", 0.0, False, f"{row['status']}: {msg}"))
             continue
-        checks.extend(checks_for(p, json.loads(errors_file.read_text())))
+        checks.extend(checks_for(p, json.loads(errors_file.read_text()), route))
     _write_json(
         out / "regress.json",
         {
             "run_file": "<run file>" if run_file is not None else "the CT route's defaults",
+            "route": route,
             "presets": list(presets),
             "overrides": [_no_path(o) for o in overrides],
             "phantom_overrides": phantom_overrides or {},
@@ -231,11 +332,11 @@ def regress(
 
 def format_checks(checks: Sequence[Check]) -> str:
     """A plain-text table of the checks, failures marked."""
-    lines = [f"{'':4} {'phantom':14} {'check':32} {'value':>9}    limit"]
+    lines = [f"{'':4} {'phantom':14} {'check':40} {'value':>9}    limit"]
     for c in checks:
         v = "-" if c.value is None else f"{c.value:.3f}"
         mark = "ok" if c.ok else "FAIL"
-        lines.append(f"{mark:4} {c.preset:14} {c.metric:32} {v:>9} {c.op} {c.limit:g}{'  ' + c.note if c.note else ''}")
+        lines.append(f"{mark:4} {c.preset:14} {c.metric:40} {v:>9} {c.op} {c.limit:g}{'  ' + c.note if c.note else ''}")
     n_bad = sum(not c.ok for c in checks)
     lines.append(f"{len(checks) - n_bad} of {len(checks)} checks passed" + (f", {n_bad} failed" if n_bad else ""))
     return "\n".join(lines)
