@@ -51,6 +51,10 @@ def test_the_ct_route_passes_its_checks_on_the_normal_phantom(regressed) -> None
     # the labels against the phantom's own, on the CT grid (the accuracy tests' figures: 0.99 / 0.98)
     assert errors["dice"]["soft_tissue"] > 0.985 and errors["dice"]["cranium"] > 0.97
     assert errors["voxel_mm"] == [1.6, 1.6, 2.0]
+    # a cohort's summary columns: the symmetric means, the skull's parts pooled
+    summary = errors["summary"]
+    assert summary["truth_skin_mean_mm"] == errors["surfaces"]["skin"]["symmetric_mean_mm"]
+    assert summary["truth_skull_mean_mm"] == errors["skull_pooled"]["symmetric_mean_mm"] < 0.5
 
 
 def test_a_phantom_is_made_once_and_reused_and_its_run_is_redone(

@@ -223,11 +223,13 @@ def truth_errors(
         err = {n: round(float(np.linalg.norm(np.asarray(v.position_mm) - truth[n])), 3)
                for n, v in model.landmarks.items() if n in truth}  # fmt: skip
         out["landmarks"] = err
-    skull = [v["mean_mm"] for k, v in surfaces.items() if k != "skin"]
     lms = list(out.get("landmarks", {}).values())
+    skin = surfaces.get("skin", {})
+    # the cohort summary's columns: the symmetric figures (a model that covers only part of the truth
+    # scores well one-sided), the skull's parts pooled
     out["summary"] = {
-        "truth_skin_mean_mm": surfaces.get("skin", {}).get("mean_mm"),
-        "truth_skull_mean_mm": round(float(np.mean(skull)), 3) if skull else None,
+        "truth_skin_mean_mm": skin.get("symmetric_mean_mm", skin.get("mean_mm")),
+        "truth_skull_mean_mm": out.get("skull_pooled", {}).get("symmetric_mean_mm"),
         "truth_landmark_mean_mm": round(float(np.mean(lms)), 3) if lms else None,
     }
     return out
@@ -235,7 +237,7 @@ def truth_errors(
 
 @stage(
     name="compare_truth",
-    version="4",
+    version="5",
     params=TruthParams,
     consumes={"model": "head_model", "truth": "input.truth", "labels": "labels?"},
     produces=("written.truth",),
