@@ -123,6 +123,11 @@ def _parser() -> argparse.ArgumentParser:
     _add_overrides(p, "override a phantom parameter of every preset, e.g. --phantom-set noise_hu=40",
                    "--phantom-set", "phantom_overrides")  # fmt: skip
     p.add_argument("--jobs", "-j", type=int, default=1, help="phantoms run at once (default 1)")
+    p.add_argument(
+        "--annotator-noise",
+        action="store_true",
+        help="an annotator's error on the films' landmarks (σ 0.5 mm) and the photo's points (σ ~0.7 mm)",
+    )
     p.add_argument("--json", action="store_true", help="print the checks as JSON on stdout")
 
     p = sub.add_parser("cache", help="show or clear the stage cache")
@@ -314,7 +319,13 @@ def _cmd_regress(args: argparse.Namespace) -> int:
     phantom = {".".join(k): v for k, v, _raw in parse_overrides(args.phantom_overrides)}
     overrides = [*([f"route={args.route}"] if args.route else []), *args.overrides]
     checks = regress(
-        args.out, args.run_file, presets=presets, overrides=overrides, phantom_overrides=phantom, jobs=args.jobs
+        args.out,
+        args.run_file,
+        presets=presets,
+        overrides=overrides,
+        phantom_overrides=phantom,
+        jobs=args.jobs,
+        annotator_noise=args.annotator_noise,
     )
     if args.json:
         print(json.dumps({"passed": all(c.ok for c in checks), "checks": [asdict(c) for c in checks]}))

@@ -318,6 +318,40 @@ def make_phantom(params: PhantomParams | None = None) -> Phantom:
     return Phantom(params, anatomy, raster, ct)
 
 
+#: an annotator's error on a phantom's marked points (σ of Gaussian noise per coordinate, px): the
+#: cephalometric landmarks 1 px (0.5 mm at the film), the frontal photo's points 2 px (~0.7 mm at the
+#: face); the phantom writes the exact ones, which would favour the routes that use them
+ANNOTATOR_SIGMA_PX = {"ceph": 1.0, "photo": 2.0}
+
+
+def jitter_marks(src: Path, dst: Path, sigma_px: float, seed: int) -> None:
+    """2D marks with Gaussian noise (σ px) added, as an annotator's error, written (atomically) to
+    ``dst`` (may be ``src``): a CSV ``name,x_px,y_px`` or a JSON with ``points_px`` (name -> [x, y];
+    its other keys kept)."""
+    import csv
+    import io
+    import os
+
+    rng = np.random.default_rng(seed)
+    if src.suffix.lower() == ".json":
+        doc = json.loads(src.read_text())
+        doc["points_px"] = {k: [float(v) + rng.normal(0.0, sigma_px) for v in xy] for k, xy in doc["points_px"].items()}
+        text = json.dumps(doc, indent=1)
+    else:
+        with open(src, newline="") as f:
+            rows = list(csv.reader(f))
+        for r in rows[1:]:
+            r[1], r[2] = (f"{float(v) + rng.normal(0.0, sigma_px):.3f}" for v in r[1:3])
+        buf = io.StringIO(newline="")
+        csv.writer(buf).writerows(rows)
+        text = buf.getvalue()
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(dst.name + ".tmp")
+    with open(tmp, "w", newline="") as f:
+        f.write(text)
+    os.replace(tmp, dst)
+
+
 def write_phantom(
     phantom: Phantom,
     out: str | Path,

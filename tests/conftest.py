@@ -176,14 +176,6 @@ def exact_truth_surface(preset: str, part: str):
 
 def jitter_landmark_csv(path: Path, sigma_px: float, seed: int) -> None:
     """Add Gaussian noise (σ px) to a 2D landmark CSV (name,x_px,y_px) in place: an annotator's error."""
-    import csv
+    from sample_volumes.phantom import jitter_marks
 
-    import numpy as np
-
-    rng = np.random.default_rng(seed)
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
-    for r in rows[1:]:
-        r[1], r[2] = (f"{float(v) + rng.normal(0.0, sigma_px):.3f}" for v in r[1:3])
-    with open(path, "w", newline="") as f:
-        csv.writer(f).writerows(rows)
+    jitter_marks(path, path, sigma_px, seed)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from stages.report.regress import checks_for, ensure_phantom, regress
@@ -154,6 +155,39 @@ def test_the_other_routes_take_each_phantoms_own_inputs_and_their_issues_targets
     assert parsed["stages.read_profile_photo.scale"]["camera_distance_mm"] == 1000.0
     assert set(_route_inputs("scan_ceph", tmp_path)[0]) == {"scan", "cephalograms"}
     assert _route_inputs("scan", tmp_path) == ({"scan": str(tmp_path / "scan" / "scan.ply")}, [])
+
+    # an annotator's error: on copies of the marked points (fixed seeds), the phantom's exact files untouched
+    from sample_volumes.phantom import RUN_XRAY
+
+    (tmp_path / "run_xray.yaml").write_text(RUN_XRAY)
+    rng = np.random.default_rng(0)
+    exact = {}
+    for f in ("ceph/lateral_landmarks.csv", "ceph/pa_landmarks.csv", "photos/frontal.json"):
+        (tmp_path / f).parent.mkdir(exist_ok=True)
+        xy = rng.uniform(100, 700, (400, 2))
+        if f.endswith(".json"):  # the X-ray route takes the frontal points as the phantom's JSON
+            text = json.dumps({"camera": {"focal_px": 1}, "points_px": {f"p{i}": list(p) for i, p in enumerate(xy)}})
+        else:
+            text = "name,x_px,y_px\n" + "".join(f"p{i},{x:.3f},{y:.3f}\n" for i, (x, y) in enumerate(xy))
+        (tmp_path / f).write_text(text)
+        exact[f] = text
+    noisy, _ = _route_inputs("ceph_photo", tmp_path, annotator_noise=True)
+    assert noisy["cephalograms"]["lateral"] == str(tmp_path / "ceph" / "lateral.png")  # the images as they are
+    again, _ = _route_inputs("ceph_photo", tmp_path, annotator_noise=True)
+    for key, sigma in (("cephalograms.lateral_landmarks", 1.0), ("photos.frontal_points", 2.0)):
+        group, name = key.split(".")
+        f = Path(noisy[group][name])
+        assert f.parent.parent.name == "noisy_marks" and f.read_text() == Path(again[group][name]).read_text()
+        if f.suffix == ".json":
+            a, b = (json.loads(q.read_text()) for q in (f, tmp_path / f.relative_to(tmp_path / "noisy_marks")))
+            assert a["camera"] == b["camera"]
+            d = np.array(list(a["points_px"].values())) - np.array(list(b["points_px"].values()))
+        else:
+            d = np.loadtxt(f, delimiter=",", skiprows=1, usecols=(1, 2)) - np.loadtxt(
+                tmp_path / f.relative_to(tmp_path / "noisy_marks"), delimiter=",", skiprows=1, usecols=(1, 2)
+            )
+        assert abs(d.std() - sigma) < 0.15 * sigma, (key, d.std())  # 800 samples: the σ within ~5 %
+    assert all((tmp_path / f).read_text() == t for f, t in exact.items())
 
     parts = ["cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower"]
     fig = {"symmetric_mean_mm": 1.0, "symmetric_p95_mm": 3.0}

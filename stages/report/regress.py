@@ -205,9 +205,19 @@ def _no_path(override: str) -> str:
     return f"{key}=<path>" if ("/" in value or "\\" in value or Path(value).exists()) else override
 
 
-def _route_inputs(route: str, folder: Path) -> tuple[dict[str, Any], list[str]]:
+#: the marked points an annotator's noise goes on (``annotator_noise``): input key, kind, seed
+MARKED_INPUTS = (("cephalograms.lateral_landmarks", "ceph", 11), ("cephalograms.pa_landmarks", "ceph", 12),
+                 ("photos.frontal_points", "photo", 13))  # fmt: skip
+
+
+def _route_inputs(route: str, folder: Path, annotator_noise: bool = False) -> tuple[dict[str, Any], list[str]]:
     """A phantom's inputs for ``route`` (absolute paths) and the per-phantom settings its own run file
-    makes (the photo route's camera distances), as ``KEY=VALUE`` overrides."""
+    makes (the photo route's camera distances), as ``KEY=VALUE`` overrides. With ``annotator_noise``
+    the marked points (``MARKED_INPUTS``) are copies with an annotator's error
+    (``ANNOTATOR_SIGMA_PX``, fixed seeds: the same copies every time) in ``folder/noisy_marks/``; the
+    phantom's exact files are left as they are."""
+    from sample_volumes.phantom import ANNOTATOR_SIGMA_PX, jitter_marks
+
     if route == "ct":
         return {"ct": str(folder / "ct")}, []
     doc = yaml.safe_load((folder / ROUTE_RUN_FILES[route]).read_text())
@@ -220,6 +230,14 @@ def _route_inputs(route: str, folder: Path) -> tuple[dict[str, Any], list[str]]:
     inputs = absolute(doc["inputs"])
     if route == "scan":  # the scan alone: its skull by soft-tissue depths
         inputs = {"scan": inputs["scan"]}
+    for key, kind, seed in MARKED_INPUTS if annotator_noise else ():
+        group, name = key.split(".")
+        src = inputs.get(group, {}).get(name)
+        if src is None or Path(src).suffix.lower() not in (".csv", ".json"):
+            continue  # (an ISBI .txt or a 68-point .pts: given as it is)
+        dst = folder / "noisy_marks" / Path(src).relative_to(folder.resolve())
+        jitter_marks(Path(src), dst, ANNOTATOR_SIGMA_PX[kind], seed)
+        inputs[group][name] = str(dst)
     sets = [
         f"stages.{stage}.{key}={yaml.safe_dump(value, default_flow_style=True).strip()}"
         for stage, values in (doc.get("stages") or {}).items()
@@ -236,6 +254,7 @@ def regress(
     overrides: Sequence[str] = (),
     phantom_overrides: dict[str, Any] | None = None,
     jobs: int = 1,
+    annotator_noise: bool = False,
 ) -> list[Check]:
     """Run ``run_file`` (default: the CT route's defaults) on each preset's phantom and check it.
 
@@ -250,6 +269,9 @@ def regress(
     overrides : ``KEY=VALUE`` strings applied to every run, as ``--set``.
     phantom_overrides : phantom parameters for every preset, e.g. ``{"pixel_mm": 1.0}``.
     jobs : phantoms run at once.
+    annotator_noise : the films' landmarks and the frontal photo's points with an annotator's error
+        (σ 1 px = 0.5 mm on the films, 2 px ≈ 0.7 mm on the photo, as the route tests and
+        ``bench_routes``) instead of the phantom's exact ones.
 
     Returns
     -------
@@ -296,7 +318,7 @@ def regress(
     folders = {p: ensure_phantom(p, out / "phantoms", phantom_overrides, modalities=route != "ct") for p in presets}
     subjects = []
     for p, f in folders.items():
-        inputs, sets = _route_inputs(route, f)
+        inputs, sets = _route_inputs(route, f, annotator_noise)
         # the phantom's own settings first, the user's overrides after them (they win)
         subjects.append({"id": p, "inputs": {**inputs, "truth": str(f / "truth")}, "set": [*sets, *overrides]})
     cohort = {"base": str(base), "output": "runs", "subjects": subjects,
@@ -320,6 +342,7 @@ def regress(
         {
             "run_file": "<run file>" if run_file is not None else "the CT route's defaults",
             "route": route,
+            "annotator_noise": annotator_noise,
             "presets": list(presets),
             "overrides": [_no_path(o) for o in overrides],
             "phantom_overrides": phantom_overrides or {},

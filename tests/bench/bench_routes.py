@@ -64,13 +64,13 @@ def make_case(variant: str, root: Path) -> tuple[Path, dict]:
     skin = exact_surface(an.parts["skin"], "skin", step_mm=1.0)
     scan, pose = simulate_scan(skin, an, ScanParams(seed=7, pose_deg=pose_deg, pose_shift_mm=shift, units=units))
     write_scan(out / "scan" / "scan.ply", scan, pose)
-    # annotators' noise on the marked points (the exact ones would favour the routes that use them):
-    # cephalometric landmarks σ 1 px (0.5 mm at the film), frontal photo points σ 2 px (~0.7 mm)
-    from tests.conftest import jitter_landmark_csv
+    # annotators' noise on the marked points (the exact ones would favour the routes that use them)
+    from sample_volumes.phantom import ANNOTATOR_SIGMA_PX, jitter_marks
 
     for i, f in enumerate(("ceph/lateral_landmarks.csv", "ceph/pa_landmarks.csv")):
-        jitter_landmark_csv(out / f, 1.0, seed=11 + i)
-    jitter_landmark_csv(out / "photos" / "frontal_points.csv", 2.0, seed=13)
+        jitter_marks(out / f, out / f, ANNOTATOR_SIGMA_PX["ceph"], seed=11 + i)
+    f = out / "photos" / "frontal_points.csv"
+    jitter_marks(f, f, ANNOTATOR_SIGMA_PX["photo"], seed=13)
     truth = {p: exact_surface(an.parts[p], p, step_mm=1.0) for p in ("skin", *SKULL_PARTS)}
     from sample_volumes.truth_landmarks import phantom_landmarks
 
