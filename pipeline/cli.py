@@ -27,6 +27,7 @@ from typing import Any
 
 from pipeline import __version__
 from pipeline.errors import HeadmodelError
+from pipeline.planner import ROUTES
 
 __all__ = ["main"]
 
@@ -109,7 +110,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--route",
-        choices=["ct", "ceph_photo", "photos", "scan_ceph", "scan"],
+        choices=[r.name for r in ROUTES],
         default=None,
         help="the route to check on the phantoms' CT, films and photo, photos, or scan (default: the run file's; "
         "its defaults: ct)",

@@ -79,7 +79,7 @@ DEFAULT_PRESETS_OTHER_ROUTES = ("normal", "prognathic")
 #: route's camera scales) each phantom's run takes
 ROUTE_RUN_FILES = {"ceph_photo": "run_xray.yaml", "photos": "run_photos.yaml", "scan_ceph": "run_scan.yaml",
                    "scan": "run_scan.yaml"}  # fmt: skip
-ROUTES = ("ct", *ROUTE_RUN_FILES)
+ROUTES = ("ct", *ROUTE_RUN_FILES)  # the planner's routes (pipeline.planner.ROUTES), each regressed
 
 
 @dataclass(frozen=True)
