@@ -12,8 +12,11 @@ Fusion (the head frame is the template's: photos show no porion or orbitale):
   onto the template's, the traced landmarks named again on the levelled
   contour); its scale from its own reference or else from the vertical
   alignment with the frontal view on the shared features (subnasale, the
-  mouth's line, the chin's bottom); depth scale ``s_y`` the mean of s_x and
-  s_z; its depth offset on the upper face's landmarks.
+  mouth's line, the chin's bottom); with its own reference, its landmarks'
+  heights against the template's give the height scale s_z instead of the
+  frontal points (a longer span, less biased by a detector); depth scale
+  ``s_y`` the mean of s_x and s_z; its depth offset on the upper face's
+  landmarks.
 
 Skin, two methods (``skin_method``): the template scaled by (s_x, s_y, s_z),
 then the measured points — profile landmarks (y, z on the midline), the
@@ -77,6 +80,8 @@ TIED_GROUPS = ("eye_R_", "eye_L_", "nose_", "mouth_")
 # of the vermilion border, the profile's the lip's most anterior point, lower down.
 SHARED_Z = (("Sn", "Sn"), ("mouth", "Sto"), ("chin", "Me'"))
 UPPER_PROFILE = ("G'", "N'", "Prn", "Sn")
+#: the profile sets the height scale when its landmarks span at least this much of the template's height
+PROFILE_SCALE_MIN_SPAN_MM = 60.0
 
 
 def _tied(names: Any) -> list[str]:
@@ -279,6 +284,23 @@ def fuse(
 
     prof = {k: yz(v[None])[0] for k, v in pp.items()}
     contour = yz(front_px)
+    # the height scale from the profile where it has its own scale reference (a camera, a ruler): its
+    # landmarks span glabella to menton (~120 mm, traced on the silhouette within 1.5 mm), the frontal
+    # points' eyes-to-mouth only half that, and a detector's points on it can be biased (MediaPipe's gave
+    # the template's own head 0.97 where its profile measured 0.999; the fitted skin 2.88 -> 1.78 mm). The
+    # frontal points are placed again with that scale (their offset refitted), the profile with them.
+    sz_frontal = sz
+    pz = [n for n in prof if n in template]
+    tz_p = np.array([template[n][2] for n in pz])
+    if profile.mm_per_px and len(pz) >= 4 and np.ptp(tz_p) >= PROFILE_SCALE_MIN_SPAN_MM:
+        sz, _ = _line_fit(tz_p, np.array([prof[n][1] for n in pz]))
+        dz = np.array([0.0, z0 - float(np.mean(mz[keep] - sz * tz[keep]))])
+        fr = {k: v + dz for k, v in fr.items()}
+        prof = {k: v + dz for k, v in prof.items()}
+        contour = contour + dz if len(contour) else contour
+        height_from = f"the profile ({len(pz)} landmarks)"
+    else:
+        height_from = "the frontal points"
     # depth scale: the mean of the width and height scales. The head's length on the profile (glabella to
     # the back of the head) was tried: exact on the scaled-down phantom, but hair and the ears hide the
     # back of the head on photos and the image often cuts it (README)
@@ -291,6 +313,8 @@ def fuse(
     contour = contour - np.array([y0, 0.0]) if len(contour) else contour
     rep = {
         "scale": [round(sx, 4), round(sy, 4), round(sz, 4)],
+        "height_scale_from": height_from,
+        "frontal_height_scale": round(sz_frontal, 4),
         "frontal_fit_points": int(keep.sum()),
         "frontal_dropped": dropped,
         "profile_scale_from": how,
@@ -414,7 +438,7 @@ def _depths(tl: dict[str, tuple[str, np.ndarray]], table: str, scale: float) -> 
 
 @stage(
     name="fit_photo_model",
-    version="1",
+    version="2",
     params=PhotoFitParams,
     consumes={"frontal": "photo_frontal", "profile": "photo_profile"},
     produces=("surfaces", "landmarks", "report.fit"),
