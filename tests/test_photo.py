@@ -422,14 +422,23 @@ def test_a_photo_without_a_head_or_points_off_the_photo_are_refused(tmp_path: Pa
 @pytest.mark.skipif(not _has_mediapipe(), reason="needs the photo extra (pip install 'headmodel[photo]')")
 @pytest.mark.xdist_group("prognathic")
 def test_without_points_the_run_detects_them(photo_dir: Path, tmp_path: Path, session_cache) -> None:
-    """With the extra and no point file the planner picks detect_frontal_photo, and the run completes
-    (its accuracy on the phantom, whose face MediaPipe reads poorly, is in the README)."""
+    """With the extra and no point file the planner picks detect_frontal_photo, and the run completes; its
+    skin meets issue 9's 2.5 mm even from MediaPipe's points on the phantom's face, which it reads poorly
+    (nose 5, outline 10 mm off): the camera-scaled profile sets the height scale (measured 1.58 mm; 2.77
+    when the detector's points did, the face 3 % too small)."""
+    from tests.route_truth import surface_distances as _distances
+
     out = tmp_path / "auto"
     config = load_run_file(photo_dir / "run_photos.yaml", ["inputs.photos.frontal_points=null", f"output={out}"])
     assert make_plan(config).steps[0].stage == "detect_frontal_photo"
     execute(config, cache=StageCache(session_cache))
     meta = json.loads((out / "model" / "model.json").read_text())
     assert meta["route"] == "photos" and meta["accuracy_class"] == "low"
+    d_skin = _distances(read_mesh(out / "model" / "skin.vtp"), exact_truth_surface("prognathic", "skin"))
+    assert d_skin.mean() <= PHOTO.skin_mean_mm, d_skin.mean()
+    run = json.loads((out / "run.json").read_text())
+    fit = next(s for s in run["stages"] if s["stage"] == "fit_photo_model")["summary"]["report.fit"]["fusion"]
+    assert fit["height_scale_from"].startswith("the profile") and abs(fit["scale"][2] - 1.0) < 0.01, fit
 
 
 def test_the_template_carries_its_63_feature_points() -> None:
