@@ -172,10 +172,3 @@ def exact_truth_surface(preset: str, part: str):
 
     # kept with the anatomy: the variants that differ only in imaging share it (build_anatomy)
     return exact_part_surface(ct_case(preset).phantom.anatomy, part, step_mm=1.0)
-
-
-def jitter_landmark_csv(path: Path, sigma_px: float, seed: int) -> None:
-    """Add Gaussian noise (σ px) to a 2D landmark CSV (name,x_px,y_px) in place: an annotator's error."""
-    from sample_volumes.phantom import jitter_marks
-
-    jitter_marks(path, path, sigma_px, seed)

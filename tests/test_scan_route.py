@@ -22,10 +22,11 @@ from pipeline.config import load_run_file
 from pipeline.data import Mesh
 from pipeline.errors import InputError
 from pipeline.runner import StageCache, execute
+from sample_volumes.phantom import jitter_marks
 from stages.io.meshes import read_mesh, write_mesh
 from stages.mesh.distance import point_to_surface_mm
 from stages.tolerances import PHOTO, SCAN
-from tests.conftest import ct_case, exact_truth_surface, jitter_landmark_csv
+from tests.conftest import ct_case, exact_truth_surface
 from tests.route_truth import SKULL_PARTS, model_figures
 
 pytestmark = pytest.mark.xdist_group("prognathic")
@@ -51,7 +52,8 @@ def scan_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     lms_head, _ = phantom_landmarks(case.phantom.anatomy)
     write_cephalograms(case.phantom, out, lms_head, pixel_mm=1.0)
     for view in ("lateral", "pa"):
-        jitter_landmark_csv(out / "ceph" / f"{view}_landmarks.csv", 0.5, seed={"lateral": 1, "pa": 2}[view])
+        marks = out / "ceph" / f"{view}_landmarks.csv"
+        jitter_marks(marks, marks, 0.5, seed={"lateral": 1, "pa": 2}[view])
     (out / "scan").mkdir()
     params = ScanParams(seed=3, pose_deg=(-25.0, 40.0, 160.0), pose_shift_mm=(-300.0, 50.0, 1200.0), units="m")
     scan, pose = simulate_scan(exact_truth_surface("prognathic", "skin"), case.phantom.anatomy, params)

@@ -20,9 +20,10 @@ import pytest
 from pipeline.config import load_run_file
 from pipeline.errors import InputError
 from pipeline.runner import StageCache, execute
+from sample_volumes.phantom import jitter_marks
 from stages.io.meshes import read_mesh
 from stages.tolerances import CEPH
-from tests.conftest import CONFIGS, ct_case, exact_truth_surface, jitter_landmark_csv
+from tests.conftest import CONFIGS, ct_case, exact_truth_surface
 from tests.route_truth import model_file, surface_distances
 
 pytestmark = pytest.mark.xdist_group("prognathic")
@@ -42,7 +43,8 @@ def phantom_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     write_cephalograms(ph, out, lms_head, pixel_mm=1.0)
     write_photos(ph, out, lms_head, exact_truth_surface("prognathic", "skin"))
     for view in ("lateral", "pa"):  # σ = 0.5 mm at the film = 0.5 px at 1 mm pixels
-        jitter_landmark_csv(out / "ceph" / f"{view}_landmarks.csv", 0.5, seed={"lateral": 1, "pa": 2}[view])
+        marks = out / "ceph" / f"{view}_landmarks.csv"
+        jitter_marks(marks, marks, 0.5, seed={"lateral": 1, "pa": 2}[view])
     (out / "run_xray.yaml").write_text(RUN_XRAY)
     return out
 

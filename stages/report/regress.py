@@ -216,18 +216,13 @@ def _route_inputs(route: str, folder: Path, annotator_noise: bool = False) -> tu
     the marked points (``MARKED_INPUTS``) are copies with an annotator's error
     (``ANNOTATOR_SIGMA_PX``, fixed seeds: the same copies every time) in ``folder/noisy_marks/``; the
     phantom's exact files are left as they are."""
+    from pipeline.batch import _absolute  # the cohort's own: input paths (nested) made absolute
     from sample_volumes.phantom import ANNOTATOR_SIGMA_PX, jitter_marks
 
     if route == "ct":
         return {"ct": str(folder / "ct")}, []
     doc = yaml.safe_load((folder / ROUTE_RUN_FILES[route]).read_text())
-
-    def absolute(v: Any) -> Any:
-        if isinstance(v, dict):
-            return {k: absolute(x) for k, x in v.items()}
-        return str((folder / v).resolve()) if isinstance(v, str) else v
-
-    inputs = absolute(doc["inputs"])
+    inputs = _absolute(doc["inputs"], folder)
     if route == "scan":  # the scan alone: its skull by soft-tissue depths
         inputs = {"scan": inputs["scan"]}
     for key, kind, seed in MARKED_INPUTS if annotator_noise else ():

@@ -38,7 +38,9 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -166,6 +168,24 @@ def run_child(code: str, *args: str) -> dict:
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
+#: the exact surfaces are compared inside the CT's field of view, 2 mm in from its faces (head frame, mm)
+FOV_BOX_MM = (np.array([-119.8, -124.8, -140.0]) + 2, np.array([119.8, 114.8, 129.1]) - 2)
+
+
+def _exact_cached(name: str, make: Callable[[], Any]) -> Any:
+    """An exact surface from ``bench_dir()/exact/<name>.npz``, made by ``make`` (and saved) the first time."""
+    from pipeline.data import Mesh
+
+    f = bench_dir() / "exact" / f"{name}.npz"
+    if f.exists():
+        z = np.load(f)
+        return Mesh(z["v"], z["f"], name=name)
+    m = make()
+    f.parent.mkdir(exist_ok=True)
+    np.savez(f, v=m.vertices_mm, f=m.faces)
+    return m
+
+
 def errors(mesh_files: dict[str, Path], voxel_mm: float) -> dict[str, dict]:
     """Surface distance of each mesh to the exact surface(s) it stands for, in voxels."""
     from pipeline.data import Mesh
@@ -176,24 +196,14 @@ def errors(mesh_files: dict[str, Path], voxel_mm: float) -> dict[str, dict]:
     from stages.mesh.topology import mesh_report
 
     an = build_anatomy()
-    cache = bench_dir() / "exact"
-    cache.mkdir(exist_ok=True)
     exact: dict[str, Mesh] = {}
 
     def truth(part: str) -> Mesh:
         if part not in exact:
-            f = cache / f"{part}.npz"
-            if f.exists():
-                z = np.load(f)
-                exact[part] = Mesh(z["v"], z["f"], name=part)
-            else:
-                m = exact_surface(an.parts[part], part, step_mm=0.5)
-                np.savez(f, v=m.vertices_mm, f=m.faces)
-                exact[part] = m
+            exact[part] = _exact_cached(part, lambda: exact_surface(an.parts[part], part, step_mm=0.5))
         return exact[part]
 
-    lo = np.array([-119.8, -124.8, -140.0]) + 2
-    hi = np.array([119.8, 114.8, 129.1]) - 2
+    lo, hi = FOV_BOX_MM
     out = {}
     for name, path in mesh_files.items():
         m = read_mesh(path)
@@ -230,24 +240,18 @@ def envelope_errors(meshes: dict[str, list[Path]], voxel_mm: float) -> dict[str,
     field of view against the nearest of the output's meshes. Symmetric mean
     and p95, as ``errors``.
     """
-    from pipeline.data import Mesh
     from sample_volumes.anatomy import build_anatomy
     from sample_volumes.sdf import Union
     from sample_volumes.surfaces import exact_surface
     from stages.io.meshes import read_mesh
     from stages.mesh.distance import point_to_surface_mm
 
-    f = bench_dir() / "exact" / "bone_envelope.npz"
-    if f.exists():
-        z = np.load(f)
-        env = Mesh(z["v"], z["f"], name="bone")
-    else:
+    def union() -> Any:
         an = build_anatomy()
-        env = exact_surface(Union([an.parts[p] for p in BONE_PARTS]), "bone", step_mm=0.5)
-        f.parent.mkdir(exist_ok=True)
-        np.savez(f, v=env.vertices_mm, f=env.faces)
-    lo = np.array([-119.8, -124.8, -140.0]) + 2
-    hi = np.array([119.8, 114.8, 129.1]) - 2
+        return exact_surface(Union([an.parts[p] for p in BONE_PARTS]), "bone", step_mm=0.5)
+
+    env = _exact_cached("bone_envelope", union)
+    lo, hi = FOV_BOX_MM
     t_pts = env.vertices_mm[np.all((env.vertices_mm > lo) & (env.vertices_mm < hi), axis=1)][::4]
     out = {}
     for name, paths in meshes.items():
