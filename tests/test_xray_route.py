@@ -129,6 +129,16 @@ def test_compare_truth_puts_the_truth_in_the_xray_models_frame(xray_run, tmp_pat
     checks = checks_for("prognathic", doc, "ceph_photo")
     assert len(checks) == 5 and all(c.ok for c in checks), checks
     assert "Frankfort" in doc["how"]
+    # the landmarks, the same points both ways, tell the frames apart (the skin's figure barely does: 0.53
+    # in the Frankfort frame, 0.56 in the truth's): the mean is this file's own to the rounding, and 0.81
+    # instead of 0.94 mm would mean the truth was left in its own frame
+    from sample_volumes.truth_landmarks import phantom_landmarks
+    from tests.route_truth import model_figures
+
+    lms_head, _ = phantom_landmarks(ct_case("prognathic").phantom.anatomy)
+    lms = {p.name: np.asarray(p.position_mm) for p in lms_head.points}
+    fig = model_figures(model, {p: exact_truth_surface("prognathic", p) for p in ("skin", *PARTS)}, lms, R, t)
+    assert abs(np.mean(list(doc["landmarks"].values())) - fig["landmark_mean_mm"]) < 0.01, fig
 
 
 def test_lateral_only_run_is_lower_class_with_a_warning(phantom_dir: Path, tmp_path: Path, session_cache) -> None:
