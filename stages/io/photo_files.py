@@ -207,7 +207,7 @@ def _frontal(photo: Path, pts: dict, fmt: str, arr: np.ndarray, params: ReadFron
 
 @stage(
     name="read_frontal_photo",
-    version="2",
+    version="3",  # 3: a .pts file's 1-based coordinates are made 0-based
     params=ReadFrontalParams,
     consumes={"photo": "input.photo_frontal", "points": "input.photo_frontal_points"},
     produces=("photo_frontal",),

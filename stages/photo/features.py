@@ -54,6 +54,7 @@ FRONTAL_NAMES: tuple[str, ...] = tuple(f"{g}_{i:02d}" for g, n in FRONTAL_GROUPS
 EYE_FRACTIONS = (np.linspace(-0.92, 0.92, 6) + 1.0) / 2.0
 MOUTH_ANGLES_RAD = np.linspace(-np.pi, np.pi, 17, endpoint=False)
 _NAMES = set(FRONTAL_NAMES)
+PTS_ORIGIN_PX = 1.0  # the .pts files' top-left pixel centre (1-based, MATLAB's), ours is 0
 
 
 def frontal_name(label: str) -> str | None:
@@ -140,7 +141,8 @@ def _assemble(
 
 
 def from_ibug68(p68: np.ndarray) -> dict[str, tuple[float, float]]:
-    """Our 63 points from the iBUG/300-W 68-point layout ((68, 2) px, 0-based as in the ``.pts`` files).
+    """Our 63 points from the iBUG/300-W 68-point layout ((68, 2) px in our convention: 0-based from the
+    top-left pixel's centre, as :func:`read_pts` returns them).
 
     Jaw 0-16 are the outline (patient's right to left); 31-35 the lower nose
     (their 33 is the subnasale, 31/35 the alae); eyes 36-41 (right: 36 lateral
@@ -164,6 +166,10 @@ def from_ibug68(p68: np.ndarray) -> dict[str, tuple[float, float]]:
 def read_pts(path: str | Path) -> np.ndarray:
     """The points of an iBUG ``.pts`` file ((n, 2) px; ``version: 1``, ``n_points: N``, ``{ ... }``).
 
+    The file's coordinates are 1-based (MATLAB's: the top-left pixel's centre is (1, 1), as the
+    300-W annotations are made and as menpo and other readers take them); they are returned in our
+    convention, 0-based, so 1 px less on each axis.
+
     Raises :class:`InputError` naming the file when it is not in that format.
     """
     p = Path(path)
@@ -181,7 +187,7 @@ def read_pts(path: str | Path) -> np.ndarray:
         raise InputError(p, f"has {n} points; only the 68-point layout is mapped onto our 63.", fix)
     if not np.isfinite(pts).all():
         raise InputError(p, "holds a point that is not finite.", fix)
-    return pts
+    return pts - PTS_ORIGIN_PX
 
 
 # --------------------------------------------------------------------------------- MediaPipe
