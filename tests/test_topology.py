@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.data import Mesh
-from stages.mesh.topology import flip_faces, keep_large_pieces, mesh_report
+from stages.mesh.topology import compact, flip_faces, keep_large_pieces, mesh_report
 
 CUBE_V = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float)
 # 12 outward, counter-clockwise triangles of the unit cube (vertex i = 4x + 2y + z)
@@ -146,3 +146,41 @@ def test_depth_inside_a_closed_surface_by_ray_casting() -> None:
     assert np.allclose(depth[inside], 20.0 - r[inside], atol=0.01)
     assert np.all(depth[~inside] == 0.0)
     assert depth_inside_mm(np.zeros((0, 3)), sphere).shape == (0,)
+
+
+def _glued_spheres(shared: int) -> tuple[Mesh, float]:
+    """Two spheres (r 10 mm) side by side, glued at ``shared`` (1 or 2) vertices of one meridian of
+    the second, which take the first's: a pinched vertex (1) or an edge of four faces (2); and the
+    volume of the two spheres (mm³)."""
+    a = _sphere(10.0, (0.0, 0.0, 0.0), 24)
+    b = _sphere(10.0, (20.0, 0.0, 0.0), 24)
+    va, vb = a.vertices_mm, b.vertices_mm
+    # the first sphere's vertices nearest x = +10 and the second's nearest x = +10 (its -x side)
+    ia = np.argsort(np.linalg.norm(va - (10.0, 0.0, 0.0), axis=1))[:shared]
+    ib = [int(np.argmin(np.linalg.norm(vb - va[i], axis=1))) for i in ia]
+    fb = b.faces + a.n_vertices
+    for i, j in zip(ia, ib, strict=True):
+        fb[fb == j + a.n_vertices] = i
+    m = Mesh(np.vstack([va, vb]), np.vstack([a.faces, fb]))
+    vol = mesh_report(a).volume_mm3 + mesh_report(b).volume_mm3
+    return compact(m, np.ones(m.n_faces, bool)), vol
+
+
+def test_a_few_pinches_are_cut_out_and_filled_without_pymeshlab(monkeypatch) -> None:
+    """A decimation's few pinches (two sheets on one edge, a fan pinched at a vertex) are mended in
+    place: the faces round them cut out, the holes fanned; pymeshlab (1.2 s to import) is not needed.
+    The mended pair is closed, manifold, outward, and keeps its volume within 1 % (the cut is a few
+    faces of ~1 mm²; the fans are flat)."""
+    import sys
+
+    from stages.mesh.repair import repair_and_report
+
+    monkeypatch.setitem(sys.modules, "pymeshlab", None)  # importing it would fail
+    for shared, defect in ((1, "nonmanifold_vertices"), (2, "nonmanifold_edges")):
+        glued, vol = _glued_spheres(shared)
+        before = mesh_report(glued)
+        assert getattr(before, defect) >= 1 and not before.ok, before
+        mended, rep = repair_and_report(glued)
+        assert rep.ok and rep.n_components == 2, rep
+        assert abs(rep.volume_mm3 - vol) / vol < 0.01, (rep.volume_mm3, vol)
+        assert glued.n_faces - mended.n_faces <= 30

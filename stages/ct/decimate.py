@@ -315,7 +315,7 @@ def _topology_safe(src: Mesh, target: int, rep: MeshReport, entry: dict[str, Any
 
 @stage(
     name="decimate",
-    version="4",
+    version="5",  # 5: a few pinches are cut out and filled in place (stages.mesh.repair), not by pymeshlab
     params=DecimateParams,
     consumes={"surfaces": "surfaces_smooth", "landmarks": "landmarks?"},
     produces=("surfaces", "report.decimation"),

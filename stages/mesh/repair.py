@@ -10,9 +10,11 @@ from pipeline.data import Mesh
 from stages.mesh.topology import (
     MeshReport,
     close_small_holes,
+    compact,
     flip_faces,
     keep_large_pieces,
     mesh_report,
+    nonmanifold_vertex_ids,
     orient_coherently,
 )
 
@@ -37,12 +39,58 @@ def repair_and_report(mesh: Mesh, max_hole_edges: int = 40) -> tuple[Mesh, MeshR
     rep = mesh_report(mesh)
     if rep.ok:
         return mesh, rep
+    if rep.boundary_edges == 0 and rep.nonmanifold_edges + rep.nonmanifold_vertices <= MAX_LOCAL_DEFECTS:
+        out = _cut_and_fill(mesh, max_hole_edges)
+        if out is not None:
+            return out
     import pymeshlab
 
     from stages.concurrency import PYMESHLAB_LOCK
 
     with PYMESHLAB_LOCK:
         return _repair_locked(mesh, max_hole_edges, pymeshlab)
+
+
+# A closed surface with at most this many non-manifold edges and vertices (a decimation's pinches:
+# 2-22 on the 512-grid bench's parts) is mended in place, without pymeshlab, whose import alone costs
+# 1.2 s; more than that is not a few pinches, and goes to pymeshlab's repair.
+MAX_LOCAL_DEFECTS = 64
+
+
+def _cut_and_fill(mesh: Mesh, max_hole_edges: int, rounds: int = 4) -> tuple[Mesh, MeshReport] | None:
+    """Mend the few pinches of a closed surface: cut out the faces round each non-manifold edge's or
+    vertex's end points (two sheets glued along an edge, a fan pinched at a vertex), fill each hole
+    this leaves with a fan, orient. Two pinches side by side can leave a new pinch or a hole that is
+    no simple loop: the next round cuts round those too. None when it is not closed, manifold and
+    oriented after ``rounds``."""
+    out = mesh
+    cut = 0
+    for _ in range(rounds):
+        f = out.faces.astype(np.int64)
+        n = out.n_vertices
+        e = np.sort(f[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1)
+        key = e[:, 0] * n + e[:, 1]
+        u, c = np.unique(key, return_counts=True)
+        # ends of the non-manifold edges and of the holes the last fill could not close, and pinches
+        bad = np.union1d(np.unique(e[np.isin(key, u[(c > 2) | (c == 1)])]), nonmanifold_vertex_ids(f, n))
+        if not len(bad):
+            break
+        cut += len(bad)
+        out = compact(out, ~np.isin(f, bad).any(axis=1))
+        out, _ = keep_large_pieces(out, min_fraction=0.002, min_faces=50)
+        out, _ = close_small_holes(out, max_hole_edges)
+        rep = mesh_report(out)
+        if rep.closed and rep.manifold and rep.misoriented_edges:  # the fill takes its neighbours' sense
+            out = orient_coherently(out)
+            rep = mesh_report(out)
+        if rep.volume_mm3 < 0:
+            out = flip_faces(out)
+            rep = mesh_report(out)
+        if rep.ok:
+            log.info("%s: %d vertices round pinches cut out and the holes filled (%d -> %d faces)", mesh.name,
+                     cut, mesh.n_faces, out.n_faces)  # fmt: skip
+            return out, rep
+    return None
 
 
 def _pymeshlab_pass(mesh: Mesh, max_hole_edges: int, pymeshlab) -> Mesh:

@@ -23,6 +23,7 @@ __all__ = [
     "flip_faces",
     "keep_large_pieces",
     "mesh_report",
+    "nonmanifold_vertex_ids",
     "orient_coherently",
     "signed_volume_mm3",
 ]
@@ -80,10 +81,15 @@ def signed_volume_mm3(vertices: np.ndarray, faces: np.ndarray) -> float:
 
 
 def _nonmanifold_vertices(faces: np.ndarray, n_vertices: int) -> int:
-    """Vertices whose incident faces form more than one fan (edge-connected group)."""
+    """How many vertices' incident faces form more than one fan (edge-connected group)."""
+    return len(nonmanifold_vertex_ids(faces, n_vertices))
+
+
+def nonmanifold_vertex_ids(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """The vertices whose incident faces form more than one fan (edge-connected group): pinches."""
     m = len(faces)
     if m == 0:
-        return 0
+        return np.zeros(0, np.int64)
     corner_vertex = faces.ravel()  # corner k = 3*f + i
     # corners of the same vertex in two faces sharing an edge at that vertex are one fan
     e = _edges(faces)
@@ -108,7 +114,7 @@ def _nonmanifold_vertices(faces: np.ndarray, n_vertices: int) -> int:
     # distinct (vertex, fan) pairs as one integer each (np.unique(axis=0) is 10x slower)
     pairs = np.unique(corner_vertex.astype(np.int64) * (3 * m) + fan)
     fans_per_vertex = np.bincount(pairs // (3 * m), minlength=n_vertices)
-    return int(np.count_nonzero(fans_per_vertex > 1))
+    return np.flatnonzero(fans_per_vertex > 1)
 
 
 def mesh_report(mesh: Mesh) -> MeshReport:
