@@ -362,12 +362,12 @@ def _done(spec: SubjectSpec, echo: Callable[[str], None] | None = None) -> dict[
         return None
     try:
         doc = json.loads(mark.read_text())
-        status = json.loads(run.read_text()).get("status")
+        record = json.loads(run.read_text())
     except (OSError, json.JSONDecodeError):
         return None
-    if doc.get("fingerprint") != spec.fingerprint or status != "ok":
+    if doc.get("fingerprint") != spec.fingerprint or record.get("status") != "ok":
         return None
-    changed = _code_changes(run)
+    changed = _code_changes(run) or _plan_changes(spec.run_file, record)
     if changed:
         (echo or log.info)(f"  {spec.id}: made by other code ({'; '.join(changed)}); it runs again")
         return None
@@ -401,6 +401,34 @@ def _code_changes(run_json: Path) -> list[str]:
             now = next((b.version() for b in spec.backends if b.name == step["backend"]), None)
             if now != step.get("backend_version"):
                 out.append(f"{spec.name}'s backend {step['backend']} {step.get('backend_version')} -> {now}")
+    return out
+
+
+def _plan_changes(run_file: Path, record: dict[str, Any]) -> list[str]:
+    """What the plan for ``run_file`` makes now that the recorded run's plan (its ``run.json``) did not.
+
+    A route given a new stage, or a new target, leaves the stage versions as they were but the
+    subject's outputs short of what a fresh run makes. Compared by artefact, not by stage, so that a
+    run that fell back to another stage for the same artefact (a failed backend) is still current.
+    """
+    from pipeline.config import load_run_file
+    from pipeline.errors import HeadmodelError
+    from pipeline.planner import make_plan
+
+    before = record.get("plan") or {}
+    made = {o for step in before.get("steps", []) for o in step.get("outputs", [])}
+    if not made:
+        return ["its run.json has no plan record"]
+    try:
+        plan = make_plan(load_run_file(run_file))
+    except HeadmodelError as exc:
+        return [f"its run file does not plan now ({exc.user_message().splitlines()[0]})"]
+    out = []
+    if before.get("route") and before["route"] != plan.route.name:
+        out.append(f"route {before['route']} -> {plan.route.name}")
+    new = sorted({o for step in plan.steps for o in step.outputs} - made)
+    if new:
+        out.append(f"the plan now also makes {', '.join(new)}")
     return out
 
 

@@ -302,13 +302,19 @@ def test_subjects_at_once_share_the_cores_for_every_thread_pool(monkeypatch) -> 
 
 def test_a_subject_made_by_another_version_of_a_stage_runs_again(tmp_path: Path) -> None:
     """Resume skips a complete subject only when its run.json records the stage (and backend) versions
-    installed now: the stage cache's key besides parameters and inputs, which the fingerprint holds."""
+    installed now (the stage cache's key besides parameters and inputs, which the fingerprint holds)
+    and a plan that made every artefact the plan for its run file makes now (a stage added to a route)."""
     from pipeline.batch import SubjectSpec, _done
+    from pipeline.config import load_run_file
+    from pipeline.planner import make_plan
     from pipeline.stage import load_stages
 
     reg = load_stages()
     out, run_file = tmp_path / "s1", tmp_path / "s1.yaml"
     out.mkdir()
+    bundled = Path(__file__).resolve().parent.parent / "sample_volumes" / "normal" / "ct"
+    run_file.write_text(yaml.safe_dump({"inputs": {"ct": str(bundled)}, "output": str(out)}))
+    plan = make_plan(load_run_file(run_file)).to_dict()
     dec, vtk_version = reg["decimate"], reg["decimate"].backend("vtk").version()
     steps = [
         {"stage": "read_dicom", "version": reg["read_dicom"].version, "backend": None, "backend_version": ""},
@@ -317,8 +323,8 @@ def test_a_subject_made_by_another_version_of_a_stage_runs_again(tmp_path: Path)
     run_file.with_suffix(".done.json").write_text(json.dumps({"fingerprint": "f0", "row": {"subject": "s1"}}))
     spec = SubjectSpec("s1", run_file, out, "f0", 700.0)
 
-    def done_with(record: list[dict], status: str = "ok") -> tuple[dict | None, list[str]]:
-        (out / "run.json").write_text(json.dumps({"status": status, "stages": record}))
+    def done_with(record: list[dict], status: str = "ok", made: dict = plan) -> tuple[dict | None, list[str]]:
+        (out / "run.json").write_text(json.dumps({"status": status, "stages": record, "plan": made}))
         said: list[str] = []
         return _done(spec, said.append), said
 
@@ -330,4 +336,12 @@ def test_a_subject_made_by_another_version_of_a_stage_runs_again(tmp_path: Path)
     row, said = done_with([*steps, {"stage": "no_such_stage", "version": "1"}])
     assert row is None and "no_such_stage no longer exists" in said[0]
     assert done_with(steps, status="failed")[0] is None
+    # a route given a new stage since (its last step missing from the recorded plan): the outputs are short
+    shorter = {**plan, "steps": plan["steps"][:-1]}
+    row, said = done_with(steps, made=shorter)
+    last = plan["steps"][-1]["outputs"][0]
+    assert row is None and "the plan now also makes" in said[0] and last in said[0], said
+    row, said = done_with(steps, made={**plan, "route": "photos"})
+    assert row is None and "route photos -> ct" in said[0]
+    assert done_with(steps, made={})[0] is None  # no plan record: not known to be current
     assert _done(SubjectSpec("s1", run_file, out, "f1", 700.0)) is None  # another configuration or input
