@@ -27,6 +27,7 @@ import numpy as np
 import SimpleITK as sitk
 
 __all__ = [
+    "SKULL_PART_NAMES",
     "TISSUE_LABELS",
     "Cephalogram",
     "HeadModel",
@@ -63,6 +64,8 @@ TISSUE_LABELS: dict[int, str] = {
     9: "bone",
     10: "neck_bones",
 }
+#: the skull's parts, each its own label and surface (issue 4), in the label table's order
+SKULL_PART_NAMES: tuple[str, ...] = tuple(TISSUE_LABELS[k] for k in range(2, 7))
 
 
 def _new_hash() -> Any:

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import SimpleITK as sitk
 
-from pipeline.data import image_view_zyx
+from pipeline.data import SKULL_PART_NAMES, image_view_zyx
 
 __all__ = ["render_phantom_folder"]
 
@@ -64,7 +64,7 @@ def render_phantom_folder(folder: str | Path) -> list[Path]:
     if truth.is_dir():
         meshes = {
             k: read_mesh(truth / f"{k}.vtp", k)
-            for k in ("cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower")
+            for k in SKULL_PART_NAMES
             if (truth / f"{k}.vtp").exists()  # no teeth in an edentulous head
         }
         import csv

@@ -12,13 +12,13 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.data import Mesh
+from pipeline.data import SKULL_PART_NAMES, Mesh
 from stages.io.landmark_files import read_landmarks
 from stages.io.meshes import read_mesh
 from stages.mesh.distance import point_to_surface_mm
 from stages.tolerances import CEPH
 
-SKULL_PARTS = ("cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower")
+SKULL_PARTS = SKULL_PART_NAMES
 
 
 def model_file(model_dir: Path, part: str) -> Path:

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from pipeline.config import load_run_file
+from pipeline.data import SKULL_PART_NAMES
 from pipeline.errors import InputError
 from pipeline.runner import StageCache, execute
 from sample_volumes.phantom import jitter_marks
@@ -27,7 +28,7 @@ from tests.conftest import CONFIGS, ct_case, exact_truth_surface
 from tests.route_truth import model_file, surface_distances
 
 pytestmark = pytest.mark.xdist_group("prognathic")
-PARTS = ("cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower")
+PARTS = SKULL_PART_NAMES
 
 
 @pytest.fixture(scope="module")

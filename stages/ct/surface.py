@@ -26,7 +26,7 @@ from vtkmodules.util import numpy_support as ns
 from vtkmodules.vtkCommonDataModel import vtkImageData
 from vtkmodules.vtkFiltersCore import vtkFlyingEdges3D, vtkWindowedSincPolyDataFilter
 
-from pipeline.data import LabelMap, Mesh, Volume
+from pipeline.data import SKULL_PART_NAMES, LabelMap, Mesh, Volume
 from pipeline.errors import StageError
 from pipeline.stage import Params, stage
 from pipeline.toolkit_logs import vtk_errors_raise
@@ -159,7 +159,7 @@ class ExtractParams(Params):
     )
 
 
-PART_SURFACES = ("cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower", "bone")
+PART_SURFACES = (*SKULL_PART_NAMES, "bone")
 
 
 @stage(

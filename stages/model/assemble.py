@@ -25,7 +25,7 @@ import numpy as np
 from pydantic import Field
 from scipy.spatial import cKDTree
 
-from pipeline.data import HeadModel, Landmarks, Mesh, ModelLandmark, Muscle, SoftTissueSprings
+from pipeline.data import SKULL_PART_NAMES, HeadModel, Landmarks, Mesh, ModelLandmark, Muscle, SoftTissueSprings
 from pipeline.errors import StageError
 from pipeline.stage import Params, stage
 from stages.mesh.geometry import grid_subsample, vertex_normals
@@ -47,7 +47,7 @@ __all__ = [
 
 log = logging.getLogger("headmodel.stages.model.assemble")
 
-SKULL_PARTS = ("cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower", "skull")
+SKULL_PARTS = (*SKULL_PART_NAMES, "skull")
 BONE_PARTS = ("cranium", "maxilla", "mandible", "skull")
 
 

@@ -49,6 +49,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from pipeline.data import SKULL_PART_NAMES
 from pipeline.errors import ConfigError, ConfigProblem
 
 __all__ = [
@@ -129,7 +130,7 @@ def route_targets(route: str) -> list[tuple[str, float]]:
     its tests hold it on a phantom that is not the template (``stages/tolerances.py``)."""
     from stages.tolerances import CEPH, PHOTO, SCAN
 
-    parts = ("cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower")
+    parts = SKULL_PART_NAMES
     if route == "ceph_photo":  # issue 8: skin and the pooled skull mean <= 2, p95 <= 5; the mandible as its own part
         return [("skin.symmetric_mean_mm", CEPH.surface_mean_mm), ("skin.symmetric_p95_mm", CEPH.surface_p95_mm),
                 ("skull_pooled.symmetric_mean_mm", CEPH.surface_mean_mm),

@@ -47,6 +47,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
+from pipeline.data import SKULL_PART_NAMES  # noqa: E402  (after the path)
+
 GRID = {"pixel_mm": 0.46875, "slice_mm": 0.9, "z_from_mm": -140.0, "z_to_mm": 129.1}
 
 
@@ -58,7 +60,7 @@ def bench_dir() -> Path:
 
 #: presets whose anatomy (and so exact surfaces) is the normal head's: only their HU differ
 VARIANTS = ("normal", "trabecular")
-BONE_PARTS = ("cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower")
+BONE_PARTS = SKULL_PART_NAMES
 
 
 def ensure_phantom(variant: str = "normal") -> Path:

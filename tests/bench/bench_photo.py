@@ -28,7 +28,7 @@ def main() -> None:
     a = ap.parse_args()
     import json
 
-    from pipeline.data import InputPath
+    from pipeline.data import SKULL_PART_NAMES, InputPath
     from sample_volumes.anatomy import build_anatomy
     from sample_volumes.phantom import write_photos
     from sample_volumes.presets import preset_params
@@ -50,7 +50,7 @@ def main() -> None:
         ka, kb = m.vertices_mm[:, 2] > z, t.vertices_mm[:, 2] > z
         return np.concatenate([point_to_surface_mm(m.vertices_mm[ka], t), point_to_surface_mm(t.vertices_mm[kb], m)])
 
-    parts = ("cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower")
+    parts = SKULL_PART_NAMES
     for variant in a.variants:
         t0 = time.perf_counter()
         an = build_anatomy(preset_params(variant).anatomy_shape())
