@@ -7,7 +7,8 @@ Run on demand (not part of the test suite)::
 It generates (once, cached in ``$HEADMODEL_BENCH_DIR`` or ``~/.cache/headmodel/bench``)
 the ``normal`` phantom (or ``trabecular``: the same head, its cancellous bone
 with marrow spaces, as a real CT's; the exact surfaces are the same) on a
-512 × 512 × 300 grid (0.469 × 0.469 × 0.9 mm) as DICOM, then, each in a fresh
+512 × 512 × 300 grid (0.469 × 0.469 × 0.9 mm) as DICOM, reads its files once (so
+that both chains find them in the page cache), then, each in a fresh
 subprocess so that wall time and peak memory are its own:
 
 * **ours**: ``read_dicom -> segment_ct -> extract_surfaces -> smooth_surfaces ->
@@ -285,6 +286,11 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     voxel = float(np.prod([GRID["pixel_mm"], GRID["pixel_mm"], GRID["slice_mm"]]) ** (1 / 3))
     print(f"phantom: {ph} (512 x 512 x 300, voxel {voxel:.3f} mm geometric mean)")
+    # both chains read the files from the page cache: the first to run would otherwise pay the disk
+    # (a trabecular run cold read its DICOM in 4.6 s instead of 0.9, then the reference read it warm)
+    t = time.perf_counter()
+    n_bytes = sum(len(p.read_bytes()) for p in sorted((ph / "ct").iterdir()) if p.is_file())
+    print(f"page cache warmed: {n_bytes / 2**20:.0f} MiB of DICOM read in {time.perf_counter() - t:.1f} s")
     ours = run_child(OURS, str(ph / "ct"), str(out))
     print(
         f"ours: {ours['wall_s']:.1f} s wall (+{ours['import_s']:.1f} s imports), peak {ours['peak_mib'] / 1024:.2f} GiB"
