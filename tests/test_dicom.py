@@ -85,6 +85,23 @@ def test_non_ct_modality_is_refused(tmp_path: Path) -> None:
         _read(folder)
 
 
+def test_thick_slices_are_read_with_a_warning_that_says_what_they_cost(tmp_path: Path, caplog) -> None:
+    """5 mm slices read (the geometry is right) with a warning and a note: thin bone is lost at that
+    slab; the bundled phantom's 2 mm slices get none."""
+    arr = np.full((6, 16, 16), -1000, np.int16)
+    arr[:, 4:12, 4:12] = 40
+    img = sitk.GetImageFromArray(arr)
+    img.SetSpacing((1.0, 1.0, 5.0))
+    folder = Path(write_ct_series(img, tmp_path / "thick")[0]).parent
+    with caplog.at_level(logging.WARNING):
+        vol = _read(folder)
+    assert vol.spacing_mm[2] == pytest.approx(5.0)
+    said = [r.getMessage() for r in caplog.records if "thin bone" in r.getMessage()]
+    assert said and "5.0 mm" in said[0] and "<= 2.5 mm" in said[0]
+    assert any("thin bone" in n for n in vol.info.notes)
+    assert not any("thin bone" in n for n in _read(BUNDLED / "ct").info.notes)
+
+
 def test_missing_slice_is_refused_in_strict_mode_naming_the_uneven_spacing(tmp_path: Path) -> None:
     folder = _small_series(tmp_path, "gap", n=8)
     (folder / "slice_0004.dcm").unlink()

@@ -37,6 +37,12 @@ from pipeline.stage import Params, stage
 
 log = logging.getLogger("headmodel.stages.io.dicom")
 
+# Above this slab (the slice spacing or thickness, whichever is larger) thin bone is partial-volumed
+# away: the thick-slices phantom (5 mm) loses a quarter of its maxilla (README, Segmentation).
+# Clinical CBCT/CT for craniofacial planning is reconstructed at <= 1.25 mm; 2.5 leaves room for the
+# bundled phantom's 2 mm and for ordinary head CTs.
+THICK_SLICE_WARN_MM = 2.5
+
 # Only these tags are read from the headers (privacy and speed).
 _HEADER_TAGS = [
     "SOPClassUID",
@@ -308,7 +314,7 @@ def _slice_geometry(folder: Path, hs: list[_Header], params: ReadDicomParams) ->
 
 @stage(
     name="read_dicom",
-    version="1",
+    version="2",  # 2: a warning (and a note) for slices thicker or farther apart than 2.5 mm
     params=ReadDicomParams,
     consumes={"ct": "input.ct"},
     produces=("ct_volume",),
@@ -405,6 +411,7 @@ def read_dicom(ct: InputPath, params: ReadDicomParams) -> Volume:
         img.SetDirection(tuple(float(x) for x in np.column_stack([row, col, normal]).ravel()))
     ds = h0.ds
     thickness = ds.get("SliceThickness")
+    notes += _thick_slices(max(float(img.GetSpacing()[2]), float(thickness) if thickness not in (None, "") else 0))
     info = SeriesInfo(
         modality="CT",
         manufacturer=str(ds.get("Manufacturer", "") or ""),
@@ -437,6 +444,20 @@ VOLUME_SUFFIXES = (".nrrd", ".nhdr", ".nii", ".nii.gz", ".mha", ".mhd")
 #: voxels below -900 HU (the bundled phantom: 40 %; a CT cropped to the skull still has its airway
 #: and the air between the skin and the crop's corners, > 1 %)
 MIN_AIR_FRACTION = 0.001
+
+
+def _thick_slices(slab_mm: float) -> list[str]:
+    """The warning (logged, and returned as the series' note) for a slab over THICK_SLICE_WARN_MM."""
+    if slab_mm <= THICK_SLICE_WARN_MM:
+        return []
+    msg = (
+        f"the slices are {slab_mm:.1f} mm thick or apart: thin bone (palate, orbit floors, sinus walls) "
+        f"is averaged over {slab_mm:.1f} mm and partly lost (on the phantom at 5 mm: maxilla Dice 0.77, "
+        f"cranium 0.90, against 0.93 and 0.98 at 2 mm); for bone models and surgery planning give a "
+        f"series of <= {THICK_SLICE_WARN_MM} mm slices"
+    )
+    log.warning("%s", msg)
+    return [msg]
 
 
 def _read_volume_file(path: Path) -> Volume:
@@ -477,7 +498,10 @@ def _read_volume_file(path: Path) -> Volume:
         modality="CT",
         series_description="",
         n_files=1,
-        notes=(f"read from a {next(s for s in VOLUME_SUFFIXES if path.name.lower().endswith(s))} volume file",),
+        notes=(
+            f"read from a {next(s for s in VOLUME_SUFFIXES if path.name.lower().endswith(s))} volume file",
+            *_thick_slices(float(img.GetSpacing()[2])),
+        ),
     )
     log.info(
         "read a volume file: %s voxels, spacing %.3f x %.3f x %.3f mm, HU %d..%d",
