@@ -283,10 +283,15 @@ def test_automatic_points_on_real_annotated_faces(real_faces: Path) -> None:
     the mouth are held to the issue's 2 mm; the subnasale and the outline to 3 and 7 mm, the
     measured figures with 0.5-1 mm of room: they are not the 2 mm target (the README says why), they
     guard the mapping (a wrong mesh index moves a point by 5-20 mm). The full-figure photo, whose
-    face is 84 px wide in 817, gets the error that names it, not a wrong face.
+    face is 84 px wide in 817 (pupils 32 px apart), is found by the full-range detector, the mesh
+    fitted on a crop: eyes 3.41 / 1.09, mouth 2.85, outline 6.22 mm (1 px is 2 mm there), held to 8.
+    A photo with no face (scikit-image's coffee cup) gets the error that names it.
     """
+    from skimage import data
+
     from pipeline.errors import InputError
     from sample_volumes.real_faces import FRONTAL_FACES, detection_errors_mm
+    from stages.photo.features import detect_mediapipe
 
     for name in FRONTAL_FACES:
         r = detection_errors_mm(name, real_faces)
@@ -294,8 +299,10 @@ def test_automatic_points_on_real_annotated_faces(real_faces: Path) -> None:
         assert max(g["eye_R"], g["eye_L"], g["mouth"]) <= PHOTO.frontal_auto_mm, (name, g)
         assert r["point_mm"]["nose_03"] <= 3.0, (name, r["point_mm"])
         assert g["outline"] <= 7.0, (name, g)
-    with pytest.raises(InputError, match=r"einstein\.jpg.*no face"):
-        detection_errors_mm("einstein", real_faces)
+    small = detection_errors_mm("einstein", real_faces)["group_mm"]
+    assert max(small.values()) <= 8.0, small
+    with pytest.raises(InputError, match=r"coffee\.png.*no face"):
+        detect_mediapipe(data.coffee(), "coffee.png")
 
 
 @pytest.mark.xdist_group("prognathic")
