@@ -20,7 +20,8 @@ subprocess so that wall time and peak memory are its own:
   map, 20 windowed-sinc iterations (pass band 0.01 = smoothing factor 0.5),
   vtkQuadricDecimation to the same face counts.
 
-Both are compared with the phantom's exact surfaces (mean / 95th percentile
+Library imports are outside both timers (the reference's SimpleITK and VTK; our stage modules and
+pydicom, which read_dicom imports lazily; printed apart). Both are compared with the phantom's exact surfaces (mean / 95th percentile
 surface distance, in voxels of the geometric-mean voxel size) and checked for
 closed manifold output. The skull is compared as one surface, the exact bone
 union's outer surface, for both (``envelope_errors``: the reference makes one
@@ -97,6 +98,7 @@ from stages.ct.segment import segment_ct
 from stages.ct.surface import extract_surfaces, smooth_surfaces
 from stages.ct.decimate import decimate
 from stages.io.meshes import write_mesh
+import pydicom  # the reader's header library, imported lazily by read_dicom: untimed, as the reference's SimpleITK
 install_toolkit_log_routing()
 t_import = time.perf_counter() - t0
 times = {}
