@@ -367,15 +367,15 @@ def _done(spec: SubjectSpec, echo: Callable[[str], None] | None = None) -> dict[
         return None
     if doc.get("fingerprint") != spec.fingerprint or record.get("status") != "ok":
         return None
-    changed = _code_changes(run) or _plan_changes(spec.run_file, record)
+    changed = _code_changes(record) or _plan_changes(spec.run_file, record)
     if changed:
         (echo or log.info)(f"  {spec.id}: made by other code ({'; '.join(changed)}); it runs again")
         return None
     return dict(doc["row"], skipped=True)
 
 
-def _code_changes(run_json: Path) -> list[str]:
-    """What differs between the code that made a run (its ``run.json``) and the code here.
+def _code_changes(record: dict[str, Any]) -> list[str]:
+    """What differs between the code that made a run (its ``run.json``, parsed) and the code here.
 
     A stage whose version, or whose backend's version, differs from the one
     recorded: what the stage cache keys on besides parameters and inputs (the
@@ -386,8 +386,8 @@ def _code_changes(run_json: Path) -> list[str]:
     from pipeline.stage import load_stages
 
     try:
-        steps = list(json.loads(run_json.read_text())["stages"])
-    except (OSError, json.JSONDecodeError, KeyError, TypeError):
+        steps = list(record["stages"])
+    except (KeyError, TypeError):
         return ["its run.json has no stage record"]
     registry = load_stages()
     out = []

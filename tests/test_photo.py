@@ -277,8 +277,8 @@ def test_automatic_points_on_the_astronaut_lie_on_the_face() -> None:
 def test_a_face_small_in_the_photo_is_found_and_its_points_mapped_back() -> None:
     """The astronaut portrait pasted into a 1280 px grey canvas: the face mesh's own detector finds no
     face there (measured), the full-range detector does, and the mesh fitted on its crop lands where
-    the mesh of the portrait itself does, within 2 px (measured 0.60 px mean at this canvas, 0.60-0.83
-    at 1024-1536 px)."""
+    the mesh of the portrait itself does, within 2 px (measured 0.61 px mean here; 0.60-0.83 with the
+    portrait at a third of 1024-1536 px canvases)."""
     from mediapipe.python.solutions.face_mesh import FaceMesh
     from skimage import data
 

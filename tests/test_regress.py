@@ -142,10 +142,11 @@ def test_the_other_routes_take_each_phantoms_own_inputs_and_their_issues_targets
     from pipeline.config import parse_overrides
     from pipeline.planner import ROUTES as PLANNED
     from sample_volumes.phantom import RUN_PHOTOS, RUN_SCAN
-    from stages.report.regress import ROUTES, _route_inputs, checks_for
+    from stages.report.regress import ROUTE_RUN_FILES, ROUTES, _route_inputs, checks_for
     from stages.tolerances import CEPH, PHOTO
 
     assert set(ROUTES) == {r.name for r in PLANNED}  # every route the planner knows is regressed
+    assert set(ROUTES) - {"ct"} == set(ROUTE_RUN_FILES)  # each with the phantom's run file for it
 
     (tmp_path / "run_photos.yaml").write_text(RUN_PHOTOS.format(frontal_mm=917.5, profile_mm=1000.0, focal_mm=85.0,
                                                                 sensor_mm=24.0))  # fmt: skip

@@ -411,13 +411,14 @@ def read_dicom(ct: InputPath, params: ReadDicomParams) -> Volume:
         img.SetDirection(tuple(float(x) for x in np.column_stack([row, col, normal]).ravel()))
     ds = h0.ds
     thickness = ds.get("SliceThickness")
-    notes += _thick_slices(max(float(img.GetSpacing()[2]), float(thickness) if thickness not in (None, "") else 0))
+    thickness_mm = float(thickness) if thickness not in (None, "") else None
+    notes += _thick_slices(max(float(img.GetSpacing()[2]), thickness_mm or 0.0))
     info = SeriesInfo(
         modality="CT",
         manufacturer=str(ds.get("Manufacturer", "") or ""),
         model=str(ds.get("ManufacturerModelName", "") or ""),
         convolution_kernel=str(ds.get("ConvolutionKernel", "") or ""),
-        slice_thickness_mm=float(thickness) if thickness not in (None, "") else None,
+        slice_thickness_mm=thickness_mm,
         patient_position=str(ds.get("PatientPosition", "") or ""),
         series_description=h0.description,
         n_files=len(hs),

@@ -52,8 +52,8 @@ def repair_and_report(mesh: Mesh, max_hole_edges: int = 40) -> tuple[Mesh, MeshR
 
 
 # A closed surface with at most this many non-manifold edges and vertices (a decimation's pinches:
-# 2-22 on the 512-grid bench's parts) is mended in place, without pymeshlab, whose import alone costs
-# 1.2 s; more than that is not a few pinches, and goes to pymeshlab's repair.
+# 2-22 on the 512-grid bench's parts) is mended in place, without pymeshlab, whose import alone took
+# 1.17 s in a cold run; more than that is not a few pinches, and goes to pymeshlab's repair.
 MAX_LOCAL_DEFECTS = 64
 
 

@@ -243,6 +243,34 @@ def _mesh_points(landmarks, w: float, h: float, x0: float = 0.0, y0: float = 0.0
     return np.array([[x0 + q.x * w, y0 + q.y * h] for q in landmarks.landmark], float)
 
 
+def _mesh_on_full_range_crop(fm, img: np.ndarray, name: str) -> np.ndarray | None:
+    """The mesh (px of ``img``) fitted by ``fm`` on a crop round the full-range detector's most confident
+    face (``FULL_RANGE_CROP_MARGIN``), or None when it finds none or the mesh fails on the crop."""
+    from mediapipe.python.solutions.face_detection import FaceDetection
+
+    h, w = img.shape[:2]
+    with FaceDetection(model_selection=1, min_detection_confidence=0.5) as fd:
+        found = fd.process(img).detections or []
+    if not found:
+        return None
+    best = max(found, key=lambda d: d.score[0])
+    b = best.location_data.relative_bounding_box
+    bx, by, bw, bh = b.xmin * w, b.ymin * h, b.width * w, b.height * h
+    m = FULL_RANGE_CROP_MARGIN
+    x0, y0 = int(max(0.0, bx - m * bw)), int(max(0.0, by - m * bh))
+    x1, y1 = int(min(w, bx + (1 + m) * bw)), int(min(h, by + (1 + m) * bh))
+    if x1 - x0 < 8 or y1 - y0 < 8:
+        return None
+    res = fm.process(np.ascontiguousarray(img[y0:y1, x0:x1]))
+    if not res.multi_face_landmarks:
+        return None
+    log.info(
+        "%s: the face is small in the photo (%.0f px wide); found by the full-range detector (score %.2f), "
+        "the mesh fitted on a %d x %d px crop of it", name, bw, best.score[0], x1 - x0, y1 - y0,
+    )  # fmt: skip
+    return _mesh_points(res.multi_face_landmarks[0], x1 - x0, y1 - y0, x0, y0)
+
+
 def detect_mediapipe(image_rgb: np.ndarray, source: str | Path) -> tuple[dict[str, tuple[float, float]], np.ndarray]:
     """Detect the face mesh on an RGB photo (H, W, 3) uint8: (our 63 points, the mesh (478, 2) px).
 
@@ -255,35 +283,16 @@ def detect_mediapipe(image_rgb: np.ndarray, source: str | Path) -> tuple[dict[st
     import os
 
     os.environ.setdefault("GLOG_minloglevel", "2")  # MediaPipe's C++ logging to stderr
-    from mediapipe.python.solutions.face_detection import FaceDetection
     from mediapipe.python.solutions.face_mesh import FaceMesh
 
     img = np.ascontiguousarray(np.asarray(image_rgb, np.uint8)[..., :3])
     h, w = img.shape[:2]
-    mesh = None
     with FaceMesh(static_image_mode=True, max_num_faces=1, refine_landmarks=True) as fm:
         res = fm.process(img)
         if res.multi_face_landmarks:
             mesh = _mesh_points(res.multi_face_landmarks[0], w, h)
         else:
-            with FaceDetection(model_selection=1, min_detection_confidence=0.5) as fd:
-                found = fd.process(img).detections or []
-            if found:
-                best = max(found, key=lambda d: d.score[0])
-                b = best.location_data.relative_bounding_box
-                bx, by, bw, bh = b.xmin * w, b.ymin * h, b.width * w, b.height * h
-                m = FULL_RANGE_CROP_MARGIN
-                x0, y0 = int(max(0.0, bx - m * bw)), int(max(0.0, by - m * bh))
-                x1, y1 = int(min(w, bx + (1 + m) * bw)), int(min(h, by + (1 + m) * bh))
-                crop = np.ascontiguousarray(img[y0:y1, x0:x1])
-                res = fm.process(crop) if crop.shape[0] >= 8 and crop.shape[1] >= 8 else None
-                if res is not None and res.multi_face_landmarks:
-                    mesh = _mesh_points(res.multi_face_landmarks[0], x1 - x0, y1 - y0, x0, y0)
-                    log.info(
-                        "%s: the face is small in the photo (%.0f px wide); found by the full-range detector "
-                        "(score %.2f), the mesh fitted on a %d x %d px crop of it",
-                        Path(source).name, bw, best.score[0], x1 - x0, y1 - y0,
-                    )  # fmt: skip
+            mesh = _mesh_on_full_range_crop(fm, img, Path(source).name)
     if mesh is None:
         raise InputError(
             source,

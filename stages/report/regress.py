@@ -51,6 +51,7 @@ import yaml
 
 from pipeline.data import SKULL_PART_NAMES
 from pipeline.errors import ConfigError, ConfigProblem
+from pipeline.planner import ROUTES as PLANNED_ROUTES
 
 __all__ = [
     "DEFAULT_PRESETS",
@@ -80,7 +81,7 @@ DEFAULT_PRESETS_OTHER_ROUTES = ("normal", "prognathic")
 #: route's camera scales) each phantom's run takes
 ROUTE_RUN_FILES = {"ceph_photo": "run_xray.yaml", "photos": "run_photos.yaml", "scan_ceph": "run_scan.yaml",
                    "scan": "run_scan.yaml"}  # fmt: skip
-ROUTES = ("ct", *ROUTE_RUN_FILES)  # the planner's routes (pipeline.planner.ROUTES), each regressed
+ROUTES = tuple(r.name for r in PLANNED_ROUTES)  # the planner's routes, each regressed
 
 
 @dataclass(frozen=True)
