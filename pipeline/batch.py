@@ -57,9 +57,9 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from pipeline.atomic import atomic_path, write_json_atomic, write_text_atomic
 from pipeline.errors import ConfigError, ConfigProblem
 from pipeline.memory import process_peak_rss_mib
-from pipeline.runner import _write_json  # the atomic JSON write (temporary file, then rename)
 
 __all__ = ["Cohort", "SubjectSpec", "load_cohort", "run_batch", "subject_specs"]
 
@@ -224,9 +224,7 @@ def subject_specs(cohort: Cohort, folder: Path) -> list[SubjectSpec]:
         data["inputs"] = _absolute(s.inputs, folder)  # the subject's inputs, not the base's
         data["output"] = str(root / s.id)
         run_file = sdir / f"{s.id}.yaml"
-        tmp = run_file.with_suffix(".yaml.tmp")
-        tmp.write_text(yaml.safe_dump(data, sort_keys=True))
-        os.replace(tmp, run_file)
+        write_text_atomic(run_file, yaml.safe_dump(data, sort_keys=True))
         try:
             cfg = load_run_file(run_file, s.set)
         except ConfigError as exc:
@@ -240,8 +238,7 @@ def subject_specs(cohort: Cohort, folder: Path) -> list[SubjectSpec]:
         memory = BASE_MEMORY_MIB + MEMORY_PER_INPUT_MIB * size / 2**20
         specs.append(SubjectSpec(s.id, run_file, root / s.id, fp, memory))
         if s.set:  # the overrides go with the run file the worker reads
-            tmp.write_text(yaml.safe_dump(cfg.model_dump(mode="json", exclude_none=True), sort_keys=True))
-            os.replace(tmp, run_file)
+            write_text_atomic(run_file, yaml.safe_dump(cfg.model_dump(mode="json", exclude_none=True), sort_keys=True))
     return specs
 
 
@@ -298,7 +295,7 @@ def run_one(run_file: Path, row_path: Path, subject: str) -> dict[str, Any]:
     # the whole run's (the runner resets the high-water mark per stage), and not the driver's it was started
     # by, which ru_maxrss reported
     row["peak_rss_mib"] = round(process_peak_rss_mib(), 1)
-    _write_json(row_path, row)
+    write_json_atomic(row_path, row)
     return row
 
 
@@ -536,7 +533,8 @@ def _schedule(
             row = _read_row(spec, code)
             rows[sid] = row
             if row["status"] == "ok":
-                _write_json(spec.run_file.with_suffix(".done.json"), {"fingerprint": spec.fingerprint, "row": row})
+                done = {"fingerprint": spec.fingerprint, "row": row}
+                write_json_atomic(spec.run_file.with_suffix(".done.json"), done)
             _write_summary(root, specs, rows)
             n_fail = sum(1 for r in rows.values() if r["status"] != "ok" and not r.get("skipped"))
             echo(f"  {row['status']:<6} {sid} ({row.get('wall_s', '-')} s"
@@ -574,15 +572,13 @@ def _write_summary(root: Path, specs: list[SubjectSpec], rows: dict[str, dict[st
     ordered = [rows[s.id] for s in specs if s.id in rows]
     extra = sorted({k for r in ordered for k in r} - set(SUMMARY_FIELDS))
     fields = [*SUMMARY_FIELDS, *extra]
-    _write_json(root / "summary.json", {"headmodel_batch": 1, "subjects": ordered, "pending": [
+    write_json_atomic(root / "summary.json", {"headmodel_batch": 1, "subjects": ordered, "pending": [
         s.id for s in specs if s.id not in rows]})  # fmt: skip
-    tmp = root / "summary.csv.tmp"
-    with open(tmp, "w", newline="") as f:
+    with atomic_path(root / "summary.csv") as tmp, open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
         w.writeheader()
         for r in ordered:
             w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in fields})
-    os.replace(tmp, root / "summary.csv")
 
 
 class _LocalLauncher:

@@ -217,13 +217,12 @@ def _cmd_validate(args: argparse.Namespace) -> int:
 
 
 def _cmd_schema(args: argparse.Namespace) -> int:
+    from pipeline.atomic import write_text_atomic
     from pipeline.config import run_schema
 
     text = json.dumps(run_schema(), indent=2) + "\n"
     if args.output:
-        tmp = args.output.with_suffix(args.output.suffix + ".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, args.output)
+        write_text_atomic(args.output, text)
         print(f"wrote {args.output}")
     else:
         sys.stdout.write(text)

@@ -18,17 +18,15 @@ This module only reads files: no image or mesh processing, stdlib only.
 from __future__ import annotations
 
 import base64
-import contextlib
 import csv
 import json
-import os
 import re
-import tempfile
 from collections.abc import Iterable, Sequence
 from html import escape
 from pathlib import Path
 from typing import Any
 
+from pipeline.atomic import write_text_atomic
 from pipeline.privacy import Redactor, config_paths
 
 __all__ = ["write_report"]
@@ -442,14 +440,4 @@ def write_report(run_dir: Path, run_doc: dict[str, Any]) -> Path:
     run_dir = Path(run_dir)
     text = render_report(run_dir, run_doc)
     dest = run_dir / REPORT_NAME
-    fd, tmp = tempfile.mkstemp(prefix=f".{REPORT_NAME}.", suffix=".tmp", dir=run_dir)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, dest)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-    return dest
+    return write_text_atomic(dest, text)

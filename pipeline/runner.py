@@ -42,6 +42,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.artifacts import load_artifact, save_artifact
+from pipeline.atomic import write_json_atomic
 from pipeline.config import RunConfigBase
 from pipeline.data import InputPath, content_hash, hash_json
 from pipeline.errors import HeadmodelError, InputError, StageError
@@ -624,7 +625,7 @@ def execute(
                 write_report(staging, public)
             except Exception as exc:
                 log.warning("report.html not written: %s", exc)
-        _write_json(staging / "run.json", public)
+        write_json_atomic(staging / "run.json", public)
         _replace_dir(staging, output)
         stale = failed_dir(output)
         if stale.exists():  # an earlier failure's log no longer describes this output
@@ -704,7 +705,7 @@ def _keep_failure(staging: Path, output: Path, run_doc: dict[str, Any]) -> None:
         for child in staging.iterdir():
             if child.name != "log.txt":
                 shutil.rmtree(child) if child.is_dir() else child.unlink()
-        _write_json(staging / "run.json", run_doc)
+        write_json_atomic(staging / "run.json", run_doc)
         try:  # the report of a failure must not hide the failure
             write_report(staging, run_doc)
         except Exception as exc:
@@ -715,9 +716,3 @@ def _keep_failure(staging: Path, output: Path, run_doc: dict[str, Any]) -> None:
         os.rename(staging, dest)
     if staging.exists():
         shutil.rmtree(staging, ignore_errors=True)
-
-
-def _write_json(path: Path, doc: dict[str, Any]) -> None:
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(doc, indent=2, default=str))
-    os.replace(tmp, path)

@@ -330,7 +330,8 @@ def jitter_marks(src: Path, dst: Path, sigma_px: float, seed: int) -> None:
     its other keys kept)."""
     import csv
     import io
-    import os
+
+    from pipeline.atomic import write_text_atomic
 
     rng = np.random.default_rng(seed)
     if src.suffix.lower() == ".json":
@@ -346,10 +347,7 @@ def jitter_marks(src: Path, dst: Path, sigma_px: float, seed: int) -> None:
         csv.writer(buf).writerows(rows)
         text = buf.getvalue()
     dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_name(dst.name + ".tmp")
-    with open(tmp, "w", newline="") as f:
-        f.write(text)
-    os.replace(tmp, dst)
+    write_text_atomic(dst, text, newline="")
 
 
 def write_phantom(
@@ -370,21 +368,55 @@ def write_phantom(
     part surfaces (VTP) and soft-tissue depths; with ``modalities``: ``ceph/``
     (lateral and PA DRR + sidecars), ``photos/`` (frontal and profile + sidecars),
     ``scan/`` (PLY surface scan + pose).
+
+    The folder is written whole beside ``out`` and renamed into place, so a failed or interrupted
+    write leaves no half phantom; an existing phantom folder (one with ``phantom.json``) or an
+    empty folder is replaced.
+
+    Raises
+    ------
+    InputError : ``out`` exists and is neither empty nor a phantom folder (its files are not ours
+        to delete).
     """
+    import shutil
+    import tempfile
+
+    from pipeline.errors import InputError
     from sample_volumes.dicom_out import write_ct_series
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    if dicom:
-        write_ct_series(phantom.ct_image(), out / "ct", seed=phantom.params.seed, name=phantom.params.name, **dicom_kw)
-    if nrrd:
-        sitk.WriteImage(phantom.ct_image(), str(out / "ct.nrrd"), useCompression=True)
-        sitk.WriteImage(phantom.label_image(), str(out / "labels.nrrd"), useCompression=True)
-    doc = phantom.to_dict()
-    if truth or modalities:
-        doc["truth"] = write_truth(phantom, out, surface_step_mm=surface_step_mm, modalities=modalities)
-    (out / "phantom.json").write_text(json.dumps(doc, indent=2))
-    return out
+    dest = Path(out)
+    if dest.exists() and not (dest.is_dir() and (not any(dest.iterdir()) or (dest / "phantom.json").is_file())):
+        raise InputError(
+            dest,
+            "exists and is not a phantom folder (no phantom.json): writing the phantom would replace what it holds.",
+            "Name a new or empty folder.",
+        )
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    out = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent))
+    try:
+        if dicom:
+            write_ct_series(
+                phantom.ct_image(), out / "ct", seed=phantom.params.seed, name=phantom.params.name, **dicom_kw
+            )
+        if nrrd:
+            sitk.WriteImage(phantom.ct_image(), str(out / "ct.nrrd"), useCompression=True)
+            sitk.WriteImage(phantom.label_image(), str(out / "labels.nrrd"), useCompression=True)
+        doc = phantom.to_dict()
+        if truth or modalities:
+            doc["truth"] = write_truth(phantom, out, surface_step_mm=surface_step_mm, modalities=modalities)
+        (out / "phantom.json").write_text(json.dumps(doc, indent=2))
+        out.chmod(0o755)  # mkdtemp's 0700 is for the unfinished folder only
+        if dest.exists():  # replaced only now that the new one is complete
+            old = dest.with_name(f".{dest.name}.old-{out.name.split('.')[-2]}")
+            dest.rename(old)
+            out.rename(dest)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            out.rename(dest)
+    except BaseException:
+        shutil.rmtree(out, ignore_errors=True)
+        raise
+    return dest
 
 
 def write_truth(phantom: Phantom, out: Path, surface_step_mm: float = 1.0, modalities: bool = True) -> dict[str, Any]:

@@ -52,6 +52,27 @@ def test_dicom_files_are_byte_identical_for_the_same_phantom(tmp_path: Path) -> 
     )
 
 
+def test_phantom_folder_is_written_whole_and_never_over_foreign_files(tmp_path: Path) -> None:
+    from pipeline.errors import InputError
+
+    ph = make_phantom(_coarse())
+    out = tmp_path / "p"
+    write_phantom(ph, out, nrrd=False, truth=False, modalities=False)
+    first = InputPath(out / "ct", "ct").content_hash()
+    (out / "stale.txt").write_text("from an older phantom")
+    write_phantom(ph, out, nrrd=False, truth=False, modalities=False)  # a phantom folder: replaced whole
+    assert not (out / "stale.txt").exists()
+    assert InputPath(out / "ct", "ct").content_hash() == first
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["p"]  # no staging or old folder left
+    assert (out.stat().st_mode & 0o777) == 0o755  # not mkdtemp's private 0700
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("the user's")
+    with pytest.raises(InputError, match="not a phantom folder"):
+        write_phantom(ph, mine, nrrd=False, truth=False, modalities=False)
+    assert [p.name for p in mine.iterdir()] == ["notes.txt"]
+
+
 @pytest.mark.xdist_group("normal")  # the accuracy tests' "normal" case is this phantom: made once
 def test_bundled_phantom_is_current() -> None:
     """sample_volumes/normal is exactly what the generator makes (else: python -m sample_volumes.bundled)."""

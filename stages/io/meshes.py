@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from pipeline.atomic import atomic_path
 from pipeline.data import Mesh
 from pipeline.errors import InputError
 from pipeline.toolkit_logs import vtk_errors_raise
@@ -45,12 +46,11 @@ def write_mesh(mesh: Mesh, path: str | Path) -> Path:
     else:
         raise ValueError(f"unsupported mesh format '{suffix}' (use one of {', '.join(MESH_SUFFIXES)})")
     p.parent.mkdir(parents=True, exist_ok=True)
-    w.SetFileName(str(p))
     w.SetInputData(pd)
-    with vtk_errors_raise(f"writing {p.name}"):
-        ok = w.Write()
-    if ok != 1:
-        raise OSError(f"VTK could not write {p}")
+    with atomic_path(p) as tmp, vtk_errors_raise(f"writing {p.name}"):
+        w.SetFileName(str(tmp))
+        if w.Write() != 1:
+            raise OSError(f"VTK could not write {p}")
     return p
 
 

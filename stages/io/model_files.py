@@ -15,6 +15,7 @@ import numpy as np
 import SimpleITK as sitk
 from pydantic import Field
 
+from pipeline.atomic import atomic_path, write_text_atomic
 from pipeline.data import HeadModel, LabelMap, Landmark, Landmarks, Mesh
 from pipeline.errors import InputError
 from pipeline.stage import Params, stage
@@ -119,9 +120,7 @@ def write_model(
         "labels": "labels.nrrd" if labels is not None else None,
         "checks": assembly or {},
     }
-    tmp = mdir / ".model.json.tmp"
-    tmp.write_text(json.dumps(index, indent=1))
-    tmp.replace(mdir / "model.json")
+    write_text_atomic(mdir / "model.json", json.dumps(index, indent=1))
     files.append("model/model.json")
     return {"files": files, "meshes": meshes}
 
@@ -159,15 +158,13 @@ def write_muscles_vtp(model: HeadModel, path: Path) -> Path:
         arr = ns.numpy_to_vtk(np.asarray(v, np.int32 if k == "kind" else np.float64), deep=True)
         arr.SetName(k)
         pd.GetCellData().AddArray(arr)
-    tmp = path.with_name(f".{path.name}.tmp")
     w = vtkXMLPolyDataWriter()
-    w.SetFileName(str(tmp))
     w.SetInputData(pd)
     w.SetDataModeToBinary()
-    with vtk_errors_raise(f"writing {path.name}"):
+    with atomic_path(path) as tmp, vtk_errors_raise(f"writing {path.name}"):
+        w.SetFileName(str(tmp))
         if not w.Write():
             raise OSError(f"could not write {path}")
-    tmp.replace(path)
     return path
 
 

@@ -279,9 +279,9 @@ def regress(
     ConfigError : an unknown preset, a bad phantom parameter, an invalid run file or override, an unknown
         route, or ``jobs`` < 1 (before any phantom is made).
     """
+    from pipeline.atomic import write_json_atomic, write_text_atomic
     from pipeline.batch import run_batch
     from pipeline.config import load_run_file
-    from pipeline.runner import _write_json  # the atomic JSON write (temporary file, then rename)
     from sample_volumes.presets import PRESETS, preset_params
 
     out = Path(out).resolve()
@@ -311,7 +311,7 @@ def regress(
         preset_params(p, **(phantom_overrides or {}))
     out.mkdir(parents=True, exist_ok=True)
     if run_file is None:
-        base.write_text(yaml.safe_dump(DEFAULT_RUN))
+        write_text_atomic(base, yaml.safe_dump(DEFAULT_RUN))
     folders = {p: ensure_phantom(p, out / "phantoms", phantom_overrides, modalities=route != "ct") for p in presets}
     subjects = []
     for p, f in folders.items():
@@ -321,7 +321,7 @@ def regress(
     cohort = {"base": str(base), "output": "runs", "subjects": subjects,
               "executor": {"kind": "local", "jobs": int(jobs)}}  # fmt: skip
     cohort_file = out / "cohort.yaml"
-    cohort_file.write_text(yaml.safe_dump(cohort, sort_keys=False))
+    write_text_atomic(cohort_file, yaml.safe_dump(cohort, sort_keys=False))
     # every phantom runs again (its unchanged stages from the stage cache): a run done by older code is
     # not this code's answer
     rows = {r["subject"]: r for r in run_batch(cohort_file, resume=False)}
@@ -334,7 +334,7 @@ def regress(
             checks.append(Check(p, "run", None, "==", 0.0, False, f"{row['status']}: {msg}"))
             continue
         checks.extend(checks_for(p, json.loads(errors_file.read_text()), route))
-    _write_json(
+    write_json_atomic(
         out / "regress.json",
         {
             "run_file": "<run file>" if run_file is not None else "the CT route's defaults",

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 from pydantic import Field
 
+from pipeline.atomic import atomic_path
 from pipeline.data import HeadModel, Mesh
 from pipeline.stage import Params, stage
 from pipeline.toolkit_logs import vtk_errors_raise
@@ -224,9 +225,9 @@ def render_meshes(
     writer = vtkPNGWriter()
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    writer.SetFileName(str(out))
     writer.SetInputConnection(grab.GetOutputPort())
-    with vtk_errors_raise(f"rendering {out.name}"):
+    with atomic_path(out) as tmp, vtk_errors_raise(f"rendering {out.name}"):
+        writer.SetFileName(str(tmp))
         win.Render()
         grab.Update()
         writer.Write()

@@ -1,0 +1,65 @@
+"""Atomic file writes: a reader sees the old file or the new one, never half of one.
+
+A file is written under a unique temporary name in its own folder (same file system, so the
+rename is atomic on POSIX) and renamed over the destination only once complete; on any failure
+the temporary file is removed and the destination is left as it was. Folders that a run stages
+whole (``runner``'s staging folder, the cache's entries) are made atomic by renaming the folder;
+this module is for the single files written outside such a folder (``run.json``, the report, a
+batch's summary, run files, the schema).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+# mkstemp creates 0600 files; outputs are meant to be read by the group as any other file
+FILE_MODE = 0o644
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """A temporary path beside ``path`` that replaces it when the block ends without error.
+
+    For writers that take a file name (VTK, SimpleITK, ``csv`` on an opened file). The
+    temporary name is hidden and ends with the destination's suffix (``.skin.<random>.tmp.vtp``),
+    as writers that choose the format by suffix (SimpleITK) need.
+
+    Examples
+    --------
+    >>> with atomic_path(out / "skin.vtp") as tmp:  # doctest: +SKIP
+    ...     writer.SetFileName(str(tmp)); writer.Write()
+    """
+    dest = Path(path)
+    fd, name = tempfile.mkstemp(prefix=f".{dest.stem}.", suffix=f".tmp{dest.suffix}", dir=dest.parent)
+    os.close(fd)
+    tmp = Path(name)
+    try:
+        yield tmp
+        os.chmod(tmp, FILE_MODE)
+        os.replace(tmp, dest)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+
+
+def write_text_atomic(path: str | Path, text: str, *, encoding: str = "utf-8", newline: str | None = None) -> Path:
+    """Write ``text`` to ``path`` atomically (see the module docstring); returns ``path``.
+
+    ``newline`` as :func:`open`'s: ``""`` for CSV text that already holds its line ends.
+    """
+    dest = Path(path)
+    with atomic_path(dest) as tmp, open(tmp, "w", encoding=encoding, newline=newline) as fh:
+        fh.write(text)
+    return dest
+
+
+def write_json_atomic(path: str | Path, doc: Any, *, indent: int = 2) -> Path:
+    """Write ``doc`` as JSON to ``path`` atomically; values JSON does not know (paths, dates) as ``str``."""
+    return write_text_atomic(path, json.dumps(doc, indent=indent, default=str))
