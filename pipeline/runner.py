@@ -285,6 +285,13 @@ def _check_output(output: Path, inputs: dict[str, Path]) -> None:
                 f"input '{name}' lies inside the output folder {output}, which a run replaces.",
                 "Move the input or choose another `output`.",
             )
+        if rp.is_dir() and rp in output.parents:
+            # the run would add files to an input folder, and the next run would read them as part of it
+            raise InputError(
+                output,
+                f"the output folder lies inside the folder of input '{name}' ({p}); inputs are only read.",
+                "Choose an `output` outside it (e.g. --set output=runs/new).",
+            )
 
 
 def _check_inputs(inputs: dict[str, Path]) -> None:

@@ -201,6 +201,19 @@ def test_input_inside_output_is_refused(tmp_path: Path) -> None:
         execute(load_run_file(CONFIGS / "ct.yaml", [f"output={out}", f"inputs.ct={out / 'ct'}"]))
 
 
+def test_output_inside_an_input_folder_is_refused(tmp_path: Path) -> None:
+    import shutil
+
+    from pipeline.data import InputPath
+
+    ct = tmp_path / "ct"
+    shutil.copytree(BUNDLED / "ct", ct)
+    before = InputPath(ct, "ct").content_hash()
+    with pytest.raises(InputError, match="inside the folder of input 'ct'"):
+        execute(load_run_file(CONFIGS / "ct.yaml", [f"output={ct / 'run'}", f"inputs.ct={ct}"]))
+    assert InputPath(ct, "ct").content_hash() == before and not (ct / "run").exists()
+
+
 def test_no_patient_identifier_reaches_outputs_or_logs(tmp_path: Path) -> None:
     """A CT carrying (fake) identifiers: none of them appears in any file of the run or the cache."""
     import SimpleITK as sitk
