@@ -15,6 +15,7 @@ failed (:class:`StageError`).
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -150,6 +151,25 @@ class ToolkitError(HeadmodelError):
         super().__init__(self.user_message())
 
     def user_message(self) -> str:
-        first = self.messages[0].strip() if self.messages else "unknown error"
-        more = f" (+{len(self.messages) - 1} more in the log)" if len(self.messages) > 1 else ""
+        # the reader's or filter's own words first: VTK's pipeline adds a generic "returned failure"
+        # after them, with a dump of its request
+        tidy = sorted((_tidy_toolkit_message(m) for m in self.messages), key=lambda m: m.endswith(_GENERIC_FAILURE))
+        first = tidy[0] if tidy else "unknown error"
+        more = f" (+{len(tidy) - 1} more in the log)" if len(tidy) > 1 else ""
         return f"{self.toolkit} error: {first}{more}"
+
+
+_GENERIC_FAILURE = "returned failure"
+# "ERROR: In vtkPLYReader.cxx, line 216 vtkPLYReader (0x5594b9336c70): Cannot read geometry"
+_TOOLKIT_PREFIX = re.compile(r"^(?:ERROR|Warning|WARNING):\s+In\s+\S+,\s+line\s+\d+\s+")
+_POINTER = re.compile(r"\s*\(0x[0-9a-fA-F]+\)")
+
+
+def _tidy_toolkit_message(message: str) -> str:
+    """A toolkit message without its source file, line and object addresses (which say nothing to a
+    user and differ between runs); VTK's generic pipeline failure without its request dump."""
+    text = _POINTER.sub("", _TOOLKIT_PREFIX.sub("", message.strip()))
+    if _GENERIC_FAILURE + " for request" in text:
+        text = text.split(" for request")[0]
+        text = text[: text.index(_GENERIC_FAILURE) + len(_GENERIC_FAILURE)]
+    return text

@@ -23,6 +23,28 @@ def test_vtk_error_is_raised(tmp_path: Path) -> None:
         r.Update()
 
 
+@pytest.mark.parametrize(
+    ("name", "text", "says"),
+    [
+        ("empty.ply", "", "the mesh file is empty (0 bytes)"),
+        ("cut.ply", "ply\nformat ascii 1.0\nelement vertex 3\n", "vtkPLYReader: Cannot read geometry"),
+        ("cut.stl", "solid x\nfacet normal 0 0 1\n", "vtkSTLReader: STLReader error reading file"),
+    ],
+)
+def test_an_unreadable_mesh_is_named_in_the_readers_own_words(tmp_path: Path, name: str, text: str, says: str) -> None:
+    """The reader's message comes first, without VTK's source lines and object addresses; the
+    pipeline's generic "returned failure" and its request dump only in the log."""
+    from pipeline.errors import InputError
+    from stages.io.meshes import read_mesh
+
+    (tmp_path / name).write_text(text)
+    with pytest.raises(InputError) as err:
+        read_mesh(tmp_path / name)
+    msg = str(err.value)
+    assert says in msg and name in msg
+    assert "0x" not in msg and ".cxx" not in msg and "vtkInformation" not in msg
+
+
 def test_vtk_and_itk_warnings_reach_logging_not_stderr(tmp_path: Path, capfd, caplog) -> None:
     from vtkmodules.vtkIOXML import vtkXMLPolyDataReader
 

@@ -59,7 +59,7 @@ def read_mesh(path: str | Path, name: str = "") -> Mesh:
 
     Raises
     ------
-    InputError : the file is missing, of an unknown format, or holds no triangles.
+    InputError : the file is missing, empty, of an unknown format, unreadable, or holds no triangles.
     """
     from vtkmodules.vtkFiltersCore import vtkTriangleFilter
     from vtkmodules.vtkIOGeometry import vtkOBJReader, vtkSTLReader
@@ -70,6 +70,8 @@ def read_mesh(path: str | Path, name: str = "") -> Mesh:
     p = Path(path)
     if not p.is_file():
         raise InputError(p, "the mesh file does not exist.", "Check the path.")
+    if p.stat().st_size == 0:  # VTK's readers only say that their pipeline failed
+        raise InputError(p, "the mesh file is empty (0 bytes).", "Export or copy the mesh again.")
     readers = {
         ".vtp": vtkXMLPolyDataReader,
         ".stl": vtkSTLReader,
