@@ -11,6 +11,7 @@ from stages.mesh.topology import (
     MeshReport,
     close_small_holes,
     compact,
+    edge_keys,
     flip_faces,
     keep_large_pieces,
     mesh_report,
@@ -68,11 +69,10 @@ def _cut_and_fill(mesh: Mesh, max_hole_edges: int, rounds: int = 4) -> tuple[Mes
     for _ in range(rounds):
         f = out.faces.astype(np.int64)
         n = out.n_vertices
-        e = np.sort(f[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1)
-        key = e[:, 0] * n + e[:, 1]
+        _, und, key = edge_keys(f, n)
         u, c = np.unique(key, return_counts=True)
         # ends of the non-manifold edges and of the holes the last fill could not close, and pinches
-        bad = np.union1d(np.unique(e[np.isin(key, u[(c > 2) | (c == 1)])]), nonmanifold_vertex_ids(f, n))
+        bad = np.union1d(np.unique(und[np.isin(key, u[(c > 2) | (c == 1)])]), nonmanifold_vertex_ids(f, n))
         if not len(bad):
             break
         cut += len(bad)
@@ -112,10 +112,10 @@ def _cut_twists(mesh: Mesh) -> Mesh:
     """Remove the faces touching edges that two faces run the same way."""
     f = mesh.faces.astype(np.int64)
     n = mesh.n_vertices
-    e = f[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2)
-    key = e[:, 0] * n + e[:, 1]
+    e, _, _ = edge_keys(f, n)
+    key = e[:, 0] * n + e[:, 1]  # directed: two faces running an edge the same way
     u, c = np.unique(key, return_counts=True)
-    bad = np.isin(key, u[c > 1]).reshape(-1, 3).any(axis=1)
+    bad = np.isin(key, u[c > 1]).reshape(3, -1).any(axis=0)  # edge k is face k % M's
     verts = np.unique(f[bad])
     drop = np.isin(f, verts).any(axis=1)
     return Mesh(mesh.vertices_mm, f[~drop], name=mesh.name)

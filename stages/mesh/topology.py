@@ -59,8 +59,18 @@ class MeshReport:
 
 
 def _edges(faces: np.ndarray) -> np.ndarray:
-    """(3M, 2) directed edges a->b of every face, in face order."""
+    """(3M, 2) directed edges a->b of every face: all faces' first edges, then their second, then
+    their third (edge k belongs to face k % M)."""
     return np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+
+
+def edge_keys(faces: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every face's edges as ``(directed, undirected, key)``: (3M, 2) a->b in :func:`_edges`' order,
+    the same with the smaller vertex first, and (3M,) int64 keys ``a * n_vertices + b`` of the
+    undirected ones (one integer per edge: np.unique on it is ~10x np.unique(axis=0) on pairs)."""
+    e = _edges(np.asarray(faces, np.int64))
+    und = np.sort(e, axis=1)
+    return e, und, und[:, 0] * n_vertices + und[:, 1]
 
 
 def component_labels(faces: np.ndarray, n_vertices: int) -> tuple[int, np.ndarray]:
@@ -92,11 +102,10 @@ def nonmanifold_vertex_ids(faces: np.ndarray, n_vertices: int) -> np.ndarray:
         return np.zeros(0, np.int64)
     corner_vertex = faces.ravel()  # corner k = 3*f + i
     # corners of the same vertex in two faces sharing an edge at that vertex are one fan
-    e = _edges(faces)
+    _, und, k = edge_keys(faces, n_vertices)
     face_of = np.tile(np.arange(m), 3)
-    key = np.sort(e, axis=1)
-    order = np.argsort(key[:, 0] * n_vertices + key[:, 1], kind="stable")  # a 1-D key: 4x lexsort's speed
-    ks = key[order]
+    order = np.argsort(k, kind="stable")  # a 1-D key: 4x lexsort's speed
+    ks = und[order]
     same = np.all(ks[1:] == ks[:-1], axis=1)
     i1, i2 = order[:-1][same], order[1:][same]
     f1, f2 = face_of[i1], face_of[i2]
@@ -122,9 +131,8 @@ def mesh_report(mesh: Mesh) -> MeshReport:
     v, f = mesh.vertices_mm, mesh.faces.astype(np.int64)
     n = len(v)
     ncomp, _ = component_labels(f, n)
-    e = _edges(f)
-    und = np.sort(e, axis=1)
-    _, counts = np.unique(und[:, 0] * n + und[:, 1], return_counts=True)
+    e, _, key = edge_keys(f, n)
+    _, counts = np.unique(key, return_counts=True)
     _, dcounts = np.unique(e[:, 0] * n + e[:, 1], return_counts=True)
     a, b, c = (v[f[:, i]] for i in range(3)) if len(f) else (np.zeros((0, 3)),) * 3
     cross = np.cross(b - a, c - a)
@@ -199,9 +207,7 @@ def close_small_holes(mesh: Mesh, max_edges: int = 40) -> tuple[Mesh, int]:
     """
     f = mesh.faces.astype(np.int64)
     n = mesh.n_vertices
-    e = _edges(f)
-    und = np.sort(e, axis=1)
-    key = und[:, 0] * n + und[:, 1]
+    e, und, key = edge_keys(f, n)
     uniq, counts = np.unique(key, return_counts=True)
     border = np.isin(key, uniq[counts == 1])
     if not border.any():
