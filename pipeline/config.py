@@ -94,7 +94,7 @@ class Inputs(Strict):
     cephalograms: Cephalograms = Field(default_factory=Cephalograms)
     photos: Photos = Field(default_factory=Photos)
     landmarks: Path | None = Field(
-        None, description="User landmarks (3D Slicer .mrk.json or CSV) overriding automatic ones, per landmark."
+        None, description="User landmarks (3D Slicer .mrk.json or .fcsv, or CSV) overriding automatic ones, by name."
     )
     truth: Path | None = Field(
         None,

@@ -79,20 +79,67 @@ def write_landmarks_csv(
     return p
 
 
-def read_landmarks(path: str | Path, source: str = "user") -> Landmarks:
-    """Read landmarks from a Slicer ``.mrk.json`` or a CSV with name and x, y, z columns.
+# Slicer's legacy .fcsv: "# CoordinateSystem = LPS" since Slicer 4.11, "= 0" (RAS) or "= 1" (LPS)
+# before; a file without the line is RAS, as Slicer reads it
+_FCSV_SYSTEMS = {"RAS": "RAS", "0": "RAS", "LPS": "LPS", "1": "LPS"}
+# the columns of a file without a "# columns" line (Slicer 4.6-4.10)
+_FCSV_COLUMNS = "id,x,y,z,ow,ox,oy,oz,vis,sel,lock,label,desc,associatedNodeID"
 
-    Markups in RAS are converted to LPS. Raises :class:`InputError` with the file
-    named when it is missing, malformed or has no points.
+
+def _read_fcsv(p: Path, source: str) -> list[Landmark]:
+    """The points of a 3D Slicer markups fiducial file (``.fcsv``, legacy), in LPS."""
+    system, columns = "RAS", _FCSV_COLUMNS.split(",")
+    rows = []
+    for line in p.read_text(errors="replace").splitlines():
+        if line.startswith("#"):
+            key, _, value = line.lstrip("# ").partition("=")
+            if key.strip().lower() == "coordinatesystem":
+                if value.strip().upper() not in _FCSV_SYSTEMS:
+                    raise ValueError(f"unknown CoordinateSystem '{value.strip()}' (Slicer writes LPS, RAS, 0 or 1)")
+                system = _FCSV_SYSTEMS[value.strip().upper()]
+            elif key.strip().lower() == "columns":
+                columns = [c.strip() for c in value.split(",")]
+        elif line.strip():
+            rows.append(next(csv.reader([line])))
+    col = {c: i for i, c in enumerate(columns)}
+    if not {"x", "y", "z"} <= set(col):
+        raise ValueError(f"its columns ({', '.join(columns)}) lack x, y, z")
+    pts = []
+    for k, r in enumerate(rows, 1):
+        x, y, z = (float(r[col[a]]) for a in "xyz")
+        if system == "RAS":
+            x, y = -x, -y
+        label = r[col["label"]].strip() if "label" in col and col["label"] < len(r) else ""
+        pts.append(Landmark(label or f"F-{k}", (x, y, z), source, 1.0))
+    return pts
+
+
+def read_landmarks(path: str | Path, source: str = "user") -> Landmarks:
+    """Read landmarks from a 3D Slicer markups file (``.mrk.json``, or the legacy ``.fcsv``) or a CSV
+    with name and x, y, z columns (``name,x_mm,y_mm,z_mm``, LPS).
+
+    Markups in RAS are converted to LPS (x and y negated); unnamed ``.fcsv`` points are named
+    ``F-1``, ``F-2``, ... in file order. Raises :class:`InputError` with the file named when it is
+    missing, malformed, in units other than mm, or has no points.
     """
     p = Path(path)
     if not p.is_file():
         raise InputError(p, "the landmark file does not exist.", "Check inputs.landmarks.")
     pts: list[Landmark] = []
-    if p.name.endswith(".json"):
+    if p.suffix.lower() == ".fcsv":
+        try:
+            pts = _read_fcsv(p, source)
+        except (ValueError, IndexError, csv.Error) as exc:
+            raise InputError(
+                p, f"not a valid 3D Slicer fiducial file ({exc}).", "Export it again from Slicer (.mrk.json or .fcsv)."
+            ) from None
+    elif p.name.endswith(".json"):
         try:
             doc = json.loads(p.read_text())
             for node in doc["markups"]:
+                units = node.get("coordinateUnits", "mm")  # a string, or one per axis
+                if any(u != "mm" for u in ([units] if isinstance(units, str) else units)):
+                    raise InputError(p, f"its points are in '{units}', not mm.", "Export them in mm from Slicer.")
                 ras = str(node.get("coordinateSystem", "LPS")).upper() == "RAS"
                 for cp in node.get("controlPoints", []):
                     if cp.get("positionStatus", "defined") != "defined":

@@ -220,7 +220,7 @@ def locate_landmarks(
 
 
 def _user_landmarks(user: Any) -> dict[str, Landmark]:
-    """User landmarks (Slicer .mrk.json or CSV), by name, for the vocabulary's names."""
+    """User landmarks (Slicer .mrk.json or .fcsv, or CSV), by name, for the vocabulary's names."""
     if user is None:
         return {}
     from stages.io.landmark_files import read_landmarks
