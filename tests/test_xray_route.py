@@ -142,6 +142,32 @@ def test_compare_truth_puts_the_truth_in_the_xray_models_frame(xray_run, tmp_pat
     assert abs(np.mean(list(doc["landmarks"].values())) - fig["landmark_mean_mm"]) < 0.01, fig
 
 
+def test_the_papers_piecewise_fit_meets_the_route_targets(phantom_dir: Path, tmp_path: Path, session_cache) -> None:
+    """The paper's eqs. 6-7 (``skull_method: piecewise``) on the same films: within the route's targets
+    on this variant, the template plus a local change (bench_xray.py: 0.51 / 1.61 mm skull, 0.39 / 1.25
+    mm skin from the soft landmarks alone, where TPS gives 0.46 / 1.07 and 0.55 / 2.04; this run, with
+    the profile, outline and photo: 0.55 / 1.69 and 0.65 / 1.80); run.json records the method."""
+    import json
+
+    out = tmp_path / "piecewise"
+    config = load_run_file(
+        phantom_dir / "run_xray.yaml", ["stages.fit_ceph_model.skull_method=piecewise", f"output={out}"]
+    )
+    execute(config, cache=StageCache(session_cache))
+    R, t = _frankfort()
+    skull = np.concatenate(
+        [surface_distances(read_mesh(model_file(out / "model", p)), exact_truth_surface("prognathic", p), R, t)
+         for p in PARTS]
+    )  # fmt: skip
+    skin = surface_distances(read_mesh(out / "model" / "skin.vtp"), exact_truth_surface("prognathic", "skin"), R, t)
+    figures = [(round(float(d.mean()), 2), round(float(np.percentile(d, 95)), 2)) for d in (skull, skin)]
+    print("piecewise skull, skin (mean, p95) mm:", figures)
+    for d in (skull, skin):
+        assert d.mean() <= CEPH.surface_mean_mm and np.percentile(d, 95) <= CEPH.surface_p95_mm, figures
+    run = json.loads((out / "run.json").read_text())
+    assert "piecewise" in json.dumps(run["config"]["stages"]["fit_ceph_model"])
+
+
 def test_lateral_only_run_is_lower_class_with_a_warning(phantom_dir: Path, tmp_path: Path, session_cache) -> None:
     out = tmp_path / "lat"
     config = load_run_file(
