@@ -357,6 +357,32 @@ def test_profile_facing_left_grey_or_masked_gives_the_same_landmarks(photo_dir: 
 
 
 @pytest.mark.xdist_group("prognathic")
+def test_a_user_mask_file_replaces_the_segmentation_and_must_fit_the_photo(photo_dir: Path, tmp_path: Path) -> None:
+    """``inputs.photos.profile_mask``: any non-zero pixel is head. The same landmarks within 3 px as
+    the automatic segmentation (the test above); a mask of another size is refused, naming it."""
+    from PIL import Image
+
+    from pipeline.data import InputPath
+    from stages.io.photo_files import ReadProfileParams, read_photo_image, read_profile_photo
+
+    photo = InputPath(photo_dir / "photos" / "profile.png", "file")
+    img = read_photo_image(photo.path)
+    bg = np.median(np.concatenate([img[0], img[-1]]), axis=0)
+    head = np.abs(img.astype(int) - bg).max(axis=2) > 8
+    Image.fromarray(np.where(head, 255, 0).astype(np.uint8)).save(tmp_path / "mask.png")  # grey: one channel
+    params = ReadProfileParams()
+    auto = read_profile_photo(photo, params=params)
+    masked = read_profile_photo(photo, params=params, mask=InputPath(tmp_path / "mask.png", "file"))
+    assert masked.provenance["segmentation"] == "user mask" and auto.provenance["segmentation"] != "user mask"
+    for n in ("Prn", "Sn", "Li", "Pog'", "Me'"):
+        assert np.hypot(*np.subtract(masked.points.points_px[n], auto.points.points_px[n])) <= 3.0, n
+    Image.fromarray(np.where(head, 255, 0).astype(np.uint8)[::2, ::2]).save(tmp_path / "half.png")
+    with pytest.raises(InputError, match=r"half\.png.*the photo") as ei:
+        read_profile_photo(photo, params=params, mask=InputPath(tmp_path / "half.png", "file"))
+    assert "size" in str(ei.value)
+
+
+@pytest.mark.xdist_group("prognathic")
 def test_without_a_scale_reference_the_population_ipd_scales_with_a_warning(photo_dir: Path, caplog) -> None:
     import logging
 
