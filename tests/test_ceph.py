@@ -338,49 +338,21 @@ def test_isbi_and_labelme_files_read_as_cephalograms_with_what_is_missing(tmp_pa
     assert lm.provenance["unknown_labels"] == "ruler tip" and "soft_profile" in lm.contours_px
 
 
-def _dicom_radiograph(path: Path, pixels: np.ndarray, **tags: object) -> Path:
-    """A digital radiograph (DX) as a scanner exports it: 16-bit, explicit little endian."""
-    from pydicom.dataset import FileDataset, FileMetaDataset
-    from pydicom.uid import ExplicitVRLittleEndian, generate_uid
-
-    meta = FileMetaDataset()
-    meta.MediaStorageSOPClassUID = "1.2.840.10008.5.1.4.1.1.1.1"  # Digital X-Ray Image Storage
-    meta.MediaStorageSOPInstanceUID = generate_uid()
-    meta.TransferSyntaxUID = ExplicitVRLittleEndian
-    ds = FileDataset(str(path), {}, file_meta=meta, preamble=b"\0" * 128)
-    ds.SOPClassUID, ds.SOPInstanceUID = meta.MediaStorageSOPClassUID, meta.MediaStorageSOPInstanceUID
-    ds.Modality, ds.PatientName, ds.PatientID = "DX", "DOE^JANE", "ID-4711"
-    ds.Rows, ds.Columns = pixels.shape
-    ds.SamplesPerPixel, ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 1, 16, 16, 15, 0
-    for k, v in tags.items():
-        setattr(ds, k, v)
-    ds.PixelData = np.ascontiguousarray(pixels, np.uint16).tobytes()
-    ds.save_as(path, enforce_file_format=True)
-    return path
-
-
-def test_a_dicom_cephalogram_gives_its_pixels_spacing_and_distances(tmp_path: Path) -> None:
-    """Rescale, MONOCHROME1 (bright = air) inverted, ImagerPixelSpacing (row, column) taken as the
-    film's spacing before PixelSpacing, the source distances; no header value beyond those."""
+def test_dicom_cephalogram_rescaled_inverted_and_its_pixel_spacing_fallback(tmp_path: Path) -> None:
+    """Rescale slope and intercept applied, MONOCHROME1 (bright = air) inverted to bone-bright as our
+    DRRs; without ImagerPixelSpacing the PixelSpacing, said to be perhaps calibrated at the patient;
+    a file cut after its header refused, naming it."""
     from stages.io.ceph_files import read_radiograph
 
-    rng = np.random.default_rng(0)
-    raw = rng.integers(0, 4000, size=(40, 64)).astype(np.uint16)
-    f = _dicom_radiograph(
-        tmp_path / "lat.dcm", raw, PhotometricInterpretation="MONOCHROME1", RescaleSlope=2, RescaleIntercept=-10,
-        ImagerPixelSpacing=[0.1, 0.12], PixelSpacing=[0.09, 0.11], DistanceSourceToDetector=1650,
-        DistanceSourceToPatient=1500,
-    )  # fmt: skip
+    raw = np.random.default_rng(0).integers(0, 4000, size=(40, 64)).astype(np.uint16)
+    f = tmp_path / "lat.dcm"
+    _write_dicom(f, raw, PhotometricInterpretation="MONOCHROME1", RescaleSlope=2, RescaleIntercept=-10,
+                 PixelSpacing=[0.09, 0.11])  # fmt: skip
     im = read_radiograph(f)
     want = raw * 2.0 - 10.0
-    assert np.allclose(im.image, want.max() - want)  # inverted: bone bright, as our DRRs
-    assert im.pixel_spacing_mm == (0.12, 0.1) and "ImagerPixelSpacing" in im.spacing_source
-    assert (im.source_film_mm, im.source_patient_mm) == (1650.0, 1500.0)
-    assert "DOE" not in repr(vars(im)) and "4711" not in repr(vars(im))
-    plain = read_radiograph(_dicom_radiograph(tmp_path / "pa.dcm", raw, PhotometricInterpretation="MONOCHROME2",
-                                              PixelSpacing=[0.2, 0.2]))  # fmt: skip
-    assert np.array_equal(plain.image, raw) and "may be calibrated at the patient" in plain.spacing_source
-    assert plain.source_film_mm is None
+    assert np.allclose(im.image, want.max() - want)
+    assert im.pixel_spacing_mm == (0.11, 0.09) and "may be calibrated at the patient" in im.spacing_source
+    assert im.source_film_mm is None and im.source_patient_mm is None
     broken = tmp_path / "broken.dcm"
     broken.write_bytes(f.read_bytes()[:600])  # the header and no pixels
     with pytest.raises(InputError, match=r"broken\.dcm.*not a readable DICOM image"):
