@@ -182,6 +182,33 @@ def test_photo_run_builds_a_low_class_model_close_to_the_truth(photo_run, photo_
 
 
 @pytest.mark.xdist_group("prognathic")
+def test_the_papers_rough_scaling_and_the_rbf_skin_run_and_depths_recover_the_mandible(
+    photo_run, photo_dir: Path, tmp_path: Path, session_cache
+) -> None:
+    """The other fitting choices (``skull_method: scaling``, the paper's; ``skin_method: rbf``) meet the
+    route's targets too, and the default soft-tissue depths fit the prognathic mandible better than the
+    rough scaling, which keeps the template's mandible 7 mm back (measured: mandible 1.06 against 1.91
+    mm, skin 0.38 against 0.42; README table, skull pooled: 0.39 against 0.51)."""
+    from tests.route_truth import surface_distances as _distances
+
+    out = tmp_path / "scaling"
+    sets = ["stages.fit_photo_model.skull_method=scaling", "stages.fit_photo_model.skin_method=rbf", f"output={out}"]
+    execute(load_run_file(photo_dir / "run_photos.yaml", sets), cache=StageCache(session_cache))
+    fit = json.loads((out / "run.json").read_text())["config"]["stages"]["fit_photo_model"]
+    assert (fit["skull_method"], fit["skin_method"]) == ("scaling", "rbf")
+
+    def mean_mm(model: Path, part: str) -> float:
+        name = "skin.vtp" if part == "skin" else f"skull_{part}.vtp"
+        return float(_distances(read_mesh(model / name), exact_truth_surface("prognathic", part)).mean())
+
+    scaled = {p: mean_mm(out / "model", p) for p in ("skin", *PARTS)}
+    depths = {p: mean_mm(photo_run.output / "model", p) for p in ("skin", *PARTS)}
+    print("photo route mean mm, scaling + rbf:", scaled, "depths + linear:", depths)
+    assert scaled["skin"] <= PHOTO.skin_mean_mm and all(scaled[p] <= PHOTO.skull_mean_mm for p in PARTS), scaled
+    assert depths["mandible"] < scaled["mandible"], (depths, scaled)
+
+
+@pytest.mark.xdist_group("prognathic")
 def test_compare_truth_gives_the_photo_models_figures(photo_run, tmp_path: Path) -> None:
     """``truth_errors.json`` of the photo route's model is the figure above (the cameras' head frame, above
     z = -100 mm), and the regression's photo checks (issue 9's targets) pass on it."""
