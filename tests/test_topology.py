@@ -184,3 +184,23 @@ def test_a_few_pinches_are_cut_out_and_filled_without_pymeshlab(monkeypatch) -> 
         assert rep.ok and rep.n_components == 2, rep
         assert abs(rep.volume_mm3 - vol) / vol < 0.01, (rep.volume_mm3, vol)
         assert glued.n_faces - mended.n_faces <= 30
+
+
+def test_every_decimation_backend_keeps_a_sphere_closed_round_and_near_its_target() -> None:
+    """``stages.decimate.backend``: fast-simplification (the default), pymeshlab and VTK's quadric
+    decimation each take a 79 k-face sphere (r 50 mm) to within 10 % of 4 000 faces, one closed,
+    manifold, outward piece, its vertices within 0.1 mm of the sphere (edges ~4 mm: the chords' sagitta is
+    ~0.04 mm) and its volume within 0.5 % (quadrics keep the surface, not the vertices' radius)."""
+    import pytest
+
+    from stages.ct.decimate import decimate_mesh
+
+    sphere = _sphere(50.0, (1.0, -2.0, 3.0), 200)
+    for backend in ("fast-simplification", "pymeshlab", "vtk"):
+        out = decimate_mesh(sphere, 4000, backend)
+        rep = mesh_report(out)
+        r = np.linalg.norm(out.vertices_mm - (1.0, -2.0, 3.0), axis=1)
+        assert 3600 <= out.n_faces <= 4400, (backend, out.n_faces)
+        assert rep.ok and rep.n_components == 1, (backend, rep)
+        assert np.abs(r - 50.0).max() < 0.1, (backend, np.abs(r - 50.0).max())
+        assert rep.volume_mm3 == pytest.approx(mesh_report(sphere).volume_mm3, rel=5e-3), backend
