@@ -190,7 +190,7 @@ def test_every_decimation_backend_keeps_a_sphere_closed_round_and_near_its_targe
     """``stages.decimate.backend``: fast-simplification (the default), pymeshlab and VTK's quadric
     decimation each take a 79 k-face sphere (r 50 mm) to within 10 % of 4 000 faces, one closed,
     manifold, outward piece, its vertices within 0.1 mm of the sphere (edges ~4 mm: the chords' sagitta is
-    ~0.04 mm) and its volume within 0.5 % (quadrics keep the surface, not the vertices' radius)."""
+    ~0.04 mm) and its volume within 0.5 %."""
     import pytest
 
     from stages.ct.decimate import decimate_mesh
