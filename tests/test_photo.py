@@ -329,12 +329,13 @@ def test_automatic_points_on_real_annotated_faces(real_faces: Path) -> None:
 
     Millimetres from the population eye distance, as the route takes without a scale reference.
     Measured (mediapipe 0.10.21, pinned, so deterministic; lenna / takeo): eyes 1.47 and 0.72 /
-    0.91 and 1.05, mouth 0.30 / 1.63, subnasale 1.75 / 2.58, outline 5.93 / 2.28 mm. The eyes and
-    the mouth are held to the issue's 2 mm; the subnasale and the outline to 3 and 7 mm, the
-    measured figures with 0.5-1 mm of room: they are not the 2 mm target (the README says why), they
-    guard the mapping (a wrong mesh index moves a point by 5-20 mm). The full-figure photo, whose
+    0.91 and 1.05, mouth 0.30 / 1.63, subnasale 1.75 / 2.58, outline 4.53 / 1.00 mm (5.93 / 2.28
+    without ``MP_OVAL_WIDENING``). The eyes and the mouth are held to the issue's 2 mm; the subnasale
+    and the outline to 3 and 5 mm, the measured figures with 0.5 mm of room: they are not the 2 mm
+    target (the README says why), they guard the mapping (a wrong mesh index moves a point by 5-20
+    mm) and the widening (lenna's outline is over 5 mm without it). The full-figure photo, whose
     face is 84 px wide in 817 (pupils 32 px apart), is found by the full-range detector, the mesh
-    fitted on a crop: eyes 3.41 / 1.09, mouth 2.85, outline 6.22 mm (1 px is 2 mm there), held to 8.
+    fitted on a crop: eyes 3.41 / 1.09, mouth 2.85, outline 4.40 mm (1 px is 2 mm there), held to 8.
     A photo with no face (scikit-image's coffee cup) gets the error that names it.
     """
     from skimage import data
@@ -348,7 +349,7 @@ def test_automatic_points_on_real_annotated_faces(real_faces: Path) -> None:
         g = r["group_mm"]
         assert max(g["eye_R"], g["eye_L"], g["mouth"]) <= PHOTO.frontal_auto_mm, (name, g)
         assert r["point_mm"]["nose_03"] <= 3.0, (name, r["point_mm"])
-        assert g["outline"] <= 7.0, (name, g)
+        assert g["outline"] <= 5.0, (name, g)
     small = detection_errors_mm("einstein", real_faces)["group_mm"]
     assert max(small.values()) <= 8.0, small
     with pytest.raises(InputError, match=r"coffee\.png.*no face"):

@@ -221,7 +221,7 @@ def read_frontal_photo(photo: InputPath, points: InputPath, params: ReadFrontalP
 
 @stage(
     name="detect_frontal_photo",
-    version="2",  # 2: a small face found by the full-range detector, the mesh fitted on its crop
+    version="3",  # 2: a small face found by the full-range detector, the mesh fitted on its crop; 3: the oval widened
     params=ReadFrontalParams,
     consumes={"photo": "input.photo_frontal"},
     produces=("photo_frontal",),
