@@ -264,3 +264,37 @@ def test_chromium_draws_the_report(ct_run, tmp_path: Path) -> None:
     # the renders: coloured (skin, bone) pixels, which neither the text nor the tables have
     coloured = float(((img.max(axis=-1) - img.min(axis=-1)) > 30).mean())
     assert coloured > 0.005, coloured
+
+
+def test_a_colour_map_frames_what_moves_and_keeps_its_bar_apart(tmp_path: Path) -> None:
+    """``render_scalar_map`` (the surgery's displacement map): a head-sized sphere whose bottom cap
+    alone has values, as a chin does. Every tile shows the cap's colours (it is framed with the
+    face); the colour bar is in a strip of its own right of the tiles and holds both ends of the
+    ramp."""
+    from vtkmodules.vtkFiltersSources import vtkSphereSource
+
+    from pipeline.data import Mesh
+    from stages.report.render import render_scalar_map
+
+    s = vtkSphereSource()
+    s.SetRadius(80.0)
+    s.SetThetaResolution(60)
+    s.SetPhiResolution(60)
+    s.Update()
+    head = Mesh.from_vtk(s.GetOutput(), "skin")
+    values = np.clip(-head.vertices_mm[:, 2] - 50.0, 0.0, None)  # the cap below z = -50 mm
+    out = render_scalar_map(head, values, tmp_path / "map.png", views=("front", "left"), size_px=240)
+    from PIL import Image
+
+    img = np.asarray(Image.open(out).convert("RGB")).astype(int)
+    assert img.shape == (240, 2 * 240 + 160, 3)
+    red = (img[..., 0] > 200) & (img[..., 1] < 90) & (img[..., 2] < 90)
+    blue = (img[..., 2] > 200) & (img[..., 0] < 90) & (img[..., 1] < 90)
+    # the cap's colours (green to red: not blue, not white, not grey), lit from the front and so darker
+    # at its pole than in the bar
+    warm = (img[..., 2] < 110) & ((img[..., 0] > 120) | (img[..., 1] > 120))
+    for i in range(2):
+        assert warm[:, i * 240 : (i + 1) * 240].sum() > 300, f"tile {i}: the moving cap is out of the picture"
+    strip = slice(480, 640)
+    assert red[:, strip].any() and blue[:, strip].any()  # the ramp's two ends
+    assert [p.name for p in tmp_path.iterdir()] == ["map.png"]  # written atomically, no temporary left

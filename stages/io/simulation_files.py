@@ -198,7 +198,7 @@ def _profile_overlay(model: HeadModel, meshes: dict[str, Mesh], path: Path, size
 
 @stage(
     name="write_surgery",
-    version="2",
+    version="3",  # 3: the displacement map frames what moves, its colour bar in a strip of its own
     params=WriteSurgeryParams,
     consumes={"meshes": "surgery_meshes", "report": "surgery_report", "model": "head_model"},
     produces=("written.surgery",),

@@ -367,7 +367,13 @@ def render_scalar_map(
     size_px: int = 480,
     range_: tuple[float, float] | None = None,
 ) -> Path:
-    """A surface coloured by a point scalar (blue → red) with a colour bar, one tile per view side by side."""
+    """A surface coloured by a point scalar (blue → red), one tile per view side by side, and the
+    colour bar in a strip of its own at the right (so that it hides none of the surface).
+
+    Each tile frames the face (:func:`_aim_at_face`'s box) together with every vertex whose value is
+    at least a tenth of the way up the range: what moves (the chin, the skin under it) stays in the
+    picture. ``scalars``: (N,) per vertex; ``range_``: the colour range (default: the values').
+    """
     _setup_offscreen()
     import vtkmodules.vtkRenderingOpenGL2  # noqa: F401
     from PIL import Image
@@ -375,11 +381,12 @@ def render_scalar_map(
     from vtkmodules.vtkRenderingAnnotation import vtkScalarBarActor
     from vtkmodules.vtkRenderingCore import vtkRenderer, vtkRenderWindow, vtkWindowToImageFilter
 
+    values = np.ascontiguousarray(scalars, dtype=np.float64)
     pd = mesh.to_vtk()
-    arr = numpy_to_vtk(np.ascontiguousarray(scalars, dtype=np.float64), deep=True)
+    arr = numpy_to_vtk(values, deep=True)
     arr.SetName("value")
     pd.GetPointData().SetScalars(arr)
-    lo, hi = range_ or (float(np.min(scalars)), float(max(np.max(scalars), np.min(scalars) + 1e-6)))
+    lo, hi = range_ or (float(np.min(values)), float(max(np.max(values), np.min(values) + 1e-6)))
     ren = vtkRenderer()
     ren.SetBackground(1.0, 1.0, 1.0)
     win = vtkRenderWindow()
@@ -395,29 +402,49 @@ def render_scalar_map(
     lut.SetHueRange(0.667, 0.0)  # blue (small) to red (large)
     lut.Build()
     ren.AddActor(actor)
-    bar = vtkScalarBarActor()
-    bar.SetLookupTable(lut)
-    bar.SetTitle(title)
-    bar.SetNumberOfLabels(5)
-    bar.SetWidth(0.12)
-    bar.SetHeight(0.5)
-    bar.GetTitleTextProperty().SetColor(0, 0, 0)
-    bar.GetLabelTextProperty().SetColor(0, 0, 0)
-    ren.AddViewProp(bar)
     grab = vtkWindowToImageFilter()
     grab.SetInput(win)
     grab.SetInputBufferTypeToRGB()
     grab.ReadFrontBufferOff()
+    v = mesh.vertices_mm
+    moving = v[values >= lo + 0.1 * (hi - lo)]
     tiles = []
     with vtk_errors_raise("rendering a colour map"):
         for view in views:
-            _aim_at_face(ren, mesh.vertices_mm, view, 1.5)
+            front = v[v[:, 1] <= np.quantile(v[:, 1], 0.35 if view == "front" else 0.5)]  # as _aim_at_face
+            box = np.vstack([front, moving])
+            _aim_camera(ren, box.min(0), box.max(0), view, 1.25 if view == "front" else 1.25 / 1.15)
             win.Render()
             tiles.append(_grab_rgb(grab))
+        # the colour bar alone, in a strip a third of a tile wide, its text at a fixed readable size
+        ren.RemoveActor(actor)
+        bar = vtkScalarBarActor()
+        bar.SetLookupTable(lut)
+        bar.SetTitle(title)
+        bar.SetNumberOfLabels(5)
+        bar.SetLabelFormat("%.1f")
+        bar.UnconstrainedFontSizeOn()
+        for prop, pt in ((bar.GetTitleTextProperty(), 15), (bar.GetLabelTextProperty(), 13)):
+            prop.SetColor(0, 0, 0)
+            prop.SetFontSize(pt)
+            prop.BoldOff()
+            prop.ItalicOff()
+            prop.ShadowOff()
+        bar.GetPositionCoordinate().SetValue(0.05, 0.08)  # the title is centred over bar and labels
+        bar.SetWidth(0.9)
+        bar.SetHeight(0.8)
+        bar.SetBarRatio(0.3)
+        ren.AddViewProp(bar)
+        strip_px = max(size_px // 3, 160)  # "displacement (mm)" at 15 pt is ~130 px wide
+        win.SetSize(strip_px, size_px)
+        win.Render()
+        strip = _grab_rgb(grab)
     win.Finalize()
-    canvas = Image.new("RGB", (size_px * len(tiles), size_px), "white")
+    canvas = Image.new("RGB", (size_px * len(tiles) + strip.width, size_px), "white")
     for i, t in enumerate(tiles):
         canvas.paste(t, (i * size_px, 0))
+    canvas.paste(strip, (size_px * len(tiles), 0))
     out = Path(path)
-    canvas.save(out)
+    with atomic_path(out) as tmp:
+        canvas.save(tmp)
     return out
