@@ -298,3 +298,33 @@ def test_a_colour_map_frames_what_moves_and_keeps_its_bar_apart(tmp_path: Path) 
     strip = slice(480, 640)
     assert red[:, strip].any() and blue[:, strip].any()  # the ramp's two ends
     assert [p.name for p in tmp_path.iterdir()] == ["map.png"]  # written atomically, no temporary left
+
+
+def test_expression_frames_keep_what_moves_in_the_picture(tmp_path: Path) -> None:
+    """``render_frames`` frames the face at its zoom (1.6: eyes to mouth) and widens only as far as
+    what moves needs: a head-sized sphere whose bottom cap drops 60 mm (a jaw opened far) stays
+    whole in the last frame, with white below it; a still sphere keeps the face's zoom."""
+    from PIL import Image
+    from vtkmodules.vtkFiltersSources import vtkSphereSource
+
+    from pipeline.data import Mesh
+    from stages.report.render import render_frames
+
+    s = vtkSphereSource()
+    s.SetRadius(80.0)
+    s.SetThetaResolution(48)
+    s.SetPhiResolution(48)
+    s.Update()
+    head = Mesh.from_vtk(s.GetOutput(), "skin")
+    drop = head.vertices_mm.copy()
+    drop[drop[:, 2] < -50.0, 2] -= 60.0
+
+    def last_frame(frames: np.ndarray, name: str) -> np.ndarray:
+        pngs = render_frames(head.faces, frames, tmp_path / name, view="front", size=(200, 200), gif=None)
+        return np.asarray(Image.open(pngs[-1]).convert("L"), int)
+
+    moved = last_frame(np.stack([head.vertices_mm, drop]), "moved")
+    still = last_frame(np.stack([head.vertices_mm, head.vertices_mm]), "still")
+    rows_with_skin = np.flatnonzero((moved < 250).any(axis=1))
+    assert rows_with_skin.max() < 199, "the dropped cap is cut off at the bottom"
+    assert (still < 250).any(axis=1).all(), "a still face keeps the face's zoom (the sphere fills the height)"

@@ -103,12 +103,29 @@ def _aim_camera(ren: Any, lo: np.ndarray, hi: np.ndarray, view: str, zoom: float
     ren.ResetCameraClippingRange()
 
 
-def _aim_at_face(ren: Any, vertices_mm: np.ndarray, view: str, zoom: float) -> None:
+def _aim_at_face(ren: Any, vertices_mm: np.ndarray, view: str, zoom: float, keep_mm: np.ndarray | None = None) -> None:
     """Frame the face: the front third of the head from the front, the front half from the side and
-    obliquely (views whose horizontal extent is the head's depth, shown 15 % wider)."""
+    obliquely (views whose horizontal extent is the head's depth, shown 15 % wider).
+
+    ``keep_mm`` (K, 3): points that must be in the picture too (what moves: a chin the zoom would
+    cut off); the view then widens about the same centre just enough to hold them (10 % margin).
+    """
     v = vertices_mm
     front = v[v[:, 1] <= np.quantile(v[:, 1], 0.35 if view == "front" else 0.5)]
-    _aim_camera(ren, front.min(0), front.max(0), view, zoom if view == "front" else zoom / 1.15)
+    lo, hi = front.min(0), front.max(0)
+    _aim_camera(ren, lo, hi, view, zoom if view == "front" else zoom / 1.15)
+    if keep_mm is None or not len(keep_mm):
+        return
+    direction, up = (np.asarray(a, float) for a in VIEWS[view])
+    direction /= np.linalg.norm(direction)
+    up = up - (up @ direction) * direction  # as VTK orthogonalises the view-up
+    up /= np.linalg.norm(up)
+    q = np.asarray(keep_mm, float).reshape(-1, 3) - (lo + hi) / 2
+    need = 1.1 * float(max(np.abs(q @ up).max(), np.abs(q @ np.cross(up, direction)).max()))
+    cam = ren.GetActiveCamera()
+    if need > cam.GetParallelScale():  # the window is square: the scale is half its height and width
+        cam.SetParallelScale(need)
+        ren.ResetCameraClippingRange()
 
 
 def _grab_rgb(grab: Any) -> Any:
@@ -279,7 +296,9 @@ def render_frames(
     for layer in layers:
         ren.AddActor(_surface_actor(layer.mesh.to_vtk(), layer.color or COLORS.get(layer.mesh.name, (0.8, 0.8, 0.8)),
                                     layer.opacity))  # fmt: skip
-    _aim_at_face(ren, frames_mm[0], view, zoom)
+    travel = np.linalg.norm(frames_mm - frames_mm[0], axis=2).max(axis=0)  # (N,) mm over the motion
+    moving = travel >= max(0.1 * float(travel.max()), 0.5)  # what moves, along its whole path
+    _aim_at_face(ren, frames_mm[0], view, zoom, keep_mm=frames_mm[:, moving].reshape(-1, 3))
     grab = vtkWindowToImageFilter()
     grab.SetInput(win)
     grab.SetInputBufferTypeToRGB()
@@ -370,9 +389,9 @@ def render_scalar_map(
     """A surface coloured by a point scalar (blue → red), one tile per view side by side, and the
     colour bar in a strip of its own at the right (so that it hides none of the surface).
 
-    Each tile frames the face (:func:`_aim_at_face`'s box) together with every vertex whose value is
-    at least a tenth of the way up the range: what moves (the chin, the skin under it) stays in the
-    picture. ``scalars``: (N,) per vertex; ``range_``: the colour range (default: the values').
+    Each tile frames the face (:func:`_aim_at_face`) and keeps in the picture every vertex whose value
+    is at least a tenth of the way up the range: what moves (the chin, the skin under it).
+    ``scalars``: (N,) per vertex; ``range_``: the colour range (default: the values').
     """
     _setup_offscreen()
     import vtkmodules.vtkRenderingOpenGL2  # noqa: F401
@@ -406,14 +425,11 @@ def render_scalar_map(
     grab.SetInput(win)
     grab.SetInputBufferTypeToRGB()
     grab.ReadFrontBufferOff()
-    v = mesh.vertices_mm
-    moving = v[values >= lo + 0.1 * (hi - lo)]
+    moving = mesh.vertices_mm[values >= lo + 0.1 * (hi - lo)]
     tiles = []
     with vtk_errors_raise("rendering a colour map"):
         for view in views:
-            front = v[v[:, 1] <= np.quantile(v[:, 1], 0.35 if view == "front" else 0.5)]  # as _aim_at_face
-            box = np.vstack([front, moving])
-            _aim_camera(ren, box.min(0), box.max(0), view, 1.25 if view == "front" else 1.25 / 1.15)
+            _aim_at_face(ren, mesh.vertices_mm, view, 1.5, keep_mm=moving)
             win.Render()
             tiles.append(_grab_rgb(grab))
         # the colour bar alone, in a strip a third of a tile wide, its text at a fixed readable size
