@@ -67,6 +67,25 @@ def test_expression_folder_layout(smile_run):
     assert [s["stage"] for s in run["stages"]][-2:] == ["simulate_expression", "write_expression"]
 
 
+def test_skin_folds_are_counted_and_placed(smile_run):
+    """``skin_folded`` in expression.json: a smile creases the skin at the mouth corners only, a few
+    faces turned over (24 of 10 000 measured on this model, 2026-12-17), under the warning's 1 %;
+    and the count itself on a square whose corner is pushed through the other triangle's side."""
+    from stages.mesh.geometry import folded_faces
+    from stages.simulate.expression import FOLDED_WARN_FRACTION
+
+    doc = json.loads((smile_run.output / "simulation" / "expression-smile" / "expression.json").read_text())
+    f = doc["skin_folded"]
+    assert 0 < f["max_faces"] <= FOLDED_WARN_FRACTION * f["of_faces"], f
+    assert {"Ch_L", "Ch_R"} & set(f["near_landmarks"][:2]), f
+    square = np.array([[0.0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]])
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    pushed = square.copy()
+    pushed[3] = [1.5, -0.5, 0.0]  # past the diagonal: the second face turns over, the first does not
+    assert folded_faces(faces, square, pushed).tolist() == [False, True]
+    assert not folded_faces(faces, square, square + [0, 0, 5]).any()  # a translation folds nothing
+
+
 def test_smile_moves_the_mouth_corners_up_back_and_out(smile_run):
     doc = json.loads((smile_run.output / "simulation" / "expression-smile" / "expression.json").read_text())
     d = {k: np.array(v) for k, v in doc["landmark_displacement_mm"].items()}

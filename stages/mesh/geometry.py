@@ -8,7 +8,15 @@ import numpy as np
 
 from pipeline.data import Mesh
 
-__all__ = ["face_areas", "face_normals", "grid_subsample", "iso_polylines", "resample_polyline", "vertex_normals"]
+__all__ = [
+    "face_areas",
+    "face_normals",
+    "folded_faces",
+    "grid_subsample",
+    "iso_polylines",
+    "resample_polyline",
+    "vertex_normals",
+]
 
 
 def face_normals(m: Mesh) -> np.ndarray:
@@ -20,6 +28,14 @@ def face_normals(m: Mesh) -> np.ndarray:
 def face_areas(m: Mesh) -> np.ndarray:
     """Face areas (M,) in mm²."""
     return 0.5 * np.linalg.norm(face_normals(m), axis=1)
+
+
+def folded_faces(faces: np.ndarray, rest_mm: np.ndarray, moved_mm: np.ndarray) -> np.ndarray:
+    """(M,) True for the faces a motion turned over: the normal of the moved face points against the
+    rest one's (more than 90°), as where a simulated skin folds through itself. ``rest_mm`` and
+    ``moved_mm``: (N, 3) positions of the same vertices; a face degenerate at rest is never folded."""
+    a, b = (face_normals(Mesh(x, faces)) for x in (rest_mm, moved_mm))
+    return np.einsum("ij,ij->i", a, b) < 0.0
 
 
 def vertex_normals(m: Mesh) -> np.ndarray:

@@ -188,9 +188,40 @@ def _loads_at(
     return loads
 
 
+#: More skin faces than this fraction turned over by an expression is warned about (a crease turns a few).
+FOLDED_WARN_FRACTION = 0.01
+
+
+def _folded_report(faces: np.ndarray, skin_mm: np.ndarray, model: HeadModel) -> dict[str, Any]:
+    """Skin faces turned over by the motion (:func:`stages.mesh.geometry.folded_faces`) in the final
+    frame and at worst, with the skin landmarks nearest to the worst frame's (at most five): where
+    the mass-spring skin folds through itself, which a real face's creases do not."""
+    from scipy.spatial import cKDTree
+
+    from stages.mesh.geometry import folded_faces
+
+    counts = [folded_faces(faces, skin_mm[0], x) for x in skin_mm]
+    worst = int(np.argmax([c.sum() for c in counts]))
+    near: list[str] = []
+    if counts[worst].any():
+        names = [k for k, v in model.landmarks.items() if v.mesh == "skin"]
+        if names:
+            tree = cKDTree(np.array([model.landmarks[k].position_mm for k in names]))
+            centres = skin_mm[0][faces[counts[worst]]].mean(axis=1)
+            hit, n = np.unique(tree.query(centres)[1], return_counts=True)
+            near = [names[i] for i in hit[np.argsort(-n)][:5]]
+    return {
+        "final_faces": int(counts[-1].sum()),
+        "max_faces": int(counts[worst].sum()),
+        "worst_frame": worst,
+        "of_faces": len(faces),
+        "near_landmarks": near,
+    }
+
+
 @stage(
     name="simulate_expression",
-    version="4",
+    version="5",  # 5: skin faces turned over by the motion reported (skin_folded)
     params=ExpressionParams,
     consumes={"model": "head_model", "expression": "plan.expression"},
     produces=("expression_motion",),
@@ -245,6 +276,7 @@ def simulate_expression(model: HeadModel, expression: dict[str, Any], params: Ex
     landmarks = {k: sim.skin_node(v.vertex) for k, v in model.landmarks.items() if v.mesh == "skin"}
     skin = frames[:, : sim.n_skin]
     disp = np.linalg.norm(skin[-1] - skin[0], axis=1)
+    folded = _folded_report(sim.skin_faces, skin, model)
     info = {
         "contractions": {k: round(v, 4) for k, v in sorted(contractions.items())},
         "jaw": {k: (list(v) if isinstance(v, tuple | list) else v) for k, v in jaw.items()},
@@ -261,8 +293,19 @@ def simulate_expression(model: HeadModel, expression: dict[str, Any], params: Ex
         "network": {**sim.report, "free_nodes_simulated": n_free},
         "energy_mj": [round(e, 6) for e in energies],
         "max_displacement_mm": round(float(disp.max()), 3),
+        "skin_folded": folded,
         "wall_s": {"build": round(t_build, 3), "dynamics": round(t_dyn, 3)},
     }
+    if folded["max_faces"]:
+        # creases fold a few faces: at the mouth corners in a smile (24 of 10 000 on the bundled model),
+        # at the jaw's angle and chin when it opens (62, surprise); more is the skin folding through itself
+        many = folded["max_faces"] > FOLDED_WARN_FRACTION * len(sim.skin_faces)
+        log.log(
+            logging.WARNING if many else logging.INFO,
+            "expression: %d skin face(s) turned over at worst (frame %d), near %s%s",
+            folded["max_faces"], folded["worst_frame"], ", ".join(folded["near_landmarks"]),
+            f": over {FOLDED_WARN_FRACTION:.0%} of the skin, check the contractions" if many else "",
+        )  # fmt: skip
     log.info(
         "expression %s: %d frames, %s, step %.4f s, max displacement %.1f mm, dynamics %.1f s",
         expression.get("name") or expression.get("preset") or "custom", n_frames, params.integrator, h,
