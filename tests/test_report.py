@@ -266,22 +266,28 @@ def test_chromium_draws_the_report(ct_run, tmp_path: Path) -> None:
     assert coloured > 0.005, coloured
 
 
+def _head_sphere(resolution: int):
+    """A head-sized sphere (radius 80 mm, centred at the origin, LPS) as the skin, for the renders."""
+    from vtkmodules.vtkFiltersSources import vtkSphereSource
+
+    from pipeline.data import Mesh
+
+    s = vtkSphereSource()
+    s.SetRadius(80.0)
+    s.SetThetaResolution(resolution)
+    s.SetPhiResolution(resolution)
+    s.Update()
+    return Mesh.from_vtk(s.GetOutput(), "skin")
+
+
 def test_a_colour_map_frames_what_moves_and_keeps_its_bar_apart(tmp_path: Path) -> None:
     """``render_scalar_map`` (the surgery's displacement map): a head-sized sphere whose bottom cap
     alone has values, as a chin does. Every tile shows the cap's colours (it is framed with the
     face); the colour bar is in a strip of its own right of the tiles and holds both ends of the
     ramp."""
-    from vtkmodules.vtkFiltersSources import vtkSphereSource
-
-    from pipeline.data import Mesh
     from stages.report.render import render_scalar_map
 
-    s = vtkSphereSource()
-    s.SetRadius(80.0)
-    s.SetThetaResolution(60)
-    s.SetPhiResolution(60)
-    s.Update()
-    head = Mesh.from_vtk(s.GetOutput(), "skin")
+    head = _head_sphere(60)
     values = np.clip(-head.vertices_mm[:, 2] - 50.0, 0.0, None)  # the cap below z = -50 mm
     out = render_scalar_map(head, values, tmp_path / "map.png", views=("front", "left"), size_px=240)
     from PIL import Image
@@ -305,17 +311,10 @@ def test_expression_frames_keep_what_moves_in_the_picture(tmp_path: Path) -> Non
     what moves needs: a head-sized sphere whose bottom cap drops 60 mm (a jaw opened far) stays
     whole in the last frame, with white below it; a still sphere keeps the face's zoom."""
     from PIL import Image
-    from vtkmodules.vtkFiltersSources import vtkSphereSource
 
-    from pipeline.data import Mesh
     from stages.report.render import render_frames
 
-    s = vtkSphereSource()
-    s.SetRadius(80.0)
-    s.SetThetaResolution(48)
-    s.SetPhiResolution(48)
-    s.Update()
-    head = Mesh.from_vtk(s.GetOutput(), "skin")
+    head = _head_sphere(48)
     drop = head.vertices_mm.copy()
     drop[drop[:, 2] < -50.0, 2] -= 60.0
 
