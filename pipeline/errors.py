@@ -169,7 +169,5 @@ def _tidy_toolkit_message(message: str) -> str:
     """A toolkit message without its source file, line and object addresses (which say nothing to a
     user and differ between runs); VTK's generic pipeline failure without its request dump."""
     text = _POINTER.sub("", _TOOLKIT_PREFIX.sub("", message.strip()))
-    if _GENERIC_FAILURE + " for request" in text:
-        text = text.split(" for request")[0]
-        text = text[: text.index(_GENERIC_FAILURE) + len(_GENERIC_FAILURE)]
-    return text
+    head, dump, _ = text.partition(f"{_GENERIC_FAILURE} for request")
+    return head + _GENERIC_FAILURE if dump else text

@@ -407,7 +407,7 @@ def write_phantom(
         (out / "phantom.json").write_text(json.dumps(doc, indent=2))
         out.chmod(0o755)  # mkdtemp's 0700 is for the unfinished folder only
         if dest.exists():  # replaced only now that the new one is complete
-            old = dest.with_name(f".{dest.name}.old-{out.name.split('.')[-2]}")
+            old = out.with_name(out.name + ".old")  # unique as the staging folder's name
             dest.rename(old)
             out.rename(dest)
             shutil.rmtree(old, ignore_errors=True)

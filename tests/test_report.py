@@ -281,14 +281,17 @@ def _head_sphere(resolution: int):
 
 
 def test_a_colour_map_frames_what_moves_and_keeps_its_bar_apart(tmp_path: Path) -> None:
-    """``render_scalar_map`` (the surgery's displacement map): a head-sized sphere whose bottom cap
-    alone has values, as a chin does. Every tile shows the cap's colours (it is framed with the
-    face); the colour bar is in a strip of its own right of the tiles and holds both ends of the
-    ramp."""
+    """``render_scalar_map`` (the surgery's displacement map): a head-sized sphere and, below it and
+    behind its front third (outside the face's framing at zoom 1.5: cut off without ``keep_mm``), a
+    "chin" that alone has values. Every tile shows the chin's colours; the colour bar is in a strip
+    of its own right of the tiles and holds both ends of the ramp."""
+    from pipeline.data import Mesh
     from stages.report.render import render_scalar_map
 
-    head = _head_sphere(60)
-    values = np.clip(-head.vertices_mm[:, 2] - 50.0, 0.0, None)  # the cap below z = -50 mm
+    skull, chin = _head_sphere(60), _head_sphere(30)
+    chin_mm = chin.vertices_mm * 0.25 + (0.0, 20.0, -125.0)  # r 20 mm, its centre 125 mm below
+    head = Mesh(np.vstack([skull.vertices_mm, chin_mm]), np.vstack([skull.faces, chin.faces + skull.n_vertices]))
+    values = np.r_[np.zeros(skull.n_vertices), np.full(chin.n_vertices, 10.0)]
     out = render_scalar_map(head, values, tmp_path / "map.png", views=("front", "left"), size_px=240)
     from PIL import Image
 
@@ -296,11 +299,10 @@ def test_a_colour_map_frames_what_moves_and_keeps_its_bar_apart(tmp_path: Path) 
     assert img.shape == (240, 2 * 240 + 160, 3)
     red = (img[..., 0] > 200) & (img[..., 1] < 90) & (img[..., 2] < 90)
     blue = (img[..., 2] > 200) & (img[..., 0] < 90) & (img[..., 1] < 90)
-    # the cap's colours (green to red: not blue, not white, not grey), lit from the front and so darker
-    # at its pole than in the bar
+    # the chin's colours (green to red: not blue, not white, not grey), darker where lit obliquely
     warm = (img[..., 2] < 110) & ((img[..., 0] > 120) | (img[..., 1] > 120))
     for i in range(2):
-        assert warm[:, i * 240 : (i + 1) * 240].sum() > 300, f"tile {i}: the moving cap is out of the picture"
+        assert warm[:, i * 240 : (i + 1) * 240].sum() > 300, f"tile {i}: the moving chin is out of the picture"
     strip = slice(480, 640)
     assert red[:, strip].any() and blue[:, strip].any()  # the ramp's two ends
     assert [p.name for p in tmp_path.iterdir()] == ["map.png"]  # written atomically, no temporary left

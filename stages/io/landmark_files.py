@@ -92,12 +92,12 @@ def _read_fcsv(p: Path, source: str) -> list[Landmark]:
     rows = []
     for line in p.read_text(errors="replace").splitlines():
         if line.startswith("#"):
-            key, _, value = line.lstrip("# ").partition("=")
-            if key.strip().lower() == "coordinatesystem":
-                if value.strip().upper() not in _FCSV_SYSTEMS:
-                    raise ValueError(f"unknown CoordinateSystem '{value.strip()}' (Slicer writes LPS, RAS, 0 or 1)")
-                system = _FCSV_SYSTEMS[value.strip().upper()]
-            elif key.strip().lower() == "columns":
+            key, _, value = (t.strip() for t in line.lstrip("# ").partition("="))
+            if key.lower() == "coordinatesystem":
+                if value.upper() not in _FCSV_SYSTEMS:
+                    raise ValueError(f"unknown CoordinateSystem '{value}' (Slicer writes LPS, RAS, 0 or 1)")
+                system = _FCSV_SYSTEMS[value.upper()]
+            elif key.lower() == "columns":
                 columns = [c.strip() for c in value.split(",")]
         elif line.strip():
             rows.append(next(csv.reader([line])))

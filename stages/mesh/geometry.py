@@ -31,11 +31,14 @@ def face_areas(m: Mesh) -> np.ndarray:
 
 
 def folded_faces(faces: np.ndarray, rest_mm: np.ndarray, moved_mm: np.ndarray) -> np.ndarray:
-    """(M,) True for the faces a motion turned over: the normal of the moved face points against the
-    rest one's (more than 90°), as where a simulated skin folds through itself. ``rest_mm`` and
-    ``moved_mm``: (N, 3) positions of the same vertices; a face degenerate at rest is never folded."""
-    a, b = (face_normals(Mesh(x, faces)) for x in (rest_mm, moved_mm))
-    return np.einsum("ij,ij->i", a, b) < 0.0
+    """True for the faces a motion turned over: the moved face's normal points against the rest
+    one's (more than 90°), where a simulated skin folds over. ``rest_mm``: (N, 3); ``moved_mm``:
+    (N, 3) or (T, N, 3), the same vertices moved (one frame or T); returns (M,) or (T, M). A face
+    degenerate at rest is never folded."""
+    rest = face_normals(Mesh(rest_mm, faces))
+    x = np.asarray(moved_mm, float)
+    moved = np.cross(x[..., faces[:, 1], :] - x[..., faces[:, 0], :], x[..., faces[:, 2], :] - x[..., faces[:, 0], :])
+    return np.einsum("...ij,ij->...i", moved, rest) < 0.0
 
 
 def vertex_normals(m: Mesh) -> np.ndarray:

@@ -195,13 +195,13 @@ FOLDED_WARN_FRACTION = 0.01
 def _folded_report(faces: np.ndarray, skin_mm: np.ndarray, model: HeadModel) -> dict[str, Any]:
     """Skin faces turned over by the motion (:func:`stages.mesh.geometry.folded_faces`) in the final
     frame and at worst, with the skin landmarks nearest to the worst frame's (at most five): where
-    the mass-spring skin folds through itself, which a real face's creases do not."""
+    the simulated skin folds over, a crease on this coarse mesh or the skin folding through itself."""
     from scipy.spatial import cKDTree
 
     from stages.mesh.geometry import folded_faces
 
-    counts = [folded_faces(faces, skin_mm[0], x) for x in skin_mm]
-    worst = int(np.argmax([c.sum() for c in counts]))
+    counts = folded_faces(faces, skin_mm[0], skin_mm)  # (T, M)
+    worst = int(np.argmax(counts.sum(axis=1)))
     near: list[str] = []
     if counts[worst].any():
         names = [k for k, v in model.landmarks.items() if v.mesh == "skin"]
