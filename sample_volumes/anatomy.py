@@ -339,7 +339,11 @@ def _build_anatomy(shape: AnatomyShape) -> Anatomy:
     st = shape.soft_tissue_scale
 
     def depth(p: np.ndarray) -> np.ndarray:
-        q = p - warp(p) * (p[:, 2:3] < -50)  # the chin's soft tissue follows the chin
+        # the chin's soft tissue follows the chin: below the mouth (z < -53), not above it
+        # (z > -47), a smoothstep between; a hard switch at z = -50 left a 1.2-1.6 mm step in
+        # the skin across the cheeks of every variant whose mandible moves (generator v3)
+        s = np.clip((-47.0 - p[:, 2:3]) / 6.0, 0.0, 1.0)
+        q = p - warp(p) * (s * s * (3 - 2 * s))
         d2 = ((q[:, None, :] - bump_c[None, :, :]) ** 2).sum(-1)
         return st * (base_depth + (np.exp(-d2 / bump_r2) * bump_a).sum(1))
 

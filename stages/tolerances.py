@@ -322,10 +322,6 @@ class _Surgery:
     #: itself (0.02 mm of room: the solve is deterministic, CG to 1e-8); the p99 has 0.09 mm of room.
     mesh_convergence_p99_mm = 0.3
     mesh_convergence_max_mm = 0.5
-    #: the deformed mesh's worst tet (mean-ratio quality): 0.028-0.033 measured at 6 mm on the default mesh,
-    #: 0.037 on 2 mm voxels (a mesh fine at the release's edge resolves its strain; unrefined 4 mm voxels
-    #: smeared it: 0.33-0.46); > 0 is "not inverted", the rest is room for the phantom's variants
-    min_post_quality = 0.02
 
 
 SURGERY = _Surgery()

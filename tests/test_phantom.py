@@ -94,6 +94,26 @@ def test_every_part_is_present_with_plausible_volume() -> None:
     assert ml[7] > 20  # airway, sinuses and nasal cavity
 
 
+@pytest.mark.parametrize("variant", ["prognathic", "retrognathic", "asymmetric"])
+def test_skin_has_no_step_where_the_chin_soft_tissue_starts_following_the_mandible(variant: str) -> None:
+    """The skin over the cheeks, crossing the mouth's level (z -60 to -40 mm, 0.5 mm apart), is smooth
+    on the variants whose mandible moves. Generator v2 switched the soft tissue to the moved mandible at
+    z = -50 and left a step there: second differences of the skin's depth up to 1.56 mm (prognathic),
+    1.02 (retrognathic), 1.16 (asymmetric), a line across the face in every photo and scan; v3 ramps it
+    (<= 0.09 mm measured; 0.3 allows for the cheeks' own curvature)."""
+    from sample_volumes.sdf import ray_hit
+
+    skin = build_anatomy(preset_params(variant).anatomy_shape()).parts["skin"]
+    z = np.arange(-60.0, -40.0, 0.5)
+    # x = +-30, +-35: the cheeks between the mouth's corners (|x| < 25: the lips' own folds) and the
+    # jaw's sides (|x| >= 40: the asymmetric head's right side has a real ledge over the moved jaw)
+    for x in (30.0, 35.0, -30.0, -35.0):
+        origins = np.column_stack([np.full_like(z, x), np.full_like(z, -150.0), z])
+        y = ray_hit(skin, origins, np.tile([0.0, 1.0, 0.0], (len(z), 1)), max_mm=150)[:, 1]
+        assert np.isfinite(y).all()
+        assert np.abs(np.diff(y, 2)).max() < 0.3, (variant, x, np.round(np.diff(y, 2), 2))
+
+
 def test_sdf_sections_sample_exactly_where_the_contour_passes(monkeypatch) -> None:
     """SdfQuery.section evaluates the SDF finely only near its zero level; the contour must be the
     very one a full 0.1 mm grid gives (same points, bit for bit), on blended and offset solids."""

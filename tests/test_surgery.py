@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from pipeline.errors import ConfigError
+from stages.simulate.surgery import FLAT_TET_QUALITY
 from stages.tolerances import SURGERY
 from tests.conftest import CONFIGS, ct_case
 
@@ -88,7 +89,10 @@ def test_no_inverted_tets_and_no_skin_inside_bone(setback_run):
     doc = json.loads((setback_run.output / "simulation" / "surgery-setback_6mm" / "surgery.json").read_text())
     fem = doc["solvers"]["fem"]
     assert fem["mesh"]["inverted"] == 0 and fem["post_inverted_tets"] == 0
-    assert fem["post_min_quality"] > SURGERY.min_post_quality
+    # the release is widened while a tet is flatter than FLAT_TET_QUALITY (measured 2026-12-18, generator
+    # v3: 0.019 at the left ramus' release edge with 5.8 mm released, then 0.27 with 6.8; v2's mesh had
+    # 0.028-0.033 at 5.8, 0.037 on 2 mm voxels)
+    assert fem["post_min_quality"] >= FLAT_TET_QUALITY
     before, after = doc["skin_vertices_inside_bone_before"], doc["skin_vertices_inside_bone"]
     # no skin vertex more than 0.5 mm inside any bone, before or after the move (inside by ray casting:
     # the closest face's normal had counted 2 cheek vertices 10 mm outside the split mandible as inside)
@@ -175,14 +179,16 @@ def test_mass_spring_submental_skin_does_not_follow_the_mandible(setback_run, mo
 
 
 def test_coarse_and_fine_tet_meshes_agree(model, tissue):
-    """The default mesh (4 mm voxels halved within 10 mm of the osteotomy) against 2 mm voxels everywhere
-    (4.4x its tets), with the same boundary conditions: a release of 5.8 mm around the osteotomy, with
-    which neither inverts a tet (both invert three at the default 4.8 mm)."""
+    """The default mesh (4 mm voxels halved within 10 mm of the osteotomy and of the mouth corners) against
+    2 mm voxels everywhere (4.4x its tets), with the same boundary conditions: a release of 5.8 mm around
+    the osteotomy, with which neither inverts a tet. Measured (2026-12-18, generator v3): max 0.39 mm,
+    p99 0.19 (0.58 at the left mouth corner without the corners' refinement, where the fissure's cut
+    ended on a 4 mm node)."""
     from stages.simulate.surgery import MeshParams, tissue_mesh
 
     coarse = _plan_mesh(model, 6.0)
     assert len(coarse.hanging) and len(coarse.tets) > 1.5 * len(tissue.tets)  # (refined near the split)
-    fine = tissue_mesh(model, MeshParams(voxel_mm=2.0))
+    fine = tissue_mesh(model, MeshParams(voxel_mm=2.0, refine_mouth_corners_mm=0.0))
     assert len(fine.tets) > 4 * len(coarse.tets) and not len(fine.hanging)
     same = {"osteotomy_release_mm": 5.8, "osteotomy_release_per_mm": 0.0, "release_widenings": 0}
     xc, ic, *_ = _fem(model, coarse, {"setback_mm": 6.0}, same)

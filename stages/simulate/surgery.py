@@ -114,6 +114,12 @@ RATIO_MIN_MOVE_MM = 0.1
 #: each widening of the osteotomy's release (FemParams.release_widenings) adds this much: a quarter of
 #: the default 4 mm voxel, so the band grows by less than an element per step
 RELEASE_WIDEN_STEP_MM = 1.0
+#: a tet flatter than this after the move (mean-ratio quality: 1 regular, 0 flat, < 0 inverted; the voxel
+#: mesh's tets start at 0.76) counts as one that inverts, and the release is widened as for one: its strain
+#: means nothing and a little more motion inverts it (6 mm setback on the prognathic phantom, generator
+#: v3: three tets at 0.019-0.10 on the left ramus' release edge with 5.8 mm released; with 6.8 the worst
+#: tet anywhere is 0.27)
+FLAT_TET_QUALITY = 0.05
 #: CG's relative residual of the solves that only screen a release for inverted tets (the answer kept is
 #: solved to ``CG_RTOL``)
 SCREEN_RTOL = 1e-3
@@ -146,6 +152,13 @@ class MeshParams(Params):
         "that the plan moves differently (the osteotomies' edges, the opposing teeth) are halved, so the "
         "edge of the released tissue is placed twice as finely (see docs for the measured convergence); 0: off.",
     )
+    refine_mouth_corners_mm: float = Field(
+        10.0,
+        ge=0,
+        description="Voxel mesher: voxels within this distance of a mouth corner (Ch) are halved, so the end "
+        "of the oral fissure's cut is placed to half a voxel (6 mm setback: the default mesh's largest "
+        "difference from 2 mm voxels 0.58 -> 0.39 mm, at the corner, for 1 % more tets); 0: off.",
+    )
 
 
 class FemParams(Params):
@@ -175,7 +188,8 @@ class FemParams(Params):
         6,
         ge=0,
         le=10,
-        description="While a tet inverts after the move, the release is widened by 1 mm and the FEM solved "
+        description="While a tet inverts (or is nearly flat: quality < 0.05) after the move, the release is "
+        "widened by 1 mm and the FEM solved "
         "again, up to this many times (a mesh fine at the osteotomy resolves the strain at the release's edge: "
         "the default refined mesh and a 2 mm one invert three tets at a 6 mm setback with 4.8 mm released, none "
         "with 5.8; at 9 mm some up to 12.2 mm, none with 13.2); 0: never. Tets still inverted after them are "
@@ -270,7 +284,7 @@ def _mouth_zone(model: HeadModel, tm: TetMesh) -> tuple[np.ndarray, np.ndarray] 
 
 @stage(
     name="mesh_soft_tissue",
-    version="3",
+    version="4",
     params=MeshParams,
     consumes={"model": "head_model", "solver": "plan.surgery_solver", "surgery": "plan.surgery"},
     produces=("tet_mesh",),
@@ -317,14 +331,19 @@ def tissue_mesh(model: HeadModel, params: MeshParams, plan: SurgicalPlan | None 
             lo[2] = plane[0] - np.ceil((plane[0] - lo[2]) / params.voxel_mm) * params.voxel_mm
         # the back's cut exactly on a node plane (the front is free space, the grid may start earlier)
         lo[1] = hi[1] - np.ceil((hi[1] - lo[1]) / params.voxel_mm - 1e-9) * params.voxel_mm
-        refine = None
+        shape = voxel_grid_shape(lo, hi, params.voxel_mm)
+        centres_h = lo + (np.indices(shape).reshape(3, -1).T + 0.5) * params.voxel_mm
+        near = np.zeros(len(centres_h), bool)
         if plan is not None and params.refine_osteotomy_mm > 0:
-            shape = voxel_grid_shape(lo, hi, params.voxel_mm)
-            centres_h = lo + (np.indices(shape).reshape(3, -1).T + 0.5) * params.voxel_mm
-            near = near_osteotomy(
+            near |= near_osteotomy(
                 model, plan, segment_labels(model), frame[0] + centres_h @ frame[1], params.refine_osteotomy_mm
             )
-            refine = near.reshape(shape)
+        if plane is not None and params.refine_mouth_corners_mm > 0:
+            # the cut ends at the corners' nodes: halved voxels place its end to half a voxel
+            corners_h = plane[2][:2]
+            d_mm = np.linalg.norm(centres_h[:, None, :] - corners_h[None], axis=2).min(axis=1)
+            near |= d_mm < params.refine_mouth_corners_mm
+        refine = near.reshape(shape) if near.any() else None
         tm = voxel_tet_mesh(model.skin, bones, frame, lo, hi, params.voxel_mm, refine)
         # the crop is where the grid ends, up to a voxel past the box asked for (not within half a voxel
         # of the box: the 2 mm grid ended 1.9 mm past the back's cut and left that cut face free)
@@ -732,19 +751,20 @@ def solve_fem(
                 # "invert" that the full solve does not: the release was widened for nothing.)
                 res = solve_linear(*args, **kw, x0=u_prev, rtol=SCREEN_RTOL)
                 u_prev = res.u_mm
-            if not screen or not (tet_quality(tm.nodes_mm + res.u_mm, tm.tets) <= 0).any():
+            if not screen or not (tet_quality(tm.nodes_mm + res.u_mm, tm.tets) < FLAT_TET_QUALITY).any():
                 res = solve_linear(*args, **kw, x0=u_prev)
             if params.model == "corotational":
                 res.notes.append("corotational with sliding is not implemented: solved linear")
         q = tet_quality(tm.nodes_mm + res.u_mm, tm.tets)
-        n_inverted = int((q <= 0).sum())
-        if n_inverted == 0 or last:
+        n_inverted, n_flat = int((q <= 0).sum()), int((q < FLAT_TET_QUALITY).sum())
+        if n_flat == 0 or last:
             break
         # a finer mesh resolves the strain at the osteotomy's jump better, and a tet there can then invert
         # (2 mm voxels, 6 mm setback: 3 at 4.8 mm, none at 5.8 mm): free a wider band of tissue and solve again
         log.info(
-            "FEM: %d tet(s) inverted with the tissue released %.1f mm around the osteotomy: widening it by %.1f mm",
-            n_inverted, bc.counts["release_mm"], RELEASE_WIDEN_STEP_MM,
+            "FEM: %d tet(s) inverted, %d flatter than quality %g, with the tissue released %.1f mm around the "
+            "osteotomy: widening it by %.1f mm",
+            n_inverted, n_flat - n_inverted, FLAT_TET_QUALITY, bc.counts["release_mm"], RELEASE_WIDEN_STEP_MM,
         )  # fmt: skip
         widen_mm += RELEASE_WIDEN_STEP_MM
         u_prev = res.u_mm
@@ -871,7 +891,7 @@ def _skin_in_bone(
 
 @stage(
     name="simulate_surgery",
-    version="15",
+    version="16",
     params=SurgeryParams,
     consumes={"model": "head_model", "surgery": "plan.surgery", "tets": "tet_mesh"},
     produces=("surgery_meshes", "surgery_report"),
