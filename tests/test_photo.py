@@ -276,8 +276,10 @@ def test_automatic_frontal_points_on_the_phantom(photo_dir: Path) -> None:
     mm_px = 920.0 / side["camera"]["focal_px"]  # the eye corners' plane is ~0.92 m from the camera
     d = {g: (v * mm_px) for g, v in contour_distance_px(pts, side["points_px"]).items()}
     print("MediaPipe on the phantom, mean mm per group:", {g: round(float(v.mean()), 2) for g, v in d.items()})
-    # measured (README): the eyes meet the issue's 2 mm; the phantom's cartoon mouth, nose and long jaw do not
+    # measured (README; generator v3): eyes 1.05 / 1.86 and mouth 1.73 mm meet the issue's 2 mm; the
+    # phantom's cartoon nose (5.1) and long jaw (outline 9.9) do not
     assert float(d["eye_R"].mean()) <= PHOTO.frontal_auto_mm and float(d["eye_L"].mean()) <= PHOTO.frontal_auto_mm
+    assert float(d["mouth"].mean()) <= PHOTO.frontal_auto_mm
 
 
 @pytest.mark.skipif(not _has_mediapipe(), reason="needs the photo extra (pip install 'headmodel[photo]')")
