@@ -29,7 +29,7 @@ __all__ = ["Phantom", "PhantomParams", "make_phantom", "write_phantom"]
 # 2: alveolar crest below the crowns, deeper sella with tuberculum and dorsum, open palpebral
 #    fissures, truth landmarks on the visible part surfaces with head-scaled search boxes
 # 3: the chin's soft tissue follows a moved mandible through a smooth ramp (z -47 to -53 mm), not
-#    a switch at z = -50 that left a 1.2-1.6 mm step across the cheeks of the variants
+#    a switch at z = -50 that left a 1.0-1.6 mm step across the cheeks of the variants
 GENERATOR_VERSION = "3"
 
 

@@ -315,11 +315,12 @@ class _Surgery:
     #: its upper lip then moving 0.16 of the setback back and 1 mm down; 0.43 mm since 2026-12-17, 0.33 on
     #: the refined mesh)
     solver_agreement_landmarks = ("Pog'", "B'", "Me'", "Sn", "Prn")
-    #: the default mesh (4 mm voxels, halved within 10 mm of the osteotomy) vs 2 mm voxels (issue 7: "within
-    #: 0.5 mm"), both with the tissue released 5.8 mm around the osteotomy (no tet inverts; 2026-12-17,
-    #: eleventh session): measured mean 0.02, p95 0.12, p99 0.21, max 0.48. Unrefined 4 mm voxels: p99 0.38,
-    #: max 0.69 (the cheek over the split: the release's edge placed to 4 mm). The max is the issue's target
-    #: itself (0.02 mm of room: the solve is deterministic, CG to 1e-8); the p99 has 0.09 mm of room.
+    #: the default mesh (4 mm voxels, halved within 10 mm of the osteotomy and of the mouth corners) vs 2 mm
+    #: voxels (issue 7: "within 0.5 mm"), both with the tissue released 5.8 mm around the osteotomy (no tet
+    #: inverts; 2026-12-18, generator v3): measured mean 0.02, p95 0.11, p99 0.19, max 0.39 (under the chin).
+    #: Without the corners' refinement 0.58 at the left mouth corner (v3; 0.48 on v2); unrefined 4 mm voxels
+    #: (v2): p99 0.38, max 0.69. The max is the issue's target itself (0.11 mm of room: the solve is
+    #: deterministic, CG to 1e-8); the p99 has 0.11 mm of room.
     mesh_convergence_p99_mm = 0.3
     mesh_convergence_max_mm = 0.5
 

@@ -133,7 +133,8 @@ def test_setback_ratios_in_clinical_ranges(model, setback_mm):
 
     x, info, plan, labels = _fem(model, _plan_mesh(model, setback_mm), {"setback_mm": setback_mm})
     # no tet inverts: the tissue within max(4.5 mm, 0.8 x the move) of the osteotomy is released, widened
-    # 1 mm at a time while a tet inverts (measured: 3 mm none, 6 mm by 1, 9 mm by 6 to 13.2 mm)
+    # 1 mm at a time while a tet inverts or is nearly flat (measured, generator v3: 3 mm none, 6 mm by 2 to
+    # 6.8 mm, 9 mm by 6 to 13.2 mm)
     assert info["post_inverted_tets"] == 0
     assert info["release_mm"] == pytest.approx(max(4.5, 0.8 * setback_mm) + info["release_widened_mm"], abs=0.01)
     ratio = {r["name"]: r["ratio"] for r in landmark_table(model, plan, labels, x)}

@@ -192,7 +192,8 @@ class FemParams(Params):
         "widened by 1 mm and the FEM solved "
         "again, up to this many times (a mesh fine at the osteotomy resolves the strain at the release's edge: "
         "the default refined mesh and a 2 mm one invert three tets at a 6 mm setback with 4.8 mm released, none "
-        "with 5.8; at 9 mm some up to 12.2 mm, none with 13.2); 0: never. Tets still inverted after them are "
+        "with 5.8, where three are nearly flat, none with 6.8; at 9 mm some up to 12.2 mm, none with 13.2); "
+        "0: never. Tets still inverted after them are "
         "warned about.",
     )
     sliding: Literal["none", "teeth"] = Field(
