@@ -383,21 +383,21 @@ def ray_hit(
     n = len(o)
     out = np.full((n, 3), np.nan)
     t = np.arange(0.0, max_mm + step_mm, step_mm)
-    for i in range(n):
-        pts = o[i] + t[:, None] * d[i]
-        v = sdf(pts)
+    a, b, va = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)
+    for i in range(n):  # the march, one ray at a time (its samples are one batch)
+        v = sdf(o[i] + t[:, None] * d[i])
         s = np.sign(v)
         ch = np.nonzero(s[1:] != s[:-1])[0]
-        if not len(ch):
-            continue
-        a, b = t[ch[0]], t[ch[0] + 1]
-        va = v[ch[0]]
-        for _ in range(40):
-            m = 0.5 * (a + b)
-            vm = sdf((o[i] + m * d[i])[None])[0]
-            if np.sign(vm) == np.sign(va):
-                a, va = m, vm
-            else:
-                b = m
-        out[i] = o[i] + 0.5 * (a + b) * d[i]
+        if len(ch):
+            a[i], b[i], va[i] = t[ch[0]], t[ch[0] + 1], v[ch[0]]
+    hit = np.flatnonzero(np.isfinite(a))
+    if not len(hit):
+        return out
+    a, b, va, oh, dh = a[hit], b[hit], va[hit], o[hit], d[hit]
+    for _ in range(40):  # bisection, every ray together (one SDF call per step, not per ray and step)
+        m = 0.5 * (a + b)
+        vm = sdf(oh + m[:, None] * dh)
+        same = np.sign(vm) == np.sign(va)
+        a, va, b = np.where(same, m, a), np.where(same, vm, va), np.where(same, b, m)
+    out[hit] = oh + (0.5 * (a + b))[:, None] * dh
     return out
