@@ -22,7 +22,12 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--variants", nargs="+", default=["prognathic", "scaled-up", "asymmetric"])
     ap.add_argument("--trials", type=int, default=5)
-    ap.add_argument("--smoothing", type=float, nargs="+", default=[5.0], help="TPS smoothing values to compare")
+    from stages.ceph.fit import CephFitParams
+
+    default_smoothing = CephFitParams().tps_smoothing  # the route's own (a fixed 5 here had measured another fit)
+    ap.add_argument(
+        "--smoothing", type=float, nargs="+", default=[default_smoothing], help="TPS smoothing values to compare"
+    )
     a = ap.parse_args()
     from pipeline.data import Mesh
     from sample_volumes.anatomy import build_anatomy
