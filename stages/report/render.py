@@ -116,13 +116,11 @@ def _aim_at_face(ren: Any, vertices_mm: np.ndarray, view: str, zoom: float, keep
     _aim_camera(ren, lo, hi, view, zoom if view == "front" else zoom / 1.15)
     if keep_mm is None or not len(keep_mm):
         return
-    direction, up = (np.asarray(a, float) for a in VIEWS[view])
-    direction /= np.linalg.norm(direction)
-    up = up - (up @ direction) * direction  # as VTK orthogonalises the view-up
-    up /= np.linalg.norm(up)
-    q = np.asarray(keep_mm, float).reshape(-1, 3) - (lo + hi) / 2
-    need = 1.1 * float(max(np.abs(q @ up).max(), np.abs(q @ np.cross(up, direction)).max()))
     cam = ren.GetActiveCamera()
+    cam.OrthogonalizeViewUp()  # the picture's axes, as the camera holds them
+    up, direction = np.array(cam.GetViewUp()), np.array(cam.GetDirectionOfProjection())
+    q = np.asarray(keep_mm, float).reshape(-1, 3) - np.array(cam.GetFocalPoint())
+    need = 1.1 * float(max(np.abs(q @ up).max(), np.abs(q @ np.cross(up, direction)).max()))
     if need > cam.GetParallelScale():  # the window is square: the scale is half its height and width
         cam.SetParallelScale(need)
         ren.ResetCameraClippingRange()

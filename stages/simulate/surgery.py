@@ -732,6 +732,7 @@ def solve_fem(
         t1 = time.perf_counter()
         bc = fem_boundary(model, tm, plan, labels, params, widen_mm, motion)
         t_setup += time.perf_counter() - t1
+        screened = False  # True: the loose screening solve found flat tets, and its quality q is kept
         if params.model == "corotational" and not bc.slide:
             res = solve_corotational(
                 tm.nodes_mm, tm.tets, E, params.poisson, bc.fixed, bc.u_fixed_mm, force, u_start=u_prev,
@@ -752,11 +753,14 @@ def solve_fem(
                 # "invert" that the full solve does not: the release was widened for nothing.)
                 res = solve_linear(*args, **kw, x0=u_prev, rtol=SCREEN_RTOL)
                 u_prev = res.u_mm
-            if not screen or not (tet_quality(tm.nodes_mm + res.u_mm, tm.tets) < FLAT_TET_QUALITY).any():
+                q = tet_quality(tm.nodes_mm + res.u_mm, tm.tets)
+                screened = bool((q < FLAT_TET_QUALITY).any())  # the release widens on the screen's answer
+            if not screened:
                 res = solve_linear(*args, **kw, x0=u_prev)
             if params.model == "corotational":
                 res.notes.append("corotational with sliding is not implemented: solved linear")
-        q = tet_quality(tm.nodes_mm + res.u_mm, tm.tets)
+        if not screened:
+            q = tet_quality(tm.nodes_mm + res.u_mm, tm.tets)
         n_inverted, n_flat = int((q <= 0).sum()), int((q < FLAT_TET_QUALITY).sum())
         if n_flat == 0 or last:
             break
