@@ -11,6 +11,8 @@ output: ../runs/estimate_smile
 stages:
   decimate:
     target_faces: 10000
+    # the bones keep their own detail (a target_faces alone would apply to every surface)
+    surface_target_faces: {mandible: 20000, maxilla: 12000, teeth_upper: 6000, teeth_lower: 6000}
 simulate:
   estimate:
     name: smile

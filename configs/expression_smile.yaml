@@ -11,6 +11,8 @@ output: ../runs/expression_smile
 stages:
   decimate:
     target_faces: 10000   # a ~5 000-node skin: the physics runs faster than real time
+    # the bones keep their own detail (a target_faces alone would apply to every surface)
+    surface_target_faces: {mandible: 20000, maxilla: 12000, teeth_upper: 6000, teeth_lower: 6000}
 simulate:
   expression:
     preset: smile

@@ -18,8 +18,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-# mkstemp creates 0600 files; outputs are meant to be read by the group as any other file
-FILE_MODE = 0o644
+from pipeline.folders import file_mode
 
 
 @contextlib.contextmanager
@@ -41,7 +40,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     tmp = Path(name)
     try:
         yield tmp
-        os.chmod(tmp, FILE_MODE)
+        os.chmod(tmp, file_mode())  # mkstemp's 0600 is for the unfinished file: the umask decides, as for any file
         os.replace(tmp, dest)
     except BaseException:
         with contextlib.suppress(OSError):

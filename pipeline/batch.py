@@ -21,7 +21,8 @@
 Design (no scheduler of our own):
 
 - **Isolation**: every subject runs in its own process (``python -m pipeline.batch worker``), which
-  writes its summary row; a subject that fails is recorded (error class, message, log path; no
+  is handed its resolved run configuration on stdin (never written to disk: its input paths name
+  patients) and writes its summary row; a subject that fails is recorded (error class, message, log path; no
   input path: see ``pipeline.privacy``) and
   the others go on; a worker killed mid-run (out of memory, a signal) loses that subject only,
   recorded as ``killed``. With ``dask`` the same worker process is launched from a Dask task, so the
@@ -41,6 +42,7 @@ Design (no scheduler of our own):
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import json
@@ -54,10 +56,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from pipeline.atomic import atomic_path, write_json_atomic, write_text_atomic
+from pipeline.atomic import atomic_path, write_json_atomic
 from pipeline.errors import ConfigError, ConfigProblem
 from pipeline.memory import process_peak_rss_mib
 
@@ -121,13 +122,20 @@ class Cohort(_Strict):
 
 @dataclass(frozen=True)
 class SubjectSpec:
-    """A subject ready to run: its id, its resolved run file (absolute paths) and where it goes."""
+    """A subject ready to run: its id, its resolved run configuration (absolute paths; kept in memory
+    and handed to its worker on stdin, never written: paths name patients), where it goes, and where
+    the batch keeps its state (``<output>/.subjects/<id>``: ``.row.json``, ``.done.json``)."""
 
     id: str
-    run_file: Path
+    config: dict[str, Any]
     output: Path
     fingerprint: str
     memory_mib: float
+    state: Path
+
+    def state_file(self, suffix: str) -> Path:
+        """``<output>/.subjects/<id><suffix>`` (``.row.json``, ``.done.json``)."""
+        return self.state.with_name(self.state.name + suffix)
 
 
 def load_cohort(path: str | Path) -> tuple[Cohort, Path]:
@@ -137,13 +145,16 @@ def load_cohort(path: str | Path) -> tuple[Cohort, Path]:
     ------
     ConfigError : missing file, not YAML, invalid keys (all listed), duplicate ids, no subjects.
     """
+    from pipeline.config import load_yaml
+
     p = Path(path)
     if not p.is_file():
         raise ConfigError([ConfigProblem("", f"cohort file not found: {p}")], source=p)
     try:
-        data = yaml.safe_load(p.read_text(encoding="utf-8")) or {}
-    except yaml.YAMLError as exc:
-        raise ConfigError([ConfigProblem("", f"not valid YAML: {exc}")], source=p) from None
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError([ConfigProblem("", f"the cohort file cannot be read as text: {exc}")], source=p) from None
+    data = load_yaml(text, p) or {}
     try:
         cohort = Cohort.model_validate(data)
     except ValidationError as exc:
@@ -182,13 +193,13 @@ def _input_bytes(paths: list[Path]) -> tuple[str, int]:
 
 
 def subject_specs(cohort: Cohort, folder: Path) -> list[SubjectSpec]:
-    """Every subject's resolved run file (written under ``<output>/.subjects/``) with its fingerprint.
+    """Every subject's resolved run configuration with its fingerprint.
 
     Raises
     ------
     ConfigError : the base run file or a subject's run configuration is invalid (which subject, what).
     """
-    from pipeline.config import load_run_file
+    from pipeline.config import load_run_file, validate_run_dict
 
     base_path = (folder / cohort.base).resolve()
     base_cfg = load_run_file(base_path)  # validated once, paths absolute
@@ -216,19 +227,17 @@ def subject_specs(cohort: Cohort, folder: Path) -> list[SubjectSpec]:
     if not subjects:
         raise ConfigError([ConfigProblem("subjects", "the cohort has no subjects (give `subjects` or `pattern`)")])
     _refuse_identifying_ids(subjects, folder)
-    sdir = root / ".subjects"
-    sdir.mkdir(parents=True, exist_ok=True)
     specs = []
     for s in subjects:
         data = dict(base)
         data["inputs"] = _absolute(s.inputs, folder)  # the subject's inputs, not the base's
         data["output"] = str(root / s.id)
-        run_file = sdir / f"{s.id}.yaml"
-        write_text_atomic(run_file, yaml.safe_dump(data, sort_keys=True))
         try:
-            cfg = load_run_file(run_file, s.set)
+            cfg = validate_run_dict(data, base_dir=folder, overrides=s.set, source=f"subject {s.id}")
         except ConfigError as exc:
-            raise ConfigError([ConfigProblem(f"subjects.{s.id}.{p.path}", p.message) for p in exc.problems]) from None
+            raise ConfigError([
+                ConfigProblem(f"subjects.{s.id}.{p.path}", p.message, p.given_in) for p in exc.problems
+            ]) from None  # fmt: skip
         present = [Path(p) for p in cfg.inputs.present().values()]
         missing = [str(p) for p in present if not p.exists()]
         ihash, size = _input_bytes([p for p in present if p.exists()])
@@ -236,9 +245,8 @@ def subject_specs(cohort: Cohort, folder: Path) -> list[SubjectSpec]:
         fp = hashlib.sha256(json.dumps({"config": doc, "inputs": ihash, "missing": missing}, sort_keys=True,
                                        default=str).encode()).hexdigest()  # fmt: skip
         memory = BASE_MEMORY_MIB + MEMORY_PER_INPUT_MIB * size / 2**20
-        specs.append(SubjectSpec(s.id, run_file, root / s.id, fp, memory))
-        if s.set:  # the overrides go with the run file the worker reads
-            write_text_atomic(run_file, yaml.safe_dump(cfg.model_dump(mode="json", exclude_none=True), sort_keys=True))
+        resolved = cfg.model_dump(mode="json", exclude_unset=True)
+        specs.append(SubjectSpec(s.id, resolved, root / s.id, fp, memory, root / ".subjects" / s.id))
     return specs
 
 
@@ -267,9 +275,9 @@ def _refuse_identifying_ids(subjects: list[Subject], folder: Path) -> None:
 # ------------------------------------------------------------------------------------ the worker
 
 
-def run_one(run_file: Path, row_path: Path, subject: str) -> dict[str, Any]:
+def run_one(config_doc: dict[str, Any], row_path: Path, subject: str) -> dict[str, Any]:
     """Run one subject in this process; write and return its summary row (never raises a HeadmodelError)."""
-    from pipeline.config import load_run_file
+    from pipeline.config import validate_run_dict
     from pipeline.errors import HeadmodelError
     from pipeline.privacy import Redactor, config_paths
     from pipeline.progress import Progress
@@ -278,9 +286,9 @@ def run_one(run_file: Path, row_path: Path, subject: str) -> dict[str, Any]:
     t0 = time.perf_counter()
     row: dict[str, Any] = {"subject": subject, "status": "failed", "skipped": False}
     out = None
-    red = Redactor()
+    red = Redactor(config_paths(config_doc))
     try:
-        cfg = load_run_file(run_file)
+        cfg = validate_run_dict(config_doc, base_dir=Path.cwd(), source=f"subject {subject}")
         out = Path(cfg.output)
         red = Redactor() if cfg.record_paths else Redactor(config_paths(cfg.model_dump(mode="json")))
         execute(cfg, progress=Progress("quiet"))
@@ -291,6 +299,8 @@ def run_one(run_file: Path, row_path: Path, subject: str) -> dict[str, Any]:
         row.update(error_class=type(exc).__name__, message=red.text(exc.user_message().splitlines()[0]))
         if out is not None:
             row["log"] = f"{failed_dir(out).name}/log.txt"
+    except KeyboardInterrupt as exc:  # SIGTERM from the batch (it is stopping): recorded, the run cleaned up
+        row.update(status="killed", error_class="Interrupted", message=f"stopped ({type(exc).__name__})")
     row["wall_s"] = round(time.perf_counter() - t0, 2)
     # the whole run's (the runner resets the high-water mark per stage), and not the driver's it was started
     # by, which ru_maxrss reported
@@ -325,7 +335,12 @@ def _row_from_run(out: Path) -> dict[str, Any]:
 
 
 def _worker_command(spec: SubjectSpec, row_path: Path) -> list[str]:
-    return [sys.executable, "-m", "pipeline.batch", "worker", str(spec.run_file), str(row_path), spec.id]
+    """The worker process's command line; its run configuration goes on stdin (:func:`_worker_input`)."""
+    return [sys.executable, "-m", "pipeline.batch", "worker", "-", str(row_path), spec.id]
+
+
+def _worker_input(spec: SubjectSpec) -> bytes:
+    return json.dumps(spec.config).encode()
 
 
 def _thread_env(jobs: int) -> dict[str, str]:
@@ -341,10 +356,12 @@ def _thread_env(jobs: int) -> dict[str, str]:
     return {"HEADMODEL_THREADS": n, "VTK_SMP_MAX_THREADS": n, **dict.fromkeys(blas, n)}
 
 
-def _run_subprocess(cmd: list[str], env: dict[str, str] | None = None) -> int:
+def _run_subprocess(cmd: list[str], env: dict[str, str] | None = None, stdin: bytes = b"") -> int:
     """Run a worker process to the end (for a Dask task); its return code."""
     full = {**os.environ, **(env or {})}
-    return subprocess.run(cmd, env=full, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False).returncode
+    return subprocess.run(
+        cmd, input=stdin, env=full, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False
+    ).returncode
 
 
 # ------------------------------------------------------------------------------------ the batch
@@ -353,7 +370,7 @@ def _run_subprocess(cmd: list[str], env: dict[str, str] | None = None) -> int:
 def _done(spec: SubjectSpec, echo: Callable[[str], None] | None = None) -> dict[str, Any] | None:
     """The recorded row of a subject whose outputs are complete and current, else None (``echo``: says
     why a complete subject is not current when its code changed)."""
-    mark = spec.run_file.with_suffix(".done.json")
+    mark = spec.state_file(".done.json")
     run = spec.output / "run.json"
     if not (mark.is_file() and run.is_file()):
         return None
@@ -364,7 +381,7 @@ def _done(spec: SubjectSpec, echo: Callable[[str], None] | None = None) -> dict[
         return None
     if doc.get("fingerprint") != spec.fingerprint or record.get("status") != "ok":
         return None
-    changed = _code_changes(record) or _plan_changes(spec.run_file, record)
+    changed = _code_changes(record) or _plan_changes(spec.config, record)
     if changed:
         (echo or log.info)(f"  {spec.id}: made by other code ({'; '.join(changed)}); it runs again")
         return None
@@ -401,14 +418,14 @@ def _code_changes(record: dict[str, Any]) -> list[str]:
     return out
 
 
-def _plan_changes(run_file: Path, record: dict[str, Any]) -> list[str]:
-    """What the plan for ``run_file`` makes now that the recorded run's plan (its ``run.json``) did not.
+def _plan_changes(config_doc: dict[str, Any], record: dict[str, Any]) -> list[str]:
+    """What the plan for ``config_doc`` makes now that the recorded run's plan (its ``run.json``) did not.
 
     A route given a new stage, or a new target, leaves the stage versions as they were but the
     subject's outputs short of what a fresh run makes. Compared by artefact, not by stage, so that a
     run that fell back to another stage for the same artefact (a failed backend) is still current.
     """
-    from pipeline.config import load_run_file
+    from pipeline.config import validate_run_dict
     from pipeline.errors import HeadmodelError
     from pipeline.planner import make_plan
 
@@ -417,7 +434,7 @@ def _plan_changes(run_file: Path, record: dict[str, Any]) -> list[str]:
     if not made:
         return ["its run.json has no plan record"]
     try:
-        plan = make_plan(load_run_file(run_file))
+        plan = make_plan(validate_run_dict(config_doc, base_dir=Path.cwd()))
     except HeadmodelError as exc:
         return [f"its run file does not plan now ({exc.user_message().splitlines()[0]})"]
     out = []
@@ -473,9 +490,21 @@ def run_batch(
     echo = echo or (lambda msg: print(msg, file=sys.stderr, flush=True))
     specs = subject_specs(cohort, folder)
     root = specs[0].output.parent
+    from pipeline.folders import FolderLock
+
+    with FolderLock(root, "the cohort's output folder"):
+        return _run_locked(specs, ex, root, echo, resume)
+
+
+def _run_locked(
+    specs: list[SubjectSpec], ex: Executor, root: Path, echo: Callable[[str], None], resume: bool
+) -> list[dict[str, Any]]:
     rows: dict[str, dict[str, Any]] = {}
     todo: list[SubjectSpec] = []
+    root.mkdir(parents=True, exist_ok=True)
     for s in specs:
+        # a subject's resolved run file, which batches once kept here, names its inputs' paths
+        s.state_file(".yaml").unlink(missing_ok=True)
         prev = _done(s, echo) if resume else None
         if prev is not None:
             rows[s.id] = prev
@@ -520,7 +549,8 @@ def _schedule(
             if running and used + need > budget:
                 break
             pending.pop(0)
-            row_path = spec.run_file.with_suffix(".row.json")
+            row_path = spec.state_file(".row.json")
+            row_path.parent.mkdir(parents=True, exist_ok=True)
             row_path.unlink(missing_ok=True)
             running[spec.id] = (spec, launch.start(spec, row_path), need)
             echo(f"  start {spec.id} (est. {need:.0f} MiB)")
@@ -534,7 +564,7 @@ def _schedule(
             rows[sid] = row
             if row["status"] == "ok":
                 done = {"fingerprint": spec.fingerprint, "row": row}
-                write_json_atomic(spec.run_file.with_suffix(".done.json"), done)
+                write_json_atomic(spec.state_file(".done.json"), done)
             _write_summary(root, specs, rows)
             n_fail = sum(1 for r in rows.values() if r["status"] != "ok" and not r.get("skipped"))
             echo(f"  {row['status']:<6} {sid} ({row.get('wall_s', '-')} s"
@@ -545,7 +575,7 @@ def _schedule(
 
 
 def _read_row(spec: SubjectSpec, code: int) -> dict[str, Any]:
-    row_path = spec.run_file.with_suffix(".row.json")
+    row_path = spec.state_file(".row.json")
     if row_path.is_file():
         try:
             return dict(json.loads(row_path.read_text()))
@@ -555,7 +585,7 @@ def _read_row(spec: SubjectSpec, code: int) -> dict[str, Any]:
     return {
         "subject": spec.id, "status": "killed" if code < 0 else "failed", "skipped": False,
         "error_class": "WorkerDied", "message": f"the worker process {how}; a re-run redoes this subject",
-        "log": str(spec.output.parent / f"{spec.output.name}.failed" / "log.txt"),
+        "log": f"{spec.output.name}.failed/log.txt",  # relative to the cohort's output (paths name patients)
     }  # fmt: skip
 
 
@@ -586,16 +616,34 @@ class _LocalLauncher:
 
     def __init__(self, ex: Executor):
         self.env = {**os.environ, **_thread_env(ex.jobs)}
+        self.running: list[subprocess.Popen[bytes]] = []
 
     def start(self, spec: SubjectSpec, row_path: Path) -> subprocess.Popen[bytes]:
         cmd = _worker_command(spec, row_path)
-        return subprocess.Popen(cmd, env=self.env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        proc = subprocess.Popen(
+            cmd, env=self.env, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        )
+        assert proc.stdin is not None
+        with contextlib.suppress(BrokenPipeError):
+            proc.stdin.write(_worker_input(spec))
+        proc.stdin.close()
+        self.running.append(proc)
+        return proc
 
     def poll(self, handle: subprocess.Popen[bytes]) -> int | None:
         return handle.poll()
 
     def close(self) -> None:
-        pass
+        """Stop the workers still running (the batch itself is stopping): SIGTERM, which each handles
+        as an interrupt (its run's temporary files removed), then SIGKILL after 30 s."""
+        alive = [p for p in self.running if p.poll() is None]
+        for p in alive:
+            p.terminate()
+        for p in alive:
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
 
 
 class _DaskLauncher:
@@ -625,7 +673,7 @@ class _DaskLauncher:
             self.client = Client(self.cluster)
 
     def start(self, spec: SubjectSpec, row_path: Path) -> Any:
-        return self.client.submit(_run_subprocess, _worker_command(spec, row_path), self.env,
+        return self.client.submit(_run_subprocess, _worker_command(spec, row_path), self.env, _worker_input(spec),
                                   key=f"subject-{spec.id}-{time.time_ns()}", pure=False)  # fmt: skip
 
     def poll(self, fut: Any) -> int | None:
@@ -643,10 +691,14 @@ class _DaskLauncher:
 
 
 def _main(argv: list[str]) -> int:
-    if len(argv) == 4 and argv[0] == "worker":
-        run_one(Path(argv[1]), Path(argv[2]), argv[3])
+    from pipeline.errors import signals_as_interrupts
+
+    if len(argv) == 4 and argv[0] == "worker" and argv[1] == "-":
+        with signals_as_interrupts():
+            run_one(json.loads(sys.stdin.buffer.read()), Path(argv[2]), argv[3])
         return 0
-    print("usage: python -m pipeline.batch worker RUN_FILE ROW_JSON SUBJECT", file=sys.stderr)
+    print("usage: python -m pipeline.batch worker - ROW_JSON SUBJECT  (the run configuration as JSON on stdin)",
+          file=sys.stderr)  # fmt: skip
     return 2
 
 

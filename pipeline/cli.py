@@ -8,9 +8,10 @@ to override any key, e.g. ``--set inputs.ct=DIR --set output=runs/x
 
 Errors print one paragraph, no traceback, and exit non-zero (2 bad input or
 run file, 3 planning, 4 a stage failed, 5 a regression check failed, 1 internal
-error); the traceback goes
-to the run's log (or, for errors outside a run, to a file named in the
-message).
+error, 128 + the signal's number when interrupted: 130 Ctrl-C, 129 SIGHUP, 143
+SIGTERM); the traceback goes to the run's log (or, for errors outside a run, to
+a file named in the message). SIGTERM and SIGHUP end a command as Ctrl-C does:
+a run's temporary files are removed and the previous output is kept.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline import __version__
-from pipeline.errors import HeadmodelError
+from pipeline.errors import HeadmodelError, interrupt_exit_code, signals_as_interrupts
 from pipeline.planner import ROUTES
 
 __all__ = ["main"]
@@ -133,7 +134,7 @@ def _parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("cache", help="show or clear the stage cache")
     p.add_argument("action", choices=["info", "clear"])
-    p.add_argument("--dir", type=Path, help="cache folder (default: $HEADMODEL_CACHE or ~/.cache/headmodel)")
+    p.add_argument("--dir", type=Path, help="cache folder (default: $HEADMODEL_CACHE or ~/.cache/headmodel/stages)")
     return ap
 
 
@@ -155,7 +156,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from pipeline.config import load_run_file
     from pipeline.planner import make_plan
     from pipeline.progress import Progress
-    from pipeline.runner import execute, failed_dir
+    from pipeline.runner import execute
 
     overrides = list(args.overrides)
     if args.no_cache:
@@ -164,13 +165,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     mode = "json" if args.json else ("quiet" if args.quiet else "auto")
     progress = Progress(mode)
     plan = make_plan(config)
-    try:
-        result = execute(config, plan=plan, progress=progress)
-    except HeadmodelError as exc:
-        out = Path(config.output).expanduser().resolve()
-        fd = failed_dir(out)
-        exc.log_path = fd / "log.txt" if (fd / "log.txt").exists() else None  # type: ignore[attr-defined]
-        raise
+    result = execute(config, plan=plan, progress=progress)  # a failure's error names its log (log_path)
     if args.json:
         sys.stdout.write(
             json.dumps(
@@ -198,21 +193,25 @@ def _cmd_plan(args: argparse.Namespace) -> int:
 
     config = load_run_file(args.run_file, args.overrides)
     plan = make_plan(config)
+    unused = plan.unused_stage_blocks(config)
     if args.json:
-        print(json.dumps(plan.to_dict(), indent=2, default=str))
+        print(json.dumps({**plan.to_dict(), "warnings": unused}, indent=2, default=str))
     else:
         print(plan.format())
+        for w in unused:
+            print(f"Warning: {w}", file=sys.stderr)
     return 0
 
 
 def _cmd_validate(args: argparse.Namespace) -> int:
     from pipeline.config import load_run_file
+    from pipeline.runner import preflight
 
     config = load_run_file(args.run_file, args.overrides)
-    missing = [f"{k}: {p}" for k, p in config.inputs.present().items() if not p.exists()]
-    print(f"{args.run_file}: valid.")
-    if missing:
-        print("Note: these inputs do not exist (yet): " + "; ".join(missing))
+    check = preflight(config)
+    print(f"{args.run_file}: valid. {check.summary()}")
+    for w in check.warnings:
+        print(f"Warning: {w}")
     return 0
 
 
@@ -248,16 +247,18 @@ def _cmd_stages(args: argparse.Namespace) -> int:
         if s.backends:
             print(f"    backends: {', '.join(b.name for b in s.backends)}")
         for fname, f in s.params.model_fields.items():
-            print(f"    stages.{name}.{fname} = {f.default!r}  {f.description or ''}")
+            default = f.default_factory() if f.default_factory is not None else f.default  # type: ignore[call-arg]
+            print(f"    stages.{name}.{fname} = {default!r}  {f.description or ''}")
     return 0
 
 
 def _cmd_phantom(args: argparse.Namespace) -> int:
     from pipeline.config import parse_overrides
-    from sample_volumes.phantom import make_phantom, write_phantom
+    from sample_volumes.phantom import check_phantom_destination, make_phantom, write_phantom
     from sample_volumes.presets import preset_params
 
     extra: dict[str, Any] = {".".join(k): v for k, v, _raw in parse_overrides(args.overrides)}
+    check_phantom_destination(args.out)  # before a minute of work, not after
     params = preset_params(args.variant, seed=args.seed, **extra)
     print(f"generating phantom '{args.variant}' (seed {args.seed}) -> {args.out}", file=sys.stderr)
     ph = make_phantom(params)
@@ -284,21 +285,38 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
     }
     if args.camera:
         spec["camera"] = json.loads(Path(args.camera).read_text())
-    root = args.out or (Path(args.model).resolve().parent / "simulation")
-    out = write_estimate(model, spec, EstimateParams(), root)
+    from pipeline.folders import FolderLock
+    from pipeline.runner import RUN_RECORD, record_added_folder
+
+    root = Path(args.out or (Path(args.model).resolve().parent / "simulation")).resolve()
+    # an estimate written into a run folder becomes part of it (its manifest): a re-run may replace it
+    run = next((p for p in (root, *root.parents) if (p / RUN_RECORD).is_file()), None)
+    with FolderLock(run if run is not None else root / "estimate", "the run folder" if run else "the estimate"):
+        out = write_estimate(model, spec, EstimateParams(), root)
+        if run is not None:
+            record_added_folder(run, Path(out["folder"]))
     print(f"rms residual {out['rms_residual']} {out['units']}; wrote {out['folder']}")
     return 0
 
 
 def _cmd_cache(args: argparse.Namespace) -> int:
-    from pipeline.runner import StageCache
+    from pipeline.cache import CACHE_TAG, StageCache
 
     cache = StageCache(args.dir)
     if args.action == "info":
-        print(f"cache: {cache.root} ({cache.size_bytes() / 1e6:.1f} MB)")
-    else:
-        freed = cache.clear()
-        print(f"cleared {cache.root} ({freed / 1e6:.1f} MB)")
+        if not cache.root.exists():
+            print(f"cache: {cache.root} (not made yet)")
+        elif not cache.is_marked():
+            print(f"{cache.root} is not a headmodel cache (no {CACHE_TAG}); a run does not use it")
+        else:
+            print(f"cache: {cache.root} ({cache.entries()} entries, {cache.size_bytes() / 1e6:.1f} MB)")
+        return 0
+    freed, left = cache.clear()
+    print(f"cleared {cache.root} ({freed / 1e6:.1f} MB)")
+    if left:
+        from pipeline.folders import summarise_paths
+
+        print(f"left in it, as the cache did not make them: {summarise_paths(left)}", file=sys.stderr)
     return 0
 
 
@@ -356,6 +374,15 @@ def _error_log(text: str) -> Path:
     return Path(name)
 
 
+def _signal_text(code: int) -> str:
+    import signal
+
+    try:
+        return signal.Signals(code - 128).name
+    except ValueError:
+        return f"signal {code - 128}"
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``headmodel`` console script; returns the exit code."""
     args = _parser().parse_args(argv)
@@ -363,7 +390,8 @@ def main(argv: list[str] | None = None) -> int:
     as_json = bool(getattr(args, "json", False))
     handler = _setup_console_logging(quiet)
     try:
-        return COMMANDS[args.command](args)
+        with signals_as_interrupts():
+            return COMMANDS[args.command](args)
     except HeadmodelError as exc:
         msg = exc.user_message()
         lp = getattr(exc, "log_path", None)
@@ -377,9 +405,11 @@ def main(argv: list[str] | None = None) -> int:
             )
         print(msg, file=sys.stderr)
         return exc.exit_code
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        code = interrupt_exit_code(exc)
+        print(f"interrupted ({_signal_text(code)}): the run's temporary files were removed; an earlier output is "
+              "left as it was", file=sys.stderr)  # fmt: skip
+        return code
     except Exception as exc:
         path = _error_log(traceback.format_exc())
         msg = (

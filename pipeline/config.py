@@ -35,6 +35,7 @@ __all__ = [
     "ROUTE_NAMES",
     "RunConfig",
     "load_run_file",
+    "load_yaml",
     "parse_overrides",
     "problems_from_validation",
     "run_config_model",
@@ -243,7 +244,7 @@ class Cache(Strict):
     """The content-addressed stage cache."""
 
     enabled: bool = True
-    dir: Path | None = Field(None, description="Default: $HEADMODEL_CACHE or ~/.cache/headmodel.")
+    dir: Path | None = Field(None, description="Default: $HEADMODEL_CACHE or ~/.cache/headmodel/stages.")
 
 
 class RunConfigBase(Strict):
@@ -428,12 +429,14 @@ def parse_overrides(overrides: list[str]) -> list[tuple[list[str], Any, str]]:
     problems = []
     for item in overrides:
         if "=" not in item:
-            problems.append(ConfigProblem(item, "override must be KEY=VALUE, e.g. stages.decimate.target_faces=20000"))
+            problems.append(ConfigProblem(
+                "", "an override must be KEY=VALUE, e.g. stages.decimate.target_faces=20000", f"--set {item}"
+            ))  # fmt: skip
             continue
         key, raw = item.split("=", 1)
         keys = [k for k in key.strip().split(".") if k]
         if not keys:
-            problems.append(ConfigProblem(item, "empty key"))
+            problems.append(ConfigProblem("", "the key is empty", f"--set {item}"))
             continue
         try:
             value = yaml.safe_load(raw) if raw.strip() else None
@@ -478,12 +481,87 @@ def validate_run_dict(
     if "output" not in data and source is not None:
         # no output in the file: runs/<run-file name> under the current directory
         data["output"] = os.path.abspath(Path("runs") / Path(source).stem)
-    for keys, value, _raw in parse_overrides(list(overrides)):
+    given: list[tuple[str, str]] = []  # (dotted key, the option) of each --set
+    for keys, value, raw in parse_overrides(list(overrides)):
         _apply_override(data, keys, value, model)
+        given.append((".".join(keys), f"--set {'.'.join(keys)}={raw}"))
     try:
         return model.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(problems_from_validation(exc, model=model), source) from None
+        problems = [_attribute(p, given) for p in problems_from_validation(exc, model=model)]
+        raise ConfigError(problems, source) from None
+
+
+def _attribute(problem: ConfigProblem, given: list[tuple[str, str]]) -> ConfigProblem:
+    """The problem marked with the ``--set`` option that set its key (the last such option wins, as
+    its value does), when one did: the key itself, one inside it, or one above it."""
+    for key, option in reversed(given):
+        a, b = problem.path, key
+        if a == b or a.startswith(b + ".") or b.startswith(a + "."):
+            return ConfigProblem(problem.path, problem.message, option)
+    return problem
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """A safe YAML loader that records every key given twice in one mapping (plain YAML keeps the last
+    silently, so a run file's `decimate:` written twice would lose its first block unseen)."""
+
+    def __init__(self, stream: Any) -> None:
+        super().__init__(stream)
+        self.duplicates: list[tuple[Any, int, int]] = []
+
+
+def _unique_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = False) -> Any:
+    seen: dict[Any, int] = {}
+    for key_node, _value in node.value:
+        if key_node.tag == "tag:yaml.org,2002:merge":
+            continue
+        key = loader.construct_object(key_node, deep=True)
+        try:
+            first = seen.setdefault(key, key_node.start_mark.line + 1)
+        except TypeError:  # an unhashable key: the constructor below reports it
+            continue
+        if first != key_node.start_mark.line + 1:
+            loader.duplicates.append((key, first, key_node.start_mark.line + 1))
+    return loader.construct_mapping(node, deep=deep)
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _unique_mapping)
+
+
+def load_yaml(text: str, source: str | Path) -> Any:
+    """Parse YAML ``text`` (a run or cohort file) safely, refusing keys given twice in one mapping.
+
+    Raises
+    ------
+    ConfigError : not valid YAML (with the line and column), or a key given twice (the key and both
+        lines, for every such key).
+    """
+    loader = None
+    try:
+        loader = _UniqueKeyLoader(text)  # its reader checks the characters already
+        data = loader.get_single_data()
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
+        problem = getattr(exc, "problem", None) or getattr(exc, "reason", None) or str(exc)
+        raise ConfigError([ConfigProblem("", f"not valid YAML: {where}{problem}")], source=source) from None
+    finally:
+        if loader is not None:
+            loader.dispose()
+    if loader.duplicates:
+        raise ConfigError(
+            [
+                ConfigProblem(
+                    "",
+                    f"the key '{key}' is given twice in one block (lines {a} and {b}); YAML would keep only "
+                    "the second, silently: keep one",
+                )
+                for key, a, b in loader.duplicates
+            ],
+            source=source,
+        )
+    return data
 
 
 def load_run_file(path: str | Path, overrides: list[str] = ()) -> RunConfigBase:  # type: ignore[assignment]
@@ -501,14 +579,11 @@ def load_run_file(path: str | Path, overrides: list[str] = ()) -> RunConfigBase:
         )
     try:
         text = p.read_text(encoding="utf-8")
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
-        problem = getattr(exc, "problem", None) or str(exc)
-        raise ConfigError([ConfigProblem("", f"not valid YAML: {where}{problem}")], source=p) from None
     except UnicodeDecodeError:
         raise ConfigError([ConfigProblem("", "not a text file (expected UTF-8 YAML)")], source=p) from None
+    except OSError as exc:
+        raise ConfigError([ConfigProblem("", f"the run file cannot be read: {exc.strerror}")], source=p) from None
+    data = load_yaml(text, p)
     return validate_run_dict(data, base_dir=p.resolve().parent, overrides=overrides, source=str(p))
 
 

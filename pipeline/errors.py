@@ -10,24 +10,32 @@ Exit codes
 0 success; 1 an unexpected internal error (a bug: please report it with the
 log); 2 a bad run file or bad input (:class:`ConfigError`, :class:`InputError`);
 3 not enough input for any route (:class:`PlanError`); 4 a processing stage
-failed (:class:`StageError`).
+failed (:class:`StageError`); 128 + the signal's number when interrupted
+(130 Ctrl-C, 129 SIGHUP, 143 SIGTERM: :func:`signals_as_interrupts`).
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
 import re
-from collections.abc import Iterable, Sequence
+import signal
+import threading
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from types import FrameType
 
 __all__ = [
     "ConfigError",
     "ConfigProblem",
     "HeadmodelError",
     "InputError",
+    "Interrupted",
     "PlanError",
     "StageError",
     "ToolkitError",
+    "signals_as_interrupts",
 ]
 
 
@@ -43,20 +51,24 @@ class HeadmodelError(Exception):
 
 @dataclass(frozen=True)
 class ConfigProblem:
-    """One problem in a run file: a dotted key path and what is wrong there."""
+    """One problem in a run file: a dotted key path, what is wrong there, and where it was given
+    when not in the file itself (``--set KEY=VALUE``)."""
 
     path: str
     message: str
+    given_in: str | None = None
 
     def __str__(self) -> str:
-        return f"{self.path}: {self.message}" if self.path else self.message
+        text = f"{self.path}: {self.message}" if self.path else self.message
+        return f"{text} (given by {self.given_in})" if self.given_in else text
 
 
 class ConfigError(HeadmodelError):
     """A run file (or a ``--set`` override) is invalid.
 
     All problems are collected and reported at once, each with its dotted path,
-    e.g. ``stages.decimate.target_faces: must be > 0``.
+    e.g. ``stages.decimate.target_faces: must be > 0``; a problem in a ``--set``
+    option names the option.
     """
 
     exit_code = 2
@@ -67,9 +79,15 @@ class ConfigError(HeadmodelError):
         super().__init__(self.user_message())
 
     def user_message(self) -> str:
-        where = f" in {self.source}" if self.source else ""
         n = len(self.problems)
-        head = f"The run file is invalid{where}: {n} problem{'s' if n != 1 else ''}."
+        count = f"{n} problem{'s' if n != 1 else ''}"
+        from_set = sum(1 for p in self.problems if p.given_in)
+        if from_set and from_set == n:
+            head = f"The --set option{'s are' if from_set != 1 else ' is'} invalid: {count}."
+        elif from_set:
+            head = f"The run file{' ' + self.source if self.source else ''} and its --set options are invalid: {count}."
+        else:
+            head = f"The run file is invalid{' in ' + self.source if self.source else ''}: {count}."
         lines = [head] + [f"  - {p}" for p in self.problems]
         lines.append("Fix these keys (see `headmodel schema` for every key) and run again.")
         return "\n".join(lines)
@@ -171,3 +189,52 @@ def _tidy_toolkit_message(message: str) -> str:
     text = _POINTER.sub("", _TOOLKIT_PREFIX.sub("", message.strip()))
     head, dump, _ = text.partition(f"{_GENERIC_FAILURE} for request")
     return head + _GENERIC_FAILURE if dump else text
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised where the program is, as Ctrl-C raises :class:`KeyboardInterrupt`: so
+    that every ``finally`` and cleanup runs (a run's staging folder is removed) for all three alike."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+#: the signals that end a run like Ctrl-C (a terminal closed, ``timeout``, a scheduler's kill)
+TERMINATING_SIGNALS = tuple(getattr(signal, n) for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n))
+
+
+def _raise_interrupted(signum: int, _frame: FrameType | None) -> None:
+    raise Interrupted(signum)
+
+
+def _default_in_child() -> None:
+    """A forked child (a process pool's worker) gets the signals' default action back: its parent ends
+    it with SIGTERM and waits, which our handler would turn into an exception it never handles."""
+    for s in TERMINATING_SIGNALS:
+        if signal.getsignal(s) is _raise_interrupted:
+            signal.signal(s, signal.SIG_DFL)
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_default_in_child)
+
+
+@contextlib.contextmanager
+def signals_as_interrupts() -> Iterator[None]:
+    """Within the block, SIGTERM and SIGHUP raise :class:`Interrupted`; the handlers are restored after.
+    Only the main thread can set handlers: elsewhere the block runs as it is."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = {s: signal.signal(s, _raise_interrupted) for s in TERMINATING_SIGNALS}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def interrupt_exit_code(exc: KeyboardInterrupt) -> int:
+    """128 + the signal's number (the shell's convention): 130 for Ctrl-C, 143 for SIGTERM."""
+    return 128 + int(getattr(exc, "signum", signal.SIGINT))

@@ -154,6 +154,8 @@ class RouteRow:
     missing: list[str]
     status: str
     reason: str = ""
+    #: the stages the route would run (routes that are possible with these inputs)
+    stages: tuple[str, ...] = ()
 
 
 @dataclass
@@ -190,6 +192,44 @@ class Plan:
                 for row in self.table
             ],
         }
+
+    def unused_stage_blocks(self, config: RunConfigBase) -> list[str]:
+        """A message for each ``stages.<name>`` block the run file sets for a stage that no route these
+        inputs allow runs or could run: it has no effect. Not reported: a stage of a route the run
+        could fall back to, and a stage whose inputs are all there but which lost to a better
+        producer of the same artefact (MediaPipe's points when a points file is given): the block
+        takes effect when the inputs change."""
+        given = getattr(config, "stages", None)
+        names = sorted(getattr(given, "model_fields_set", ()) or ())
+        routes = [self.route]
+        runnable = {s.stage for s in self.steps}
+        if config.route == "auto" and config.on_unusable_input == "fallback":
+            runnable |= {st for row in self.table for st in row.stages}
+            routes += [row.route for row in self.table if row.stages and row.route is not self.route]
+        specs = load_stages()
+        present = set(self.inputs)
+
+        def could_run(name: str) -> bool:
+            spec = specs.get(name)
+            if spec is None:
+                return False
+            for route in routes:
+                if spec.route not in (None, route.name):
+                    continue
+                res = _Resolver(specs, route, present, config)
+                if res.pick_backend(spec)[1] is None and all(
+                    res.resolve(need) or optional for _arg, need, optional in spec.consumed_artifacts()
+                ):
+                    return True
+            return False
+
+        mine = ", ".join(dict.fromkeys(s.stage for s in self.steps))
+        return [
+            f"stages.{n} is set, but no route these inputs allow runs stage {n} (the {self.route.name} route "
+            f"runs {mine}): the block has no effect."
+            for n in names
+            if n not in runnable and not could_run(n)
+        ]
 
     def format(self) -> str:
         lines = [
@@ -380,13 +420,16 @@ def make_plan(config: RunConfigBase, unusable: dict[str, str] | None = None) -> 
             why = "; ".join(dict.fromkeys(res.failed[t] for t in failed))
             rows.append(RouteRow(route, [], "not possible", why))
             continue
+        runs = tuple(st.stage for st in res.steps(targets))
         if forced_out:
-            rows.append(RouteRow(route, [], "possible", f"not chosen: run file forces route '{config.route}'"))
+            reason = f"not chosen: run file forces route '{config.route}'"
+            rows.append(RouteRow(route, [], "possible", reason, runs))
         elif chosen is None:
             chosen = (route, res)
-            rows.append(RouteRow(route, [], "CHOSEN"))
+            rows.append(RouteRow(route, [], "CHOSEN", "", runs))
         else:
-            rows.append(RouteRow(route, [], "possible", f"not chosen: '{chosen[0].name}' is more accurate"))
+            reason = f"not chosen: '{chosen[0].name}' is more accurate"
+            rows.append(RouteRow(route, [], "possible", reason, runs))
     if chosen is None:
         table = format_route_table(rows)
         if config.route != "auto":

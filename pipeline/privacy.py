@@ -45,15 +45,23 @@ class Redactor:
 
     def __init__(self, paths: Iterable[tuple[Path | str, str]] = ()) -> None:
         pairs: dict[str, str] = {}
+        names: dict[str, str] = {}
         for p, placeholder in paths:
+            if _is_file_name(str(p)):  # a bare file name: replaced where it stands as a word of its own
+                names.setdefault(str(p), placeholder)
+                continue
             for form in {str(p), str(Path(p).expanduser().resolve())}:
                 # only absolute forms: a relative "ct" would match ordinary words
                 if Path(form).is_absolute() and form != Path(form).anchor:
                     pairs.setdefault(form, placeholder)
         self._pairs = sorted(pairs.items(), key=lambda kv: -len(kv[0]))
+        self._names = [
+            (re.compile(rf"(?<![\w.\-]){re.escape(n)}(?![\w.\-])"), ph)
+            for n, ph in sorted(names.items(), key=lambda kv: -len(kv[0]))
+        ]
 
     def __bool__(self) -> bool:
-        return bool(self._pairs)
+        return bool(self._pairs or self._names)
 
     def __call__(self, value: Any) -> str:
         """``str(value)`` redacted (``None``: the empty string)."""
@@ -64,6 +72,8 @@ class Redactor:
         for form, placeholder in self._pairs:
             if form in s:
                 s = s.replace(form, placeholder)
+        for pattern, placeholder in self._names:
+            s = pattern.sub(placeholder, s)
         return s
 
     def doc(self, obj: Any) -> Any:
@@ -110,6 +120,9 @@ def config_paths(config_doc: dict[str, Any]) -> list[tuple[str, str]]:
     ``<inputs.photos.frontal>``, ``<simulate.estimate.targets>``, ``<output>``, ``<cache.dir>``.
     """
     out = [(v, f"<{k}>") for k, v in _string_leaves(config_doc.get("inputs") or {}, "inputs")]
+    # an input file's own name too (files are named after patients as folders are: DOE_JOHN_lateral.png)
+    out += [(Path(v).name, f"<{k}>") for k, v in _string_leaves(config_doc.get("inputs") or {}, "inputs")
+            if _is_file_name(Path(v).name)]  # fmt: skip
     sim = _string_leaves(config_doc.get("simulate") or {}, "simulate")
     out += [(v, f"<{k}>") for k, v in sim if "/" in v or os.sep in v]
     if isinstance(config_doc.get("output"), str):
@@ -121,6 +134,11 @@ def config_paths(config_doc: dict[str, Any]) -> list[tuple[str, str]]:
 
 
 _TOKEN = re.compile(r"[^A-Z0-9]+")
+
+
+def _is_file_name(text: str) -> bool:
+    """A bare file name with a suffix (``lateral.png``), not a path nor a plain word."""
+    return "/" not in text and os.sep not in text and bool(Path(text).suffix) and len(text) >= 5
 
 
 def patient_identifier_in(label: str, dicom_folder: Path, max_files: int = 20) -> str | None:

@@ -224,14 +224,26 @@ def _header(run_doc: dict[str, Any]) -> str:
 
 def _failure(run_doc: dict[str, Any], red: Any) -> str:
     err = run_doc.get("error")
-    if run_doc.get("status") != "failed" or not isinstance(err, dict):
+    if run_doc.get("status") not in ("failed", "interrupted") or not isinstance(err, dict):
         return ""
-    done = [s.get("stage") for s in run_doc.get("stages") or [] if isinstance(s, dict)]
+    recs = [s for s in run_doc.get("stages") or [] if isinstance(s, dict)]
+    done = [str(s.get("stage")) for s in recs if s.get("cache") not in ("failed", None)]
+    stage = err.get("stage")
+    where = f"in stage <b>{_e(stage)}</b>" if stage else "before any stage ran"
+    if run_doc.get("status") == "interrupted":
+        head = f"&#9888; This run was interrupted {where}"
+    else:
+        head = f"&#9888; This run failed {where}"
+    kind = str(err.get("kind") or err.get("type") or "error")
+    message = str(err.get("message", ""))
+    file = err.get("file")
+    file_txt = f"<p>The file or folder at fault: <code>{_e(red(file))}</code>.</p>" if file else ""
+    ran = ", ".join(done) if done else "none"
     return (
-        '<section class="failure" id="failure"><h2>&#9888; This run failed</h2>'
-        f'<p class="msg"><b>{_e(err.get("type", "error"))}</b>: {_e(red(err.get("message", "")))}</p>'
-        f"<p>Stages finished before: {_e(', '.join(map(str, done)) or 'none')}. The previous output, if any, "
-        "is untouched; this folder keeps only the log, run.json and this report.</p></section>"
+        f'<section class="failure" id="failure"><h2>{head}</h2>'
+        f'<p class="msg"><b>{_e(kind[:1].upper() + kind[1:])}.</b> {_e(red(message))}</p>{file_txt}'
+        f"<p>Stages that ran before it: {_e(ran)}. The previous output, if any, is untouched; this folder "
+        "keeps only the log, run.json and this report.</p></section>"
     )
 
 
@@ -266,11 +278,19 @@ def _route(run_doc: dict[str, Any], red: Any) -> str:
         f"accuracy class <b>{_e(plan.get('accuracy_class', '–'))}</b>. "
         "The planner takes the most accurate route whose inputs exist:</p>"
     )
+    failed_at = (run_doc.get("error") or {}).get("stage") if run_doc.get("status") != "ok" else None
+    ended = "interrupted" if run_doc.get("status") == "interrupted" else "failed"
+
+    def status(r: dict[str, Any]) -> Any:
+        if run_doc.get("status") in ("failed", "interrupted") and r.get("status") == "CHOSEN":
+            return f"chosen; the run {ended}" + (f" in stage {failed_at}" if failed_at else "")
+        return r.get("status")
+
     if rows:
         out.append(
             _table(
                 ("route", "needs", "missing", "status", "reason"),
-                ([r.get("route"), r.get("needs"), r.get("missing"), r.get("status"), r.get("reason")] for r in rows),
+                ([r.get("route"), r.get("needs"), r.get("missing"), status(r), r.get("reason")] for r in rows),
                 row_class=["chosen" if r.get("route") == plan.get("route") else "" for r in rows],
                 red=red,
             )
@@ -282,6 +302,8 @@ def _route(run_doc: dict[str, Any], red: Any) -> str:
 
 def _warnings(run_doc: dict[str, Any], red: Any) -> str:
     seen: dict[str, list[str]] = {}
+    for w in run_doc.get("warnings") or []:  # the run's own (its cache, its run file's unused blocks)
+        seen.setdefault(str(w), ["run"])
     for rec in run_doc.get("stages") or []:
         for w in rec.get("warnings") or []:
             stages = seen.setdefault(str(w), [])

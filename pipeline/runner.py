@@ -3,37 +3,41 @@
 How a run goes
 --------------
 1. The plan is made (or given) and inputs are checked to exist.
-2. Everything is written into a staging folder beside the output
-   (``.<name>.tmp-XXXX``): ``log.txt`` from the first line, then the stages'
-   outputs, then ``run.json``.
-3. Each step's cache key is a digest of (stage, stage version, backend and its
-   version, parameters, digests of its inputs). A hit serves the outputs from
-   the cache without loading them until a later step that really runs needs
-   them; so changing one parameter re-runs only the steps downstream of it.
-4. On success the staging folder replaces the output folder atomically
-   (``renameat2(RENAME_EXCHANGE)`` where the kernel has it). On failure the
-   previous output stays untouched and ``<output>.failed/`` receives only
-   ``log.txt``, ``run.json`` and ``report.html`` (never a half-written model).
+2. The output is locked (:class:`pipeline.folders.FolderLock`: a second run into the same output
+   refuses at once) and checked: an existing output is replaced only when it holds nothing but
+   what its run wrote (its manifest, ``run.json``'s ``files``); a user's file in it, or a file the
+   user changed, makes the run refuse, naming them. Staging folders left by runs that were killed
+   are removed.
+3. Everything is written into a staging folder beside the output
+   (``.<name>.tmp-<pid>-XXXX``): ``log.txt`` from the first line, then the stages'
+   outputs, then ``run.json`` with the manifest of every file written.
+4. Each step's cache key is a digest of (stage, stage version, backend and its
+   version, parameters, digests of its inputs). A hit is verified against the checksums recorded
+   when it was stored (:mod:`pipeline.cache`) and serves the outputs without loading them until a
+   later step that really runs needs them; so changing one parameter re-runs only the steps
+   downstream of it.
+5. On success the staging folder replaces the output folder atomically
+   (``renameat2(RENAME_EXCHANGE)`` where the kernel has it). On failure or interruption (Ctrl-C,
+   SIGTERM, SIGHUP: :mod:`pipeline.cli` turns them into ``KeyboardInterrupt``) the previous output
+   stays untouched and ``<output>.failed/`` receives only ``log.txt``, ``run.json`` and
+   ``report.html`` (never a half-written model).
 
-Inputs are only ever read. An output folder that exists but is not a headmodel
-run folder is refused rather than replaced.
+Inputs are only ever read.
 """
 
 from __future__ import annotations
 
 import contextlib
-import ctypes
-import ctypes.util
+import errno
 import json
 import logging
 import os
 import platform
 import shutil
+import signal
 import sys
-import tempfile
 import time
 import traceback
-import uuid
 import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -41,11 +45,21 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
-from pipeline.artifacts import load_artifact, save_artifact
 from pipeline.atomic import write_json_atomic
+from pipeline.cache import StageCache, default_cache_dir
 from pipeline.config import RunConfigBase
 from pipeline.data import InputPath, content_hash, hash_json
 from pipeline.errors import HeadmodelError, InputError, StageError
+from pipeline.folders import (
+    FolderLock,
+    make_staging,
+    manifest,
+    remove_stale_staging,
+    replace_blockers,
+    replace_dir,
+    summarise_paths,
+    unwritable_error,
+)
 from pipeline.memory import peak_rss_mib, reset_peak
 from pipeline.planner import Plan, Step, make_plan
 from pipeline.privacy import Redactor, config_paths
@@ -54,7 +68,7 @@ from pipeline.report import write_report
 from pipeline.stage import StageSpec, load_stages
 from pipeline.toolkit_logs import install_toolkit_log_routing
 
-__all__ = ["RunResult", "StageCache", "default_cache_dir", "execute"]
+__all__ = ["RunResult", "StageCache", "default_cache_dir", "execute", "failed_dir", "preflight"]
 
 log = logging.getLogger("headmodel.runner")
 
@@ -75,101 +89,6 @@ CORE_PACKAGES = (
     "PyYAML",
     "pydicom",
 )
-
-
-def default_cache_dir() -> Path:
-    env = os.environ.get("HEADMODEL_CACHE")
-    if env:
-        return Path(env).expanduser()
-    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    return Path(base) / "headmodel"
-
-
-# --------------------------------------------------------------------- cache
-
-
-class StageCache:
-    """Stage results stored by key under ``root/<stage>/<key>/``.
-
-    An entry is complete when its ``meta.json`` exists; entries are written to
-    a temporary folder and renamed, so a crash never leaves a half entry that
-    looks complete.
-    """
-
-    def __init__(self, root: Path | None, enabled: bool = True):
-        self.root = Path(root) if root is not None else default_cache_dir()
-        self.enabled = enabled
-
-    def _dir(self, stage: str, key: str) -> Path:
-        return self.root / stage / key
-
-    def lookup(self, stage: str, key: str) -> dict[str, Any] | None:
-        if not self.enabled:
-            return None
-        meta = self._dir(stage, key) / "meta.json"
-        try:
-            return json.loads(meta.read_text())  # type: ignore[no-any-return]
-        except (OSError, ValueError):
-            return None
-
-    def load(self, stage: str, key: str, artifact: str) -> Any:
-        return load_artifact(self._dir(stage, key) / artifact)
-
-    def store(
-        self,
-        stage: str,
-        key: str,
-        outputs: dict[str, Any],
-        meta: dict[str, Any],
-        files: tuple[Path, list[str]] | None = None,
-    ) -> None:
-        """Store a stage's outputs and meta; ``files`` (a folder, paths relative to it): a sink's files."""
-        if not self.enabled:
-            return
-        final = self._dir(stage, key)
-        if final.exists():
-            return
-        final.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=final.parent))
-        try:
-            for name, obj in outputs.items():
-                save_artifact(obj, tmp / name)
-            if files is not None:
-                src, rel = files
-                for r in rel:
-                    (tmp / "files" / r).parent.mkdir(parents=True, exist_ok=True)
-                    shutil.copy2(src / r, tmp / "files" / r)
-                meta = {**meta, "files": rel}
-            (tmp / "meta.json").write_text(json.dumps(meta, indent=1, default=str))
-            os.rename(tmp, final)
-        except OSError as exc:
-            # a full disk or a race with another run: the result is still valid, only not cached
-            log.warning("could not cache %s (%s); continuing without caching it", stage, exc)
-            shutil.rmtree(tmp, ignore_errors=True)
-
-    def restore_files(self, stage: str, key: str, rel: list[str], dest: Path) -> bool:
-        """Copy a sink's cached files into ``dest``; False (nothing copied, the entry dropped) when one is
-        missing."""
-        src = self._dir(stage, key) / "files"
-        if not all((src / r).is_file() for r in rel):
-            shutil.rmtree(self._dir(stage, key), ignore_errors=True)  # so that the next run stores it anew
-            return False
-        for r in rel:
-            (dest / r).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(src / r, dest / r)
-        return True
-
-    def clear(self) -> int:
-        """Delete every cache entry; returns the number of bytes freed."""
-        freed = self.size_bytes()
-        if self.root.exists():
-            shutil.rmtree(self.root)
-        return freed
-
-    def size_bytes(self) -> int:
-        if not self.root.exists():
-            return 0
-        return sum(f.stat().st_size for f in self.root.rglob("*") if f.is_file())
 
 
 # ----------------------------------------------------------- artefact store
@@ -238,45 +157,76 @@ class _WarningCollector(logging.Handler):
 # ------------------------------------------------------------------- output
 
 
-def _exchange(a: Path, b: Path) -> bool:
-    """Atomically swap two paths (Linux renameat2 RENAME_EXCHANGE); False if unsupported."""
-    if sys.platform != "linux":
-        return False
+#: the run folder's record of itself: never in its own manifest
+RUN_RECORD = "run.json"
+
+
+def _check_output_path(output: Path) -> None:
+    """Refuse an output that cannot be a run folder of its own: the file system's root, a path
+    through a file."""
+    if output == Path(output.anchor) or not output.name:
+        raise InputError(
+            output,
+            "is the root of the file system; a run replaces its output folder, so it needs one of its own.",
+            "Choose a new folder for `output` (e.g. --set output=runs/new).",
+        )
+    for p in [output, *output.parents]:
+        try:
+            exists = p.exists()
+        except OSError as exc:  # a name too long
+            raise unwritable_error(output, exc) from None
+        if exists:
+            if not p.is_dir():
+                what = "the output path is a file" if p == output else f"{p} is a file, not a folder"
+                raise InputError(output, f"the output folder cannot be made: {what}.",
+                                 "Choose a folder path for `output` (e.g. --set output=runs/new).")  # fmt: skip
+            break
+
+
+#: what a run folder holds at its top: a run folder whose run.json lists no files (written before run
+#: folders listed them) is replaced only when it holds nothing else
+RUN_LAYOUT = frozenset(
+    {RUN_RECORD, "log.txt", "report.html", "model", "exports", "renders", "simulation", "truth_errors.json"}
+)
+
+
+def replaceable(folder: Path) -> list[str] | None:
+    """What stops a run from replacing ``folder`` (a run folder or its ``.failed`` record): None when
+    it may be replaced, else the foreign entries (empty: it is not a run folder at all); see
+    :func:`pipeline.folders.replace_blockers`."""
+    blockers = replace_blockers(folder, RUN_RECORD)
+    if blockers == []:  # no list of files: a run folder by its record and its layout, or none
+        try:
+            doc = json.loads((folder / RUN_RECORD).read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return []
+        if not (isinstance(doc, dict) and "headmodel_run" in doc):
+            return []
+        return sorted(p.name for p in folder.iterdir() if p.name not in RUN_LAYOUT) or None
+    return blockers
+
+
+def record_added_folder(run_folder: Path, added: Path) -> bool:
+    """Add the files of ``added`` (a folder inside ``run_folder`` that headmodel wrote after the run: an
+    estimate) to the run's manifest, so that a re-run may replace them; False (nothing changed) when
+    ``run_folder`` is not a run folder. The caller holds the run folder's lock."""
+    doc_path = run_folder / RUN_RECORD
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-        fn = libc.renameat2
-    except (OSError, AttributeError):
+        doc = json.loads(doc_path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
         return False
-    at_fdcwd, rename_exchange = -100, 2
-    rc = fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange)
-    return rc == 0
-
-
-def _replace_dir(staging: Path, output: Path) -> None:
-    """Move ``staging`` to ``output``, replacing it; the old content is removed after."""
-    if output.exists():
-        if _exchange(staging, output):
-            shutil.rmtree(staging)  # staging now holds the old run
-            return
-        old = output.with_name(f".{output.name}.old-{uuid.uuid4().hex[:8]}")
-        os.rename(output, old)
-        os.rename(staging, output)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.rename(staging, output)
+    if not isinstance(doc, dict) or not isinstance(doc.get("files"), dict):
+        return False
+    prefix = added.relative_to(run_folder).as_posix()
+    files = {k: v for k, v in doc["files"].items() if not (k == prefix + "/" or k.startswith(prefix + "/"))}
+    files.update({f"{prefix}/{k}": v for k, v in manifest(added).items()})
+    files.update({f"{p.as_posix()}/": {} for p in Path(prefix).parents if str(p) != "."})
+    files[prefix + "/"] = {}
+    write_json_atomic(doc_path, {**doc, "files": dict(sorted(files.items()))})
+    return True
 
 
 def _check_output(output: Path, inputs: dict[str, Path]) -> None:
-    if output.exists():
-        if not output.is_dir():
-            raise InputError(output, "the output path exists and is a file.", "Choose a folder path for `output`.")
-        if any(output.iterdir()) and not (output / "run.json").exists():
-            raise InputError(
-                output,
-                "the output folder exists, is not empty and is not a headmodel run folder (no run.json); "
-                "headmodel will not replace it.",
-                "Choose a new `output` folder (e.g. --set output=runs/new) or empty this one yourself.",
-            )
     for name, p in inputs.items():
         rp = p.resolve()
         if rp == output or output in rp.parents:
@@ -292,13 +242,47 @@ def _check_output(output: Path, inputs: dict[str, Path]) -> None:
                 f"the output folder lies inside the folder of input '{name}' ({p}); inputs are only read.",
                 "Choose an `output` outside it (e.g. --set output=runs/new).",
             )
+    blockers = replaceable(output)
+    if blockers is not None:
+        if not blockers:
+            raise InputError(
+                output,
+                "the output folder exists, is not empty and is not a headmodel run folder (no run.json with "
+                "the list of the files its run wrote); headmodel will not replace it.",
+                "Choose a new `output` folder (e.g. --set output=runs/new) or empty this one yourself.",
+            )
+        raise InputError(
+            output,
+            f"the output folder holds {len(blockers)} file(s) or folder(s) that its run did not write, or "
+            f"that changed since: {summarise_paths(blockers)}. A re-run replaces the whole folder, so "
+            "headmodel will not.",
+            "Move them out of the folder, or choose another output (e.g. --set output=runs/new).",
+        )
+
+
+def _check_writable(output: Path) -> None:
+    """Refuse at once (before any work) an output whose nearest existing folder cannot be written."""
+    for p in [output, *output.parents]:
+        if p.exists():
+            if not os.access(p, os.W_OK | os.X_OK):
+                ro = hasattr(os, "statvfs") and bool(os.statvfs(p).f_flag & os.ST_RDONLY)
+                code = errno.EROFS if ro else errno.EACCES
+                raise unwritable_error(output, OSError(code, os.strerror(code), str(p)))
+            return
 
 
 def _check_inputs(inputs: dict[str, Path]) -> None:
     from pipeline.planner import INPUT_LABELS
 
     for name, p in inputs.items():
-        if not p.exists():
+        try:
+            exists = p.exists()
+        except OSError as exc:  # a name too long, a loop of links
+            raise InputError(
+                p, f"{INPUT_LABELS.get(name, name)} cannot be used as a path ({exc.strerror}).",
+                "Check the path in the run file.",
+            ) from None  # fmt: skip
+        if not exists:
             raise InputError(
                 p,
                 f"{INPUT_LABELS.get(name, name)} does not exist.",
@@ -388,7 +372,10 @@ def _run_step(
     staging: Path,
     progress: Progress,
     total: int,
+    provenance: list[dict[str, Any]],
 ) -> dict[str, Any]:
+    """Run one step (or serve it from the cache); its record is appended to ``provenance`` when it
+    starts and completed when it ends (``cache: failed`` and ``error`` when it raises)."""
     params_json = step.params.model_dump(mode="json")
     in_hashes = {arg: store[art].hash for arg, art in step.inputs.items() if art}
     backend_version = spec.backend(step.backend).version() if step.backend else ""
@@ -411,13 +398,15 @@ def _run_step(
         "inputs": {arg: {"artifact": art, "hash": in_hashes.get(arg)} for arg, art in step.inputs.items()},
         "key": key,
     }
+    provenance.append(record)  # before it runs: a failed run's record names the stage that failed
     progress.stage_start(index, total, spec.name)
     t0 = time.perf_counter()
     cache_files = spec.sink and spec.cache_files
     meta = None if spec.sink and not cache_files else cache.lookup(spec.name, key)
     if meta is not None and cache_files and not cache.restore_files(spec.name, key, meta.get("files", []), staging):
         meta = None  # a damaged entry: make the files again
-    if meta is not None and all(o in meta["outputs"] for o in spec.produces):
+    damaged = cache.take_damaged()  # warnings of this run about this stage's entry, for its record
+    if meta is not None and all(o in meta.get("outputs", {}) for o in spec.produces):
         for out in spec.produces:
             store[out] = _Entry(meta["outputs"][out], loader=lambda o=out: cache.load(spec.name, key, o))
         for w in meta.get("warnings", []):
@@ -438,6 +427,14 @@ def _run_step(
     log.info("stage %s: running (backend %s, key %s)", spec.name, step.backend or "-", key[:12])
     collector = _WarningCollector()
     before = _listing(staging) if cache_files else {}
+
+    def failed(exc: BaseException) -> None:
+        progress.stage_end(index, total, spec.name, time.perf_counter() - t0, cached=False, ok=False)
+        text = exc.user_message() if isinstance(exc, HeadmodelError) else f"{type(exc).__name__}: {exc}"
+        record.update(cache="failed", wall_s=round(time.perf_counter() - t0, 4), warnings=damaged + collector.messages,
+                      error=text)  # fmt: skip
+
+    args: dict[str, Any] = {}
     try:
         with collector.collecting(), _PeakMemory() as mem:
             args = {arg: (store[art].get() if art else None) for arg, art in step.inputs.items()}
@@ -448,14 +445,22 @@ def _run_step(
                 kwargs["out_dir"] = staging
             result = spec.func(**args, **kwargs)
     except HeadmodelError as exc:
-        progress.stage_end(index, total, spec.name, time.perf_counter() - t0, cached=False, ok=False)
+        failed(exc)
         log.error("stage %s failed: %s", spec.name, exc.user_message(), extra=FILE_ONLY)
         if isinstance(exc, InputError | StageError):
             raise
+        if _is_reader(spec):  # VTK's or ITK's error reading an input: that input's
+            raise reader_failure(spec, args, exc) from exc
         raise StageError(spec.name, step.backend, exc) from exc
     except Exception as exc:
-        progress.stage_end(index, total, spec.name, time.perf_counter() - t0, cached=False, ok=False)
+        failed(exc)
+        if _is_reader(spec):
+            raise reader_failure(spec, args, exc) from exc
         raise StageError(spec.name, step.backend, exc) from exc
+    except BaseException as exc:  # interrupted
+        failed(exc)
+        record["error"] = "interrupted"
+        raise
     wall = time.perf_counter() - t0
     outs = result if len(spec.produces) > 1 else (result,)
     if not isinstance(outs, tuple) or len(outs) != len(spec.produces):
@@ -494,7 +499,7 @@ def _run_step(
         outputs=out_hashes,
         wall_s=round(wall, 4),
         peak_rss_mib=round(mem.peak_mib, 1),
-        warnings=collector.messages,
+        warnings=damaged + collector.messages,  # the damaged entry is this run's news, not the new entry's
         summary=summary,
     )
     log.info("stage %s: done in %.2f s, peak %.0f MiB", spec.name, wall, mem.peak_mib)
@@ -548,6 +553,8 @@ def execute(
     ------
     InputError, PlanError, StageError : with user-facing messages; the run's
         ``log.txt`` (in ``<output>.failed/`` on failure) has the traceback.
+    KeyboardInterrupt : interrupted (Ctrl-C, or SIGTERM / SIGHUP through :mod:`pipeline.cli`); the
+        staging folder is removed and ``<output>.failed/`` says so.
     """
     t_start = time.perf_counter()
     progress = progress or Progress("quiet")
@@ -557,9 +564,28 @@ def execute(
     if cache is None:
         cache = StageCache(config.cache.dir, enabled=config.cache.enabled)
     _check_inputs(plan.inputs)
-    _check_output(output, plan.inputs)
-    output.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{output.name}.tmp-", dir=output.parent))
+    _check_output_path(output)
+    with FolderLock(output):
+        _check_output(output, plan.inputs)
+        for stale in remove_stale_staging(output.parent, output.name):
+            log.info("removed %s, left by a run that was killed", stale)
+        try:
+            staging = make_staging(output)
+        except OSError as exc:
+            raise unwritable_error(output, exc) from None
+        return _execute_locked(config, plan, specs, output, staging, cache, progress, t_start)
+
+
+def _execute_locked(
+    config: RunConfigBase,
+    plan: Plan,
+    specs: dict[str, StageSpec],
+    output: Path,
+    staging: Path,
+    cache: StageCache,
+    progress: Progress,
+    t_start: float,
+) -> RunResult:
     result = RunResult(output=output, plan=plan)
     # paths name patients (folders named after them): withheld from run.json, log.txt and the report
     paths = [(staging, "<output>"), *config_paths(config.model_dump(mode="json")), (cache.root, "<cache.dir>")]
@@ -572,11 +598,16 @@ def execute(
         "environment": environment(),
         "cache_dir": str(cache.root) if cache.enabled else None,
         "inputs": {},
+        "warnings": [],
         "stages": result.provenance,
     }
     try:
         with _LogFile(staging / "log.txt", red):
             log.info("headmodel run -> %s", output)
+            cache.open()
+            if cache.disabled_because:
+                run_doc["warnings"].append(cache.disabled_because)
+                run_doc["cache_dir"] = None
             log.info("route %s (%s)", plan.route.name, plan.route.title)
             for row in plan.table:
                 log.info("  route %-10s %s %s", row.route.name, row.status, row.reason)
@@ -598,10 +629,13 @@ def execute(
             store["plan.surgery_solver"] = _Entry(hash_json(solver), value=solver, loaded=True)
             unusable: dict[str, str] = {}
             while True:
+                _warn_unused_stage_blocks(config, plan, run_doc)
                 try:
                     for i, step in enumerate(plan.steps, 1):
-                        rec = _run_step(i, step, specs[step.stage], store, cache, staging, progress, len(plan.steps))
-                        result.provenance.append(rec)
+                        _run_step(
+                            i, step, specs[step.stage], store, cache, staging, progress, len(plan.steps),
+                            result.provenance,
+                        )  # fmt: skip
                     break
                 except InputError as exc:
                     log.error("run failed:\n%s", traceback.format_exc(), extra=FILE_ONLY)
@@ -632,22 +666,164 @@ def execute(
                 write_report(staging, public)
             except Exception as exc:
                 log.warning("report.html not written: %s", exc)
-        write_json_atomic(staging / "run.json", public)
-        _replace_dir(staging, output)
+        public["files"] = manifest(staging, exclude=(RUN_RECORD,))  # what a re-run may replace
+        write_json_atomic(staging / RUN_RECORD, public)
+        replace_dir(staging, output)
         stale = failed_dir(output)
-        if stale.exists():  # an earlier failure's log no longer describes this output
+        if replaceable(stale) is None:  # an earlier failure's record no longer describes this output
             shutil.rmtree(stale, ignore_errors=True)
+        elif stale.exists():
+            log.warning("%s is left as it is: it holds files its failed run did not write", stale.name)
     except BaseException as exc:
-        run_doc["status"] = "failed"
-        run_doc["error"] = {
-            "type": type(exc).__name__,
-            "message": exc.user_message() if isinstance(exc, HeadmodelError) else str(exc),
-        }
-        _keep_failure(staging, output, red.doc(run_doc))
+        run_doc["status"] = "interrupted" if isinstance(exc, KeyboardInterrupt) else "failed"
+        run_doc["error"] = _error_doc(exc, result.provenance)
+        kept = _keep_failure(staging, output, red.doc(run_doc))
         progress.finished(str(output), time.perf_counter() - t_start, ok=False, message=run_doc["error"]["message"])
+        err = unwritable_error(output, exc) if isinstance(exc, OSError) else exc  # writing the run folder failed
+        if isinstance(err, HeadmodelError) and kept is not None:
+            err.log_path = kept / "log.txt"  # type: ignore[attr-defined]
+        if err is not exc:
+            raise err from exc
         raise
     progress.finished(str(output), result.seconds, ok=True)
     return result
+
+
+#: what each error class means, in a failed run's record and report
+ERROR_KINDS = {
+    "ConfigError": "the run file is invalid",
+    "InputError": "an input is unusable",
+    "PlanError": "no route can be built",
+    "StageError": "a processing stage failed",
+    "ToolkitError": "VTK or ITK reported an error",
+}
+
+
+def _error_doc(exc: BaseException, provenance: list[dict[str, Any]]) -> dict[str, Any]:
+    """A failed run's ``error``: its class, what it means, the message, and the stage it failed in."""
+    failed = next((r for r in reversed(provenance) if r.get("cache") == "failed"), None)
+    if isinstance(exc, KeyboardInterrupt):
+        kind, message = "interrupted", f"the run was interrupted{_signal_name(exc)}; nothing was kept but this record"
+    elif isinstance(exc, InputError):  # the file apart, below: the message is what is wrong and what to do
+        kind, message = ERROR_KINDS["InputError"], f"{exc.problem} {exc.fix}"
+    elif isinstance(exc, HeadmodelError):
+        kind, message = ERROR_KINDS.get(type(exc).__name__, "error"), exc.user_message()
+    else:
+        kind, message = "internal error", f"{type(exc).__name__}: {exc}"
+    doc: dict[str, Any] = {"type": type(exc).__name__, "kind": kind, "message": message}
+    doc["stage"] = failed.get("stage") if failed else None
+    if isinstance(exc, InputError) and exc.file:
+        doc["file"] = exc.file
+    return doc
+
+
+def _signal_name(exc: BaseException) -> str:
+    signum = getattr(exc, "signum", None)
+    if signum is None:
+        return ""
+    with contextlib.suppress(ValueError):
+        return f" by {signal.Signals(signum).name}"
+    return f" by signal {signum}"
+
+
+def _warn_unused_stage_blocks(config: RunConfigBase, plan: Plan, run_doc: dict[str, Any]) -> None:
+    """A warning for each ``stages.<name>`` block the run file sets for a stage no possible route runs
+    (it has no effect); blocks for a stage of a route the run could fall back to are kept quietly."""
+    for msg in plan.unused_stage_blocks(config):
+        if msg not in run_doc["warnings"]:
+            log.warning("%s", msg)
+            run_doc["warnings"].append(msg)
+
+
+@dataclass
+class Preflight:
+    """What :func:`preflight` found: the plan a run would take, the reading stages that checked the
+    inputs, and the warnings a run would give before its first processing stage."""
+
+    plan: Plan
+    read_by: list[str]
+    warnings: list[str]
+    fallback: list[dict[str, Any]]
+
+    def summary(self) -> str:
+        p = self.plan
+        text = f"Route {p.route.name} ({p.route.title}), accuracy class {p.accuracy_class}: {len(p.steps)} steps"
+        text += f"; inputs read and checked by {', '.join(self.read_by)}." if self.read_by else "."
+        for f in self.fallback:
+            text += (f"\nA run falls back: {f['input']} is unusable ({f['reason']}), so route {f['from_route']} "
+                     f"gives way to {f['to_route']} (accuracy {f['to_accuracy_class']}).")  # fmt: skip
+        return text
+
+
+def reader_failure(spec: StageSpec, args: dict[str, Any], exc: Exception) -> InputError:
+    """A reading stage's unexpected error as what it is, an input it could not read: the input the
+    error names (its path or file name in the message), else the stage's first."""
+    files = [a.path for a in args.values() if isinstance(a, InputPath)]
+    text = str(exc)
+    named = next((f for f in files if str(f) in text or f.name in text), files[0] if files else None)
+    return InputError(
+        named,
+        f"could not be read ({type(exc).__name__}: {text}).",
+        "Check that the file is complete and of a format headmodel reads (README: Your own data); the run's "
+        "log has the details.",
+    )
+
+
+def _is_reader(spec: StageSpec) -> bool:
+    """A stage that reads run inputs and nothing made by another stage (an input's own checks)."""
+    needs = [need for _arg, need, _opt in spec.consumed_artifacts()]
+    return not spec.sink and bool(needs) and all(n.startswith("input.") for n in needs)
+
+
+def preflight(config: RunConfigBase) -> Preflight:
+    """Everything a run of ``config`` checks before it processes anything, without writing anything:
+    the plan, the inputs' existence, the output (writable, replaceable), and the inputs' own checks
+    (the plan's reading stages run on them), with the run's fallback when a needed input is unusable.
+
+    Raises
+    ------
+    PlanError, InputError, StageError : the errors a run would stop with, with the same messages.
+    """
+    plan = make_plan(config)
+    output = Path(config.output).expanduser().resolve()
+    _check_inputs(plan.inputs)
+    _check_output_path(output)
+    _check_output(output, plan.inputs)
+    _check_writable(output)
+    specs = load_stages()
+    unusable: dict[str, str] = {}
+    doc: dict[str, Any] = {}
+    collector = _WarningCollector()
+    with collector.collecting():
+        while True:
+            read_by: list[str] = []
+            try:
+                for step in plan.steps:
+                    spec = specs[step.stage]
+                    if not _is_reader(spec):
+                        continue
+                    args = {
+                        arg: InputPath(plan.inputs[art[6:]].resolve(), art[6:]) if art else None
+                        for arg, art in step.inputs.items()
+                    }
+                    kwargs: dict[str, Any] = {"params": step.params}
+                    if spec.backends:
+                        kwargs["backend"] = step.backend
+                    try:
+                        spec.func(**args, **kwargs)
+                    except (InputError, StageError):
+                        raise
+                    except Exception as exc:  # as a run says it (_run_step)
+                        raise reader_failure(spec, args, exc) from exc
+                    read_by.append(spec.name)
+                break
+            except InputError as exc:
+                new_plan = _fallback_plan(config, plan, exc, unusable, doc)
+                if new_plan is None:
+                    raise
+                plan = new_plan
+    warnings = list(dict.fromkeys([*plan.unused_stage_blocks(config), *collector.messages]))
+    return Preflight(plan, read_by, warnings, doc.get("fallback", []))
 
 
 def _set_route(store: dict[str, _Entry], plan: Plan) -> None:
@@ -705,21 +881,26 @@ def failed_dir(output: Path) -> Path:
     return output.with_name(output.name + ".failed")
 
 
-def _keep_failure(staging: Path, output: Path, run_doc: dict[str, Any]) -> None:
+def _keep_failure(staging: Path, output: Path, run_doc: dict[str, Any]) -> Path | None:
     """Keep only log.txt, run.json and report.html (what failed, and what ran before) of a failed run
-    in <output>.failed/."""
+    in <output>.failed/ (replacing an earlier one only when it holds nothing else); returns that
+    folder, or None when it could not be kept."""
+    kept = None
     with contextlib.suppress(OSError):
         for child in staging.iterdir():
             if child.name != "log.txt":
                 shutil.rmtree(child) if child.is_dir() else child.unlink()
-        write_json_atomic(staging / "run.json", run_doc)
         try:  # the report of a failure must not hide the failure
             write_report(staging, run_doc)
         except Exception as exc:
             log.warning("report.html of the failed run not written: %s", exc)
+        write_json_atomic(staging / RUN_RECORD, {**run_doc, "files": manifest(staging, exclude=(RUN_RECORD,))})
         dest = failed_dir(output)
-        if dest.exists():
-            shutil.rmtree(dest)
-        os.rename(staging, dest)
+        if replaceable(dest) is None:
+            replace_dir(staging, dest)
+            kept = dest
+        else:
+            log.warning("the failed run's record is not kept: %s holds files its run did not write", dest.name)
     if staging.exists():
         shutil.rmtree(staging, ignore_errors=True)
+    return kept

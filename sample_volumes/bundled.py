@@ -8,12 +8,12 @@ committed files are what the generator makes.
 
 from __future__ import annotations
 
-import shutil
 import sys
 import tempfile
 from pathlib import Path
 
-from sample_volumes.phantom import make_phantom, write_phantom
+from pipeline.folders import replace_dir
+from sample_volumes.phantom import check_phantom_destination, make_phantom, record_phantom_files, write_phantom
 from sample_volumes.presets import preset_params
 
 __all__ = ["BUNDLED_DIR", "bundled_params", "regenerate"]
@@ -29,15 +29,15 @@ def regenerate(dest: Path = BUNDLED_DIR) -> Path:
     """Rebuild the bundled phantom into ``dest`` (atomically replaced)."""
     import SimpleITK as sitk
 
+    check_phantom_destination(dest)
     ph = make_phantom(bundled_params())
     tmp = Path(tempfile.mkdtemp(prefix=".normal-", dir=dest.parent))
     write_phantom(ph, tmp, nrrd=False, truth=True, modalities=False)
     sitk.WriteImage(ph.label_image(), str(tmp / "labels.nrrd"), useCompression=True)
     for f in (tmp / "truth").glob("*.vtp"):  # exact surfaces are big: tests rebuild them from the SDF
         f.unlink()
-    if dest.exists():
-        shutil.rmtree(dest)
-    tmp.rename(dest)
+    record_phantom_files(tmp)
+    replace_dir(tmp, dest)
     return dest
 
 

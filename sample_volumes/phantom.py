@@ -352,6 +352,68 @@ def jitter_marks(src: Path, dst: Path, sigma_px: float, seed: int) -> None:
     write_text_atomic(dst, text, newline="")
 
 
+#: the phantom folder's record of itself (parameters, truth, and the manifest of what it holds)
+PHANTOM_RECORD = "phantom.json"
+#: what the generator writes at a phantom folder's top (a folder whose record lists no files is
+#: replaced only when it holds nothing else)
+GENERATED_NAMES = frozenset({
+    "ct", "ct.nrrd", "labels.nrrd", PHANTOM_RECORD, "truth", "ceph", "photos", "scan", "renders",
+    "run_xray.yaml", "run_photos.yaml", "run_scan.yaml", "run_all.yaml",
+})  # fmt: skip
+
+
+def check_phantom_destination(out: str | Path) -> None:
+    """Refuse a destination :func:`write_phantom` may not replace: a file, or a folder that is neither
+    empty nor a phantom folder holding only what its generator wrote (``phantom.json``'s manifest).
+
+    Raises
+    ------
+    InputError : naming the folder and what in it is not the generator's.
+    """
+    from pipeline.errors import InputError
+    from pipeline.folders import foreign_entries, summarise_paths
+
+    dest = Path(out)
+    if not dest.exists():
+        return
+    if not dest.is_dir():
+        raise InputError(dest, "exists and is a file, not a folder.", "Name a new or empty folder.")
+    if not any(dest.iterdir()):
+        return
+    try:
+        doc = json.loads((dest / PHANTOM_RECORD).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        doc = None
+    if not isinstance(doc, dict) or doc.get("generator") != "headmodel.sample_volumes":
+        raise InputError(
+            dest,
+            "exists and is not a phantom folder (no phantom.json): writing the phantom would replace what it holds.",
+            "Name a new or empty folder.",
+        )
+    files = doc.get("files")
+    if isinstance(files, dict):
+        foreign = foreign_entries(dest, files, own=(PHANTOM_RECORD,))
+    else:  # a folder whose record lists no files: the generator's names only
+        foreign = sorted(p.name for p in dest.iterdir() if p.name not in GENERATED_NAMES)
+    if foreign:
+        raise InputError(
+            dest,
+            f"is a phantom folder that also holds {len(foreign)} file(s) or folder(s) its generator did not write, "
+            f"or that changed since: {summarise_paths(foreign)}. Writing the phantom replaces the whole folder.",
+            "Move them out of the folder, or name a new or empty folder.",
+        )
+
+
+def record_phantom_files(folder: Path) -> None:
+    """Write the manifest of everything ``folder`` holds into its ``phantom.json`` (atomically)."""
+    from pipeline.atomic import write_json_atomic
+    from pipeline.folders import manifest
+
+    doc = json.loads((folder / PHANTOM_RECORD).read_text(encoding="utf-8"))
+    doc["files"] = manifest(folder, exclude=(PHANTOM_RECORD,))
+    write_json_atomic(folder / PHANTOM_RECORD, doc)
+
+
 def write_phantom(
     phantom: Phantom,
     out: str | Path,
@@ -372,29 +434,25 @@ def write_phantom(
     ``scan/`` (PLY surface scan + pose).
 
     The folder is written whole beside ``out`` and renamed into place, so a failed or interrupted
-    write leaves no half phantom; an existing phantom folder (one with ``phantom.json``) or an
-    empty folder is replaced.
+    write leaves no half phantom; an empty folder, or a phantom folder holding only what its
+    generator wrote (``phantom.json`` lists it), is replaced.
 
     Raises
     ------
-    InputError : ``out`` exists and is neither empty nor a phantom folder (its files are not ours
-        to delete).
+    InputError : ``out`` may not be replaced (:func:`check_phantom_destination`: its files are not
+        ours to delete), or cannot be written.
     """
     import shutil
-    import tempfile
 
-    from pipeline.errors import InputError
+    from pipeline.folders import make_staging, replace_dir, unwritable_error
     from sample_volumes.dicom_out import write_ct_series
 
     dest = Path(out)
-    if dest.exists() and not (dest.is_dir() and (not any(dest.iterdir()) or (dest / "phantom.json").is_file())):
-        raise InputError(
-            dest,
-            "exists and is not a phantom folder (no phantom.json): writing the phantom would replace what it holds.",
-            "Name a new or empty folder.",
-        )
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    out = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent))
+    check_phantom_destination(dest)
+    try:
+        out = make_staging(dest)
+    except OSError as exc:
+        raise unwritable_error(dest, exc, "the phantom folder") from None
     try:
         if dicom:
             write_ct_series(
@@ -406,15 +464,9 @@ def write_phantom(
         doc = phantom.to_dict()
         if truth or modalities:
             doc["truth"] = write_truth(phantom, out, surface_step_mm=surface_step_mm, modalities=modalities)
-        (out / "phantom.json").write_text(json.dumps(doc, indent=2))
-        out.chmod(0o755)  # mkdtemp's 0700 is for the unfinished folder only
-        if dest.exists():  # replaced only now that the new one is complete
-            old = out.with_name(out.name + ".old")  # unique as the staging folder's name
-            dest.rename(old)
-            out.rename(dest)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            out.rename(dest)
+        (out / PHANTOM_RECORD).write_text(json.dumps(doc, indent=2))
+        record_phantom_files(out)
+        replace_dir(out, dest)  # replaced only now that the new one is complete
     except BaseException:
         shutil.rmtree(out, ignore_errors=True)
         raise

@@ -101,4 +101,8 @@ def render_phantom_folder(folder: str | Path) -> list[Path]:
             p = out / f"{sub}_{img.stem}.png"
             _mark(img, side[key], p, color)
             files.append(p)
+    from sample_volumes.phantom import PHANTOM_RECORD, record_phantom_files
+
+    if (folder / PHANTOM_RECORD).is_file():  # the renders are the generator's too: listed as its files
+        record_phantom_files(folder)
     return files

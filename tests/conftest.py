@@ -91,6 +91,17 @@ def ct_run(tmp_path_factory: pytest.TempPathFactory, session_cache: Path, bundle
     return result
 
 
+@pytest.fixture(scope="session")
+def fuzz_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The fuzz suite's folder, with its good inputs made once per worker (``tests.fuzz.make_bases``: a
+    coarse normal phantom's CT, films, photos, scan and landmark files, and a run file per route)."""
+    from tests.fuzz import make_bases
+
+    root = tmp_path_factory.mktemp("fuzz")
+    make_bases(root)
+    return root
+
+
 @pytest.fixture
 def real_data() -> Path:
     if not REAL_DATA.is_dir():

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import pytest
 
-from pipeline.atomic import FILE_MODE, atomic_path, write_json_atomic, write_text_atomic
+from pipeline.atomic import atomic_path, write_json_atomic, write_text_atomic
 
 
 def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path: Path) -> None:
@@ -22,9 +23,13 @@ def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path: Path) -> 
 def test_a_completed_write_replaces_the_file_readably(tmp_path: Path) -> None:
     dest = tmp_path / "summary.json"
     dest.write_text("old")
-    write_json_atomic(dest, {"path": tmp_path, "n": 2})  # a Path is written as its str
+    old = os.umask(0o002)  # a group-writable umask: the file follows it, not mkstemp's 0600
+    try:
+        write_json_atomic(dest, {"path": tmp_path, "n": 2})  # a Path is written as its str
+    finally:
+        os.umask(old)
     assert json.loads(dest.read_text()) == {"path": str(tmp_path), "n": 2}
-    assert dest.stat().st_mode & 0o777 == FILE_MODE  # not mkstemp's 0600
+    assert dest.stat().st_mode & 0o777 == 0o664
     assert [p.name for p in tmp_path.iterdir()] == ["summary.json"]
 
 

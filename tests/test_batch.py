@@ -31,6 +31,8 @@ pytestmark = pytest.mark.xdist_group("batch")
 VARIANTS = ("normal", "prognathic", "retrognathic", "asymmetric", "scaled-up", "thick-soft-tissue")
 VOLATILE = {"wall_s", "peak_rss_mib", "log", "skipped"}  # differ between runs by nature
 RECOMPUTED = ("prognathic", "asymmetric")  # recomputed by the Dask batch (module docstring)
+#: clinics name folders after patients: the subjects' inputs lie in one, whose name no written file may hold
+PATIENT = "DOE_JOHN_0042"
 
 
 @pytest.fixture(scope="module")
@@ -42,16 +44,16 @@ def cohort_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("cohort")
     for v in VARIANTS:
         ph = make_phantom(preset_params(v, pixel_mm=3.0, slice_mm=3.0, supersample=1))
-        write_phantom(ph, root / "data" / v, nrrd=False, truth=False, modalities=False)
-        (root / "data" / v / "truth").mkdir()
-        write_landmarks_csv(ph.truth_landmarks(), root / "data" / v / "truth" / "landmarks.csv")
+        write_phantom(ph, root / PATIENT / v, nrrd=False, truth=False, modalities=False)
+        (root / PATIENT / v / "truth").mkdir()
+        write_landmarks_csv(ph.truth_landmarks(), root / PATIENT / v / "truth" / "landmarks.csv")
     (root / "broken").mkdir()
     (root / "broken" / "IM0001.dcm").write_bytes(np.random.default_rng(0).bytes(4096))
     # renders off and small meshes: the batch machinery is under test, not the meshes (CI time)
     base = {"render_model": {"enabled": False}, "export_meshes": {"formats": []},
             "decimate": {"target_faces": 8000, "surface_target_faces": {}}}  # fmt: skip
     (root / "base.yaml").write_text(yaml.safe_dump({"stages": base}))
-    subjects = [{"id": v, "inputs": {"ct": f"data/{v}/ct", "truth": f"data/{v}/truth"}} for v in VARIANTS]
+    subjects = [{"id": v, "inputs": {"ct": f"{PATIENT}/{v}/ct", "truth": f"{PATIENT}/{v}/truth"}} for v in VARIANTS]
     subjects.append({"id": "broken", "inputs": {"ct": "broken"}})
     recompute = [{**s, "set": ["cache.enabled=false"]} if s["id"] in RECOMPUTED else s for s in subjects]
     for name, kind, subs in (("local", "local", subjects), ("dask", "dask", recompute)):
@@ -103,6 +105,17 @@ def test_local_batch_runs_every_subject_and_the_corrupt_one_fails_alone(local_ro
     assert csv_rows[0].startswith("subject,status,skipped,route") and len(csv_rows) == 8
 
 
+def test_no_file_the_batch_wrote_holds_an_input_path(local_rows, cohort_dir: Path, shared_cache: Path) -> None:
+    """Every file under the cohort's output (hidden ones: the subjects' state) and in the stage cache is
+    free of the patient-named folder and of any absolute path of the test's (the inputs' parents)."""
+    needles = [PATIENT.encode(), str(cohort_dir).encode()]
+    written = [f for root in (cohort_dir / "runs" / "local", shared_cache) for f in root.rglob("*") if f.is_file()]
+    assert any(f.name.endswith(".done.json") for f in written)  # the hidden state is among them
+    for f in written:
+        data = f.read_bytes()
+        assert not any(n in data for n in needles), f
+
+
 def test_dask_batch_gives_the_same_models_and_rows(local_rows, cohort_dir: Path, shared_cache, monkeypatch) -> None:
     monkeypatch.setenv("HEADMODEL_CACHE", str(shared_cache))
     dask_rows = run_batch(cohort_dir / "dask.yaml")
@@ -129,7 +142,7 @@ def test_a_rerun_skips_what_is_complete_and_current(local_rows, cohort_dir: Path
 def test_a_killed_worker_loses_only_its_subject_and_a_rerun_completes(
     local_rows, cohort_dir: Path, tmp_path: Path, shared_cache, monkeypatch
 ) -> None:
-    subjects = [{"id": v, "inputs": {"ct": str(cohort_dir / "data" / v / "ct")}} for v in VARIANTS[:3]]
+    subjects = [{"id": v, "inputs": {"ct": str(cohort_dir / PATIENT / v / "ct")}} for v in VARIANTS[:3]]
     doc = {"base": str(cohort_dir / "base.yaml"), "output": str(tmp_path / "runs"), "subjects": subjects,
            "executor": {"kind": "local", "jobs": 1}}  # fmt: skip
     (tmp_path / "kill.yaml").write_text(yaml.safe_dump(doc))
@@ -169,7 +182,7 @@ def test_memory_budget_bounds_the_subjects_at_once(local_rows, cohort_dir: Path,
     """With a budget that fits one subject's estimate, two jobs still run one subject at a time."""
     import pipeline.batch as batch
 
-    subjects = [{"id": v, "inputs": {"ct": str(cohort_dir / "data" / v / "ct")}} for v in VARIANTS[:2]]
+    subjects = [{"id": v, "inputs": {"ct": str(cohort_dir / PATIENT / v / "ct")}} for v in VARIANTS[:2]]
     doc = {"base": str(cohort_dir / "base.yaml"), "output": str(tmp_path / "runs"), "subjects": subjects,
            "executor": {"kind": "local", "jobs": 2, "memory_gb": 1.0}}  # fmt: skip
     (tmp_path / "mem.yaml").write_text(yaml.safe_dump(doc))
@@ -201,8 +214,9 @@ def test_the_example_cohort_and_bad_cohorts(tmp_path: Path) -> None:
     specs = subject_specs(cohort, folder)
     assert [s.id for s in specs] == ["phantom", "phantom-coarse"]
     assert specs[0].fingerprint != specs[1].fingerprint  # same CT, different settings
-    coarse = yaml.safe_load(specs[1].run_file.read_text())
+    coarse = specs[1].config
     assert coarse["stages"]["decimate"]["target_faces"] == 10000 and coarse["output"].endswith("phantom-coarse")
+    assert not (tmp_path / "runs" / ".subjects").exists()  # resolved run files are not written: paths name patients
     for doc, needle in (
         ({"base": "x.yaml", "output": "o", "subjects": [{"id": "a"}, {"id": "a"}]}, "duplicate subject ids: a"),
         ({"base": "x.yaml", "output": "o", "subjects": [{"id": "../etc"}]}, "subjects.0.id"),
@@ -231,9 +245,8 @@ def test_a_folder_pattern_makes_one_subject_per_sub_folder(tmp_path: Path) -> No
     (tmp_path / "c.yaml").write_text(yaml.safe_dump(doc))
     specs = {s.id: s for s in subject_specs(*load_cohort(tmp_path / "c.yaml"))}
     assert sorted(specs) == ["p1", "p2"]
-    p1 = yaml.safe_load(specs["p1"].run_file.read_text())
-    assert p1["inputs"]["ct"] == str((tmp_path / "dicoms" / "p1").resolve())
-    assert yaml.safe_load(specs["p2"].run_file.read_text())["stages"]["decimate"]["target_faces"] == 5000
+    assert specs["p1"].config["inputs"]["ct"] == str((tmp_path / "dicoms" / "p1").resolve())
+    assert specs["p2"].config["stages"]["decimate"]["target_faces"] == 5000
 
 
 def _named_dicoms(folder: Path, name: str, pid: str, n: int = 3) -> Path:
@@ -305,23 +318,24 @@ def test_a_subject_made_by_another_version_of_a_stage_runs_again(tmp_path: Path)
     installed now (the stage cache's key besides parameters and inputs, which the fingerprint holds)
     and a plan that made every artefact the plan for its run file makes now (a stage added to a route)."""
     from pipeline.batch import SubjectSpec, _done
-    from pipeline.config import load_run_file
+    from pipeline.config import validate_run_dict
     from pipeline.planner import make_plan
     from pipeline.stage import load_stages
 
     reg = load_stages()
-    out, run_file = tmp_path / "s1", tmp_path / "s1.yaml"
+    out, state = tmp_path / "s1", tmp_path / ".subjects" / "s1"
     out.mkdir()
+    state.parent.mkdir()
     bundled = Path(__file__).resolve().parent.parent / "sample_volumes" / "normal" / "ct"
-    run_file.write_text(yaml.safe_dump({"inputs": {"ct": str(bundled)}, "output": str(out)}))
-    plan = make_plan(load_run_file(run_file)).to_dict()
+    config = {"inputs": {"ct": str(bundled)}, "output": str(out)}
+    plan = make_plan(validate_run_dict(config, base_dir=tmp_path)).to_dict()
     dec, vtk_version = reg["decimate"], reg["decimate"].backend("vtk").version()
     steps = [
         {"stage": "read_dicom", "version": reg["read_dicom"].version, "backend": None, "backend_version": ""},
         {"stage": "decimate", "version": dec.version, "backend": "vtk", "backend_version": vtk_version},
     ]
-    run_file.with_suffix(".done.json").write_text(json.dumps({"fingerprint": "f0", "row": {"subject": "s1"}}))
-    spec = SubjectSpec("s1", run_file, out, "f0", 700.0)
+    spec = SubjectSpec("s1", config, out, "f0", 700.0, state)
+    spec.state_file(".done.json").write_text(json.dumps({"fingerprint": "f0", "row": {"subject": "s1"}}))
 
     def done_with(record: list[dict], status: str = "ok", made: dict = plan) -> tuple[dict | None, list[str]]:
         (out / "run.json").write_text(json.dumps({"status": status, "stages": record, "plan": made}))
@@ -344,4 +358,4 @@ def test_a_subject_made_by_another_version_of_a_stage_runs_again(tmp_path: Path)
     row, said = done_with(steps, made={**plan, "route": "photos"})
     assert row is None and "route photos -> ct" in said[0]
     assert done_with(steps, made={})[0] is None  # no plan record: not known to be current
-    assert _done(SubjectSpec("s1", run_file, out, "f1", 700.0)) is None  # another configuration or input
+    assert _done(SubjectSpec("s1", config, out, "f1", 700.0, state)) is None  # another configuration or input

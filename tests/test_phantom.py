@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections import OrderedDict
 from pathlib import Path
 
@@ -52,6 +53,12 @@ def test_dicom_files_are_byte_identical_for_the_same_phantom(tmp_path: Path) -> 
     )
 
 
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def test_phantom_folder_is_written_whole_and_never_over_foreign_files(tmp_path: Path) -> None:
     from pipeline.errors import InputError
 
@@ -59,12 +66,19 @@ def test_phantom_folder_is_written_whole_and_never_over_foreign_files(tmp_path: 
     out = tmp_path / "p"
     write_phantom(ph, out, nrrd=False, truth=False, modalities=False)
     first = InputPath(out / "ct", "ct").content_hash()
-    (out / "stale.txt").write_text("from an older phantom")
-    write_phantom(ph, out, nrrd=False, truth=False, modalities=False)  # a phantom folder: replaced whole
-    assert not (out / "stale.txt").exists()
+    write_phantom(ph, out, nrrd=False, truth=False, modalities=False)  # its own phantom folder: replaced whole
     assert InputPath(out / "ct", "ct").content_hash() == first
     assert sorted(p.name for p in tmp_path.iterdir()) == ["p"]  # no staging or old folder left
-    assert (out.stat().st_mode & 0o777) == 0o755  # not mkdtemp's private 0700
+    assert (out.stat().st_mode & 0o777) == 0o777 & ~_umask()  # the umask's, not mkdtemp's private 0700
+    # a file the user added to a phantom folder, or a file the user changed, is not the generator's to delete
+    (out / "notes.txt").write_text("the user's")
+    with pytest.raises(InputError, match=r"did not write, or that changed since: notes\.txt"):
+        write_phantom(ph, out, nrrd=False, truth=False, modalities=False)
+    (out / "notes.txt").unlink()
+    (out / "ct" / "slice_0000.dcm").write_bytes(b"edited")
+    with pytest.raises(InputError, match=r"ct/slice_0000\.dcm \(changed\)"):
+        write_phantom(ph, out, nrrd=False, truth=False, modalities=False)
+    assert (out / "ct" / "slice_0000.dcm").read_bytes() == b"edited"
     mine = tmp_path / "mine"
     mine.mkdir()
     (mine / "notes.txt").write_text("the user's")

@@ -165,7 +165,8 @@ def test_failed_run_keeps_the_last_good_output_and_leaves_no_half_model(
     assert sorted(p.name for p in failed.iterdir()) == ["log.txt", "report.html", "run.json"]
     assert "disk on fire" in (failed / "log.txt").read_text()
     report = (failed / "report.html").read_text()
-    assert "This run failed" in report and "StageError" in report and "disk on fire" in report
+    assert "This run failed in stage <b>write_model</b>" in report and "A processing stage failed" in report
+    assert "disk on fire" in report
     assert json.loads((failed / "run.json").read_text())["status"] == "failed"
     leftovers = [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]
     assert leftovers == []

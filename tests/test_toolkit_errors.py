@@ -27,13 +27,14 @@ def test_vtk_error_is_raised(tmp_path: Path) -> None:
     ("name", "text", "says"),
     [
         ("empty.ply", "", "the mesh file is empty (0 bytes)"),
-        ("cut.ply", "ply\nformat ascii 1.0\nelement vertex 3\n", "vtkPLYReader: Cannot read geometry"),
+        ("cut.ply", "ply\nformat ascii 1.0\nelement vertex 3\n", "not a valid PLY file (line 4: early end-of-file)"),
         ("cut.stl", "solid x\nfacet normal 0 0 1\n", "vtkSTLReader: STLReader error reading file"),
     ],
 )
 def test_an_unreadable_mesh_is_named_in_the_readers_own_words(tmp_path: Path, name: str, text: str, says: str) -> None:
     """The reader's message comes first, without VTK's source lines and object addresses; the
-    pipeline's generic "returned failure" and its request dump only in the log."""
+    pipeline's generic "returned failure" and its request dump only in the log. (PLY files are read
+    by plyfile, whose message names the line.)"""
     from pipeline.errors import InputError
     from stages.io.meshes import read_mesh
 

@@ -23,7 +23,7 @@ import logging
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from pipeline.data import Landmarks, Mesh
 from pipeline.errors import StageError
@@ -48,13 +48,28 @@ DETAIL_REGIONS: dict[str, tuple[tuple[str, ...], float]] = {
 }
 
 
-class DecimateParams(Params):
-    """Target face counts, adaptivity and the decimation backend."""
+#: the smaller parts' own face targets, while the run file gives no target_faces (they need fewer faces
+#: for the same edge length as the skin and cranium)
+PART_TARGET_FACES = {"mandible": 20000, "maxilla": 12000, "teeth_upper": 6000, "teeth_lower": 6000}
 
-    target_faces: int = Field(40000, gt=0, description="Faces per surface after decimation.")
+
+class DecimateParams(Params):
+    """Target face counts, adaptivity and the decimation backend.
+
+    Which target a surface gets: its entry in ``surface_target_faces`` when it has one, else
+    ``target_faces``. When neither is given, ``surface_target_faces`` holds the smaller parts' own
+    targets (``PART_TARGET_FACES``); a ``target_faces`` given without ``surface_target_faces`` applies
+    to every surface, the small parts too (a user's value wins over the built-in ones).
+    """
+
+    target_faces: int = Field(
+        40000, gt=0, description="Faces per surface after decimation (every surface not in surface_target_faces)."
+    )
     surface_target_faces: dict[str, int] = Field(
-        default_factory=lambda: {"mandible": 20000, "maxilla": 12000, "teeth_upper": 6000, "teeth_lower": 6000},
-        description="Per-surface overrides of target_faces, by surface name (skin, cranium, mandible, ...).",
+        default_factory=lambda: dict(PART_TARGET_FACES),
+        description="Faces per surface by name (skin, cranium, mandible, ...), over target_faces. Default: "
+        "mandible 20000, maxilla 12000, teeth 6000 per arch, unless target_faces is given: then none "
+        "(target_faces applies to all).",
     )
     adaptive: Literal["off", "curvature", "landmarks"] = Field(
         "landmarks",
@@ -74,6 +89,13 @@ class DecimateParams(Params):
     aggressiveness: float = Field(
         7.0, ge=0, le=10, description="fast-simplification `agg`: higher is faster and coarser."
     )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _given_target_wins(cls, data: Any) -> Any:
+        if isinstance(data, dict) and "target_faces" in data and data.get("surface_target_faces") is None:
+            return {**data, "surface_target_faces": {}}
+        return data
 
     def target_for(self, name: str) -> int:
         return self.surface_target_faces.get(name, self.target_faces)
@@ -382,11 +404,14 @@ def decimate(
             arrays = {k: np.asarray(a)[j] for k, a in src.point_arrays.items()}
             dec = Mesh(dec.vertices_mm, dec.faces, arrays, dec.cell_arrays, dec.name)
         entry["faces_out"] = dec.n_faces
+        why = "surface_target_faces" if name in params.surface_target_faces else "target_faces"
         log.info(
-            "%s: %d -> %d faces (%s%s)",
+            "%s: %d -> %d faces (target %d from %s; %s%s)",
             name,
             entry["faces_in"],
             dec.n_faces,
+            entry["target"],
+            why,
             backend,
             ", adaptive" if "regions" in entry else "",
         )

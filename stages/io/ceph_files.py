@@ -404,7 +404,8 @@ def load_cephalogram(
     img = read_radiograph(image.path)
     pf = read_image_points(landmarks.path)
     side = read_geometry_sidecar(geometry.path) if geometry is not None else normalise_geometry(pf.geometry or {})
-    prov = {"landmarks": f"{landmarks.path.name} ({pf.format})"}
+    # the file by its role, not its name: files are named after patients as folders are
+    prov = {"landmarks": f"inputs.cephalograms.{view}_landmarks ({pf.format})"}
     if view == "lateral":  # the ISBI 19 are the lateral cephalogram's standard set: say which are absent
         absent = [ISBI_LATERAL[i] for i in sorted(ISBI_LATERAL) if ISBI_LATERAL[i] not in pf.points_px]
         if absent:
@@ -458,7 +459,7 @@ def load_cephalogram(
 
 @stage(
     name="read_cephalograms",
-    version="1",
+    version="2",
     params=ReadCephParams,
     consumes={
         "lateral": "input.ceph_lateral",

@@ -1,11 +1,16 @@
 """Read and write surface files: VTP (default), STL, PLY, OBJ, VTK legacy.
 
-Writers go through VTK and raise on VTK errors; the format follows the suffix.
+Writers go through VTK and raise on VTK errors; the format follows the suffix. PLY files are read
+by plyfile, which checks what it reads against the header; VTK's PLY reader trusts the header and
+crashes the process on a damaged binary file (a block of bytes doubled or cut). Every reader's
+result is checked: triangles, indices within the vertices, finite coordinates.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+
+import numpy as np
 
 from pipeline.atomic import atomic_path
 from pipeline.data import Mesh
@@ -82,6 +87,8 @@ def read_mesh(path: str | Path, name: str = "") -> Mesh:
     cls = readers.get(p.suffix.lower())
     if cls is None:
         raise InputError(p, f"unknown mesh format '{p.suffix}'.", f"Use one of {', '.join(MESH_SUFFIXES)}.")
+    if p.suffix.lower() == ".ply":
+        return _checked(_read_ply(p, name or p.stem), p)
     r = cls()
     r.SetFileName(str(p))
     tri = vtkTriangleFilter()
@@ -96,4 +103,67 @@ def read_mesh(path: str | Path, name: str = "") -> Mesh:
     out = tri.GetOutput()
     if out.GetNumberOfCells() == 0:
         raise InputError(p, "the file holds no triangles.", "Give a surface mesh.")
-    return Mesh.from_vtk(out, name or p.stem)
+    try:
+        mesh = Mesh.from_vtk(out, name or p.stem)
+    except ValueError as exc:  # indices out of range: what a damaged file gives VTK's reader
+        raise InputError(p, f"holds a damaged mesh ({exc}).", "Export or copy the mesh again.") from None
+    return _checked(mesh, p)
+
+
+def _checked(mesh: Mesh, p: Path) -> Mesh:
+    """The mesh, once it is known to have triangles on finite vertices of its own."""
+    if mesh.n_faces == 0:
+        raise InputError(p, "the file holds no triangles.", "Give a surface mesh.")
+    if mesh.faces.min() < 0 or mesh.faces.max() >= mesh.n_vertices:
+        raise InputError(
+            p,
+            f"its faces refer to vertex {int(mesh.faces.max())} of {mesh.n_vertices} (or below 0): the file is "
+            "damaged.",
+            "Export or copy the mesh again.",
+        )
+    bad = ~np.isfinite(mesh.vertices_mm).all(axis=1)
+    if bad.any():
+        raise InputError(
+            p, f"{int(bad.sum())} of its {mesh.n_vertices} vertices have no finite coordinates (NaN or infinite).",
+            "Export the mesh again, or remove those vertices (MeshLab: Cleaning and Repairing).",
+        )  # fmt: skip
+    return mesh
+
+
+def _read_ply(p: Path, name: str) -> Mesh:
+    """A PLY file (ASCII or binary) by plyfile: vertices, faces (polygons split into fans) and vertex
+    colours (``RGB``, or ``RGBA`` with alpha, as VTK names them)."""
+    import plyfile
+
+    try:
+        ply = plyfile.PlyData.read(str(p))
+        vert, face = ply["vertex"].data, ply["face"].data
+    except KeyError as exc:
+        raise InputError(
+            p, f"the PLY file has no {exc} element.", "Give a surface mesh with vertices and faces."
+        ) from None
+    except Exception as exc:  # plyfile's PlyParseError, and what a damaged file raises in numpy
+        raise InputError(p, f"is not a valid PLY file ({exc}).", "Export or copy the mesh again.") from None
+    fields = vert.dtype.names or ()
+    if not {"x", "y", "z"} <= set(fields):
+        raise InputError(p, "its vertices have no x, y, z.", "Give a surface mesh.")
+    xyz = np.column_stack([vert["x"], vert["y"], vert["z"]]).astype(np.float64)
+    key = next((k for k in ("vertex_indices", "vertex_index") if k in (face.dtype.names or ())), None)
+    if key is None:
+        raise InputError(p, "its faces have no vertex_indices.", "Give a surface mesh.")
+    lists = face[key]
+    counts = np.fromiter((len(f) for f in lists), np.int64, len(lists))
+    if len(lists) and (counts == 3).all():
+        tris = np.stack(lists).astype(np.int64)
+    else:  # polygons: fans (a0, ai, ai+1); fewer than 3 corners: no triangle
+        tris = np.array([(f[0], f[i], f[i + 1]) for f in lists for i in range(1, len(f) - 1)], np.int64).reshape(-1, 3)
+    arrays = {}
+    if {"red", "green", "blue"} <= set(fields):
+        rgb = [vert[c] for c in ("red", "green", "blue", "alpha") if c in fields]
+        arrays["RGBA" if len(rgb) == 4 else "RGB"] = np.column_stack(rgb).astype(np.uint8)
+    if len(tris) and (tris.min() < 0 or tris.max() >= len(xyz)):
+        raise InputError(
+            p, f"its faces refer to vertex {int(tris.max())} of {len(xyz)} (or below 0): the file is damaged.",
+            "Export or copy the mesh again.",
+        )  # fmt: skip
+    return Mesh(xyz, tris.astype(np.int32), arrays, name=name)

@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import json
 import logging
-import shutil
 import tempfile
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -99,7 +98,7 @@ class Check:
 def ensure_phantom(preset: str, root: Path, overrides: dict[str, Any] | None = None, modalities: bool = False) -> Path:
     """``root/<preset>``: the phantom with its truth, made (atomically) unless it is there and current;
     ``modalities``: also its cephalograms, photos and scan (and their run files), for the other routes."""
-    from sample_volumes.phantom import GENERATOR_VERSION, make_phantom, write_phantom
+    from sample_volumes.phantom import GENERATOR_VERSION, check_phantom_destination, make_phantom, write_phantom
     from sample_volumes.presets import preset_params
 
     params = preset_params(preset, **(overrides or {}))
@@ -111,9 +110,8 @@ def ensure_phantom(preset: str, root: Path, overrides: dict[str, Any] | None = N
         doc = json.loads(meta.read_text())
         if doc.get("generator_version") == GENERATOR_VERSION and doc.get("params") == want:
             return folder
+    check_phantom_destination(folder)  # refused before the work, not after
     log.info("generating the '%s' phantom -> %s", preset, folder)
-    if folder.exists() and not meta.is_file():  # regress's own folder, left without its phantom.json
-        shutil.rmtree(folder)
     write_phantom(make_phantom(params), folder, truth=True, modalities=modalities)  # built beside, swapped in
     return folder
 

@@ -32,9 +32,7 @@ import csv
 import hashlib
 import json
 import logging
-import os
 import shutil
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,6 +44,7 @@ from scipy.optimize import least_squares
 
 from pipeline.data import HeadModel
 from pipeline.errors import ConfigError, ConfigProblem, InputError
+from pipeline.folders import make_staging, manifest, replace_blockers, replace_dir, summarise_paths, unwritable_error
 from pipeline.stage import Params, stage
 from stages.physics.build import PhysicsParams, SimModel, build_network, restrict_to_active
 from stages.physics.integrate import LinearSolver, SolveStats, static_equilibrium
@@ -459,22 +458,50 @@ def write_estimate(model: HeadModel, spec: dict[str, Any], params: EstimateParam
         params=params,
     )  # fmt: skip
     final = Path(folder_root) / f"estimate-{safe_name(str(spec.get('name', 'observed')))}"
-    final.parent.mkdir(parents=True, exist_ok=True)
-    folder = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-", dir=final.parent))  # written, then renamed
-    # provenance: which targets, by content (the stage reads the file itself and is not cached)
-    digest = hashlib.sha256(Path(spec["targets"]).read_bytes()).hexdigest()
-    doc = {"targets_file": Path(spec["targets"]).name, "targets_sha256": digest, **res.to_dict()}
-    (folder / "estimate.json").write_text(json.dumps(doc, indent=1))
-    with open(folder / "residuals.csv", "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["name", f"residual_{res.units}"])
-        for k, v in res.residual_mm.items():
-            w.writerow([k, f"{v:.4f}"])
-    files = ["estimate.json", "residuals.csv"]
-    if res.fitted_skin_mm is not None:
-        write_mesh(Mesh(res.fitted_skin_mm, res.fitted_skin_faces, name="skin"), folder / "fitted_skin.vtp")
-        files.append("fitted_skin.vtp")
-    if final.exists():  # an earlier estimate of the same name (an output, never an input)
-        shutil.rmtree(final)
-    os.replace(folder, final)
+    _check_estimate_destination(final)
+    try:
+        folder = make_staging(final)  # written, then renamed
+    except OSError as exc:
+        raise unwritable_error(final, exc, "the estimate's folder") from None
+    try:
+        with open(folder / "residuals.csv", "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["name", f"residual_{res.units}"])
+            for k, v in res.residual_mm.items():
+                w.writerow([k, f"{v:.4f}"])
+        files = ["estimate.json", "residuals.csv"]
+        if res.fitted_skin_mm is not None:
+            write_mesh(Mesh(res.fitted_skin_mm, res.fitted_skin_faces, name="skin"), folder / "fitted_skin.vtp")
+            files.append("fitted_skin.vtp")
+        # provenance: which targets, by content (the stage reads the file itself and is not cached); the
+        # manifest: what a later estimate of the same name may replace
+        digest = hashlib.sha256(Path(spec["targets"]).read_bytes()).hexdigest()
+        doc = {"targets_file": "simulate.estimate.targets", "targets_sha256": digest, **res.to_dict()}
+        doc["files"] = manifest(folder)
+        (folder / ESTIMATE_RECORD).write_text(json.dumps(doc, indent=1))
+        replace_dir(folder, final)
+    except BaseException:
+        shutil.rmtree(folder, ignore_errors=True)
+        raise
     return {"folder": str(final), "files": files, "rms_residual": res.rms_residual, "units": res.units}
+
+
+#: an estimate folder's record of itself (results, provenance and the manifest of its files)
+ESTIMATE_RECORD = "estimate.json"
+
+
+def _check_estimate_destination(final: Path) -> None:
+    """Refuse to replace an estimate folder that holds what its estimate did not write (or is none)."""
+    blockers = replace_blockers(final, ESTIMATE_RECORD)
+    if blockers is None:
+        return
+    what = (
+        "it is not an estimate folder (no estimate.json listing its files)"
+        if not blockers
+        else f"it holds files its estimate did not write, or that changed since: {summarise_paths(blockers)}"
+    )
+    raise InputError(
+        final,
+        f"an estimate of this name exists, and {what}; writing the estimate replaces the whole folder.",
+        "Move those files out, give the estimate another name (--name), or write it elsewhere (-o).",
+    )
