@@ -115,7 +115,7 @@ def test_cache_clear_empties_a_cache_of_its_entries_only(
 
 
 def _ct_cache_copy(ct_run, session_cache: Path, dest: Path) -> dict[str, Path]:
-    """The entries the session's CT run used, copied into a cache of their own: stage -> entry folder."""
+    """The entries the shared CT run (conftest's ct_run) used, copied into a cache of their own: stage -> entry folder."""
     dest.mkdir()
     shutil.copy2(session_cache / "CACHEDIR.TAG", dest / "CACHEDIR.TAG")
     entries = {}
@@ -152,7 +152,7 @@ def test_a_damaged_cache_entry_is_dropped_and_recomputed(
     for stage in ("segment_ct", "smooth_surfaces", "fit_template"):
         assert rec[stage]["cache"] == "miss" and any("damaged" in w for w in rec[stage]["warnings"]), rec[stage]
     assert rec["read_dicom"]["cache"] == "hit"
-    # recomputed, the results are the same as the session run's (deterministic), and so are their hashes
+    # recomputed, the results are the same as the shared CT run's (deterministic), and so are their hashes
     first = {s["stage"]: s for s in json.loads((ct_run.output / "run.json").read_text())["stages"]}
     for stage in ("segment_ct", "smooth_surfaces", "fit_template"):
         assert rec[stage]["outputs"] == first[stage]["outputs"]
