@@ -42,7 +42,53 @@ def _add_overrides(p: argparse.ArgumentParser, help: str, flag: str = "--set", d
 
 def _add_run_file(p: argparse.ArgumentParser) -> None:
     p.add_argument("run_file", help="YAML run file (e.g. configs/ct.yaml)")
+    p.add_argument(
+        "-i", "--input", metavar="PATH",
+        help="the route's main input instead of the run file's: the CT folder (ct route), the scan (scan "
+        "routes), the lateral cephalogram (ceph_photo), the frontal photo (photos)",
+    )  # fmt: skip
+    p.add_argument("-o", "--output", metavar="FOLDER", help="the run folder (same as --set output=FOLDER)")
     _add_overrides(p, "override a run-file key (repeatable), e.g. --set inputs.ct=DIR")
+
+
+#: what a main input given with -i can be, by its name: a mesh is a scan, a folder or a volume file a CT
+_MESH_SUFFIXES = (".ply", ".obj", ".stl", ".vtp", ".vtk")
+_VOLUME_SUFFIXES = (".nrrd", ".nii", ".gz", ".mha", ".mhd")
+
+
+def _run_overrides(args: argparse.Namespace) -> list[str]:
+    """The ``--set`` overrides with ``-o`` and ``-i`` made into theirs. ``-i`` replaces the main input of
+    the route the run file takes (the first input that route needs).
+
+    Raises
+    ------
+    ConfigError : ``-i`` names a file of another kind than the route's main input (a mesh for a CT).
+    """
+    from pipeline.config import load_run_file
+    from pipeline.errors import ConfigError, ConfigProblem, PlanError
+    from pipeline.planner import INPUT_LABELS, make_plan
+
+    overrides = list(args.overrides)
+    if getattr(args, "output", None):
+        overrides.append(f"output={args.output}")
+    path = getattr(args, "input", None)
+    if not path:
+        return overrides
+    p = Path(path)
+    is_mesh = p.suffix.lower() in _MESH_SUFFIXES
+    try:
+        needs = make_plan(load_run_file(args.run_file, overrides)).route.needs[0]
+    except PlanError:  # the run file gives no input: the kind of the path decides
+        needs = "scan" if is_mesh else "ct" if (p.is_dir() or p.suffix.lower() in _VOLUME_SUFFIXES) else ""
+    key = INPUT_LABELS.get(needs)
+    wrong = (needs == "ct" and is_mesh) or (needs == "scan" and p.is_dir())
+    if key is None or wrong:
+        what = f"its route's main input is {key}" if key else "no route's main input is of this kind"
+        raise ConfigError([ConfigProblem(
+            "", f"{what}; give the input with --set inputs.<key>=PATH and a run file of its route (configs/ "
+            "and docs/cli.md list them)", f"-i {path}",
+        )])  # fmt: skip
+    return [*overrides, f"{key}={path}"]
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -158,7 +204,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from pipeline.progress import Progress
     from pipeline.runner import execute
 
-    overrides = list(args.overrides)
+    overrides = _run_overrides(args)
     if args.no_cache:
         overrides.append("cache.enabled=false")
     config = load_run_file(args.run_file, overrides)
@@ -180,10 +226,6 @@ def _cmd_run(args: argparse.Namespace) -> int:
             )
             + "\n"
         )
-    elif not args.quiet:
-        cached = len(result.cached_stages)
-        if cached:
-            print(f"({cached} of {len(result.provenance)} stages served from the cache)", file=sys.stderr)
     return 0
 
 
@@ -191,7 +233,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     from pipeline.config import load_run_file
     from pipeline.planner import make_plan
 
-    config = load_run_file(args.run_file, args.overrides)
+    config = load_run_file(args.run_file, _run_overrides(args))
     plan = make_plan(config)
     unused = plan.unused_stage_blocks(config)
     if args.json:
@@ -207,7 +249,7 @@ def _cmd_validate(args: argparse.Namespace) -> int:
     from pipeline.config import load_run_file
     from pipeline.runner import preflight
 
-    config = load_run_file(args.run_file, args.overrides)
+    config = load_run_file(args.run_file, _run_overrides(args))
     check = preflight(config)
     print(f"{args.run_file}: valid. {check.summary()}")
     for w in check.warnings:

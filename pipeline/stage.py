@@ -29,6 +29,7 @@ import functools
 import importlib
 import inspect
 import logging
+import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib.metadata import entry_points
@@ -170,6 +171,15 @@ class StageSpec:
 
 registry: dict[str, StageSpec] = {}
 
+
+def _summary(doc: str) -> str:
+    """A stage's one-line summary: the first sentence of its docstring's first paragraph, without
+    pointers to the module's docstring."""
+    para = " ".join(doc.split("\n\n")[0].split())
+    first = re.split(r"(?<=[.!?])\s+(?=[A-Z`])", para, maxsplit=1)[0]
+    return re.sub(r"\s*\((see )?(the )?module docstring\)", "", first).strip()
+
+
 F = TypeVar("F", bound=Callable[..., Any])
 
 
@@ -230,7 +240,7 @@ def stage(
             sink=sink,
             cache_files=cache_files,
             domain=domain,
-            summary=doc.splitlines()[0] if doc else "",
+            summary=_summary(doc),
         )
 
         @functools.wraps(func)
@@ -249,14 +259,41 @@ def stage(
     return deco
 
 
+#: the modules that declare the built-in stages, imported by :func:`load_stages` (the registry is
+#: loaded lazily: importing ``stages`` or one of its helper modules registers nothing)
+BUILTIN_STAGE_MODULES = (
+    "stages.io.dicom",
+    "stages.io.ceph_files",
+    "stages.io.photo_files",
+    "stages.io.scan_files",
+    "stages.io.model_files",
+    "stages.io.simulation_files",
+    "stages.ct.segment",
+    "stages.ct.surface",
+    "stages.ct.decimate",
+    "stages.ceph.cephalometry",
+    "stages.ceph.fit",
+    "stages.photo.fit",
+    "stages.scan.fit",
+    "stages.model.fit",
+    "stages.model.assemble",
+    "stages.simulate.expression",
+    "stages.simulate.estimate",
+    "stages.simulate.surgery",
+    "stages.report.render",
+    "stages.report.truth",
+)
+
 _loaded = False
 
 
 def load_stages() -> dict[str, StageSpec]:
-    """Import the built-in stages and any plugins (entry point group ``headmodel.stages``)."""
+    """The stage registry: the built-in stages (:data:`BUILTIN_STAGE_MODULES`) and any plugins (entry
+    point group ``headmodel.stages``), imported on the first call."""
     global _loaded
     if not _loaded:
-        importlib.import_module("stages")
+        for module in BUILTIN_STAGE_MODULES:
+            importlib.import_module(module)
         for ep in entry_points(group="headmodel.stages"):
             try:
                 ep.load()

@@ -1,16 +1,8 @@
-"""headmodel's processing stages, grouped by domain.
+"""headmodel's processing stages, grouped by domain (``io``, ``ct``, ``ceph``, ``photo``, ``scan``,
+``mesh``, ``model``, ``physics``, ``simulate``, ``report``).
 
-Importing this package registers every built-in stage with
-:data:`pipeline.stage.registry` (the engine loads it through
-:func:`pipeline.stage.load_stages`, never directly).
+Importing this package imports nothing else: the engine registers the built-in stages by importing
+the modules listed in :data:`pipeline.stage.BUILTIN_STAGE_MODULES` when it first needs the registry
+(:func:`pipeline.stage.load_stages`), so that a helper module (``stages.model.landmarks``) loads
+only what it uses.
 """
-
-from stages.ceph import cephalometry  # noqa: F401
-from stages.ceph import fit as ceph_fit  # noqa: F401
-from stages.ct import decimate, segment, surface  # noqa: F401
-from stages.io import ceph_files, dicom, model_files, photo_files, scan_files, simulation_files  # noqa: F401
-from stages.model import assemble, fit  # noqa: F401
-from stages.photo import fit as photo_fit  # noqa: F401
-from stages.report import render, truth  # noqa: F401
-from stages.scan import fit as scan_fit  # noqa: F401
-from stages.simulate import estimate, expression, surgery  # noqa: F401

@@ -606,12 +606,17 @@ def _worker(argv: list[str]) -> int:
     before each and its outcome after."""
     bases, scratch, cache, seed = Path(argv[0]), Path(argv[1]), Path(argv[2]), int(argv[3])
     os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
+    # the protocol on a descriptor of its own: libraries (GDCM, VTK) write to descriptor 1 directly
+    proto = os.fdopen(os.dup(1), "w")
+    os.dup2(os.open(os.devnull, os.O_WRONLY), 1)
     for line in sys.stdin:
         case = Case(**json.loads(line))
         work, run_file, before = prepare_case(case, bases, scratch, seed)
-        print(json.dumps({"start": asdict(case)}), flush=True)
+        proto.write(json.dumps({"start": asdict(case)}) + "\n")
+        proto.flush()
         res = run_case(case, work, run_file, before, cache)
-        print(json.dumps({"done": asdict(res)}), flush=True)
+        proto.write(json.dumps({"done": asdict(res)}) + "\n")
+        proto.flush()
     return 0
 
 
@@ -657,7 +662,10 @@ def campaign(kinds: list[str], n: int, seed: int, root: Path, run_every: int = 1
                 else:
                     todo = []
                 break
-            msg = json.loads(line)
+            try:
+                msg = json.loads(line)
+            except ValueError:  # not the protocol's
+                continue
             if "start" in msg:
                 current, started = Case(**msg["start"]), time.monotonic()
                 continue
