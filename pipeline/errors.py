@@ -83,9 +83,10 @@ class ConfigError(HeadmodelError):
         count = f"{n} problem{'s' if n != 1 else ''}"
         from_set = sum(1 for p in self.problems if p.given_in)
         if from_set and from_set == n:
-            head = f"The --set option{'s are' if from_set != 1 else ' is'} invalid: {count}."
+            head = f"The command-line option{'s are' if from_set != 1 else ' is'} invalid: {count}."
         elif from_set:
-            head = f"The run file{' ' + self.source if self.source else ''} and its --set options are invalid: {count}."
+            where = f" {self.source}" if self.source else ""
+            head = f"The run file{where} and its command-line options are invalid: {count}."
         else:
             head = f"The run file is invalid{' in ' + self.source if self.source else ''}: {count}."
         lines = [head] + [f"  - {p}" for p in self.problems]

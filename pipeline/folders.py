@@ -287,6 +287,8 @@ def unwritable_error(path: Path, exc: OSError, what: str = "the output folder") 
         problem = f"{what} cannot be written: {where} is on a read-only file system."
     elif exc.errno in (errno.EACCES, errno.EPERM):
         problem = f"{what} cannot be written: permission denied in {where}."
+    elif exc.errno == errno.ENAMETOOLONG:
+        problem = f"{what} cannot be made: a name in its path is longer than the file system allows."
     elif exc.errno == errno.ENOSPC:
         problem = f"{what} cannot be written: the disk holding {where} is full."
     else:
@@ -297,8 +299,11 @@ def unwritable_error(path: Path, exc: OSError, what: str = "the output folder") 
 def _file_on_the_way(path: Path) -> Path | None:
     """The first ancestor of ``path`` (or itself) that exists and is not a folder."""
     for p in [path, *path.parents][::-1]:
-        if p.exists() and not p.is_dir():
-            return p
+        try:
+            if p.exists() and not p.is_dir():
+                return p
+        except OSError:  # a name too long: nothing below it exists
+            return None
     return None
 
 

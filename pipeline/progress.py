@@ -1,5 +1,6 @@
-"""Progress reporting for runs: a spinner on a terminal, plain lines otherwise,
-nothing with ``--quiet``, JSON lines with ``--json``.
+"""Progress reporting for runs: a spinner on a terminal, plain lines otherwise (with a line every
+:data:`HEARTBEAT_S` seconds while a long stage runs, so that a log or a CI console shows the run is
+alive), nothing with ``--quiet``, JSON lines with ``--json``.
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ __all__ = ["Progress"]
 
 Mode = Literal["auto", "tty", "plain", "quiet", "json"]
 _FRAMES = "⠋⠙⠹⠸⠼⠴⠦⠧⠇⠏"
+#: seconds between "still running" lines when the output is not a terminal
+HEARTBEAT_S = 10.0
 
 
 class Progress:
@@ -53,6 +56,10 @@ class Progress:
             self.stream.flush()
             i += 1
 
+    def _heartbeat(self) -> None:
+        while not self._stop.wait(HEARTBEAT_S):
+            self._print(f"{self._label} still running ({time.perf_counter() - self._t0:.0f} s)")
+
     # ----------------------------------------------------------------- events
     def planned(self, route: str, n_steps: int, output: str) -> None:
         if self.mode == "json":
@@ -75,9 +82,10 @@ class Progress:
         self._t0 = time.perf_counter()
         if self.mode == "json":
             self._emit_json("stage_start", index=index, total=total, stage=stage)
-        elif self.mode == "tty":
+        elif self.mode in ("tty", "plain"):
             self._stop.clear()
-            self._spin = threading.Thread(target=self._spinner, daemon=True)
+            target = self._spinner if self.mode == "tty" else self._heartbeat
+            self._spin = threading.Thread(target=target, daemon=True)
             self._spin.start()
 
     def stage_end(self, index: int, total: int, stage: str, seconds: float, cached: bool, ok: bool = True) -> None:
@@ -85,7 +93,8 @@ class Progress:
             self._stop.set()
             self._spin.join()
             self._spin = None
-            self.stream.write("\r\033[K")
+            if self.mode == "tty":
+                self.stream.write("\r\033[K")
         how = "cached" if cached else f"{seconds:.2f} s"
         if self.mode == "json":
             self._emit_json("stage_end", index=index, total=total, stage=stage, seconds=seconds, cached=cached, ok=ok)
@@ -93,8 +102,14 @@ class Progress:
             mark = "ok" if ok else "FAILED"
             self._print(f"[{index}/{total}] {stage:<22} {mark} ({how})")
 
-    def finished(self, output: str, seconds: float, ok: bool, message: str = "") -> None:
+    def finished(
+        self, output: str, seconds: float, ok: bool, message: str = "", cached: int = 0, stages: int = 0
+    ) -> None:
+        """The run's end; ``cached`` of ``stages`` were served from the cache. The last line names the
+        report, the page to open first."""
         if self.mode == "json":
             self._emit_json("finished", ok=ok, output=output, seconds=seconds, message=message)
         elif self.mode != "quiet" and ok:  # failures are printed by the CLI as one paragraph
-            self._print(f"headmodel: done in {seconds:.1f} s -> {output}")
+            note = f" ({cached} of {stages} stages from the cache)" if cached else ""
+            self._print(f"headmodel: done in {seconds:.1f} s{note} -> {output}")
+            self._print(f"headmodel: open {output}/report.html")

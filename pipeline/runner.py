@@ -685,7 +685,9 @@ def _execute_locked(
         if err is not exc:
             raise err from exc
         raise
-    progress.finished(str(output), result.seconds, ok=True)
+    progress.finished(
+        str(output), result.seconds, ok=True, cached=len(result.cached_stages), stages=len(result.provenance)
+    )
     return result
 
 

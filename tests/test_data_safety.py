@@ -115,7 +115,8 @@ def test_cache_clear_empties_a_cache_of_its_entries_only(
 
 
 def _ct_cache_copy(ct_run, session_cache: Path, dest: Path) -> dict[str, Path]:
-    """The entries the shared CT run (conftest's ct_run) used, copied into a cache of their own: stage -> entry folder."""
+    """The entries the shared CT run (conftest's ct_run) used, copied into a cache of their own: stage ->
+    entry folder."""
     dest.mkdir()
     shutil.copy2(session_cache / "CACHEDIR.TAG", dest / "CACHEDIR.TAG")
     entries = {}
