@@ -1,4 +1,4 @@
-# A cohort: the CT route over several subjects (issue 11). Here the bundled phantom twice, once with
+# A cohort: the CT route over several subjects. Here the bundled phantom twice, once with
 # coarser meshes; point `pattern.root` at a folder of DICOM folders for a real cohort.
 #   headmodel batch configs/cohort.yaml [--jobs 2] [--executor dask]
 base: ct.yaml

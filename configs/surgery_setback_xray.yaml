@@ -1,6 +1,6 @@
 # yaml-language-server: $schema=run.schema.json
-# The 6 mm mandibular setback of surgery_setback.yaml on a model built from X-rays (PAPER.md §5, §8:
-# the paper's surgery case was built this way): lateral + PA cephalograms with their landmarks and a
+# The 6 mm mandibular setback of surgery_setback.yaml on a model built from X-rays (the paper's
+# surgery case was built this way): lateral + PA cephalograms with their landmarks and a
 # frontal photo of the prognathic phantom -> 3D cephalometry -> fitted template -> FEM.
 # Make the phantom first (with its cephalograms and photos):
 #   headmodel phantom runs/prognathic --variant prognathic

@@ -303,7 +303,7 @@ def run_one(config_doc: dict[str, Any], row_path: Path, subject: str) -> dict[st
         row.update(status="killed", error_class="Interrupted", message=f"stopped ({type(exc).__name__})")
     row["wall_s"] = round(time.perf_counter() - t0, 2)
     # the whole run's (the runner resets the high-water mark per stage), and not the driver's it was started
-    # by, which ru_maxrss reported
+    # by, which ru_maxrss would report
     row["peak_rss_mib"] = round(process_peak_rss_mib(), 1)
     write_json_atomic(row_path, row)
     return row
@@ -348,7 +348,7 @@ def _thread_env(jobs: int) -> dict[str, str]:
     VTK's SMP filters, BLAS and OpenMP) get ``cores // jobs`` threads, so that two subjects do not fight
     over two cores. BLAS matters most: OpenBLAS's idle threads spin, so two FEM surgery solves at once
     took 8.7 s (linear) and 32 s (corotational) each with its default threads, 3.4 and 9.3 s with one
-    each (2 cores, 2026-12-17). Our loops and VTK's SMP filters here do not change results with the
+    each (on 2 cores). Our loops and VTK's SMP filters here do not change results with the
     thread count; BLAS's changes the last bits (the FEM answer by ~5e-9 mm), the same for every subject
     of a cohort."""
     n = str(max(1, (os.cpu_count() or 1) // max(1, jobs)))
@@ -503,7 +503,7 @@ def _run_locked(
     todo: list[SubjectSpec] = []
     root.mkdir(parents=True, exist_ok=True)
     for s in specs:
-        # a subject's resolved run file, which batches once kept here, names its inputs' paths
+        # a subject's resolved run file names its inputs' paths: none is kept here (one left over is removed)
         s.state_file(".yaml").unlink(missing_ok=True)
         prev = _done(s, echo) if resume else None
         if prev is not None:

@@ -1,6 +1,6 @@
 """The typed data objects passed between stages.
 
-Conventions (see DESIGN.md):
+Conventions (see docs/design.md):
 
 * physical space is DICOM/ITK **LPS, millimetres**; points are ``(x, y, z)``;
 * arrays from ``SimpleITK.GetArrayFromImage`` are indexed ``(z, y, x)``;
@@ -64,7 +64,7 @@ TISSUE_LABELS: dict[int, str] = {
     9: "bone",
     10: "neck_bones",
 }
-#: the skull's parts, each its own label and surface (issue 4), in the label table's order
+#: the skull's parts, each its own label and surface, in the label table's order
 SKULL_PART_NAMES: tuple[str, ...] = tuple(TISSUE_LABELS[k] for k in range(2, 7))
 
 
@@ -414,7 +414,7 @@ class TetMesh:
         h.update(b"TetMesh")
         for a in (self.nodes_mm, self.tets, self.region):
             hash_array(h, a)
-        if len(self.hanging):  # (an unrefined mesh hashes as before)
+        if len(self.hanging):  # (only a refined mesh hashes its hanging nodes)
             h.update(b"hanging")
             hash_array(h, self.hanging)
         for k in sorted(self.surface_tags):
@@ -500,7 +500,7 @@ class Cephalogram:
     """A radiograph with its cephalostat geometry and 2D landmarks.
 
     view : ``lateral`` or ``pa``; image : (rows, cols) array; ``source_midsagittal_mm``
-    is L1 and ``source_film_mm`` L2 of PAPER.md eq. 3; ``geometry`` the full
+    is L1 and ``source_film_mm`` L2 of the paper's eq. 3; ``geometry`` the full
     projection (:class:`stages.ceph.geometry.CephView` as a dict: source, film
     point and axes in the cephalostat frame, pixel spacing, principal point);
     ``contours_px`` named polylines (K, 2) in pixels (column, row);
@@ -625,7 +625,7 @@ class ModelLandmark:
 
 @dataclass(frozen=True, eq=False)
 class SoftTissueSprings:
-    """Springs from skull vertices along the bone normal to the skin (PAPER.md §2, soft-tissue layer).
+    """Springs from skull vertices along the bone normal to the skin (the paper's soft-tissue layer).
 
     All arrays have one row per spring: ``part`` (N,) index into ``parts``,
     ``skull_vertex`` (N,) vertex of that part, ``skin_vertex`` (N,) skin vertex
@@ -673,7 +673,7 @@ class SoftTissueSprings:
 
 @dataclass(frozen=True, eq=False)
 class HeadModel:
-    """The layered head model every route ends in (DESIGN.md).
+    """The layered head model every route ends in (docs/design.md).
 
     skin : the skin surface (point array ``region`` holds each vertex's region
     index into ``regions``); skull : part name -> surface (``cranium``,

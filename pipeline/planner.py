@@ -5,7 +5,9 @@ For the artefacts a run needs, the planner picks the most accurate producer
 whose inputs exist and whose backend is available, recursively, and records
 every rejected producer with its reason. Producers that define a route
 (``StageSpec.route``, e.g. the CT skin extractor) tie the plan to one of the
-routes of PAPER.md §1 / DESIGN.md; shared stages (``route=None``) serve all.
+routes of Table 1 of the paper the project implements, *3D Head Model
+Construction According to Available Data and Its Applications* (restated in
+docs/method.md); shared stages (``route=None``) serve all.
 
 Routes are tried from most to least accurate (or only the one the run file
 forces); the first that resolves is the plan. Each route's row in the table
@@ -48,7 +50,7 @@ class Route:
         return cls
 
 
-# Most accurate first (PAPER.md §1, DESIGN.md "Adaptive route selection").
+# Most accurate first (the paper's Table 1; docs/design.md).
 ROUTES: tuple[Route, ...] = (
     Route("ct", "3D CT", ("ct",), ("landmarks",), "high", "CT surface", "CT surface"),
     Route(

@@ -102,7 +102,7 @@ def install_toolkit_log_routing() -> None:
     """Redirect VTK and ITK output into Python logging (idempotent, process-wide).
 
     Another library may put its own VTK output window in ours' place (``import pyvista`` does, and then
-    logs VTK's errors to the root logger: they no longer raised in :func:`vtk_errors_raise`); ours is put
+    logs VTK's errors to the root logger: they would not raise in :func:`vtk_errors_raise`); ours is put
     back, here and so at every :func:`vtk_errors_raise`.
     """
     global _installed

@@ -340,8 +340,8 @@ def _build_anatomy(shape: AnatomyShape) -> Anatomy:
 
     def depth(p: np.ndarray) -> np.ndarray:
         # the chin's soft tissue follows the chin: below the mouth (z < -53), not above it
-        # (z > -47), a smoothstep between; a hard switch at z = -50 left a 1.0-1.6 mm step in
-        # the skin across the cheeks of every variant whose mandible moves (generator v3)
+        # (z > -47), a smoothstep between; a hard switch at z = -50 would leave a 1.0-1.6 mm step
+        # in the skin across the cheeks of every variant whose mandible moves
         s = np.clip((-47.0 - p[:, 2:3]) / 6.0, 0.0, 1.0)
         q = p - warp(p) * (s * s * (3 - 2 * s))
         d2 = ((q[:, None, :] - bump_c[None, :, :]) ** 2).sum(-1)

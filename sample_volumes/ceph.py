@@ -1,6 +1,6 @@
 """Simulated cephalograms: digitally reconstructed radiographs (DRR) with cephalostat geometry.
 
-Geometry (PAPER.md §5), in the head frame (origin mid-porion, x left, y
+Geometry (the paper's cephalostat), in the head frame (origin mid-porion, x left, y
 posterior, z up): the head is held by ear rods along the porion axis; the
 point source lies ``L1`` from the mid-sagittal plane (lateral view) or from
 the coronal plane through the porions (PA view), the film ``L2 = L1 + 150``
@@ -173,7 +173,7 @@ def write_ceph(path: Path, image: np.ndarray, geom: CephGeometry, points_px: dic
     path.with_suffix(".json").write_text(json.dumps(side, indent=2))
 
 
-# What a clinician marks on each view (PAPER.md §5): the lateral shows the midline skeleton, both
+# What a clinician marks on each view (the paper's X-ray route): the lateral shows the midline skeleton, both
 # sides' bilateral points as two images, and the soft-tissue profile; the PA shows bilateral and
 # midline skeletal points and the ear rods, but neither sella, the profile nor the posterior midline.
 LATERAL_SOFT = ("V'", "G'", "N'", "Prn", "Sn", "Ls", "Sto", "Li", "B'", "Pog'", "Gn'", "Me'")

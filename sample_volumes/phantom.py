@@ -26,10 +26,8 @@ from sample_volumes.sdf import SDF, Ellipsoid, Grid, RoundCone, Shell, Subtracti
 
 __all__ = ["Phantom", "PhantomParams", "make_phantom", "write_phantom"]
 
-# 2: alveolar crest below the crowns, deeper sella with tuberculum and dorsum, open palpebral
-#    fissures, truth landmarks on the visible part surfaces with head-scaled search boxes
-# 3: the chin's soft tissue follows a moved mandible through a smooth ramp (z -47 to -53 mm), not
-#    a switch at z = -50 that left a 1.0-1.6 mm step across the cheeks of the variants
+# written into phantom.json: a phantom made by another version of the generator is made again
+# (``headmodel regress``, the benchmarks' cached phantoms)
 GENERATOR_VERSION = "3"
 
 
@@ -596,7 +594,7 @@ def write_photos(phantom: Phantom, out: Path, lms_head: Landmarks, skin_head: An
 
 
 RUN_PHOTOS = """\
-# The photo route on this phantom's rendered frontal and profile photos (PAPER.md §4):
+# The photo route on this phantom's rendered frontal and profile photos:
 #   headmodel run run_photos.yaml
 # The frontal photo's 63 points are the exact ones (photos/frontal_points.csv); delete that line to
 # detect them with MediaPipe (pip install 'headmodel[photo]'). The profile's landmarks are traced
@@ -620,7 +618,7 @@ stages:
 
 
 RUN_SCAN = """\
-# The scan route on this phantom's simulated surface scan and cephalograms (PAPER.md §6):
+# The scan route on this phantom's simulated surface scan and cephalograms:
 #   headmodel run run_scan.yaml
 # The scan (scan/scan.ply: noise, holes, cut neck, an arbitrary scanner pose, vertex colours) is
 # the model's skin; the skull comes from the cephalograms, registered to the scan by the lateral
@@ -667,7 +665,7 @@ output: runs/all
 
 
 RUN_XRAY = """\
-# The X-ray route on this phantom's simulated cephalograms and frontal photo (PAPER.md §5):
+# The X-ray route on this phantom's simulated cephalograms and frontal photo:
 #   headmodel run run_xray.yaml
 # Relative paths are relative to this file.
 inputs:

@@ -7,7 +7,7 @@ extrinsics go into the sidecar, and every feature point's 2D position is the
 exact pinhole projection of its 3D point (checked against VTK's own
 world-to-display transform in the tests).
 
-Frontal feature points (PAPER.md §4, 63 in all): 12 on each eye contour (the
+Frontal feature points (the paper's, 63 in all): 12 on each eye contour (the
 lid line of the closed eyes, upper and lower lid), 5 on the lower nose (alae,
 alar bases, subnasale), 17 on the mouth contour (the vermilion border), 17 on
 the face outline (silhouette from ear level around the chin).

@@ -53,7 +53,7 @@ LIPSCHITZ = 2.0
 
 @dataclass(frozen=True)
 class HU:
-    """Hounsfield units per tissue (issue 3 specification; typical clinical values)."""
+    """Hounsfield units per tissue (typical clinical values)."""
 
     air: float = -1000.0
     fat: float = -100.0

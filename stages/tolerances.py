@@ -21,29 +21,29 @@ DICOM_HU_ABS = 0
 
 # -------------------------------------------------------------- decimation
 
-#: "far fewer faces than the raw iso-surface" (issue 2): at least this factor.
+#: a decimated surface has far fewer faces than the raw iso-surface: at least this factor.
 #: The bundled phantom's raw skin has ~150 k faces and the default target is
 #: 40 k, a factor of ~3.8; real 512² CTs reduce by 30-100×.
 MIN_DECIMATION_FACTOR = 3.0
 
-#: fast-simplification may stop a little above the target (MEASURED.md);
+#: fast-simplification may stop a little above the target face count;
 #: accept this relative overshoot before retrying more aggressively.
 DECIMATION_TARGET_SLACK = 0.05
 
 # ----------------------------------------------------------------- accuracy
 
 #: Mean and 95th-percentile surface distance of CT surfaces to the phantom's
-#: exact surfaces, in voxels of the CT grid (issue 4 targets).
+#: exact surfaces, in voxels of the CT grid (the CT route's accuracy targets).
 SURFACE_MEAN_VOXELS = 0.3
 SURFACE_P95_VOXELS = 1.0
 
-#: Dice of labels against the phantom's label map (issue 4 targets).
+#: Dice of labels against the phantom's label map (the CT route's accuracy targets).
 DICE_SOFT_TISSUE = 0.98
 DICE_BONE_PART = 0.90
 
 # Where the CT route does not reach the targets, the level it does reach is
 # guarded instead, each with its reason (measured on the bundled grid,
-# 1.6 x 1.6 x 2.0 mm, see the issue-4 note):
+# 1.6 x 1.6 x 2.0 mm):
 #
 # * teeth: crowns are ~5 voxels across on this grid, so most of their voxels
 #   are boundary voxels; Dice 0.89-0.92 (the target holds on finer grids).
@@ -99,7 +99,7 @@ def accuracy_targets(preset: str) -> dict[str, dict[str, object]]:
 # ----------------------------------------------------------------- phantom
 
 #: A ground-truth landmark must lie this close to its part's exported surface
-#: mesh (issue 3). The landmark itself is exactly on the analytic surface; the
+#: mesh. The landmark itself is exactly on the analytic surface; the
 #: mesh interpolates the SDF on a 1 mm grid, which departs from it by < 0.1 mm
 #: on smooth parts and up to ~0.3 mm at the sharpest blends (slits, spines).
 LANDMARK_ON_SURFACE_MM = 0.5
@@ -230,8 +230,8 @@ LANDMARK_SNAP = _LandmarkSnap()
 
 
 class _LandmarkTargets:
-    """Issue 5: automatic landmarks against the phantom's exact ones, on presets the generic
-    model was not built from, over every landmark in the field of view (mm)."""
+    """Landmark accuracy targets: automatic landmarks against the phantom's exact ones, on presets the
+    generic model was not built from, over every landmark in the field of view (mm)."""
 
     mean_mm = 1.5
     max_mm = 4.0
@@ -241,13 +241,13 @@ LANDMARK_TARGETS = _LandmarkTargets()
 
 
 class _Physics:
-    """The mass-spring physics (``stages/physics``) and the expression checks (issue 6)."""
+    """The mass-spring physics (``stages/physics``) and the expression checks."""
 
     #: at rest nothing moves: float round-off over a few steps only
     rest_drift_mm = 1e-9
-    #: explicit, implicit and static answers for the same held load (issue 6: "within 0.1 mm")
+    #: explicit, implicit and static answers for the same held load (required: within 0.1 mm)
     integrator_agreement_mm = 0.1
-    #: mirror-symmetric loads on a mirror-symmetric model (issue 6: "error < 0.1 mm")
+    #: mirror-symmetric loads on a mirror-symmetric model (required: error < 0.1 mm)
     symmetry_mm = 0.1
     #: a smile moves each mouth corner up, back and outward: a broad smile's corner travels
     #: ~6-12 mm in 3D motion-capture studies (e.g. Trotman et al. 1998); accept 4-15 mm, with at
@@ -260,7 +260,7 @@ class _Physics:
     #: a 20° jaw opening parts the lips: the lip gap (Ls–Li) grows by at least 8 mm (the incisal
     #: opening is ~30 mm at 20°, the lips follow partly)
     jaw_lip_parting_mm = 8.0
-    #: issue 6 inverse targets: contractions within 0.05 RMS, landmarks within 1 mm RMS, with
+    #: contraction-estimation (inverse) targets: contractions within 0.05 RMS, landmarks within 1 mm RMS, with
     #: σ = 0.5 mm noise. What that takes is enough points: for 8 muscles + jaw, with 91 (a 3 × 3
     #: marker grid per muscle) the RMS error measured 0.078, with 170 (5 × 5) 0.014-0.042 over three
     #: seeds (the frontalis and mentalis move the skin by only 1-2 mm at C_r 0.1-0.4). All 29
@@ -278,7 +278,7 @@ PHYSICS = _Physics()
 
 
 class _Surgery:
-    """The surgery simulation (issue 7) on the prognathic phantom."""
+    """The surgery simulation on the prognathic phantom."""
 
     #: a zero move: the solvers return the rest shape up to round-off
     zero_move_mm = 1e-6
@@ -287,7 +287,7 @@ class _Surgery:
     #: the corotational model at 1 mm against the linear one (measured 0.018 mm; 1 → 2 mm departs from
     #: linear scaling by 0.035 mm): nonlinear by rotation only
     corotational_linearity_mm = 0.1
-    #: soft/hard movement ratios of mandibular setbacks (issue 7's ranges; the setback literature, e.g.
+    #: soft/hard movement ratios of mandibular setbacks (ranges from the setback literature, e.g.
     #: the systematic review of Joss, Joss-Vassalli, Kiliaridis & Kuijpers-Jagtman 2010, J Oral Maxillofac
     #: Surg 68:1260, reports soft pogonion and soft B following their bony points ~0.9-1:1, the lower lip
     #: the lower incisor ~0.6-1:1, the upper lip moving little); the ratio is the soft movement along the
@@ -298,29 +298,29 @@ class _Surgery:
         "Li": (0.6, 1.0),
         "Ls": (-0.1, 0.3),
     }
-    #: mass-spring vs FEM (issue 7: "within 1 mm"): met at the profile landmarks below and on average
-    #: (measured mean 0.25 mm; B' 0.78 mm; 2026-12-17, eleventh session, the FEM on the default refined
-    #: mesh); not everywhere: p95 1.65 mm, max 4.42 mm under the chin along the mandible's lower border (the
-    #: mass-spring model ties that skin to the mandible, the FEM also to the neck) and at the lower lip (Li
-    #: 2.56 mm: FEM 0.74, mass-spring 1.0 of the incisor's move)
+    #: mass-spring vs FEM (required: within 1 mm): met at the profile landmarks below and on average
+    #: (measured mean 0.25 mm; B' 0.78 mm; the FEM on the default refined mesh); not everywhere: p95
+    #: 1.65 mm, max 4.42 mm under the chin along the mandible's lower border (the mass-spring model ties
+    #: that skin to the mandible, the FEM also to the neck) and at the lower lip (Li 2.56 mm: FEM 0.74,
+    #: mass-spring 1.0 of the incisor's move)
     solver_agreement_mean_mm = 0.5
-    #: the largest difference, measured 4.42 mm (3.83 on the unrefined 4 mm mesh: the FEM moved toward its
-    #: finer meshes' answer; 5.43 before the mass-spring model held its far filled skin): 0.4 mm of room
+    #: the largest difference, measured 4.42 mm (3.83 on the unrefined 4 mm mesh, whose FEM answer is
+    #: farther from the finer meshes'; 5.43 without far_tissue_hold): 0.4 mm of room
     solver_agreement_max_mm = 4.8
     #: mass-spring skin 20-35 mm from bone under the mandible, 6 mm setback: measured 0.60 mm at most
     #: (FEM 1.9; 5.8 without far_tissue_hold); a tissue column held by the neck moves well under the bone
     submental_move_max_mm = 2.5
     solver_agreement_landmark_mm = 1.0
-    #: (Ls is left out: it differed by 1.09 mm when the FEM's release was decided at the staircase's nodes,
-    #: its upper lip then moving 0.16 of the setback back and 1 mm down; 0.43 mm since 2026-12-17, 0.33 on
-    #: the refined mesh)
+    #: (Ls is left out: its difference depends on where the FEM's release edge runs: 1.09 mm with the
+    #: release measured from the voxel staircase's nodes, the upper lip then moving 0.16 of the setback
+    #: back and 1 mm down; 0.43 mm with it measured from the nodes' feet on the bone, 0.33 on the refined
+    #: mesh)
     solver_agreement_landmarks = ("Pog'", "B'", "Me'", "Sn", "Prn")
     #: the default mesh (4 mm voxels, halved within 10 mm of the osteotomy and of the mouth corners) vs 2 mm
-    #: voxels (issue 7: "within 0.5 mm"), both with the tissue released 5.8 mm around the osteotomy (no tet
-    #: inverts; 2026-12-18, generator v3): measured mean 0.02, p95 0.11, p99 0.19, max 0.39 (under the chin).
-    #: Without the corners' refinement 0.58 at the left mouth corner (v3; 0.48 on v2); unrefined 4 mm voxels
-    #: (v2): p99 0.38, max 0.69. The max is the issue's target itself (0.11 mm of room: the solve is
-    #: deterministic, CG to 1e-8); the p99 has 0.11 mm of room.
+    #: voxels (required: within 0.5 mm), both with the tissue released 5.8 mm around the osteotomy (no tet
+    #: inverts): measured mean 0.02, p95 0.11, p99 0.19, max 0.39 (under the chin). Without the corners'
+    #: refinement 0.58 at the left mouth corner, hence the refinement there. The max is the requirement
+    #: itself (0.11 mm of room: the solve is deterministic, CG to 1e-8); the p99 has 0.11 mm of room.
     mesh_convergence_p99_mm = 0.3
     mesh_convergence_max_mm = 0.5
 
@@ -329,9 +329,9 @@ SURGERY = _Surgery()
 
 
 class _Ceph:
-    """The X-ray route (issue 8): 3D cephalometry and the template fitted to it."""
+    """The X-ray route: 3D cephalometry and the template fitted to it."""
 
-    #: issue 8: 3D landmarks from lateral + PA with σ = 0.5 mm 2D noise, ~10 % magnification and a
+    #: target: 3D landmarks from lateral + PA with σ = 0.5 mm 2D noise, ~10 % magnification and a
     #: PA rotation up to 5°: RMS ≤ 1.0 mm. Triangulation alone gives ~0.45 mm per coordinate (σ at
     #: the film / magnification 1.1), ~0.75 mm in 3D; the target leaves ~25 % for the geometry.
     landmark_rms_mm: ClassVar[float] = 1.0
@@ -341,10 +341,10 @@ class _Ceph:
     #: θ from every two-view point: with 20+ points it is found to a few hundredths of a degree;
     #: 0.3° moves a point 80 mm in front of the ear rods by 0.4 mm.
     theta_error_deg: ClassVar[float] = 0.3
-    #: issue 8: lateral-only mid-sagittal landmarks within 1.0 mm (RMS) in the sagittal plane;
+    #: target: lateral-only mid-sagittal landmarks within 1.0 mm (RMS) in the sagittal plane;
     #: k = 0 is exact there, so only the 2D noise (0.45 mm per coordinate) remains.
     lateral_midsagittal_rms_mm: ClassVar[float] = 1.0
-    #: issue 8: fitted skull and skin on a phantom variant that is not the template.
+    #: targets of the fitted skull and skin on a phantom variant that is not the template.
     surface_mean_mm: ClassVar[float] = 2.0
     surface_p95_mm: ClassVar[float] = 5.0
     #: the truth is compared above this height (head frame): below, the phantom's neck runs on
@@ -356,18 +356,18 @@ CEPH = _Ceph()
 
 
 class _Photo:
-    """The photo route (issue 9): profile landmarks, frontal points, the fitted model."""
+    """The photo route: profile landmarks, frontal points, the fitted model."""
 
-    #: issue 9: profile landmarks within 1.5 mm of the truth after scaling (the phantom's profile at
+    #: target: profile landmarks within 1.5 mm of the truth after scaling (the phantom's profile at
     #: 0.35 mm per pixel: 4 px).
     profile_landmark_mm: ClassVar[float] = 1.5
     #: the stomion is the deepest point of the lips' fissure on the midline; a silhouette sees the
     #: lips' outermost edge over all x, whose notch is shallower (measured 1.35-1.7 mm deep on the
     #: phantoms), so it is held to this instead (see README "The photo route").
     stomion_mm: ClassVar[float] = 2.0
-    #: issue 9: automatic frontal points within 2 mm of the truth.
+    #: target: automatic frontal points within 2 mm of the truth.
     frontal_auto_mm: ClassVar[float] = 2.0
-    #: issue 9: fitted skin mean ≤ 2.5 mm, skull mean ≤ 4 mm, on a variant that is not the template;
+    #: targets: fitted skin mean ≤ 2.5 mm, skull mean ≤ 4 mm, on a variant that is not the template;
     #: compared as the X-ray route's (CEPH.compare_above_z_mm).
     skin_mean_mm: ClassVar[float] = 2.5
     skull_mean_mm: ClassVar[float] = 4.0
@@ -377,7 +377,7 @@ PHOTO = _Photo()
 
 
 class _Scan:
-    """The scan route (issue 10): finding the head in a scan, registering it, the figures it must meet."""
+    """The scan route: finding the head in a scan, registering it, the figures it must meet."""
 
     #: the pose search: scan samples on this grid (mm), template samples on a coarser one; rigid ICP
     #: steps per start (each start is within ~20° of the truth: a few steps tell a basin), its reach
@@ -404,7 +404,7 @@ class _Scan:
     #: the ceph profile's ICP onto the scan: initial and smallest reach (mm)
     profile_reach_mm: ClassVar[float] = 15.0
     profile_min_reach_mm: ClassVar[float] = 3.0
-    #: issue 10's figures on synthetic scans of variants that are not the template
+    #: the scan route's targets on synthetic scans of variants that are not the template
     landmark_mean_mm: ClassVar[float] = 2.0
     skin_to_scan_mm: ClassVar[float] = 0.5
     skull_placement_mm: ClassVar[float] = 2.0

@@ -1,4 +1,4 @@
-"""Cohorts (issue 11): a batch of phantom variants through the CT route, locally and on Dask.
+"""Cohorts: a batch of phantom variants through the CT route, locally and on Dask.
 
 Six phantom variants (none is another's copy) on a coarse grid (3 mm voxels, one sample per voxel:
 a CT run takes ~12 s) plus one corrupt subject (a DICOM folder whose only file is noise); renders
@@ -90,7 +90,7 @@ def test_local_batch_runs_every_subject_and_the_corrupt_one_fails_alone(local_ro
         assert 0.0 < r["truth_landmark_mean_mm"] < 6.0, r
         assert (cohort_dir / "runs" / "local" / v / "model" / "skin.vtp").is_file()
         # the subject's peak is its whole run's: at least every stage it computed (the runner resets the
-        # high-water mark per stage; the row once read only the last stage's)
+        # high-water mark per stage, so the last stage's alone would be too low)
         run = json.loads((cohort_dir / "runs" / "local" / v / "run.json").read_text())
         computed = [s["peak_rss_mib"] for s in run["stages"] if s["cache"] != "hit"]
         assert not computed or r["peak_rss_mib"] >= max(computed) - 0.1, (r["peak_rss_mib"], computed)
@@ -301,7 +301,7 @@ def test_subject_ids_holding_the_patients_name_or_id_are_refused(tmp_path: Path)
 
 def test_subjects_at_once_share_the_cores_for_every_thread_pool(monkeypatch) -> None:
     """Each of ``jobs`` subjects gets ``cores // jobs`` threads in our loops, VTK's SMP filters and BLAS
-    (OpenBLAS's spinning threads made two FEM solves at once 2.5-3.5x slower), at least one."""
+    (OpenBLAS's spinning threads make two FEM solves at once 2.5-3.5x slower), at least one."""
     import os
 
     from pipeline.batch import _thread_env

@@ -1,4 +1,4 @@
-"""The X-ray route's pieces: landmark files, cephalostat geometry, 3D cephalometry (issue 8).
+"""The X-ray route's pieces: landmark files, cephalostat geometry, 3D cephalometry.
 
 Accuracy tests project a known head's landmarks through the phantom's
 cephalostat (``sample_volumes/ceph.py``, an independent implementation of
@@ -148,7 +148,7 @@ def test_frankfort_frame_levels_a_pitched_head() -> None:
 
 
 def test_cephalometry_accuracy_both_methods() -> None:
-    """σ = 0.5 mm 2D noise, ~10 % magnification, PA rotation 5°: RMS 3D error ≤ 1.0 mm (issue 8)."""
+    """σ = 0.5 mm 2D noise, ~10 % magnification, PA rotation 5°: RMS 3D error ≤ 1.0 mm."""
     truth = _truth_head()
     prior = _prior()
     rms, theta = {}, {}

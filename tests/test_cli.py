@@ -98,7 +98,7 @@ def test_run_json_mode_prints_json_lines(tmp_path: Path, ct_run, session_cache: 
     assert kinds[0] == "planned" and kinds[-1] == "result"
     assert kinds.count("stage_end") == events[0]["steps"] == kinds.count("stage_start")
     assert events[-1]["route"] == "ct"
-    # the complete model folder (issue 5): meshes, muscles, landmarks, index, renders
+    # the complete model folder: meshes, muscles, landmarks, index, renders
     model = tmp_path / "out" / "model"
     for f in ("skin.vtp", "skull_mandible.vtp", "muscles.vtp", "landmarks.mrk.json", "landmarks.csv", "model.json"):
         assert (model / f).is_file(), f

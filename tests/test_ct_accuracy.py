@@ -1,8 +1,8 @@
-"""CT route accuracy against the phantom's ground truth, on every preset (issue 4).
+"""CT route accuracy against the phantom's ground truth, on every preset.
 
 ``trabecular`` (marrow spaces in the cancellous bone) and ``neck`` (the cervical spine and the hyoid)
-stand for what real head CTs have and the smooth phantom lacks; on the code before them the
-trabecular maxilla had Dice 0.84 and the neck's vertebrae came out as 'cranium' (its Dice 0.95).
+stand for what real head CTs have and the smooth phantom lacks; without the rules for them the
+trabecular maxilla's Dice would be 0.84 and the neck's vertebrae would come out as 'cranium' (its Dice 0.95).
 
 Each preset is generated on the bundled grid (1.6 × 1.6 × 2.0 mm; 5 mm slices
 for ``thick-slices``), run through read-free stages (segment, extract,
@@ -53,7 +53,7 @@ def _exact_surface(ph, part: str) -> Mesh:
 )
 def run(request: pytest.FixtureRequest):
     case = ct_case(request.param)
-    # default decimation without landmarks: curvature-adaptive skin, the issue-4 setting
+    # default decimation without landmarks: curvature-adaptive skin, the setting the accuracy targets are for
     surfaces, _ = case.derived("decimated", lambda: decimate(case.smooth))
     return case.preset, case.phantom, case.labels, surfaces
 
@@ -131,12 +131,12 @@ def test_resorbed_edentulous_ridges_keep_the_mandible_and_the_maxillas_cut() -> 
     """``edentulous-resorbed`` (the ridges 8 mm lower in the mandible, 4.8 mm higher in the maxilla's front,
     as years after the teeth were lost; the tuberosity behind stands): the mandible is still found by its
     shape, and the maxilla's cut is the unresorbed preset's — its box and front come from the crest along
-    the whole arch (before, from the lowest 4 mm of the ridge, which was only the tuberosity: the box missed
-    the front and took 3024 voxels of the cranium, Dice 0.770). Measured: cut errors (voxels either way
+    the whole arch (from the lowest 4 mm of the ridge alone, which is only the tuberosity, the box would
+    miss the front and take 3024 voxels of the cranium: Dice 0.770). Measured: cut errors (voxels either way
     across the cut) 644, as on ``edentulous``; Dice maxilla 0.889 (its tolerance in
     ``stages/tolerances.py``: the resorbed face's partial volume), mandible 0.978, cranium 0.978.
-    (It once failed with Dice 0: it read ``segment_ct(...).array_zyx()``, a view of a freed image, fixed
-    in ``pipeline.data.image_view_zyx``.)"""
+    (It reads ``segment_ct(...).array_zyx()`` of a label map nobody holds: ``pipeline.data.image_view_zyx``
+    keeps the image alive, which a bare view of a freed image would not: Dice 0.)"""
     from pipeline.data import Volume
     from stages.ct.segment import segment_ct
 
@@ -149,7 +149,7 @@ def test_resorbed_edentulous_ridges_keep_the_mandible_and_the_maxillas_cut() -> 
         x, y = a == v, b == v
         dice[name] = 2 * (x & y).sum() / (x.sum() + y.sum())
         assert dice[name] >= targets[name], (name, dice)
-    # across the cut: 7.7 % of the truth's maxilla measured (37 % before)
+    # across the cut: 7.7 % of the truth's maxilla measured (37 % with the box from the ridge's lowest 4 mm)
     cut = ((a == LABELS["maxilla"]) & (b == LABELS["cranium"])) | ((a == LABELS["cranium"]) & (b == LABELS["maxilla"]))
     assert cut.sum() <= 0.10 * (b == LABELS["maxilla"]).sum(), int(cut.sum())
 
@@ -157,8 +157,8 @@ def test_resorbed_edentulous_ridges_keep_the_mandible_and_the_maxillas_cut() -> 
 @pytest.mark.xdist_group("edentulous")
 def test_an_edentulous_ct_gives_a_separate_mandible(caplog: pytest.LogCaptureFixture) -> None:
     """The ``edentulous`` preset (no teeth, the jaws where they were; the neck's bones in view): the mandible
-    is found by its shape, a horseshoe hanging below the skull (before: no dentition, so the skull stayed
-    one part), the maxilla and the neck bones by their rules measured from the upper alveolar ridge, with
+    is found by its shape, a horseshoe hanging below the skull (with no dentition to go by the skull would
+    stay one part), the maxilla and the neck bones by their rules measured from the upper alveolar ridge, with
     the Dice and surface targets of the dentate presets (measured: Dice mandible 0.978, maxilla 0.936,
     cranium 0.978, neck bones 0.903; the maxilla's surface 0.57 / 3.3 voxels, its documented exception
     0.75 / 3.5)."""
@@ -287,9 +287,9 @@ def test_hash_of_an_empty_mesh() -> None:
 @pytest.mark.real_data
 def test_ct_route_on_a_real_brain_only_ct(real_data, tmp_path, session_cache) -> None:
     """The real GE head CT (brain and vault only, tilted gantry, uneven slices) through the whole CT route:
-    a model of skin and cranium, no invented jaws (before: 'teeth' of 0.005 cm3, a maxilla of 23 cm3 and
-    a mandible of 55 cm3 from the vault, then a crash on the empty teeth mesh), the landmarks outside the
-    field of view reported."""
+    a model of skin and cranium, no invented jaws (not 'teeth' of 0.005 cm3, a maxilla of 23 cm3 and a
+    mandible of 55 cm3 made from the vault's dense bone, nor an empty teeth mesh), the landmarks outside
+    the field of view reported."""
     import json
 
     from pipeline.config import load_run_file
@@ -297,8 +297,8 @@ def test_ct_route_on_a_real_brain_only_ct(real_data, tmp_path, session_cache) ->
     from tests.conftest import CONFIGS
 
     out = tmp_path / "ge"
-    # 10 000 faces (the expression config's): the 4 mm-slice vault came out of the collapses with 275
-    # boundary edges that repair could not mend, and was decimated again with topology preserved
+    # 10 000 faces (the expression config's): the 4 mm-slice vault comes out of the collapses with 275
+    # boundary edges that repair cannot mend, and is decimated again with topology preserved
     sets = [f"inputs.ct={real_data / 'ge_tilted_head_ct'}", f"output={out}", "stages.decimate.target_faces=10000"]
     config = load_run_file(CONFIGS / "ct.yaml", sets)
     execute(config, cache=StageCache(session_cache))

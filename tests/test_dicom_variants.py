@@ -1,4 +1,4 @@
-"""Messy DICOM series made from the phantom: each reads into the same geometry and HU (issue 4)."""
+"""Messy DICOM series made from the phantom: each reads into the same geometry and HU."""
 
 from __future__ import annotations
 

@@ -69,7 +69,7 @@ def test_expression_folder_layout(smile_run):
 
 def test_skin_folds_are_counted_and_placed(smile_run):
     """``skin_folded`` in expression.json: a smile creases the skin at the mouth corners only, a few
-    faces turned over (24 of 10 000 measured on this model, 2026-12-17), under the warning's 1 %;
+    faces turned over (24 of 10 000 measured on this model), under the warning's 1 %;
     and the count itself on a square whose corner is pushed through the other triangle's side."""
     from stages.mesh.geometry import folded_faces
     from stages.simulate.expression import FOLDED_WARN_FRACTION
@@ -131,7 +131,7 @@ def test_inverse_recovers_synthetic_contractions(model):
     grid over each muscle's insertion (as a motion-capture marker set).
 
     Noise-free (8 muscles), the estimate is exact: the forward model and its Jacobian are right. With
-    σ = 0.5 mm noise (issue 6), landmarks within 1 mm RMS and every contraction within three of its
+    σ = 0.5 mm noise, landmarks within 1 mm RMS and every contraction within three of its
     reported standard errors; contractions within 0.05 RMS for 8 muscles (170 points), within 0.1
     for all 29 (409 points), where muscles sharing an insertion trade off within their errors.
     """

@@ -1,4 +1,4 @@
-"""The layered head model from CT (issue 5): generic model, fit, landmarks, muscles, springs, round trip.
+"""The layered head model from CT: generic model, fit, landmarks, muscles, springs, round trip.
 
 Landmark accuracy is measured on phantom presets the generic model was not
 built from (it is built from ``normal``), on the bundled grid, against the

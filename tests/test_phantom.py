@@ -111,10 +111,10 @@ def test_every_part_is_present_with_plausible_volume() -> None:
 @pytest.mark.parametrize("variant", ["prognathic", "retrognathic", "asymmetric"])
 def test_skin_has_no_step_where_the_chin_soft_tissue_starts_following_the_mandible(variant: str) -> None:
     """The skin over the cheeks, crossing the mouth's level (z -60 to -40 mm, 0.5 mm apart), is smooth
-    on the variants whose mandible moves. Generator v2 switched the soft tissue to the moved mandible at
-    z = -50 and left a step there: second differences of the skin's depth up to 1.56 mm (prognathic),
-    1.02 (retrognathic), 1.16 (asymmetric), a line across the face in every photo and scan; v3 ramps it
-    (<= 0.09 mm measured; 0.3 allows for the cheeks' own curvature)."""
+    on the variants whose mandible moves: the soft tissue follows the moved mandible through a ramp. A
+    switch at z = -50 would leave a step there: second differences of the skin's depth up to 1.56 mm
+    (prognathic), 1.02 (retrognathic), 1.16 (asymmetric), a line across the face in every photo and scan.
+    With the ramp <= 0.09 mm is measured; 0.3 allows for the cheeks' own curvature."""
     from sample_volumes.sdf import ray_hit
 
     skin = build_anatomy(preset_params(variant).anatomy_shape()).parts["skin"]

@@ -1,4 +1,4 @@
-"""The phantom's ground truth and simulated modalities agree with each other (issue 3 checks)."""
+"""The phantom's ground truth and simulated modalities agree with each other."""
 
 from __future__ import annotations
 
@@ -132,7 +132,7 @@ def test_hu_statistics_per_label_match_the_specification(phantom_dir) -> None:
 
 @pytest.mark.xdist_group("normal")  # one worker builds the folder for all (and the normal anatomy's cases)
 def test_phantom_writes_the_xray_run_file_and_landmark_files(phantom_dir) -> None:
-    """``headmodel phantom OUT`` leaves a ready run file for the X-ray route (issue 8) that plans."""
+    """``headmodel phantom OUT`` leaves a ready run file for the X-ray route that plans."""
     from pipeline.config import load_run_file
     from pipeline.planner import make_plan
     from stages.io.ceph_files import read_image_points
@@ -153,7 +153,7 @@ def test_phantom_writes_the_xray_run_file_and_landmark_files(phantom_dir) -> Non
 
 @pytest.mark.xdist_group("normal")  # one worker builds the folder for all (and the normal anatomy's cases)
 def test_phantom_writes_the_photo_run_file_and_point_files(phantom_dir) -> None:
-    """``headmodel phantom OUT`` leaves a ready run file for the photo route (issue 9) that plans,
+    """``headmodel phantom OUT`` leaves a ready run file for the photo route that plans,
     with the camera distances of its photos (to the eye corners' plane, to the midline)."""
     from pipeline.config import load_run_file
     from pipeline.planner import make_plan

@@ -1,4 +1,4 @@
-"""The photo route (issue 9): feature-point layouts, profile curvature landmarks, fusion and fit.
+"""The photo route: feature-point layouts, profile curvature landmarks, fusion and fit.
 
 The end-to-end tests photograph the prognathic phantom (its CT case is shared
 with the X-ray and surgery tests in the same xdist group): the template is the
@@ -211,7 +211,7 @@ def test_the_papers_rough_scaling_and_the_rbf_skin_run_and_depths_recover_the_ma
 @pytest.mark.xdist_group("prognathic")
 def test_compare_truth_gives_the_photo_models_figures(photo_run, tmp_path: Path) -> None:
     """``truth_errors.json`` of the photo route's model is the figure above (the cameras' head frame, above
-    z = -100 mm), and the regression's photo checks (issue 9's targets) pass on it."""
+    z = -100 mm), and the regression's photo checks pass on it."""
     from stages.report.regress import checks_for
     from tests.route_truth import surface_distances as _distances
     from tests.route_truth import truth_errors_on
@@ -276,7 +276,7 @@ def test_automatic_frontal_points_on_the_phantom(photo_dir: Path) -> None:
     mm_px = 920.0 / side["camera"]["focal_px"]  # the eye corners' plane is ~0.92 m from the camera
     d = {g: (v * mm_px) for g, v in contour_distance_px(pts, side["points_px"]).items()}
     print("MediaPipe on the phantom, mean mm per group:", {g: round(float(v.mean()), 2) for g, v in d.items()})
-    # measured (README; generator v3): eyes 1.05 / 1.86 and mouth 1.73 mm meet the issue's 2 mm; the
+    # measured (README): eyes 1.05 / 1.86 and mouth 1.73 mm meet the 2 mm target; the
     # phantom's cartoon nose (5.1) and long jaw (outline 9.9) do not
     assert float(d["eye_R"].mean()) <= PHOTO.frontal_auto_mm and float(d["eye_L"].mean()) <= PHOTO.frontal_auto_mm
     assert float(d["mouth"].mean()) <= PHOTO.frontal_auto_mm
@@ -332,7 +332,7 @@ def test_automatic_points_on_real_annotated_faces(real_faces: Path) -> None:
     Millimetres from the population eye distance, as the route takes without a scale reference.
     Measured (mediapipe 0.10.21, pinned, so deterministic; lenna / takeo): eyes 1.47 and 0.72 /
     0.91 and 1.05, mouth 0.30 / 1.63, subnasale 1.75 / 2.58, outline 4.53 / 1.00 mm (5.93 / 2.28
-    without ``MP_OVAL_WIDENING``). The eyes and the mouth are held to the issue's 2 mm; the subnasale
+    without ``MP_OVAL_WIDENING``). The eyes and the mouth are held to the 2 mm target; the subnasale
     and the outline to 3 and 5 mm, the measured figures with 0.5 mm of room: they are not the 2 mm
     target (the README says why), they guard the mapping (a wrong mesh index moves a point by 5-20
     mm) and the widening (lenna's outline is over 5 mm without it). The full-figure photo, whose
@@ -534,9 +534,9 @@ def test_a_photo_without_a_head_or_points_off_the_photo_are_refused(tmp_path: Pa
 @pytest.mark.xdist_group("prognathic")
 def test_without_points_the_run_detects_them(photo_dir: Path, tmp_path: Path, session_cache) -> None:
     """With the extra and no point file the planner picks detect_frontal_photo, and the run completes; its
-    skin meets issue 9's 2.5 mm even from MediaPipe's points on the phantom's face, which it reads poorly
+    skin meets the route's 2.5 mm target even from MediaPipe's points on the phantom's face, which it reads poorly
     (nose 5, outline 10 mm off): the camera-scaled profile sets the height scale (measured 1.58 mm; 2.77
-    when the detector's points did, the face 3 % too small)."""
+    if the detector's points set it, the face 3 % too small)."""
     from tests.route_truth import surface_distances as _distances
 
     out = tmp_path / "auto"

@@ -99,7 +99,7 @@ def test_forces_are_energy_gradient_and_tangent_its_hessian(toy):
 
 
 def test_two_stage_stiffness(toy):
-    """k1 below the switch contraction, k2 above it, linear in between (PAPER.md eq. 1)."""
+    """k1 below the switch contraction, k2 above it, linear in between (the paper's eq. 1)."""
     _, sim = toy
     net = sim.network
     rows = net.driver == net.muscles.index("zyg_L")

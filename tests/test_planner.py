@@ -60,7 +60,7 @@ def test_no_inputs_fails_at_planning_with_the_table_of_every_route() -> None:
         assert needed in msg
 
 
-# the six inputs of the issue's matrix, each with the companion files its readers need
+# the six inputs of the route matrix, each with the companion files its readers need
 MATRIX_INPUTS: dict[str, dict] = {
     "ct": {"ct": "ct"},
     "scan": {"scan": "scan.ply"},
@@ -72,7 +72,7 @@ MATRIX_INPUTS: dict[str, dict] = {
 
 
 def _expected_route(have: set[str]) -> tuple[str, str] | None:
-    """Table 1 (DESIGN.md), written out independently of the planner: (route, accuracy class)."""
+    """The paper's Table 1, written out independently of the planner: (route, accuracy class)."""
     if "ct" in have:
         return "ct", "high"
     if {"scan", "ceph_lateral"} <= have:

@@ -45,7 +45,7 @@ def test_the_ct_route_passes_its_checks_on_the_normal_phantom(regressed) -> None
     assert str(CONFIGS) not in json.dumps(doc)  # no path of the user's files (paths name patients)
     errors = json.loads((out / "runs" / "normal" / "truth_errors.json").read_text())
     # the skin's cap across the neck, where the CT's field of view ends, is no anatomy: left out (with it
-    # the skin's mean was 0.32 mm, without it 0.09 on this grid)
+    # the skin's mean is 0.32 mm, without it 0.09 on this grid)
     assert errors["surfaces"]["skin"]["vertices_left_out"] > 100
     assert errors["surfaces"]["skin"]["mean_mm"] < 0.15
     assert errors["surfaces"]["cranium"]["vertices_left_out"] == 0  # inside the field of view

@@ -56,7 +56,7 @@ def test_decimation_report_is_in_run_json(ct_run) -> None:
     doc = json.loads((ct_run.output / "run.json").read_text())
     rep = next(s for s in doc["stages"] if s["stage"] == "decimate")["summary"]["report.decimation"]
     skin = rep["skin"]
-    # the run has landmarks (issue 5): the skin is dense around eyes, nose, lips and ears
+    # the run has landmarks: the skin is dense around eyes, nose, lips and ears
     assert skin["regions"].startswith("landmarks: eyes, nose, lips")
     ratio = skin["detail_density_faces_per_cm2"] / skin["smooth_density_faces_per_cm2"]
     assert 3.0 < ratio < 5.0  # detail_density 4

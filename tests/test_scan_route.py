@@ -1,4 +1,4 @@
-"""The scan routes end to end (issue 10), and the fallback when the best route's input is unusable.
+"""The scan routes end to end, and the fallback when the best route's input is unusable.
 
 The prognathic phantom (not the template: its mandible sits 7 mm forward of the normal head's), in
 the xdist group of the other tests that share its CT, is radiographed (1 mm film pixels, landmark
@@ -107,7 +107,8 @@ def test_unusable_ct_falls_back_to_the_scan_route_and_says_so(ct_fallback_run) -
 def test_scan_route_skin_is_the_scan_and_the_skull_is_placed_by_the_cephalograms(
     ct_fallback_run, scan_dir: Path
 ) -> None:
-    """Issue 10: skin within 0.5 mm of the scan, skull within 2 mm of the truth, landmarks ≤ 2 mm mean."""
+    """The scan route's targets: skin within 0.5 mm of the scan, skull within 2 mm of the truth, landmarks
+    ≤ 2 mm mean."""
     from stages.mesh.topology import mesh_report
 
     model = ct_fallback_run.output / "model"

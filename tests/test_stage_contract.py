@@ -1,4 +1,4 @@
-"""Every registered stage honours the contract of DESIGN.md "Stages"."""
+"""Every registered stage honours the stage contract (``pipeline.stage``; docs/design.md)."""
 
 from __future__ import annotations
 
@@ -101,8 +101,8 @@ def test_artifacts_round_trip_through_the_cache_format(tmp_path: Path) -> None:
 def test_a_volumes_and_a_label_maps_arrays_outlive_the_object() -> None:
     """``array_zyx()`` of an object nobody holds (``segment_ct(v).array_zyx()``) keeps its image alive.
 
-    SimpleITK's array view does not: once the image was collected, the next allocations of its size
-    overwrote the 'labels' (a resorbed-ridge Dice test read maxilla and mandible Dice 0 in one CI run).
+    SimpleITK's array view does not: once the image is collected, the next allocations of its size
+    overwrite the 'labels' (a Dice test on them then reads 0).
     """
     import gc
 

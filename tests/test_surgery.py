@@ -1,4 +1,4 @@
-"""Surgery simulation (issue 7) on the prognathic phantom: configs/surgery_setback.yaml and the solvers.
+"""Surgery simulation on the prognathic phantom: configs/surgery_setback.yaml and the solvers.
 
 Thresholds and their sources are in stages/tolerances.py (SURGERY).
 """
@@ -89,13 +89,12 @@ def test_no_inverted_tets_and_no_skin_inside_bone(setback_run):
     doc = json.loads((setback_run.output / "simulation" / "surgery-setback_6mm" / "surgery.json").read_text())
     fem = doc["solvers"]["fem"]
     assert fem["mesh"]["inverted"] == 0 and fem["post_inverted_tets"] == 0
-    # the release is widened while a tet is flatter than FLAT_TET_QUALITY (measured 2026-12-18, generator
-    # v3: 0.019 at the left ramus' release edge with 5.8 mm released, then 0.27 with 6.8; v2's mesh had
-    # 0.028-0.033 at 5.8, 0.037 on 2 mm voxels)
+    # the release is widened while a tet is flatter than FLAT_TET_QUALITY (measured: 0.019 at the left
+    # ramus' release edge with 5.8 mm released, then 0.27 with 6.8)
     assert fem["post_min_quality"] >= FLAT_TET_QUALITY
     before, after = doc["skin_vertices_inside_bone_before"], doc["skin_vertices_inside_bone"]
     # no skin vertex more than 0.5 mm inside any bone, before or after the move (inside by ray casting:
-    # the closest face's normal had counted 2 cheek vertices 10 mm outside the split mandible as inside)
+    # the closest face's normal counts 2 cheek vertices 10 mm outside the split mandible as inside)
     assert sum(after.values()) == 0 and sum(before.values()) == 0, (before, after)
 
 
@@ -133,7 +132,7 @@ def test_setback_ratios_in_clinical_ranges(model, setback_mm):
 
     x, info, plan, labels = _fem(model, _plan_mesh(model, setback_mm), {"setback_mm": setback_mm})
     # no tet inverts: the tissue within max(4.5 mm, 0.8 x the move) of the osteotomy is released, widened
-    # 1 mm at a time while a tet inverts or is nearly flat (measured, generator v3: 3 mm none, 6 mm by 2 to
+    # 1 mm at a time while a tet inverts or is nearly flat (measured: 3 mm none, 6 mm by 2 to
     # 6.8 mm, 9 mm by 6 to 13.2 mm)
     assert info["post_inverted_tets"] == 0
     assert info["release_mm"] == pytest.approx(max(4.5, 0.8 * setback_mm) + info["release_widened_mm"], abs=0.01)
@@ -182,9 +181,8 @@ def test_mass_spring_submental_skin_does_not_follow_the_mandible(setback_run, mo
 def test_coarse_and_fine_tet_meshes_agree(model, tissue):
     """The default mesh (4 mm voxels halved within 10 mm of the osteotomy and of the mouth corners) against
     2 mm voxels everywhere (4.4x its tets), with the same boundary conditions: a release of 5.8 mm around
-    the osteotomy, with which neither inverts a tet. Measured (2026-12-18, generator v3): max 0.39 mm,
-    p99 0.19 (0.58 at the left mouth corner without the corners' refinement, where the fissure's cut
-    ended on a 4 mm node)."""
+    the osteotomy, with which neither inverts a tet. Measured: max 0.39 mm, p99 0.19 (0.58 at the left
+    mouth corner without the corners' refinement, where the fissure's cut ends on a 4 mm node)."""
     from stages.simulate.surgery import MeshParams, tissue_mesh
 
     coarse = _plan_mesh(model, 6.0)
@@ -230,11 +228,11 @@ def test_whole_mandible_setback_collides_with_the_skull(model):
 
 def test_setbacks_in_small_steps_pass_the_collision_check(model):
     """The split mandible's moved mesh overlaps itself once the distal segment slides past the ramus; a
-    ray-casting inside test on it found the maxilla or cranium "11-31 mm inside" the mandible at some
-    setbacks (6.8, 6.9, 7.5 mm) and not at their neighbours, and one ray through an edge put a lower incisor
-    2.9 mm into the upper teeth at 6.5. Inside is now tested piece by piece on the part's own closed mesh,
-    so every setback from 6 to 8 mm passes (measured in 0.1 mm steps, 2026-12-17; tested in quarters and at
-    the four that failed, 11 checks instead of 21: 35 -> ~18 s)."""
+    ray-casting inside test on it would find the maxilla or cranium "11-31 mm inside" the mandible at some
+    setbacks (6.8, 6.9, 7.5 mm) and not at their neighbours, and one ray through an edge would put a lower
+    incisor 2.9 mm into the upper teeth at 6.5. Inside is tested piece by piece on the part's own closed
+    mesh, so every setback from 6 to 8 mm passes (measured in 0.1 mm steps; tested in quarters and at those
+    four setbacks, 11 checks instead of 21: ~18 s instead of 35)."""
     from stages.simulate.surgery_plan import check_collisions, resolve_plan, segment_labels
 
     labels = segment_labels(model)

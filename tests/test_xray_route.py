@@ -1,9 +1,9 @@
-"""The X-ray route end to end (issue 8): phantom cephalograms + frontal photo -> fitted layered model.
+"""The X-ray route end to end: phantom cephalograms + frontal photo -> fitted layered model.
 
 The prognathic phantom (the CT of ``ct_case``, shared with the surgery and
 accuracy tests in the same xdist group) is radiographed at 1 mm film pixels
 (DRRs, ``sample_volumes/ceph.py``) and photographed; its landmark files get
-σ = 0.5 mm of 2D noise at the film (the issue's figure). The fitted model is
+σ = 0.5 mm of 2D noise at the film (the noise its targets are for). The fitted model is
 compared with the phantom's exact surfaces, which the template (the normal
 head) is not: its mandible sits 7 mm back.
 """
@@ -92,7 +92,7 @@ def test_xray_run_builds_the_model_folder_with_route_and_class(xray_run) -> None
 
 
 def test_fitted_skull_and_skin_match_the_truth(xray_run) -> None:
-    """Mean ≤ 2 mm and p95 ≤ 5 mm for the skull (all parts pooled) and the skin (issue 8)."""
+    """Mean ≤ 2 mm and p95 ≤ 5 mm for the skull (all parts pooled) and the skin."""
     model = xray_run.output / "model"
     R, t = _frankfort()
     skull = []
@@ -117,7 +117,7 @@ def test_fitted_skull_and_skin_match_the_truth(xray_run) -> None:
 def test_compare_truth_puts_the_truth_in_the_xray_models_frame(xray_run, tmp_path: Path) -> None:
     """``truth_errors.json`` of a model from films (``inputs.truth``, ``headmodel regress --route ceph_photo``)
     is this file's figure: the truth in the films' Frankfort frame, above z = -100 mm; and the regression's
-    X-ray checks (issue 8's targets) pass on it."""
+    X-ray checks pass on it."""
     from stages.report.regress import checks_for
     from tests.route_truth import truth_errors_on
 
@@ -211,7 +211,8 @@ def test_pa_without_its_landmarks_is_refused(phantom_dir: Path, tmp_path: Path) 
 
 
 def test_setback_on_the_xray_model(phantom_dir: Path, tmp_path: Path, session_cache) -> None:
-    """The issue-7 setback runs unchanged on the X-ray-built model; its ratios are reported (README)."""
+    """The 6 mm setback of configs/surgery_setback.yaml runs unchanged on the X-ray-built model; its ratios
+    are reported (README)."""
     runs = tmp_path / "runs"
     runs.mkdir()
     shutil.copytree(phantom_dir, runs / "prognathic", symlinks=True)

@@ -1,4 +1,4 @@
-"""3D cephalometry: 2D landmarks on a lateral (and PA) cephalogram -> 3D landmarks (PAPER.md §5).
+"""3D cephalometry: 2D landmarks on a lateral (and PA) cephalogram -> 3D landmarks (the paper's X-ray route).
 
 Two methods, one geometry (:mod:`stages.ceph.geometry`):
 
@@ -277,7 +277,7 @@ class CephalometryParams(Params):
     method: Method = Field(
         "least_squares",
         description="least_squares: joint projective triangulation with the PA rotation θ (default, more "
-        "accurate); paper: PAPER.md eqs. 3-5 with population depths.",
+        "accurate); paper: the paper's eqs. 3-5 with population depths.",
     )
     prior_sigma_mm: float = Field(
         10.0, gt=0, description="How strongly a point seen in one view keeps its population depth (mm)."

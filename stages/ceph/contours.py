@@ -1,4 +1,4 @@
-"""Soft-tissue outlines on cephalograms: the lateral facial profile (PAPER.md §5's face outline).
+"""Soft-tissue outlines on cephalograms: the lateral facial profile (the face outline of the paper's X-ray route).
 
 A given contour (a labelme ``linestrip`` or CSV ``contour:`` rows labelled
 ``soft_profile``) is used as it is; otherwise the profile is traced on the

@@ -1,4 +1,4 @@
-"""Fit the generic model to 3D cephalometric landmarks (PAPER.md §5 "Fitting the skull and face").
+"""Fit the generic model to 3D cephalometric landmarks (the paper's X-ray route: fitting the skull and face).
 
 Skull, two methods (``skull_method``):
 

@@ -1,4 +1,4 @@
-"""Cephalostat geometry: where the point source, the subject and the film are (PAPER.md §5).
+"""Cephalostat geometry: where the point source, the subject and the film are (the paper's X-ray route).
 
 Frame: the **cephalostat frame**, millimetres, with the LPS axes of the head
 frame: origin half-way between the ear rods, x along the ear-rod axis to the
@@ -27,7 +27,7 @@ __all__ = ["CephView", "rotation_x", "standard_view"]
 
 View = Literal["lateral", "pa"]
 
-# Standard cephalostat distances (PAPER.md §5: 5 ft source to mid-sagittal plane, film 15 cm beyond).
+# Standard cephalostat distances (the paper: 5 ft source to mid-sagittal plane, film 15 cm beyond).
 DEFAULT_SOURCE_MIDSAGITTAL_MM = 1524.0
 DEFAULT_SOURCE_FILM_MM = 1674.0
 
@@ -100,7 +100,7 @@ class CephView:
     def point_at_depth(self, px: np.ndarray, axis: int, value_mm: np.ndarray | float) -> np.ndarray:
         """The points (N, 3) on the rays of pixels ``px`` whose coordinate ``axis`` equals ``value_mm``.
 
-        This is the de-magnification of PAPER.md eqs. 3 and 5: a point at depth
+        This is the de-magnification of the paper's eqs. 3 and 5: a point at depth
         ``k`` from the source's reference plane is magnified by L2 / (L1 + k).
         """
         film = self.film_mm(px)

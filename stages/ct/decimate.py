@@ -1,7 +1,7 @@
-"""Decimation of surfaces to target face counts, uniform or adaptive per region (PAPER.md §7).
+"""Decimation of surfaces to target face counts, uniform or adaptive per region (the paper's CT route).
 
-Backends (``../shared/MEASURED.md``, 2.0 M -> 20 k faces, same 0.04 mm error):
-``fast-simplification`` 3 s (default), ``pymeshlab`` quadric edge collapse
+Backends (2.0 M -> 20 k faces, the same 0.04 mm error, on 2 cores):
+``fast-simplification`` about 3 s (default), ``pymeshlab`` quadric edge collapse
 30 s (best triangle quality), ``vtk`` vtkQuadricDecimation 23 s.
 fast-simplification can stop short of the target at low aggressiveness, so the
 face count is checked and the call repeated more aggressively if needed.
@@ -315,7 +315,7 @@ def _region_error(dec: Mesh, ref: Mesh, detail_ref: np.ndarray, n_samples: int =
 
 def _topology_safe(src: Mesh, target: int, rep: MeshReport, entry: dict[str, Any]) -> Mesh:
     """Decimate again where collapses opened a thin surface beyond repair (a vault of 4 mm slices at
-    10 000 faces had 275 boundary edges left): pymeshlab's quadric collapse with topology preserved,
+    10 000 faces: 275 boundary edges left): pymeshlab's quadric collapse with topology preserved,
     at the target and then at twice it. Raises when even that leaves it open."""
     for t in (target, 2 * target):
         dec, now = repair_and_report(decimate_mesh(src, t, "pymeshlab"))
@@ -337,7 +337,7 @@ def _topology_safe(src: Mesh, target: int, rep: MeshReport, entry: dict[str, Any
 
 @stage(
     name="decimate",
-    version="5",  # 5: a few pinches are cut out and filled in place (stages.mesh.repair), not by pymeshlab
+    version="5",
     params=DecimateParams,
     consumes={"surfaces": "surfaces_smooth", "landmarks": "landmarks?"},
     produces=("surfaces", "report.decimation"),

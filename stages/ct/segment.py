@@ -1,4 +1,4 @@
-"""Segmentation of a head CT into tissues and skull parts (PAPER.md §7).
+"""Segmentation of a head CT into tissues and skull parts (the paper's CT route).
 
 Labels (``pipeline.data.TISSUE_LABELS``): 1 soft tissue, 2 cranium,
 3 maxilla, 4 mandible, 5 upper teeth, 6 lower teeth, 7 internal air, 8 metal.
@@ -115,7 +115,7 @@ class SegmentParams(Params):
         ge=0,
         description="Enclosed holes inside bone of any volume are filled when nowhere wider than this: the "
         "marrow networks of trabecular bone (at 0.47 mm, the phantom's diploe: 5-38 cm3 each, at most 3.2 mm "
-        "wide; unfilled, the cranium's surface had 1650 inner pieces and could not be decimated closed); "
+        "wide; unfilled, the cranium's surface has 1650 inner pieces and cannot be decimated closed); "
         "sinuses and the cranial cavity are far wider. 0: volume rule only.",
     )
     split_parts: bool = Field(
@@ -126,8 +126,8 @@ class SegmentParams(Params):
         ge=0,
         description="Less tooth than this (about one molar crown) is no dentition: the jaws are not in the "
         "field of view (the skull stays one part, 'cranium') or the patient has no teeth (the mandible is "
-        "then found by its shape, the maxilla from the upper ridge). A few voxels of dense cortical bone "
-        "above enamel_min_hu had made 'teeth', and from them a maxilla and a mandible, on a brain-only CT.",
+        "then found by its shape, the maxilla from the upper ridge). Without it a few voxels of dense cortical "
+        "bone above enamel_min_hu make 'teeth', and from them a maxilla and a mandible, on a brain-only CT.",
     )
 
 
@@ -675,8 +675,8 @@ def _upper_ridge_reach(skull: np.ndarray, mand: np.ndarray, img: sitk.Image) -> 
     if not front.any():
         return None
     # the crest along the arch: within 4 mm of the lowest bone of its 4 mm slab of depth (y), not of the
-    # lowest bone overall — a ridge resorbed in front (and not behind, where the tuberosity stands) had
-    # left only the back as 'crest', and the maxilla's box then missed its front (Dice 0.770); slabs whose
+    # lowest bone overall — a ridge resorbed in front (and not behind, where the tuberosity stands) would
+    # leave only the back as 'crest', and the maxilla's box would miss its front (Dice 0.770); slabs whose
     # lowest bone stands > RIDGE_SLAB_MAX_RISE_MM above the ridge's lowest are not ridge (the nasal bones)
     Pf, idx_f = P[front], idx[front]
     slab = np.floor((Pf[:, 1] - Pf[:, 1].min()) / 4.0).astype(int)
@@ -791,8 +791,8 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
     b, ab = bone[bb], a[bb]
     # marrow spaces first: enclosed holes (cancellous bone below the threshold) are bone, so that
     # the rim below is the bone's outer surface only (with the holes still open, the cancellous
-    # walls of every marrow space were rim below 700 HU and were peeled off: a trabecular
-    # phantom's cranium lost 8 % of its voxels, its maxilla 22 %)
+    # walls of every marrow space would be rim below 700 HU and be peeled off: a trabecular
+    # phantom's cranium would lose 8 % of its voxels, its maxilla 22 %)
     voxel_mm3 = float(np.prod(img.GetSpacing()))
     b = fill_small_holes(
         b,

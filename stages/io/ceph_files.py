@@ -1,4 +1,4 @@
-"""Read cephalograms, their 2D landmark files and their geometry (PAPER.md §5, DESIGN.md formats).
+"""Read cephalograms, their 2D landmark files and their geometry (the paper's X-ray route).
 
 Images: DICOM (pixels and only the geometry tags: ImagerPixelSpacing,
 PixelSpacing, DistanceSourceToDetector, DistanceSourceToPatient; never a

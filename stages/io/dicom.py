@@ -2,7 +2,7 @@
 
 Real folders are messy; SimpleITK alone hides the worst of it (it reads only
 the first series of a folder, drops non-DICOM files silently and averages the
-spacing over a missing slice: ``../shared/MEASURED.md``). So headers are read
+spacing over a missing slice). So headers are read
 with pydicom first, each file is classified, the series is chosen, the
 geometry is checked slice by slice, and only then are the pixels read with
 SimpleITK (GDCM) from the exact, sorted file list.
@@ -314,7 +314,7 @@ def _slice_geometry(folder: Path, hs: list[_Header], params: ReadDicomParams) ->
 
 @stage(
     name="read_dicom",
-    version="2",  # 2: a warning (and a note) for slices thicker or farther apart than 2.5 mm
+    version="2",
     params=ReadDicomParams,
     consumes={"ct": "input.ct"},
     produces=("ct_volume",),

@@ -2,7 +2,7 @@
 
 The markups file follows Slicer's schema v1.0.3 (a ``Fiducial`` node with one
 control point per landmark, label = landmark name), so it opens in 3D Slicer
-directly. CSV is the DESIGN.md layout with optional extra columns.
+directly. CSV is ``name,x_mm,y_mm,z_mm`` with optional extra columns.
 """
 
 from __future__ import annotations

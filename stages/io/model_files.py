@@ -1,4 +1,4 @@
-"""Write the ``model/`` folder and the ``exports/`` of a run (DESIGN.md "Run folder layout").
+"""Write the ``model/`` folder and the ``exports/`` of a run (the run folder's layout: docs/design.md).
 
 These are sink stages: the runner gives them the (staging) run folder and
 never caches them; everything they write lands atomically with the run.

@@ -1,4 +1,4 @@
-"""Read face photos and their points (PAPER.md §4): the frontal 63 feature points, the profile landmarks.
+"""Read face photos and their points (the paper's photo route): the frontal 63 feature points, the profile landmarks.
 
 Frontal points come from an annotation file (:func:`read_frontal_points`):
 CSV ``name,x_px,y_px`` or JSON (``points_px``, or labelme ``shapes``) with our
@@ -207,7 +207,7 @@ def _frontal(photo: Path, pts: dict, fmt: str, arr: np.ndarray, params: ReadFron
 
 @stage(
     name="read_frontal_photo",
-    version="3",  # 3: a .pts file's 1-based coordinates are made 0-based
+    version="3",
     params=ReadFrontalParams,
     consumes={"photo": "input.photo_frontal", "points": "input.photo_frontal_points"},
     produces=("photo_frontal",),
@@ -221,7 +221,7 @@ def read_frontal_photo(photo: InputPath, points: InputPath, params: ReadFrontalP
 
 @stage(
     name="detect_frontal_photo",
-    version="3",  # 2: a small face found by the full-range detector, the mesh fitted on its crop; 3: the oval widened
+    version="3",
     params=ReadFrontalParams,
     consumes={"photo": "input.photo_frontal"},
     produces=("photo_frontal",),
@@ -256,8 +256,8 @@ class ReadProfileParams(Params):
         3.0,
         gt=0,
         description="Scale-space smoothing of the contour before the curvature (eq. 2), mm: 3 mm keeps the "
-        "lips, chin and nose and drops the nostril's small wiggles (2 mm did not, on the scaled-up phantom; "
-        "4 mm lost the flat prognathic chin).",
+        "lips, chin and nose and drops the nostril's small wiggles (2 mm does not, on the scaled-up phantom; "
+        "4 mm loses the flat prognathic chin).",
     )
 
 

@@ -1,4 +1,4 @@
-"""Write simulation results into the run folder (DESIGN.md: ``simulation/<kind>-<name>/``)."""
+"""Write simulation results into the run folder (``simulation/<kind>-<name>/``)."""
 
 from __future__ import annotations
 
@@ -61,7 +61,7 @@ def _moved_parts(model: HeadModel, motion: Trajectory, i: int) -> dict[str, Mesh
 
 @stage(
     name="write_expression",
-    version="3",  # 3: the frames keep in view what moves (a lowered chin was cut off)
+    version="3",
     params=WriteExpressionParams,
     consumes={"motion": "expression_motion", "model": "head_model"},
     produces=("written.expression",),
@@ -198,7 +198,7 @@ def _profile_overlay(model: HeadModel, meshes: dict[str, Mesh], path: Path, size
 
 @stage(
     name="write_surgery",
-    version="4",  # 3: the displacement map frames what moves, its colour bar apart; 4: framed as the renders
+    version="4",
     params=WriteSurgeryParams,
     consumes={"meshes": "surgery_meshes", "report": "surgery_report", "model": "head_model"},
     produces=("written.surgery",),

@@ -1,4 +1,4 @@
-"""Assemble the layered :class:`HeadModel` from a route's surfaces and landmarks (DESIGN.md, PAPER.md §2).
+"""Assemble the layered :class:`HeadModel` from a route's surfaces and landmarks (the paper's four layers).
 
 Shared by every route:
 

@@ -1,4 +1,4 @@
-"""Model-building stages shared by the routes: template fitting and automatic landmarks (PAPER.md §1, §7).
+"""Model-building stages shared by the routes: template fitting and automatic landmarks.
 
 ``fit_template`` registers the generic model (``stages/model/generic``) to
 the route's surfaces; ``locate_landmarks`` transfers the generic model's

@@ -1,6 +1,6 @@
 """The landmark vocabulary and the geometric rules that place each landmark on a surface.
 
-One vocabulary serves every route (DESIGN.md): bony names follow cephalometry
+One vocabulary serves every route: bony names follow cephalometry
 (the 19 lateral-ceph landmarks keep their ISBI 2015 meanings), soft ones the
 anthropometric conventions (N′ is written ``N'``), bilateral ones end in
 ``_L``/``_R`` (patient's left = +x in LPS).
@@ -9,7 +9,7 @@ Each landmark has a **rule**: a section plane through a seed point (head
 frame, mm), a search box around the seed, and a criterion on the surface
 contour in that plane — an extreme point along a direction (``Pog``: most
 anterior point of the chin), the deepest point of a profile (``N``: deepest
-point between glabella and nasal bones, PAPER.md §4's curvature idea), the
+point between glabella and nasal bones, the paper's profile-curvature idea), the
 point farthest from a chord (``Gn``), the sharpest corner (mouth and eye
 corners), the centroid of a bowl (``S``), or the nearest surface point to another
 landmark. The same rules run on the phantom's exact surfaces (ground truth)
@@ -84,8 +84,8 @@ class Rule:
     isbi: int | None = None
     #: ``extreme`` only: the middle of the points within this (mm) of the extreme, not the extreme itself.
     #: The soft profile's "most anterior point" of a flat front (the prognathic phantom's upper lip is
-    #: flat within 0.2 mm over 6 mm of height) is otherwise anywhere on it: its pick was 4 mm below the
-    #: profile photo's. The profile tracer takes the same middle (``stages.photo.profile``).
+    #: flat within 0.2 mm over 6 mm of height) is otherwise anywhere on it: its pick would lie 4 mm below
+    #: the profile photo's. The profile tracer takes the same middle (``stages.photo.profile``).
     plateau_mm: float = 0.0
 
 

@@ -1,6 +1,6 @@
 """The generic model's anatomy tables: muscles, skin regions, soft-tissue springs, expression presets.
 
-PAPER.md §2: 12 radial muscle kinds and 2 sphincters, bilateral, "placed by
+The paper's muscle layer: 12 radial muscle kinds and 2 sphincters, bilateral, "placed by
 anatomy; stiffnesses are empirical", attached by feature-point numbers. Here
 every attachment is written against the landmark vocabulary
 (``stages/model/landmarks.py``): an *anchor* is a weighted mean of landmarks
@@ -257,7 +257,7 @@ class RegionSpec:
     Each skin vertex belongs to the region of its nearest seed, within
     ``reach_mm``; vertices no seed reaches are ``scalp_neck``. Stiffness is
     relative to the cheek's: thin eyelid skin is the softest, the nose (over
-    cartilage) and the scalp (over the galea) the stiffest (PAPER.md §2: "elastic
+    cartilage) and the scalp (over the galea) the stiffest (the paper: "elastic
     coefficients vary by facial region to reproduce skin tension").
     """
 
@@ -295,7 +295,7 @@ INCISOR_TIPS = {"teeth_upper": "UIT", "teeth_lower": "LIT"}
 
 @dataclass(frozen=True)
 class SpringRules:
-    """How soft-tissue springs are made (PAPER.md §2, soft-tissue layer).
+    """How soft-tissue springs are made (the paper's soft-tissue layer).
 
     From skull vertices sampled every ``sample_mm`` on the outer bone surface,
     a ray along the bone's outward normal; where it meets the skin within
@@ -314,7 +314,7 @@ class SpringRules:
 
 SPRINGS = SpringRules()
 
-#: Expression presets (PAPER.md §3: "mostly cheek and forehead muscles"), as contraction
+#: Expression presets (the paper: "mostly cheek and forehead muscles"), as contraction
 #: rates C_r in 0..1 of muscle *kinds* (both sides), after the FACS prototypes of the basic
 #: emotions (Ekman & Friesen): smile AU6+12 (+13), anger AU4+5+7+23, sadness AU1+4+15
 #: (+17), surprise AU1+2+5+26 (26 is the jaw drop, given in degrees).

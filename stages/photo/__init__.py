@@ -1,1 +1,2 @@
-"""The photo route (PAPER.md §4): frontal feature points, profile curvature landmarks, fusion, fitting."""
+"""The photo route (the paper's frontal + side photos): frontal feature points, profile curvature landmarks,
+fusion, fitting."""

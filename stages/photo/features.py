@@ -1,4 +1,4 @@
-"""The frontal photo's 63 feature points (PAPER.md §4): vocabulary, layouts mapped onto it, detection.
+"""The frontal photo's 63 feature points (the paper's photo route): vocabulary, layouts mapped onto it, detection.
 
 Vocabulary (pixels, column x and row y from the top-left pixel's centre; a
 photo facing the patient, so the patient's right is the image's left):
@@ -211,7 +211,7 @@ _MP_AL_R, _MP_AL_L, _MP_SN = 64, 294, 2
 # lenna 5.93 -> 4.53, takeo 2.28 -> 1.00, breakingbad 10.92 -> 9.50, einstein 6.22 -> 4.40 at 0.05
 # (a plain x scaling, 0.04 / 0.06 / 0.08, on saved meshes: lenna 4.57 / 4.31 / 4.31, takeo 1.50 /
 # 1.42 / 1.63: all improve up to 0.06, takeo gets worse beyond); the phantoms' 9.8 / 10.2 unchanged
-# (their miss is the chin's height; 2026-12-17).
+# (their miss is the chin's height).
 MP_OVAL_WIDENING = 0.05
 
 

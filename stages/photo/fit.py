@@ -1,4 +1,4 @@
-"""Fuse a frontal and a profile photo and fit the generic model (PAPER.md §4 "Fitting"; route ``photos``).
+"""Fuse a frontal and a profile photo and fit the generic model (the paper's photo route; route ``photos``).
 
 Fusion (the head frame is the template's: photos show no porion or orbitale):
 
@@ -301,8 +301,8 @@ def fuse(
         height_from = f"the profile ({len(pz)} landmarks)"
     else:
         height_from = "the frontal points"
-    # depth scale: the mean of the width and height scales. The head's length on the profile (glabella to
-    # the back of the head) was tried: exact on the scaled-down phantom, but hair and the ears hide the
+    # depth scale: the mean of the width and height scales. Not the head's length on the profile (glabella
+    # to the back of the head): exact on the scaled-down phantom, but hair and the ears hide the
     # back of the head on photos and the image often cuts it (README)
     sy = 0.5 * (sx + sz)
     # the depth offset on the upper face (as cephalometry references the cranial base): the lower face's
@@ -501,7 +501,7 @@ def fit_photo_model(
                 at_depth[b_name] = soft3[s_name] - depth[b_name] * u
         # the upper skull keeps the rough scaling, which places it on the face's eyes, nose and mouth: the
         # midline points G, N, A alone cannot bend the vault and the base, which the photos do not see, and
-        # moving it as one by them was worse on every phantom variant (README); their disagreement with it
+        # moving it as one by them is worse on every phantom variant (README); their disagreement with it
         # is reported. The mandible, whose position varies most between patients, is fitted as its own
         # part to its points placed by depth (B, Pog, Gn, Me), its condyles and gonia where the scaling
         # put them.

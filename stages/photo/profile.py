@@ -1,4 +1,4 @@
-"""The profile photo (PAPER.md §4): skin region, silhouette, curvature (eq. 2), profile landmarks.
+"""The profile photo (the paper's photo route): skin region, silhouette, curvature (eq. 2), profile landmarks.
 
 1. **Skin region**: skin and lip chroma in YCbCr (Cr 133-185, Cb 77-135: Chai
    & Ngan 1999's skin box, Cr widened to keep the redder lips); when that

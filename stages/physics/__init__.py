@@ -1,1 +1,1 @@
-"""Mass-spring physics of PAPER.md eq. (1): the network, its loads and its integrators (a library)."""
+"""Mass-spring physics of the paper's eq. (1): the network, its loads and its integrators (a library)."""

@@ -3,7 +3,7 @@
 Nodes are the skin vertices (free) and the bone vertices the tissue hangs
 on (kinematic: they move rigidly with their skull part). Springs:
 
-* **skin**: every edge of the skin mesh (PAPER.md §2: "every edge is a
+* **skin**: every edge of the skin mesh (the paper: "every edge is a
   nonlinear spring"), stiffness the mean of its two vertices' region
   stiffness (``model.regions``);
 * the lips hang on their own jaw: no support joins the maxilla (or cranium)
@@ -33,8 +33,8 @@ on (kinematic: they move rigidly with their skull part). Springs:
   ``max_shortening · C_r``. A sphincter (Waters' elliptic model) draws the
   skin around its ring toward the ring's centre, a point carried by its
   origin part, by the same kind of springs, weighted by the distance from
-  the ring (a ring of springs in series was tried first: it compresses the
-  skin it encloses, which buckles, and the static solve stalled). Each
+  the ring (not a ring of springs in series: it compresses the skin it
+  encloses, which buckles, and the static solve stalls). Each
   spring joins one skin vertex to bone, so the tangent stays sparse and is
   factorised exactly.
 
@@ -123,8 +123,8 @@ class PhysicsParams(Params):
         1.0,
         gt=0,
         description="Scales the soft-tissue springs. Tissue between skin and bone is nearly incompressible, so "
-        "a column resists being pushed onto the bone far more than its Young's modulus suggests; at 0.1 the "
-        "lips were pushed 15 mm into the mouth by a smile.",
+        "a column resists being pushed onto the bone far more than its Young's modulus suggests; at 0.1 a "
+        "smile pushes the lips 15 mm into the mouth.",
     )
     skin_gain: float = Field(
         0.3,

@@ -57,7 +57,7 @@ CG_RTOL = 1e-8
 #: (6 mm setback: 17.9 -> 14.2 s, the same 8 iterations, the skin within 1e-7 mm of the 1e-8 solves')
 CORRECTION_RTOL = 1e-5
 #: the direct sparse LU is used up to this many free dofs (small meshes, e.g. tests); above, the fill-in
-#: of a 3D factorisation grows fast (MEASURED.md: scipy spsolve 184 s at 129 k dofs) and CG is used
+#: of a 3D factorisation grows fast (scipy's spsolve: 184 s at 129 k dofs) and CG is used
 DIRECT_MAX_DOF = 6_000
 
 
@@ -180,8 +180,8 @@ def _assemble(pattern: _Pattern, blocks: np.ndarray, which: np.ndarray | None = 
     them per tet.
 
     Summed by 3 x 3 node blocks (16 pairs per tet, one weighted count per block entry) instead of a
-    COO of 144 entries per tet: its 45 M entries at 312 k tets were ~1 GB of temporaries, and the
-    assembly in a fresh process took 5.2 s against 0.9 s now (the same matrix to rounding).
+    COO of 144 entries per tet: its 45 M entries at 312 k tets would be ~1 GB of temporaries, and that
+    assembly takes 5.2 s in a fresh process against 0.9 s by blocks (the same matrix to rounding).
     """
     n_pairs = len(pattern.cols)
     out = np.empty((n_pairs, 3, 3))
@@ -279,7 +279,8 @@ def _threaded_matvec(A: sp.csr_matrix) -> Iterator[sp.csr_matrix | spla.LinearOp
     bounds = [0, *map(int, cuts), A.shape[0]]
     blocks = [A[a:b] for a, b in itertools.pairwise(bounds)]
     # BLAS (CG's dot products) in one thread: OpenBLAS's idle threads spin, and beside the product's
-    # threads they made CG slower than without them (3 mm mesh: 4.8-6.6 s, one thread 4.3 s, now 3.2-3.6)
+    # threads they make CG slower than no threads at all (3 mm mesh: 4.8-6.6 s with them, all on one
+    # thread 4.3 s, BLAS held to one 3.2-3.6 s)
     with ThreadPoolExecutor(max_workers=k) as ex, threadpool_limits(1, user_api="blas"):
 
         def matvec(x: np.ndarray) -> np.ndarray:
@@ -293,8 +294,8 @@ def _solve_free(
 ) -> tuple[np.ndarray, str, int, float]:
     """Solve the SPD system A x = b: sparse LU when small, else Jacobi-preconditioned CG.
 
-    (Single-precision CG was tried: 0.7-0.8 s against 1.1-1.5 s on a 132 k-tet head to the same
-    accuracy after a refinement pass, no gain worth the second pass; AMG (pyamg) took 4.4-4.7 s.)
+    (Not single-precision CG: 0.7-0.8 s against 1.1-1.5 s on a 132 k-tet head, the same accuracy only
+    after a refinement pass, no gain worth the second pass; nor AMG (pyamg): 4.4-4.7 s.)
     """
     n = A.shape[0]
     if n == 0:
@@ -550,7 +551,7 @@ def solve_corotational(
         f_int = np.zeros((n, 3))
         np.add.at(f_int, tets, fe)
         # rotated element stiffness blockdiag(R) Kₑ blockdiag(R)ᵀ: R B Rᵀ for each node pair's block B
-        # (a 12 x 12 block-diagonal product per tet did 4x the work on zeros)
+        # (a 12 x 12 block-diagonal product per tet does 4x the work on zeros)
         Rt = R[:, None]
         Kr = Rt @ blocks @ Rt.transpose(0, 1, 3, 2)
         K = _assemble(pattern, Kr)

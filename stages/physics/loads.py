@@ -1,6 +1,6 @@
 """What drives the network: muscle contractions, bone-part motions (the jaw), gravity.
 
-Jaw (PAPER.md §3: "rotation angles about each axis, translations along each
+Jaw (the paper: "rotation angles about each axis, translations along each
 axis"): the opening is a rotation about the condylar axis, the line through
 the two condylia (``Co_L``, ``Co_R``), positive opening the mouth; then extra
 rotations about the head frame's x, y, z through the condylar midpoint, then

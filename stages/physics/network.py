@@ -1,4 +1,4 @@
-"""The mass-spring network of PAPER.md eq. (1): nodes, springs with two-stage stiffness, forces, energy.
+"""The mass-spring network of the paper's eq. (1): nodes, springs with two-stage stiffness, forces, energy.
 
 Units throughout the physics: millimetres, seconds, tonnes and newtons
 (1 t·mm/s² = 1 N), so stiffness is in N/mm, mass in t, gravity 9810 mm/s².
@@ -24,7 +24,7 @@ Eq. (1) writes the elastic force as ``−Σ k_ij(C_r)(r_i − r_j)``; we use the
 rest-length form above (the captured shape is the rest state), whose
 linearisation about the rest state is that expression.
 
-The two-stage stiffness (PAPER.md §3: "k_ij changes in two stages with C_r,
+The two-stage stiffness (the paper: "k_ij changes in two stages with C_r,
 approximating the nonlinearity of skin and muscle"): each spring has a
 stage-1 and a stage-2 stiffness and a *driver*, the muscle whose contraction
 switches it (a muscle spring's own muscle; a skin spring inside a muscle's

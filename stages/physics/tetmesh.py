@@ -10,8 +10,8 @@ node tags ``skin``, ``bone``, ``crop``):
   mean-ratio quality 0.76). Fast (~1 s for 130 k tets) and never fails; the boundary is a
   staircase within half a voxel of the surfaces.
 * :func:`tetwild_tet_mesh`: fTetWild (pytetwild) on the skin and the
-  reversed bone surfaces (reversed so that the bones are cavities; measured
-  in ``../shared/MEASURED.md``), with its optimisation on (unoptimised
+  reversed bone surfaces (reversed so that the bones are cavities: as given,
+  fTetWild fills them), with its optimisation on (unoptimised
   meshes are full of slivers that make the stiffness singular). It runs in a
   child process, in a temporary directory (fTetWild writes
   ``__tracked_surface.stl`` into the working directory), with a time limit;

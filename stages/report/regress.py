@@ -9,16 +9,16 @@ unchanged stages from the stage cache) with
 figures are checked against the accuracy targets the test suite holds the CT route to
 (``stages/tolerances.py``):
 
-* **Dice** of every label the preset's targets name (``accuracy_targets``: issue 4's 0.98 soft tissue
-  and 0.9 per bony part, and the documented exceptions: teeth on the bundled grid, ...), against the
+* **Dice** of every label the preset's targets name (``accuracy_targets``: 0.98 soft tissue and 0.9
+  per bony part, and the documented exceptions: teeth on the bundled grid, ...), against the
   phantom's labels on the CT grid;
 * **surface distance**, mean and 95th percentile per surface the phantom has, at most the target in
   voxels times the CT's voxel size (the geometric mean of its spacing): the tests' symmetric figure (the
   model's vertices to the exact surface, the field of view's caps left out, and the exact surface's
   vertices where the CT sees them to the model), of the run's final, landmark-adaptively decimated
   model (the tests decimate by curvature);
-* **landmarks**: mean and largest error of the automatic landmarks (``LANDMARK_TARGETS``: issue 5's
-  1.5 mm mean, 4 mm at most), over those the model has.
+* **landmarks**: mean and largest error of the automatic landmarks (``LANDMARK_TARGETS``: 1.5 mm
+  mean, 4 mm at most), over those the model has.
 
 The targets are those of the bundled grid (1.6 × 1.6 × 2.0 mm, the default here); on another grid
 (``phantom_overrides``, e.g. ``pixel_mm``) they are the same numbers, which its documented exceptions
@@ -29,8 +29,8 @@ The other routes (the run file's ``route``, or ``--route``: ``ceph_photo``, ``ph
 own run files: ``ROUTE_RUN_FILES``; their inputs, and the photo route's camera distances, are each
 phantom's), compared in each model's own frame (``truth_to_model_frame``) above
 ``CEPH.compare_above_z_mm`` of the head frame, and checked against the targets their tests hold
-(:func:`route_targets`: issue 8's skin and pooled skull for the films, issue 9's skin and per-part
-skull for photos, issue 10's placement and landmarks for the scan). ``OUT/regress.json`` holds every
+(:func:`route_targets`: skin and pooled skull for the films, skin and per-part skull for photos,
+placement and landmarks for the scan). ``OUT/regress.json`` holds every
 check; :func:`regress` returns them.
 """
 
@@ -65,7 +65,7 @@ __all__ = [
 
 log = logging.getLogger("headmodel.stages.report.regress")
 
-#: a smooth head, the prognathic one the surgery issue plans on, and dental metal's streaks
+#: a smooth head, the prognathic one the surgery simulation plans on, and dental metal's streaks
 DEFAULT_PRESETS = ("normal", "prognathic", "metal")
 
 #: the run file used when none is given: the CT route with every stage's defaults
@@ -122,20 +122,20 @@ def route_targets(route: str) -> list[tuple[str, float]]:
     from stages.tolerances import CEPH, PHOTO, SCAN
 
     parts = SKULL_PART_NAMES
-    if route == "ceph_photo":  # issue 8: skin and the pooled skull mean <= 2, p95 <= 5; the mandible as its own part
+    if route == "ceph_photo":  # skin and the pooled skull mean <= 2, p95 <= 5; the mandible as its own part
         return [("skin.symmetric_mean_mm", CEPH.surface_mean_mm), ("skin.symmetric_p95_mm", CEPH.surface_p95_mm),
                 ("skull_pooled.symmetric_mean_mm", CEPH.surface_mean_mm),
                 ("skull_pooled.symmetric_p95_mm", CEPH.surface_p95_mm),
                 ("mandible.symmetric_mean_mm", CEPH.surface_mean_mm)]  # fmt: skip
-    if route == "photos":  # issue 9: skin mean <= 2.5, each skull part's mean <= 4
+    if route == "photos":  # skin mean <= 2.5, each skull part's mean <= 4
         return [("skin.symmetric_mean_mm", PHOTO.skin_mean_mm)] + [
             (f"{p}.symmetric_mean_mm", PHOTO.skull_mean_mm) for p in parts
         ]
-    if route == "scan_ceph":  # issue 10: skin and skull placed within 2 mm (mean), the mandible too
+    if route == "scan_ceph":  # skin and skull placed within 2 mm (mean), the mandible too
         return [("skin.symmetric_mean_mm", SCAN.skull_placement_mm),
                 ("skull_pooled.symmetric_mean_mm", SCAN.skull_placement_mm),
                 ("mandible.symmetric_mean_mm", SCAN.skull_placement_mm)]  # fmt: skip
-    if route == "scan":  # issue 10 without films: the skull by soft-tissue depths, the photo route's bound
+    if route == "scan":  # without films: the skull by soft-tissue depths, the photo route's bound
         return [("skin.symmetric_mean_mm", SCAN.skull_placement_mm),
                 ("skull_pooled.symmetric_mean_mm", PHOTO.skull_mean_mm)]  # fmt: skip
     raise ValueError(f"no targets for route {route!r}")

@@ -16,7 +16,7 @@ where the template CT's field of view ended).
 
 With the CT route's label map (``labels``): the vertices on the caps that close a surface where it
 leaves the CT's field of view (within ``FOV_EDGE_VOXELS`` of the grid's faces) are left out of the
-surface figures, as they are no anatomy (the skin's cap across the neck had raised its mean from
+surface figures, as they are no anatomy (the skin's cap across the neck would raise its mean from
 0.09 to 0.32 mm on the bundled phantom), and so are the exact surface's vertices the CT does not
 see; and, in a phantom folder (``truth/`` beside ``labels.nrrd`` and ``phantom.json``, as
 ``headmodel phantom`` writes it), the Dice of every label against the phantom's exact labels on the

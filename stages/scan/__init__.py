@@ -1,1 +1,1 @@
-"""Surface-scan registration and the scan routes (PAPER.md §6)."""
+"""Surface-scan registration and the scan routes (the paper's 3D-digitizer route)."""

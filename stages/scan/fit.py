@@ -1,4 +1,4 @@
-"""The scan routes (PAPER.md §6, Table 1): the skin *is* the scan; the skull from cephalograms or depths.
+"""The scan routes (the paper's 3D-digitizer route): the skin *is* the scan; the skull from cephalograms or depths.
 
 ``fit_scan_ceph`` (route ``scan_ceph``, accuracy medium-high):
 

@@ -1,4 +1,4 @@
-"""Where the head is in a surface scan, and the scan brought into the head frame (PAPER.md §6).
+"""Where the head is in a surface scan, and the scan brought into the head frame (the paper's 3D-digitizer route).
 
 A scanner writes the face in its own frame: any orientation, any position.
 

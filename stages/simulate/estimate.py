@@ -1,4 +1,4 @@
-"""Contraction estimation, the inverse of an expression (PAPER.md §8: "from an observed
+"""Contraction estimation, the inverse of an expression (an application in the paper: "from an observed
 expression, infer how much each muscle contracted").
 
 Given where skin points are in an observed expression — 3D positions

@@ -1,4 +1,4 @@
-"""Expressions by physics (PAPER.md §3): contractions and jaw motion in, a moving face out.
+"""Expressions by physics (the paper's equation of motion): contractions and jaw motion in, a moving face out.
 
 ``simulate: {expression: smile}`` (or contractions, FACS action units, a
 jaw motion, a duration and a frame rate) runs two stages:
@@ -221,7 +221,7 @@ def _folded_report(faces: np.ndarray, skin_mm: np.ndarray, model: HeadModel) -> 
 
 @stage(
     name="simulate_expression",
-    version="5",  # 5: skin faces turned over by the motion reported (skin_folded)
+    version="5",
     params=ExpressionParams,
     consumes={"model": "head_model", "expression": "plan.expression"},
     produces=("expression_motion",),

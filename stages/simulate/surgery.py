@@ -1,4 +1,4 @@
-"""Jaw-surgery simulation (PAPER.md §8, issue 7): move bone segments, predict the face.
+"""Jaw-surgery simulation (an application in the paper): move bone segments, predict the face.
 
 ``simulate: {surgery: ...}`` (``pipeline.config.Surgery``: procedure,
 ``setback_mm`` shorthand or segment moves, solver) runs three stages:
@@ -21,8 +21,8 @@
   - **both**: FEM for the prediction, the mass-spring answer beside it and
     their agreement in ``surgery.json``.
 
-* ``write_surgery`` (``stages/io/simulation_files.py``): the outputs of
-  DESIGN.md ``simulation/surgery-<name>/``.
+* ``write_surgery`` (``stages/io/simulation_files.py``): the outputs in
+  the run folder's ``simulation/surgery-<name>/``.
 """
 
 from __future__ import annotations
@@ -116,8 +116,8 @@ RATIO_MIN_MOVE_MM = 0.1
 RELEASE_WIDEN_STEP_MM = 1.0
 #: a tet flatter than this after the move (mean-ratio quality: 1 regular, 0 flat, < 0 inverted; the voxel
 #: mesh's tets start at 0.76) counts as one that inverts, and the release is widened as for one: its strain
-#: means nothing and a little more motion inverts it (6 mm setback on the prognathic phantom, generator
-#: v3: three tets at 0.019-0.10 on the left ramus' release edge with 5.8 mm released; with 6.8 the worst
+#: means nothing and a little more motion inverts it (6 mm setback on the prognathic phantom:
+#: three tets at 0.019-0.10 on the left ramus' release edge with 5.8 mm released; with 6.8 the worst
 #: tet anywhere is 0.27)
 FLAT_TET_QUALITY = 0.05
 #: CG's relative residual of the solves that only screen a release for inverted tets (the answer kept is
@@ -455,7 +455,7 @@ def _element_size_mm(tm: TetMesh) -> float:
     """The edge of the cube six tets of the median volume (by volume) would fill, mm: a voxel mesh's voxel
     size (a refined one's whole voxels', which fill most of it).
 
-    (It was the median of the tets' first edges, which half a Kuhn cut's tets, reoriented, have on a
+    (Not the median of the tets' first edges, which half a Kuhn cut's tets, reoriented, have on a
     face diagonal: 4.83 mm for 4 mm voxels.)
     """
     vol = np.abs(tet_volumes_mm3(tm.nodes_mm, tm.tets))
@@ -750,7 +750,7 @@ def solve_fem(
                 # shows long before CG's 1e-8 (9 mm setback, six widenings: FEM 12.4 -> 9.5 s; 7.8 with the
                 # bone motion computed once); only the answer kept is solved fully, from the screen's. (Not
                 # with sliding: its stiff penalty leaves a loose solve's nodes off the teeth, and tets then
-                # "invert" that the full solve does not: the release was widened for nothing.)
+                # "invert" that the full solve does not: the release would be widened for nothing.)
                 res = solve_linear(*args, **kw, x0=u_prev, rtol=SCREEN_RTOL)
                 u_prev = res.u_mm
                 q = tet_quality(tm.nodes_mm + res.u_mm, tm.tets)

@@ -1,4 +1,4 @@
-"""The surgical plan: bone segments, their rigid moves, and the collision check (issue 7).
+"""The surgical plan: bone segments, their rigid moves, and the collision check.
 
 Segments (head frame: x left, y posterior, z up; landmarks of ``model.json``):
 
@@ -253,9 +253,9 @@ def depth_inside_moved_mm(
     Piece by piece: a point is inside a piece when, moved back by the piece's motion, it lies inside the
     part's own (closed) mesh nearest a vertex of that piece. The moved mesh of a split part
     (:func:`moved_parts`) stretches across its cut and, once the distal segment slides past the ramus,
-    overlaps itself, so a ray-casting inside test on it was wrong at random: setbacks of 6.8, 6.9 and
-    7.5 mm on the prognathic phantom found the maxilla or the cranium "11-31 mm inside" the mandible and
-    refused the plan, while 6.75, 7 and 9 mm passed.
+    overlaps itself, so a ray-casting inside test on it is wrong at random: on the prognathic phantom it
+    finds the maxilla or the cranium "11-31 mm inside" the mandible at setbacks of 6.8, 6.9 and 7.5 mm
+    and refuses the plan, while 6.75, 7 and 9 mm pass.
     """
     from scipy.spatial import cKDTree
 

@@ -1,4 +1,4 @@
-"""Cohort throughput (on demand; issue 11): 8 small phantoms, one after another vs 2 workers.
+"""Cohort throughput (on demand): 8 small phantoms, one after another vs 2 workers.
 
     python tests/bench/bench_batch.py [--subjects 8] [--pixel-mm 3.0] [--executor local|dask]
 

@@ -14,7 +14,7 @@ subprocess so that wall time and peak memory are its own:
 * **ours**: ``read_dicom -> segment_ct -> extract_surfaces -> smooth_surfaces ->
   decimate`` (DICOM folder to decimated skin and every skull part); then, timed
   apart, the layered model on top (``fit_template``, ``locate_landmarks``,
-  landmark-adaptive ``decimate``, ``assemble_model``: issue 5's ≤ 15 s);
+  landmark-adaptive ``decimate``, ``assemble_model``: its target ≤ 15 s);
 * **reference**, as 3D Slicer's Segment Editor exports segmentations: bone and
   skin thresholds, keep largest island, vtkDiscreteFlyingEdges3D on the label
   map, 20 windowed-sinc iterations (pass band 0.01 = smoothing factor 0.5),
@@ -27,7 +27,7 @@ closed manifold output. The skull is compared as one surface, the exact bone
 union's outer surface, for both (``envelope_errors``: the reference makes one
 bone surface; our parts' shared faces inside the bone are left out); our
 parts are also compared one by one with their own exact surfaces. Prints both times, both errors, the ratios, and
-whether the issue-4 targets hold (≤ 10 s, ≤ 2.5 GB, ≥ 10× faster, error not
+whether the CT route's targets hold (≤ 10 s, ≤ 2.5 GB, ≥ 10× faster, error not
 worse, closed manifold).
 """
 
@@ -110,7 +110,7 @@ t = time.perf_counter(); dec, rep = decimate(sm); times["decimate"] = time.perf_
 wall = sum(times.values())
 for k, m in dec.items():
     write_mesh(m, f"{sys.argv[2]}/ours_{k}.vtp")
-# issue 5: the layered model on top (fit, landmarks, landmark-adaptive decimation, assembly)
+# the layered model on top (fit, landmarks, landmark-adaptive decimation, assembly)
 from stages.model.fit import fit_template, locate_landmarks
 from stages.model.assemble import assemble_model
 model_s = {}
@@ -300,7 +300,7 @@ def main() -> int:
     for k, v in ours["stages_s"].items():
         print(f"  {k:18s} {v:6.2f} s")
     mi = ours["model"]
-    print(f"layered model (issue 5): adds {mi['added_s']:.1f} s to the CT route (target <= 15 s)")
+    print(f"layered model: adds {mi['added_s']:.1f} s to the CT route (target <= 15 s)")
     for k, v in mi["stages_s"].items():
         print(f"  {k:18s} {v:6.2f} s")
     print(

@@ -10,7 +10,7 @@ pupils' distance (the face-alignment literature's normalisation). The nose is gi
 the 68-point layout's 31/35 are the nostrils' outer corners, below our alare (MediaPipe's 64/294),
 so its nose_01/05 differ by definition; its subnasale (33, our nose_03) is the same point.
 The baseline in the same run is the phantom's frontal photo (prognathic), on which the same
-detector is measured in tests/test_photo.py; the target is the issue's 2 mm.
+detector is measured in tests/test_photo.py; the target is 2 mm.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import numpy as np
 
 from stages.tolerances import PHOTO
 
-TARGET_MM = PHOTO.frontal_auto_mm  # the issue's 2 mm
+TARGET_MM = PHOTO.frontal_auto_mm  # the route's 2 mm target
 
 
 def phantom_errors_mm() -> dict[str, float]:

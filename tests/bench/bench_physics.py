@@ -1,4 +1,4 @@
-"""Benchmark: the physics of issue 6 on a ~5 000-node skin (the bundled phantom, decimated to 10 k faces).
+"""Benchmark: the mass-spring physics on a ~5 000-node skin (the bundled phantom, decimated to 10 k faces).
 
 Run on demand (not part of the test suite)::
 

@@ -1,4 +1,4 @@
-"""Scan-route figures and the four routes side by side (on demand; issue 10).
+"""Scan-route figures and the four routes side by side (on demand).
 
     python tests/bench/bench_routes.py [--variants prognathic asymmetric ...] [--routes-on prognathic]
 

@@ -87,7 +87,7 @@ def main() -> None:
     spla.cg(A, b, rtol=1e-8, M=sp.diags(1.0 / A.diagonal()))
     tj = time.perf_counter() - t
     print(f"CG on the same system: Jacobi {tj:.2f} s, no preconditioner {t0:.2f} s ({t0 / tj:.1f}x)")
-    # baseline: K as a COO of every tet's 144 entries (the textbook assembly, used until 2026-12-17)
+    # baseline: K as a COO of every tet's 144 entries (the textbook assembly)
     from stages.physics import fem
 
     t = time.perf_counter()

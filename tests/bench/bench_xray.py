@@ -24,7 +24,7 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=5)
     from stages.ceph.fit import CephFitParams
 
-    default_smoothing = CephFitParams().tps_smoothing  # the route's own (a fixed 5 here had measured another fit)
+    default_smoothing = CephFitParams().tps_smoothing  # the route's own (a fixed value here would measure another fit)
     ap.add_argument(
         "--smoothing", type=float, nargs="+", default=[default_smoothing], help="TPS smoothing values to compare"
     )

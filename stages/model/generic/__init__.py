@@ -1,7 +1,7 @@
 """The generic head model: skin and skull-part meshes with landmarks as vertex indices.
 
 Built from the bundled ``normal`` phantom by our own CT route, as the paper
-built its generic model from a CT (PAPER.md §2), at modest face counts so
+built its generic model from a CT, at modest face counts so
 that fitting is fast. Rebuild with ``python -m stages.model.generic`` after
 changing the CT route, the phantom or the landmark rules; a test checks that
 the package data matches the rules' vocabulary.
@@ -100,7 +100,7 @@ def _load(folder: str) -> GenericModel:
 
 
 def frontal_point_faces(folder: Path | None = None) -> dict[str, tuple[int, tuple[float, float, float]]]:
-    """The template skin's 63 frontal feature points (PAPER.md §4, ``stages.photo.features``):
+    """The template skin's 63 frontal feature points (the paper's photo route, ``stages.photo.features``):
     name -> (face index, barycentric coordinates) on the template skin; {} when not built."""
     f = Path(folder or GENERIC_DIR) / "frontal_points.json"
     if not f.is_file():
