@@ -766,7 +766,7 @@ def reader_failure(spec: StageSpec, args: dict[str, Any], exc: Exception) -> Inp
     return InputError(
         named,
         f"could not be read ({type(exc).__name__}: {text}).",
-        "Check that the file is complete and of a format headmodel reads (README: Your own data); the run's "
+        "Check that the file is complete and of a format headmodel reads (README: 'Your own data'); the run's "
         "log has the details.",
     )
 

@@ -363,7 +363,7 @@ class _Photo:
     profile_landmark_mm: ClassVar[float] = 1.5
     #: the stomion is the deepest point of the lips' fissure on the midline; a silhouette sees the
     #: lips' outermost edge over all x, whose notch is shallower (measured 1.35-1.7 mm deep on the
-    #: phantoms), so it is held to this instead (see README "The photo route").
+    #: phantoms), so it is held to this instead (docs/routes/photos.md).
     stomion_mm: ClassVar[float] = 2.0
     #: target: automatic frontal points within 2 mm of the truth.
     frontal_auto_mm: ClassVar[float] = 2.0

@@ -188,7 +188,7 @@ def test_the_papers_rough_scaling_and_the_rbf_skin_run_and_depths_recover_the_ma
     """The other fitting choices (``skull_method: scaling``, the paper's; ``skin_method: rbf``) meet the
     route's targets too, and the default soft-tissue depths fit the prognathic mandible better than the
     rough scaling, which keeps the template's mandible 7 mm back (measured: mandible 1.06 against 1.91
-    mm, skin 0.38 against 0.42; README table, skull pooled: 0.39 against 0.51)."""
+    mm, skin 0.38 against 0.42; docs/validation.md, skull pooled: 0.39 against 0.51)."""
     from tests.route_truth import surface_distances as _distances
 
     out = tmp_path / "scaling"
@@ -276,7 +276,7 @@ def test_automatic_frontal_points_on_the_phantom(photo_dir: Path) -> None:
     mm_px = 920.0 / side["camera"]["focal_px"]  # the eye corners' plane is ~0.92 m from the camera
     d = {g: (v * mm_px) for g, v in contour_distance_px(pts, side["points_px"]).items()}
     print("MediaPipe on the phantom, mean mm per group:", {g: round(float(v.mean()), 2) for g, v in d.items()})
-    # measured (README): eyes 1.05 / 1.86 and mouth 1.73 mm meet the 2 mm target; the
+    # measured (docs/validation.md): eyes 1.05 / 1.86 and mouth 1.73 mm meet the 2 mm target; the
     # phantom's cartoon nose (5.1) and long jaw (outline 9.9) do not
     assert float(d["eye_R"].mean()) <= PHOTO.frontal_auto_mm and float(d["eye_L"].mean()) <= PHOTO.frontal_auto_mm
     assert float(d["mouth"].mean()) <= PHOTO.frontal_auto_mm
@@ -334,7 +334,7 @@ def test_automatic_points_on_real_annotated_faces(real_faces: Path) -> None:
     0.91 and 1.05, mouth 0.30 / 1.63, subnasale 1.75 / 2.58, outline 4.53 / 1.00 mm (5.93 / 2.28
     without ``MP_OVAL_WIDENING``). The eyes and the mouth are held to the 2 mm target; the subnasale
     and the outline to 3 and 5 mm, the measured figures with 0.5 mm of room: they are not the 2 mm
-    target (the README says why), they guard the mapping (a wrong mesh index moves a point by 5-20
+    target (docs/routes/photos.md says why), they guard the mapping (a wrong mesh index moves a point by 5-20
     mm) and the widening (lenna's outline is over 5 mm without it). The full-figure photo, whose
     face is 84 px wide in 817 (pupils 32 px apart), is found by the full-range detector, the mesh
     fitted on a crop: eyes 3.41 / 1.09, mouth 2.85, outline 4.40 mm (1 px is 2 mm there), held to 8.

@@ -212,7 +212,7 @@ def test_pa_without_its_landmarks_is_refused(phantom_dir: Path, tmp_path: Path) 
 
 def test_setback_on_the_xray_model(phantom_dir: Path, tmp_path: Path, session_cache) -> None:
     """The 6 mm setback of configs/surgery_setback.yaml runs unchanged on the X-ray-built model; its ratios
-    are reported (README)."""
+    are reported (docs/validation.md)."""
     runs = tmp_path / "runs"
     runs.mkdir()
     shutil.copytree(phantom_dir, runs / "prognathic", symlinks=True)

@@ -378,7 +378,7 @@ class CephFitParams(Params):
 
     skull_method: Literal["tps", "piecewise"] = Field(
         "tps",
-        description="tps: a thin-plate spline per bone group (default, better: see README); piecewise: the "
+        description="tps: a thin-plate spline per bone group (default, better: docs/validation.md); piecewise: the "
         "paper's piecewise-linear width, height and depth fitting (eqs. 6, 7).",
     )
     tps_smoothing: float = Field(

@@ -38,7 +38,7 @@ from pipeline.stage import Params, stage
 log = logging.getLogger("headmodel.stages.io.dicom")
 
 # Above this slab (the slice spacing or thickness, whichever is larger) thin bone is partial-volumed
-# away: the thick-slices phantom (5 mm) loses a quarter of its maxilla (README, Segmentation).
+# away: the thick-slices phantom (5 mm) loses a quarter of its maxilla (docs/routes/ct.md).
 # Clinical CBCT/CT for craniofacial planning is reconstructed at <= 1.25 mm; 2.5 leaves room for the
 # bundled phantom's 2 mm and for ordinary head CTs.
 THICK_SLICE_WARN_MM = 2.5

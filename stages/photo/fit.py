@@ -93,7 +93,7 @@ class PhotoFitParams(Params):
 
     skin_method: Literal["linear", "rbf"] = Field(
         "linear",
-        description="linear (default: slightly better on the phantom, README 'The photo route'): the paper's "
+        description="linear (default: slightly better on the phantom, docs/validation.md): the paper's "
         "linear vector interpolation of the feature points' displacements; rbf: Gaussian radial basis.",
     )
     linear_radius_mm: float = Field(35.0, gt=5, description="Reach of a feature point in the linear method (mm).")
@@ -303,7 +303,7 @@ def fuse(
         height_from = "the frontal points"
     # depth scale: the mean of the width and height scales. Not the head's length on the profile (glabella
     # to the back of the head): exact on the scaled-down phantom, but hair and the ears hide the
-    # back of the head on photos and the image often cuts it (README)
+    # back of the head on photos and the image often cuts it (docs/routes/photos.md)
     sy = 0.5 * (sx + sz)
     # the depth offset on the upper face (as cephalometry references the cranial base): the lower face's
     # shape is what varies most between patients (a prognathic chin would pull the whole profile forward)
@@ -501,7 +501,7 @@ def fit_photo_model(
                 at_depth[b_name] = soft3[s_name] - depth[b_name] * u
         # the upper skull keeps the rough scaling, which places it on the face's eyes, nose and mouth: the
         # midline points G, N, A alone cannot bend the vault and the base, which the photos do not see, and
-        # moving it as one by them is worse on every phantom variant (README); their disagreement with it
+        # moving it as one by them is worse on every phantom variant (docs/validation.md); their disagreement with it
         # is reported. The mandible, whose position varies most between patients, is fitted as its own
         # part to its points placed by depth (B, Pog, Gn, Me), its condyles and gonia where the scaling
         # put them.

@@ -95,8 +95,8 @@ def truth_to_model_frame(route: str, truth_dir: Path) -> tuple[Similarity, Simil
 
     ``to_model`` maps the truth folder's coordinates (the CT's scanner LPS, mm) into the frame the
     route's model is built in; ``to_head`` maps them into the phantom's own head frame, where the
-    non-CT routes are compared above ``CEPH.compare_above_z_mm``. Per route (README "The same
-    phantom through all four routes"): ``ct`` the CT's scanner frame (the truth's); ``scan`` and
+    non-CT routes are compared above ``CEPH.compare_above_z_mm``. Per route (docs/routes/together.md,
+    "Comparing the routes"): ``ct`` the CT's scanner frame (the truth's); ``scan`` and
     ``scan_ceph`` the scan's scanner frame (``scan/scan.pose.json`` beside ``truth/``); ``ceph_photo``
     the Frankfort frame of the films' porions and orbitales (``truth/head_frame.json``: the truth's
     own Frankfort frame); ``photos`` the camera's, the phantom's head frame. The head frame comes
