@@ -88,7 +88,7 @@ def test_ge_tilted_series_is_refused_in_strict_mode_and_read_otherwise(tmp_path:
 
 
 def test_run_json_mode_prints_json_lines(tmp_path: Path, ct_run, session_cache: Path, monkeypatch) -> None:
-    # on the session's cache, which ct_run filled: the stages are served from it (the events and the
+    # on the shared stage cache (session_cache), which ct_run filled: the stages are served from it (the events and the
     # model folder are the same; the stages' work has its own tests)
     monkeypatch.setenv("HEADMODEL_CACHE", str(session_cache))
     p = hm("run", str(CONFIGS / "ct.yaml"), "--set", f"output={tmp_path / 'out'}", "--json")

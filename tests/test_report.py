@@ -204,7 +204,8 @@ def test_report_of_a_minimal_run_document(tmp_path: Path) -> None:
 def test_a_failing_report_does_not_cost_the_run(
     ct_run, session_cache: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """Every stage served from the warm session cache (the CT run above), the sinks rerun without renders."""
+    """Every stage served from the warm shared cache (session_cache, from the CT run above), the sinks
+    rerun without renders."""
     import pipeline.runner as runner
     from pipeline.config import load_run_file
     from tests.conftest import CONFIGS

@@ -144,7 +144,7 @@ def test_changing_a_decimation_parameter_reruns_only_decimation_onward(tmp_path:
 def test_failed_run_keeps_the_last_good_output_and_leaves_no_half_model(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, ct_run, session_cache: Path
 ) -> None:
-    # on the session's cache (the stages' work is not under test here: the output's atomicity is)
+    # on the shared stage cache (session_cache) (the stages' work is not under test here: the output's atomicity is)
     monkeypatch.setenv("HEADMODEL_CACHE", str(session_cache))
     out = tmp_path / "run"
     execute(_config(out))

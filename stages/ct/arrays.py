@@ -49,7 +49,7 @@ def block_sums(a: np.ndarray, factors: Sequence[int]) -> np.ndarray:
 def bounding_box(mask: np.ndarray, margin: int = 2) -> tuple[slice, slice, slice] | None:
     """Index box (z, y, x slices) around the True voxels of a (z, y, x) mask, grown by ``margin``.
 
-    None when the mask is empty. Used to run expensive steps on a part's box only.
+    None when the mask is empty. Expensive steps run on a part's box only with it.
     """
     if not mask.any():
         return None

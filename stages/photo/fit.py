@@ -275,8 +275,8 @@ def fuse(
         if keep_z.sum() < 3 or abs(resid[worst]) <= 3.0:
             break
         keep_z[worst] = False
-        log.warning("the frontal and profile photos disagree on the %s's height by %.1f mm: not used to align them",
-                    pair_names[worst], abs(resid[worst]))  # fmt: skip
+        log.warning("the frontal and profile photos disagree on the %s's height by %.1f mm: left out of their "
+                    "alignment", pair_names[worst], abs(resid[worst]))  # fmt: skip
     resid = resid[keep_z]
 
     def yz(px: np.ndarray) -> np.ndarray:
