@@ -176,7 +176,7 @@ def test_failed_run_keeps_the_last_good_output_and_leaves_no_half_model(
 
 
 def test_inputs_are_never_modified(ct_run, bundled_ct_before) -> None:
-    """The session's CT run (and whatever else ran on this worker since) left the bundled CT as it was."""
+    """The shared CT run (ct_run, and whatever else ran on this worker since) left the bundled CT as it was."""
     before, mtimes = bundled_ct_before
     assert ct_run.output.is_dir()
     assert InputPath(BUNDLED / "ct", "ct").content_hash() == before
