@@ -288,10 +288,25 @@ def _cmd_stages(args: argparse.Namespace) -> int:
         print(f"    consumes {', '.join(s.consumes.values()) or '-'} -> produces {', '.join(s.produces)}")
         if s.backends:
             print(f"    backends: {', '.join(b.name for b in s.backends)}")
-        for fname, f in s.params.model_fields.items():
-            default = f.default_factory() if f.default_factory is not None else f.default  # type: ignore[call-arg]
-            print(f"    stages.{name}.{fname} = {default!r}  {f.description or ''}")
+        for key, default, description in _param_rows(s.params, f"stages.{name}"):
+            print(f"    {key} = {default!r}  {description}")
     return 0
+
+
+def _param_rows(model: type[Any], prefix: str) -> list[tuple[str, Any, str]]:
+    """(dotted key, default, description) of every parameter of a Params model; a nested settings model
+    (``stages.fit_template.registration``) by each of its own parameters."""
+    from pydantic import BaseModel
+
+    rows = []
+    for fname, f in model.model_fields.items():
+        key = f"{prefix}.{fname}"
+        if isinstance(f.annotation, type) and issubclass(f.annotation, BaseModel):
+            rows += _param_rows(f.annotation, key)
+            continue
+        default = f.default_factory() if f.default_factory is not None else f.default  # type: ignore[call-arg]
+        rows.append((key, default, f.description or ""))
+    return rows
 
 
 def _cmd_phantom(args: argparse.Namespace) -> int:

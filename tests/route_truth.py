@@ -16,7 +16,7 @@ from pipeline.data import SKULL_PART_NAMES, Mesh
 from stages.io.landmark_files import read_landmarks
 from stages.io.meshes import read_mesh
 from stages.mesh.distance import point_to_surface_mm
-from stages.tolerances import CEPH
+from stages.report.targets import CEPH
 
 SKULL_PARTS = SKULL_PART_NAMES
 

@@ -23,7 +23,7 @@ from stages.ceph.cephalometry import Observations, frankfort_frame, reconstruct
 from stages.ceph.geometry import CephView, rotation_x, standard_view
 from stages.io.ceph_files import ISBI_NAMES, read_image_points, vocabulary_name
 from stages.model.landmarks import ISBI_LATERAL, RULES
-from stages.tolerances import CEPH
+from stages.report.targets import CEPH
 from tests.conftest import BUNDLED
 
 FIXTURES = Path(__file__).parent / "fixtures" / "ceph"

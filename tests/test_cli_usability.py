@@ -93,3 +93,33 @@ def test_every_stage_module_is_listed_for_the_registry() -> None:
     assert declaring == sorted(BUILTIN_STAGE_MODULES)
     modules = {spec.func.__module__ for spec in load_stages().values()}
     assert modules == set(BUILTIN_STAGE_MODULES)
+
+
+def test_algorithm_settings_are_stage_parameters() -> None:
+    """The template fit's, the landmarks', the assembly's and the scan reader's settings are parameters:
+    settable with --set (nested ones by their dotted key), recorded in the stage's parameters (the cache
+    key and run.json), and no processing stage reads the acceptance targets."""
+    import re
+
+    from pipeline.config import load_run_file
+    from pipeline.planner import make_plan
+    from tests.conftest import ROOT
+
+    sets = [
+        "stages.fit_template.registration.trim_factor=3.0",
+        "stages.locate_landmarks.transfer_only=[PNS]",
+        "stages.assemble_model.max_snap_mm=1.0",
+        "stages.read_scan.head_search.min_explained_fraction=0.4",
+    ]
+    cfg = load_run_file(CONFIGS / "ct.yaml", sets)
+    assert cfg.stages.fit_template.registration.trim_factor == 3.0
+    assert cfg.stages.locate_landmarks.transfer_only == ("PNS",)
+    assert cfg.stages.read_scan.head_search.min_explained_fraction == 0.4
+    step = next(s for s in make_plan(cfg).steps if s.stage == "fit_template")
+    assert step.to_dict()["params"]["registration"]["trim_factor"] == 3.0  # what run.json and the cache key see
+    readers = [
+        p.relative_to(ROOT).as_posix()
+        for p in (ROOT / "stages").rglob("*.py")
+        if re.search(r"stages\.report\.targets", p.read_text(encoding="utf-8"))
+    ]
+    assert sorted(readers) == ["stages/report/regress.py", "stages/report/truth.py"]

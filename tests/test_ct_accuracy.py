@@ -9,7 +9,7 @@ for ``thick-slices``), run through read-free stages (segment, extract,
 smooth, decimate with defaults), and compared with the exact labels (Dice)
 and exact surfaces (symmetric surface distance, in voxels of the
 geometric-mean voxel size). Targets and the documented exceptions live in
-``stages/tolerances.py``.
+``stages/report/targets.py``.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from pipeline.data import Mesh
 from stages.ct.decimate import decimate
 from stages.mesh.distance import point_to_surface_mm
 from stages.mesh.topology import mesh_report
-from stages.tolerances import accuracy_targets
+from stages.report.targets import accuracy_targets
 from tests.conftest import bundled_grid_phantom, ct_case, exact_truth_surface, preset_group
 
 # the normal anatomy's variants on the bundled grid first, one after another: they share its parts'
@@ -134,7 +134,7 @@ def test_resorbed_edentulous_ridges_keep_the_mandible_and_the_maxillas_cut() -> 
     the whole arch (from the lowest 4 mm of the ridge alone, which is only the tuberosity, the box would
     miss the front and take 3024 voxels of the cranium: Dice 0.770). Measured: cut errors (voxels either way
     across the cut) 644, as on ``edentulous``; Dice maxilla 0.889 (its tolerance in
-    ``stages/tolerances.py``: the resorbed face's partial volume), mandible 0.978, cranium 0.978.
+    ``stages/report/targets.py``: the resorbed face's partial volume), mandible 0.978, cranium 0.978.
     (It reads ``segment_ct(...).array_zyx()`` of a label map nobody holds: ``pipeline.data.image_view_zyx``
     keeps the image alive, which a bare view of a freed image would not: Dice 0.)"""
     from pipeline.data import Volume

@@ -16,7 +16,7 @@ from pipeline.data import InputPath
 from pipeline.errors import InputError
 from sample_volumes.dicom_out import write_ct_series
 from stages.io.dicom import read_dicom
-from stages.tolerances import DICOM_DECIMAL_REL
+from stages.report.targets import DICOM_DECIMAL_REL
 from tests.conftest import BUNDLED
 
 

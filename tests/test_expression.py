@@ -1,6 +1,6 @@
 """The expression stage on the bundled phantom (configs/expression_smile.yaml) and its inverse.
 
-Thresholds are in stages/tolerances.py (PHYSICS) with their sources.
+Thresholds are in stages/report/targets.py (PHYSICS) with their sources.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-from stages.tolerances import PHYSICS
+from stages.report.targets import PHYSICS
 from tests.conftest import CONFIGS
 
 pytestmark = pytest.mark.xdist_group("expression")

@@ -4,7 +4,7 @@ Landmark accuracy is measured on phantom presets the generic model was not
 built from (it is built from ``normal``), on the bundled grid, against the
 phantom's exact landmarks (``sample_volumes/truth_landmarks.py``: the same
 rules on the exact surfaces). Targets: mean ≤ 1.5 mm and max ≤ 4 mm over all
-landmarks in the field of view (``stages/tolerances.py``, ``LANDMARK_TARGETS``).
+landmarks in the field of view (``stages/report/targets.py``, ``LANDMARK_TARGETS``).
 """
 
 from __future__ import annotations
@@ -20,12 +20,12 @@ from stages.io.landmark_files import write_landmarks_csv
 from stages.io.model_files import read_model, write_model
 from stages.mesh.topology import mesh_report
 from stages.model.assemble import assemble_model
-from stages.model.fit import _fov_box, fit_template, locate_landmarks
+from stages.model.fit import LandmarkParams, _fov_box, fit_template, locate_landmarks
 from stages.model.generic import load_generic
 from stages.model.landmarks import LANDMARKS
-from stages.model.register import Similarity, similarity_icp
+from stages.model.register import DEFAULT_REGISTRATION, Similarity, similarity_icp
 from stages.model.tables import EXPRESSIONS, MUSCLES, muscle_specs
-from stages.tolerances import FIT, LANDMARK, LANDMARK_TARGETS
+from stages.report.targets import LANDMARK_TARGETS, MAX_FLIPPED_FRACTION
 from tests.conftest import ct_case, preset_group
 
 ACCURACY_PRESETS = ["scaled-up", "scaled-down", "prognathic", "asymmetric", "thick-slices", "rotated"]
@@ -188,7 +188,7 @@ def test_similarity_icp_recovers_a_known_pose() -> None:
     R = Rotation.from_euler("xyz", [12.0, -4.0, 6.0], degrees=True).as_matrix()
     true = Similarity(1.07, R, np.array([4.0, -15.0, 22.0]))
     patient = {k: Mesh(true.apply(m.vertices_mm), m.faces, name=k) for k, m in g.surfaces.items()}
-    targets = {k: _Target.of(m, FIT.target_sample_mm) for k, m in patient.items()}
+    targets = {k: _Target.of(m, DEFAULT_REGISTRATION.target_sample_mm) for k, m in patient.items()}
     best = min(
         (similarity_icp(g.surfaces, targets, s, iterations=8) for s in _initial_guesses(g.surfaces, patient)),
         key=lambda r: r[1] / max(r[2], 1e-3),
@@ -222,12 +222,12 @@ def test_landmark_accuracy(preset: str) -> None:
     assert e.max() <= LANDMARK_TARGETS.max_mm, (preset, max(errors, key=errors.get), round(float(e.max()), 2))
     # every landmark the CT can see is found; the ones it cannot are listed, not invented
     for name, t in case.truth.items():
-        if _inside(t, box, LANDMARK.fov_margin_mm + LANDMARK_TARGETS.max_mm):
+        if _inside(t, box, LandmarkParams().fov_margin_mm + LANDMARK_TARGETS.max_mm):
             assert name in lms, (preset, name, lms.missing.get(name))
     for p in lms.points:
         assert 0.0 < p.confidence <= 1.0
     for part, r in rep["parts"].items():
-        assert r["flipped_faces"] <= FIT.max_flipped_fraction * load_generic().surfaces[part].n_faces, part
+        assert r["flipped_faces"] <= MAX_FLIPPED_FRACTION * load_generic().surfaces[part].n_faces, part
 
 
 @pytest.mark.slow

@@ -15,7 +15,7 @@ from sample_volumes.presets import preset_params
 from stages.io.meshes import read_mesh
 from stages.mesh.distance import point_to_surface_mm
 from stages.model.landmarks import RULES
-from stages.tolerances import LANDMARK_CORNER_MM, LANDMARK_ON_SURFACE_MM
+from stages.report.targets import LANDMARK_CORNER_MM, LANDMARK_ON_SURFACE_MM
 
 PIXEL_MM = 2.0
 

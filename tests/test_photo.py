@@ -21,7 +21,7 @@ from pipeline.planner import make_plan
 from pipeline.runner import StageCache, execute
 from stages.io.meshes import read_mesh
 from stages.photo.features import FRONTAL_NAMES, contour_distance_px, from_ibug68, read_pts
-from stages.tolerances import PHOTO
+from stages.report.targets import PHOTO
 from tests.conftest import ct_case, exact_truth_surface
 
 PARTS = ("cranium", "maxilla", "mandible")
@@ -255,7 +255,7 @@ def test_a_smile_runs_on_the_photo_model_and_renders(photo_dir: Path, tmp_path: 
     img = np.asarray(Image.open(pngs[-1]).convert("L"), float)
     assert img.std() > 5  # not blank
     # the mouth corners move up, back and out, as on the CT-built model (tests/test_expression.py)
-    from stages.tolerances import PHYSICS
+    from stages.report.targets import PHYSICS
 
     doc = json.loads((folder / "expression.json").read_text())
     d = {k: np.array(v) for k, v in doc["landmark_displacement_mm"].items()}

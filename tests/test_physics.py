@@ -1,6 +1,6 @@
 """The mass-spring physics (stages/physics) on an analytic mirror-symmetric toy head.
 
-Tolerances come from stages/tolerances.py (PHYSICS); each check is against
+Tolerances come from stages/report/targets.py (PHYSICS); each check is against
 an exact property: rest is an equilibrium, forces are the energy's gradient
 and the tangent its Hessian (finite differences), damped motion loses
 energy, the two integrators and the static solve find the same equilibrium,
@@ -26,7 +26,7 @@ from stages.physics.integrate import (
     static_equilibrium,
 )
 from stages.physics.loads import Loads, jaw_transform
-from stages.tolerances import PHYSICS
+from stages.report.targets import PHYSICS
 from tests.physics_toy import mirror_index, toy_head
 
 PARAMS = PhysicsParams(open_mouth="never")

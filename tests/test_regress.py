@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from stages.report.regress import checks_for, ensure_phantom, regress
-from stages.tolerances import accuracy_targets
+from stages.report.targets import accuracy_targets
 from tests.conftest import CONFIGS
 
 pytestmark = pytest.mark.xdist_group("normal")
@@ -143,7 +143,7 @@ def test_the_other_routes_take_each_phantoms_own_inputs_and_their_issues_targets
     from pipeline.planner import ROUTES as PLANNED
     from sample_volumes.phantom import RUN_PHOTOS, RUN_SCAN
     from stages.report.regress import ROUTE_RUN_FILES, ROUTES, _route_inputs, checks_for
-    from stages.tolerances import CEPH, PHOTO
+    from stages.report.targets import CEPH, PHOTO
 
     assert set(ROUTES) == {r.name for r in PLANNED}  # every route the planner knows is regressed
     assert set(ROUTES) - {"ct"} == set(ROUTE_RUN_FILES)  # each with the phantom's run file for it

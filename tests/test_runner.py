@@ -14,7 +14,7 @@ from pipeline.runner import StageCache, execute
 from pipeline.stage import get_stage, registry
 from stages.io.meshes import read_mesh
 from stages.mesh.topology import mesh_report
-from stages.tolerances import MIN_DECIMATION_FACTOR
+from stages.report.targets import MIN_DECIMATION_FACTOR
 from tests.conftest import BUNDLED, CONFIGS
 
 

@@ -488,8 +488,8 @@ def _true_landmarks(pose: dict) -> dict[str, np.ndarray]:
 
 def test_the_search_converges_as_far_as_the_landmark_start(odd_read) -> None:
     """The search finds the right basin from this pose; refined in rounds until it stops moving
-    (``SCAN.refine_rounds``; 25 steps alone left it 7 mm, 3° off, explained 0.938 vs the truth's 0.997),
-    it lands where the landmark start does (0.2 mm): within 2 mm."""
+    (``stages.read_scan.head_search.refine_rounds``; 25 steps alone leave it 7 mm, 3° off, explained
+    0.938 vs the truth's 0.997), it lands where the landmark start does (0.2 mm): within 2 mm."""
     from stages.scan.register import locate_head
 
     *_, mesh, rep, pose = odd_read
@@ -550,8 +550,8 @@ def test_symmetry_plane_from_a_guess_2_degrees_off(scan_dir: Path, scan) -> None
 
 def test_symmetry_plane_from_a_guess_10_degrees_off(scan_dir: Path, scan) -> None:
     """10° off, the mirrored scan starts 20° from the scan; one round of 40 ICP steps ended ~4.7° short
-    (matched 0.72); mirroring again in the plane found, round after round (``SCAN.symmetry_rounds``),
-    converges (observed 0.02°, 0.01 mm)."""
+    (matched 0.72); mirroring again in the plane found, round after round
+    (``ScanRegistrationSettings.symmetry_rounds``), converges (observed 0.02°, 0.01 mm)."""
     from stages.scan.register import symmetry_plane
 
     _, pose = scan

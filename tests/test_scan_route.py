@@ -25,7 +25,7 @@ from pipeline.runner import StageCache, execute
 from sample_volumes.phantom import jitter_marks
 from stages.io.meshes import read_mesh, write_mesh
 from stages.mesh.distance import point_to_surface_mm
-from stages.tolerances import PHOTO, SCAN
+from stages.report.targets import PHOTO, SCAN
 from tests.conftest import ct_case, exact_truth_surface
 from tests.route_truth import SKULL_PARTS, model_figures
 

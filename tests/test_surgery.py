@@ -1,6 +1,6 @@
 """Surgery simulation on the prognathic phantom: configs/surgery_setback.yaml and the solvers.
 
-Thresholds and their sources are in stages/tolerances.py (SURGERY).
+Thresholds and their sources are in stages/report/targets.py (SURGERY).
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from pipeline.errors import ConfigError
+from stages.report.targets import SURGERY
 from stages.simulate.surgery import FLAT_TET_QUALITY
-from stages.tolerances import SURGERY
 from tests.conftest import CONFIGS, ct_case
 
 # the prognathic phantom is made once per worker: share it with test_model.py

@@ -23,7 +23,7 @@ from pipeline.errors import InputError
 from pipeline.runner import StageCache, execute
 from sample_volumes.phantom import jitter_marks
 from stages.io.meshes import read_mesh
-from stages.tolerances import CEPH
+from stages.report.targets import CEPH
 from tests.conftest import CONFIGS, ct_case, exact_truth_surface
 from tests.route_truth import model_file, surface_distances
 
@@ -226,7 +226,7 @@ def test_setback_on_the_xray_model(phantom_dir: Path, tmp_path: Path, session_ca
             rows[r["name"]] = r
     ratios = {n: round(float(rows[n]["soft_hard_ratio"]), 2) for n in ("Pog'", "B'", "Li", "Ls")}
     print("X-ray-built model, 6 mm setback, soft/hard ratios:", ratios)
-    from stages.tolerances import SURGERY
+    from stages.report.targets import SURGERY
 
     for n in ("Pog'", "B'", "Li"):
         lo, hi = SURGERY.ratio_ranges[n]

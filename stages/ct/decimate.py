@@ -33,11 +33,14 @@ from stages.concurrency import map_threads, simplify, simplify_processes
 from stages.mesh.geometry import face_areas
 from stages.mesh.repair import repair_and_report
 from stages.mesh.topology import MeshReport, compact, keep_large_pieces
-from stages.tolerances import DECIMATION_TARGET_SLACK
 
 __all__ = ["DecimateParams", "decimate", "decimate_mesh", "region_masks"]
 
 log = logging.getLogger("headmodel.stages.ct.decimate")
+
+#: fast-simplification may stop a little above the target face count: this relative overshoot is
+#: accepted before it is called again, more aggressively
+TARGET_SLACK = 0.05
 
 # landmark groups whose neighbourhoods are "detail" on the skin (radius mm)
 DETAIL_REGIONS: dict[str, tuple[tuple[str, ...], float]] = {
@@ -112,7 +115,7 @@ def _fast_simplification(mesh: Mesh, target: int, agg: float, preserve_border: b
             agg=a,
             preserve_border=preserve_border,
         )
-        if len(faces) <= (1 + DECIMATION_TARGET_SLACK) * target or preserve_border:
+        if len(faces) <= (1 + TARGET_SLACK) * target or preserve_border:
             break
         log.info(
             "%s: fast-simplification stopped at %d faces (target %d, agg %.1f); retrying",

@@ -37,6 +37,7 @@ from pipeline.errors import InputError
 from pipeline.stage import Params, stage
 from stages.io.meshes import read_mesh
 from stages.mesh.topology import close_small_holes, compact, component_labels
+from stages.scan.register import HeadSearchSettings, locate_head
 
 __all__ = ["ReadScanParams", "detect_units", "read_scan", "read_scan_mesh", "remove_spikes"]
 
@@ -64,6 +65,11 @@ class ReadScanParams(Params):
     )
     max_hole_edges: int = Field(30, ge=0, description="Holes with at most this many boundary edges are closed.")
     min_faces: int = Field(2000, ge=1, description="Fewer faces than this after cleaning: not a usable scan.")
+    head_search: HeadSearchSettings = Field(
+        default_factory=HeadSearchSettings,
+        description="How the generic head is found in the scan, and how much of the scan it must explain for the "
+        "scan to count as a face (stages.read_scan.head_search.min_explained_fraction).",
+    )
 
 
 def detect_units(vertices: np.ndarray, path: Path | None = None) -> tuple[str, float]:
@@ -254,7 +260,6 @@ def read_scan(
     another route.
     """
     from stages.io.landmark_files import read_landmarks
-    from stages.scan.register import locate_head
 
     path = Path(scan.path)
     mesh, rep = read_scan_mesh(path, params)
@@ -262,9 +267,13 @@ def read_scan(
     if landmarks is not None:
         given = {p.name: np.asarray(p.position_mm) for p in read_landmarks(landmarks.path).points}
     try:
-        pose = locate_head(mesh, given)
+        pose = locate_head(mesh, given, params.head_search)
     except ValueError as exc:
-        raise InputError(path, f"this does not look like a face scan: {exc}.", "Give a scan of the face.") from None
+        raise InputError(
+            path, f"this does not look like a face scan: {exc}.",
+            "Give a scan of the face; for a scan that holds much besides the head (shoulders, a chair), crop it or "
+            "lower stages.read_scan.head_search.min_explained_fraction.",
+        ) from None  # fmt: skip
     rep["template_to_scan"] = pose
     log.info(
         "scan: %d faces, units %s, %s; %d pieces dropped, %d spikes, %d holes closed; face found (%.2f mm mean)",

@@ -5,7 +5,7 @@ Shared by every route:
 1. **Landmarks snapped** to vertex indices of the final (decimated) meshes:
    the nearest vertex of the landmark's surface is moved onto the landmark
    (when that flips no face and moves it less than
-   ``LANDMARK_SNAP.max_move_mm``), so index and position agree.
+   ``AssembleParams.max_snap_mm``), so index and position agree.
 2. **Muscles** from the table (``stages/model/tables.py``): anchors computed
    from the landmarks, origin vertices on the skull part, insertion vertices
    on the skin, sphincters as ordered rings. A muscle whose landmarks are
@@ -34,7 +34,6 @@ from stages.model.fit import model_frame
 from stages.model.landmarks import RULES
 from stages.model.register import Similarity
 from stages.model.tables import INCISOR_TIPS, OTHER_REGION, REGIONS, SPRINGS, Anchor, muscle_specs
-from stages.tolerances import LANDMARK_SNAP
 
 __all__ = [
     "AssembleParams",
@@ -57,6 +56,17 @@ class AssembleParams(Params):
     muscles: bool = Field(True, description="Attach the muscle table's muscles (needs landmarks).")
     springs: bool = Field(True, description="Build soft-tissue springs from bone to skin.")
     snap_landmarks: bool = Field(True, description="Move each landmark's nearest vertex onto the landmark.")
+    max_snap_mm: float = Field(
+        1.5,
+        ge=0,
+        description="A landmark's nearest vertex is moved onto it when closer than this (mm): about half the edge "
+        "length in the decimated meshes' detail regions, so the surface changes by less than the decimation error.",
+    )
+    muscle_end_clearance_mm: float = Field(
+        3.0, ge=0, description="A muscle line may run in bone within this of its ends without counting as a bone "
+        "crossing (mm): its origin patch is on a curved bone that the line leaves at a grazing angle, its insertion a "
+        "few mm above the bone on the thin skin of the lips and eyelids.",
+    )  # fmt: skip
     absent_parts: list[Literal["teeth_upper", "teeth_lower"]] = Field(
         default_factory=list,
         description="Skull parts the patient does not have, left out with their landmarks: the teeth of an "
@@ -91,7 +101,12 @@ def _near(mesh: Mesh, tree: cKDTree, p: np.ndarray, radius_mm: float) -> tuple[i
 
 
 def attach_muscles(
-    skin: Mesh, skull: dict[str, Mesh], landmarks: Landmarks, frame: dict[str, Any], scale: float
+    skin: Mesh,
+    skull: dict[str, Mesh],
+    landmarks: Landmarks,
+    frame: dict[str, Any],
+    scale: float,
+    end_clearance_mm: float = 3.0,
 ) -> tuple[list[Muscle], dict[str, str], dict[str, Any]]:
     """Muscles of the table attached to the meshes by vertex indices.
 
@@ -139,7 +154,7 @@ def attach_muscles(
             b = skin.vertices_mm[list(insertion)].mean(axis=0)
             check["insertion_anchor_to_skin_mm"] = round(float(np.linalg.norm(i_point - i_anchor)), 2)
             check["length_mm"] = round(float(np.linalg.norm(b - a)), 2)
-            check["bone_crossings"] = _bone_crossings(a, b, queries, skull)
+            check["bone_crossings"] = _bone_crossings(a, b, queries, skull, end_clearance_mm)
             centre = None
         else:
             assert spec.ring_centre is not None
@@ -180,15 +195,17 @@ def _ring(spec: Any, c: np.ndarray, placer: _Placer, skin: MeshQuery, tree: cKDT
     return tuple(out)
 
 
-def _bone_crossings(a: np.ndarray, b: np.ndarray, queries: dict[str, MeshQuery], skull: dict[str, Mesh]) -> int:
+def _bone_crossings(
+    a: np.ndarray, b: np.ndarray, queries: dict[str, MeshQuery], skull: dict[str, Mesh], end_clearance_mm: float
+) -> int:
     """How many times the segment a -> b passes through bone (in and out), away from its ends.
 
-    Crossings of the skull surfaces beyond ``muscle_end_clearance_mm`` from either
+    Crossings of the skull surfaces beyond ``end_clearance_mm`` from either
     end are counted per part, two (entering and leaving) making one pass: leaving
     the origin's bone at a grazing angle is not a pass; going through a cheekbone is.
     """
     length = float(np.linalg.norm(b - a))
-    c = LANDMARK_SNAP.muscle_end_clearance_mm / max(length, 1e-9)
+    c = end_clearance_mm / max(length, 1e-9)
     n = 0
     for k in skull:
         t = queries[k].segment_hits(a, b)
@@ -255,13 +272,13 @@ def soft_tissue_springs(
 
 
 def snap_landmarks(
-    skin: Mesh, skull: dict[str, Mesh], landmarks: Landmarks, move: bool = True
+    skin: Mesh, skull: dict[str, Mesh], landmarks: Landmarks, move: bool = True, max_move_mm: float = 1.5
 ) -> tuple[Mesh, dict[str, Mesh], dict[str, ModelLandmark], dict[str, float]]:
     """Landmarks as vertex indices of the final meshes; moves each nearest vertex onto its landmark.
 
     A vertex is moved only when the landmark lies on the surface (not a
     construction point such as sella), the move is under
-    ``LANDMARK_SNAP.max_move_mm`` and no adjacent face turns over; returns the
+    ``max_move_mm`` and no adjacent face turns over; returns the
     updated meshes, the model landmarks and the snap distance per landmark (mm).
     """
     verts = {"skin": skin.vertices_mm.copy(), **{k: m.vertices_mm.copy() for k, m in skull.items()}}
@@ -279,7 +296,7 @@ def snap_landmarks(
         v = int(v)
         dist[p.name] = round(float(d), 3)
         movable = move and p.name in RULES and RULES[p.name].on_surface and (part, v) not in taken
-        if movable and 0 < d <= LANDMARK_SNAP.max_move_mm and _move_ok(verts[part], faces[part], v, x):
+        if movable and 0 < d <= max_move_mm and _move_ok(verts[part], faces[part], v, x):
             verts[part][v] = x
             dist[p.name] = 0.0
         taken.add((part, v))
@@ -401,14 +418,18 @@ def assemble_model(
     missing.update({f"landmark:{k}": v for k, v in landmarks.missing.items()})
     frame = model_frame(landmarks, fit_report)
     scale = Similarity.from_dict(fit_report["global"]).scale if fit_report else 1.0
-    skin, skull, model_lms, snap = snap_landmarks(skin, skull, landmarks, move=params.snap_landmarks)
+    skin, skull, model_lms, snap = snap_landmarks(
+        skin, skull, landmarks, move=params.snap_landmarks, max_move_mm=params.max_snap_mm
+    )
     report["landmark_snap_mm"] = snap
     region, stiffness = skin_regions(skin, landmarks, frame, scale)
     skin = Mesh(skin.vertices_mm, skin.faces, {**skin.point_arrays, "region": region}, skin.cell_arrays, skin.name)
     report["regions"] = {n: int((region == i).sum()) for i, n in enumerate(stiffness)}
     muscles: list[Muscle] = []
     if params.muscles:
-        muscles, m_missing, checks = attach_muscles(skin, skull, landmarks, frame, scale)
+        muscles, m_missing, checks = attach_muscles(
+            skin, skull, landmarks, frame, scale, params.muscle_end_clearance_mm
+        )
         missing.update(m_missing)
         report["muscles"] = checks
     springs = None

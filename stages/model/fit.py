@@ -23,9 +23,8 @@ from pipeline.stage import Params, stage
 from stages.mesh.query import MeshQuery
 from stages.model.generic import load_generic
 from stages.model.landmarks import LANDMARKS, RULES, Rule, head_frame, locate_all
-from stages.model.register import Similarity, warp_points
+from stages.model.register import DEFAULT_REGISTRATION, RegistrationSettings, Similarity, warp_points
 from stages.model.register import fit_template as _fit
-from stages.tolerances import FIT, LANDMARK
 
 __all__ = ["FitParams", "LandmarkParams", "fit_template", "locate_landmarks"]
 
@@ -33,11 +32,16 @@ log = logging.getLogger("headmodel.stages.model.fit")
 
 
 class FitParams(Params):
-    """Which surfaces the template is fitted to."""
+    """Which surfaces the template is fitted to, and how."""
 
     parts: list[str] = Field(
         default_factory=lambda: ["skin", "cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower"],
         description="Template surfaces to fit (those the route has).",
+    )
+    registration: RegistrationSettings = Field(
+        default_factory=RegistrationSettings,
+        description="The fit's samplings, trims, multi-start search and membrane stiffnesses "
+        "(stages.fit_template.registration.<name>; `headmodel stages` lists them).",
     )
 
 
@@ -64,8 +68,11 @@ def fit_template(
     template = {k: m for k, m in g.surfaces.items() if k in params.parts and k in surfaces}
     if "skin" not in template:
         raise StageError("fit_template", None, "the route produced no skin surface to fit the template to")
-    voxel = max(labels.image.GetSpacing()) if labels is not None else FIT.reference_voxel_mm
-    res = _fit(template, {k: surfaces[k] for k in template}, _fov_box(labels), voxel_mm=float(voxel))
+    voxel = max(labels.image.GetSpacing()) if labels is not None else params.registration.reference_voxel_mm
+    res = _fit(
+        template, {k: surfaces[k] for k in template}, _fov_box(labels), voxel_mm=float(voxel),
+        settings=params.registration,
+    )  # fmt: skip
     rep = res.report
     log.info(
         "template fit: scale %.3f, rotation %s deg; residual mean %s mm",
@@ -81,14 +88,43 @@ class LandmarkParams(Params):
 
     refine: bool = Field(True, description="Refine transferred landmarks with the geometric rules.")
     gate_mm: float = Field(
-        LANDMARK.gate_mm,
+        7.0,
         gt=0,
-        description="A rule's result farther than this from the transferred landmark is not trusted (mm).",
+        description="A rule's result farther than this from the transferred landmark is a different feature (the "
+        "rule's box met something else): the transfer is kept (mm).",
     )
     fov_margin_mm: float = Field(
-        LANDMARK.fov_margin_mm,
+        3.0,
         ge=0,
-        description="Landmarks closer than this to the edge of the CT's field of view are missing (mm).",
+        description="Landmarks closer than this to the edge of the CT's field of view sit on the cap that closes the "
+        "cut surface, not on anatomy: missing (mm).",
+    )
+    transfer_confidence: float = Field(
+        0.6, gt=0, le=1, description="Confidence of a transferred-only landmark, divided by 1 + its part's fit "
+        "residual (mm).",
+    )  # fmt: skip
+    max_rule_voxel_mm: float = Field(
+        3.0, gt=0, description="The rules run on scans whose largest voxel is at most this (mm): on 5 mm slices a rule "
+        "finds the staircase of the slices, not the feature (5-9 mm off on the thick-slices phantom), and the "
+        "transfer from the stiffer fit is better.",
+    )  # fmt: skip
+    max_projection_mm: float = Field(
+        1.5, ge=0, description="A transferred landmark is moved onto the patient's surface when that moves it less "
+        "than this (mm): the fitted template lies within ~0.5 mm of the surface, and a longer move is the nearest "
+        "point jumping across a concavity (into an eye corner).",
+    )  # fmt: skip
+    max_template_gap_mm: float = Field(
+        8.0, gt=0, description="A transferred landmark farther than this from the patient's surface means the "
+        "patient lacks that region (a scan without the chin): missing (mm). Above the ~5 mm by which an eye corner "
+        "the CT does not resolve can lie off the CT's skin.",
+    )  # fmt: skip
+    transfer_only: tuple[str, ...] = Field(
+        ("Ch_L", "Ch_R", "En_L", "En_R", "Ex_L", "Ex_R", "V'", "Op", "G'", "Go'_L", "Go'_R", "PNS"),
+        description="Landmarks whose rule is ill-conditioned on CT surfaces, kept where the fit transfers them "
+        "(projected onto the surface): corners of slits a ~1.5 mm CT barely resolves (eye and mouth corners: the "
+        "rule jumps by 2-6 mm), extremes of flat regions (vertex, opisthocranion, soft glabella), the skin point "
+        "nearest gonion (the cheek is flat there), and the posterior nasal spine (where the route's geometric "
+        "maxilla/cranium cut runs, not bone).",
     )
 
 
@@ -132,14 +168,14 @@ def locate_landmarks(
     """The 55 landmarks of the vocabulary on the patient's surfaces (LPS mm), with confidences.
 
     Each landmark is first *transferred*: its place on the generic model, moved
-    by the fit. Where its rule is well conditioned (``LANDMARK.transfer_only``
+    by the fit. Where its rule is well conditioned (``transfer_only``
     lists those that are not: corners the CT does not resolve, extremes of flat
     regions) the rule then runs on the patient's surfaces, in the generic frame
     (the fit's similarity undone, so the rules' axis-aligned sections apply),
     from the rule's seed carried by the fit; its result is kept when it lies
     within ``gate_mm`` of the transferred point (farther, the rule met another
     feature). Rules run only on scans that resolve them (voxels up to
-    ``LANDMARK.max_rule_voxel_mm``); on coarser scans the transfer from a
+    ``max_rule_voxel_mm``); on coarser scans the transfer from a
     stiffer fit is kept. Confidence: 1 when the rule agrees with the transfer to
     1 mm, falling off with the difference; 0.6 / (1 + fit residual) for a
     transferred-only landmark.
@@ -154,14 +190,14 @@ def locate_landmarks(
 
     refined: dict[str, Any] = {}
     queries = {k: MeshQuery(m) for k, m in pat_n.items() if k in fit_n}
-    voxel = float(fit_report.get("voxel_mm", FIT.reference_voxel_mm))
-    use_rules = params.refine and voxel <= LANDMARK.max_rule_voxel_mm
+    voxel = float(fit_report.get("voxel_mm", DEFAULT_REGISTRATION.reference_voxel_mm))
+    use_rules = params.refine and voxel <= params.max_rule_voxel_mm
     if params.refine and not use_rules:
         log.warning(
             "voxels of %.1f mm: landmarks are transferred from the template fit, not refined by the rules "
             "(they need voxels of at most %.1f mm)",
             voxel,
-            LANDMARK.max_rule_voxel_mm,
+            params.max_rule_voxel_mm,
         )
     if use_rules:
 
@@ -169,7 +205,7 @@ def locate_landmarks(
             part = rule.part
             return warp_points(np.asarray(rule.seed, float), g.surfaces[part].vertices_mm, fit_n[part].vertices_mm)[0]
 
-        names = [r.name for r in LANDMARKS if r.part in queries and r.name not in LANDMARK.transfer_only]
+        names = [r.name for r in LANDMARKS if r.part in queries and r.name not in params.transfer_only]
         refined = locate_all(queries, seed, names)
 
     box = _fov_box(labels)
@@ -197,9 +233,9 @@ def locate_landmarks(
             if rule.on_surface:
                 # onto the patient's surface, unless that jumps (a concavity the fit did not follow)
                 q_s = queries[rule.part].project(t)
-                if np.linalg.norm(q_s - t) <= LANDMARK.max_projection_mm:
+                if np.linalg.norm(q_s - t) <= params.max_projection_mm:
                     p = q_s
-            conf = LANDMARK.transfer_confidence / (1.0 + residual.get(rule.part, 0.0))
+            conf = params.transfer_confidence / (1.0 + residual.get(rule.part, 0.0))
             if delta is not None:
                 how = f"transferred (the rule moves it {np.linalg.norm(delta):.1f} mm: not trusted)"
         q = S.apply(p)
@@ -210,7 +246,7 @@ def locate_landmarks(
                 continue
         # the fitted template must have found the patient's surface here (not a part the scan lacks)
         gap = float(np.linalg.norm(queries[rule.part].project(t) - t)) if rule.on_surface else 0.0
-        if gap > LANDMARK.max_template_gap_mm:
+        if gap > params.max_template_gap_mm:
             missing[name] = f"no {rule.part} surface near the fitted template ({gap:.1f} mm away)"
             continue
         points.append(Landmark(name, (float(q[0]), float(q[1]), float(q[2])), how, round(conf, 3)))

@@ -31,17 +31,82 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from pydantic import Field
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from pipeline.data import Mesh
+from pipeline.stage import Params
 from stages.concurrency import kdtree_workers
 from stages.mesh.geometry import face_normals, grid_subsample, vertex_normals
-from stages.tolerances import FIT
 
-__all__ = ["FitResult", "Similarity", "fit_template", "similarity_icp", "warp_points"]
+__all__ = ["DEFAULT_REGISTRATION", "FitResult", "RegistrationSettings", "Similarity", "fit_template",
+           "similarity_icp", "warp_points"]  # fmt: skip
 
 log = logging.getLogger("headmodel.stages.model.register")
+
+
+class RegistrationSettings(Params):
+    """How the generic model is fitted to a patient's surfaces: samplings, the trimmed ICP and its
+    multi-start search, the per-part rounds and the non-rigid membrane (``stages.model.register``).
+    The defaults are tuned on the phantom presets; each description says why."""
+
+    target_sample_mm: float = Field(
+        1.0, gt=0, description="Patient surfaces are sampled on this grid (mm) for closest-point queries: the accuracy "
+        "aimed at; denser costs time and gains nothing with point-to-plane targets.",
+    )  # fmt: skip
+    icp_sample_mm: float = Field(4.0, gt=0, description="Template samples for the similarity ICP (mm; a few thousand "
+                                 "points per part).")  # fmt: skip
+    icp_coarse_sample_mm: float = Field(7.0, gt=0, description="Template samples for the multi-start search (mm).")
+    icp_converged_mm: float = Field(0.01, gt=0, description="The ICP stops when a step moves less than this (mm).")
+    retry_start_score: float = Field(
+        3.0, gt=0, description="A multi-start search whose best start scores worse than this (mean pair distance / "
+        "matched fraction after 8 coarse iterations, mm) searches again around it: upright and 20 deg-nodded phantom "
+        "CTs score 0.3-1.5, a 40 deg nod with a 25 deg turn 9.9.",
+    )  # fmt: skip
+    poor_global_mean_mm: float = Field(
+        1.0, gt=0, description="A global fit farther than this (mean pair distance, mm) is reported as poor (a "
+        "warning): well-fitted phantom CTs and scans end at 0.16-0.4 mm. The matched fraction is no measure: a face "
+        "scan matches about 60 % of the template.",
+    )  # fmt: skip
+    fov_cap_mm: float = Field(2.0, ge=0, description="Patient surface within this of the field-of-view box is the "
+                              "cap closing the cut (mm), not anatomy.")  # fmt: skip
+    normal_agreement: float = Field(
+        0.35, ge=-1, le=1, description="Pairs whose normals' dot product is below this (about 70 deg apart) are not "
+        "the same side of a thin plate (the vault's two tables, a lip's two faces).",
+    )  # fmt: skip
+    trim_factor: float = Field(2.5, gt=0, description="A pair farther than this times the median pair distance (and "
+                               "than trim_floor_mm) is an outlier: field-of-view cuts, caps, a tongue the template "
+                               "lacks.")  # fmt: skip
+    trim_floor_mm: float = Field(3.0, ge=0, description="The outlier distance is at least this (mm).")
+    icp_min_reach_mm: float = Field(6.0, gt=0, description="The ICP's search radius shrinks with the fit, never "
+                                    "below this (mm).")  # fmt: skip
+    min_part_overlap: float = Field(0.4, ge=0, le=1, description="A part with a smaller matched fraction than this "
+                                    "keeps the global pose (it is mostly outside the field of view).")  # fmt: skip
+    stiffness_scale: float = Field(1.0, gt=0, description="Scales every membrane stiffness of the non-rigid fit.")
+    stiffness_schedule: tuple[float, ...] = Field(
+        (100.0, 25.0, 6.0), min_length=1, description="Membrane stiffness per non-rigid round, stiff to soft (times "
+        "the mean edge length squared, so it does not depend on the template's resolution); softer rounds than the "
+        "last fit the patient's sampling noise and let the lips' faces cross.",
+    )  # fmt: skip
+    reference_voxel_mm: float = Field(
+        2.0, gt=0, description="The voxel size the stiffness schedule is for (mm); coarser scans stop at a stiffer "
+        "round (stiffness_schedule).",
+    )  # fmt: skip
+    nricp_iterations: int = Field(3, ge=1, description="Pairings and solves per stiffness round.")
+    nricp_reach_mm: float = Field(10.0, gt=0, description="How far a non-rigid match reaches in the first round (mm); "
+                                  "it shrinks by a quarter each round.")  # fmt: skip
+    cg_rtol: float = Field(1e-5, gt=0, description="Relative residual of the membrane's conjugate-gradient solve "
+                           "(1e-5 moves vertices by < 0.01 mm).")  # fmt: skip
+    cg_maxiter: int = Field(300, ge=1, description="Iteration cap of the membrane's conjugate-gradient solve.")
+    backward_sample_mm: float = Field(2.0, gt=0, description="Patient samples for backward pairs (patient -> "
+                                      "template, mm), coarser than the targets.")  # fmt: skip
+    backward_weight: float = Field(0.5, ge=0, description="Weight of a vertex's backward target against a forward "
+                                   "pair.")  # fmt: skip
+
+
+#: the settings a fit takes unless its stage's parameters give others
+DEFAULT_REGISTRATION = RegistrationSettings()
 
 
 @dataclass(frozen=True)
@@ -109,9 +174,16 @@ class _Target:
     fov: tuple[np.ndarray, np.ndarray] | None = None
     #: indices of a coarser subset (backward pairs: every patient sample would cost 4× more)
     coarse: np.ndarray | None = None
+    #: how far inside the field of view a point must lie to be seen (mm)
+    cap_mm: float = DEFAULT_REGISTRATION.fov_cap_mm
 
     @staticmethod
-    def of(mesh: Mesh, cell_mm: float, fov: tuple[np.ndarray, np.ndarray] | None = None) -> _Target:
+    def of(
+        mesh: Mesh,
+        cell_mm: float,
+        fov: tuple[np.ndarray, np.ndarray] | None = None,
+        settings: RegistrationSettings = DEFAULT_REGISTRATION,
+    ) -> _Target:
         """Samples of a patient surface; with a field of view (LPS box), the caps that close the
         surface where the scan cuts it are left out (they are not anatomy)."""
         n = vertex_normals(mesh)
@@ -119,23 +191,26 @@ class _Target:
         p = mesh.vertices_mm[idx]
         if fov is not None:
             lo, hi = fov
-            m = FIT.fov_cap_mm
+            m = settings.fov_cap_mm
             keep = np.all((p > lo + m) & (p < hi - m), axis=1)
             p, idx = p[keep], idx[keep]
-        coarse = grid_subsample(p, FIT.backward_sample_mm)
-        return _Target(p, n[idx], cKDTree(p), fov, coarse)
+        coarse = grid_subsample(p, settings.backward_sample_mm)
+        return _Target(p, n[idx], cKDTree(p), fov, coarse, settings.fov_cap_mm)
 
     def sees(self, x: np.ndarray) -> np.ndarray:
         """Which points (N, 3) lie inside the field of view (all, without one)."""
         if self.fov is None:
             return np.ones(len(x), bool)
         lo, hi = self.fov
-        m = FIT.fov_cap_mm
-        return np.all((x > lo + m) & (x < hi - m), axis=1)
+        return np.all((x > lo + self.cap_mm) & (x < hi - self.cap_mm), axis=1)
 
 
 def _pairs(
-    src: np.ndarray, src_n: np.ndarray, tgt: _Target, max_mm: float
+    src: np.ndarray,
+    src_n: np.ndarray,
+    tgt: _Target,
+    max_mm: float,
+    settings: RegistrationSettings = DEFAULT_REGISTRATION,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Trimmed point-to-plane pairs from ``src`` to ``tgt``: (source index, target point, distance)."""
     d, j = tgt.tree.query(src, distance_upper_bound=max_mm, workers=kdtree_workers(len(src)))
@@ -143,7 +218,7 @@ def _pairs(
     ok = np.isfinite(d) & tgt.sees(src)
     i = np.nonzero(ok)[0]
     j = j[ok]
-    agree = np.einsum("ij,ij->i", src_n[i], tgt.normals[j]) > FIT.normal_agreement
+    agree = np.einsum("ij,ij->i", src_n[i], tgt.normals[j]) > settings.normal_agreement
     i, j = i[agree], j[agree]
     # the target on the patient's tangent plane (point-to-plane), so sparse samples do not bias
     q, n = tgt.points[j], tgt.normals[j]
@@ -151,7 +226,7 @@ def _pairs(
     y = x - np.einsum("ij,ij->i", x - q, n)[:, None] * n
     dist = np.linalg.norm(y - x, axis=1)
     if len(dist) > 10:
-        keep = dist <= max(FIT.trim_factor * np.median(dist), FIT.trim_floor_mm)
+        keep = dist <= max(settings.trim_factor * np.median(dist), settings.trim_floor_mm)
         i, y, dist = i[keep], y[keep], dist[keep]
     return i, y, dist
 
@@ -164,6 +239,7 @@ def similarity_icp(
     max_mm: float = 20.0,
     scale: bool = True,
     sample_mm: float | None = None,
+    settings: RegistrationSettings = DEFAULT_REGISTRATION,
 ) -> tuple[Similarity, float, float]:
     """Trimmed symmetric ICP of the template parts onto the patient parts (same names).
 
@@ -174,7 +250,7 @@ def similarity_icp(
     for k, m in template.items():
         if k not in targets:
             continue
-        idx = grid_subsample(m.vertices_mm, sample_mm or FIT.icp_sample_mm)
+        idx = grid_subsample(m.vertices_mm, sample_mm or settings.icp_sample_mm)
         srcs[k] = (m.vertices_mm[idx], vertex_normals(m)[idx])
     T = init
     mean_d, frac = np.inf, 0.0
@@ -185,7 +261,7 @@ def similarity_icp(
         for k, (p, n) in srcs.items():
             x = T.apply(p)
             xn = n @ T.rotation.T
-            i, y, d = _pairs(x, xn, targets[k], max_mm)
+            i, y, d = _pairs(x, xn, targets[k], max_mm, settings)
             A.append(p[i])
             B.append(y)
             dists.append(d)
@@ -195,7 +271,7 @@ def similarity_icp(
             tgt = targets[k]
             back = _Target(x, xn, cKDTree(x))
             sub = np.arange(0, len(tgt.points), max(1, len(tgt.points) // len(p)))
-            jb, _, db = _pairs(tgt.points[sub], tgt.normals[sub], back, max_mm)
+            jb, _, db = _pairs(tgt.points[sub], tgt.normals[sub], back, max_mm, settings)
             # the template point nearest each patient sample should move onto it
             _, ib = back.tree.query(tgt.points[sub][jb])
             A.append(p[ib])
@@ -209,9 +285,9 @@ def similarity_icp(
         mean_d, frac = float(d_all.mean()), n_pair / max(n_src, 1)
         step = np.abs(new.scale - T.scale) + np.linalg.norm(new.translation_mm - T.translation_mm)
         T = new
-        if it > 3 and step < FIT.icp_converged_mm:
+        if it > 3 and step < settings.icp_converged_mm:
             break
-        max_mm = max(FIT.icp_min_reach_mm, min(max_mm, 4.0 * mean_d + 2.0))
+        max_mm = max(settings.icp_min_reach_mm, min(max_mm, 4.0 * mean_d + 2.0))
     return T, mean_d, frac
 
 
@@ -293,24 +369,26 @@ def _edge_laplacian(faces: np.ndarray, n: int) -> sp.csr_matrix:
     return (sp.diags(np.asarray(A.sum(axis=1)).ravel()) - A).tocsr()
 
 
-def stiffness_schedule(voxel_mm: float) -> list[float]:
+def stiffness_schedule(voxel_mm: float, settings: RegistrationSettings = DEFAULT_REGISTRATION) -> list[float]:
     """The membrane stiffnesses of the non-rigid fit for a scan of this (largest) voxel size.
 
     A coarse scan is trusted less in detail: no round is softer than
-    ``FIT.stiffness_schedule[-1] × (voxel / FIT.reference_voxel_mm)²`` (the
+    ``stiffness_schedule[-1] × (voxel / reference_voxel_mm)²`` (the
     membrane's length scale grows with the voxel), so 5 mm slices keep the
     template's shape where they cannot show it.
     """
-    floor = FIT.stiffness_schedule[-1] * max(1.0, voxel_mm / FIT.reference_voxel_mm) ** 2
+    floor = settings.stiffness_schedule[-1] * max(1.0, voxel_mm / settings.reference_voxel_mm) ** 2
     out: list[float] = []
-    for a in FIT.stiffness_schedule:
+    for a in settings.stiffness_schedule:
         a = max(a, floor)
         if not out or a < out[-1]:
             out.append(a)
     return out
 
 
-def _nonrigid(src: Mesh, tgt: _Target, voxel_mm: float = 2.0) -> np.ndarray:
+def _nonrigid(
+    src: Mesh, tgt: _Target, voxel_mm: float = 2.0, settings: RegistrationSettings = DEFAULT_REGISTRATION
+) -> np.ndarray:
     """Regularised non-rigid ICP of ``src`` onto the patient surface; returns the moved vertices (N, 3).
 
     Each round pairs template vertices with the patient surface (point-to-plane,
@@ -318,7 +396,7 @@ def _nonrigid(src: Mesh, tgt: _Target, voxel_mm: float = 2.0) -> np.ndarray:
     solves for the displacement field U that minimises
     ``Σ w_i |x_i + u_i - y_i|² + α Σ_edges |u_i - u_j|²`` — a sparse (N × N)
     SPD system per round — with α decreasing from stiff to soft
-    (``FIT.stiffness_schedule``, × mean edge length² so it does not depend on
+    (``settings.stiffness_schedule``, × mean edge length² so it does not depend on
     the template's resolution). The membrane term keeps neighbours moving
     together, so the surface cannot fold at these stiffnesses (flipped faces
     are counted in the report).
@@ -332,13 +410,13 @@ def _nonrigid(src: Mesh, tgt: _Target, voxel_mm: float = 2.0) -> np.ndarray:
     L = _edge_laplacian(src.faces, n)
     edge = np.linalg.norm(x0[src.faces[:, 0]] - x0[src.faces[:, 1]], axis=1).mean()
     u = np.zeros_like(x0)
-    reach = FIT.nricp_reach_mm
-    for alpha in stiffness_schedule(voxel_mm):
-        a = alpha * FIT.stiffness_scale / max(edge**2, 1e-9) * 1.0
-        for _ in range(FIT.nricp_iterations):
+    reach = settings.nricp_reach_mm
+    for alpha in stiffness_schedule(voxel_mm, settings):
+        a = alpha * settings.stiffness_scale / max(edge**2, 1e-9)
+        for _ in range(settings.nricp_iterations):
             x = x0 + u
             xn = vertex_normals(Mesh(x, src.faces))
-            i, y, _ = _pairs(x, xn, tgt, reach)
+            i, y, _ = _pairs(x, xn, tgt, reach, settings)
             w = np.zeros(n)
             rhs = np.zeros_like(x0)
             w[i] += 1.0
@@ -351,32 +429,34 @@ def _nonrigid(src: Mesh, tgt: _Target, voxel_mm: float = 2.0) -> np.ndarray:
             ok = np.isfinite(db)
             ib, q = ib[ok], bp[ok]
             if len(ib):
-                agree = np.einsum("ij,ij->i", xn[ib], bn[ok]) > FIT.normal_agreement
+                agree = np.einsum("ij,ij->i", xn[ib], bn[ok]) > settings.normal_agreement
                 ib, q = ib[agree], q[agree]
                 dist = np.linalg.norm(q - x[ib], axis=1)
-                keep = (
-                    dist <= max(FIT.trim_factor * np.median(dist), FIT.trim_floor_mm) if len(dist) > 10 else dist >= 0
-                )
+                outlier_mm = max(settings.trim_factor * np.median(dist), settings.trim_floor_mm)
+                keep = dist <= outlier_mm if len(dist) > 10 else dist >= 0
                 ib, q = ib[keep], q[keep]
                 cnt = np.bincount(ib, minlength=n).astype(float)
                 dq = q - x0[ib]
                 acc = np.column_stack([np.bincount(ib, weights=dq[:, k], minlength=n) for k in range(3)])
                 has = cnt > 0
                 # a vertex's backward target is the mean of its samples, weighted like one pair
-                w[has] += FIT.backward_weight
-                rhs[has] += FIT.backward_weight * acc[has] / cnt[has, None]
+                w[has] += settings.backward_weight
+                rhs[has] += settings.backward_weight * acc[has] / cnt[has, None]
             A = (sp.diags(w) + a * L).tocsr()
             # conjugate gradients from the last field (Jacobi-preconditioned): the field changes
             # little per round, so a few dozen iterations replace a sparse LU each round
             M = sp.diags(1.0 / np.maximum(A.diagonal(), 1e-12))
             u_new = np.column_stack(
-                [spla.cg(A, rhs[:, k], x0=u[:, k], rtol=FIT.cg_rtol, maxiter=FIT.cg_maxiter, M=M)[0] for k in range(3)]
+                [
+                    spla.cg(A, rhs[:, k], x0=u[:, k], rtol=settings.cg_rtol, maxiter=settings.cg_maxiter, M=M)[0]
+                    for k in range(3)
+                ]
             )
             step = float(np.abs(u_new - u).max())
             u = u_new
             if step < 0.02:
                 break
-        reach = max(FIT.icp_min_reach_mm / 2, reach * 0.75)
+        reach = max(settings.icp_min_reach_mm / 2, reach * 0.75)
     return x0 + u
 
 
@@ -392,18 +472,20 @@ def fit_template(
     fov: tuple[np.ndarray, np.ndarray] | None = None,
     voxel_mm: float = 2.0,
     init: Similarity | None = None,
+    settings: RegistrationSettings = DEFAULT_REGISTRATION,
 ) -> FitResult:
     """Fit the template's surfaces (generic frame) to the patient's (same names, LPS mm).
 
     ``fov``: the scan's field of view as an LPS box (lo, hi), when it cuts the head;
     ``voxel_mm``: the scan's largest voxel size, which sets how soft the fit may get;
     ``init``: a known approximate similarity (template -> patient), tried first among the starts
-    (a surface scan's face-only coverage moves its centroid, which the other starts align on).
+    (a surface scan's face-only coverage moves its centroid, which the other starts align on);
+    ``settings``: the samplings, trims and stiffnesses of the fit.
     """
     import time
 
     t0 = time.perf_counter()
-    targets = {k: _Target.of(patient[k], FIT.target_sample_mm, fov) for k in template if k in patient}
+    targets = {k: _Target.of(patient[k], settings.target_sample_mm, fov, settings) for k in template if k in patient}
     if "skin" not in targets:
         raise ValueError("the patient has no skin surface to fit the template to")
     # 1. global similarity, several starts
@@ -416,7 +498,9 @@ def fit_template(
 
     def search(cands: list[Similarity], best: tuple | None) -> tuple:
         for g in cands:
-            T, d, frac = similarity_icp(coarse, targets, g, iterations=8, sample_mm=FIT.icp_coarse_sample_mm)
+            T, d, frac = similarity_icp(
+                coarse, targets, g, iterations=8, sample_mm=settings.icp_coarse_sample_mm, settings=settings
+            )
             score = d / max(frac, 1e-3)
             if best is None or score < best[0]:
                 best = (score, T, d, frac)
@@ -425,7 +509,7 @@ def fit_template(
 
     best = search(starts, None)
     log.info("global fit: best of %d starts scores %.2f (mean distance / matched fraction, mm)", len(starts), best[0])
-    if best[0] > FIT.retry_start_score:
+    if best[0] > settings.retry_start_score:
         # no start came close (a head turned and nodded together, beyond the single-axis starts): search
         # again around the best, turned about each axis (a CT at 40 deg nod and 25 deg turn ended 11 deg
         # off, 2 mm mean distance, without this)
@@ -436,11 +520,11 @@ def fit_template(
         ]
         best = search(around, best)
         log.info("global fit: %d more starts around the best: %.2f", len(around), best[0])
-    T, d, frac = similarity_icp(template, targets, best[1], iterations=25)
+    T, d, frac = similarity_icp(template, targets, best[1], iterations=25, settings=settings)
     report: dict[str, Any] = {
         "global": {**T.to_dict(), "mean_distance_mm": round(d, 3), "matched_fraction": round(frac, 3)}
     }
-    if d > FIT.poor_global_mean_mm:  # not by the matched fraction: a face scan matches 60 % of the template
+    if d > settings.poor_global_mean_mm:  # not by the matched fraction: a face scan matches 60 % of the template
         log.warning(
             "the template's global fit is poor (mean distance %.1f mm, %.0f %% of it matched): the head may be "
             "turned far from upright, cut by the field of view, or not a head; landmarks and muscles may be off",
@@ -453,14 +537,14 @@ def fit_template(
     for k, m in template.items():
         if k not in targets:
             continue
-        Tk, dk, fk = similarity_icp({k: m}, {k: targets[k]}, T, iterations=15, max_mm=8.0)
+        Tk, dk, fk = similarity_icp({k: m}, {k: targets[k]}, T, iterations=15, max_mm=8.0, settings=settings)
         # a part with too little overlap (cut by the field of view) keeps the global pose
-        if fk < FIT.min_part_overlap:
+        if fk < settings.min_part_overlap:
             Tk, dk = T, d
         part_sim[k] = Tk
         moved = Mesh(Tk.apply(m.vertices_mm), m.faces, name=k)
         similar[k] = moved
-        v = _nonrigid(moved, targets[k], voxel_mm)
+        v = _nonrigid(moved, targets[k], voxel_mm, settings)
         fitted[k] = Mesh(v, m.faces, name=k)
         seen = targets[k].sees(v)  # residuals where the scan has surface, not over the cut-off rest
         dist = _plane_distance(v[seen], targets[k]) if seen.any() else np.zeros(1)
@@ -473,7 +557,7 @@ def fit_template(
             "flipped_faces": _flipped(moved, fitted[k]),
         }
     report["parts"] = per_part
-    report["stiffness_schedule"] = stiffness_schedule(voxel_mm)
+    report["stiffness_schedule"] = stiffness_schedule(voxel_mm, settings)
     report["voxel_mm"] = voxel_mm
     # timings go to the log, not the report: a stage's outputs must not depend on the clock
     log.info("fit: similarity %.1f s, parts and non-rigid %.1f s", t1 - t0, time.perf_counter() - t1)

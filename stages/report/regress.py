@@ -7,7 +7,7 @@ only when its parameters or the generator's version change), the run file is run
 unchanged stages from the stage cache) with
 ``inputs.truth``, so that every run writes ``truth_errors.json`` (``stages/report/truth.py``), and its
 figures are checked against the accuracy targets the test suite holds the CT route to
-(``stages/tolerances.py``):
+(``stages/report/targets.py``):
 
 * **Dice** of every label the preset's targets name (``accuracy_targets``: 0.98 soft tissue and 0.9
   per bony part, and the documented exceptions: teeth on the bundled grid, ...), against the
@@ -118,8 +118,8 @@ def ensure_phantom(preset: str, root: Path, overrides: dict[str, Any] | None = N
 
 def route_targets(route: str) -> list[tuple[str, float]]:
     """The surface targets (``truth_errors.json`` key, limit in mm) of a route other than the CT's, as
-    its tests hold it on a phantom that is not the template (``stages/tolerances.py``)."""
-    from stages.tolerances import CEPH, PHOTO, SCAN
+    its tests hold it on a phantom that is not the template (``stages/report/targets.py``)."""
+    from stages.report.targets import CEPH, PHOTO, SCAN
 
     parts = SKULL_PART_NAMES
     if route == "ceph_photo":  # skin and the pooled skull mean <= 2, p95 <= 5; the mandible as its own part
@@ -143,7 +143,7 @@ def route_targets(route: str) -> list[tuple[str, float]]:
 
 def checks_for(preset: str, errors: dict[str, Any], route: str = "ct") -> list[Check]:
     """The checks of one phantom's ``truth_errors.json`` document for a route (see module docstring)."""
-    from stages.tolerances import LANDMARK_TARGETS, SCAN, accuracy_targets
+    from stages.report.targets import LANDMARK_TARGETS, SCAN, accuracy_targets
 
     out: list[Check] = []
 

@@ -156,7 +156,7 @@ def truth_errors(
     from stages.io.landmark_files import read_landmarks
     from stages.io.meshes import read_mesh
     from stages.mesh.distance import point_to_surface_mm
-    from stages.tolerances import CEPH
+    from stages.report.targets import CEPH
 
     if not ((truth_dir / "skin.vtp").is_file() or (truth_dir / "landmarks.csv").is_file()):
         raise InputError(truth_dir, "is not a phantom truth folder (neither skin.vtp nor landmarks.csv).",

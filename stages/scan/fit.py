@@ -50,6 +50,7 @@ from stages.mesh.geometry import face_normals, vertex_normals
 from stages.mesh.topology import compact, keep_large_pieces
 from stages.model.register import Similarity, _edge_laplacian, umeyama, warp_points
 from stages.model.register import fit_template as register_template
+from stages.scan.register import ScanRegistrationSettings, plane_aligned, profile_pose
 
 __all__ = ["ScanFitParams", "complete_skin", "fit_scan", "fit_scan_ceph"]
 
@@ -76,6 +77,10 @@ class ScanFitParams(Params):
         25.0, gt=0, description="Scan farther than this from the placed template is not head (shoulders, props) (mm)."
     )
     profile: bool = Field(True, description="Register the scan to the cephalograms by the lateral soft profile.")
+    registration: ScanRegistrationSettings = Field(
+        default_factory=ScanRegistrationSettings,
+        description="How the scan's symmetry plane and the cephalograms' profile are registered to it.",
+    )
     skull_method: Literal["tps", "piecewise"] = Field(
         "tps", description="Skull fit to the ceph landmarks (scan_ceph route), as fit_ceph_model's."
     )
@@ -279,11 +284,10 @@ def fit_scan_ceph(
             cephalograms["lateral"], (np.array(frame["rotation"]), np.array(frame["origin_mm"])), 1.5
         )
         from stages.mesh.geometry import resample_polyline
-        from stages.scan.register import profile_pose
 
         q = resample_polyline(prof, step=2.0) if prof is not None else np.zeros((0, 3))
         if len(q) + len(soft_h) >= 6:
-            pose, rep["profile_registration"] = profile_pose(q, soft_h, scan, start)
+            pose, rep["profile_registration"] = profile_pose(q, soft_h, scan, start, params.registration)
             how = f"lateral profile ({how_p}, {len(q)} points) + {len(soft)} soft landmarks"
     rep["registration"] = {"how": how, "head_to_scanner": pose.to_dict()}
     scan_h = _scan_in_frame(scan, pose)
@@ -324,10 +328,9 @@ def fit_scan(
     g = load_generic()
     tl = {p.name: (p.source, np.asarray(p.position_mm)) for p in g.landmarks.points}
     S0 = Similarity.from_dict(scan_report["template_to_scan"])  # the template found in the scan
-    from stages.scan.register import plane_aligned
 
     # the template's frame, unscaled (the patient's mm), its mid-sagittal plane on the scan's symmetry plane
-    pose, rep_plane = plane_aligned(scan, Similarity(1.0, S0.rotation, S0.translation_mm))
+    pose, rep_plane = plane_aligned(scan, Similarity(1.0, S0.rotation, S0.translation_mm), params.registration)
     scan_h = _scan_in_frame(scan, pose)
     placed = Mesh(S0.scale * g.surfaces["skin"].vertices_mm, g.surfaces["skin"].faces)
     chin_z = float(S0.scale * tl["Me'"][1][2])

@@ -25,17 +25,81 @@ import logging
 from typing import Any
 
 import numpy as np
+from pydantic import Field
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from pipeline.data import Mesh
+from pipeline.stage import Params
 from stages.mesh.geometry import grid_subsample, vertex_normals
 from stages.model.register import Similarity, _Target, similarity_icp, umeyama
-from stages.tolerances import SCAN
 
-__all__ = ["explained_fraction", "locate_head", "plane_aligned", "profile_pose", "symmetry_plane"]
+__all__ = [
+    "HeadSearchSettings",
+    "ScanRegistrationSettings",
+    "explained_fraction",
+    "locate_head",
+    "plane_aligned",
+    "profile_pose",
+    "symmetry_plane",
+]
 
 log = logging.getLogger("headmodel.stages.scan.register")
+
+
+class HeadSearchSettings(Params):
+    """How the generic head is found in a scan in any pose (:func:`locate_head`), and when a scan is not
+    a face. The defaults are tuned on synthetic and real face scans; each description says why."""
+
+    search_sample_mm: float = Field(5.0, gt=0, description="Scan samples of the pose search (mm).")
+    search_template_sample_mm: float = Field(9.0, gt=0, description="Template samples of the pose search (mm).")
+    search_iterations: int = Field(
+        6, ge=1, description="Rigid ICP steps per start: each start is within ~20 deg of the truth, and a few steps "
+        "tell its basin.",
+    )  # fmt: skip
+    search_reach_mm: float = Field(25.0, gt=0, description="The pose search's first pairing reach (mm).")
+    search_keep: int = Field(4, ge=1, description="How many of the best starts are refined with scale.")
+    explain_reach_mm: float = Field(
+        6.0, gt=0, description="A scan sample is explained by the placed template within this (mm): a head differs "
+        "from the template by a few mm, by more only where the scan has what the template lacks (hair, shoulders).",
+    )  # fmt: skip
+    min_explained_fraction: float = Field(
+        0.6, ge=0, le=1, description="A face scan is at least this much explained by the generic head at a "
+        "plausible size; less, and the scan is refused as not a face (lower it for a scan that holds much besides "
+        "the head).",
+    )  # fmt: skip
+    good_explained_fraction: float = Field(
+        0.6, ge=0, le=1, description="A coarse start explaining this much has found the head (refined ones reach "
+        "> 0.9): the search stops there.",
+    )  # fmt: skip
+    scale_range: tuple[float, float] = Field(
+        (0.7, 1.4), description="A head is this many times the template's size (at least, at most)."
+    )
+    refine_rounds: int = Field(
+        6, ge=1, description="The best start is refined in rounds of 25 ICP steps until it turns < 0.05 deg and "
+        "moves < 0.05 mm, at most this many.",
+    )  # fmt: skip
+
+
+class ScanRegistrationSettings(Params):
+    """How a scan's symmetry plane and the cephalograms' profile are registered to it
+    (:func:`symmetry_plane`, :func:`profile_pose`)."""
+
+    symmetry_rounds: int = Field(
+        5, ge=1, description="Mirror-and-register rounds of the symmetry plane, until it turns < 0.05 deg (from "
+        "10 deg off: 3 rounds).",
+    )  # fmt: skip
+    symmetry_min_matched: float = Field(
+        0.9, ge=0, le=1, description="Below this matched fraction of the mirrored scan the plane is uncertain (a "
+        "warning).",
+    )  # fmt: skip
+    profile_reach_mm: float = Field(15.0, gt=0, description="The ceph profile's ICP onto the scan: first reach (mm).")
+    profile_min_reach_mm: float = Field(3.0, gt=0, description="... and its smallest reach (mm).")
+
+
+#: the settings a scan is read and registered with unless its stage's parameters give others
+DEFAULT_HEAD_SEARCH = HeadSearchSettings()
+DEFAULT_SCAN_REGISTRATION = ScanRegistrationSettings()
 
 
 def _starts() -> list[np.ndarray]:
@@ -65,10 +129,12 @@ def explained_fraction(
     return float(ok.mean()), float(d[ok].mean() * T.scale) if ok.any() else np.inf
 
 
-def _coarse_rigid(src: np.ndarray, src_n: np.ndarray, tgt: _Target, T: Similarity) -> Similarity:
+def _coarse_rigid(
+    src: np.ndarray, src_n: np.ndarray, tgt: _Target, T: Similarity, settings: HeadSearchSettings
+) -> Similarity:
     """A few trimmed point-to-plane rigid ICP steps of template samples onto the scan (the search's inner loop)."""
-    reach = SCAN.search_reach_mm
-    for _ in range(SCAN.search_iterations):
+    reach = settings.search_reach_mm
+    for _ in range(settings.search_iterations):
         x = T.apply(src)
         d, j = tgt.tree.query(x, distance_upper_bound=reach)
         ok = np.isfinite(d)
@@ -84,7 +150,9 @@ def _coarse_rigid(src: np.ndarray, src_n: np.ndarray, tgt: _Target, T: Similarit
     return T
 
 
-def locate_head(scan: Mesh, landmarks: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
+def locate_head(
+    scan: Mesh, landmarks: dict[str, np.ndarray] | None = None, settings: HeadSearchSettings = DEFAULT_HEAD_SEARCH
+) -> dict[str, Any]:
     """The generic head's similarity into the scan (template -> scanner, mm), from any pose.
 
     Returns
@@ -100,7 +168,7 @@ def locate_head(scan: Mesh, landmarks: dict[str, np.ndarray] | None = None) -> d
 
     g = load_generic()
     skin_t = g.surfaces["skin"]
-    tgt = _Target.of(scan, SCAN.search_sample_mm)
+    tgt = _Target.of(scan, settings.search_sample_mm)
     sp, sn = tgt.points, tgt.normals  # the scan's samples (no field of view: all of them)
     tmpl = {"skin": skin_t}
     targets = {"skin": tgt}
@@ -117,22 +185,22 @@ def locate_head(scan: Mesh, landmarks: dict[str, np.ndarray] | None = None) -> d
         centres = (tv.mean(0), face)
         c_scan = sp.mean(0)
         t_tree, t_normals = cKDTree(tv), vertex_normals(skin_t)
-        ti = grid_subsample(tv, SCAN.search_template_sample_mm)
+        ti = grid_subsample(tv, settings.search_template_sample_mm)
         src, src_n = tv[ti], vertex_normals(skin_t)[ti]
         coarse: list[tuple[float, float, Similarity]] = []
         for c in centres:  # the face's centre only when the whole head's finds no head (a face-only scan)
             for R in _starts():
-                T = _coarse_rigid(src, src_n, tgt, Similarity(1.0, R, c_scan - R @ c))
-                frac, dist = explained_fraction(sp, sn, skin_t, SCAN.explain_reach_mm, T, t_tree, t_normals)
+                T = _coarse_rigid(src, src_n, tgt, Similarity(1.0, R, c_scan - R @ c), settings)
+                frac, dist = explained_fraction(sp, sn, skin_t, settings.explain_reach_mm, T, t_tree, t_normals)
                 coarse.append((dist / max(frac, 1e-3) ** 2, frac, T))
-            if max(x[1] for x in coarse) >= SCAN.good_explained_fraction:
+            if max(x[1] for x in coarse) >= settings.good_explained_fraction:
                 break
         coarse.sort(key=lambda x: x[0])
-        cands = [T for _s, _f, T in coarse[: SCAN.search_keep]]
+        cands = [T for _s, _f, T in coarse[: settings.search_keep]]
     best: tuple[float, Similarity, float, float] | None = None
     for init in cands:
-        T, _d, _f = similarity_icp(tmpl, targets, init, iterations=25, scale=True, max_mm=SCAN.search_reach_mm)
-        frac, dist = explained_fraction(sp, sn, skin_t, SCAN.explain_reach_mm, T)
+        T, _d, _f = similarity_icp(tmpl, targets, init, iterations=25, scale=True, max_mm=settings.search_reach_mm)
+        frac, dist = explained_fraction(sp, sn, skin_t, settings.explain_reach_mm, T)
         score = dist / max(frac, 1e-3) ** 2
         if best is None or score < best[0]:
             best = (score, T, frac, dist)
@@ -140,24 +208,26 @@ def locate_head(scan: Mesh, landmarks: dict[str, np.ndarray] | None = None) -> d
     # the best start, refined to the bottom of its basin (25 steps leave up to ~10° from a far start;
     # similarity_icp's own stop looks at scale and translation only, so it is rounds of it, checked here)
     T = best[1]
-    for _ in range(SCAN.refine_rounds):
+    for _ in range(settings.refine_rounds):
         T_new, _d, _f = similarity_icp(tmpl, targets, T, iterations=25, scale=True, max_mm=10.0)
         turn = float(np.degrees(np.arccos(np.clip((np.trace(T_new.rotation @ T.rotation.T) - 1) / 2, -1, 1))))
         moved = float(np.linalg.norm(T_new.translation_mm - T.translation_mm))
         T = T_new
         if turn < 0.05 and moved < 0.05:
             break
-    frac, dist = explained_fraction(sp, sn, skin_t, SCAN.explain_reach_mm, T)
-    if frac < SCAN.min_explained_fraction or not (SCAN.scale_range[0] <= T.scale <= SCAN.scale_range[1]):
+    frac, dist = explained_fraction(sp, sn, skin_t, settings.explain_reach_mm, T)
+    lo, hi = settings.scale_range
+    if frac < settings.min_explained_fraction or not (lo <= T.scale <= hi):
         raise ValueError(
-            f"the generic head explains {100 * frac:.0f} % of it (at least {100 * SCAN.min_explained_fraction:.0f} % "
-            f"expected) at a scale of {T.scale:.2f} (a head is {SCAN.scale_range[0]}-{SCAN.scale_range[1]} times the "
-            "template)"
+            f"the generic head explains {100 * frac:.0f} % of it (at least {100 * settings.min_explained_fraction:.0f} "
+            f"% expected) at a scale of {T.scale:.2f} (a head is {lo}-{hi} times the template)"
         )
     return {**T.to_dict(), "mean_distance_mm": round(dist, 3), "explained_fraction": round(frac, 3), "how": how}
 
 
-def symmetry_plane(scan: Mesh, normal: np.ndarray, point: np.ndarray) -> tuple[np.ndarray, float, dict[str, Any]]:
+def symmetry_plane(
+    scan: Mesh, normal: np.ndarray, point: np.ndarray, settings: ScanRegistrationSettings = DEFAULT_SCAN_REGISTRATION
+) -> tuple[np.ndarray, float, dict[str, Any]]:
     """The scan's plane of mirror symmetry (unit normal n, offset d: n·p = d), from a first guess.
 
     The scan is mirrored in the guessed plane and registered back onto itself (the trimmed
@@ -171,7 +241,7 @@ def symmetry_plane(scan: Mesh, normal: np.ndarray, point: np.ndarray) -> tuple[n
     c = scan.vertices_mm.mean(axis=0)
     dist, frac, rounds = np.inf, 0.0, 0
     # rounds: mirror in the plane found, register back; a far first guess converges over a few rounds
-    for rounds in range(1, SCAN.symmetry_rounds + 1):  # noqa: B007 (reported)
+    for rounds in range(1, settings.symmetry_rounds + 1):  # noqa: B007 (reported)
         H = np.eye(3) - 2.0 * np.outer(n, n)  # p -> H p + 2 d n
         mirrored = Mesh(scan.vertices_mm @ H.T + 2.0 * d * n, scan.faces[:, ::-1], name="skin")
         T, dist, frac = similarity_icp(
@@ -190,7 +260,7 @@ def symmetry_plane(scan: Mesh, normal: np.ndarray, point: np.ndarray) -> tuple[n
         n, d = n_new, d_new
         if turn < 0.05 and shift < 0.05:
             break
-    if frac < SCAN.symmetry_min_matched:
+    if frac < settings.symmetry_min_matched:
         log.warning("the scan's symmetry plane is uncertain: only %.0f %% of the mirrored scan matches it", 100 * frac)
     return n, d, {
         "mirror_distance_mean_mm": round(float(dist), 3), "matched_fraction": round(float(frac), 3), "rounds": rounds,
@@ -206,18 +276,24 @@ def _rotation_onto(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.eye(3) + K + K @ K * (1.0 / (1.0 + c))
 
 
-def plane_aligned(scan: Mesh, init: Similarity) -> tuple[Similarity, dict[str, Any]]:
+def plane_aligned(
+    scan: Mesh, init: Similarity, settings: ScanRegistrationSettings = DEFAULT_SCAN_REGISTRATION
+) -> tuple[Similarity, dict[str, Any]]:
     """``init`` (head -> scanner, rigid) turned and shifted least so that the head's mid-sagittal plane
     (x = 0) lies on the scan's symmetry plane; and the plane's report."""
     R0, t0 = init.rotation, init.translation_mm
-    n, d, rep = symmetry_plane(scan, R0[:, 0], t0)
+    n, d, rep = symmetry_plane(scan, R0[:, 0], t0, settings)
     Rb = _rotation_onto(R0[:, 0], n) @ R0  # head x -> the plane's normal, the rest as init's
     tb = t0 - (n @ t0 - d) * n  # the head frame's origin onto the plane
     return Similarity(1.0, Rb, tb), rep
 
 
 def profile_pose(
-    profile_head: np.ndarray, soft_head: np.ndarray, scan: Mesh, init: Similarity
+    profile_head: np.ndarray,
+    soft_head: np.ndarray,
+    scan: Mesh,
+    init: Similarity,
+    settings: ScanRegistrationSettings = DEFAULT_SCAN_REGISTRATION,
 ) -> tuple[Similarity, dict[str, Any]]:
     """Head frame -> scanner pose from the ceph's profile points and soft landmarks (head frame, mm).
 
@@ -227,14 +303,14 @@ def profile_pose(
     started from ``init``'s); the profile and the soft landmarks then fix the other three (up-down,
     front-back, the nod) by a trimmed rigid ICP within the plane. The soft landmarks weigh as much as
     the whole profile (few, but exact where a trace may wander)."""
-    base, rep_sym = plane_aligned(scan, init)
+    base, rep_sym = plane_aligned(scan, init, settings)
     Rb, tb = base.rotation, base.translation_mm
     pts = np.vstack([profile_head, soft_head]) if len(soft_head) else profile_head
     w = np.r_[np.ones(len(profile_head)), np.full(len(soft_head), max(1.0, len(profile_head) / max(len(soft_head), 1)))]
     tree = cKDTree(scan.vertices_mm)
     normals = vertex_normals(scan)
     theta, ty, tz = 0.0, 0.0, 0.0
-    reach = SCAN.profile_reach_mm
+    reach = settings.profile_reach_mm
 
     def pose_of(theta: float, ty: float, tz: float) -> Similarity:
         c, s_ = np.cos(theta), np.sin(theta)
@@ -267,7 +343,7 @@ def profile_pose(
         theta += dth
         ty, tz = (cur @ shift + t_cur).tolist()
         T = pose_of(theta, ty, tz)
-        reach = max(SCAN.profile_min_reach_mm, min(reach, 4.0 * float(np.median(r)) + 1.0))
+        reach = max(settings.profile_min_reach_mm, min(reach, 4.0 * float(np.median(r)) + 1.0))
         if abs(dth) < 1e-6 and np.linalg.norm(shift) < 1e-4:
             break
     dd, _ = tree.query(T.apply(pts))

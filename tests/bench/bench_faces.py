@@ -23,7 +23,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from stages.tolerances import PHOTO
+from stages.report.targets import PHOTO
 
 TARGET_MM = PHOTO.frontal_auto_mm  # the route's 2 mm target
 

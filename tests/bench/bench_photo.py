@@ -43,7 +43,7 @@ def main() -> None:
     )
     from stages.mesh.distance import point_to_surface_mm
     from stages.photo.fit import PhotoFitParams, fit_photo_model
-    from stages.tolerances import CEPH
+    from stages.report.targets import CEPH
 
     def dist(m, t) -> np.ndarray:
         z = CEPH.compare_above_z_mm

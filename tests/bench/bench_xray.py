@@ -39,7 +39,7 @@ def main() -> None:
     from stages.ceph.fit import SkinTargets, correct_skin, fit_skull, follow_bone, symmetric_completion
     from stages.mesh.distance import point_to_surface_mm
     from stages.model.generic import load_generic
-    from stages.tolerances import CEPH
+    from stages.report.targets import CEPH
 
     g = load_generic()
     tl = {p.name: (p.source, np.asarray(p.position_mm)) for p in g.landmarks.points}

@@ -1,8 +1,11 @@
-"""Tolerances, defined once, with the reason for each value.
+"""Acceptance targets and test tolerances, defined once, with the reason for each value.
 
-Code and tests import from here; a tolerance is never a bare number in a test.
-Accuracy figures are in voxels where they scale with the scan, in mm where
-they are clinical.
+What the tests and ``headmodel regress`` hold a model to (Dice, surface distances, landmark errors
+against a phantom's truth) and how exact a test's comparison can be (DICOM's decimal strings, a
+mesh's sampling of an analytic surface). They judge results; none of them changes one: the settings
+that change a result are the stages' parameters (``headmodel stages``), in the cache key and
+``run.json``. A tolerance is never a bare number in a test. Accuracy figures are in voxels where
+they scale with the scan, in mm where they are clinical.
 """
 
 from __future__ import annotations
@@ -25,10 +28,6 @@ DICOM_HU_ABS = 0
 #: The bundled phantom's raw skin has ~150 k faces and the default target is
 #: 40 k, a factor of ~3.8; real 512² CTs reduce by 30-100×.
 MIN_DECIMATION_FACTOR = 3.0
-
-#: fast-simplification may stop a little above the target face count;
-#: accept this relative overshoot before retrying more aggressively.
-DECIMATION_TARGET_SLACK = 0.05
 
 # ----------------------------------------------------------------- accuracy
 
@@ -112,121 +111,9 @@ LANDMARK_CORNER_MM = 0.2
 
 # ------------------------------------------------------------ template fit
 
-
-class _Fit:
-    """Settings of the template fit (``stages/model/register.py``), with reasons."""
-
-    #: patient surfaces are sampled on this grid for closest-point queries: 1 mm is the
-    #: accuracy we aim at; denser costs time and gains nothing after point-to-plane targets
-    target_sample_mm = 1.0
-    #: template samples for the similarity ICP (a few thousand points per part), coarser
-    #: for the multi-start search; the ICP stops when a step moves less than this (mm)
-    icp_sample_mm = 4.0
-    icp_coarse_sample_mm = 7.0
-    icp_converged_mm = 0.01
-    #: a multi-start search whose best start scores worse than this (mean pair distance / matched
-    #: fraction after 8 coarse iterations, mm) searches again around it; upright and 20 deg-nodded
-    #: phantom CTs score 0.3-1.5, a 40 deg nod with a 25 deg turn 9.9
-    retry_start_score = 3.0
-    #: a global fit farther than this (mean pair distance, mm) is reported as poor (warning):
-    #: well-fitted phantom CTs and scans end at 0.16-0.4 mm; a 40 deg nod + 25 deg turn without the
-    #: retry ended at 2.0 mm, the real brain-only CT at 3.9. (The matched fraction is no measure:
-    #: a face scan matches 61 % of the template.)
-    poor_global_mean_mm = 1.0
-    #: patient surface within this of the field-of-view box is the cap closing the cut (mm)
-    fov_cap_mm = 2.0
-    #: pairs whose normals disagree more than ~70° are not the same side of a thin plate
-    #: (inner and outer table of the vault, the two faces of a lip)
-    normal_agreement = 0.35
-    #: a pair farther than this × the median pair distance (but at least the floor) is an
-    #: outlier: field-of-view cuts, caps, a tongue the template lacks
-    trim_factor = 2.5
-    trim_floor_mm = 3.0
-    #: the ICP's search radius shrinks with the fit, never below this
-    icp_min_reach_mm = 6.0
-    #: a part with fewer matched samples than this keeps the global pose (it is mostly
-    #: outside the field of view)
-    min_part_overlap = 0.4
-    #: non-rigid ICP: membrane stiffness α per round (stiff to soft, × mean edge² so it
-    #: does not depend on the template's resolution), rounds per stiffness, and the reach
-    #: of a match (mm). Values found on the phantom presets: softer rounds than the last
-    #: fit the patient's sampling noise and let the lips' faces cross.
-    stiffness_scale = 1.0
-    stiffness_schedule = (100.0, 25.0, 6.0)
-    #: the voxel size the schedule is for (the bundled phantom's slices); coarser scans stop
-    #: at a stiffer round (``register.stiffness_schedule``)
-    reference_voxel_mm = 2.0
-    nricp_iterations = 3
-    nricp_reach_mm = 10.0
-    #: the non-rigid fit may turn over at most this fraction of a template's faces (slivers
-    #: of the decimated template flip under sub-millimetre moves; a fold would turn many)
-    max_flipped_fraction = 0.01
-    #: conjugate-gradient tolerance and iteration cap of the membrane solve (relative
-    #: residual 1e-5 moves vertices by < 0.01 mm here)
-    cg_rtol = 1e-5
-    cg_maxiter = 300
-    #: patient samples for backward pairs (patient -> template), coarser than the targets
-    backward_sample_mm = 2.0
-    #: weight of a vertex's backward (patient -> template) target against a forward pair
-    backward_weight = 0.5
-
-
-FIT = _Fit()
-
-
-class _Landmark:
-    """Automatic landmarks (``stages/model/fit.py``), with reasons."""
-
-    #: a rule's result farther than this from the transferred landmark is a different
-    #: feature (the rule's box met something else): the transfer is kept
-    gate_mm = 7.0
-    #: a landmark within this of the CT's field-of-view edge sits on the cap that closes
-    #: the cut surface, not on anatomy: missing
-    fov_margin_mm = 3.0
-    #: confidence of a transferred-only landmark, divided by 1 + the part's fit residual (mm)
-    transfer_confidence = 0.6
-    #: rules run on scans whose largest voxel is at most this (mm): on 5 mm slices a rule
-    #: finds the staircase of the slices, not the feature (errors of 5-9 mm on the
-    #: thick-slices phantom), and the transfer from the stiffer fit is better
-    max_rule_voxel_mm = 3.0
-    #: a transferred landmark is moved onto the patient's surface when that moves it less than
-    #: this (the fitted template lies within ~0.5 mm of the surface; a longer move is the nearest
-    #: point jumping across a concavity, e.g. into an eye corner)
-    max_projection_mm = 1.5
-    #: a transferred landmark farther than this from the patient's surface means the
-    #: patient lacks that region (a scan without the chin): missing. Above the ~5 mm by
-    #: which an eye corner the CT does not resolve can lie off the CT's skin
-    max_template_gap_mm = 8.0
-    #: landmarks whose rule is ill-conditioned on CT surfaces: corners of slits a CT at
-    #: ~1.5 mm barely resolves (eye and mouth corners: the rule jumps by 2-6 mm between
-    #: left and right, and with the meshing, on the bundled phantom), extremes of flat regions (vertex,
-    #: opisthocranion, soft glabella: a 0.1 mm change of the surface moves them by
-    #: several mm), the skin point nearest gonion (the cheek is flat there), and the
-    #: posterior nasal spine, whose place on a CT maxilla is where the route's geometric
-    #: maxilla/cranium cut runs, not bone. Their transferred position is kept
-    #: (projected onto the surface).
-    transfer_only = frozenset(
-        {"Ch_L", "Ch_R", "En_L", "En_R", "Ex_L", "Ex_R", "V'", "Op", "G'", "Go'_L", "Go'_R", "PNS"}
-    )
-
-
-LANDMARK = _Landmark()
-
-
-class _LandmarkSnap:
-    """Assembly of landmarks and muscles on the final meshes (``stages/model/assemble.py``)."""
-
-    #: a landmark's nearest vertex is moved onto it when closer than this: about half the
-    #: edge length in the decimated meshes' detail regions, so the surface changes by less
-    #: than the decimation error there
-    max_move_mm = 1.5
-    #: a muscle line may run in bone within this of its ends: its origin patch is on a
-    #: curved bone (the line leaves it at a grazing angle), its insertion a few mm above
-    #: the bone on the thin skin of the lips and eyelids
-    muscle_end_clearance_mm = 3.0
-
-
-LANDMARK_SNAP = _LandmarkSnap()
+#: the non-rigid fit may turn over at most this fraction of a template's faces: slivers of the
+#: decimated template flip under sub-millimetre moves; a fold would turn many
+MAX_FLIPPED_FRACTION = 0.01
 
 
 class _LandmarkTargets:
@@ -377,34 +264,8 @@ PHOTO = _Photo()
 
 
 class _Scan:
-    """The scan route: finding the head in a scan, registering it, the figures it must meet."""
+    """The scan route's targets on synthetic scans of variants that are not the template."""
 
-    #: the pose search: scan samples on this grid (mm), template samples on a coarser one; rigid ICP
-    #: steps per start (each start is within ~20° of the truth: a few steps tell a basin), its reach
-    search_sample_mm: ClassVar[float] = 5.0
-    search_template_sample_mm: ClassVar[float] = 9.0
-    search_iterations: ClassVar[int] = 6
-    search_reach_mm: ClassVar[float] = 25.0
-    #: the best starts refined with scale
-    search_keep: ClassVar[int] = 4
-    #: a scan sample is explained by the placed template within this (mm); a head differs from the
-    #: template by a few mm, by more only where a scan has geometry the template lacks (hair, shoulders)
-    explain_reach_mm: ClassVar[float] = 6.0
-    #: a face scan is at least this much explained by the generic head, at a plausible size
-    min_explained_fraction: ClassVar[float] = 0.6
-    #: a coarse start explaining this much has found the head (refined: > 0.9): the search stops there
-    good_explained_fraction: ClassVar[float] = 0.6
-    scale_range: ClassVar[tuple[float, float]] = (0.7, 1.4)
-    #: the best start is refined in rounds of 25 ICP steps until it turns < 0.05° and moves < 0.05 mm
-    refine_rounds: ClassVar[int] = 6
-    #: the symmetry plane: mirror-and-register rounds until it turns < 0.05° (from 10° off: 3 rounds), and
-    #: below this matched fraction of the mirrored scan the plane is uncertain (a warning)
-    symmetry_rounds: ClassVar[int] = 5
-    symmetry_min_matched: ClassVar[float] = 0.9
-    #: the ceph profile's ICP onto the scan: initial and smallest reach (mm)
-    profile_reach_mm: ClassVar[float] = 15.0
-    profile_min_reach_mm: ClassVar[float] = 3.0
-    #: the scan route's targets on synthetic scans of variants that are not the template
     landmark_mean_mm: ClassVar[float] = 2.0
     skin_to_scan_mm: ClassVar[float] = 0.5
     skull_placement_mm: ClassVar[float] = 2.0
