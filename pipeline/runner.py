@@ -363,6 +363,67 @@ class _LogFile:
         self.handler.close()
 
 
+def _step_record(step: Step, spec: StageSpec, store: dict[str, _Entry]) -> dict[str, Any]:
+    """A step's provenance record before it runs: stage, version, backend, parameters, inputs' hashes
+    and the cache key made of them."""
+    params_json = step.params.model_dump(mode="json")
+    in_hashes = {arg: store[art].hash for arg, art in step.inputs.items() if art}
+    backend_version = spec.backend(step.backend).version() if step.backend else ""
+    keyed = {
+        "stage": spec.name,
+        "version": spec.version,
+        "backend": step.backend,
+        "backend_version": backend_version,
+        "params": params_json,
+        "inputs": in_hashes,
+    }
+    return {
+        **keyed,
+        "inputs": {arg: {"artifact": art, "hash": in_hashes.get(arg)} for arg, art in step.inputs.items()},
+        "key": hash_json(keyed),
+    }
+
+
+def _serve_hit(
+    spec: StageSpec, key: str, meta: dict[str, Any], store: dict[str, _Entry], cache: StageCache
+) -> dict[str, Any]:
+    """Serve a step from its verified cache entry: its outputs loaded when a later step needs them, its
+    warnings said again; returns what its record gains."""
+    for out in spec.produces:
+        store[out] = _Entry(meta["outputs"][out], loader=lambda o=out: cache.load(spec.name, key, o))
+    for w in meta.get("warnings", []):
+        log.warning("(cached %s) %s", spec.name, w)
+    log.info("stage %s: served from cache (key %s)", spec.name, key[:12])
+    return {
+        "cache": "hit",
+        "outputs": meta["outputs"],
+        "compute_wall_s": meta.get("wall_s"),
+        "peak_rss_mib": meta.get("peak_rss_mib"),
+        "warnings": meta.get("warnings", []),
+        "summary": meta.get("summary", {}),
+    }
+
+
+def _failure(spec: StageSpec, step: Step, args: dict[str, Any], exc: Exception) -> Exception:
+    """The error a run stops with when a stage raises ``exc``: input and stage errors as they are; a
+    reading stage's other errors as an input error naming the file; the rest a stage error."""
+    if isinstance(exc, InputError | StageError):
+        return exc
+    if _is_reader(spec):  # VTK's, ITK's or a parser's error on an input: that input's
+        return reader_failure(spec, args, exc)
+    return StageError(spec.name, step.backend, exc)
+
+
+def _outputs(spec: StageSpec, step: Step, result: Any) -> dict[str, Any]:
+    """A stage's return value by the names it declares it produces."""
+    outs = result if len(spec.produces) > 1 else (result,)
+    if not isinstance(outs, tuple) or len(outs) != len(spec.produces):
+        raise StageError(
+            spec.name, step.backend, f"returned {type(result).__name__}, expected {len(spec.produces)} outputs"
+        )
+    return dict(zip(spec.produces, outs, strict=True))
+
+
 def _run_step(
     index: int,
     step: Step,
@@ -376,28 +437,8 @@ def _run_step(
 ) -> dict[str, Any]:
     """Run one step (or serve it from the cache); its record is appended to ``provenance`` when it
     starts and completed when it ends (``cache: failed`` and ``error`` when it raises)."""
-    params_json = step.params.model_dump(mode="json")
-    in_hashes = {arg: store[art].hash for arg, art in step.inputs.items() if art}
-    backend_version = spec.backend(step.backend).version() if step.backend else ""
-    key = hash_json(
-        {
-            "stage": spec.name,
-            "version": spec.version,
-            "backend": step.backend,
-            "backend_version": backend_version,
-            "params": params_json,
-            "inputs": in_hashes,
-        }
-    )
-    record: dict[str, Any] = {
-        "stage": spec.name,
-        "version": spec.version,
-        "backend": step.backend,
-        "backend_version": backend_version,
-        "params": params_json,
-        "inputs": {arg: {"artifact": art, "hash": in_hashes.get(arg)} for arg, art in step.inputs.items()},
-        "key": key,
-    }
+    record = _step_record(step, spec, store)
+    key = record["key"]
     provenance.append(record)  # before it runs: a failed run's record names the stage that failed
     progress.stage_start(index, total, spec.name)
     t0 = time.perf_counter()
@@ -407,33 +448,13 @@ def _run_step(
         meta = None  # a damaged entry: make the files again
     damaged = cache.take_damaged()  # warnings of this run about this stage's entry, for its record
     if meta is not None and all(o in meta.get("outputs", {}) for o in spec.produces):
-        for out in spec.produces:
-            store[out] = _Entry(meta["outputs"][out], loader=lambda o=out: cache.load(spec.name, key, o))
-        for w in meta.get("warnings", []):
-            log.warning("(cached %s) %s", spec.name, w)
-        log.info("stage %s: served from cache (key %s)", spec.name, key[:12])
-        record.update(
-            cache="hit",
-            outputs=meta["outputs"],
-            wall_s=round(time.perf_counter() - t0, 4),
-            compute_wall_s=meta.get("wall_s"),
-            peak_rss_mib=meta.get("peak_rss_mib"),
-            warnings=meta.get("warnings", []),
-            summary=meta.get("summary", {}),
-        )
+        record.update(_serve_hit(spec, key, meta, store, cache), wall_s=round(time.perf_counter() - t0, 4))
         progress.stage_end(index, total, spec.name, record["wall_s"], cached=True)
         return record
 
     log.info("stage %s: running (backend %s, key %s)", spec.name, step.backend or "-", key[:12])
     collector = _WarningCollector()
     before = _listing(staging) if cache_files else {}
-
-    def failed(exc: BaseException) -> None:
-        progress.stage_end(index, total, spec.name, time.perf_counter() - t0, cached=False, ok=False)
-        text = exc.user_message() if isinstance(exc, HeadmodelError) else f"{type(exc).__name__}: {exc}"
-        record.update(cache="failed", wall_s=round(time.perf_counter() - t0, 4), warnings=damaged + collector.messages,
-                      error=text)  # fmt: skip
-
     args: dict[str, Any] = {}
     try:
         with collector.collecting(), _PeakMemory() as mem:
@@ -444,35 +465,28 @@ def _run_step(
             if spec.sink:
                 kwargs["out_dir"] = staging
             result = spec.func(**args, **kwargs)
-    except HeadmodelError as exc:
-        failed(exc)
-        log.error("stage %s failed: %s", spec.name, exc.user_message(), extra=FILE_ONLY)
-        if isinstance(exc, InputError | StageError):
+    except BaseException as exc:
+        progress.stage_end(index, total, spec.name, time.perf_counter() - t0, cached=False, ok=False)
+        text = exc.user_message() if isinstance(exc, HeadmodelError) else f"{type(exc).__name__}: {exc}"
+        interrupted = not isinstance(exc, Exception)
+        record.update(
+            cache="failed", wall_s=round(time.perf_counter() - t0, 4), warnings=damaged + collector.messages,
+            error="interrupted" if interrupted else text,
+        )  # fmt: skip
+        if interrupted:
             raise
-        if _is_reader(spec):  # VTK's or ITK's error reading an input: that input's
-            raise reader_failure(spec, args, exc) from exc
-        raise StageError(spec.name, step.backend, exc) from exc
-    except Exception as exc:
-        failed(exc)
-        if _is_reader(spec):
-            raise reader_failure(spec, args, exc) from exc
-        raise StageError(spec.name, step.backend, exc) from exc
-    except BaseException as exc:  # interrupted
-        failed(exc)
-        record["error"] = "interrupted"
-        raise
+        if isinstance(exc, HeadmodelError):
+            log.error("stage %s failed: %s", spec.name, text, extra=FILE_ONLY)
+        err = _failure(spec, step, args, exc)
+        if err is exc:
+            raise
+        raise err from exc
     wall = time.perf_counter() - t0
-    outs = result if len(spec.produces) > 1 else (result,)
-    if not isinstance(outs, tuple) or len(outs) != len(spec.produces):
-        raise StageError(
-            spec.name, step.backend, f"returned {type(result).__name__}, expected {len(spec.produces)} outputs"
-        )
-    out_objs = dict(zip(spec.produces, outs, strict=True))
+    out_objs = _outputs(spec, step, result)
     out_hashes = {}
     for name, obj in out_objs.items():
-        h = content_hash(obj)
-        out_hashes[name] = h
-        store[name] = _Entry(h, value=obj, loaded=True)
+        out_hashes[name] = content_hash(obj)
+        store[name] = _Entry(out_hashes[name], value=obj, loaded=True)
     summary = _summary(out_objs)
     cache_state = "off" if ((spec.sink and not cache_files) or not cache.enabled) else "miss"
     if cache_state == "miss":
@@ -480,20 +494,9 @@ def _run_step(
         if cache_files:
             after = _listing(staging)
             written = (staging, sorted(r for r, stat in after.items() if before.get(r) != stat))
-        cache.store(
-            spec.name,
-            key,
-            out_objs,
-            {
-                "stage": spec.name,
-                "outputs": out_hashes,
-                "wall_s": round(wall, 4),
-                "peak_rss_mib": round(mem.peak_mib, 1),
-                "warnings": collector.messages,
-                "summary": summary,
-            },
-            files=written,
-        )
+        meta = {"stage": spec.name, "outputs": out_hashes, "wall_s": round(wall, 4),
+                "peak_rss_mib": round(mem.peak_mib, 1), "warnings": collector.messages, "summary": summary}  # fmt: skip
+        cache.store(spec.name, key, out_objs, meta, files=written)
     record.update(
         cache=cache_state,
         outputs=out_hashes,
