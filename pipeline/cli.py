@@ -176,7 +176,11 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="an annotator's error on the films' landmarks (σ 0.5 mm) and the photo's points (σ ~0.7 mm)",
     )
-    p.add_argument("--json", action="store_true", help="print the checks as JSON on stdout")
+    out = p.add_mutually_exclusive_group()
+    out.add_argument("--json", action="store_true", help="print the checks as JSON on stdout")
+    out.add_argument(
+        "--markdown", action="store_true", help="print the checks as a Markdown table (for docs/validation.md)"
+    )
 
     p = sub.add_parser("cache", help="show or clear the stage cache")
     p.add_argument("action", choices=["info", "clear"])
@@ -404,10 +408,29 @@ def _cmd_regress(args: argparse.Namespace) -> int:
     )
     if args.json:
         print(json.dumps({"passed": all(c.ok for c in checks), "checks": [asdict(c) for c in checks]}))
+    elif args.markdown:
+        from stages.report.regress import markdown_checks
+
+        shown = [a for a in (argv_of_regress(args)) if a]
+        print(markdown_checks(checks, "headmodel regress " + " ".join(shown)), end="")
     else:
         print(format_checks(checks))
         print(f"wrote {Path(args.out) / 'regress.json'}", file=sys.stderr)
     return 0 if all(c.ok for c in checks) else 5
+
+
+def argv_of_regress(args: argparse.Namespace) -> list[str]:
+    """The ``headmodel regress`` options that decide its figures, for a table's heading (no paths)."""
+    out = []
+    if args.route:
+        out.append(f"--route {args.route}")
+    if args.presets:
+        out.append(f"--presets {args.presets}")
+    out += [f"--set {o}" for o in args.overrides if not o.startswith(("output=", "inputs."))]
+    out += [f"--phantom-set {o}" for o in args.phantom_overrides]
+    if args.annotator_noise:
+        out.append("--annotator-noise")
+    return ["OUT", *out]
 
 
 COMMANDS = {

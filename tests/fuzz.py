@@ -678,18 +678,20 @@ def campaign(kinds: list[str], n: int, seed: int, root: Path, run_every: int = 1
     return outcomes
 
 
-def table(outcomes: list[Outcome]) -> str:
-    """Markdown: per kind, the cases tried (validated, run), their exit codes, and the findings."""
-    rows = ["| kind | cases | of them run | exit 0 | exit 2 | exit 3 | exit 4 | findings |", "|---" * 8 + "|"]
+def table(outcomes: list[Outcome], command: str | None = None) -> str:
+    """Markdown: per kind, the cases tried (validated, run), their exit codes, and the findings; headed by
+    ``command`` (the campaign's command line, with the machine, day and commit) when given."""
+    from stages.report.markdown import markdown_table
+
+    rows = []
     for kind in KINDS:
         mine = [o for o in outcomes if o.case.kind == kind]
-        if not mine:
-            continue
-        codes = [o.code for o in mine]
-        bad = [o for o in mine if o.findings]
-        rows.append(f"| {kind} | {len(mine)} | {sum(o.case.action == 'run' for o in mine)} | "
-                    + " | ".join(str(codes.count(c)) for c in (0, 2, 3, 4)) + f" | {len(bad)} |")  # fmt: skip
-    return "\n".join(rows)
+        if mine:
+            codes = [o.code for o in mine]
+            rows.append((kind, len(mine), sum(o.case.action == "run" for o in mine),
+                         *(codes.count(c) for c in (0, 2, 3, 4)), sum(bool(o.findings) for o in mine)))  # fmt: skip
+    header = ("kind", "cases", "of them run", "exit 0", "exit 2", "exit 3", "exit 4", "findings")
+    return markdown_table(header, rows, command=command)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -707,7 +709,8 @@ def main(argv: list[str] | None = None) -> int:
     a.root.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     outs = campaign([k for k in a.kinds.split(",") if k], a.cases, a.seed, a.root, a.run_every, echo=print)
-    print(table(outs))
+    print(table(outs, f"python -m tests.fuzz --cases {a.cases} --kinds {a.kinds} --seed {a.seed} --run-every "
+                      f"{a.run_every}"), end="")  # fmt: skip
     print(f"{len(outs)} cases in {time.perf_counter() - t0:.0f} s; findings: {sum(bool(o.findings) for o in outs)}")
     for o in outs:
         if o.findings:

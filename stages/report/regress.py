@@ -340,6 +340,17 @@ def regress(
     return checks
 
 
+def markdown_checks(checks: Sequence[Check], command: str) -> str:
+    """The checks as a Markdown table for ``docs/validation.md``, headed by the command that ran them,
+    the machine, the day and the commit (:func:`stages.report.markdown.markdown_table`)."""
+    from stages.report.markdown import markdown_table
+
+    rows = [(c.preset, c.metric, c.value, f"{c.op} {c.limit:g}", "ok" if c.ok else "FAIL", c.note) for c in checks]
+    n_bad = sum(not c.ok for c in checks)
+    table = markdown_table(("phantom", "check", "value", "limit", "status", "note"), rows, command=command)
+    return table + f"\n{len(checks) - n_bad} of {len(checks)} checks passed.\n"
+
+
 def format_checks(checks: Sequence[Check]) -> str:
     """A plain-text table of the checks, failures marked."""
     lines = [f"{'':4} {'phantom':14} {'check':40} {'value':>9}    limit"]

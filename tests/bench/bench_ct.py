@@ -282,6 +282,7 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=None, help="folder for the meshes and bench.json")
     ap.add_argument("--skip-reference", action="store_true")
     ap.add_argument("--variant", choices=VARIANTS, default="normal", help="the phantom (default: normal)")
+    ap.add_argument("--markdown", action="store_true", help="also print the tables in Markdown (docs/validation.md)")
     args = ap.parse_args()
     ph = ensure_phantom(args.variant)
     out = args.out or Path(tempfile.mkdtemp(prefix="bench-ct-"))
@@ -347,7 +348,32 @@ def main() -> int:
         result["checks"] = {k: bool(v) for k, v in checks.items()}
     (out / "bench.json").write_text(json.dumps(result, indent=2))
     print(f"\nwrote {out / 'bench.json'}")
+    if args.markdown:
+        print("\n" + markdown(result, args))
     return 0
+
+
+def markdown(result: dict[str, Any], args: argparse.Namespace) -> str:
+    """The bench's tables for docs/validation.md: time and memory of each chain, then each surface's
+    error and topology, headed by the command, machine, day and commit."""
+    from stages.report.markdown import markdown_table
+
+    command = "python tests/bench/bench_ct.py" + (f" --variant {args.variant}" if args.variant != "normal" else "")
+    ours = result["ours"]
+    rows = [("ours: DICOM to decimated parts", ours["wall_s"], ours["peak_mib"] / 1024, sum(ours["faces"].values())),
+            ("ours: + the layered model", ours["wall_s"] + ours["model"]["added_s"], None, None)]  # fmt: skip
+    if "reference" in result:
+        ref = result["reference"]
+        rows.append(("reference (Slicer-style)", ref["wall_s"], ref["peak_mib"] / 1024, sum(ref["faces"].values())))
+    text = markdown_table(("chain", "wall s", "peak GiB", "faces"), rows, command=command, digits=2)
+    if "speedup" in result:
+        text += f"\nSpeed-up: {result['speedup']:.1f}×.\n"
+    errs = [(f"{tag} {k}", e["mean_vox"], e["p95_vox"], e["faces"], e["closed"] and e["manifold"], e["pieces"])
+            for tag, errors_ in (("ours", result["ours_error"]), ("reference", result.get("reference_error", {})))
+            for k, e in errors_.items()]  # fmt: skip
+    text += "\n" + markdown_table(("surface", "mean (voxels)", "p95 (voxels)", "faces", "closed manifold", "pieces"),
+                                   errs)  # fmt: skip
+    return text
 
 
 if __name__ == "__main__":
