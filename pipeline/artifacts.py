@@ -59,7 +59,27 @@ def _points_obj(doc: dict[str, Any] | None) -> ImagePoints | None:
 
 
 def save_artifact(obj: Any, d: Path) -> None:
-    """Write ``obj`` into the (new, empty) folder ``d``."""
+    """Write a data object into the (new, empty) cache folder ``d``.
+
+    The folder gets ``artifact.json`` naming the object's type and lossless files for its content:
+    ``image.mha`` for volumes and label maps, ``.npz`` for mesh, tet-mesh, trajectory and image
+    arrays, JSON for landmarks and metadata. A :class:`~pipeline.data.HeadModel` is saved as its skin,
+    its skull dict and ``model.json``; a dict of data objects one sub-folder per item; anything else as
+    JSON.
+
+    Parameters
+    ----------
+    obj : Volume, LabelMap, Mesh, TetMesh, Landmarks, HeadModel, Trajectory, Cephalogram, Photo, dict or JSON value
+        The artefact to save. A dict whose values are all meshes, volumes, label maps, landmarks,
+        cephalograms or photos is saved item by item; any other object must be JSON-serialisable.
+    d : pathlib.Path
+        The folder to write into; created (with its parents) if needed.
+
+    Raises
+    ------
+    TypeError
+        When ``obj`` is none of the data objects and not JSON-serialisable.
+    """
     d.mkdir(parents=True, exist_ok=True)
     if isinstance(obj, Volume):
         kind = "Volume"
@@ -128,7 +148,23 @@ def save_artifact(obj: Any, d: Path) -> None:
 
 
 def load_artifact(d: Path) -> Any:
-    """Read back what :func:`save_artifact` wrote into ``d``."""
+    """Read back what :func:`save_artifact` wrote into ``d``.
+
+    Parameters
+    ----------
+    d : pathlib.Path
+        An artefact folder holding ``artifact.json``.
+
+    Returns
+    -------
+    object
+        The data object (or dict of them, or JSON value) that was saved, equal in content.
+
+    Raises
+    ------
+    ValueError
+        When ``artifact.json`` names an unknown type.
+    """
     kind = json.loads((d / "artifact.json").read_text())["type"]
     if kind == "Volume":
         return Volume(

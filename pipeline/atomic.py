@@ -27,7 +27,18 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
 
     For writers that take a file name (VTK, SimpleITK, ``csv`` on an opened file). The
     temporary name is hidden and ends with the destination's suffix (``.skin.<random>.tmp.vtp``),
-    as writers that choose the format by suffix (SimpleITK) need.
+    as writers that choose the format by suffix (SimpleITK) need. On an exception the temporary
+    file is removed and ``path`` is left as it was; on success the file gets the umask's mode.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The destination file; its folder must exist.
+
+    Yields
+    ------
+    pathlib.Path
+        The temporary file to write.
 
     Examples
     --------
@@ -49,9 +60,28 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
 
 
 def write_text_atomic(path: str | Path, text: str, *, encoding: str = "utf-8", newline: str | None = None) -> Path:
-    """Write ``text`` to ``path`` atomically (see the module docstring); returns ``path``.
+    r"""Write ``text`` to ``path`` atomically (see the module docstring).
 
-    ``newline`` as :func:`open`'s: ``""`` for CSV text that already holds its line ends.
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The destination file.
+    text : str
+        The whole content.
+    encoding : str, optional
+        The text encoding (UTF-8 by default).
+    newline : str or None, optional
+        As :func:`open`'s: ``""`` for CSV text that already holds its line ends.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
+
+    Examples
+    --------
+    >>> write_text_atomic(run_dir / "notes.txt", "done\n")  # doctest: +SKIP
+    PosixPath('.../notes.txt')
     """
     dest = Path(path)
     with atomic_path(dest) as tmp, open(tmp, "w", encoding=encoding, newline=newline) as fh:
@@ -60,5 +90,20 @@ def write_text_atomic(path: str | Path, text: str, *, encoding: str = "utf-8", n
 
 
 def write_json_atomic(path: str | Path, doc: Any, *, indent: int = 2) -> Path:
-    """Write ``doc`` as JSON to ``path`` atomically; values JSON does not know (paths, dates) as ``str``."""
+    """Write ``doc`` as JSON to ``path`` atomically.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The destination file.
+    doc : object
+        A JSON-serialisable document; values JSON does not know (paths, dates) are written as ``str``.
+    indent : int, optional
+        Indentation of the JSON text.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
+    """
     return write_text_atomic(path, json.dumps(doc, indent=indent, default=str))

@@ -104,6 +104,8 @@ class Pattern(_Strict):
 
 
 class Executor(_Strict):
+    """Where and how many subjects run at once: a local pool of worker processes or a Dask cluster."""
+
     kind: Literal["local", "dask"] = "local"
     jobs: int = Field(2, ge=1, description="Subjects at once (local) / Dask workers of a LocalCluster.")
     scheduler: str | None = Field(None, description="Dask scheduler address; none: a LocalCluster for the batch.")
@@ -134,16 +136,44 @@ class SubjectSpec:
     state: Path
 
     def state_file(self, suffix: str) -> Path:
-        """``<output>/.subjects/<id><suffix>`` (``.row.json``, ``.done.json``)."""
+        """A file of the batch's state for this subject.
+
+        Parameters
+        ----------
+        suffix : str
+            ``.row.json`` (the worker's summary row) or ``.done.json`` (the record of a complete subject).
+
+        Returns
+        -------
+        pathlib.Path
+            ``<output>/.subjects/<id><suffix>``.
+        """
         return self.state.with_name(self.state.name + suffix)
 
 
 def load_cohort(path: str | Path) -> tuple[Cohort, Path]:
-    """The cohort and its folder (for relative paths).
+    """Read and validate a cohort file.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The cohort YAML file.
+
+    Returns
+    -------
+    cohort : Cohort
+        The validated cohort.
+    folder : pathlib.Path
+        The cohort file's folder, resolved (its relative paths are relative to it).
 
     Raises
     ------
-    ConfigError : missing file, not YAML, invalid keys (all listed), duplicate ids, no subjects.
+    ConfigError
+        Missing or unreadable file, not YAML, invalid keys (all listed), duplicate ids.
+
+    Examples
+    --------
+    >>> cohort, folder = load_cohort("configs/cohort.yaml")  # doctest: +SKIP
     """
     from pipeline.config import load_yaml
 
@@ -195,9 +225,30 @@ def _input_bytes(paths: list[Path]) -> tuple[str, int]:
 def subject_specs(cohort: Cohort, folder: Path) -> list[SubjectSpec]:
     """Every subject's resolved run configuration with its fingerprint.
 
+    The base run file is validated once; each subject (the explicit list, then the pattern's folders
+    not already listed) gets the base with its own inputs (absolute paths), its run folder
+    ``<output>/<id>`` and its overrides. The fingerprint hashes the resolved configuration and the
+    content of its inputs; the memory estimate is :data:`BASE_MEMORY_MIB` plus
+    :data:`MEMORY_PER_INPUT_MIB` per MiB of input.
+
+    Parameters
+    ----------
+    cohort : Cohort
+        The cohort.
+    folder : pathlib.Path
+        The cohort file's folder.
+
+    Returns
+    -------
+    list of SubjectSpec
+        One per subject, the explicit ones first.
+
     Raises
     ------
-    ConfigError : the base run file or a subject's run configuration is invalid (which subject, what).
+    ConfigError
+        The base run file or a subject's run configuration is invalid (which subject, what), the pattern's
+        root is not a folder or a folder name is not an id, the cohort has no subjects, or an id holds its
+        patient's name or ID from the CT's DICOM header.
     """
     from pipeline.config import load_run_file, validate_run_dict
 
@@ -276,7 +327,27 @@ def _refuse_identifying_ids(subjects: list[Subject], folder: Path) -> None:
 
 
 def run_one(config_doc: dict[str, Any], row_path: Path, subject: str) -> dict[str, Any]:
-    """Run one subject in this process; write and return its summary row (never raises a HeadmodelError)."""
+    """Run one subject in this process; write and return its summary row.
+
+    A :class:`~pipeline.errors.HeadmodelError` is recorded in the row (class and first line of its
+    message, redacted), an interruption as ``killed``; neither is raised.
+
+    Parameters
+    ----------
+    config_doc : dict
+        The subject's resolved run configuration (JSON form, absolute paths).
+    row_path : pathlib.Path
+        Where to write the row (JSON, atomically).
+    subject : str
+        The subject's id.
+
+    Returns
+    -------
+    dict
+        The row: ``subject``, ``status`` (``ok``, ``failed``, ``killed``), ``skipped``, ``wall_s``,
+        ``peak_rss_mib`` (MiB), ``log`` and, for a run that finished, route, accuracy class, face and
+        landmark counts, fallbacks and the truth summary; for a failure ``error_class`` and ``message``.
+    """
     from pipeline.config import validate_run_dict
     from pipeline.errors import HeadmodelError
     from pipeline.privacy import Redactor, config_paths
@@ -478,10 +549,41 @@ def run_batch(
     ``jobs``, ``executor``, ``scheduler`` override the cohort file's ``executor`` section. With
     ``resume`` False every subject runs again, complete or not (its stages still come from the stage
     cache where nothing changed): what a regression wants, whose point is the code's current answer.
+    The cohort's output folder is locked (:class:`~pipeline.folders.FolderLock`) while the batch runs.
+
+    Parameters
+    ----------
+    cohort_path : str or pathlib.Path
+        The cohort YAML file.
+    jobs : int, optional
+        Subjects at once.
+    executor : {'local', 'dask'}, optional
+        Worker processes started here, or Dask tasks.
+    scheduler : str, optional
+        A Dask scheduler's address (``dask`` only; none starts a LocalCluster).
+    echo : callable (str) -> None, optional
+        Where progress lines go (stderr by default).
+    resume : bool, optional
+        Skip subjects whose run folder is complete and current.
+
+    Returns
+    -------
+    list of dict
+        The summary rows of the subjects run or skipped, in the cohort's order (see :func:`run_one`).
 
     Raises
     ------
-    ConfigError : an invalid cohort file or subject configuration (before anything runs).
+    ConfigError
+        An invalid cohort file or subject configuration (before anything runs), or ``dask`` without
+        the ``cluster`` extra.
+    InputError
+        Another batch holds the cohort's output folder.
+
+    Examples
+    --------
+    >>> rows = run_batch("configs/cohort.yaml", jobs=2)  # doctest: +SKIP
+    >>> [r["status"] for r in rows]  # doctest: +SKIP
+    ['ok', 'ok', 'failed']
     """
     cohort, folder = load_cohort(cohort_path)
     ex = cohort.executor.model_copy(

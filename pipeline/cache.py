@@ -51,8 +51,16 @@ _KEY = re.compile(r"^[0-9a-f]{16,128}$")
 
 
 def default_cache_dir() -> Path:
-    """``$HEADMODEL_CACHE``, else ``$XDG_CACHE_HOME/headmodel/stages``, else ``~/.cache/headmodel/stages``
-    (a folder of its own: ``~/.cache/headmodel`` also holds downloaded test data)."""
+    """The default stage cache folder.
+
+    ``$HEADMODEL_CACHE``, else ``$XDG_CACHE_HOME/headmodel/stages``, else ``~/.cache/headmodel/stages``
+    (a folder of its own: ``~/.cache/headmodel`` also holds downloaded test data).
+
+    Returns
+    -------
+    pathlib.Path
+        The folder (``~`` expanded in ``$HEADMODEL_CACHE``); it need not exist.
+    """
     env = os.environ.get("HEADMODEL_CACHE")
     if env:
         return Path(env).expanduser()
@@ -65,13 +73,17 @@ class StageCache:
 
     Parameters
     ----------
-    root : the cache folder; default :func:`default_cache_dir`.
-    enabled : False: every lookup misses and nothing is stored.
+    root : pathlib.Path, optional
+        The cache folder; default :func:`default_cache_dir`.
+    enabled : bool, optional
+        False: every lookup misses and nothing is stored.
 
     Examples
     --------
     >>> cache = StageCache(Path("~/.cache/headmodel/stages").expanduser())  # doctest: +SKIP
     >>> cache.open()  # marks a new folder; warns and disables itself on any other  # doctest: +SKIP
+    >>> meta = cache.lookup("decimate", key)  # doctest: +SKIP
+    >>> surfaces = cache.load("decimate", key, "surfaces") if meta else None  # doctest: +SKIP
     """
 
     def __init__(self, root: Path | None = None, enabled: bool = True):
@@ -84,7 +96,13 @@ class StageCache:
     # ------------------------------------------------------------------------------ the root
 
     def is_marked(self) -> bool:
-        """Whether :attr:`root` carries the cache's marker file."""
+        """Whether :attr:`root` carries the cache's marker file.
+
+        Returns
+        -------
+        bool
+            True when ``CACHEDIR.TAG`` exists and starts with the tagging convention's signature.
+        """
         try:
             return (self.root / CACHE_TAG).read_text(encoding="utf-8", errors="replace").startswith(_SIGNATURE)
         except OSError:
@@ -104,9 +122,13 @@ class StageCache:
         )
 
     def open(self) -> None:
-        """Make the cache usable for a run: mark a new or empty folder (or one of bare entries), probe
-        that it can be written; otherwise switch the cache off for this run with a warning (never an
-        error: the cache only saves time)."""
+        """Make the cache usable for a run, or switch it off for this run with a warning.
+
+        A new or empty folder (or one of bare ``<stage>/<key>/`` entries) is marked, and the marked
+        folder is probed for writing. A file, a foreign non-empty folder or an unwritable one sets
+        :attr:`enabled` to False and :attr:`disabled_because` to the warning (never an error: the cache
+        only saves time).
+        """
         if not self.enabled:
             return
         why = None
@@ -142,8 +164,25 @@ class StageCache:
         return self.root / stage / key
 
     def lookup(self, stage: str, key: str) -> dict[str, Any] | None:
-        """The entry's meta (its outputs' hashes, warnings, summary), or None: absent, or damaged (then
-        dropped, with a warning naming the stage and the file, so that the stage runs again)."""
+        """The entry's meta (its outputs' hashes, warnings, summary), after verifying its files.
+
+        Every file the entry's ``meta.json`` lists is re-hashed; a damaged entry (unreadable meta, no
+        checksums, a file missing, unreadable or changed) is dropped, with a warning naming the stage and
+        the file, so that the stage runs again.
+
+        Parameters
+        ----------
+        stage : str
+            The stage's name.
+        key : str
+            The entry's key, the hex digest of the stage's inputs, parameters and version.
+
+        Returns
+        -------
+        dict or None
+            The meta as stored (with ``checksums``, and ``files`` for a sink's files); None when the cache
+            is disabled, the entry is absent or it was damaged.
+        """
         if not self.enabled:
             return None
         d = self._dir(stage, key)
@@ -183,11 +222,33 @@ class StageCache:
         shutil.rmtree(self._dir(stage, key), ignore_errors=True)
 
     def take_damaged(self) -> list[str]:
-        """The warnings about damaged entries since the last call (for the stage's record)."""
+        """The warnings about damaged entries since the last call (for the stage's record).
+
+        Returns
+        -------
+        list of str
+            The warnings; the list is emptied.
+        """
         out, self._damaged = self._damaged, []
         return out
 
     def load(self, stage: str, key: str, artifact: str) -> Any:
+        """Load one output artefact of a cached entry.
+
+        Parameters
+        ----------
+        stage : str
+            The stage's name.
+        key : str
+            The entry's key.
+        artifact : str
+            The artefact's name (``surfaces``).
+
+        Returns
+        -------
+        object
+            The data object, as :func:`~pipeline.artifacts.load_artifact` reads it.
+        """
         return load_artifact(self._dir(stage, key) / artifact)
 
     def store(
@@ -198,7 +259,26 @@ class StageCache:
         meta: dict[str, Any],
         files: tuple[Path, list[str]] | None = None,
     ) -> None:
-        """Store a stage's outputs and meta; ``files`` (a folder, paths relative to it): a sink's files."""
+        """Store a stage's outputs and meta as a new entry, atomically.
+
+        The entry is written into a staging folder, its files' SHA-256 recorded in ``meta.json``, and
+        renamed into place. An existing entry is kept; an ``OSError`` (a full disk, a race with another
+        run) is a warning and the result is simply not cached. Nothing happens when the cache is disabled.
+
+        Parameters
+        ----------
+        stage : str
+            The stage's name.
+        key : str
+            The entry's key.
+        outputs : dict of str to object
+            Artefact name to data object.
+        meta : dict
+            JSON-ready facts about the result (hashes, warnings, summary).
+        files : tuple of (pathlib.Path, list of str), optional
+            A sink's files: the folder they are in and their paths relative to it; copied into the entry's
+            ``files/`` and listed in the meta.
+        """
         if not self.enabled:
             return
         final = self._dir(stage, key)
@@ -227,8 +307,24 @@ class StageCache:
                 shutil.rmtree(tmp, ignore_errors=True)
 
     def restore_files(self, stage: str, key: str, rel: list[str], dest: Path) -> bool:
-        """Copy a sink's cached files (verified by :meth:`lookup`) into ``dest``; False when one is
-        missing (nothing copied, the entry dropped)."""
+        """Copy a sink's cached files (verified by :meth:`lookup`) into ``dest``.
+
+        Parameters
+        ----------
+        stage : str
+            The stage's name.
+        key : str
+            The entry's key.
+        rel : list of str
+            The files' paths relative to the entry's ``files/`` and to ``dest``.
+        dest : pathlib.Path
+            The run folder to copy them into.
+
+        Returns
+        -------
+        bool
+            True when every file was copied; False when one is missing (nothing copied, the entry dropped).
+        """
         src = self._dir(stage, key) / "files"
         if not all((src / r).is_file() for r in rel):
             self._drop(stage, key, "some of its files are missing")
@@ -241,12 +337,26 @@ class StageCache:
     # ------------------------------------------------------------------------- housekeeping
 
     def clear(self) -> tuple[int, list[str]]:
-        """Delete every entry of a marked cache; returns the bytes freed and what was left (files the
-        cache did not make, which it does not delete).
+        """Delete every entry of a marked cache.
+
+        Only what the cache made is deleted (``<stage>/<key>/`` entries and staging folders); anything else
+        is left and reported.
+
+        Returns
+        -------
+        freed : int
+            The bytes freed.
+        left : list of str
+            What was left (files the cache did not make, which it does not delete).
 
         Raises
         ------
-        InputError : :attr:`root` exists and is not a headmodel cache (no marker): nothing is deleted.
+        InputError
+            :attr:`root` exists and is not a headmodel cache (no marker): nothing is deleted.
+
+        Examples
+        --------
+        >>> freed, left = StageCache().clear()  # doctest: +SKIP
         """
         if not self.root.exists():
             return 0, []
@@ -281,10 +391,23 @@ class StageCache:
         return freed, left
 
     def size_bytes(self) -> int:
+        """The size of the cache folder.
+
+        Returns
+        -------
+        int
+            The bytes of every regular file under :attr:`root` (links not followed); 0 when it does not exist.
+        """
         return _size(self.root)
 
     def entries(self) -> int:
-        """How many complete entries the cache holds."""
+        """How many complete entries the cache holds.
+
+        Returns
+        -------
+        int
+            The number of ``<stage>/<key>/meta.json`` files.
+        """
         if not self.root.is_dir():
             return 0
         return sum(1 for _ in self.root.glob("*/*/meta.json"))

@@ -104,7 +104,14 @@ class Inputs(Strict):
     )
 
     def present(self) -> dict[str, Path]:
-        """Input artefact name (without ``input.``) -> path, for the inputs given."""
+        """The inputs given, by input artefact name.
+
+        Returns
+        -------
+        dict of str to pathlib.Path
+            Input artefact name without ``input.`` (``ct``, ``ceph_lateral``, ``photo_frontal_points``, ...)
+            to its path, for the inputs that are not None.
+        """
         out: dict[str, Path] = {}
         for name, p in (
             ("ct", self.ct),
@@ -171,6 +178,13 @@ class Expression(Strict):
         return self
 
     def label(self) -> str:
+        """The expression's name for its output folder.
+
+        Returns
+        -------
+        str
+            :attr:`name`, else the preset's name, else ``custom``.
+        """
         return self.name or self.preset or "custom"
 
 
@@ -281,7 +295,16 @@ RunConfig = RunConfigBase
 
 @functools.cache
 def run_config_model() -> type[RunConfigBase]:
-    """The run-file model with a ``stages`` section built from the registry."""
+    """The run-file model with a ``stages`` section built from the registry.
+
+    Every registered stage contributes a field ``stages.<stage>`` of its ``Params`` model, described
+    by its summary; the model is built once per process (the registry is loaded on the first call).
+
+    Returns
+    -------
+    type of RunConfigBase
+        The pydantic model class ``RunConfig``.
+    """
     from pipeline.stage import load_stages
 
     specs = load_stages()
@@ -347,7 +370,25 @@ def _model_at(model: type[BaseModel] | None, loc: tuple[Any, ...]) -> type[BaseM
 def problems_from_validation(
     exc: ValidationError, prefix: str = "", model: type[BaseModel] | None = None
 ) -> list[ConfigProblem]:
-    """Turn a pydantic ``ValidationError`` into dotted-path problems."""
+    """Turn a pydantic ``ValidationError`` into dotted-path problems.
+
+    Pydantic's union and function tags are dropped from the paths; an unknown key gets the closest
+    allowed key ("did you mean ...") or the list of allowed keys when ``model`` is given.
+
+    Parameters
+    ----------
+    exc : pydantic.ValidationError
+        The validation error.
+    prefix : str, optional
+        A dotted path to put before every problem's path (a stage's name).
+    model : type of pydantic.BaseModel, optional
+        The model that was validated, to suggest keys for unknown ones.
+
+    Returns
+    -------
+    list of ConfigProblem
+        One problem per pydantic error, in pydantic's order.
+    """
     out = []
     for err in exc.errors():
         # drop pydantic's union/function tags ("function-after[...]", "Expression") from the path
@@ -424,7 +465,30 @@ def _field_at(model: type[BaseModel], keys: list[str]) -> Any:
 
 
 def parse_overrides(overrides: list[str]) -> list[tuple[list[str], Any, str]]:
-    """Parse ``key.path=value`` strings; values are YAML scalars/lists (``5``, ``true``, ``[a, b]``)."""
+    """Parse ``key.path=value`` strings; values are YAML scalars/lists (``5``, ``true``, ``[a, b]``).
+
+    A value that is not valid YAML is kept as the raw string; an empty value is None.
+
+    Parameters
+    ----------
+    overrides : list of str
+        The ``--set`` options' arguments.
+
+    Returns
+    -------
+    list of tuple of (list of str, object, str)
+        Per override: its key split at the dots, its parsed value and its raw text.
+
+    Raises
+    ------
+    ConfigError
+        An override has no ``=`` or an empty key (all such overrides listed).
+
+    Examples
+    --------
+    >>> parse_overrides(["stages.decimate.target_faces=20000", "route=ct"])
+    [(['stages', 'decimate', 'target_faces'], 20000, '20000'), (['route'], 'ct', 'ct')]
+    """
     out = []
     problems = []
     for item in overrides:
@@ -469,7 +533,34 @@ def _apply_override(data: dict[str, Any], keys: list[str], value: Any, model: ty
 def validate_run_dict(
     data: Any, *, base_dir: Path, overrides: list[str] = (), source: str | None = None
 ) -> RunConfigBase:  # type: ignore[assignment]
-    """Validate a run-file mapping (paths relative to ``base_dir``) plus CLI overrides."""
+    """Validate a run-file mapping (paths relative to ``base_dir``) plus CLI overrides.
+
+    Relative paths in ``data`` are made absolute against ``base_dir``, relative paths in overrides
+    against the current directory; without an ``output`` key the run folder is ``runs/<source stem>``
+    under the current directory.
+
+    Parameters
+    ----------
+    data : object
+        The parsed run file (a mapping; None is an empty run file).
+    base_dir : pathlib.Path
+        The run file's folder.
+    overrides : list of str, optional
+        ``KEY=VALUE`` overrides (``--set``), applied in order after the file.
+    source : str, optional
+        The run file's path, for messages and the default output.
+
+    Returns
+    -------
+    RunConfigBase
+        The validated configuration, an instance of :func:`run_config_model`'s model.
+
+    Raises
+    ------
+    ConfigError
+        ``data`` is not a mapping, an override is malformed, or keys are invalid (all listed, each problem
+        from an override naming its ``--set`` option).
+    """
     model = run_config_model()
     if data is None:
         data = {}
@@ -532,9 +623,22 @@ _UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG,
 def load_yaml(text: str, source: str | Path) -> Any:
     """Parse YAML ``text`` (a run or cohort file) safely, refusing keys given twice in one mapping.
 
+    Parameters
+    ----------
+    text : str
+        The file's text.
+    source : str or pathlib.Path
+        The file, named in the errors.
+
+    Returns
+    -------
+    object
+        The parsed document (a mapping for a valid run file).
+
     Raises
     ------
-    ConfigError : not valid YAML (with the line and column), or a key given twice (the key and both
+    ConfigError
+        Not valid YAML (with the line and column), or a key given twice (the key and both
         lines, for every such key).
     """
     loader = None
@@ -567,9 +671,28 @@ def load_yaml(text: str, source: str | Path) -> Any:
 def load_run_file(path: str | Path, overrides: list[str] = ()) -> RunConfigBase:  # type: ignore[assignment]
     """Read and validate a YAML run file.
 
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The run file; relative paths inside it are relative to its folder.
+    overrides : list of str, optional
+        ``KEY=VALUE`` overrides (``--set``), relative paths in them relative to the current directory.
+
+    Returns
+    -------
+    RunConfigBase
+        The validated configuration.
+
     Raises
     ------
-    ConfigError : the file is missing, not YAML, or has invalid keys (all listed).
+    ConfigError
+        The file is missing, unreadable, not UTF-8 text, not YAML, or has invalid keys (all listed).
+
+    Examples
+    --------
+    >>> config = load_run_file("configs/ct.yaml", ["stages.decimate.target_faces=20000"])  # doctest: +SKIP
+    >>> config.route  # doctest: +SKIP
+    'auto'
     """
     p = Path(path)
     if not p.is_file():
@@ -588,7 +711,13 @@ def load_run_file(path: str | Path, overrides: list[str] = ()) -> RunConfigBase:
 
 
 def run_schema() -> dict[str, Any]:
-    """The JSON schema of the run file, for editors (yaml-language-server)."""
+    """The JSON schema of the run file, for editors (yaml-language-server).
+
+    Returns
+    -------
+    dict
+        The JSON schema (draft 2020-12), titled ``headmodel run file``.
+    """
     schema = run_config_model().model_json_schema()
     schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
     schema["title"] = "headmodel run file"

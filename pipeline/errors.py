@@ -45,7 +45,13 @@ class HeadmodelError(Exception):
     exit_code: int = 1
 
     def user_message(self) -> str:
-        """One paragraph for the user: what is wrong and what to do."""
+        """One paragraph for the user: what is wrong and what to do.
+
+        Returns
+        -------
+        str
+            The message the CLI prints (no traceback); here ``str(self)``.
+        """
         return str(self)
 
 
@@ -69,6 +75,13 @@ class ConfigError(HeadmodelError):
     All problems are collected and reported at once, each with its dotted path,
     e.g. ``stages.decimate.target_faces: must be > 0``; a problem in a ``--set``
     option names the option.
+
+    Parameters
+    ----------
+    problems : iterable of ConfigProblem
+        Every problem found, in the order they are reported.
+    source : str or pathlib.Path, optional
+        The run file the problems are in, named in the message.
     """
 
     exit_code = 2
@@ -79,6 +92,14 @@ class ConfigError(HeadmodelError):
         super().__init__(self.user_message())
 
     def user_message(self) -> str:
+        """The problems as one message: a headline naming the run file and/or the command-line options,
+        one indented line per problem and what to do.
+
+        Returns
+        -------
+        str
+            The multi-line message.
+        """
         n = len(self.problems)
         count = f"{n} problem{'s' if n != 1 else ''}"
         from_set = sum(1 for p in self.problems if p.given_in)
@@ -99,9 +120,12 @@ class InputError(HeadmodelError):
 
     Parameters
     ----------
-    file : path of the offending file or folder.
-    problem : what is wrong with it.
-    fix : what the user can do about it.
+    file : str or pathlib.Path or None
+        Path of the offending file or folder (None when the problem is not one file's).
+    problem : str
+        What is wrong with it.
+    fix : str
+        What the user can do about it.
     """
 
     exit_code = 2
@@ -113,6 +137,13 @@ class InputError(HeadmodelError):
         super().__init__(self.user_message())
 
     def user_message(self) -> str:
+        """``Input error: <file>: <problem> <fix>``.
+
+        Returns
+        -------
+        str
+            The one-line message.
+        """
         where = f"{self.file}: " if self.file else ""
         return f"Input error: {where}{self.problem} {self.fix}".strip()
 
@@ -122,6 +153,13 @@ class PlanError(HeadmodelError):
 
     ``table`` is the planner's human-readable table of what each route needs
     and lacks; it is part of the message.
+
+    Parameters
+    ----------
+    summary : str
+        One sentence: why planning failed.
+    table : str, optional
+        The planner's table of routes and what each lacks.
     """
 
     exit_code = 3
@@ -132,6 +170,13 @@ class PlanError(HeadmodelError):
         super().__init__(self.user_message())
 
     def user_message(self) -> str:
+        """``Planning failed: <summary>``, followed by the table when there is one.
+
+        Returns
+        -------
+        str
+            The message.
+        """
         msg = f"Planning failed: {self.summary}"
         if self.table:
             msg += "\n" + self.table
@@ -139,7 +184,17 @@ class PlanError(HeadmodelError):
 
 
 class StageError(HeadmodelError):
-    """A processing stage failed; wraps the cause and names stage and backend."""
+    """A processing stage failed; wraps the cause and names stage and backend.
+
+    Parameters
+    ----------
+    stage : str
+        The stage's registered name (``decimate``).
+    backend : str or None
+        The backend that ran, when the stage has backends.
+    cause : BaseException or str
+        The exception the stage raised, or a description of the failure.
+    """
 
     exit_code = 4
 
@@ -150,6 +205,14 @@ class StageError(HeadmodelError):
         super().__init__(self.user_message())
 
     def user_message(self) -> str:
+        """``Stage '<stage>' (backend <backend>) failed: <cause>``; a :class:`HeadmodelError` cause contributes
+        its own user message, another exception its type and text.
+
+        Returns
+        -------
+        str
+            The message.
+        """
         via = f" (backend {self.backend})" if self.backend else ""
         cause = self.cause
         if isinstance(cause, HeadmodelError):
@@ -160,7 +223,15 @@ class StageError(HeadmodelError):
 
 
 class ToolkitError(HeadmodelError):
-    """VTK or ITK reported an error that the library itself only logged."""
+    """VTK or ITK reported an error that the library itself only logged.
+
+    Parameters
+    ----------
+    toolkit : str
+        Which toolkit and operation (``VTK (read PLY)``).
+    messages : sequence of str
+        The error messages the toolkit reported, in order.
+    """
 
     exit_code = 4
 
@@ -172,6 +243,14 @@ class ToolkitError(HeadmodelError):
     def user_message(self) -> str:
         # the reader's or filter's own words first: VTK's pipeline adds a generic "returned failure"
         # after them, with a dump of its request
+        """The toolkit's most specific message, without source file, line and object addresses, and how many
+        more the log holds.
+
+        Returns
+        -------
+        str
+            ``<toolkit> error: <first message> (+N more in the log)``.
+        """
         tidy = sorted((_tidy_toolkit_message(m) for m in self.messages), key=lambda m: m.endswith(_GENERIC_FAILURE))
         first = tidy[0] if tidy else "unknown error"
         more = f" (+{len(tidy) - 1} more in the log)" if len(tidy) > 1 else ""
@@ -194,7 +273,13 @@ def _tidy_toolkit_message(message: str) -> str:
 
 class Interrupted(KeyboardInterrupt):
     """SIGTERM or SIGHUP, raised where the program is, as Ctrl-C raises :class:`KeyboardInterrupt`: so
-    that every ``finally`` and cleanup runs (a run's staging folder is removed) for all three alike."""
+    that every ``finally`` and cleanup runs (a run's staging folder is removed) for all three alike.
+
+    Parameters
+    ----------
+    signum : int
+        The signal's number (``signal.SIGTERM``).
+    """
 
     def __init__(self, signum: int):
         super().__init__(signum)
@@ -224,7 +309,18 @@ if hasattr(os, "register_at_fork"):
 @contextlib.contextmanager
 def signals_as_interrupts() -> Iterator[None]:
     """Within the block, SIGTERM and SIGHUP raise :class:`Interrupted`; the handlers are restored after.
-    Only the main thread can set handlers: elsewhere the block runs as it is."""
+
+    Only the main thread can set handlers: elsewhere the block runs as it is.
+
+    Yields
+    ------
+    None
+
+    Examples
+    --------
+    >>> with signals_as_interrupts():  # doctest: +SKIP
+    ...     run(config)
+    """
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -237,5 +333,21 @@ def signals_as_interrupts() -> Iterator[None]:
 
 
 def interrupt_exit_code(exc: KeyboardInterrupt) -> int:
-    """128 + the signal's number (the shell's convention): 130 for Ctrl-C, 143 for SIGTERM."""
+    """The exit code for an interruption: 128 + the signal's number (the shell's convention).
+
+    Parameters
+    ----------
+    exc : KeyboardInterrupt
+        Ctrl-C's :class:`KeyboardInterrupt` or an :class:`Interrupted` (which carries ``signum``).
+
+    Returns
+    -------
+    int
+        130 for Ctrl-C (SIGINT), 143 for SIGTERM, 129 for SIGHUP.
+
+    Examples
+    --------
+    >>> interrupt_exit_code(KeyboardInterrupt())
+    130
+    """
     return 128 + int(getattr(exc, "signum", signal.SIGINT))

@@ -76,12 +76,24 @@ def _umask() -> int:
 
 
 def folder_mode() -> int:
-    """The mode a folder made by ``mkdir`` gets under the current umask (0755 under umask 022)."""
+    """The mode a folder made by ``mkdir`` gets under the current umask.
+
+    Returns
+    -------
+    int
+        ``0o777 & ~umask`` (0755 under umask 022).
+    """
     return 0o777 & ~_umask()
 
 
 def file_mode() -> int:
-    """The mode a file made by ``open(..., "w")`` gets under the current umask (0644 under umask 022)."""
+    """The mode a file made by ``open(..., "w")`` gets under the current umask.
+
+    Returns
+    -------
+    int
+        ``0o666 & ~umask`` (0644 under umask 022).
+    """
     return 0o666 & ~_umask()
 
 
@@ -91,12 +103,26 @@ _STAGING = re.compile(r"^\.(?P<name>.+)\.(?P<kind>tmp|old)-(?P<pid>\d+)-[A-Za-z0
 
 
 def make_staging(dest: Path, kind: str = "tmp") -> Path:
-    """A new, empty hidden folder beside ``dest`` (``.NAME.<kind>-<pid>-<random>``), with the mode the
-    umask gives; its parent is made if missing.
+    """A new, empty hidden folder beside ``dest`` (``.NAME.<kind>-<pid>-<random>``).
+
+    The folder gets the mode the umask gives; its parent is made if missing.
+
+    Parameters
+    ----------
+    dest : pathlib.Path
+        The destination folder the staging folder is for.
+    kind : {'tmp', 'old'}, optional
+        ``tmp`` for a folder being written, ``old`` for a replaced folder on its way out.
+
+    Returns
+    -------
+    pathlib.Path
+        The staging folder.
 
     Raises
     ------
-    OSError : the parent cannot be made or written (see :func:`unwritable_error`).
+    OSError
+        The parent cannot be made or written (see :func:`unwritable_error`).
     """
     dest.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{dest.name}.{kind}-{os.getpid()}-", dir=dest.parent))
@@ -117,13 +143,43 @@ def _alive(pid: int) -> bool:
 
 
 def is_staging_name(name: str) -> bool:
-    """Whether ``name`` is a staging folder's (:func:`make_staging`)."""
+    """Whether ``name`` is a staging folder's (:func:`make_staging`).
+
+    Parameters
+    ----------
+    name : str
+        A file or folder name (not a path).
+
+    Returns
+    -------
+    bool
+        True for ``.NAME.tmp-<pid>-<random>`` and ``.NAME.old-<pid>-<random>``.
+
+    Examples
+    --------
+    >>> is_staging_name(".ct.tmp-4242-ab3_x"), is_staging_name("ct")
+    (True, False)
+    """
     return _STAGING.match(name) is not None
 
 
 def remove_stale_staging(parent: Path, name: str | None = None) -> list[str]:
-    """Remove the staging folders in ``parent`` (of the destination ``name``, or of any) whose process
-    has gone; returns their names. Folders of a running process, or named otherwise, are left."""
+    """Remove the staging folders in ``parent`` whose process has gone.
+
+    Folders of a running process (or of this one), links, and entries named otherwise are left.
+
+    Parameters
+    ----------
+    parent : pathlib.Path
+        The folder to clean.
+    name : str, optional
+        Only the staging folders of this destination name; all of them when None.
+
+    Returns
+    -------
+    list of str
+        The names of the folders removed.
+    """
     removed = []
     pattern = f".{glob_escape(name)}.*-*" if name is not None else ".*.*-*"
     with contextlib.suppress(OSError):
@@ -140,7 +196,23 @@ def remove_stale_staging(parent: Path, name: str | None = None) -> list[str]:
 
 
 def glob_escape(name: str) -> str:
-    """``name`` with glob's special characters escaped."""
+    """``name`` with glob's special characters (``*``, ``?``, ``[``) escaped.
+
+    Parameters
+    ----------
+    name : str
+        A literal file name.
+
+    Returns
+    -------
+    str
+        A glob pattern that matches exactly ``name``.
+
+    Examples
+    --------
+    >>> glob_escape("run[1]*")
+    'run[[]1][*]'
+    """
     return re.sub(r"([*?\[])", r"[\1]", name)
 
 
@@ -159,9 +231,19 @@ def _exchange(a: Path, b: Path) -> bool:
 
 
 def replace_dir(staging: Path, dest: Path) -> None:
-    """Move the complete folder ``staging`` to ``dest``, replacing it atomically where the kernel can
-    swap two paths; the old content is removed after. The caller has checked that ``dest`` (if any)
-    holds only what it may replace (:func:`foreign_entries`)."""
+    """Move the complete folder ``staging`` to ``dest``, replacing it atomically where the kernel can swap two paths.
+
+    The old content is removed after (where paths cannot be swapped, ``dest`` is renamed aside first, so
+    there is a moment without it). The caller has checked that ``dest`` (if any) holds only what it may
+    replace (:func:`foreign_entries`).
+
+    Parameters
+    ----------
+    staging : pathlib.Path
+        The complete new folder, on the same file system as ``dest``.
+    dest : pathlib.Path
+        The destination, absent or a folder to replace.
+    """
     if not dest.exists():
         os.rename(staging, dest)
         return
@@ -179,7 +261,18 @@ def replace_dir(staging: Path, dest: Path) -> None:
 
 
 def file_sha256(path: Path) -> str:
-    """The SHA-256 (hex) of a file's bytes, read in 4 MiB blocks."""
+    """The SHA-256 of a file's bytes, read in 4 MiB blocks.
+
+    Parameters
+    ----------
+    path : pathlib.Path
+        A regular file.
+
+    Returns
+    -------
+    str
+        The hex digest (64 characters).
+    """
     h = hashlib.sha256()
     with open(path, "rb") as fh:
         while chunk := fh.read(1 << 22):
@@ -188,13 +281,23 @@ def file_sha256(path: Path) -> str:
 
 
 def manifest(folder: Path, exclude: Iterable[str] = ()) -> dict[str, dict[str, Any]]:
-    """Every file under ``folder`` (relative POSIX path) with its size and SHA-256, and every folder
-    (its path with a trailing ``/``), but ``exclude``.
+    """Every file under ``folder`` with its size and SHA-256, and every folder, but ``exclude``.
+
+    Links are left out.
+
+    Parameters
+    ----------
+    folder : pathlib.Path
+        The folder to list.
+    exclude : iterable of str, optional
+        Relative POSIX paths to leave out (the record file that holds the manifest).
 
     Returns
     -------
-    dict
-        ``{"model/": {}, "model/skin.vtp": {"bytes": 123456, "sha256": "ab12..."}, ...}``, sorted.
+    dict of str to dict
+        Relative POSIX path (folders with a trailing ``/``) to ``{"bytes": int, "sha256": str}``
+        (``{}`` for folders), sorted:
+        ``{"model/": {}, "model/skin.vtp": {"bytes": 123456, "sha256": "ab12..."}, ...}``.
     """
     skip = set(exclude)
     out: dict[str, dict[str, Any]] = {}
@@ -210,10 +313,26 @@ def manifest(folder: Path, exclude: Iterable[str] = ()) -> dict[str, dict[str, A
 
 
 def foreign_entries(folder: Path, recorded: dict[str, dict[str, Any]], own: Iterable[str] = ()) -> list[str]:
-    """What ``folder`` holds beyond its manifest ``recorded`` (:func:`manifest`): files and folders it
-    does not list (a folder listed, or holding a listed file, is the writer's), links, and listed
-    files whose size or content changed (marked "(changed)"). ``own``: names that are the writer's
-    without a record (the manifest's own file). Empty when the folder may be replaced."""
+    """What ``folder`` holds beyond its manifest ``recorded`` (:func:`manifest`).
+
+    Foreign are files and folders it does not list (a folder listed, or holding a listed file, is the
+    writer's; an unlisted folder is reported whole, not descended into), links, and listed files whose
+    size or content changed (marked "(changed)").
+
+    Parameters
+    ----------
+    folder : pathlib.Path
+        The existing folder a writer wants to replace.
+    recorded : dict
+        Its manifest, as :func:`manifest` made it.
+    own : iterable of str, optional
+        Names that are the writer's without a record (the manifest's own file).
+
+    Returns
+    -------
+    list of str
+        The foreign entries' relative paths; empty when the folder may be replaced.
+    """
     skip = set(own)
     folders = {rel.rstrip("/") for rel in recorded if rel.endswith("/")}
     folders |= {p.as_posix() for rel in recorded for p in Path(rel).parents if str(p) != "."}
@@ -243,8 +362,21 @@ def foreign_entries(folder: Path, recorded: dict[str, dict[str, Any]], own: Iter
 
 
 def recorded_manifest(folder: Path, record: str) -> dict[str, dict[str, Any]] | None:
-    """The manifest (``files``) in the folder's JSON record ``record`` (``run.json``, ``phantom.json``,
-    ``estimate.json``); None when there is no such record or it lists no files."""
+    """The manifest (``files``) in the folder's JSON record ``record``.
+
+    Parameters
+    ----------
+    folder : pathlib.Path
+        A folder headmodel wrote (a run, phantom or estimate folder).
+    record : str
+        The name of its record file (``run.json``, ``phantom.json``, ``estimate.json``).
+
+    Returns
+    -------
+    dict or None
+        The ``files`` mapping; None when there is no such record, it is not valid JSON or it lists no
+        files.
+    """
     import json
 
     try:
@@ -256,10 +388,22 @@ def recorded_manifest(folder: Path, record: str) -> dict[str, dict[str, Any]] | 
 
 
 def replace_blockers(folder: Path, record: str) -> list[str] | None:
-    """What stops a writer from replacing ``folder``, whose record of itself is the JSON file ``record``:
-    None when it may be replaced (absent, empty, or holding exactly what its manifest lists); an empty
-    list when it holds something but no manifest (not such a folder at all); else its foreign entries
-    (:func:`foreign_entries`)."""
+    """What stops a writer from replacing ``folder``, whose record of itself is the JSON file ``record``.
+
+    Parameters
+    ----------
+    folder : pathlib.Path
+        The destination folder.
+    record : str
+        The name of its record file, which holds its manifest (``run.json``).
+
+    Returns
+    -------
+    list of str or None
+        None when it may be replaced (absent, empty, or holding exactly what its manifest lists); an
+        empty list when it holds something but no manifest (not such a folder at all); else its foreign
+        entries (:func:`foreign_entries`).
+    """
     if not folder.exists() or (folder.is_dir() and not any(folder.iterdir())):
         return None
     recorded = recorded_manifest(folder, record) if folder.is_dir() else None
@@ -269,7 +413,25 @@ def replace_blockers(folder: Path, record: str) -> list[str] | None:
 
 
 def summarise_paths(paths: list[str], limit: int = LISTED_PATHS) -> str:
-    """``a, b, c and 4 more`` for a message."""
+    """``a, b, c and 4 more`` for a message.
+
+    Parameters
+    ----------
+    paths : list of str
+        The paths to list.
+    limit : int, optional
+        How many are named before "and N more".
+
+    Returns
+    -------
+    str
+        The comma-separated list.
+
+    Examples
+    --------
+    >>> summarise_paths(["a", "b", "c", "d"], limit=2)
+    'a, b and 2 more'
+    """
     head = ", ".join(paths[:limit])
     return head + (f" and {len(paths) - limit} more" if len(paths) > limit else "")
 
@@ -278,7 +440,23 @@ def summarise_paths(paths: list[str], limit: int = LISTED_PATHS) -> str:
 
 
 def unwritable_error(path: Path, exc: OSError, what: str = "the output folder") -> InputError:
-    """The clear error for a folder headmodel cannot make or write: which path, why, what to do."""
+    """The clear error for a folder headmodel cannot make or write: which path, why, what to do.
+
+    Parameters
+    ----------
+    path : pathlib.Path
+        The folder that was to be made or written.
+    exc : OSError
+        The error the attempt raised; its ``errno`` picks the message (a file in the way, a read-only
+        file system, permission denied, a name too long, a full disk).
+    what : str, optional
+        What the folder is, for the message.
+
+    Returns
+    -------
+    InputError
+        The error to raise (it is returned, not raised).
+    """
     where = Path(exc.filename) if getattr(exc, "filename", None) else path
     if exc.errno in (errno.ENOTDIR, errno.EEXIST) or _file_on_the_way(path):
         blocker = _file_on_the_way(path) or where
@@ -316,10 +494,18 @@ class FolderLock:
     The lock is an ``flock`` on ``.NAME.lock`` beside the folder, which holds who took it; the file
     is removed on release. Where ``fcntl`` is missing (Windows) the block runs unlocked.
 
+    Parameters
+    ----------
+    dest : pathlib.Path
+        The destination folder to lock (it need not exist; its parent is made).
+    what : str, optional
+        What the folder is, for the messages.
+
     Raises
     ------
-    InputError : another process holds the lock (named, with when it took it), or the lock file
-        cannot be made (see :func:`unwritable_error`).
+    InputError
+        Another process holds the lock (named, with when it took it), the lock file
+        cannot be made (see :func:`unwritable_error`), or other runs keep replacing the lock file.
 
     Examples
     --------

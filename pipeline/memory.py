@@ -31,7 +31,13 @@ def _vm_hwm_mib() -> float | None:
 
 
 def peak_rss_mib() -> float:
-    """Peak resident memory of this process (MiB) since it started or since :func:`reset_peak`."""
+    """Peak resident memory of this process since it started or since :func:`reset_peak`.
+
+    Returns
+    -------
+    float
+        The high-water mark in MiB (``VmHWM`` on Linux, else ``ru_maxrss``).
+    """
     hwm = _vm_hwm_mib()
     if hwm is not None:
         return hwm
@@ -40,7 +46,15 @@ def peak_rss_mib() -> float:
 
 
 def reset_peak() -> bool:
-    """Reset the high-water mark to the current resident size (Linux); False where it cannot be."""
+    """Reset the high-water mark to the current resident size (Linux).
+
+    The peak before the reset is kept for :func:`process_peak_rss_mib`.
+
+    Returns
+    -------
+    bool
+        True when the mark was reset, False where it cannot be (no ``/proc/self/clear_refs``).
+    """
     global _before_reset_mib
     _before_reset_mib = max(_before_reset_mib, peak_rss_mib())
     try:
@@ -52,5 +66,11 @@ def reset_peak() -> bool:
 
 
 def process_peak_rss_mib() -> float:
-    """Peak resident memory of this process (MiB) since it started, across :func:`reset_peak` calls."""
+    """Peak resident memory of this process since it started, across :func:`reset_peak` calls.
+
+    Returns
+    -------
+    float
+        The peak in MiB.
+    """
     return max(_before_reset_mib, peak_rss_mib())

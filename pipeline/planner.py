@@ -41,7 +41,23 @@ class Route:
     reduced: tuple[tuple[str, str], ...] = ()  # (optional input, accuracy class when it is absent)
 
     def accuracy_for(self, present: set[str] | dict[str, Any]) -> str:
-        """The accuracy class with the inputs given (lower when an optional input it uses is absent)."""
+        """The accuracy class with the inputs given (lower when an optional input it uses is absent).
+
+        Parameters
+        ----------
+        present : set of str or dict
+            The input names given (``ct``, ``ceph_pa``, ...), or a mapping keyed by them.
+
+        Returns
+        -------
+        str
+            One of ``low``, ``medium-low``, ``medium``, ``medium-high``, ``high``.
+
+        Examples
+        --------
+        >>> route_by_name("ceph_photo").accuracy_for({"ceph_lateral", "ceph_pa"})
+        'medium-low'
+        """
         order = ("low", "medium-low", "medium", "medium-high", "high")
         cls = self.accuracy_class
         for name, lower in self.reduced:
@@ -115,6 +131,22 @@ INPUT_LABELS = {
 
 
 def route_by_name(name: str) -> Route:
+    """The route of that name.
+
+    Parameters
+    ----------
+    name : str
+        A route name (one of :data:`~pipeline.config.ROUTE_NAMES`).
+
+    Returns
+    -------
+    Route
+
+    Raises
+    ------
+    KeyError
+        No route has that name.
+    """
     for r in ROUTES:
         if r.name == name:
             return r
@@ -133,6 +165,13 @@ class Step:
     sink: bool = False
 
     def to_dict(self) -> dict[str, Any]:
+        """The step as JSON-ready data (``run.json``'s plan).
+
+        Returns
+        -------
+        dict
+            Stage, backend, argument -> artefact inputs, outputs, parameters (JSON mode) and sink.
+        """
         return {
             "stage": self.stage,
             "backend": self.backend,
@@ -145,6 +184,8 @@ class Step:
 
 @dataclass(frozen=True)
 class Rejection:
+    """A producer the planner did not choose for an artefact, and why."""
+
     artifact: str
     stage: str
     reason: str
@@ -152,6 +193,8 @@ class Rejection:
 
 @dataclass
 class RouteRow:
+    """One route's row of the planner's table: what it lacks, its status and why."""
+
     route: Route
     missing: list[str]
     status: str
@@ -162,6 +205,12 @@ class RouteRow:
 
 @dataclass
 class Plan:
+    """A planned run: the route, the ordered steps, the inputs, the targets and the planner's reasons.
+
+    ``rejected`` lists every producer not chosen with its reason; ``table`` has one row per route, most
+    accurate first.
+    """
+
     route: Route
     steps: list[Step]
     inputs: dict[str, Path]
@@ -175,6 +224,14 @@ class Plan:
         return self.route.accuracy_for(self.inputs)
 
     def to_dict(self) -> dict[str, Any]:
+        """The plan as JSON-ready data (``run.json``'s ``plan``).
+
+        Returns
+        -------
+        dict
+            Route, its title and accuracy class, targets, input paths (as strings), steps, rejected
+            producers and the route table (inputs named as run-file keys).
+        """
         return {
             "route": self.route.name,
             "route_title": self.route.title,
@@ -196,11 +253,23 @@ class Plan:
         }
 
     def unused_stage_blocks(self, config: RunConfigBase) -> list[str]:
-        """A message for each ``stages.<name>`` block the run file sets for a stage that no route these
-        inputs allow runs or could run: it has no effect. Not reported: a stage of a route the run
-        could fall back to, and a stage whose inputs are all there but which lost to a better
-        producer of the same artefact (MediaPipe's points when a points file is given): the block
-        takes effect when the inputs change."""
+        """A warning for each ``stages.<name>`` block that has no effect with these inputs.
+
+        Such a block is one the run file sets for a stage that no route these inputs allow runs or could
+        run. Not reported: a stage of a route the run could fall back to, and a stage whose inputs are
+        all there but which lost to a better producer of the same artefact (MediaPipe's points when a
+        points file is given): the block takes effect when the inputs change.
+
+        Parameters
+        ----------
+        config : RunConfigBase
+            The run's configuration (its ``stages`` blocks as set in the file or by ``--set``).
+
+        Returns
+        -------
+        list of str
+            One warning per such block, sorted by stage name.
+        """
         given = getattr(config, "stages", None)
         names = sorted(getattr(given, "model_fields_set", ()) or ())
         routes = [self.route]
@@ -234,6 +303,14 @@ class Plan:
         ]
 
     def format(self) -> str:
+        """The plan as text for ``headmodel plan``.
+
+        Returns
+        -------
+        str
+            The route and its accuracy class, the numbered steps with backends and artefacts, the route table
+            and the rejected producers.
+        """
         lines = [
             f"Route: {self.route.name} ({self.route.title}), accuracy class {self.accuracy_class}",
             f"  skin from {self.route.skin_from}; skull from {self.route.skull_from}",
@@ -252,6 +329,18 @@ class Plan:
 
 
 def format_route_table(rows: list[RouteRow]) -> str:
+    """The route table as aligned text: route, accuracy, needs, missing, status (and why).
+
+    Parameters
+    ----------
+    rows : list of RouteRow
+        The planner's rows, most accurate route first.
+
+    Returns
+    -------
+    str
+        The table, headed ``Routes (most accurate first):``.
+    """
     head = ("route", "accuracy", "needs", "missing", "status")
     body = [
         (
@@ -271,7 +360,20 @@ def format_route_table(rows: list[RouteRow]) -> str:
 
 
 def run_targets(config: RunConfigBase) -> list[str]:
-    """The artefacts a run must produce, from its config."""
+    """The artefacts a run must produce, from its config.
+
+    Parameters
+    ----------
+    config : RunConfigBase
+        The run's configuration.
+
+    Returns
+    -------
+    list of str
+        ``written.model``, ``written.exports`` and ``written.renders``, plus ``written.expression``,
+        ``written.surgery``, ``written.estimate`` and ``written.truth`` when the configuration asks for
+        them.
+    """
     targets = ["written.model", "written.exports", "written.renders"]
     if config.simulate.expression is not None:
         targets.append("written.expression")
@@ -391,13 +493,32 @@ class _Resolver:
 def make_plan(config: RunConfigBase, unusable: dict[str, str] | None = None) -> Plan:
     """Plan a run: the route, the ordered steps, the rejected producers, the route table.
 
-    ``unusable``: input name (``ct``, ``scan``, ...) -> why, for inputs found unusable at run time;
-    they count as absent (the runner's fallback re-plans with them).
+    Routes are tried most accurate first (only the forced one is chosen when the run file forces one);
+    the first whose inputs are given and whose targets all resolve is the plan.
+
+    Parameters
+    ----------
+    config : RunConfigBase
+        The run's configuration.
+    unusable : dict of str to str, optional
+        Input name (``ct``, ``scan``, ...) -> why, for inputs found unusable at run time;
+        they count as absent (the runner's fallback re-plans with them).
+
+    Returns
+    -------
+    Plan
+        The plan of the chosen route.
 
     Raises
     ------
-    PlanError : no route (or not the forced one) can be built; the message
+    PlanError
+        No route (or not the forced one) can be built; the message
         carries the table of what each route lacks.
+
+    Examples
+    --------
+    >>> plan = make_plan(load_run_file("configs/ct.yaml"))  # doctest: +SKIP
+    >>> print(plan.format())  # doctest: +SKIP
     """
     specs = load_stages()
     unusable = unusable or {}

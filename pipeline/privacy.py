@@ -68,7 +68,18 @@ class Redactor:
         return self.text("" if value is None else str(value))
 
     def text(self, s: str) -> str:
-        """``s`` with every known path replaced."""
+        """``s`` with every known path replaced by its placeholder.
+
+        Parameters
+        ----------
+        s : str
+            Any text (a log line, a message).
+
+        Returns
+        -------
+        str
+            The redacted text.
+        """
         for form, placeholder in self._pairs:
             if form in s:
                 s = s.replace(form, placeholder)
@@ -77,7 +88,19 @@ class Redactor:
         return s
 
     def doc(self, obj: Any) -> Any:
-        """A copy of a JSON-like document (dicts, lists, strings) with every string redacted."""
+        """A copy of a JSON-like document (dicts, lists, strings) with every string redacted.
+
+        Parameters
+        ----------
+        obj : object
+            A dict, list, tuple, str or :class:`~pathlib.Path` (nested); dict keys that are strings are
+            redacted too, other leaves are kept.
+
+        Returns
+        -------
+        object
+            The redacted copy (tuples become lists, paths strings).
+        """
         if isinstance(obj, str):
             return self.text(obj)
         if isinstance(obj, dict):
@@ -89,8 +112,20 @@ class Redactor:
         return obj
 
     def formatter(self, fmt: str) -> logging.Formatter:
-        """A log formatter whose lines (message and traceback) are redacted. A formatter, not a filter:
-        a filter would change the record for the console's handler too."""
+        """A log formatter whose lines (message and traceback) are redacted.
+
+        A formatter, not a filter: a filter would change the record for the console's handler too.
+
+        Parameters
+        ----------
+        fmt : str
+            The :class:`logging.Formatter` format string.
+
+        Returns
+        -------
+        logging.Formatter
+            The redacting formatter.
+        """
         red = self
 
         class _Formatter(logging.Formatter):
@@ -118,6 +153,23 @@ def config_paths(config_doc: dict[str, Any]) -> list[tuple[str, str]]:
     ``config_doc`` is the configuration's JSON form (``config.model_dump(mode="json")``, or
     ``run.json``'s ``config``); placeholders are the keys: ``<inputs.ct>``,
     ``<inputs.photos.frontal>``, ``<simulate.estimate.targets>``, ``<output>``, ``<cache.dir>``.
+    An input file's own name is listed too (files are named after patients as folders are), and
+    simulation strings only when they hold a path separator.
+
+    Parameters
+    ----------
+    config_doc : dict
+        The configuration as JSON-ready data.
+
+    Returns
+    -------
+    list of tuple of (str, str)
+        The pairs a :class:`Redactor` takes.
+
+    Examples
+    --------
+    >>> config_paths({"inputs": {"ct": "/data/DOE_JOHN/CT"}, "output": "/runs/r1"})
+    [('/data/DOE_JOHN/CT', '<inputs.ct>'), ('/runs/r1', '<output>')]
     """
     out = [(v, f"<{k}>") for k, v in _string_leaves(config_doc.get("inputs") or {}, "inputs")]
     # an input file's own name too (files are named after patients as folders are: DOE_JOHN_lateral.png)
@@ -144,10 +196,24 @@ def _is_file_name(text: str) -> bool:
 def patient_identifier_in(label: str, dicom_folder: Path, max_files: int = 20) -> str | None:
     """Whether ``label`` (a subject id) holds the patient's name or ID from a DICOM header in the folder.
 
-    Returns ``"name"``, ``"ID"`` or None (also when no header there carries them). Matching ignores case
-    and separators: a name component (family, given, middle; 3 letters or more) or the patient ID
-    (3 characters or more) equal to one of the label's words, or, from 4 (name) / 5 (ID) characters on,
-    anywhere inside it ("JohnDoe0042"). The values are not returned: they must not reach a message.
+    Matching ignores case and separators: a name component (family, given, middle; 3 letters or more)
+    or the patient ID (3 characters or more) equal to one of the label's words, or, from 4 (name) /
+    5 (ID) characters on, anywhere inside it ("JohnDoe0042"). The first file whose header carries a
+    name or ID decides. The values are not returned: they must not reach a message.
+
+    Parameters
+    ----------
+    label : str
+        The subject id.
+    dicom_folder : pathlib.Path
+        The subject's DICOM folder (not a folder: None).
+    max_files : int, optional
+        How many files to try, at most, for a header with a name or ID.
+
+    Returns
+    -------
+    {'name', 'ID'} or None
+        What the label holds, or None (also when no header there carries a name or ID).
     """
     import pydicom
 

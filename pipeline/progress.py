@@ -24,9 +24,15 @@ class Progress:
 
     Parameters
     ----------
-    mode : ``auto`` picks ``tty`` when ``stream`` is a terminal, else ``plain``.
-    stream : where human-readable progress goes (stderr by default, so that
+    mode : {'auto', 'tty', 'plain', 'quiet', 'json'}, optional
+        ``auto`` picks ``tty`` (a spinner) when ``stream`` is a terminal, else ``plain`` (lines, with a
+        heartbeat line every :data:`HEARTBEAT_S` s); ``quiet`` shows nothing; ``json`` writes one JSON
+        object per event to ``json_stream``.
+    stream : TextIO, optional
+        Where human-readable progress goes (stderr by default, so that
         ``--json`` output on stdout stays machine-readable).
+    json_stream : TextIO, optional
+        Where ``json`` mode writes its events (stdout by default).
     """
 
     def __init__(self, mode: Mode = "auto", stream: TextIO | None = None, json_stream: TextIO | None = None):
@@ -62,13 +68,36 @@ class Progress:
 
     # ----------------------------------------------------------------- events
     def planned(self, route: str, n_steps: int, output: str) -> None:
+        """The run is planned: show its route, number of steps and output folder.
+
+        Parameters
+        ----------
+        route : str
+            The chosen route (``ct``).
+        n_steps : int
+            How many stages the plan runs.
+        output : str
+            The run folder, as it may be shown (redacted where needed).
+        """
         if self.mode == "json":
             self._emit_json("planned", route=route, steps=n_steps, output=output)
         elif self.mode != "quiet":
             self._print(f"headmodel: route '{route}', {n_steps} steps -> {output}")
 
     def fallback(self, from_route: str, to_route: str, input_label: str, reason: str) -> None:
-        """The chosen route's input turned out unusable: the run goes on by another route."""
+        """The chosen route's input turned out unusable: the run goes on by another route.
+
+        Parameters
+        ----------
+        from_route : str
+            The route abandoned.
+        to_route : str
+            The route the run goes on by.
+        input_label : str
+            The input that is unusable (``inputs.ct``).
+        reason : str
+            Why it is unusable.
+        """
         if self.mode == "json":
             self._emit_json("fallback", from_route=from_route, to_route=to_route, input=input_label, reason=reason)
         elif self.mode != "quiet":
@@ -78,6 +107,18 @@ class Progress:
             )
 
     def stage_start(self, index: int, total: int, stage: str) -> None:
+        """A stage starts: remember its label and start time, and start the spinner (``tty``) or the heartbeat
+        (``plain``).
+
+        Parameters
+        ----------
+        index : int
+            The stage's 1-based position in the plan.
+        total : int
+            The number of stages in the plan.
+        stage : str
+            The stage's name.
+        """
         self._label = f"[{index}/{total}] {stage}"
         self._t0 = time.perf_counter()
         if self.mode == "json":
@@ -89,6 +130,23 @@ class Progress:
             self._spin.start()
 
     def stage_end(self, index: int, total: int, stage: str, seconds: float, cached: bool, ok: bool = True) -> None:
+        """A stage ended: stop the spinner or heartbeat and show its outcome and time.
+
+        Parameters
+        ----------
+        index : int
+            The stage's 1-based position in the plan.
+        total : int
+            The number of stages in the plan.
+        stage : str
+            The stage's name.
+        seconds : float
+            Its wall time in s.
+        cached : bool
+            Whether its result came from the cache (then "cached" is shown instead of the time).
+        ok : bool, optional
+            False when it failed.
+        """
         if self._spin is not None:
             self._stop.set()
             self._spin.join()
@@ -105,8 +163,24 @@ class Progress:
     def finished(
         self, output: str, seconds: float, ok: bool, message: str = "", cached: int = 0, stages: int = 0
     ) -> None:
-        """The run's end; ``cached`` of ``stages`` were served from the cache. The last line names the
-        report, the page to open first."""
+        """The run's end; the last line names the report, the page to open first.
+
+        Parameters
+        ----------
+        output : str
+            The run folder, as it may be shown.
+        seconds : float
+            The run's wall time in s.
+        ok : bool
+            Whether it succeeded (failures are printed by the CLI as one paragraph, so nothing is shown here
+            outside ``json`` mode).
+        message : str, optional
+            The failure's message, for the ``json`` event.
+        cached : int, optional
+            How many of the stages were served from the cache.
+        stages : int, optional
+            The number of stages.
+        """
         if self.mode == "json":
             self._emit_json("finished", ok=ok, output=output, seconds=seconds, message=message)
         elif self.mode != "quiet" and ok:  # failures are printed by the CLI as one paragraph

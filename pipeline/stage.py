@@ -76,10 +76,13 @@ class Backend:
 
     Parameters
     ----------
-    name : e.g. ``fast-simplification``, ``vtk``, ``pymeshlab``.
-    check : returns ``None`` when usable, else the reason it is not
+    name : str
+        E.g. ``fast-simplification``, ``vtk``, ``pymeshlab``.
+    check : callable () -> str or None, optional
+        Returns ``None`` when usable, else the reason it is not
         (``"pymeshlab is not installed: pip install pymeshlab"``).
-    version : returns the library version, for provenance.
+    version : callable () -> str, optional
+        Returns the library version, for provenance.
     """
 
     name: str
@@ -87,6 +90,14 @@ class Backend:
     version: Callable[[], str] = _no_version
 
     def unavailable_reason(self) -> str | None:
+        """Why the backend cannot be used, or None when it can.
+
+        Returns
+        -------
+        str or None
+            :attr:`check`'s answer; an exception raised by the check (a broken import) is an answer too,
+            as ``<type>: <message>``.
+        """
         try:
             return self.check()
         except Exception as exc:  # a broken import is "unavailable", with why
@@ -94,7 +105,28 @@ class Backend:
 
 
 def module_backend(name: str, module: str, hint: str = "") -> Backend:
-    """A backend that is available when ``module`` imports; version from ``__version__``."""
+    """A backend that is available when ``module`` imports; version from ``__version__``.
+
+    Parameters
+    ----------
+    name : str
+        The backend's name, also the distribution whose installed version is recorded.
+    module : str
+        The module to import (``pymeshlab``).
+    hint : str, optional
+        What to do when it cannot be imported (``pip install pymeshlab``), added to the reason.
+
+    Returns
+    -------
+    Backend
+        The backend; its version is the distribution's, else the module's ``__version__``.
+
+    Examples
+    --------
+    >>> b = module_backend("numpy", "numpy")
+    >>> b.unavailable_reason() is None
+    True
+    """
 
     def check() -> str | None:
         try:
@@ -137,7 +169,13 @@ class StageSpec:
     extra: dict[str, Any] = field(default_factory=dict)
 
     def consumed_artifacts(self) -> list[tuple[str, str, bool]]:
-        """(argument, artefact, optional) triples."""
+        """The stage's consumed artefacts, with optional ones marked.
+
+        Returns
+        -------
+        list of tuple of (str, str, bool)
+            (argument, artefact, optional) triples; the artefact without its ``?``.
+        """
         out = []
         for arg, art in self.consumes.items():
             opt = art.endswith("?")
@@ -145,15 +183,45 @@ class StageSpec:
         return out
 
     def default_backend(self) -> str | None:
+        """The backend used when the run file names none.
+
+        Returns
+        -------
+        str or None
+            The first backend's name; None for a stage without backends.
+        """
         return self.backends[0].name if self.backends else None
 
     def backend(self, name: str) -> Backend:
+        """The backend of that name.
+
+        Parameters
+        ----------
+        name : str
+            A backend name.
+
+        Returns
+        -------
+        Backend
+
+        Raises
+        ------
+        KeyError
+            The stage has no backend of that name.
+        """
         for b in self.backends:
             if b.name == name:
                 return b
         raise KeyError(name)
 
     def describe(self) -> dict[str, Any]:
+        """The declaration as JSON-ready data (``headmodel stages --json``, provenance).
+
+        Returns
+        -------
+        dict
+            Name, version, domain, summary, consumes, produces, backend names, rank, route, sink, cache_files.
+        """
         return {
             "name": self.name,
             "version": self.version,
@@ -184,7 +252,27 @@ F = TypeVar("F", bound=Callable[..., Any])
 
 
 def params_from_kwargs(spec: StageSpec, params: Params | None, kwargs: dict[str, Any]) -> Params:
-    """Build a stage's Params from an instance and/or keywords, with clear errors."""
+    """Build a stage's Params from an instance and/or keywords, with clear errors.
+
+    Parameters
+    ----------
+    spec : StageSpec
+        The stage.
+    params : Params or None
+        A parameters instance to start from (its values are overridden by ``kwargs``).
+    kwargs : dict
+        Parameter keywords.
+
+    Returns
+    -------
+    Params
+        A validated instance of ``spec.params``.
+
+    Raises
+    ------
+    ConfigError
+        Unknown or invalid keywords, each named as ``<stage>.<param>``.
+    """
     base = params.model_dump() if params is not None else {}
     base.update(kwargs)
     try:
@@ -211,9 +299,55 @@ def stage(
     """Declare and register a stage function.
 
     The decorated function keeps its signature; in addition it accepts its
-    parameters as keywords (``decimate(surfaces, target_faces=5000)``).
-    ``cache_files`` (sinks only): the files the sink writes depend on nothing but its inputs and
-    parameters, so the runner caches them and copies them on a hit.
+    parameters as keywords (``decimate(surfaces, target_faces=5000)``) or as a ``params`` instance.
+    Its summary (``headmodel stages``) is the first sentence of its docstring.
+
+    Parameters
+    ----------
+    name : str
+        The stage's unique name (``decimate``).
+    version : str
+        The stage's version; a new version invalidates its cached results.
+    params : type of Params
+        The stage's parameters model.
+    consumes : dict of str to str
+        Function argument to consumed artefact (``{"surfaces": "surfaces"}``); a trailing ``?``
+        marks an optional artefact (None when nothing can make it).
+    produces : tuple or list of str
+        The artefacts it returns, in order.
+    backends : tuple or list of Backend, optional
+        Its implementations, the default first.
+    rank : int, optional
+        Preference among stages producing the same artefact.
+    route : str, optional
+        The route the stage belongs to, when only one.
+    sink : bool, optional
+        The stage writes files into the run folder it is given.
+    cache_files : bool, optional
+        Sinks only: the files the sink writes depend on nothing but its inputs and
+        parameters, so the runner caches them and copies them on a hit.
+
+    Returns
+    -------
+    callable
+        The decorator; it registers a :class:`StageSpec` and returns the wrapped function (with
+        attribute ``spec``).
+
+    Raises
+    ------
+    TypeError
+        ``cache_files`` without ``sink``, a function lacking a consumed argument or ``params``, or the
+        name registered twice by different modules.
+
+    Examples
+    --------
+    >>> class ScaleParams(Params):  # doctest: +SKIP
+    ...     factor: float = Field(1.0, gt=0, description="Scale factor about the centroid.")
+    >>> @stage(name="scale_skin", version="1", params=ScaleParams, consumes={"skin": "skin"},
+    ...        produces=("skin",))  # doctest: +SKIP
+    ... def scale_skin(skin, params):
+    ...     c = skin.vertices_mm.mean(axis=0)
+    ...     return Mesh(c + params.factor * (skin.vertices_mm - c), skin.faces, name="skin")
     """
     if cache_files and not sink:
         raise TypeError(f"stage '{name}': cache_files is for sinks (stages that write files)")
@@ -288,8 +422,22 @@ _loaded = False
 
 
 def load_stages() -> dict[str, StageSpec]:
-    """The stage registry: the built-in stages (:data:`BUILTIN_STAGE_MODULES`) and any plugins (entry
-    point group ``headmodel.stages``), imported on the first call."""
+    """The stage registry, imported on the first call.
+
+    The built-in stages are those of :data:`BUILTIN_STAGE_MODULES`; plugins are the entry point group
+    ``headmodel.stages`` (a plugin that fails to load is a warning).
+
+    Returns
+    -------
+    dict of str to StageSpec
+        Stage name to declaration (the module-level :data:`registry`).
+
+    Examples
+    --------
+    >>> specs = load_stages()
+    >>> specs["decimate"].produces
+    ('surfaces', 'report.decimation')
+    """
     global _loaded
     if not _loaded:
         for module in BUILTIN_STAGE_MODULES:
@@ -304,5 +452,21 @@ def load_stages() -> dict[str, StageSpec]:
 
 
 def get_stage(name: str) -> StageSpec:
+    """The declaration of a registered stage.
+
+    Parameters
+    ----------
+    name : str
+        The stage's name.
+
+    Returns
+    -------
+    StageSpec
+
+    Raises
+    ------
+    KeyError
+        No stage of that name is registered.
+    """
     load_stages()
     return registry[name]

@@ -101,6 +101,7 @@ def _vtk_window_is_ours() -> bool:
 def install_toolkit_log_routing() -> None:
     """Redirect VTK and ITK output into Python logging (idempotent, process-wide).
 
+    VTK's messages go to the ``headmodel.vtk`` logger, ITK's to ``headmodel.itk``.
     Another library may put its own VTK output window in ours' place (``import pyvista`` does, and then
     logs VTK's errors to the root logger: they would not raise in :func:`vtk_errors_raise`); ours is put
     back, here and so at every :func:`vtk_errors_raise`.
@@ -121,11 +122,29 @@ def install_toolkit_log_routing() -> None:
 
 @contextlib.contextmanager
 def vtk_errors_raise(what: str = "VTK") -> Iterator[None]:
-    """Raise :class:`ToolkitError` if VTK reports an error inside the block.
+    """Raise :class:`~pipeline.errors.ToolkitError` if VTK reports an error inside the block.
+
+    The error is raised when the block ends, with every message reported in it; an exception raised
+    by the block itself passes through unchanged.
 
     Parameters
     ----------
-    what : a short description of the operation, used in the message.
+    what : str, optional
+        A short description of the operation, used in the message (``VTK (<what>)``).
+
+    Yields
+    ------
+    None
+
+    Raises
+    ------
+    ToolkitError
+        When VTK reported at least one error in the block.
+
+    Examples
+    --------
+    >>> with vtk_errors_raise("read PLY"):  # doctest: +SKIP
+    ...     reader.Update()
     """
     install_toolkit_log_routing()
     sink: list[str] = []
