@@ -124,9 +124,12 @@ class Cohort(_Strict):
 
 @dataclass(frozen=True)
 class SubjectSpec:
-    """A subject ready to run: its id, its resolved run configuration (absolute paths; kept in memory
-    and handed to its worker on stdin, never written: paths name patients), where it goes, and where
-    the batch keeps its state (``<output>/.subjects/<id>``: ``.row.json``, ``.done.json``)."""
+    """A subject ready to run: its id, resolved run configuration, run folder and state.
+
+    The configuration has absolute paths; it is kept in memory and handed to its worker on stdin,
+    never written (paths name patients). The batch keeps the subject's state in
+    ``<output>/.subjects/<id>`` (``.row.json``, ``.done.json``).
+    """
 
     id: str
     config: dict[str, Any]

@@ -57,8 +57,11 @@ class HeadmodelError(Exception):
 
 @dataclass(frozen=True)
 class ConfigProblem:
-    """One problem in a run file: a dotted key path, what is wrong there, and where it was given
-    when not in the file itself (``--set KEY=VALUE``)."""
+    """One problem in a run file: a dotted key path, what is wrong there, and where it was given.
+
+    ``given_in`` names the command-line option (``--set KEY=VALUE``) that gave the key, when the
+    problem is not in the file itself.
+    """
 
     path: str
     message: str
@@ -92,8 +95,10 @@ class ConfigError(HeadmodelError):
         super().__init__(self.user_message())
 
     def user_message(self) -> str:
-        """The problems as one message: a headline naming the run file and/or the command-line options,
-        one indented line per problem and what to do.
+        """The problems as one message.
+
+        A headline names the run file and/or the command-line options; one indented line per problem
+        follows, then what to do.
 
         Returns
         -------
@@ -205,8 +210,9 @@ class StageError(HeadmodelError):
         super().__init__(self.user_message())
 
     def user_message(self) -> str:
-        """``Stage '<stage>' (backend <backend>) failed: <cause>``; a :class:`HeadmodelError` cause contributes
-        its own user message, another exception its type and text.
+        """``Stage '<stage>' (backend <backend>) failed: <cause>``.
+
+        A :class:`HeadmodelError` cause contributes its own user message, another exception its type and text.
 
         Returns
         -------
@@ -243,8 +249,9 @@ class ToolkitError(HeadmodelError):
     def user_message(self) -> str:
         # the reader's or filter's own words first: VTK's pipeline adds a generic "returned failure"
         # after them, with a dump of its request
-        """The toolkit's most specific message, without source file, line and object addresses, and how many
-        more the log holds.
+        """The toolkit's most specific message, and how many more the log holds.
+
+        Source files, lines and object addresses are left out of the message.
 
         Returns
         -------
@@ -272,8 +279,9 @@ def _tidy_toolkit_message(message: str) -> str:
 
 
 class Interrupted(KeyboardInterrupt):
-    """SIGTERM or SIGHUP, raised where the program is, as Ctrl-C raises :class:`KeyboardInterrupt`: so
-    that every ``finally`` and cleanup runs (a run's staging folder is removed) for all three alike.
+    """SIGTERM or SIGHUP, raised where the program is, as Ctrl-C raises :class:`KeyboardInterrupt`.
+
+    So every ``finally`` and cleanup runs (a run's staging folder is removed) for all three alike.
 
     Parameters
     ----------

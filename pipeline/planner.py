@@ -141,6 +141,7 @@ def route_by_name(name: str) -> Route:
     Returns
     -------
     Route
+        The row of :data:`ROUTES`.
 
     Raises
     ------

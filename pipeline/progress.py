@@ -107,8 +107,9 @@ class Progress:
             )
 
     def stage_start(self, index: int, total: int, stage: str) -> None:
-        """A stage starts: remember its label and start time, and start the spinner (``tty``) or the heartbeat
-        (``plain``).
+        """A stage starts: remember its label and start time.
+
+        The spinner (``tty``) or the heartbeat (``plain``) starts.
 
         Parameters
         ----------

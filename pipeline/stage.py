@@ -203,6 +203,7 @@ class StageSpec:
         Returns
         -------
         Backend
+            The stage's backend.
 
         Raises
         ------
@@ -462,6 +463,7 @@ def get_stage(name: str) -> StageSpec:
     Returns
     -------
     StageSpec
+        The stage's declaration.
 
     Raises
     ------
