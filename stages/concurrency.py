@@ -43,7 +43,13 @@ R = TypeVar("R")
 
 
 def thread_budget() -> int:
-    """Cores this run may use: ``$HEADMODEL_THREADS`` (set by cohort runs), else all."""
+    """Cores this run may use: ``$HEADMODEL_THREADS`` (set by cohort runs), else all.
+
+    Returns
+    -------
+    int
+        At least 1.
+    """
     env = os.environ.get("HEADMODEL_THREADS")
     return max(1, int(env) if env else (os.cpu_count() or 1))
 
@@ -56,13 +62,45 @@ KDTREE_PARALLEL_MIN_POINTS = 20_000
 
 
 def kdtree_workers(n_points: int) -> int:
-    """``workers`` for a ``cKDTree.query`` of ``n_points`` points: the thread budget, for large queries."""
+    """``workers`` for a ``cKDTree.query`` of ``n_points`` points: the thread budget, for large queries.
+
+    Parameters
+    ----------
+    n_points : int
+        The number of query points.
+
+    Returns
+    -------
+    int
+        :func:`thread_budget` from :data:`KDTREE_PARALLEL_MIN_POINTS` points on, else 1.
+    """
     return thread_budget() if n_points >= KDTREE_PARALLEL_MIN_POINTS else 1
 
 
 def in_background(fn: Callable[..., R], *args: Any) -> Callable[[], R]:
-    """Start ``fn(*args)`` on a thread (when the budget has two cores) and return a function that
-    waits for its result (re-raising its exception); with one core it runs when asked."""
+    """Start ``fn(*args)`` on a thread and return a function that waits for its result.
+
+    The thread is started when the budget has two cores; with one core ``fn`` runs when the result is
+    asked for.
+
+    Parameters
+    ----------
+    fn : callable
+        The work.
+    *args
+        Its positional arguments.
+
+    Returns
+    -------
+    callable () -> object
+        Returns ``fn``'s result, re-raising its exception.
+
+    Examples
+    --------
+    >>> result = in_background(sum, [1, 2, 3])
+    >>> result()
+    6
+    """
     if thread_budget() < 2:
         return lambda: fn(*args)
     ex = ThreadPoolExecutor(max_workers=1)
@@ -75,6 +113,25 @@ def map_threads(fn: Callable[[T], R], items: Iterable[T], workers: int | None = 
     """``[fn(x) for x in items]`` on a thread pool, in order; the first exception is re-raised.
 
     ``$HEADMODEL_THREADS`` caps the number of threads (1: run serially).
+
+    Parameters
+    ----------
+    fn : callable (T) -> R
+        The work per item (a VTK filter or SimpleITK call, which release the GIL).
+    items : iterable of T
+        The items.
+    workers : int, optional
+        Threads to use; default the number of items, at most :func:`thread_budget`.
+
+    Returns
+    -------
+    list of R
+        The results, in the items' order.
+
+    Examples
+    --------
+    >>> map_threads(len, ["skin", "mandible"])
+    [4, 8]
     """
     items = list(items)
     n = workers or min(len(items), thread_budget())
@@ -89,12 +146,21 @@ _SIMPLIFY_POOL: Any = None  # a multiprocessing pool while simplify_processes() 
 
 @contextmanager
 def simplify_processes(jobs: int) -> Iterator[None]:
-    """Within this block :func:`simplify` runs in up to ``jobs`` worker processes (capped by the
-    thread budget), so several surfaces decimate at once.
+    """Within this block :func:`simplify` runs in up to ``jobs`` worker processes.
 
+    The number of processes is capped by the thread budget, so several surfaces decimate at once.
     The workers are forked here, from the calling (main) thread, before any worker thread starts,
-    and only ever run fast-simplification. Without ``fork`` (Windows, macOS' default) or with a
-    budget of one, calls stay in this process, one at a time under the lock.
+    and only ever run fast-simplification. Without ``fork`` (Windows, macOS' default), with a
+    budget of one, or inside another such block, calls stay in this process, one at a time under the lock.
+
+    Parameters
+    ----------
+    jobs : int
+        The number of worker processes wanted.
+
+    Yields
+    ------
+    None
     """
     global _SIMPLIFY_POOL
     n = min(jobs, thread_budget())
@@ -112,8 +178,27 @@ def simplify_processes(jobs: int) -> Iterator[None]:
 
 
 def simplify(points: np.ndarray, faces: np.ndarray, **kwargs: Any) -> tuple[np.ndarray, np.ndarray]:
-    """``fast_simplification.simplify`` in a worker process when :func:`simplify_processes` is
-    active, else here under :data:`FAST_SIMPLIFICATION_LOCK`. Arrays must be writable, contiguous."""
+    """``fast_simplification.simplify``, in a worker process or under the lock.
+
+    In a worker process when :func:`simplify_processes` is active, else here under
+    :data:`FAST_SIMPLIFICATION_LOCK`.
+
+    Parameters
+    ----------
+    points : (N, 3) float64 ndarray
+        Vertex positions (mm); writable and contiguous.
+    faces : (M, 3) int ndarray
+        Triangle vertex indices; writable and contiguous.
+    **kwargs
+        ``fast_simplification.simplify``'s keywords (``target_reduction``, ``agg``, ...).
+
+    Returns
+    -------
+    points : (N', 3) float64 ndarray
+        The simplified vertices.
+    faces : (M', 3) int ndarray
+        The simplified triangles.
+    """
     pool = _SIMPLIFY_POOL
     if pool is not None:
         return pool.apply(_simplify_here, (points, faces), kwargs)

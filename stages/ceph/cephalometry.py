@@ -72,6 +72,14 @@ class Reconstruction:
     notes: list[str] = field(default_factory=list)
 
     def report(self) -> dict[str, Any]:
+        """The reconstruction's summary for ``report.cephalometry``.
+
+        Returns
+        -------
+        dict
+            ``method``, ``pa_rotation_deg`` (deg, or None), ``points``, ``two_view_points``,
+            ``lateral_only`` and ``pa_only`` (names), ``reprojection_rms_px`` (px, or None) and ``notes``.
+        """
         res = np.array(list(self.residual_px.values())) if self.residual_px else np.zeros(0)
         return {
             "method": self.method,
@@ -222,12 +230,36 @@ def reconstruct(
 
     Parameters
     ----------
-    lateral, pa : each view's geometry and 2D points (vocabulary names).
-    prior_mm : name -> a population position (cephalostat frame, mm), e.g. the
+    lateral : Observations
+        The lateral view's geometry and 2D points (vocabulary names, px).
+    pa : Observations, optional
+        The PA view's.
+    prior_mm : dict of str to (3,) ndarray, optional
+        Name -> a population position (cephalostat frame, mm), e.g. the
         generic model's landmarks; gives ``k`` of eq. 3 and the depth of
         single-view points. Missing names are taken on the mid-sagittal plane.
-    method : ``least_squares`` (joint triangulation and θ) or ``paper`` (eqs. 3-5).
-    prior_sigma_mm : how strongly a single-view point keeps its prior depth.
+    method : {'least_squares', 'paper'}, optional
+        ``least_squares`` (joint triangulation and θ) or ``paper`` (eqs. 3-5).
+    prior_sigma_mm : float, optional
+        How strongly a single-view point keeps its prior depth (mm).
+
+    Returns
+    -------
+    Reconstruction
+        Each point (3,) mm in the cephalostat frame, the views it was seen in, the PA rotation θ (deg;
+        None without a PA view) and the reprojection residuals (px).
+
+    Raises
+    ------
+    ValueError
+        An unknown method.
+
+    Examples
+    --------
+    >>> lat = observations(cephs["lateral"])  # doctest: +SKIP
+    >>> rec = reconstruct(lat, observations(cephs["pa"]), prior)  # doctest: +SKIP
+    >>> rec.report()["reprojection_rms_px"]  # doctest: +SKIP
+    0.61
     """
     prior = dict(prior_mm or {})
     if method == "paper":
@@ -238,13 +270,27 @@ def reconstruct(
 
 
 def frankfort_frame(points_mm: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, str]:
-    """(R, origin, how): the head frame from Po and Or; head = R @ (p - origin).
+    """The head frame from Po and Or: ``head = R @ (p - origin)``.
 
     Both porions and at least one orbitale: the Frankfort frame of
     :func:`stages.model.landmarks.head_frame` (a missing orbitale mirrored
     across the mid-sagittal plane). Otherwise the cephalostat frame itself
-    (ear rods as the x axis), pitched so that the available porion–orbitale
-    line is horizontal.
+    (ear rods as the x axis, origin at the porions' mean in y and z), pitched so that the available
+    porion–orbitale line is horizontal; without an orbitale, unrotated.
+
+    Parameters
+    ----------
+    points_mm : dict of str to (3,) ndarray
+        Landmarks in the cephalostat frame (mm).
+
+    Returns
+    -------
+    R : (3, 3) float64 ndarray
+        Rows: the head frame's x, y, z axes in the cephalostat frame.
+    origin : (3,) float64 ndarray
+        The head frame's origin (mm, cephalostat frame).
+    how : str
+        Which frame it is.
     """
     from stages.model.landmarks import head_frame
 
@@ -288,7 +334,23 @@ class CephalometryParams(Params):
 
 
 def observations(ceph: Cephalogram) -> Observations:
-    """The :class:`Observations` of a read cephalogram."""
+    """The :class:`Observations` of a read cephalogram.
+
+    Parameters
+    ----------
+    ceph : Cephalogram
+        A cephalogram with its geometry and landmarks.
+
+    Returns
+    -------
+    Observations
+        Its :class:`~stages.ceph.geometry.CephView` and landmarks (px).
+
+    Raises
+    ------
+    ValueError
+        The cephalogram has no geometry or no landmarks.
+    """
     if ceph.geometry is None or ceph.points is None:
         raise ValueError(f"{ceph.view} cephalogram has no geometry or landmarks")
     return Observations(CephView.from_dict(ceph.geometry), dict(ceph.points.points_px))
@@ -302,7 +364,41 @@ def observations(ceph: Cephalogram) -> Observations:
     produces=("ceph_landmarks", "report.cephalometry"),
 )
 def cephalometry(cephalograms: dict[str, Cephalogram], params: CephalometryParams) -> tuple[Landmarks, dict]:
-    """3D landmarks (head frame, mm) from the 2D cephalogram landmarks (module docstring)."""
+    """3D landmarks (head frame, mm) from the 2D cephalogram landmarks.
+
+    The landmarks are reconstructed in the cephalostat frame (:func:`reconstruct`, the generic
+    model's landmarks as the population prior) and moved into the Frankfort head frame
+    (:func:`frankfort_frame`). Points seen in both views get confidence 1, single-view points 0.6
+    (their depth is the population's); landmarks whose views disagree by more than
+    ``suspect_residual_px`` are reported.
+
+    Parameters
+    ----------
+    cephalograms : dict of str to Cephalogram
+        ``lateral`` and optionally ``pa`` (``cephalograms``).
+    params : CephalometryParams
+        ``method``, ``prior_sigma_mm`` (mm) and ``suspect_residual_px`` (px).
+
+    Returns
+    -------
+    landmarks : Landmarks
+        The 3D landmarks, head frame (mm), sorted by name; ``source`` says the views.
+    report : dict
+        :meth:`Reconstruction.report` with ``head_frame``, ``cephalostat_to_head`` (rotation and
+        origin, mm) and ``suspect`` (name -> residual px).
+
+    Raises
+    ------
+    StageError
+        A PA view shares fewer than 3 landmarks with the lateral view.
+
+    Examples
+    --------
+    >>> from stages.ceph.cephalometry import cephalometry
+    >>> landmarks, report = cephalometry(cephs, method="paper")  # doctest: +SKIP
+    >>> report["pa_rotation_deg"], landmarks["Me"].source  # doctest: +SKIP
+    (1.87, 'ceph lateral+pa')
+    """
     from stages.model.generic import load_generic
 
     g = load_generic()

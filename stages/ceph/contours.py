@@ -31,7 +31,25 @@ PROFILE_LANDMARKS = ("G'", "N'", "Prn", "Sn", "Ls", "Sto", "Li", "B'", "Pog'", "
 
 
 def profile_distance_px(profile_px: np.ndarray, points_px: np.ndarray) -> np.ndarray:
-    """Distance (px) from each point (N, 2) to the polyline (K, 2)."""
+    """Distance from each point to a polyline.
+
+    Parameters
+    ----------
+    profile_px : (K, 2) float ndarray
+        The polyline (column, row) px.
+    points_px : (N, 2) float ndarray
+        The points (column, row) px.
+
+    Returns
+    -------
+    (N,) float64 ndarray
+        Each point's distance to the nearest segment (px).
+
+    Examples
+    --------
+    >>> profile_distance_px(np.array([[0.0, 0.0], [0.0, 10.0]]), np.array([[3.0, 5.0], [0.0, 12.0]]))
+    array([3., 2.])
+    """
     a, b = profile_px[:-1], profile_px[1:]
     ab = b - a
     L2 = np.maximum((ab**2).sum(1), 1e-12)
@@ -76,7 +94,34 @@ def _trace(image: np.ndarray, rows: np.ndarray, anterior_right: bool, start_col:
 
 
 def lateral_profile_px(ceph: Cephalogram, max_landmark_distance_mm: float = 1.5) -> tuple[np.ndarray | None, str]:
-    """The lateral soft-tissue profile (K, 2) px, top to bottom, or None; and how it was found."""
+    """The lateral soft-tissue profile, top to bottom, or None; and how it was found.
+
+    A given ``soft_profile`` contour is used as it is; otherwise the silhouette is traced on the image
+    (module docstring) from the top-most marked profile landmark down to Gn' (else Pog'), which needs
+    3 marked profile landmarks and the view's geometry. A profile of fewer than 10 points, or one
+    whose median distance to the marked soft landmarks exceeds ``max_landmark_distance_mm``, is not
+    used (the latter with a warning).
+
+    Parameters
+    ----------
+    ceph : Cephalogram
+        The lateral cephalogram, with its landmarks and geometry.
+    max_landmark_distance_mm : float, optional
+        The largest median distance (mm at the film) of the marked soft landmarks from the profile.
+
+    Returns
+    -------
+    profile : (K, 2) float64 ndarray or None
+        The profile (column, row) px, one point per image row.
+    how : str
+        How it was found, or why there is none.
+
+    Examples
+    --------
+    >>> prof, how = lateral_profile_px(cephs["lateral"])  # doctest: +SKIP
+    >>> how  # doctest: +SKIP
+    'traced on the image, median 0.42 mm from the marked soft landmarks'
+    """
     pts = ceph.points.points_px if ceph.points else {}
     marks = np.array([pts[n] for n in PROFILE_LANDMARKS if n in pts], float).reshape(-1, 2)
     view = CephView.from_dict(ceph.geometry) if ceph.geometry else None
@@ -111,8 +156,23 @@ def lateral_profile_px(ceph: Cephalogram, max_landmark_distance_mm: float = 1.5)
 
 
 def pa_outline_px(ceph: Cephalogram, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The head's outline on a PA image: per row (N,), the (left-edge, right-edge) columns (N, 2)
-    of the tissue silhouette (NaN where the row has no tissue or touches the image edge)."""
+    """The head's outline on a PA image: per row, the left and right edges of the tissue silhouette.
+
+    Parameters
+    ----------
+    ceph : Cephalogram
+        The PA cephalogram.
+    rows : (N,) int ndarray
+        The image rows to measure.
+
+    Returns
+    -------
+    rows : (N,) float64 ndarray
+        The rows.
+    edges : (N, 2) float64 ndarray
+        (left-edge, right-edge) columns (px, sub-pixel), NaN where the row lies off the image, has no
+        tissue or the tissue touches the image edge.
+    """
     img = gaussian_filter(np.asarray(ceph.image, np.float32), 1.0)
     edge = max(4, img.shape[1] // 40)  # the image's outer columns are air on a PA film of the head
     thr = _threshold(img, np.concatenate([img[:, :edge].ravel(), img[:, -edge:].ravel()]))

@@ -55,7 +55,23 @@ DisplacementField = Callable[[np.ndarray], np.ndarray]  # (N, 3) points -> (N, 3
 
 
 def bone_group(part: str) -> str:
-    """``upper`` or ``lower`` (the mandible with its teeth)."""
+    """The bone group a skull part moves with.
+
+    Parameters
+    ----------
+    part : str
+        A skull part name.
+
+    Returns
+    -------
+    {'upper', 'lower'}
+        ``lower`` for the mandible and the lower teeth, ``upper`` for the rest.
+
+    Examples
+    --------
+    >>> bone_group("teeth_lower"), bone_group("maxilla")
+    ('lower', 'upper')
+    """
     return "lower" if part in LOWER else "upper"
 
 
@@ -67,7 +83,26 @@ def _mirror(name: str) -> str | None:
 
 
 def symmetric_completion(measured: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], list[str]]:
-    """Add the missing partner of a measured bilateral landmark by mirroring (x -> -x)."""
+    """Add the missing partner of a measured bilateral landmark by mirroring (x -> -x).
+
+    Parameters
+    ----------
+    measured : dict of str to (3,) ndarray
+        Landmarks in the head frame (mm); bilateral names end in ``_L``/``_R``.
+
+    Returns
+    -------
+    landmarks : dict of str to (3,) ndarray
+        ``measured`` with the mirrored partners added.
+    added : list of str
+        The names added, sorted.
+
+    Examples
+    --------
+    >>> pts, added = symmetric_completion({"Go_L": np.array([48.0, 70.0, -60.0])})
+    >>> added, pts["Go_R"]
+    (['Go_R'], array([-48.,  70., -60.]))
+    """
     out = dict(measured)
     added = []
     for n, p in measured.items():
@@ -104,13 +139,33 @@ def fit_skull(
 ) -> SkullFit:
     """Move the template's skull parts onto the measured landmarks.
 
+    Each skull part moves with its bone group's displacement field: a thin-plate spline per group
+    (a similarity with fewer than 5 landmarks) or the paper's piecewise-linear fields.
+
     Parameters
     ----------
-    template : part name -> template mesh (generic frame = head frame, mm).
-    template_landmarks : name -> (part, (3,) position) on the template.
-    measured : name -> (3,) measured position, head frame (mm); skin ones ignored here.
-    method : ``tps`` or ``piecewise`` (module docstring).
-    smoothing : TPS smoothing (RBFInterpolator's; 0 interpolates exactly).
+    template : dict of str to Mesh
+        Part name -> template mesh (generic frame = head frame, mm); ``skin`` is skipped.
+    template_landmarks : dict of str to (str, (3,) ndarray)
+        Name -> (part, position mm) on the template.
+    measured : dict of str to (3,) ndarray
+        Name -> measured position, head frame (mm); skin ones ignored here.
+    method : {'tps', 'piecewise'}, optional
+        The fitting method (module docstring).
+    smoothing : float, optional
+        TPS smoothing (RBFInterpolator's; 0 interpolates exactly).
+
+    Returns
+    -------
+    SkullFit
+        The fitted parts (head frame, mm), the ``upper`` and ``lower`` displacement fields ((N, 3) ->
+        (N, 3) mm) and a report (method, landmarks per group, ``landmark_rms_mm`` per group).
+
+    Raises
+    ------
+    ValueError
+        Fewer than 3 measured landmarks in a group (``tps``), the piecewise fit's reference points not
+        measured, or an unknown method.
     """
     groups: dict[str, list[str]] = {"upper": [], "lower": []}
     for n, (part, _p) in template_landmarks.items():
@@ -222,9 +277,16 @@ def _piecewise_fields(
 class SkinTargets:
     """Measured skin points, each with the coordinates it measures (head frame, mm).
 
-    points : (N, 3) target positions; template : (N, 3) the corresponding
-    points' current positions on the skin being corrected; mask : (N, 3) bool,
-    which of x, y, z each point measures; kind : (N,) labels for the report.
+    Attributes
+    ----------
+    points : (N, 3) float64 ndarray
+        Target positions (mm).
+    template : (N, 3) float64 ndarray
+        The corresponding points' current positions on the skin being corrected (mm).
+    mask : (N, 3) bool ndarray
+        Which of x, y, z each point measures.
+    kind : list of str
+        A label per point, for the report.
     """
 
     points: np.ndarray
@@ -234,9 +296,34 @@ class SkinTargets:
 
     @staticmethod
     def empty() -> SkinTargets:
+        """No targets.
+
+        Returns
+        -------
+        SkinTargets
+            Empty (0, 3) arrays and no labels.
+        """
         return SkinTargets(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3), bool), [])
 
     def extend(self, points: np.ndarray, template: np.ndarray, mask: np.ndarray, kind: str) -> SkinTargets:
+        """These targets with more appended.
+
+        Parameters
+        ----------
+        points : (K, 3) float ndarray
+            The new targets (mm).
+        template : (K, 3) float ndarray
+            Their current positions on the skin (mm).
+        mask : (3,) or (K, 3) bool array_like
+            The coordinates they measure (one mask for all, or one per point).
+        kind : str
+            Their label.
+
+        Returns
+        -------
+        SkinTargets
+            A new object; ``self`` is unchanged.
+        """
         m = np.broadcast_to(np.asarray(mask, bool), (len(points), 3))
         return SkinTargets(
             np.vstack([self.points, points]),
@@ -249,7 +336,27 @@ class SkinTargets:
 def follow_bone(
     points: np.ndarray, template: dict[str, Mesh], fields: dict[str, DisplacementField], power: float = 4.0
 ) -> np.ndarray:
-    """Template skin points moved with their nearest bone group (distance-weighted blend)."""
+    """Template skin points moved with their nearest bone group (distance-weighted blend).
+
+    The lower group's weight is ``1 / (1 + (d_lower / d_upper) ** power)``, ``d`` the distance to
+    the group's nearest template vertex, so soft tissue keeps its template thickness.
+
+    Parameters
+    ----------
+    points : (N, 3) float ndarray
+        Points on the template skin (head frame, mm).
+    template : dict of str to Mesh
+        The template's skull parts (head frame, mm).
+    fields : dict of str to callable
+        ``upper`` and ``lower`` displacement fields ((N, 3) -> (N, 3) mm).
+    power : float, optional
+        The blend's sharpness.
+
+    Returns
+    -------
+    (N, 3) float64 ndarray
+        The moved points (mm).
+    """
     d = {}
     for g, parts in (("upper", UPPER), ("lower", LOWER)):
         verts = np.vstack([template[p].vertices_mm for p in parts if p in template])
@@ -265,8 +372,25 @@ DEPTH_PAIRS = (("G'", "G"), ("N'", "N"), ("Sn", "A"), ("B'", "B"), ("Pog'", "Pog
 def depth_ratio(
     template_landmarks: dict[str, tuple[str, np.ndarray]], measured: dict[str, np.ndarray]
 ) -> tuple[float, dict[str, Any]]:
-    """This face's soft-tissue depth over the template's: the median ratio over :data:`DEPTH_PAIRS`
-    measured on both (clamped to 0.6-1.8; 1 with fewer than 3 pairs)."""
+    """This face's soft-tissue depth over the template's.
+
+    The median ratio over :data:`DEPTH_PAIRS` measured on both (pairs whose template depth is
+    2 mm or less are skipped), clamped to 0.6-1.8; 1 with fewer than 3 pairs.
+
+    Parameters
+    ----------
+    template_landmarks : dict of str to (str, (3,) ndarray)
+        Name -> (part, position mm) on the template.
+    measured : dict of str to (3,) ndarray
+        Measured landmarks (head frame, mm).
+
+    Returns
+    -------
+    ratio : float
+        The depth ratio.
+    report : dict
+        ``ratio`` and the per-pair ratios (``pairs``), or why there are none (``why``).
+    """
     ratios = {}
     for soft, hard in DEPTH_PAIRS:
         if all(n in measured and n in template_landmarks for n in (soft, hard)):
@@ -280,8 +404,26 @@ def depth_ratio(
 
 
 def thicken(points: np.ndarray, skull: cKDTree, ratio: float, max_depth_mm: float = 40.0) -> np.ndarray:
-    """Skin points moved away from (or toward) their nearest skull point so that the depth scales by ``ratio``
-    (depths beyond ``max_depth_mm``, e.g. the neck far from bone, are scaled as that depth)."""
+    """Skin points moved away from (or toward) their nearest skull point so that the depth scales by ``ratio``.
+
+    Depths beyond ``max_depth_mm`` (the neck far from bone) are scaled as that depth.
+
+    Parameters
+    ----------
+    points : (N, 3) float ndarray
+        Skin points (mm).
+    skull : scipy.spatial.cKDTree
+        A tree of the skull's vertices (mm).
+    ratio : float
+        The depth ratio (:func:`depth_ratio`); 1 returns ``points``.
+    max_depth_mm : float, optional
+        The largest depth scaled (mm).
+
+    Returns
+    -------
+    (N, 3) float64 ndarray
+        The moved points (mm).
+    """
     if ratio == 1.0:
         return points
     d, j = skull.query(points)
@@ -299,6 +441,24 @@ def gaussian_correction(
     measured points, so unmeasured regions keep the bone-following fit.
     ``regular`` (relative ridge) keeps nearby, slightly inconsistent targets
     (a landmark on a measured profile) from ringing.
+
+    Parameters
+    ----------
+    at : (N, 3) float ndarray
+        The control points (mm).
+    residual : (N, 3) float ndarray
+        The displacement each should get (mm).
+    mask : (N, 3) bool ndarray
+        Which coordinates each control point measures.
+    sigma_mm : float
+        The Gaussian's σ (mm).
+    regular : float, optional
+        The ridge added to the kernel matrix's diagonal.
+
+    Returns
+    -------
+    callable ((M, 3) ndarray) -> (M, 3) ndarray
+        The displacement field (mm), zero in a coordinate no control point measures.
     """
     coefs = []
     for a in range(3):
@@ -328,8 +488,30 @@ def gaussian_correction(
 def correct_skin(
     skin: Mesh, targets: SkinTargets, sigma_mm: float = 15.0, regular: float = 1e-3
 ) -> tuple[Mesh, dict[str, Any], DisplacementField]:
-    """``skin`` moved so that each target's current position (``targets.template``) reaches its target,
-    in the coordinates it measures, by Gaussian RBF interpolation of the residuals; also the field."""
+    """``skin`` moved so that each target's current position reaches its target, in the coordinates it measures.
+
+    The correction is the Gaussian RBF interpolation of the residuals (:func:`gaussian_correction`).
+
+    Parameters
+    ----------
+    skin : Mesh
+        The skin to correct (head frame, mm).
+    targets : SkinTargets
+        The targets and their current positions on ``skin``.
+    sigma_mm : float, optional
+        The correction's reach (mm).
+    regular : float, optional
+        The relative ridge.
+
+    Returns
+    -------
+    skin : Mesh
+        The corrected skin (named ``skin`` when ``skin`` has no name).
+    report : dict
+        Target counts per kind and the RMS residual before and after (mm).
+    field : callable
+        The correction ((N, 3) -> (N, 3) mm), to apply to other points (a finer skin).
+    """
     rep: dict[str, Any] = {"targets": {k: targets.kind.count(k) for k in dict.fromkeys(targets.kind)}}
     if not len(targets.points):
         return skin, rep, lambda p: np.zeros_like(np.asarray(p, float).reshape(-1, 3))
@@ -344,7 +526,25 @@ def correct_skin(
 
 
 def subdivide(mesh: Mesh, levels: int) -> Mesh:
-    """Linear subdivision (each triangle into four, ``levels`` times): the same surface, finer."""
+    """Linear subdivision (each triangle into four, ``levels`` times): the same surface, finer.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The surface.
+    levels : int
+        Subdivision rounds; 0 or less returns ``mesh``.
+
+    Returns
+    -------
+    Mesh
+        The subdivided surface, same name, without point or cell arrays.
+
+    Raises
+    ------
+    ToolkitError
+        VTK reported an error.
+    """
     if levels <= 0:
         return mesh
     from vtkmodules.vtkFiltersModeling import vtkLinearSubdivisionFilter
@@ -363,7 +563,27 @@ def subdivide(mesh: Mesh, levels: int) -> Mesh:
 
 
 def similarity_2d(src: np.ndarray, dst: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
-    """Least-squares 2D similarity (scale, rotation, shift) mapping src (N, 2) onto dst (N, 2)."""
+    """Least-squares 2D similarity (scale, rotation, shift) mapping src onto dst.
+
+    Parameters
+    ----------
+    src : (N, 2) float ndarray
+        Source points.
+    dst : (N, 2) float ndarray
+        Their targets.
+
+    Returns
+    -------
+    callable ((M, 2) ndarray) -> (M, 2) ndarray
+        The similarity.
+
+    Examples
+    --------
+    >>> f = similarity_2d(np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]),
+    ...                   np.array([[1.0, 1.0], [3.0, 1.0], [1.0, 3.0]]))
+    >>> f(np.array([[1.0, 1.0]])).round(6)
+    array([[3., 3.]])
+    """
     a = np.c_[np.asarray(src, float), np.zeros(len(src))]
     b = np.c_[np.asarray(dst, float), np.zeros(len(dst))]
     S = umeyama(a, b)
@@ -429,7 +649,27 @@ def _profile_targets(
 def profile_head_mm(
     ceph: Cephalogram, to_head: tuple[np.ndarray, np.ndarray], max_landmark_distance_mm: float
 ) -> tuple[np.ndarray | None, str]:
-    """The lateral soft-tissue profile (given or traced) as mid-sagittal points (K, 3), head frame mm; and how."""
+    """The lateral soft-tissue profile (given or traced) as mid-sagittal points, head frame mm; and how.
+
+    The profile's pixels are de-magnified at the mid-sagittal plane (k = 0 of eq. 3) and moved into
+    the head frame.
+
+    Parameters
+    ----------
+    ceph : Cephalogram
+        The lateral cephalogram.
+    to_head : tuple of ((3, 3) ndarray, (3,) ndarray)
+        (R, origin): the cephalostat-to-head transform, ``head = R @ (p - origin)``.
+    max_landmark_distance_mm : float
+        The largest median distance of the marked soft landmarks from the profile (mm).
+
+    Returns
+    -------
+    profile : (K, 3) float64 ndarray or None
+        The profile points (head frame, mm), or None when there is none.
+    how : str
+        How it was found, or why there is none.
+    """
     from stages.ceph.contours import lateral_profile_px
     from stages.ceph.geometry import CephView
 
@@ -442,11 +682,27 @@ def profile_head_mm(
 
 
 def midline_targets(skin: Mesh, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, str]:
-    """(targets, their current positions on ``skin``, how) for mid-sagittal profile points ``q`` (K, 3).
+    """Targets and their current positions on ``skin`` for mid-sagittal profile points ``q``.
 
     Each point's current position is its closest point on the skin's mid-sagittal section (within
     15 mm of the profile's box), so that the residual is normal to the profile (a vertex-to-vertex
     match would also pull the skin along it); a match farther than 12 mm is the wrong branch, dropped.
+
+    Parameters
+    ----------
+    skin : Mesh
+        The skin (head frame, mm).
+    q : (K, 3) float ndarray
+        Profile points (head frame, mm).
+
+    Returns
+    -------
+    targets : (K', 3) float64 ndarray
+        The points of ``q`` kept.
+    current : (K', 3) float64 ndarray
+        Their matches on the skin's section (x = 0).
+    how : str
+        ``, N control points``, or ``; no midline section of the skin``.
     """
     from stages.mesh.query import MeshQuery
 
@@ -542,9 +798,32 @@ def skull_from_ceph(
 ) -> CephSkull:
     """``fit_skull`` on the cephalometric landmarks (shared by the X-ray and the scan route).
 
+    The bony landmarks the template has are completed by symmetry and fitted; the report also lists
+    the incisor tips the cephalograms show.
+
+    Parameters
+    ----------
+    g : GenericModel
+        The generic model (:func:`stages.model.generic.load_generic`).
+    ceph_landmarks : Landmarks
+        The 3D cephalometric landmarks (head frame, mm).
+    method : {'tps', 'piecewise'}
+        The skull fitting method.
+    smoothing : float
+        TPS smoothing.
+    stage_name : str
+        The calling stage, named in the error.
+
+    Returns
+    -------
+    CephSkull
+        The template landmarks, the measured ones, the bony ones with mirrored partners, the names
+        mirrored, and the :class:`SkullFit`.
+
     Raises
     ------
-    StageError : too few bony landmarks for the method (named ``stage_name``).
+    StageError
+        Too few bony landmarks for the method (named ``stage_name``).
     """
     tl = {p.name: (p.source, np.asarray(p.position_mm)) for p in g.landmarks.points}
     meas = {p.name: np.asarray(p.position_mm) for p in ceph_landmarks.points if p.name in tl}
@@ -580,7 +859,53 @@ def fit_ceph_model(
     params: CephFitParams,
     photo: Photo | None = None,
 ) -> tuple[dict[str, Mesh], Landmarks, dict[str, Any]]:
-    """The generic model fitted to the 3D cephalometric landmarks, profile and photo (head frame, mm)."""
+    """The generic model fitted to the 3D cephalometric landmarks, profile and photo (head frame, mm).
+
+    The skull is fitted per bone group (:func:`skull_from_ceph`); the skin follows the bones with this
+    face's soft-tissue depth, is corrected to the soft landmarks, then to the lateral profile, the PA
+    outline and the frontal photo's points (each in the coordinates it measures), and finally carried
+    over to the template skin's subdivision. Landmarks are the measured ones, else mirrored, else the
+    template's on the fitted surfaces.
+
+    Parameters
+    ----------
+    ceph_landmarks : Landmarks
+        The 3D cephalometric landmarks (``ceph_landmarks``, head frame mm).
+    ceph_report : dict
+        The cephalometry's report (``report.cephalometry``): the cephalostat-to-head transform and the
+        PA rotation.
+    cephalograms : dict of str to Cephalogram
+        ``lateral`` and optionally ``pa`` (``cephalograms``).
+    params : CephFitParams
+        Skull method, smoothing, skin correction reach (mm), outlines and subdivision.
+    photo : Photo, optional
+        The frontal photo with its feature points (``photo_frontal``).
+
+    Returns
+    -------
+    surfaces : dict of str to Mesh
+        ``skin`` and the skull parts (head frame, mm).
+    landmarks : Landmarks
+        Every template landmark: measured (their confidence), mirrored (0.4) or template (0.5).
+    report : dict
+        Skull fit, mirrored landmarks, global similarity, soft-tissue depth, the skin corrections and
+        how the profile, PA outline and photo were used.
+
+    Raises
+    ------
+    StageError
+        Too few bony landmarks to fit the skull.
+
+    Examples
+    --------
+    >>> from stages.ceph.cephalometry import cephalometry
+    >>> from stages.ceph.fit import fit_ceph_model
+    >>> lms, ceph_report = cephalometry(cephs)  # doctest: +SKIP
+    >>> surfaces, landmarks, report = fit_ceph_model(lms, ceph_report, cephs,
+    ...                                              skull_method="piecewise")  # doctest: +SKIP
+    >>> report["skull"]["landmark_rms_mm"]  # doctest: +SKIP
+    {'upper': 1.12, 'lower': 0.87}
+    """
     from stages.model.generic import load_generic
 
     g = load_generic()

@@ -33,7 +33,25 @@ DEFAULT_SOURCE_FILM_MM = 1674.0
 
 
 def rotation_x(theta_deg: float) -> np.ndarray:
-    """Rotation (3, 3) about the ear-rod (x) axis by ``theta_deg`` (right-handed)."""
+    """Rotation about the ear-rod (x) axis by ``theta_deg`` (right-handed).
+
+    Parameters
+    ----------
+    theta_deg : float
+        The angle (deg).
+
+    Returns
+    -------
+    (3, 3) float64 ndarray
+        The rotation matrix.
+
+    Examples
+    --------
+    >>> rotation_x(90.0).round(3)
+    array([[ 1.,  0.,  0.],
+           [ 0.,  0., -1.],
+           [ 0.,  1.,  0.]])
+    """
     t = np.radians(theta_deg)
     c, s = np.cos(t), np.sin(t)
     return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
@@ -45,12 +63,26 @@ class CephView:
 
     Attributes
     ----------
-    view : ``lateral`` or ``pa``.
-    source_mm : (3,) the point source.
-    film_point_mm : (3,) the film point imaged at ``center_px``.
-    u, v : (3,) unit film axes along increasing columns and rows.
-    pixel_mm : (column, row) pixel spacing at the film, mm.
-    center_px : (column, row) of ``film_point_mm``.
+    view : {'lateral', 'pa'}
+        The view.
+    source_mm : tuple of 3 float
+        The point source (mm, cephalostat frame).
+    film_point_mm : tuple of 3 float
+        The film point imaged at ``center_px`` (mm).
+    u, v : tuple of 3 float
+        Unit film axes along increasing columns and rows.
+    pixel_mm : tuple of 2 float
+        (column, row) pixel spacing at the film, mm.
+    center_px : tuple of 2 float
+        (column, row) of ``film_point_mm``.
+
+    Examples
+    --------
+    >>> v = standard_view("lateral", (0.1, 0.1), (1000.0, 800.0))
+    >>> v.source_film_mm
+    1674.0
+    >>> v.project(np.array([[0.0, -50.0, 0.0]])).round(2)
+    array([[1549.21,  800.  ]])
     """
 
     view: View
@@ -72,10 +104,20 @@ class CephView:
         return float(abs((np.subtract(self.film_point_mm, self.source_mm)) @ self.normal))
 
     def project(self, points_mm: np.ndarray, rotation: np.ndarray | None = None) -> np.ndarray:
-        """Central projection of points (N, 3) to pixels (N, 2) as (column, row).
+        """Central projection of points to pixels.
 
-        ``rotation`` (3, 3) is the head's rotation in this view about the ear
-        rods (the PA θ of eq. 4): the subject point is ``rotation @ p``.
+        Parameters
+        ----------
+        points_mm : (N, 3) float ndarray
+            Points in the cephalostat frame (mm).
+        rotation : (3, 3) float ndarray, optional
+            The head's rotation in this view about the ear rods (the PA θ of eq. 4): the subject point is
+            ``rotation @ p``.
+
+        Returns
+        -------
+        (N, 2) float64 ndarray
+            (column, row) px.
         """
         p = np.asarray(points_mm, float).reshape(-1, 3)
         if rotation is not None:
@@ -89,7 +131,18 @@ class CephView:
         return np.stack([col, row], axis=1)
 
     def film_mm(self, px: np.ndarray) -> np.ndarray:
-        """Film points (N, 3) of pixels (N, 2)."""
+        """Film points of pixels.
+
+        Parameters
+        ----------
+        px : (N, 2) float ndarray
+            (column, row) px.
+
+        Returns
+        -------
+        (N, 3) float64 ndarray
+            The points on the film plane (mm, cephalostat frame).
+        """
         q = np.asarray(px, float).reshape(-1, 2)
         return (
             np.asarray(self.film_point_mm)
@@ -98,10 +151,30 @@ class CephView:
         )
 
     def point_at_depth(self, px: np.ndarray, axis: int, value_mm: np.ndarray | float) -> np.ndarray:
-        """The points (N, 3) on the rays of pixels ``px`` whose coordinate ``axis`` equals ``value_mm``.
+        """The points on the rays of pixels ``px`` whose coordinate ``axis`` equals ``value_mm``.
 
         This is the de-magnification of the paper's eqs. 3 and 5: a point at depth
         ``k`` from the source's reference plane is magnified by L2 / (L1 + k).
+
+        Parameters
+        ----------
+        px : (N, 2) float ndarray
+            (column, row) px.
+        axis : int
+            The cephalostat axis fixed (0: x, the lateral view's depth; 1: y, the PA view's).
+        value_mm : float or (N,) float ndarray
+            The coordinate on that axis (mm).
+
+        Returns
+        -------
+        (N, 3) float64 ndarray
+            The points (mm, cephalostat frame).
+
+        Examples
+        --------
+        >>> v = standard_view("lateral", (0.1, 0.1), (1000.0, 800.0))
+        >>> v.point_at_depth(v.project(np.array([[0.0, -50.0, 0.0]])), 0, 0.0).round(6)
+        array([[  0., -50.,   0.]])
         """
         film = self.film_mm(px)
         s = np.asarray(self.source_mm)
@@ -110,6 +183,13 @@ class CephView:
         return s + d * t[:, None]
 
     def to_dict(self) -> dict[str, Any]:
+        """The view as JSON-ready data (a cephalogram's ``geometry``).
+
+        Returns
+        -------
+        dict
+            ``view``, ``source_mm``, ``film_point_mm``, ``u``, ``v``, ``pixel_mm``, ``center_px`` as lists.
+        """
         return {
             "view": self.view,
             "source_mm": list(self.source_mm),
@@ -122,6 +202,18 @@ class CephView:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> CephView:
+        """Read back :meth:`to_dict`'s data (a cephalogram's ``geometry``).
+
+        Parameters
+        ----------
+        d : dict
+            ``view``, ``source_mm``, ``film_point_mm``, ``u``, ``v``, ``pixel_mm``, ``center_px``.
+
+        Returns
+        -------
+        CephView
+            The view.
+        """
         return cls(
             d["view"],
             tuple(float(a) for a in d["source_mm"]),  # type: ignore[arg-type]
@@ -143,9 +235,40 @@ def standard_view(
 ) -> CephView:
     """A standard cephalostat view whose central ray passes through the ear rods.
 
-    ``face_toward`` (lateral): the side of the image the face is on (right:
-    anterior = increasing columns). PA images are displayed as if facing the
-    patient: the patient's left (+x) toward increasing columns.
+    The lateral source lies L1 on the patient's right (x = -L1), its film at x = L2 - L1; the PA
+    source behind the head (y = +L1), its film in front (y = -(L2 - L1)); rows run down (-z).
+    PA images are displayed as if facing the patient: the patient's left (+x) toward increasing
+    columns.
+
+    Parameters
+    ----------
+    view : {'lateral', 'pa'}
+        The view.
+    pixel_mm : tuple of 2 float
+        (column, row) pixel spacing at the film (mm).
+    ear_rod_px : tuple of 2 float
+        (column, row) of the ear rods' image, the principal point.
+    source_midsagittal_mm : float, optional
+        L1: source to mid-sagittal plane (mm).
+    source_film_mm : float, optional
+        L2: source to film (mm).
+    face_toward : {'right', 'left'}, optional
+        Lateral only: the side of the image the face is on (right: anterior = increasing columns).
+
+    Returns
+    -------
+    CephView
+        The view's projection.
+
+    Raises
+    ------
+    ValueError
+        L2 is not beyond L1.
+
+    Examples
+    --------
+    >>> standard_view("pa", (0.1, 0.1), (1000.0, 1200.0)).source_mm
+    (0.0, 1524.0, 0.0)
     """
     L1, L2 = source_midsagittal_mm, source_film_mm
     if L2 <= L1:

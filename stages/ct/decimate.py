@@ -101,6 +101,23 @@ class DecimateParams(Params):
         return data
 
     def target_for(self, name: str) -> int:
+        """The face target of a surface.
+
+        Parameters
+        ----------
+        name : str
+            The surface's name (``skin``, ``cranium``, ``mandible``, ...).
+
+        Returns
+        -------
+        int
+            Its ``surface_target_faces`` entry, else ``target_faces``.
+
+        Examples
+        --------
+        >>> DecimateParams().target_for("mandible"), DecimateParams(target_faces=9000).target_for("mandible")
+        (20000, 9000)
+        """
         return self.surface_target_faces.get(name, self.target_faces)
 
 
@@ -160,7 +177,42 @@ def _vtk(mesh: Mesh, target: int, preserve_border: bool = False) -> Mesh:
 def decimate_mesh(
     mesh: Mesh, target: int, backend: str = "fast-simplification", agg: float = 7.0, preserve_border: bool = False
 ) -> Mesh:
-    """Decimate one surface to about ``target`` faces (no-op when already smaller)."""
+    """Decimate one surface to about ``target`` faces (no-op when already smaller).
+
+    fast-simplification is called again, more aggressively, when it stops more than
+    :data:`TARGET_SLACK` above the target (not with a fixed border). Without a fixed border, pieces of
+    fewer than 4 faces that collapses detached are dropped.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The surface (mm).
+    target : int
+        The face count wanted.
+    backend : {'fast-simplification', 'pymeshlab', 'vtk'}, optional
+        The implementation.
+    agg : float, optional
+        fast-simplification's aggressiveness (0-10).
+    preserve_border : bool, optional
+        Keep boundary edges fixed (for regions decimated separately and welded).
+
+    Returns
+    -------
+    Mesh
+        The decimated surface, same name, without point or cell arrays (``mesh`` itself when it has at
+        most ``target`` faces).
+
+    Raises
+    ------
+    StageError
+        An unknown backend.
+
+    Examples
+    --------
+    >>> small = decimate_mesh(raw["mandible"], 20000)  # doctest: +SKIP
+    >>> small.n_faces <= 21000  # doctest: +SKIP
+    True
+    """
     if mesh.n_faces <= target:
         return mesh
     if backend == "fast-simplification":
@@ -236,7 +288,29 @@ def _clean_regions(
 
 
 def region_masks(mesh: Mesh, params: DecimateParams, landmarks: Landmarks | None) -> tuple[np.ndarray, str]:
-    """Boolean per face: True in the detail region; and how it was chosen."""
+    """The detail region of a surface, per face; and how it was chosen.
+
+    With ``adaptive == "landmarks"`` and landmarks near the surface, the detail region is the faces
+    within :data:`DETAIL_REGIONS`' radii of the eye, nose, lip and ear landmarks; otherwise the most
+    curved faces making ``detail_fraction`` of the area. Islands and holes smaller than 1 % of the
+    area are merged into their surroundings.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The surface (LPS mm).
+    params : DecimateParams
+        ``adaptive`` and ``detail_fraction``.
+    landmarks : Landmarks or None
+        The run's landmarks (LPS mm), when it has them.
+
+    Returns
+    -------
+    detail : (M,) bool ndarray
+        True for the faces of the detail region.
+    how : str
+        ``landmarks: eyes, nose, ...`` or ``curvature (most curved 25% of the area)``.
+    """
     if params.adaptive == "landmarks" and landmarks is not None:
         centres = mesh.vertices_mm[mesh.faces].mean(1)
         names = set(landmarks.names())
@@ -273,7 +347,34 @@ def _weld(a: Mesh, b: Mesh, name: str) -> Mesh:
 def adaptive_decimate(
     mesh: Mesh, target: int, detail: np.ndarray, density: float, backend: str, agg: float
 ) -> tuple[Mesh, dict[str, Any]]:
-    """Decimate the detail and smooth regions separately (borders fixed) and weld them."""
+    """Decimate the detail and smooth regions separately (borders fixed) and weld them.
+
+    The faces are shared out so that the detail region gets ``density`` times more faces per area
+    and the total is ``target``. The caller repairs the few seam spots where both sides spanned
+    the same two vertices (:func:`~stages.mesh.repair.repair_surface`).
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The surface (mm).
+    target : int
+        The total face count wanted.
+    detail : (M,) bool ndarray
+        The detail region per face (:func:`region_masks`).
+    density : float
+        Detail / smooth face density ratio.
+    backend : str
+        The decimation backend (:func:`decimate_mesh`).
+    agg : float
+        fast-simplification's aggressiveness.
+
+    Returns
+    -------
+    mesh : Mesh
+        The welded surface.
+    info : dict
+        ``detail_area_cm2``, ``smooth_area_cm2``, ``detail_faces``, ``smooth_faces``.
+    """
     area = face_areas(mesh)
     a_d, a_s = area[detail].sum(), area[~detail].sum()
     # faces split so that density_d = density * density_s and the total is the target
@@ -358,11 +459,43 @@ def decimate(
 ) -> tuple[dict[str, Mesh], dict[str, Any]]:
     """Decimate every surface to its target face count, adaptively where configured.
 
+    Surfaces in ``adaptive_surfaces`` are decimated per region (:func:`adaptive_decimate`), the others
+    uniformly (:func:`decimate_mesh`). Each result is cleaned of shreds and repaired to a closed,
+    manifold, outward surface; one the repair cannot mend is decimated again by pymeshlab with
+    topology preserved. Point arrays are carried over from the nearest undecimated vertex.
+
+    Parameters
+    ----------
+    surfaces : dict of str to Mesh
+        The smoothed surfaces (``surfaces_smooth``), LPS mm.
+    params : DecimateParams
+        Targets, adaptivity, backend choice and aggressiveness.
+    landmarks : Landmarks, optional
+        The run's landmarks (``landmarks``), for landmark-based adaptivity.
+    backend : str, optional
+        The backend the planner chose.
+
     Returns
     -------
-    surfaces : name -> decimated mesh.
-    report : per surface: faces before/after, regions and their densities (faces/cm²),
-        geometric error to the undecimated surface (mm), per region when adaptive.
+    surfaces : dict of str to Mesh
+        Name -> decimated mesh, in the input's order (LPS mm).
+    report : dict
+        Per surface: faces in, target and faces out, the regions and their densities (faces/cm²),
+        the geometric error to the undecimated surface (mm; per region when adaptive) and any
+        topology fallback.
+
+    Raises
+    ------
+    StageError
+        A surface stays open or non-manifold even when decimated with topology preserved at twice
+        its target.
+
+    Examples
+    --------
+    >>> from stages.ct.decimate import decimate
+    >>> small, report = decimate(smooth, target_faces=20000, adaptive="curvature")  # doctest: +SKIP
+    >>> report["skin"]["faces_out"], round(report["skin"]["error"]["p95_mm"], 2)  # doctest: +SKIP
+    (19874, 0.11)
     """
 
     def one(name: str) -> tuple[Mesh, dict[str, Any]]:

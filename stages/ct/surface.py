@@ -49,21 +49,49 @@ def isosurface(
 ) -> Mesh:
     """The threshold iso-surface of ``hu_zyx`` constrained to ``mask_zyx`` (see module docstring).
 
+    The volume is padded with air, so the surface is closed also where the tissue leaves the array.
+
     Parameters
     ----------
-    hu_zyx : (z, y, x) int16 HU.
-    mask_zyx : (z, y, x) bool, the tissue.
-    threshold : HU; voxels of the tissue have at least this value.
-    image : SimpleITK image giving the geometry of the grid.
-    name : the surface's name.
-    crop : work in the mask's bounding box (+2 voxels) only: same surface, less work.
-    pool : average ``pool`` × ``pool`` voxels in-plane first (large surfaces on fine grids:
-        4× fewer triangles to smooth and decimate, sub-voxel accuracy kept by the averaging).
-    offset_zyx : index of ``hu_zyx[0, 0, 0]`` in ``image`` (the arrays may be a box of it).
+    hu_zyx : (Z, Y, X) int16 ndarray
+        CT values (HU), indexed (z, y, x).
+    mask_zyx : (Z, Y, X) bool ndarray
+        The tissue.
+    threshold : int
+        HU; voxels of the tissue have at least this value. The surface lies at ``threshold - 0.5``.
+    image : SimpleITK.Image
+        The image giving the geometry of the grid (origin, spacing, direction).
+    name : str
+        The surface's name.
+    crop : bool, optional
+        Work in the mask's bounding box (+2 voxels) only: same surface, less work.
+    pool : int, optional
+        Average ``pool`` × ``pool`` voxels in-plane first (large surfaces on fine grids:
+        4× fewer triangles to smooth and decimate, sub-voxel accuracy kept by the averaging; the mask
+        by majority).
+    offset_zyx : tuple of 3 int, optional
+        Index of ``hu_zyx[0, 0, 0]`` in ``image`` (the arrays may be a box of it).
 
     Returns
     -------
-    Mesh : closed, outward-oriented triangles in LPS mm.
+    Mesh
+        Closed, outward-oriented triangles in LPS mm; empty (no vertices) when the mask is empty.
+
+    Raises
+    ------
+    ToolkitError
+        VTK reported an error in flying edges.
+
+    Examples
+    --------
+    >>> from pathlib import Path
+    >>> from pipeline.data import InputPath
+    >>> from stages.io.dicom import read_dicom
+    >>> from stages.ct.segment import segment_ct
+    >>> ct = read_dicom(InputPath(Path("sample_volumes/normal/ct"), "ct"))  # doctest: +SKIP
+    >>> labels = segment_ct(ct)  # doctest: +SKIP
+    >>> hu, lab = ct.array_zyx(), labels.array_zyx()  # doctest: +SKIP
+    >>> mandible = isosurface(hu, lab == labels.value("mandible"), 300, ct.image, "mandible")  # doctest: +SKIP
     """
     offset = np.array(offset_zyx[::-1], float)  # (x, y, z) index offset
     if pool > 1:
@@ -176,13 +204,43 @@ def extract_surfaces(volume: Volume, labels: LabelMap, params: ExtractParams) ->
     The skin lies at the air/skin 50 % point (``min_hu['soft_tissue']``), bone
     parts at the soft/cortical 50 % point (``min_hu['bone_surface']``), teeth at
     the soft/enamel one; where a part touches another part its surface follows
-    the label boundary.
+    the label boundary. Skin and cranium are contoured on pooled voxels on fine grids
+    (``pooled_resolution_mm``); debris pieces are dropped, and a part left with no surface is left
+    out with a warning.
+
+    Parameters
+    ----------
+    volume : Volume
+        The CT in HU (``ct_volume``).
+    labels : LabelMap
+        Its segmentation (``labels``), with ``min_hu`` thresholds.
+    params : ExtractParams
+        Teeth iso-value (HU), debris limits and the pooling resolution (mm).
 
     Returns
     -------
-    dict : ``skin`` and one mesh per skull part present (``cranium``, ``maxilla``,
+    dict of str to Mesh
+        ``skin`` and one mesh per skull part present (``cranium``, ``maxilla``,
         ``mandible``, ``teeth_upper``, ``teeth_lower``; ``skull`` when parts are
         not separated), raw full-resolution surfaces in LPS mm.
+
+    Raises
+    ------
+    StageError
+        The label map is empty.
+
+    Examples
+    --------
+    >>> from pathlib import Path
+    >>> from pipeline.data import InputPath
+    >>> from stages.io.dicom import read_dicom
+    >>> from stages.ct.segment import segment_ct
+    >>> ct = read_dicom(InputPath(Path("sample_volumes/normal/ct"), "ct"))  # doctest: +SKIP
+    >>> labels = segment_ct(ct)  # doctest: +SKIP
+    >>> from stages.ct.surface import extract_surfaces
+    >>> raw = extract_surfaces(ct, labels)  # doctest: +SKIP
+    >>> sorted(raw)  # doctest: +SKIP
+    ['cranium', 'mandible', 'maxilla', 'skin', 'teeth_lower', 'teeth_upper']
     """
     hu = volume.array_zyx()
     lab = labels.array_zyx()
@@ -242,7 +300,34 @@ class SmoothParams(Params):
 
 
 def smooth_mesh(mesh: Mesh, iterations: int, passband: float) -> Mesh:
-    """Windowed-sinc smoothing of one surface; topology is unchanged."""
+    """Windowed-sinc smoothing of one surface; topology is unchanged.
+
+    Coordinates are normalised inside the filter (independent of the mesh's size and position);
+    boundary and feature edges are not smoothed, non-manifold vertices are.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The surface (mm).
+    iterations : int
+        Windowed-sinc iterations; 0 returns ``mesh``.
+    passband : float
+        The filter's pass band (0 < passband < 2); lower smooths more.
+
+    Returns
+    -------
+    Mesh
+        The smoothed vertices (LPS mm) with the same faces, arrays and name.
+
+    Raises
+    ------
+    ToolkitError
+        VTK reported an error.
+
+    Examples
+    --------
+    >>> smooth = smooth_mesh(raw["skin"], iterations=20, passband=0.1)  # doctest: +SKIP
+    """
     if iterations == 0 or mesh.n_faces == 0:
         return mesh
     f = vtkWindowedSincPolyDataFilter()
@@ -267,7 +352,33 @@ def smooth_mesh(mesh: Mesh, iterations: int, passband: float) -> Mesh:
     produces=("surfaces_smooth",),
 )
 def smooth_surfaces(surfaces: dict[str, Mesh], params: SmoothParams) -> dict[str, Mesh]:
-    """Smooth every surface with a windowed-sinc filter (vertices move, faces stay)."""
+    """Smooth every surface with a windowed-sinc filter (vertices move, faces stay).
+
+    The surfaces are smoothed in parallel threads (:func:`smooth_mesh`).
+
+    Parameters
+    ----------
+    surfaces : dict of str to Mesh
+        The raw surfaces (``surfaces_raw``), LPS mm.
+    params : SmoothParams
+        ``iterations`` (0 = off) and ``passband``.
+
+    Returns
+    -------
+    dict of str to Mesh
+        The same keys, smoothed surfaces (LPS mm).
+
+    Examples
+    --------
+    >>> from pathlib import Path
+    >>> from pipeline.data import InputPath
+    >>> from stages.io.dicom import read_dicom
+    >>> from stages.ct.segment import segment_ct
+    >>> ct = read_dicom(InputPath(Path("sample_volumes/normal/ct"), "ct"))  # doctest: +SKIP
+    >>> labels = segment_ct(ct)  # doctest: +SKIP
+    >>> from stages.ct.surface import extract_surfaces, smooth_surfaces
+    >>> smooth = smooth_surfaces(extract_surfaces(ct, labels), iterations=30, passband=0.05)  # doctest: +SKIP
+    """
     names = list(surfaces)
     done = map_threads(lambda k: smooth_mesh(surfaces[k], params.iterations, params.passband), names)
     return dict(zip(names, done, strict=True))

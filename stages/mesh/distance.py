@@ -14,9 +14,33 @@ __all__ = ["closest_points", "depth_inside_mm", "point_to_surface_mm", "surface_
 
 
 def point_to_surface_mm(points_mm: np.ndarray, surface: Mesh, signed: bool = False) -> np.ndarray:
-    """Distance (mm) from each point (N, 3) to the closest point of ``surface``.
+    """Distance from each point to the closest point of ``surface`` (vtkImplicitPolyDataDistance).
 
-    Signed distances are negative inside a closed, outward-oriented surface.
+    Signed distances are negative inside a closed, outward-oriented surface; the sign follows the
+    closest face's normal (see :func:`depth_inside_mm` for a robust inside test).
+
+    Parameters
+    ----------
+    points_mm : (N, 3) float ndarray
+        Query points, in the surface's frame (mm).
+    surface : Mesh
+        The surface.
+    signed : bool, optional
+        Return signed distances.
+
+    Returns
+    -------
+    (N,) float64 ndarray
+        Distances (mm).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from pipeline.data import Mesh
+    >>> tet = Mesh(np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10]], float),
+    ...            np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]))
+    >>> point_to_surface_mm(np.array([[20.0, 0, 0], [1, 1, 1]]), tet, signed=True)
+    array([10., -1.])
     """
     f = vtkImplicitPolyDataDistance()
     f.SetInput(surface.to_vtk())
@@ -44,12 +68,38 @@ _VOTE_ROTATIONS = (
 
 
 def depth_inside_mm(points_mm: np.ndarray, surface: Mesh) -> np.ndarray:
-    """How deep (mm) each point (N, 3) lies inside the closed ``surface``; 0 outside.
+    """How deep each point lies inside the closed ``surface``; 0 outside.
 
     Inside is decided by ray casting (vtkSelectEnclosedPoints, in three frames by majority), not by the sign of
     :func:`point_to_surface_mm`, which follows the closest face's normal and flips near sharp
     edges and where a moved mesh overlaps itself (a skin vertex 10 mm outside a split mandible
     came out 11.8 mm "inside" it).
+
+    Parameters
+    ----------
+    points_mm : (N, 3) float ndarray
+        Query points (mm).
+    surface : Mesh
+        A closed surface (mm).
+
+    Returns
+    -------
+    (N,) float64 ndarray
+        Distance to the surface (mm) for points inside, 0 for points outside.
+
+    Raises
+    ------
+    ToolkitError
+        VTK reported an error in the inside test.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from pipeline.data import Mesh
+    >>> tet = Mesh(np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10]], float),
+    ...            np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]))
+    >>> depth_inside_mm(np.array([[20.0, 0, 0], [1, 1, 1]]), tet)
+    array([0., 1.])
     """
     from vtkmodules.vtkCommonDataModel import vtkPolyData
     from vtkmodules.vtkFiltersModeling import vtkSelectEnclosedPoints
@@ -86,7 +136,25 @@ def depth_inside_mm(points_mm: np.ndarray, surface: Mesh) -> np.ndarray:
 
 
 def surface_distance_stats(a: Mesh, b: Mesh) -> dict[str, float]:
-    """Symmetric surface distance between two meshes: mean, RMS, 95th percentile and max (mm)."""
+    """Symmetric surface distance between two meshes: mean, RMS, 95th percentile and max.
+
+    The distances are those of every vertex of each mesh to the other surface.
+
+    Parameters
+    ----------
+    a, b : Mesh
+        The two surfaces, in one frame (mm).
+
+    Returns
+    -------
+    dict of str to float
+        ``mean_mm``, ``rms_mm``, ``p95_mm``, ``max_mm``.
+
+    Examples
+    --------
+    >>> surface_distance_stats(model_skin, truth_skin)["p95_mm"]  # doctest: +SKIP
+    0.41
+    """
     d = np.concatenate([point_to_surface_mm(a.vertices_mm, b), point_to_surface_mm(b.vertices_mm, a)])
     return {
         "mean_mm": float(d.mean()),
@@ -131,12 +199,40 @@ def _closest_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.nda
 
 
 def closest_points(points_mm: np.ndarray, surface: Mesh, k: int = 8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """For each point (N, 3): (distance (N,) mm, closest point on ``surface`` (N, 3), its face (N,)).
+    """For each point: the distance to ``surface``, the closest point on it and its face.
 
     Vectorised: the exact closest point on each of the ``k`` faces whose centroids are nearest,
     the best kept. Exact wherever the closest face is among them, i.e. for points within a few
     face sizes of the surface (what registration and projection need); for far points an upper
     bound of the distance.
+
+    Parameters
+    ----------
+    points_mm : (N, 3) float ndarray
+        Query points (mm).
+    surface : Mesh
+        The surface (mm).
+    k : int, optional
+        Candidate faces per point.
+
+    Returns
+    -------
+    distance : (N,) float64 ndarray
+        Distance to the closest point found (mm).
+    closest : (N, 3) float64 ndarray
+        The closest points on the surface (mm).
+    face : (N,) int64 ndarray
+        The face each lies on.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from pipeline.data import Mesh
+    >>> tet = Mesh(np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10]], float),
+    ...            np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]))
+    >>> d, q, f = closest_points(np.array([[20.0, 0.0, 0.0]]), tet)
+    >>> d, q
+    (array([10.]), array([[10.,  0.,  0.]]))
     """
     from scipy.spatial import cKDTree
 

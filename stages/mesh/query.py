@@ -30,7 +30,20 @@ class MeshQuery:
 
     Parameters
     ----------
-    mesh : the surface; its vertices are used as given (no copy of the frame).
+    mesh : Mesh
+        The surface; its vertices are used as given (no copy of the frame).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from pipeline.data import Mesh
+    >>> tet = Mesh(np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10]], float),
+    ...            np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]))
+    >>> q = MeshQuery(tet)
+    >>> q.project(np.array([20.0, 0.0, 0.0]))
+    array([10.,  0.,  0.])
+    >>> q.segment_hits(np.array([1.0, 1.0, -5.0]), np.array([1.0, 1.0, 20.0]))
+    array([0.2 , 0.52])
     """
 
     def __init__(self, mesh: Mesh):
@@ -43,7 +56,30 @@ class MeshQuery:
         self._face_lo, self._face_hi = tri.min(axis=1), tri.max(axis=1)
 
     def section(self, axis: str, offset_mm: float, lo: np.ndarray, hi: np.ndarray) -> list[np.ndarray]:
-        """Contour polylines (K, 3) where the plane ``p[axis] = offset_mm`` cuts the mesh, within [lo, hi]."""
+        """Contour polylines where the plane ``p[axis] = offset_mm`` cuts the mesh, within [lo, hi].
+
+        Only faces reaching the plane inside the box (widened by 3 mm) are cut; the polylines are split
+        where they leave the box (widened by 2 mm), and pieces of fewer than two points are dropped.
+
+        Parameters
+        ----------
+        axis : {'x', 'y', 'z'}
+            The plane's normal axis.
+        offset_mm : float
+            The plane's position on that axis (mm).
+        lo, hi : (3,) float ndarray
+            Corners of the box of interest (mm).
+
+        Returns
+        -------
+        list of (K, 3) float64 ndarray
+            The contour pieces (mm), their ``axis`` coordinate exactly ``offset_mm``.
+
+        Raises
+        ------
+        ToolkitError
+            VTK reported an error.
+        """
         a = _AX[axis]
         normal = [0.0, 0.0, 0.0]
         normal[a] = 1.0
@@ -94,14 +130,40 @@ class MeshQuery:
         return polys
 
     def project(self, p: np.ndarray) -> np.ndarray:
-        """The nearest point of the surface to ``p`` (3,)."""
+        """The nearest point of the surface to ``p``.
+
+        Parameters
+        ----------
+        p : (3,) float ndarray
+            A point (mm).
+
+        Returns
+        -------
+        (3,) float64 ndarray
+            The closest surface point (mm).
+        """
         closest = [0.0, 0.0, 0.0]
         cell, sub, d2 = reference(0), reference(0), reference(0.0)
         self._loc.FindClosestPoint([float(v) for v in np.asarray(p, float)], closest, cell, sub, d2)
         return np.array(closest)
 
     def closest(self, p: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
-        """The closest surface point to ``p``: (face index, barycentric coordinates (3,), point (3,))."""
+        """The closest surface point to ``p``, with its face and barycentric coordinates.
+
+        Parameters
+        ----------
+        p : (3,) float ndarray
+            A point (mm).
+
+        Returns
+        -------
+        face : int
+            The face the closest point lies on.
+        bary : (3,) float64 ndarray
+            Its barycentric coordinates in that face (non-negative, summing to 1).
+        point : (3,) float64 ndarray
+            The point (mm), ``bary @ face_vertices``.
+        """
         closest = [0.0, 0.0, 0.0]
         cell, sub, d2 = reference(0), reference(0), reference(0.0)
         self._loc.FindClosestPoint([float(v) for v in np.asarray(p, float)], closest, cell, sub, d2)
@@ -120,6 +182,18 @@ class MeshQuery:
 
         VTK reports a crossing once per cell it touches: a hit on an edge or a
         vertex comes back two or more times; those are merged (to 1e-4 of the segment).
+
+        Parameters
+        ----------
+        a, b : (3,) float ndarray
+            The segment's ends (mm).
+        tol_mm : float, optional
+            The locator's intersection tolerance (mm).
+
+        Returns
+        -------
+        (K,) float64 ndarray
+            The crossings' positions along the segment (0 at ``a``, 1 at ``b``), rounded to 1e-4.
         """
         pts, ids = vtkPoints(), vtkIdList()
         self._loc.IntersectWithLine([float(v) for v in a], [float(v) for v in b], tol_mm, pts, ids)

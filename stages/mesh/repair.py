@@ -27,16 +27,57 @@ log = logging.getLogger("headmodel.stages.mesh.repair")
 def repair_surface(mesh: Mesh, max_hole_edges: int = 40) -> Mesh:
     """Make a surface closed, manifold and coherently outward (a no-op when it already is).
 
-    Removes duplicate faces, splits non-manifold vertices, removes the faces that make
-    edges non-manifold, closes the holes this leaves (up to ``max_hole_edges`` edges),
-    re-orients faces coherently and outward. Meant for the few defects a decimation
-    seam or a collapse can leave, not for broken meshes.
+    A closed surface with at most :data:`MAX_LOCAL_DEFECTS` non-manifold edges and vertices is mended
+    in place: the faces round each pinch are cut out, the holes filled with fans and the faces
+    oriented. Otherwise pymeshlab removes duplicate faces, splits non-manifold vertices, removes the
+    faces that make edges non-manifold, closes the holes this leaves (up to ``max_hole_edges`` edges)
+    and re-orients faces coherently and outward. Meant for the few defects a decimation
+    seam or a collapse can leave, not for broken meshes. Point and cell arrays are not kept.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The surface (mm).
+    max_hole_edges : int, optional
+        Largest hole closed, in boundary edges.
+
+    Returns
+    -------
+    Mesh
+        The repaired surface, same name; ``mesh`` itself when it was already closed, manifold and outward.
+
+    Examples
+    --------
+    >>> part = repair_surface(decimated["mandible"])  # doctest: +SKIP
+    >>> mesh_report(part).ok  # doctest: +SKIP
+    True
     """
     return repair_and_report(mesh, max_hole_edges)[0]
 
 
 def repair_and_report(mesh: Mesh, max_hole_edges: int = 40) -> tuple[Mesh, MeshReport]:
-    """:func:`repair_surface` and the topology report of what it returns (computed on the way)."""
+    """:func:`repair_surface` and the topology report of what it returns (computed on the way).
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The surface (mm).
+    max_hole_edges : int, optional
+        Largest hole closed, in boundary edges.
+
+    Returns
+    -------
+    mesh : Mesh
+        The repaired surface.
+    report : MeshReport
+        Its topology report (:func:`~stages.mesh.topology.mesh_report`).
+
+    Examples
+    --------
+    >>> part, rep = repair_and_report(decimated["mandible"])  # doctest: +SKIP
+    >>> rep.closed, rep.manifold  # doctest: +SKIP
+    (True, True)
+    """
     rep = mesh_report(mesh)
     if rep.ok:
         return mesh, rep

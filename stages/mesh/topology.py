@@ -53,6 +53,13 @@ class MeshReport:
         return self.closed and self.manifold and self.misoriented_edges == 0 and self.outward
 
     def to_dict(self) -> dict[str, Any]:
+        """The report as JSON-ready data (``run.json``), with ``ok``.
+
+        Returns
+        -------
+        dict
+            Every field, and ``ok``.
+        """
         d = asdict(self)
         d["ok"] = self.ok
         return d
@@ -65,16 +72,58 @@ def _edges(faces: np.ndarray) -> np.ndarray:
 
 
 def edge_keys(faces: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Every face's edges as ``(directed, undirected, key)``: (3M, 2) a->b in :func:`_edges`' order,
-    the same with the smaller vertex first, and (3M,) int64 keys ``a * n_vertices + b`` of the
-    undirected ones (one integer per edge: np.unique on it is ~10x np.unique(axis=0) on pairs)."""
+    """Every face's edges as directed pairs, undirected pairs and integer keys.
+
+    One integer per edge: ``np.unique`` on the keys is ~10x ``np.unique(axis=0)`` on pairs.
+
+    Parameters
+    ----------
+    faces : (M, 3) int ndarray
+        Triangle vertex indices.
+    n_vertices : int
+        The number of vertices (the keys' base).
+
+    Returns
+    -------
+    directed : (3M, 2) int64 ndarray
+        Edges a->b: all faces' first edges, then their second, then their third (edge k belongs to
+        face k % M).
+    undirected : (3M, 2) int64 ndarray
+        The same with the smaller vertex first.
+    keys : (3M,) int64 ndarray
+        ``a * n_vertices + b`` of the undirected edges.
+    """
     e = _edges(np.asarray(faces, np.int64))
     und = np.sort(e, axis=1)
     return e, und, und[:, 0] * n_vertices + und[:, 1]
 
 
 def component_labels(faces: np.ndarray, n_vertices: int) -> tuple[int, np.ndarray]:
-    """Connected components over vertices joined by face edges: (count, label per vertex)."""
+    """Connected components over vertices joined by face edges.
+
+    Parameters
+    ----------
+    faces : (M, 3) int ndarray
+        Triangle vertex indices.
+    n_vertices : int
+        The number of vertices; a vertex no face uses is a component of its own.
+
+    Returns
+    -------
+    count : int
+        The number of components.
+    labels : (N,) int ndarray
+        The component of each vertex.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from pipeline.data import Mesh
+    >>> tet = Mesh(np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10]], float),
+    ...            np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]))
+    >>> component_labels(tet.faces, tet.n_vertices)[0]
+    1
+    """
     if len(faces) == 0:
         return 0, np.zeros(n_vertices, np.int64)
     e = _edges(faces)
@@ -83,7 +132,29 @@ def component_labels(faces: np.ndarray, n_vertices: int) -> tuple[int, np.ndarra
 
 
 def signed_volume_mm3(vertices: np.ndarray, faces: np.ndarray) -> float:
-    """Signed enclosed volume (mm³): positive when faces are counter-clockwise seen from outside."""
+    """Signed enclosed volume: positive when faces are counter-clockwise seen from outside.
+
+    Parameters
+    ----------
+    vertices : (N, 3) float64 ndarray
+        Vertex positions (mm).
+    faces : (M, 3) int ndarray
+        Triangle vertex indices.
+
+    Returns
+    -------
+    float
+        The volume (mm³) by the divergence theorem; 0 without faces.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from pipeline.data import Mesh
+    >>> tet = Mesh(np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10]], float),
+    ...            np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]))
+    >>> round(signed_volume_mm3(tet.vertices_mm, tet.faces), 3)
+    166.667
+    """
     if len(faces) == 0:
         return 0.0
     a, b, c = (vertices[faces[:, i]] for i in range(3))
@@ -96,7 +167,20 @@ def _nonmanifold_vertices(faces: np.ndarray, n_vertices: int) -> int:
 
 
 def nonmanifold_vertex_ids(faces: np.ndarray, n_vertices: int) -> np.ndarray:
-    """The vertices whose incident faces form more than one fan (edge-connected group): pinches."""
+    """The vertices whose incident faces form more than one fan (edge-connected group): pinches.
+
+    Parameters
+    ----------
+    faces : (M, 3) int ndarray
+        Triangle vertex indices.
+    n_vertices : int
+        The number of vertices.
+
+    Returns
+    -------
+    (K,) int64 ndarray
+        The pinched vertices, sorted.
+    """
     m = len(faces)
     if m == 0:
         return np.zeros(0, np.int64)
@@ -127,7 +211,30 @@ def nonmanifold_vertex_ids(faces: np.ndarray, n_vertices: int) -> np.ndarray:
 
 
 def mesh_report(mesh: Mesh) -> MeshReport:
-    """Check topology and orientation of ``mesh`` (see module docstring)."""
+    """Check topology and orientation of ``mesh`` (see module docstring).
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The surface (mm).
+
+    Returns
+    -------
+    MeshReport
+        Counts of vertices, faces, components (vertices no face uses not counted), boundary,
+        non-manifold and misoriented edges, non-manifold, unreferenced vertices and degenerate faces,
+        the signed volume (mm³) and area (mm²), and whether it is closed, manifold and outward.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from pipeline.data import Mesh
+    >>> tet = Mesh(np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10]], float),
+    ...            np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]))
+    >>> rep = mesh_report(tet)
+    >>> rep.ok, rep.closed, round(rep.volume_mm3, 1)
+    (True, True, 166.7)
+    """
     v, f = mesh.vertices_mm, mesh.faces.astype(np.int64)
     n = len(v)
     ncomp, _ = component_labels(f, n)
@@ -162,12 +269,46 @@ def mesh_report(mesh: Mesh) -> MeshReport:
 
 
 def flip_faces(mesh: Mesh) -> Mesh:
-    """The same surface with every face's winding reversed."""
+    """The same surface with every face's winding reversed.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The surface.
+
+    Returns
+    -------
+    Mesh
+        Same vertices, point and cell arrays and name; faces ``[c, b, a]`` for ``[a, b, c]``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from pipeline.data import Mesh
+    >>> tet = Mesh(np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10]], float),
+    ...            np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]))
+    >>> mesh_report(flip_faces(tet)).outward
+    False
+    """
     return Mesh(mesh.vertices_mm, mesh.faces[:, ::-1], mesh.point_arrays, mesh.cell_arrays, mesh.name)
 
 
 def compact(mesh: Mesh, keep_faces: np.ndarray) -> Mesh:
-    """Keep the faces selected by a boolean mask and drop vertices no face uses."""
+    """Keep the faces selected by a boolean mask and drop vertices no face uses.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The surface.
+    keep_faces : (M,) bool ndarray
+        The faces to keep.
+
+    Returns
+    -------
+    Mesh
+        The kept faces on the renumbered used vertices, with the point and cell arrays of what is kept
+        and the same name.
+    """
     f = mesh.faces[keep_faces]
     used = np.zeros(mesh.n_vertices, bool)
     used[f.ravel()] = True
@@ -181,7 +322,25 @@ def compact(mesh: Mesh, keep_faces: np.ndarray) -> Mesh:
 def keep_large_pieces(mesh: Mesh, min_fraction: float = 0.0, min_faces: int = 0) -> tuple[Mesh, int]:
     """Drop connected pieces smaller than ``min_fraction`` of the largest or ``min_faces`` faces.
 
-    Returns the cleaned mesh and the number of pieces removed.
+    Parameters
+    ----------
+    mesh : Mesh
+        The surface.
+    min_fraction : float, optional
+        Smallest piece kept, as a fraction of the largest piece's face count.
+    min_faces : int, optional
+        Smallest piece kept, in faces.
+
+    Returns
+    -------
+    mesh : Mesh
+        The cleaned mesh (``mesh`` itself when nothing is removed).
+    removed : int
+        The number of pieces removed.
+
+    Examples
+    --------
+    >>> skin, n_removed = keep_large_pieces(skin, min_fraction=0.01)  # doctest: +SKIP
     """
     if mesh.n_faces == 0:
         return mesh, 0
@@ -202,8 +361,33 @@ def close_small_holes(mesh: Mesh, max_edges: int = 40) -> tuple[Mesh, int]:
 
     Loops are found on the undirected boundary edges (so a face turned the wrong
     way beside a hole does not hide it); the new faces take the orientation most
-    of the loop's neighbouring faces imply. Returns the mesh and the number of
-    holes closed.
+    of the loop's neighbouring faces imply. A triangular hole gets one face; a larger one a new
+    vertex at its centroid. Point and cell arrays are not kept.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The surface.
+    max_edges : int, optional
+        Largest hole closed, in boundary edges.
+
+    Returns
+    -------
+    mesh : Mesh
+        The mesh with the holes closed.
+    closed : int
+        The number of holes closed.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from pipeline.data import Mesh
+    >>> tet = Mesh(np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10]], float),
+    ...            np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]))
+    >>> opened = compact(tet, np.array([True, True, True, False]))
+    >>> closed, n = close_small_holes(opened)
+    >>> n, mesh_report(closed).ok
+    (1, True)
     """
     f = mesh.faces.astype(np.int64)
     n = mesh.n_vertices
@@ -261,6 +445,26 @@ def orient_coherently(mesh: Mesh) -> Mesh:
     Breadth-first over the faces of each piece from its first face: a neighbour
     that runs a shared edge the same way is flipped. Each piece then faces
     outward (positive enclosed volume). Non-manifold edges are skipped.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The surface.
+
+    Returns
+    -------
+    Mesh
+        The same vertices, arrays and name, faces re-wound.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from pipeline.data import Mesh
+    >>> tet = Mesh(np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10]], float),
+    ...            np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]))
+    >>> mixed = Mesh(tet.vertices_mm, np.vstack([tet.faces[:2], tet.faces[2:, ::-1]]))
+    >>> mesh_report(orient_coherently(mixed)).ok
+    True
     """
     from collections import deque
 

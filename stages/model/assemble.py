@@ -110,8 +110,36 @@ def attach_muscles(
 ) -> tuple[list[Muscle], dict[str, str], dict[str, Any]]:
     """Muscles of the table attached to the meshes by vertex indices.
 
-    Returns the muscles, the missing ones (name -> reason) and a check report
-    per muscle (origin/insertion distances to their anchors, bone crossings).
+    Each muscle's anchors are placed from the landmarks (with the origin's fallback anchor where
+    its landmarks are missing) and projected onto their surfaces: the origin patch is the skull
+    vertices within ``origin_radius_mm`` (scaled), the insertion the skin vertices within
+    ``insertion_radius_mm``; a sphincter's insertion is its ordered ring of skin vertices. A maxilla
+    origin moves to the cranium on a split skull without a maxilla.
+
+    Parameters
+    ----------
+    skin : Mesh
+        The model's skin (LPS mm).
+    skull : dict of str to Mesh
+        The skull parts (LPS mm).
+    landmarks : Landmarks
+        The model's landmarks (LPS mm), with ``missing``.
+    frame : dict
+        The head frame (``x``, ``y``, ``z`` axes in LPS), for the anchors' offsets.
+    scale : float
+        The head's scale against the generic one (the template fit's), for offsets and radii.
+    end_clearance_mm : float, optional
+        How far from its ends a muscle line may run in bone without counting as a crossing (mm).
+
+    Returns
+    -------
+    muscles : list of Muscle
+        The attached muscles, in the table's order.
+    missing : dict of str to str
+        ``muscle:<name>`` -> why it could not be attached (its lacking landmarks, or its part).
+    checks : dict of str to dict
+        Per muscle: anchor-to-surface distances (mm), length (mm) and bone crossings (radial), or the
+        ring's vertex count (sphincter).
     """
     placer = _Placer(landmarks, frame, scale)
     trees = {"skin": cKDTree(skin.vertices_mm), **{k: cKDTree(m.vertices_mm) for k, m in skull.items()}}
@@ -216,7 +244,29 @@ def _bone_crossings(
 def skin_regions(
     skin: Mesh, landmarks: Landmarks, frame: dict[str, Any], scale: float
 ) -> tuple[np.ndarray, dict[str, float]]:
-    """Region index per skin vertex (N,) and region name -> stiffness (N/mm), by the nearest region seed."""
+    """Region index per skin vertex and region name -> stiffness, by the nearest region seed.
+
+    A vertex belongs to the region of its nearest seed within that region's reach (scaled); the
+    others to the scalp/neck region, the last.
+
+    Parameters
+    ----------
+    skin : Mesh
+        The skin (LPS mm).
+    landmarks : Landmarks
+        The landmarks the seeds are placed from; seeds whose landmarks are missing are skipped.
+    frame : dict
+        The head frame (``x``, ``y``, ``z`` axes in LPS).
+    scale : float
+        The head's scale against the generic one.
+
+    Returns
+    -------
+    region : (N,) int32 ndarray
+        Each skin vertex's index into the names.
+    stiffness : dict of str to float
+        Region name -> spring stiffness (N/mm), in index order.
+    """
     placer = _Placer(landmarks, frame, scale)
     names = [r.name for r in REGIONS] + [OTHER_REGION[0]]
     stiffness = {r.name: r.stiffness_n_per_mm for r in REGIONS}
@@ -240,7 +290,29 @@ def skin_regions(
 def soft_tissue_springs(
     skin: Mesh, skull: dict[str, Mesh], region: np.ndarray, stiffness: dict[str, float]
 ) -> SoftTissueSprings:
-    """Springs from sampled bone vertices along their outward normal to the skin (see ``SpringRules``)."""
+    """Springs from sampled bone vertices along their outward normal to the skin (see ``SpringRules``).
+
+    From each bone vertex sampled on a ``SPRINGS.sample_mm`` grid, a ray along the outward normal
+    that meets the skin within ``max_depth_mm`` before any other bone gives a spring to the skin
+    vertex nearest the hit; its stiffness is its region's, scaled by ``depth_reference_mm`` over its
+    rest length.
+
+    Parameters
+    ----------
+    skin : Mesh
+        The skin (LPS mm).
+    skull : dict of str to Mesh
+        The skull parts (LPS mm).
+    region : (N,) int ndarray
+        Each skin vertex's region index (:func:`skin_regions`).
+    stiffness : dict of str to float
+        Region name -> stiffness (N/mm), in index order.
+
+    Returns
+    -------
+    SoftTissueSprings
+        One row per spring: part, skull vertex, skin vertex, rest length (mm), stiffness (N/mm).
+    """
     names = list(stiffness)
     k_region = np.array([stiffness[n] for n in names])
     skin_q = MeshQuery(skin)
@@ -278,8 +350,32 @@ def snap_landmarks(
 
     A vertex is moved only when the landmark lies on the surface (not a
     construction point such as sella), the move is under
-    ``max_move_mm`` and no adjacent face turns over; returns the
-    updated meshes, the model landmarks and the snap distance per landmark (mm).
+    ``max_move_mm``, the vertex is no other landmark's and no adjacent face turns over.
+
+    Parameters
+    ----------
+    skin : Mesh
+        The skin (LPS mm).
+    skull : dict of str to Mesh
+        The skull parts (LPS mm).
+    landmarks : Landmarks
+        The landmarks (LPS mm); each goes to its rule's part (unknown names: the skin), and is
+        skipped when the model lacks that part.
+    move : bool, optional
+        Move vertices onto landmarks (False: only find the nearest vertices).
+    max_move_mm : float, optional
+        The longest move (mm).
+
+    Returns
+    -------
+    skin : Mesh
+        The skin with moved vertices.
+    skull : dict of str to Mesh
+        The skull parts with moved vertices.
+    landmarks : dict of str to ModelLandmark
+        Name -> (mesh, vertex, position, confidence, source).
+    snap_mm : dict of str to float
+        Name -> distance from the landmark to its vertex after snapping (0 where moved; mm).
     """
     verts = {"skin": skin.vertices_mm.copy(), **{k: m.vertices_mm.copy() for k, m in skull.items()}}
     faces = {"skin": skin.faces, **{k: m.faces for k, m in skull.items()}}
@@ -316,7 +412,19 @@ def _move_ok(v: np.ndarray, f: np.ndarray, i: int, x: np.ndarray) -> bool:
 
 
 def muscle_lines(model: HeadModel) -> list[np.ndarray]:
-    """Each muscle as a polyline (K, 3): origin -> insertion centroids, or its closed ring."""
+    """Each muscle as a polyline: origin -> insertion centroids, or its closed ring.
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model.
+
+    Returns
+    -------
+    list of (K, 3) float64 ndarray
+        One per muscle in ``model.muscles``' order (LPS mm): two points for a radial muscle, the ring
+        closed on its first vertex for a sphincter.
+    """
     meshes = {"skin": model.skin, **model.skull}
     out = []
     for m in model.muscles:
@@ -336,6 +444,18 @@ def unseen_teeth(skull: dict[str, Mesh], fit_report: dict[str, Any] | None) -> l
     An X-ray or scan route fits the dentate template: without UIT (LIT) nothing measured the upper (lower)
     teeth, which an edentulous patient does not have (``absent_parts`` leaves them out). Empty for
     the routes that do not report which tips were measured (CT, photos).
+
+    Parameters
+    ----------
+    skull : dict of str to Mesh
+        The model's skull parts.
+    fit_report : dict or None
+        The route's fit report (``skull.incisor_tips_measured`` lists the tips measured).
+
+    Returns
+    -------
+    list of str
+        At most one warning.
     """
     seen = ((fit_report or {}).get("skull") or {}).get("incisor_tips_measured")
     if seen is None:
@@ -371,11 +491,46 @@ def assemble_model(
 ) -> tuple[HeadModel, dict[str, Any]]:
     """Put skin, skull parts, landmarks, muscles, regions and springs into a HeadModel.
 
+    Parts in ``absent_parts`` are left out with their landmarks; landmarks are snapped to vertices
+    (:func:`snap_landmarks`), the skin gets its ``region`` point array (:func:`skin_regions`), muscles
+    are attached (:func:`attach_muscles`) and springs built (:func:`soft_tissue_springs`). Without
+    landmarks the model has skin and skull only.
+
+    Parameters
+    ----------
+    surfaces : dict of str to Mesh
+        The final surfaces (``surfaces``), LPS mm: ``skin`` and skull parts.
+    route : dict
+        The plan's route (``plan.route``): its ``name`` and ``accuracy_class``.
+    params : AssembleParams
+        Layer switches, snap and clearance limits (mm), absent parts.
+    landmarks : Landmarks, optional
+        The landmarks (``landmarks``), LPS mm.
+    fit_report : dict, optional
+        The template fit's report (``report.fit``): the head's scale and, without porions and
+        orbitales, its frame.
+
     Returns
     -------
-    model : the layered model; what could not be built is in ``model.missing``.
-    report : snap distances, muscle checks (bone crossings, anchor distances),
-        spring and region counts.
+    model : HeadModel
+        The layered model; what could not be built is in ``model.missing``.
+    report : dict
+        Snap distances, muscle checks (bone crossings, anchor distances),
+        spring and region counts, the frame's source and warnings.
+
+    Raises
+    ------
+    StageError
+        The route produced no skin or no skull surface, or no head frame can be found.
+
+    Examples
+    --------
+    >>> from stages.model.assemble import assemble_model
+    >>> route = {"name": "ct", "accuracy_class": "high"}
+    >>> model, report = assemble_model(surfaces, route, landmarks=landmarks, fit_report=fit_report,
+    ...                                springs=False)  # doctest: +SKIP
+    >>> len(model.muscles), sorted(model.missing)[:2]  # doctest: +SKIP
+    (29, [])
     """
     if "skin" not in surfaces:
         raise StageError("assemble_model", None, "the route produced no skin surface")

@@ -57,12 +57,39 @@ def fit_template(
 ) -> tuple[dict[str, Mesh], dict[str, Any]]:
     """Fit the generic model's surfaces to the patient's (similarity, per part, then non-rigid).
 
+    The template surfaces listed in ``parts`` that the route has are fitted
+    (:func:`stages.model.register.fit_template`); with a label map, the CT's field of view and its
+    largest voxel size shape the fit.
+
+    Parameters
+    ----------
+    surfaces : dict of str to Mesh
+        The patient's smoothed surfaces (``surfaces_smooth``), LPS mm.
+    params : FitParams
+        ``parts`` and the ``registration`` settings.
+    labels : LabelMap, optional
+        The CT route's label map (``labels``), for the field of view and voxel size.
+
     Returns
     -------
-    template_fit : the template's surfaces moved onto the patient (LPS mm; the
+    template_fit : dict of str to Mesh
+        The template's surfaces moved onto the patient (LPS mm; the
         generic's faces, so its landmark faces and vertex numbers carry over).
-    report : the global similarity (generic -> patient), per-part similarity,
-        residual distances (mm), flipped faces and the stiffness schedule used.
+    report : dict
+        The global similarity (generic -> patient), per-part similarity,
+        residual distances (mm), flipped faces, the stiffness schedule and voxel size used.
+
+    Raises
+    ------
+    StageError
+        The route produced no skin surface.
+
+    Examples
+    --------
+    >>> from stages.model.fit import fit_template
+    >>> fitted, report = fit_template(smooth, labels=labels)  # doctest: +SKIP
+    >>> round(report["global"]["scale"], 3)  # doctest: +SKIP
+    1.012
     """
     g = load_generic()
     template = {k: m for k, m in g.surfaces.items() if k in params.parts and k in surfaces}
@@ -178,7 +205,43 @@ def locate_landmarks(
     ``max_rule_voxel_mm``); on coarser scans the transfer from a
     stiffer fit is kept. Confidence: 1 when the rule agrees with the transfer to
     1 mm, falling off with the difference; 0.6 / (1 + fit residual) for a
-    transferred-only landmark.
+    transferred-only landmark. User landmarks replace automatic ones by name (confidence 1).
+    Landmarks near the CT's field-of-view edge, or where the fitted template found no patient
+    surface, are missing, with the reason.
+
+    Parameters
+    ----------
+    surfaces : dict of str to Mesh
+        The patient's smoothed surfaces (``surfaces_smooth``), LPS mm.
+    fit : dict of str to Mesh
+        The fitted template (``template_fit``).
+    fit_report : dict
+        The fit's report (``report.fit``): global similarity, per-part residuals, voxel size.
+    params : LandmarkParams
+        Gate, margins (mm), confidences and the transfer-only list.
+    labels : LabelMap, optional
+        The CT's label map (``labels``), for the field of view.
+    user : InputPath, optional
+        The user's landmark file (``input.landmarks``).
+
+    Returns
+    -------
+    Landmarks
+        The landmarks found (LPS mm; ``source`` says ``rule``, ``transferred`` or ``user``), and
+        ``missing``: name -> reason.
+
+    Raises
+    ------
+    InputError
+        The user's landmark file cannot be read.
+
+    Examples
+    --------
+    >>> from stages.model.fit import fit_template, locate_landmarks
+    >>> fitted, report = fit_template(smooth, labels=labels)  # doctest: +SKIP
+    >>> lms = locate_landmarks(smooth, fitted, report, labels=labels, gate_mm=5.0)  # doctest: +SKIP
+    >>> lms["N"].source, lms.missing  # doctest: +SKIP
+    ('rule', {})
     """
     g = load_generic()
     S = Similarity.from_dict(fit_report["global"])
@@ -269,7 +332,25 @@ def _user_landmarks(user: Any) -> dict[str, Landmark]:
 
 
 def model_frame(landmarks: Landmarks, fit_report: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The head frame: from the porions and orbitales when present, else the fit's similarity."""
+    """The head frame: from the porions and orbitales when present, else the fit's similarity.
+
+    Parameters
+    ----------
+    landmarks : Landmarks
+        The model's landmarks (LPS mm).
+    fit_report : dict, optional
+        A template fit's report, whose global similarity gives the frame when landmarks are missing.
+
+    Returns
+    -------
+    dict
+        ``origin_mm``, unit axes ``x``, ``y``, ``z`` (LPS) and ``source``.
+
+    Raises
+    ------
+    StageError
+        Porions or orbitales missing and no template fit.
+    """
     need = ("Po_L", "Po_R", "Or_L", "Or_R")
     if all(n in landmarks for n in need):
         f = head_frame(*(np.array(landmarks[n].position_mm) for n in need))

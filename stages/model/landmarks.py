@@ -46,11 +46,37 @@ class SurfaceQuery(Protocol):
     """What the rules need from a surface (an SDF, a mesh)."""
 
     def section(self, axis: Axis, offset_mm: float, lo: np.ndarray, hi: np.ndarray) -> list[np.ndarray]:
-        """Contour polylines (K, 3) of the surface in the plane ``p[axis] = offset``, within the box."""
+        """Contour polylines of the surface in the plane ``p[axis] = offset``, within the box.
+
+        Parameters
+        ----------
+        axis : {'x', 'y', 'z'}
+            The plane's normal axis.
+        offset_mm : float
+            The plane's position on it (mm).
+        lo, hi : (3,) float ndarray
+            The box's corners (mm).
+
+        Returns
+        -------
+        list of (K, 3) float ndarray
+            The contour pieces (mm).
+        """
         ...
 
     def project(self, p: np.ndarray) -> np.ndarray:
-        """The nearest surface point to ``p`` (3,)."""
+        """The nearest surface point to ``p``.
+
+        Parameters
+        ----------
+        p : (3,) float ndarray
+            A point (mm).
+
+        Returns
+        -------
+        (3,) float ndarray
+            The surface point (mm).
+        """
         ...
 
 
@@ -548,6 +574,8 @@ def _in_box(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 
 @dataclass
 class LocateResult:
+    """Where a rule placed its landmark: the position (mm; NaN when not found), whether it was found, and why not."""
+
     position_mm: np.ndarray
     ok: bool
     why: str = ""
@@ -759,11 +787,37 @@ def locate_all(
 ) -> dict[str, LocateResult]:
     """Place landmarks (all, or ``names``) on the given part surfaces.
 
-    Rules that refer to other landmarks run after them (the table is ordered so).
+    Rules that refer to other landmarks run after them (the table is ordered so); with ``names``,
+    the landmarks they refer to run too.
     ``box_scale`` (per axis x, y, z) scales the search boxes with the head, as
     the seeds are: the boxes are sized for the generic head, and a rule whose
     box reaches a different part of a larger head's contour is a different
     rule (a 10 % larger head with the generic boxes moves the sella ~1 mm).
+
+    Parameters
+    ----------
+    queries : dict of str to SurfaceQuery
+        Part name (``skin``, ``cranium``, ...) -> its surface (a :class:`~stages.mesh.query.MeshQuery`
+        or the phantom's exact SDF); a rule whose part is missing is not found.
+    seeds : callable (Rule) -> (3,) ndarray
+        Each rule's seed point in the surfaces' frame (mm).
+    names : sequence of str, optional
+        The landmarks wanted; default all of :data:`LANDMARKS`.
+    box_scale : float or sequence of 3 float, optional
+        Search-box scale per axis (x, y, z).
+
+    Returns
+    -------
+    dict of str to LocateResult
+        Landmark name -> its result, in the table's order.
+
+    Examples
+    --------
+    >>> from stages.mesh.query import MeshQuery
+    >>> found = locate_all({k: MeshQuery(m) for k, m in surfaces.items()},
+    ...                    lambda r: np.asarray(r.seed, float))  # doctest: +SKIP
+    >>> found["Pog"].ok, found["Pog"].position_mm  # doctest: +SKIP
+    (True, array([  0.2, -96.1, -71.8]))
     """
     ctx = _Ctx(queries, seeds, np.broadcast_to(np.asarray(box_scale, float), (3,)).copy())
     out: dict[str, LocateResult] = {}
@@ -784,6 +838,27 @@ def head_frame(po_l: np.ndarray, po_r: np.ndarray, or_l: np.ndarray, or_r: np.nd
 
     Origin: mid-porion; x: from right to left porion; z: normal of the plane
     through the porions and the mid-orbitale, upward; y = z × x (posterior).
+
+    Parameters
+    ----------
+    po_l, po_r : (3,) float ndarray
+        Left and right porion (mm).
+    or_l, or_r : (3,) float ndarray
+        Left and right orbitale (mm).
+
+    Returns
+    -------
+    dict of str to list of float
+        ``origin_mm`` (3,) and the unit axes ``x``, ``y``, ``z`` (3,) in the points' frame.
+
+    Examples
+    --------
+    >>> f = head_frame(np.array([70.0, 0, 0]), np.array([-70.0, 0, 0]), np.array([35.0, -80, 0]),
+    ...                np.array([-35.0, -80, 0]))
+    >>> np.array([f["x"], f["y"], f["z"]]) + 0.0
+    array([[1., 0., 0.],
+           [0., 1., 0.],
+           [0., 0., 1.]])
     """
     origin = (po_l + po_r) / 2
     x = po_l - po_r

@@ -119,22 +119,72 @@ class Similarity:
 
     @staticmethod
     def identity() -> Similarity:
+        """The identity similarity.
+
+        Returns
+        -------
+        Similarity
+            Scale 1, no rotation, no translation.
+        """
         return Similarity(1.0, np.eye(3), np.zeros(3))
 
     def apply(self, p: np.ndarray) -> np.ndarray:
+        """Map points: ``scale · R p + t``.
+
+        Parameters
+        ----------
+        p : (N, 3) or (3,) float array_like
+            Points (mm).
+
+        Returns
+        -------
+        ndarray
+            The mapped points (mm), same shape.
+
+        Examples
+        --------
+        >>> Similarity(2.0, np.eye(3), np.array([10.0, 0.0, 0.0])).apply(np.array([[1.0, 1.0, 1.0]]))
+        array([[12.,  2.,  2.]])
+        """
         return self.scale * np.asarray(p, float) @ self.rotation.T + self.translation_mm
 
     def after(self, other: Similarity) -> Similarity:
-        """``self ∘ other``: p -> self(other(p))."""
+        """``self ∘ other``: p -> self(other(p)).
+
+        Parameters
+        ----------
+        other : Similarity
+            The similarity applied first.
+
+        Returns
+        -------
+        Similarity
+            The composition.
+        """
         R = self.rotation @ other.rotation
         return Similarity(self.scale * other.scale, R, self.scale * self.rotation @ other.translation_mm
                           + self.translation_mm)  # fmt: skip
 
     def inverse(self) -> Similarity:
+        """The inverse map.
+
+        Returns
+        -------
+        Similarity
+            p -> R^T (p - t) / scale.
+        """
         Ri = self.rotation.T
         return Similarity(1.0 / self.scale, Ri, -(Ri @ self.translation_mm) / self.scale)
 
     def to_dict(self) -> dict[str, Any]:
+        """The similarity as JSON-ready data (for reports).
+
+        Returns
+        -------
+        dict
+            ``scale``, ``rotation`` (3 x 3 list), ``translation_mm`` and ``rotation_deg_xyz`` (Euler angles,
+            deg, extrinsic x-y-z).
+        """
         return {
             "scale": float(self.scale),
             "rotation": np.asarray(self.rotation).round(8).tolist(),
@@ -144,11 +194,47 @@ class Similarity:
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> Similarity:
+        """Read back :meth:`to_dict`'s data.
+
+        Parameters
+        ----------
+        d : dict
+            With ``scale``, ``rotation`` and ``translation_mm``.
+
+        Returns
+        -------
+        Similarity
+            The similarity.
+        """
         return Similarity(float(d["scale"]), np.array(d["rotation"]), np.array(d["translation_mm"]))
 
 
 def umeyama(src: np.ndarray, dst: np.ndarray, w: np.ndarray | None = None, scale: bool = True) -> Similarity:
-    """Least-squares similarity mapping ``src`` (N, 3) onto ``dst`` (N, 3) (Umeyama 1991), weighted."""
+    """Least-squares similarity mapping ``src`` onto ``dst`` (Umeyama 1991), weighted.
+
+    Parameters
+    ----------
+    src : (N, 3) float ndarray
+        Source points (mm).
+    dst : (N, 3) float ndarray
+        Their targets (mm).
+    w : (N,) float ndarray, optional
+        Weights (normalised here); default equal.
+    scale : bool, optional
+        Fit the scale; False gives a rigid transform.
+
+    Returns
+    -------
+    Similarity
+        The map minimising the weighted squared distances (a proper rotation, no reflection).
+
+    Examples
+    --------
+    >>> src = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    >>> S = umeyama(src, 2 * src + [10.0, 0, 0])
+    >>> round(S.scale, 6), S.translation_mm.round(6)
+    (2.0, array([10.,  0.,  0.]))
+    """
     w = np.ones(len(src)) if w is None else np.asarray(w, float)
     w = w / w.sum()
     mu_s, mu_d = w @ src, w @ dst
@@ -243,8 +329,37 @@ def similarity_icp(
 ) -> tuple[Similarity, float, float]:
     """Trimmed symmetric ICP of the template parts onto the patient parts (same names).
 
-    Returns the similarity (template -> patient), the mean pair distance (mm)
-    and the fraction of template samples that found a partner.
+    Each iteration pairs template samples with the patient surface (point-to-plane, trimmed, normals
+    agreeing) and patient samples with the template, and solves :func:`umeyama` on all pairs; the
+    search radius shrinks with the fit.
+
+    Parameters
+    ----------
+    template : dict of str to Mesh
+        Template parts (generic frame, mm); parts without a target are ignored.
+    targets : dict of str to _Target
+        The patient parts, sampled for closest-point queries.
+    init : Similarity
+        The starting similarity (template -> patient).
+    iterations : int, optional
+        The most iterations.
+    max_mm : float, optional
+        The first search radius (mm).
+    scale : bool, optional
+        Fit the scale.
+    sample_mm : float, optional
+        Template sampling (mm); default ``settings.icp_sample_mm``.
+    settings : RegistrationSettings, optional
+        Trims, thresholds and convergence.
+
+    Returns
+    -------
+    similarity : Similarity
+        Template -> patient.
+    mean_distance : float
+        The mean pair distance (mm) of the last iteration.
+    matched_fraction : float
+        The fraction of template samples that found a partner.
     """
     srcs = {}
     for k, m in template.items():
@@ -320,11 +435,35 @@ def _initial_guesses(template: dict[str, Mesh], patient: dict[str, Mesh]) -> lis
 
 
 def warp_points(p: np.ndarray, rest: np.ndarray, moved: np.ndarray, sigma_mm: float = 6.0, k: int = 16) -> np.ndarray:
-    """Carry points (N, 3) of the template frame along with template vertices ``rest`` -> ``moved``.
+    """Carry points of the template frame along with template vertices ``rest`` -> ``moved``.
 
     Each point takes the Gaussian-weighted mean displacement of its ``k``
     nearest template vertices (σ = ``sigma_mm``, never less than the nearest
     distance), i.e. the fit's deformation field read off at that point.
+
+    Parameters
+    ----------
+    p : (N, 3) or (3,) float ndarray
+        Points in the template's frame (mm).
+    rest : (V, 3) float ndarray
+        Template vertices before the fit (mm).
+    moved : (V, 3) float ndarray
+        The same vertices after it (mm).
+    sigma_mm : float, optional
+        The Gaussian's σ (mm).
+    k : int, optional
+        Vertices averaged per point.
+
+    Returns
+    -------
+    (N, 3) float64 ndarray
+        The carried points (mm).
+
+    Examples
+    --------
+    >>> rest = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    >>> warp_points(np.array([0.5, 0.0, 0.0]), rest, rest + [1.0, 0.0, 0.0])
+    array([[1.5, 0. , 0. ]])
     """
     p = np.asarray(p, float).reshape(-1, 3)
     tree = cKDTree(rest)
@@ -340,10 +479,18 @@ def warp_points(p: np.ndarray, rest: np.ndarray, moved: np.ndarray, sigma_mm: fl
 class FitResult:
     """The template fitted to a patient.
 
-    global_similarity : generic frame -> patient LPS; surfaces : the template's
-    meshes moved onto the patient (same faces as the generic); similar : the
-    template's meshes after the similarity stages only (global and per part);
-    report : residual distances (mm) per surface, flipped faces, the stiffness schedule.
+    Attributes
+    ----------
+    global_similarity : Similarity
+        Generic frame -> patient LPS.
+    part_similarity : dict of str to Similarity
+        Each part's refined similarity (the global one where the part overlaps too little).
+    surfaces : dict of str to Mesh
+        The template's meshes moved onto the patient (same faces as the generic), LPS mm.
+    similar : dict of str to Mesh
+        The template's meshes after the similarity stages only (global and per part).
+    report : dict
+        Residual distances (mm) per surface, flipped faces, the stiffness schedule.
     """
 
     global_similarity: Similarity
@@ -375,7 +522,24 @@ def stiffness_schedule(voxel_mm: float, settings: RegistrationSettings = DEFAULT
     A coarse scan is trusted less in detail: no round is softer than
     ``stiffness_schedule[-1] × (voxel / reference_voxel_mm)²`` (the
     membrane's length scale grows with the voxel), so 5 mm slices keep the
-    template's shape where they cannot show it.
+    template's shape where they cannot show it. Rounds that the floor makes equal are merged.
+
+    Parameters
+    ----------
+    voxel_mm : float
+        The scan's largest voxel size (mm).
+    settings : RegistrationSettings, optional
+        ``stiffness_schedule`` and ``reference_voxel_mm``.
+
+    Returns
+    -------
+    list of float
+        Decreasing stiffnesses (times the mean edge length squared).
+
+    Examples
+    --------
+    >>> stiffness_schedule(2.0), stiffness_schedule(5.0)
+    ([100.0, 25.0, 6.0], [100.0, 37.5])
     """
     floor = settings.stiffness_schedule[-1] * max(1.0, voxel_mm / settings.reference_voxel_mm) ** 2
     out: list[float] = []
@@ -476,11 +640,42 @@ def fit_template(
 ) -> FitResult:
     """Fit the template's surfaces (generic frame) to the patient's (same names, LPS mm).
 
-    ``fov``: the scan's field of view as an LPS box (lo, hi), when it cuts the head;
-    ``voxel_mm``: the scan's largest voxel size, which sets how soft the fit may get;
-    ``init``: a known approximate similarity (template -> patient), tried first among the starts
-    (a surface scan's face-only coverage moves its centroid, which the other starts align on);
-    ``settings``: the samplings, trims and stiffnesses of the fit.
+    A global similarity from several starting poses (a second search around the best when none
+    comes close), a similarity per part, then a regularised non-rigid ICP per part (module
+    docstring). A poor global fit is a warning.
+
+    Parameters
+    ----------
+    template : dict of str to Mesh
+        The generic model's surfaces (generic frame, mm).
+    patient : dict of str to Mesh
+        The patient's surfaces by the same names (LPS mm); must include ``skin``.
+    fov : tuple of ((3,) ndarray, (3,) ndarray), optional
+        The scan's field of view as an LPS box (lo, hi), when it cuts the head.
+    voxel_mm : float, optional
+        The scan's largest voxel size (mm), which sets how soft the fit may get.
+    init : Similarity, optional
+        A known approximate similarity (template -> patient), tried first among the starts
+        (a surface scan's face-only coverage moves its centroid, which the other starts align on).
+    settings : RegistrationSettings, optional
+        The samplings, trims and stiffnesses of the fit.
+
+    Returns
+    -------
+    FitResult
+        The similarities, the fitted and the similarity-only surfaces, and the report.
+
+    Raises
+    ------
+    ValueError
+        The patient has no skin surface.
+
+    Examples
+    --------
+    >>> from stages.model.generic import load_generic
+    >>> fit = fit_template(load_generic().surfaces, surfaces, voxel_mm=1.0)  # doctest: +SKIP
+    >>> fit.report["parts"]["skin"]["residual_p95_mm"]  # doctest: +SKIP
+    0.62
     """
     import time
 

@@ -60,6 +60,18 @@ class Anchor:
     offset_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def mirrored(self) -> Anchor:
+        """The same anchor on the other side: landmark names ``_L`` <-> ``_R``, offset x negated.
+
+        Returns
+        -------
+        Anchor
+            The mirrored anchor.
+
+        Examples
+        --------
+        >>> Anchor("cranium", {"Zy_L": 1.0}, (5.0, 0.0, 2.0)).mirrored()
+        Anchor(part='cranium', landmarks={'Zy_R': 1.0}, offset_mm=(-5.0, 0.0, 2.0))
+        """
         lm = {_mirror_name(k): w for k, w in self.landmarks.items()}
         o = self.offset_mm
         return Anchor(self.part, lm, (-o[0], o[1], o[2]))
@@ -103,7 +115,15 @@ class MuscleSpec:
     origin_fallback: Anchor | None = None
 
     def sides(self) -> list[MuscleSpec]:
-        """The left and right copies (names ``<name>_L``/``_R``), or the midline muscle itself."""
+        """The left and right copies (names ``<name>_L``/``_R``), or the midline muscle itself.
+
+        The right copy's anchors (origin, its fallback, insertion, ring centre) are mirrored.
+
+        Returns
+        -------
+        list of MuscleSpec
+            ``[left, right]`` for a bilateral muscle, ``[self]`` otherwise.
+        """
         if not self.bilateral:
             return [self]
         right = MuscleSpec(
@@ -246,7 +266,19 @@ MUSCLES: tuple[MuscleSpec, ...] = (
 
 
 def muscle_specs() -> list[MuscleSpec]:
-    """Every muscle of the model, left and right (29: 13 radial kinds × 2, 2 orbicularis oculi, 1 oris)."""
+    """Every muscle of the model, left and right (29: 13 radial kinds × 2, 2 orbicularis oculi, 1 oris).
+
+    Returns
+    -------
+    list of MuscleSpec
+        In the order of :data:`MUSCLES`, each bilateral one as its left then right copy.
+
+    Examples
+    --------
+    >>> specs = muscle_specs()
+    >>> len(specs), specs[0].name
+    (29, 'frontalis_L')
+    """
     return [s for m in MUSCLES for s in m.sides()]
 
 

@@ -58,7 +58,23 @@ PTS_ORIGIN_PX = 1.0  # the .pts files' top-left pixel centre (1-based, MATLAB's)
 
 
 def frontal_name(label: str) -> str | None:
-    """Our frontal feature-point name for a label, or None (labels are case-sensitive for R/L)."""
+    """Our frontal feature-point name for a label, or None (labels are case-sensitive for R/L).
+
+    Parameters
+    ----------
+    label : str
+        A label from a point file (surrounding blanks ignored).
+
+    Returns
+    -------
+    str or None
+        The name when it is one of :data:`FRONTAL_NAMES`.
+
+    Examples
+    --------
+    >>> frontal_name(" eye_R_01 "), frontal_name("eye_r_01")
+    ('eye_R_01', None)
+    """
     s = label.strip()
     return s if s in _NAMES else None
 
@@ -78,8 +94,34 @@ def _lid(poly: np.ndarray) -> np.ndarray:
 
 
 def ray_hits(centre: np.ndarray, ring: np.ndarray, angles: np.ndarray) -> list[tuple[int, float, np.ndarray]]:
-    """Where rays from ``centre`` at ``angles`` (image coordinates) leave the closed polygon ``ring``
-    (K, 2): per ray (edge index k, position u along edge k -> k+1, the point)."""
+    """Where rays from ``centre`` at ``angles`` (image coordinates) leave the closed polygon ``ring``.
+
+    Parameters
+    ----------
+    centre : (2,) float ndarray
+        The rays' origin (px).
+    ring : (K, 2) float ndarray
+        The closed polygon (px), its last vertex joined to its first.
+    angles : (R,) float ndarray
+        The rays' angles (rad; image coordinates, rows down).
+
+    Returns
+    -------
+    list of tuple of (int, float, (2,) ndarray)
+        Per ray: the edge index k, the position u along edge k -> k+1, and the point (px) of its
+        farthest crossing.
+
+    Raises
+    ------
+    ValueError
+        A ray meets no edge (the contour does not surround its centre).
+
+    Examples
+    --------
+    >>> square = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [0.0, 2.0]])
+    >>> ray_hits(np.array([1.0, 1.0]), square, np.array([0.0]))
+    [(1, 0.5, array([2., 1.]))]
+    """
     a, b = ring, np.roll(ring, -1, axis=0)
     e = b - a
     w = a - centre
@@ -103,7 +145,23 @@ def _ray_polygon(centre: np.ndarray, ring: np.ndarray, angles: np.ndarray) -> np
 
 
 def centroid(ring: np.ndarray) -> np.ndarray:
-    """Area centroid of a closed polygon (K, 2); the vertex mean when it is degenerate."""
+    """Area centroid of a closed polygon; the vertex mean when it is degenerate.
+
+    Parameters
+    ----------
+    ring : (K, 2) float ndarray
+        The polygon's vertices in order.
+
+    Returns
+    -------
+    (2,) float64 ndarray
+        The centroid.
+
+    Examples
+    --------
+    >>> centroid(np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [0.0, 2.0]]))
+    array([1., 1.])
+    """
     x, y = ring[:, 0], ring[:, 1]
     xn, yn = np.roll(x, -1), np.roll(y, -1)
     cross = x * yn - xn * y
@@ -141,8 +199,7 @@ def _assemble(
 
 
 def from_ibug68(p68: np.ndarray) -> dict[str, tuple[float, float]]:
-    """Our 63 points from the iBUG/300-W 68-point layout ((68, 2) px in our convention: 0-based from the
-    top-left pixel's centre, as :func:`read_pts` returns them).
+    """Our 63 points from the iBUG/300-W 68-point layout.
 
     Jaw 0-16 are the outline (patient's right to left); 31-35 the lower nose
     (their 33 is the subnasale, 31/35 the alae); eyes 36-41 (right: 36 lateral
@@ -150,6 +207,17 @@ def from_ibug68(p68: np.ndarray) -> dict[str, tuple[float, float]]:
     (left: 42 medial, 43-44 upper, 45 lateral, 46-47 lower) resampled onto our
     lid fractions; the outer lip 48-59 (48 right corner, 51 top, 54 left
     corner, 57 bottom) is the mouth ring.
+
+    Parameters
+    ----------
+    p68 : (68, 2) float ndarray
+        The points (column, row) px in our convention: 0-based from the top-left pixel's centre, as
+        :func:`read_pts` returns them.
+
+    Returns
+    -------
+    dict of str to (float, float)
+        Our 63 names -> (column, row) px.
     """
     p = np.asarray(p68, float).reshape(68, 2)
     eyes = {
@@ -164,13 +232,32 @@ def from_ibug68(p68: np.ndarray) -> dict[str, tuple[float, float]]:
 
 
 def read_pts(path: str | Path) -> np.ndarray:
-    """The points of an iBUG ``.pts`` file ((n, 2) px; ``version: 1``, ``n_points: N``, ``{ ... }``).
+    """The points of an iBUG ``.pts`` file (``version: 1``, ``n_points: N``, ``{ ... }``).
 
     The file's coordinates are 1-based (MATLAB's: the top-left pixel's centre is (1, 1), as the
     300-W annotations are made and as menpo and other readers take them); they are returned in our
     convention, 0-based, so 1 px less on each axis.
 
-    Raises :class:`InputError` naming the file when it is not in that format.
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The ``.pts`` file.
+
+    Returns
+    -------
+    (68, 2) float64 ndarray
+        (column, row) px, 0-based.
+
+    Raises
+    ------
+    InputError
+        The file is not in that format, its count disagrees with ``n_points``, it has other than 68
+        points, or a point is not finite (the file named).
+
+    Examples
+    --------
+    >>> p68 = read_pts("data/s01/frontal.pts")  # doctest: +SKIP
+    >>> pts = from_ibug68(p68)  # doctest: +SKIP
     """
     p = Path(path)
     fix = "Give an iBUG .pts file: 'version: 1', 'n_points: 68', then '{', 68 lines 'x y', '}'."
@@ -216,12 +303,22 @@ MP_OVAL_WIDENING = 0.05
 
 
 def from_mediapipe(p478: np.ndarray) -> dict[str, tuple[float, float]]:
-    """Our 63 points from MediaPipe's face mesh ((468 or 478, 2) px).
+    """Our 63 points from MediaPipe's face mesh.
 
     Lids: the mesh's eye contours (medial -> lateral corner); nose: its alae
     (64, 294) and subnasale (2); mouth: the outer lip ring; outline: the face
     oval from the right side down round the chin (152) to the left side,
     between its points level with the alae, widened by ``MP_OVAL_WIDENING``.
+
+    Parameters
+    ----------
+    p478 : (468, 2) or (478, 2) float ndarray
+        The mesh's points (column, row) px.
+
+    Returns
+    -------
+    dict of str to (float, float)
+        Our 63 names -> (column, row) px.
     """
     p = np.asarray(p478, float)
     eyes = {s: (p[u], p[lo]) for s, (u, lo) in _MP_EYE.items()}
@@ -290,13 +387,36 @@ def _mesh_on_full_range_crop(fm, img: np.ndarray, name: str) -> np.ndarray | Non
 
 
 def detect_mediapipe(image_rgb: np.ndarray, source: str | Path) -> tuple[dict[str, tuple[float, float]], np.ndarray]:
-    """Detect the face mesh on an RGB photo (H, W, 3) uint8: (our 63 points, the mesh (478, 2) px).
+    """Detect the face mesh on an RGB photo: our 63 points and the mesh.
 
     The mesh's own detector finds faces that fill a good part of the photo; when it finds none, the
     full-range detector (faces up to ~5 m from the camera) looks for one, and the mesh is fitted on
     a crop round the most confident (``FULL_RANGE_CROP_MARGIN``), its points mapped back.
 
-    Raises :class:`InputError` naming ``source`` when neither finds a face.
+    Parameters
+    ----------
+    image_rgb : (H, W, 3) uint8 ndarray
+        The photo.
+    source : str or pathlib.Path
+        The photo's file, named in the error and the log.
+
+    Returns
+    -------
+    points : dict of str to (float, float)
+        Our 63 names -> (column, row) px.
+    mesh : (478, 2) float64 ndarray
+        The face mesh's points (px).
+
+    Raises
+    ------
+    InputError
+        Neither detector finds a face (``source`` named).
+
+    Examples
+    --------
+    >>> pts, mesh = detect_mediapipe(read_photo_image(Path("frontal.jpg")), "frontal.jpg")  # doctest: +SKIP
+    >>> len(pts), mesh.shape  # doctest: +SKIP
+    (63, (478, 2))
     """
     import os
 
@@ -332,6 +452,17 @@ def photo_landmarks(points_px: dict[str, tuple[float, float]]) -> dict[str, np.n
     left (05); the mouth: its horizontal extremes are the cheilia, its top and
     bottom near the middle the labrale superius and inferius. Columns grow
     toward the patient's left (a photo facing the patient).
+
+    Parameters
+    ----------
+    points_px : dict of str to (float, float)
+        Feature points by name, (column, row) px.
+
+    Returns
+    -------
+    dict of str to (2,) float64 ndarray
+        Landmark name (``En_R``, ``Ex_L``, ``Al_R``, ``Sn``, ``Ch_L``, ``Ls``, ``Li``, ...) -> px, for
+        those the points allow.
     """
     out: dict[str, np.ndarray] = {}
 
@@ -369,8 +500,24 @@ def photo_landmarks(points_px: dict[str, tuple[float, float]]) -> dict[str, np.n
 
 
 def contour_distance_px(points_px: dict[str, tuple[float, float]], truth_px: dict[str, tuple[float, float]]) -> dict:
-    """Per group, each point's distance (px) to the truth: to the same-named point for the nose, to the
-    truth's polyline for the contour groups (lids, mouth ring, outline), whose sampling is a convention."""
+    """Per group, each point's distance to the truth.
+
+    To the same-named point for the nose, to the truth's polyline for the contour groups (lids, mouth
+    ring, outline), whose sampling is a convention.
+
+    Parameters
+    ----------
+    points_px : dict of str to (float, float)
+        Feature points found (px).
+    truth_px : dict of str to (float, float)
+        The true feature points (px).
+
+    Returns
+    -------
+    dict of str to (K,) float64 ndarray
+        Group name (``eye_R``, ``eye_L``, ``nose``, ``mouth``, ``outline``) -> distances (px) of its
+        points present in both.
+    """
     from stages.ceph.contours import profile_distance_px
 
     out: dict[str, np.ndarray] = {}

@@ -90,7 +90,26 @@ def _largest(mask: np.ndarray) -> np.ndarray:
 
 
 def segment_skin(image_rgb: np.ndarray, mask: np.ndarray | None = None) -> tuple[np.ndarray, str]:
-    """The head's region on a profile photo: (mask (H, W) bool, how it was found)."""
+    """The head's region on a profile photo, and how it was found.
+
+    Skin and lip chroma in YCbCr; when that region is implausible (under 3 % or over 90 % of the
+    image, or most of the border) the distance from the background colour above an Otsu threshold
+    (at least 10). A user mask replaces both. Holes are filled and the largest connected region kept.
+
+    Parameters
+    ----------
+    image_rgb : (H, W, 3) uint8 ndarray
+        The profile photo.
+    mask : (H, W) bool ndarray, optional
+        A user mask (True = head).
+
+    Returns
+    -------
+    mask : (H, W) bool ndarray
+        The head's region.
+    how : str
+        How it was found.
+    """
     if mask is not None:
         return _largest(np.asarray(mask, bool)), "user mask"
     _, cb, cr = _ycbcr(image_rgb)
@@ -136,7 +155,27 @@ def _facing_right(mask: np.ndarray) -> bool:
 
 
 def front_contour(mask: np.ndarray, facing: str = "auto") -> tuple[np.ndarray, bool]:
-    """(contour (K, 2) px from the top of the head down the face to the image's lower edge, facing right)."""
+    """The front contour from the top of the head down the face to the image's lower edge.
+
+    Parameters
+    ----------
+    mask : (H, W) bool ndarray
+        The head's region.
+    facing : {'auto', 'left', 'right'}, optional
+        Which way the face looks; ``auto``: the side whose edge turns most.
+
+    Returns
+    -------
+    contour : (K, 2) float64 ndarray
+        (column, row) px, sub-pixel, from the top of the head down the facing side.
+    facing_right : bool
+        Whether the face looks toward increasing columns.
+
+    Raises
+    ------
+    ValueError
+        The head's outline is shorter than 50 points.
+    """
     ring = _outline(mask)
     if len(ring) < 50:
         raise ValueError("the head's outline is too short")
@@ -155,9 +194,25 @@ def front_contour(mask: np.ndarray, facing: str = "auto") -> tuple[np.ndarray, b
 
 
 def curvature(contour_px: np.ndarray, sigma_px: float, facing_right: bool) -> tuple[np.ndarray, np.ndarray]:
-    """(smoothed contour (K, 2), signed curvature (K,) 1/px): eq. 2 on the scale-space-smoothed contour.
+    """Eq. 2 on the scale-space-smoothed contour: the smoothed contour and its signed curvature.
 
     The contour must be sampled at 1 px (see :func:`trace_profile`); positive is convex toward the face's front.
+
+    Parameters
+    ----------
+    contour_px : (K, 2) float ndarray
+        The front contour (column, row) px, at 1 px steps.
+    sigma_px : float
+        The Gaussian smoothing of the coordinates (px).
+    facing_right : bool
+        Whether the face looks toward increasing columns (sets the sign).
+
+    Returns
+    -------
+    smoothed : (K, 2) float64 ndarray
+        The smoothed contour (px).
+    kappa : (K,) float64 ndarray
+        Signed curvature (1/px).
     """
     c = np.column_stack([ndimage.gaussian_filter1d(contour_px[:, i], sigma_px, mode="nearest") for i in range(2)])
     d = np.gradient(c, axis=0)  # D_s = P_{i+1} - P_i (central)
@@ -183,11 +238,33 @@ class ProfileTrace:
 def profile_landmarks(
     contour: np.ndarray, kappa: np.ndarray, facing_right: bool, px_mm: float, raw: np.ndarray | None = None
 ) -> tuple[dict[str, int], list[tuple[int, int, int, int]]]:
-    """Name the profile landmarks on a 1 px-sampled contour: (name -> index, candidates).
+    """Name the profile landmarks on a 1 px-sampled contour.
 
     ``contour`` is the smoothed contour ``kappa`` was computed on; ``raw`` the unsmoothed one at the same
     samples, on which each landmark is refined within its candidate's piece (smoothing fills the narrow
-    lip notch). A candidate is (peak index, +1 convex / -1 concave, piece start, piece end).
+    lip notch). A candidate is (peak index, +1 convex / -1 concave, piece start, piece end); pieces
+    shorter than 2 mm or with a peak under :data:`MIN_CURVATURE_PER_MM` are not candidates.
+
+    Parameters
+    ----------
+    contour : (K, 2) float ndarray
+        The smoothed contour (px).
+    kappa : (K,) float ndarray
+        Its signed curvature (1/px).
+    facing_right : bool
+        Whether the face looks toward increasing columns.
+    px_mm : float
+        Millimetres per pixel at the midline.
+    raw : (K, 2) float ndarray, optional
+        The unsmoothed contour at the same samples; default ``contour``.
+
+    Returns
+    -------
+    names : dict of str to int
+        Landmark name (``Prn``, ``Sn``, ``Ls``, ``Sto``, ``Li``, ``B'``, ``Pog'``, ``N'``, ``G'``,
+        ``Me'``, ``Gn'``) -> contour index, for those found.
+    candidates : list of tuple of 4 int
+        The curvature candidates.
     """
     raw = contour if raw is None else raw
     a = raw[:, 0] * (1.0 if facing_right else -1.0)  # anterior coordinate
@@ -272,9 +349,40 @@ def trace_profile(
     facing: str = "auto",
     sigma_mm: float = 3.0,
 ) -> ProfileTrace:
-    """Segment, trace and name the profile landmarks of a profile photo (``px_mm`` mm per pixel at the midline).
+    """Segment, trace and name the profile landmarks of a profile photo.
 
-    Raises :class:`InputError` naming ``source`` when no head silhouette or no pronasale/chin is found.
+    Parameters
+    ----------
+    image_rgb : (H, W, 3) uint8 ndarray
+        The profile photo.
+    px_mm : float
+        Millimetres per pixel at the midline (an estimate suffices: it sizes tolerances).
+    source : str or pathlib.Path
+        The photo's file, named in the errors.
+    mask : (H, W) bool ndarray, optional
+        A user head mask.
+    facing : {'auto', 'left', 'right'}, optional
+        Which way the face looks.
+    sigma_mm : float, optional
+        Scale-space smoothing before the curvature (mm).
+
+    Returns
+    -------
+    ProfileTrace
+        The front contour (1 px steps), its curvature, facing, landmarks (px), candidates and how the
+        head was segmented.
+
+    Raises
+    ------
+    InputError
+        No head region, no usable silhouette, or the curvature gives no pronasale, subnasale, lips,
+        stomion or soft pogonion (``source`` named).
+
+    Examples
+    --------
+    >>> tr = trace_profile(read_photo_image(Path("profile.jpg")), 0.25, "profile.jpg")  # doctest: +SKIP
+    >>> tr.facing_right, tr.landmarks_px["Prn"]  # doctest: +SKIP
+    (False, (212.4, 388.0))
     """
     region, how = segment_skin(image_rgb, mask)
     if region.sum() < 0.01 * region.size:
@@ -299,10 +407,32 @@ def trace_profile(
 def name_contour(
     contour: np.ndarray, facing_right: bool, px_mm: float, sigma_mm: float = 3.0
 ) -> tuple[dict[str, tuple[float, float]], np.ndarray, list, list[str]]:
-    """Curvature (eq. 2) and the named landmarks on a front contour sampled at 1 px (K, 2), whose
-    image rows point down the face (a levelled contour for a pitched head, see ``stages.photo.fit``).
+    """Curvature (eq. 2) and the named landmarks on a front contour sampled at 1 px.
 
-    Returns (name -> px, curvature (K,), candidates, names of the required landmarks not found).
+    The contour's image rows point down the face (a levelled contour for a pitched head, see
+    ``stages.photo.fit``).
+
+    Parameters
+    ----------
+    contour : (K, 2) float ndarray
+        The front contour (column, row) px at 1 px steps.
+    facing_right : bool
+        Whether the face looks toward increasing columns.
+    px_mm : float
+        Millimetres per pixel at the midline.
+    sigma_mm : float, optional
+        Scale-space smoothing (mm; at least 1 px).
+
+    Returns
+    -------
+    landmarks : dict of str to (float, float)
+        Name -> (column, row) px on ``contour``.
+    kappa : (K,) float64 ndarray
+        The curvature (1/px).
+    candidates : list of tuple of 4 int
+        The curvature candidates (:func:`profile_landmarks`).
+    missing : list of str
+        The required landmarks (``Prn``, ``Sn``, ``Ls``, ``Sto``, ``Li``, ``Pog'``) not found.
     """
     smooth, kappa = curvature(contour, max(1.0, sigma_mm / px_mm), facing_right)
     names, cands = profile_landmarks(smooth, kappa, facing_right, px_mm, raw=contour)

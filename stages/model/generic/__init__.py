@@ -65,7 +65,29 @@ class GenericModel:
     source: dict
 
     def landmark_positions(self, surfaces: dict[str, Mesh]) -> dict[str, np.ndarray]:
-        """Landmark positions (mm) on deformed copies of the template surfaces (same faces)."""
+        """Landmark positions on deformed copies of the template surfaces (same faces).
+
+        A landmark on a surface keeps its face and barycentric coordinates; a construction point (sella,
+        face -1) is carried by the deformation of its surface's vertices (:func:`~stages.model.register.warp_points`).
+
+        Parameters
+        ----------
+        surfaces : dict of str to Mesh
+            Deformed template surfaces by name, with the template's faces; landmarks of surfaces not
+            given are left out.
+
+        Returns
+        -------
+        dict of str to (3,) float64 ndarray
+            Landmark name -> position (mm, the surfaces' frame).
+
+        Examples
+        --------
+        >>> g = load_generic()
+        >>> moved = g.landmark_positions({"skin": g.surfaces["skin"]})  # doctest: +SKIP
+        >>> moved["Prn"]  # doctest: +SKIP
+        array([  0.1, -112.4,  -18.9])
+        """
         from stages.model.register import warp_points
 
         out = {}
@@ -82,7 +104,26 @@ class GenericModel:
 
 
 def load_generic(folder: Path | None = None) -> GenericModel:
-    """Read the generic model (the package's, or one rebuilt into ``folder``)."""
+    """Read the generic model (the package's, or one rebuilt into ``folder``).
+
+    Loaded models are cached (two folders at most).
+
+    Parameters
+    ----------
+    folder : pathlib.Path, optional
+        A folder written by :func:`build_generic`; default the package's :data:`GENERIC_DIR`.
+
+    Returns
+    -------
+    GenericModel
+        Surfaces (``skin`` and the skull parts) and landmarks in the generic frame (mm).
+
+    Examples
+    --------
+    >>> g = load_generic()
+    >>> sorted(g.surfaces)
+    ['cranium', 'mandible', 'maxilla', 'skin', 'teeth_lower', 'teeth_upper']
+    """
     return _load(str(folder or GENERIC_DIR))
 
 
@@ -100,8 +141,19 @@ def _load(folder: str) -> GenericModel:
 
 
 def frontal_point_faces(folder: Path | None = None) -> dict[str, tuple[int, tuple[float, float, float]]]:
-    """The template skin's 63 frontal feature points (the paper's photo route, ``stages.photo.features``):
-    name -> (face index, barycentric coordinates) on the template skin; {} when not built."""
+    """The template skin's 63 frontal feature points (the paper's photo route, ``stages.photo.features``).
+
+    Parameters
+    ----------
+    folder : pathlib.Path, optional
+        The generic model's folder; default the package's.
+
+    Returns
+    -------
+    dict of str to (int, (float, float, float))
+        Name -> (face index, barycentric coordinates) on the template skin; {} when
+        ``frontal_points.json`` is not built.
+    """
     f = Path(folder or GENERIC_DIR) / "frontal_points.json"
     if not f.is_file():
         return {}
@@ -110,8 +162,21 @@ def frontal_point_faces(folder: Path | None = None) -> dict[str, tuple[int, tupl
 
 
 def build_frontal_points(out_dir: Path = GENERIC_DIR) -> dict[str, tuple[int, tuple[float, float, float]]]:
-    """Annotate the template's 63 frontal feature points: the bundled phantom's exact ones (as its photos
-    define them, ``sample_volumes.photos``) projected onto the template skin (``frontal_points.json``)."""
+    """Annotate the template's 63 frontal feature points and write ``frontal_points.json``.
+
+    The bundled phantom's exact points (as its photos define them, ``sample_volumes.photos``) are
+    projected onto the template skin.
+
+    Parameters
+    ----------
+    out_dir : pathlib.Path, optional
+        The generic model's folder; default the package's.
+
+    Returns
+    -------
+    dict of str to (int, (float, float, float))
+        :func:`frontal_point_faces` of the file written.
+    """
     from sample_volumes.anatomy import build_anatomy
     from sample_volumes.photos import Camera, frontal_feature_points_3d
     from sample_volumes.presets import preset_params
@@ -148,7 +213,31 @@ def build_frontal_points(out_dir: Path = GENERIC_DIR) -> dict[str, tuple[int, tu
 
 
 def build_generic(out_dir: Path = GENERIC_DIR) -> GenericModel:
-    """Run the CT route on the bundled phantom and write the template into ``out_dir``."""
+    """Run the CT route on the bundled phantom and write the template into ``out_dir``.
+
+    The phantom's CT is read, segmented, contoured, smoothed and decimated (curvature-adaptive, to
+    :data:`TEMPLATE_FACES`); its ground-truth landmarks are projected onto the meshes. The surfaces
+    (VTP) and ``generic.json`` are written.
+
+    Parameters
+    ----------
+    out_dir : pathlib.Path, optional
+        Where to write; default the package's :data:`GENERIC_DIR`.
+
+    Returns
+    -------
+    GenericModel
+        The model as :func:`load_generic` reads it back.
+
+    Raises
+    ------
+    RuntimeError
+        The phantom's truth lacks landmarks of the vocabulary.
+
+    Examples
+    --------
+    >>> g = build_generic(Path("/tmp/generic"))  # doctest: +SKIP
+    """
     from pipeline.stage import load_stages
     from stages.ct.decimate import decimate
     from stages.ct.segment import segment_ct
