@@ -75,7 +75,25 @@ _BY_LOWER.update({"a point": "A", "b point": "B", "point a": "A", "point b": "B"
 
 
 def vocabulary_name(label: str) -> str | None:
-    """Our landmark name for a label (our name, ISBI number or ISBI name), or None."""
+    """Our landmark name for a label (our name, ISBI number or ISBI name), or None.
+
+    ISBI names and a few aliases (``point A``) match ignoring case, ``_`` and ``-``.
+
+    Parameters
+    ----------
+    label : str
+        A label from a landmark file.
+
+    Returns
+    -------
+    str or None
+        The vocabulary name, or None for a label we do not know.
+
+    Examples
+    --------
+    >>> vocabulary_name("1"), vocabulary_name("Soft tissue pogonion"), vocabulary_name("ear")
+    ('S', "Pog'", None)
+    """
     s = label.strip()
     if s in RULES:
         return s
@@ -119,8 +137,33 @@ def _dicom_float(ds: Any, tag: str) -> list[float] | None:
 def read_radiograph(path: str | Path) -> ImageFile:
     """Pixels and header geometry of a cephalogram (DICOM, PNG, TIFF).
 
-    Raises :class:`InputError` naming the file when it is missing, not an
-    image, truncated, or not single-channel.
+    A DICOM file (by suffix or its ``DICM`` preamble) is read with its rescale applied and MONOCHROME1
+    inverted, and only its geometry tags (ImagerPixelSpacing, else PixelSpacing;
+    DistanceSourceToDetector, DistanceSourceToPatient); grey stored as RGB is taken as grey.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The cephalogram file.
+
+    Returns
+    -------
+    ImageFile
+        The image (rows, cols) (DICOM: float32 after a rescale, else its stored type; PNG/TIFF as
+        stored), the pixel spacing (column, row) mm and its source when the header gives it, and the
+        header's source-film and source-patient distances (mm) or None.
+
+    Raises
+    ------
+    InputError
+        The file is missing, not an image, truncated, in colour, or not a single 2D image of at
+        least 16 px (the file named).
+
+    Examples
+    --------
+    >>> img = read_radiograph("data/s01/lateral.dcm")  # doctest: +SKIP
+    >>> img.image.shape, img.pixel_spacing_mm  # doctest: +SKIP
+    ((2400, 1935), (0.1, 0.1))
     """
     p = Path(path)
     if not p.is_file():
@@ -204,13 +247,38 @@ def read_image_points(
 ) -> PointFile:
     """2D landmarks (and contours) from an ISBI txt, labelme JSON, CSV or our sidecar JSON.
 
-    ``names`` maps a label to our name or None (unknown); default: the
-    landmark vocabulary with ISBI numbers and names. ``run_key`` (the run-file
-    key that named the file) and ``formats_fix`` (the formats the caller
-    accepts) go into the errors; defaults: a cephalogram's.
+    The format is found from the content (module docstring). Unknown labels are a warning and are
+    listed in the result; for a CSV, rows ``contour:<label>,x,y`` append to a polyline.
 
-    Raises :class:`InputError` naming the file when it is missing, malformed
-    or holds no landmark.
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The landmark file.
+    names : callable (str) -> str or None, optional
+        Maps a label to our name or None (unknown); default: the landmark vocabulary with ISBI numbers
+        and names (:func:`vocabulary_name`).
+    run_key : str, optional
+        The run-file key that named the file, for the errors; default a cephalogram's.
+    formats_fix : str, optional
+        The formats the caller accepts, for the errors; default a cephalogram's.
+
+    Returns
+    -------
+    PointFile
+        ``points_px``: name -> (column, row) px from the top-left pixel's centre; ``contours_px``:
+        label -> (K, 2) float64 px; ``unknown`` labels; ``format``; ``geometry`` (a sidecar's, else None).
+
+    Raises
+    ------
+    InputError
+        The file is missing, malformed (JSON, CSV header, a row too short, a point that is not a finite
+        x, y pair) or holds no landmark (the file named).
+
+    Examples
+    --------
+    >>> pf = read_image_points("data/s01/lateral.txt")  # doctest: +SKIP
+    >>> pf.format, pf.points_px["S"]  # doctest: +SKIP
+    ('ISBI 2015', (835.0, 996.0))
     """
     p = Path(path)
     names = names or vocabulary_name
@@ -292,9 +360,31 @@ def _looks_isbi(text: str) -> bool:
 
 
 def read_geometry_sidecar(path: str | Path) -> dict[str, Any]:
-    """A geometry sidecar: ours (``pixel_mm``, ``source_midsagittal_mm``, ``source_film_mm``,
-    ``ear_rod_px``, or a full ``source_mm``/``film_point_mm``/axes view) or the phantom's
-    ``geometry`` block. Returns the dictionary, with the phantom's axis names normalised."""
+    """Read a cephalogram's geometry sidecar.
+
+    The sidecar is ours (``pixel_mm``, ``source_midsagittal_mm``, ``source_film_mm``, ``ear_rod_px``,
+    or a full ``source_mm``/``film_point_mm``/axes view) or the phantom's ``geometry`` block.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The sidecar JSON.
+
+    Returns
+    -------
+    dict
+        The geometry, with the phantom's axis names normalised (:func:`normalise_geometry`).
+
+    Raises
+    ------
+    InputError
+        The file is missing, not valid JSON or not a JSON object.
+
+    Examples
+    --------
+    >>> read_geometry_sidecar("data/s01/lateral_geometry.json")  # doctest: +SKIP
+    {'pixel_mm': [0.1, 0.1], 'source_midsagittal_mm': 1524.0, 'source_film_mm': 1674.0}
+    """
     p = Path(path)
     if not p.is_file():
         raise InputError(p, "the geometry sidecar does not exist.", "Check inputs.cephalograms.*_geometry.")
@@ -308,7 +398,24 @@ def read_geometry_sidecar(path: str | Path) -> dict[str, Any]:
 
 
 def normalise_geometry(g: dict[str, Any]) -> dict[str, Any]:
-    """Map the phantom's sidecar keys onto :class:`stages.ceph.geometry.CephView` keys."""
+    """Map the phantom's sidecar keys onto :class:`stages.ceph.geometry.CephView` keys.
+
+    Parameters
+    ----------
+    g : dict
+        A geometry sidecar's content.
+
+    Returns
+    -------
+    dict
+        A copy with ``film_u_axis``/``film_v_axis`` also as ``u``/``v`` and a scalar ``pixel_mm`` as
+        a pair.
+
+    Examples
+    --------
+    >>> normalise_geometry({"pixel_mm": 0.1})
+    {'pixel_mm': [0.1, 0.1]}
+    """
     out = dict(g)
     if "film_u_axis" in g:
         out["u"], out["v"] = g["film_u_axis"], g["film_v_axis"]
@@ -400,7 +507,39 @@ def load_cephalogram(
     geometry: InputPath | None,
     params: ReadCephParams,
 ) -> Cephalogram:
-    """One view: pixels, 2D landmarks and contours, and the projection geometry (module docstring)."""
+    """One view: pixels, 2D landmarks and contours, and the projection geometry.
+
+    A sidecar with a full projection (source, film point, axes, pixel spacing, principal point) is
+    used as it is; otherwise a standard cephalostat is set up from L1 and L2 (sidecar, DICOM header or
+    parameters), the pixel spacing (parameter, sidecar, DICOM header or ruler, in that order) and the
+    ear rods (parameter, sidecar, marked porions or, with a warning, the image centre); the lateral
+    face direction follows S and N.
+
+    Parameters
+    ----------
+    image : InputPath
+        The radiograph.
+    view : {'lateral', 'pa'}
+        The view.
+    landmarks : InputPath
+        Its 2D landmark file.
+    geometry : InputPath or None
+        Its geometry sidecar; without it, a geometry the landmark file carries (phantom sidecar).
+    params : ReadCephParams
+        Default distances, overrides and rulers.
+
+    Returns
+    -------
+    Cephalogram
+        The image, the view, pixel spacing (mm), L1 and L2 (mm), the landmarks (px), the geometry
+        (:class:`~stages.ceph.geometry.CephView` as a dict), contours (px) and provenance.
+
+    Raises
+    ------
+    InputError
+        A file cannot be read, landmarks lie outside the image, L2 is not beyond L1, or the pixel
+        spacing is unknown.
+    """
     img = read_radiograph(image.path)
     pf = read_image_points(landmarks.path)
     side = read_geometry_sidecar(geometry.path) if geometry is not None else normalise_geometry(pf.geometry or {})
@@ -480,7 +619,45 @@ def read_cephalograms(
     pa_landmarks: InputPath | None = None,
     pa_geometry: InputPath | None = None,
 ) -> dict[str, Cephalogram]:
-    """Read the lateral (and PA) cephalograms with their 2D landmarks and geometry (view -> Cephalogram)."""
+    """Read the lateral (and PA) cephalograms with their 2D landmarks and geometry (view -> Cephalogram).
+
+    Parameters
+    ----------
+    lateral : InputPath
+        The lateral cephalogram (``input.ceph_lateral``).
+    lateral_landmarks : InputPath
+        Its 2D landmarks (``input.ceph_lateral_landmarks``).
+    params : ReadCephParams
+        Cephalostat distances (L1, L2; mm), pixel-spacing overrides, rulers and ear-rod positions.
+    lateral_geometry : InputPath, optional
+        The lateral view's geometry sidecar.
+    pa : InputPath, optional
+        The PA cephalogram.
+    pa_landmarks : InputPath, optional
+        Its 2D landmarks (required with ``pa``).
+    pa_geometry : InputPath, optional
+        The PA view's geometry sidecar.
+
+    Returns
+    -------
+    dict of str to Cephalogram
+        ``lateral`` and, when given, ``pa`` (see :func:`load_cephalogram`).
+
+    Raises
+    ------
+    InputError
+        A PA image without its landmarks, or a view that cannot be read (:func:`load_cephalogram`).
+
+    Examples
+    --------
+    >>> from pipeline.data import InputPath
+    >>> from stages.io.ceph_files import read_cephalograms
+    >>> cephs = read_cephalograms(InputPath(Path("data/lateral.dcm"), "ceph_lateral"),
+    ...                           InputPath(Path("data/lateral.txt"), "ceph_lateral_landmarks"),
+    ...                           lateral_pixel_mm=0.1)  # doctest: +SKIP
+    >>> cephs["lateral"].provenance["geometry"]  # doctest: +SKIP
+    'standard cephalostat (L1 1524 mm, L2 1674 mm), face toward the right'
+    """
     out = {"lateral": load_cephalogram(lateral, "lateral", lateral_landmarks, lateral_geometry, params)}
     if pa is not None:
         if pa_landmarks is None:

@@ -322,21 +322,43 @@ def _slice_geometry(folder: Path, hs: list[_Header], params: ReadDicomParams) ->
 def read_dicom(ct: InputPath, params: ReadDicomParams) -> Volume:
     """Read the CT series of a DICOM folder into a Volume in HU (int16, LPS mm).
 
+    Headers are read first (only the tags the pipeline needs), the series chosen (the CT series
+    with the most slices, or ``params.series``), the slice geometry checked; a tilted gantry or
+    uneven spacing is resampled onto a regular grid (or refused), truncated slices skipped (or
+    refused), and pixel padding handled before the pixels are read by SimpleITK (GDCM) from the sorted
+    file list. A series whose slices are thicker or farther apart than
+    :data:`THICK_SLICE_WARN_MM` gets a warning note.
+
     Parameters
     ----------
-    ct : the run input ``inputs.ct``: a folder of DICOM files, or a volume file in HU
-        (``VOLUME_SUFFIXES``; see the module docstring).
-    params : :class:`ReadDicomParams`.
+    ct : InputPath
+        The run input ``inputs.ct``: a folder of DICOM files, or a volume file in HU
+        (:data:`VOLUME_SUFFIXES`; see the module docstring).
+    params : ReadDicomParams
+        Series choice, tolerances (mm, deg) and what to do with irregular or truncated series.
 
     Returns
     -------
-    Volume : HU voxels (int16), geometry from the headers, de-identified info.
+    Volume
+        HU voxels (int16) with spacing, origin and direction (LPS mm) from the checked headers, and a
+        de-identified :class:`~pipeline.data.SeriesInfo` (modality, scanner, kernel, slice thickness,
+        patient position, notes on what the reader did).
 
     Raises
     ------
-    InputError : not a folder, no DICOM, no CT series, missing geometry,
-        gantry tilt or uneven slice spacing (named, with the figures), or
-        GDCM cannot decode the pixels.
+    InputError
+        Not a folder, no DICOM, no CT series, missing geometry,
+        gantry tilt or uneven slice spacing with ``irregular=refuse`` (named, with the figures),
+        truncated slices with ``truncated=refuse``, or GDCM cannot decode the pixels; a volume file
+        that cannot be read or holds no air at about -1000 HU.
+
+    Examples
+    --------
+    >>> from pipeline.data import InputPath
+    >>> from stages.io.dicom import read_dicom
+    >>> ct = read_dicom(InputPath(Path("data/s01/CT"), "ct"), irregular="refuse")  # doctest: +SKIP
+    >>> ct.spacing_mm, ct.info.n_files  # doctest: +SKIP
+    ((0.488, 0.488, 1.0), 214)
     """
     folder = Path(ct.path)
     if not folder.exists():

@@ -25,7 +25,30 @@ MARKUPS_SCHEMA = (
 
 
 def write_markups_json(landmarks: Landmarks, path: str | Path, descriptions: dict[str, str] | None = None) -> Path:
-    """Write a Slicer markups point list (LPS, mm)."""
+    """Write a Slicer markups point list (LPS, mm).
+
+    One ``Fiducial`` node with a control point per landmark (label = name), following Slicer's
+    schema v1.0.3, so the file opens in 3D Slicer directly.
+
+    Parameters
+    ----------
+    landmarks : Landmarks
+        The landmarks (LPS mm).
+    path : str or pathlib.Path
+        The destination (``.mrk.json``).
+    descriptions : dict of str to str, optional
+        Landmark name -> description; default each landmark's ``source``.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
+
+    Examples
+    --------
+    >>> write_markups_json(landmarks, "out/landmarks.mrk.json")  # doctest: +SKIP
+    PosixPath('out/landmarks.mrk.json')
+    """
     descriptions = descriptions or {}
     points = []
     for i, lm in enumerate(landmarks.points, 1):
@@ -66,7 +89,30 @@ def write_markups_json(landmarks: Landmarks, path: str | Path, descriptions: dic
 def write_landmarks_csv(
     landmarks: Landmarks, path: str | Path, extra: dict[str, dict[str, object]] | None = None
 ) -> Path:
-    """Write ``name,x_mm,y_mm,z_mm`` (+ extra columns per landmark name)."""
+    """Write ``name,x_mm,y_mm,z_mm`` (+ extra columns per landmark name).
+
+    Coordinates are written with 4 decimals (LPS mm).
+
+    Parameters
+    ----------
+    landmarks : Landmarks
+        The landmarks, written in their order.
+    path : str or pathlib.Path
+        The destination CSV.
+    extra : dict of str to dict, optional
+        Landmark name -> {column: value}; the columns (sorted) follow the coordinates, empty where a
+        landmark has no value.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
+
+    Examples
+    --------
+    >>> write_landmarks_csv(landmarks, "out/landmarks.csv", {"Me": {"confidence": 0.9}})  # doctest: +SKIP
+    PosixPath('out/landmarks.csv')
+    """
     extra = extra or {}
     cols = sorted({k for row in extra.values() for k in row})
     p = Path(path)
@@ -115,12 +161,36 @@ def _read_fcsv(p: Path, source: str) -> list[Landmark]:
 
 
 def read_landmarks(path: str | Path, source: str = "user") -> Landmarks:
-    """Read landmarks from a 3D Slicer markups file (``.mrk.json``, or the legacy ``.fcsv``) or a CSV
-    with name and x, y, z columns (``name,x_mm,y_mm,z_mm``, LPS).
+    """Read landmarks from a 3D Slicer markups file or a CSV.
 
-    Markups in RAS are converted to LPS (x and y negated); unnamed ``.fcsv`` points are named
-    ``F-1``, ``F-2``, ... in file order. Raises :class:`InputError` with the file named when it is
-    missing, malformed, in units other than mm, or has no points.
+    The file is a ``.mrk.json`` (or the legacy ``.fcsv``), or a CSV with name and x, y, z columns
+    (``name,x_mm,y_mm,z_mm``, or ``label`` and ``x``, ``y``, ``z``; LPS).
+    Markups in RAS are converted to LPS (x and y negated); markups points whose position is not
+    ``defined`` are skipped; unnamed ``.fcsv`` points are named ``F-1``, ``F-2``, ... in file order.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The landmark file.
+    source : str, optional
+        The ``source`` recorded on every landmark.
+
+    Returns
+    -------
+    Landmarks
+        The points in file order (LPS mm), confidence 1.
+
+    Raises
+    ------
+    InputError
+        The file is missing, malformed, in units other than mm, has no points or non-finite
+        coordinates (the file named).
+
+    Examples
+    --------
+    >>> lms = read_landmarks("data/s01/landmarks.mrk.json")  # doctest: +SKIP
+    >>> lms["Me"].position_mm  # doctest: +SKIP
+    (0.4, -78.2, -61.0)
     """
     p = Path(path)
     if not p.is_file():

@@ -23,7 +23,39 @@ MESH_SUFFIXES = (".vtp", ".stl", ".ply", ".obj", ".vtk")
 
 
 def write_mesh(mesh: Mesh, path: str | Path) -> Path:
-    """Write ``mesh`` to ``path``; the format follows the suffix (binary where the format has it)."""
+    """Write ``mesh`` to ``path``; the format follows the suffix (binary where the format has it).
+
+    VTP is written zlib-compressed with appended raw data; STL, PLY and legacy VTK binary; OBJ as
+    text. The named point and cell arrays go where the format holds them. The file is written
+    atomically; its folder is made if missing.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The surface (mm).
+    path : str or pathlib.Path
+        The destination; suffix one of :data:`MESH_SUFFIXES` (any case).
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
+
+    Raises
+    ------
+    ValueError
+        An unsupported suffix.
+    ToolkitError
+        VTK reported an error while writing.
+    OSError
+        VTK could not write the file.
+
+    Examples
+    --------
+    >>> from stages.io.meshes import read_mesh, write_mesh
+    >>> write_mesh(model.skin, "out/skin.stl")  # doctest: +SKIP
+    PosixPath('out/skin.stl')
+    """
     from vtkmodules.vtkIOGeometry import vtkOBJWriter, vtkSTLWriter
     from vtkmodules.vtkIOLegacy import vtkPolyDataWriter
     from vtkmodules.vtkIOPLY import vtkPLYWriter
@@ -62,9 +94,33 @@ def write_mesh(mesh: Mesh, path: str | Path) -> Path:
 def read_mesh(path: str | Path, name: str = "") -> Mesh:
     """Read a triangle surface; polygons are triangulated.
 
+    PLY files are read by plyfile (vertex colours kept as ``RGB`` or ``RGBA``), the others by VTK
+    (lines and vertices dropped). The result is checked: triangles, indices within the vertices, finite
+    coordinates.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        A ``.vtp``, ``.stl``, ``.ply``, ``.obj`` or ``.vtk`` file.
+    name : str, optional
+        The mesh's name; default the file's stem.
+
+    Returns
+    -------
+    Mesh
+        Vertices (N, 3) float64 in the file's units and frame (mm for headmodel's files), faces
+        (M, 3) int32, and the file's named arrays.
+
     Raises
     ------
-    InputError : the file is missing, empty, of an unknown format, unreadable, or holds no triangles.
+    InputError
+        The file is missing, empty, of an unknown format, unreadable, damaged, or holds no triangles.
+
+    Examples
+    --------
+    >>> skin = read_mesh("runs/ct/model/skin.vtp")  # doctest: +SKIP
+    >>> skin.name, skin.vertices_mm.shape  # doctest: +SKIP
+    ('skin', (51234, 3))
     """
     from vtkmodules.vtkFiltersCore import vtkTriangleFilter
     from vtkmodules.vtkIOGeometry import vtkOBJReader, vtkSTLReader

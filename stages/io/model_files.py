@@ -32,7 +32,23 @@ MODEL_FORMAT_VERSION = 2
 
 
 def mesh_filename(part: str) -> str:
-    """File name of a model surface: ``skin.vtp``, ``skull_cranium.vtp``, ``teeth_upper.vtp``."""
+    """File name of a model surface: ``skin.vtp``, ``skull_cranium.vtp``, ``teeth_upper.vtp``.
+
+    Parameters
+    ----------
+    part : str
+        ``skin``, a skull part name, or ``skull`` (parts not separated).
+
+    Returns
+    -------
+    str
+        The VTP file name in ``model/``.
+
+    Examples
+    --------
+    >>> mesh_filename("mandible"), mesh_filename("teeth_lower"), mesh_filename("skin")
+    ('skull_mandible.vtp', 'teeth_lower.vtp', 'skin.vtp')
+    """
     if part == "skin":
         return "skin.vtp"
     if part.startswith("teeth_") or part == "skull":
@@ -41,12 +57,23 @@ def mesh_filename(part: str) -> str:
 
 
 def model_surfaces(model: HeadModel) -> dict[str, Mesh]:
-    """Every surface of the model by part name, skin first."""
+    """Every surface of the model by part name, skin first.
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model.
+
+    Returns
+    -------
+    dict of str to Mesh
+        ``skin`` then the skull parts in the model's order.
+    """
     return {"skin": model.skin, **model.skull}
 
 
 class WriteModelParams(Params):
-    """No parameters yet."""
+    """The ``write_model`` stage has no parameters."""
 
 
 @stage(
@@ -64,12 +91,40 @@ def write_model(
     out_dir: Path,
     assembly: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Write ``model/``: surfaces as VTP, muscles.vtp, landmarks (markups JSON, CSV), ``labels.nrrd``
-    (CT route) and the ``model.json`` index (everything :func:`read_model` needs to load it back).
+    """Write the run's ``model/`` folder: surfaces, muscles, landmarks, label map and index.
+
+    Every surface as VTP (with a warning for one that is not closed, manifold and outward),
+    ``muscles.vtp``, the landmarks as markups JSON and CSV (mesh, vertex, confidence, source),
+    ``labels.nrrd`` and ``labels.json`` (CT route) and the ``model.json`` index: everything
+    :func:`read_model` needs to load it back (LPS, mm).
+
+    Parameters
+    ----------
+    model : HeadModel
+        The assembled model (``head_model``).
+    labels : LabelMap or None
+        The CT route's label map (``labels``), else None.
+    params : WriteModelParams
+        No parameters.
+    out_dir : pathlib.Path
+        The (staging) run folder.
+    assembly : dict, optional
+        The assembly's checks (``report.assembly``), recorded in ``model.json``'s ``checks``.
 
     Returns
     -------
-    dict : files written and a topology report per surface (closed, manifold, outward).
+    dict
+        ``files``: the paths written, relative to ``out_dir``; ``meshes``: per surface its file and
+        topology report (closed, manifold, outward, ...).
+
+    Examples
+    --------
+    >>> from stages.io.model_files import read_model, write_model
+    >>> record = write_model(model, None, out_dir=Path("runs/ct"))  # doctest: +SKIP
+    >>> record["files"][:2]  # doctest: +SKIP
+    ['model/skin.vtp', 'model/skull_cranium.vtp']
+    >>> read_model("runs/ct").route  # doctest: +SKIP
+    'ct'
     """
     mdir = out_dir / "model"
     mdir.mkdir(parents=True, exist_ok=True)
@@ -126,9 +181,32 @@ def write_model(
 
 
 def write_muscles_vtp(model: HeadModel, path: Path) -> Path:
-    """One polyline cell per muscle: radial origin -> insertion (centroids of their vertices),
+    """Write the model's muscles as VTP polylines.
+
+    One polyline cell per muscle: radial origin -> insertion (centroids of their vertices),
     sphincters as closed rings; cell arrays ``name`` (string), ``kind`` (0 radial, 1 sphincter),
-    ``stiffness_n_per_mm``, ``max_shortening``, ``influence_radius_mm``."""
+    ``stiffness_n_per_mm``, ``max_shortening``, ``influence_radius_mm``. The file is written
+    atomically.
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model whose muscles are written.
+    path : pathlib.Path
+        The destination (``muscles.vtp``).
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
+
+    Raises
+    ------
+    ToolkitError
+        VTK reported an error while writing.
+    OSError
+        The file could not be written.
+    """
     from vtkmodules.util import numpy_support as ns
     from vtkmodules.vtkCommonCore import vtkPoints, vtkStringArray
     from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkPolyData, vtkPolyLine
@@ -171,7 +249,28 @@ def write_muscles_vtp(model: HeadModel, path: Path) -> Path:
 def read_model(folder: str | Path) -> HeadModel:
     """Load a ``model/`` folder (or the run folder holding it) back into a :class:`HeadModel`.
 
-    Raises :class:`InputError` naming ``model.json`` when it is missing or not a model index.
+    Parameters
+    ----------
+    folder : str or pathlib.Path
+        A run folder or its ``model/`` folder.
+
+    Returns
+    -------
+    HeadModel
+        Skin, skull parts (read from their VTP files), landmarks, muscles, springs, regions, frame and
+        what is missing, as written by :func:`write_model` (LPS mm).
+
+    Raises
+    ------
+    InputError
+        ``model.json`` is missing, not valid JSON or not a model index (named), or a surface file
+        cannot be read.
+
+    Examples
+    --------
+    >>> model = read_model("runs/ct")  # doctest: +SKIP
+    >>> sorted(model.skull)  # doctest: +SKIP
+    ['cranium', 'mandible', 'maxilla', 'teeth_lower', 'teeth_upper']
     """
     d = Path(folder)
     if (d / "model" / "model.json").exists():
@@ -209,7 +308,27 @@ class ExportParams(Params):
     sink=True,
 )
 def export_meshes(model: HeadModel, params: ExportParams, out_dir: Path) -> dict[str, Any]:
-    """Write every model surface to ``exports/`` in the requested formats (STL by default)."""
+    """Write every model surface to ``exports/`` in the requested formats (STL by default).
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model (``head_model``).
+    params : ExportParams
+        ``formats``: the formats to write (``stl``, ``ply``, ``obj``).
+    out_dir : pathlib.Path
+        The (staging) run folder.
+
+    Returns
+    -------
+    dict
+        ``files``: the paths written, relative to ``out_dir`` (``exports/skin.stl``, ...).
+
+    Examples
+    --------
+    >>> export_meshes(model, out_dir=Path("runs/ct"), formats=["stl", "ply"])  # doctest: +SKIP
+    {'files': ['exports/skin.stl', 'exports/skull_cranium.stl', ...]}
+    """
     files = []
     for fmt in params.formats:
         for part, mesh in model_surfaces(model).items():

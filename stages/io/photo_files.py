@@ -87,7 +87,40 @@ class PhotoScale(BaseModel):
     def resolve(
         self, height_px: int, view: str, source: Path, points: dict[str, Any] | None = None
     ) -> tuple[float | None, dict | None, str]:
-        """(mm per px at the plane, camera {distance_mm, focal_px} or None, how); ``points``: name -> px."""
+        """The photo's scale by the first method given: camera, ruler, known distance.
+
+        Parameters
+        ----------
+        height_px : int
+            The image's height (px), for the focal length in pixels.
+        view : {'frontal', 'profile'}
+            The photo's view, for the messages (``stages.read_<view>_photo.scale``).
+        source : pathlib.Path
+            The photo, named in the errors.
+        points : dict of str to (float, float), optional
+            Name -> (column, row) px of the photo's named points, for a known distance.
+
+        Returns
+        -------
+        mm_per_px : float or None
+            Millimetres per pixel at the photographed plane; None when no method is given.
+        camera : dict or None
+            ``{"distance_mm": float, "focal_px": float}`` for a camera scale, else None.
+        how : str
+            How the scale was found (for provenance).
+
+        Raises
+        ------
+        InputError
+            A camera with only one of distance and focal length, a ruler or known distance shorter than
+            5 px, or a known distance naming points the photo does not have.
+
+        Examples
+        --------
+        >>> s = PhotoScale(camera_distance_mm=1000.0, focal_length_mm=50.0)
+        >>> s.resolve(2400, "frontal", Path("frontal.jpg"))
+        (0.2, {'distance_mm': 1000.0, 'focal_px': 5000.0}, 'camera (distance and focal length)')
+        """
         if self.camera_distance_mm is not None and self.focal_length_mm is not None:
             f_px = self.focal_length_mm / self.sensor_height_mm * height_px
             cam = {"distance_mm": float(self.camera_distance_mm), "focal_px": float(f_px)}
@@ -122,7 +155,29 @@ class PhotoScale(BaseModel):
 
 
 def read_photo_image(path: Path) -> np.ndarray:
-    """An RGB photo (H, W, 3) uint8 (pixels only: no metadata is read)."""
+    """An RGB photo's pixels (no metadata is read: no EXIF, no identifier).
+
+    Parameters
+    ----------
+    path : pathlib.Path
+        A PNG or JPEG (any format Pillow reads).
+
+    Returns
+    -------
+    (H, W, 3) uint8 ndarray
+        The pixels, converted to RGB.
+
+    Raises
+    ------
+    InputError
+        The file is missing, not an image, or smaller than 64 px on a side.
+
+    Examples
+    --------
+    >>> rgb = read_photo_image(Path("data/s01/frontal.jpg"))  # doctest: +SKIP
+    >>> rgb.shape, rgb.dtype  # doctest: +SKIP
+    ((1600, 1200, 3), dtype('uint8'))
+    """
     from PIL import Image
 
     if not path.is_file():
@@ -138,7 +193,36 @@ def read_photo_image(path: Path) -> np.ndarray:
 
 
 def read_frontal_points(path: Path, shape: tuple[int, ...]) -> tuple[dict[str, tuple[float, float]], str]:
-    """The 63 frontal points from an annotation file: (name -> px, the format)."""
+    """The 63 frontal points from an annotation file.
+
+    An iBUG 68-point ``.pts`` file is mapped onto our names; a CSV ``name,x_px,y_px`` or a JSON
+    (``points_px`` or labelme ``shapes``) gives our names directly. Missing points are a warning.
+
+    Parameters
+    ----------
+    path : pathlib.Path
+        The annotation file.
+    shape : tuple of int
+        The photo's array shape ((H, W, 3)), to check that the points lie on it.
+
+    Returns
+    -------
+    points : dict of str to (float, float)
+        Name -> (column, row) px, from the top-left pixel's centre.
+    format : str
+        The file's format, for provenance.
+
+    Raises
+    ------
+    InputError
+        The file cannot be read as points, or points lie off the photo.
+
+    Examples
+    --------
+    >>> pts, fmt = read_frontal_points(Path("data/s01/frontal.pts"), rgb.shape)  # doctest: +SKIP
+    >>> fmt  # doctest: +SKIP
+    'iBUG 68-point .pts'
+    """
     if path.suffix.lower() == ".pts":
         pts, fmt = from_ibug68(read_pts(path)), "iBUG 68-point .pts"
     else:
@@ -213,7 +297,41 @@ def _frontal(photo: Path, pts: dict, fmt: str, arr: np.ndarray, params: ReadFron
     produces=("photo_frontal",),
 )
 def read_frontal_photo(photo: InputPath, points: InputPath, params: ReadFrontalParams) -> Photo:
-    """The frontal photo with its 63 feature points from an annotation file (CSV, JSON, labelme, .pts)."""
+    """The frontal photo with its 63 feature points from an annotation file (CSV, JSON, labelme, .pts).
+
+    The scale is the parameters' camera, ruler or known distance, else the population
+    interpupillary distance (63.4 mm) with a warning.
+
+    Parameters
+    ----------
+    photo : InputPath
+        The frontal photo (``input.photo_frontal``).
+    points : InputPath
+        Its feature points (``input.photo_frontal_points``).
+    params : ReadFrontalParams
+        ``scale``: how pixels become mm.
+
+    Returns
+    -------
+    Photo
+        View ``frontal``: the image (H, W, 3) uint8, ``mm_per_px`` at the eye corners' plane, the
+        points (px), the camera (perspective) or None, and provenance (points format, count, scale).
+
+    Raises
+    ------
+    InputError
+        The photo or points cannot be read, points lie off the photo, or no scale can be found.
+
+    Examples
+    --------
+    >>> from pipeline.data import InputPath
+    >>> from stages.io.photo_files import read_frontal_photo
+    >>> photo = read_frontal_photo(InputPath(Path("data/frontal.jpg"), "photo_frontal"),
+    ...                            InputPath(Path("data/frontal.pts"), "photo_frontal_points"),
+    ...                            scale={"camera_distance_mm": 1000, "focal_length_mm": 50})  # doctest: +SKIP
+    >>> photo.provenance["scale"]  # doctest: +SKIP
+    'camera (distance and focal length)'
+    """
     arr = read_photo_image(photo.path)
     pts, fmt = read_frontal_points(points.path, arr.shape)
     return _frontal(photo.path, pts, fmt, arr, params)
@@ -235,7 +353,35 @@ def read_frontal_photo(photo: InputPath, points: InputPath, params: ReadFrontalP
     rank=1,
 )
 def detect_frontal_photo(photo: InputPath, params: ReadFrontalParams, backend: str = "mediapipe") -> Photo:
-    """The frontal photo with its 63 feature points detected by MediaPipe's face mesh."""
+    """The frontal photo with its 63 feature points detected by MediaPipe's face mesh.
+
+    Parameters
+    ----------
+    photo : InputPath
+        The frontal photo (``input.photo_frontal``).
+    params : ReadFrontalParams
+        ``scale``: how pixels become mm (as for :func:`read_frontal_photo`).
+    backend : str, optional
+        ``mediapipe``, the only backend.
+
+    Returns
+    -------
+    Photo
+        As :func:`read_frontal_photo`'s, the points' provenance naming MediaPipe's version.
+
+    Raises
+    ------
+    InputError
+        The photo cannot be read, no face is found on it, or no scale can be found.
+
+    Examples
+    --------
+    >>> from pipeline.data import InputPath
+    >>> from stages.io.photo_files import detect_frontal_photo
+    >>> photo = detect_frontal_photo(InputPath(Path("data/frontal.jpg"), "photo_frontal"))  # doctest: +SKIP
+    >>> len(photo.points.points_px)  # doctest: +SKIP
+    63
+    """
     arr = read_photo_image(photo.path)
     pts, _mesh = detect_mediapipe(arr, photo.path)
     import mediapipe
@@ -271,7 +417,46 @@ class ReadProfileParams(Params):
 def read_profile_photo(
     photo: InputPath, params: ReadProfileParams, points: InputPath | None = None, mask: InputPath | None = None
 ) -> Photo:
-    """The profile photo: silhouette, curvature landmarks (or given ones), scale."""
+    """The profile photo: silhouette, curvature landmarks (or given ones), scale.
+
+    The head is segmented (or taken from the mask), its front contour traced and the profile
+    landmarks found from its curvature (eq. 2); landmarks in a point file replace the traced ones of
+    the same name. Without a camera or ruler the scale is a known distance between two of the
+    landmarks, else None (the fusion scales the profile on the frontal photo).
+
+    Parameters
+    ----------
+    photo : InputPath
+        The profile photo (``input.photo_profile``).
+    params : ReadProfileParams
+        ``scale``, ``facing`` and ``sigma_mm`` (the contour's smoothing, mm).
+    points : InputPath, optional
+        Profile landmarks (``input.photo_profile_points``): CSV ``name,x_px,y_px`` or labelme JSON.
+    mask : InputPath, optional
+        A head mask of the photo's size (``input.photo_mask``; non-zero = head).
+
+    Returns
+    -------
+    Photo
+        View ``profile``: the image (H, W, 3) uint8, ``mm_per_px`` at the mid-sagittal plane or None,
+        the landmarks (px), contour ``front`` (K, 2) px, the camera or None, and provenance
+        (landmarks, segmentation, facing, scale, ``sigma_mm``).
+
+    Raises
+    ------
+    InputError
+        The photo, mask or points cannot be read, the mask's size differs from the photo's, points lie
+        off the photo, or no profile can be traced.
+
+    Examples
+    --------
+    >>> from pipeline.data import InputPath
+    >>> from stages.io.photo_files import read_profile_photo
+    >>> photo = read_profile_photo(InputPath(Path("data/profile.jpg"), "photo_profile"),
+    ...                            facing="left")  # doctest: +SKIP
+    >>> sorted(photo.points.points_px)[:3]  # doctest: +SKIP
+    ["B'", "G'", 'Li']
+    """
     from stages.photo.profile import trace_profile
 
     arr = read_photo_image(photo.path)

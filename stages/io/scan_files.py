@@ -73,11 +73,35 @@ class ReadScanParams(Params):
 
 
 def detect_units(vertices: np.ndarray, path: Path | None = None) -> tuple[str, float]:
-    """(unit, bounding-box diagonal in that unit) from the size of a head.
+    """The scan's length unit, from the size of a head.
+
+    Units are tried in the order mm, m, cm: the first that makes the bounding-box diagonal lie in
+    :data:`HEAD_DIAGONAL_MM` is taken.
+
+    Parameters
+    ----------
+    vertices : (N, 3) float ndarray
+        The scan's vertices, in the file's unit.
+    path : pathlib.Path, optional
+        The file, named in the error.
+
+    Returns
+    -------
+    unit : {'mm', 'cm', 'm'}
+        The detected unit.
+    diagonal : float
+        The bounding-box diagonal in that unit.
 
     Raises
     ------
-    InputError : no unit makes the scan head-sized.
+    InputError
+        No unit makes the scan head-sized.
+
+    Examples
+    --------
+    >>> unit, diagonal = detect_units(np.array([[0.0, 0.0, 0.0], [0.15, 0.2, 0.12]]))
+    >>> unit, round(diagonal, 3)
+    ('m', 0.277)
     """
     diag = float(np.linalg.norm(np.ptp(vertices, axis=0)))
     lo, hi = HEAD_DIAGONAL_MM
@@ -97,6 +121,20 @@ def remove_spikes(mesh: Mesh, ratio: float) -> tuple[Mesh, int]:
 
     The local length is the mean of the edges *opposite* the vertex in its faces (its ring), which a
     spike does not lengthen; border vertices are left alone (their neighbours lie to one side).
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The scan (mm).
+    ratio : float
+        The spike threshold, in local edge lengths.
+
+    Returns
+    -------
+    mesh : Mesh
+        The mesh with the spikes moved (``mesh`` itself when there are none); faces and arrays kept.
+    n_spikes : int
+        The number of vertices moved.
     """
     v, f = mesh.vertices_mm, mesh.faces
     n = len(v)
@@ -189,7 +227,34 @@ def _colours(mesh: Mesh, path: Path) -> np.ndarray | None:
 
 
 def read_scan_mesh(path: Path, params: ReadScanParams) -> tuple[Mesh, dict[str, Any]]:
-    """The scan in millimetres (scanner frame), cleaned, with ``rgb`` when the file has colour; and a report."""
+    """The scan in millimetres (scanner frame), cleaned, with ``rgb`` when the file has colour; and a report.
+
+    Vertices at the same place are merged, pieces smaller than ``min_piece_fraction`` of the largest
+    dropped, the unit detected or taken from the parameters and converted to mm, spikes removed and
+    small holes closed (a hole's new centre vertex takes its nearest vertex's colour).
+
+    Parameters
+    ----------
+    path : pathlib.Path
+        The scan file (``.ply``, ``.obj``, ``.stl``, ``.vtp``).
+    params : ReadScanParams
+        The reading and cleaning settings.
+
+    Returns
+    -------
+    mesh : Mesh
+        The cleaned scan named ``scan``, vertices (N, 3) float64 mm in the scanner's frame, point array
+        ``rgb`` (N, 3) uint8 when the file has vertex colours or an OBJ texture.
+    report : dict
+        ``units``, ``units_detected``, ``faces_read``, ``pieces_dropped``, ``spikes_removed``,
+        ``holes_closed``, ``faces``, ``colour`` and ``extent_mm`` (3 floats, mm).
+
+    Raises
+    ------
+    InputError
+        Not a scan format, unreadable, head-sized in no unit, or fewer than ``min_faces`` faces
+        after cleaning.
+    """
     if path.suffix.lower() not in SCAN_SUFFIXES:
         raise InputError(path, f"'{path.suffix}' is not a surface-scan format.", f"Give one of {SCAN_SUFFIXES}.")
     raw = read_mesh(path, "scan")
@@ -258,6 +323,37 @@ def read_scan(
     from the user's landmarks when 3 or more are given, in the scan's frame in mm): a mesh the
     template's face does not fit is refused here, naming the file, so that a run can fall back to
     another route.
+
+    Parameters
+    ----------
+    scan : InputPath
+        The scan file (``input.scan``).
+    params : ReadScanParams
+        Units, cleaning and head-search settings.
+    landmarks : InputPath, optional
+        The user's landmarks (``input.landmarks``), in the scan's frame (mm).
+
+    Returns
+    -------
+    scan_surface : Mesh
+        The cleaned scan (mm, scanner frame), with ``rgb`` (N, 3) uint8 where the file has colour.
+    report : dict
+        :func:`read_scan_mesh`'s report and ``template_to_scan``, the pose of the generic head in the
+        scan (with ``mean_distance_mm``).
+
+    Raises
+    ------
+    InputError
+        The file cannot be read or cleaned into a usable scan (:func:`read_scan_mesh`), or it does not
+        look like a face scan.
+
+    Examples
+    --------
+    >>> from pipeline.data import InputPath
+    >>> from stages.io.scan_files import read_scan
+    >>> scan, report = read_scan(InputPath(Path("data/s01/face.ply"), "scan"), units="mm")  # doctest: +SKIP
+    >>> report["faces"], report["colour"]  # doctest: +SKIP
+    (184310, 'vertex colours')
     """
     from stages.io.landmark_files import read_landmarks
 

@@ -25,13 +25,46 @@ log = logging.getLogger("headmodel.stages.io")
 
 
 def safe_name(name: str) -> str:
-    """A folder-safe version of a user-given name (letters, digits, '-', '_')."""
+    """A folder-safe version of a user-given name (letters, digits, '-', '_').
+
+    Every other character becomes ``-``; leading and trailing ``-`` are removed.
+
+    Parameters
+    ----------
+    name : str
+        A user-given name (an expression's or a plan's).
+
+    Returns
+    -------
+    str
+        The safe name; ``custom`` when nothing is left.
+
+    Examples
+    --------
+    >>> safe_name("setback 6 mm"), safe_name("//")
+    ('setback-6-mm', 'custom')
+    """
     out = "".join(c if c.isalnum() or c in "-_" else "-" for c in name.strip())
     return out.strip("-") or "custom"
 
 
 def write_pvd(path: Path, files: list[str], times_s: np.ndarray) -> Path:
-    """A ParaView collection file listing ``files`` (relative to ``path``) at ``times_s``."""
+    """A ParaView collection file listing ``files`` (relative to ``path``) at ``times_s``.
+
+    Parameters
+    ----------
+    path : pathlib.Path
+        The ``.pvd`` file to write.
+    files : list of str
+        The frames' file names, relative to ``path``'s folder.
+    times_s : (T,) float ndarray
+        Each frame's time (s).
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
+    """
     rows = "\n".join(
         f'    <DataSet timestep="{t:.6g}" group="" part="0" file="{f}"/>' for f, t in zip(files, times_s, strict=True)
     )
@@ -71,7 +104,38 @@ def _moved_parts(model: HeadModel, motion: Trajectory, i: int) -> dict[str, Mesh
 def write_expression(
     motion: Trajectory, model: HeadModel, params: WriteExpressionParams, out_dir: Path
 ) -> dict[str, Any]:
-    """``simulation/expression-<name>/``: frames, final skin, landmark tracks, renders (module docstring)."""
+    """Write ``simulation/expression-<name>/``: frames, final skin, landmark tracks, renders.
+
+    The folder holds ``frame_NNNN.vtp`` and ``frames.pvd`` (with ``frames``), ``final_skin.vtp``
+    (point arrays ``displacement_mm``, ``displacement_magnitude_mm``), each moved skull part at the
+    last frame (``final_skull_mandible.vtp``), ``landmarks.csv`` (every skin landmark's position and
+    displacement per frame, LPS mm), ``expression.json`` (the motion's facts and each landmark's final
+    displacement) and, with ``render``, ``png/`` frames, ``png/expression.gif`` and
+    ``before_after.png`` drawn in the head frame.
+
+    Parameters
+    ----------
+    motion : Trajectory
+        The simulated expression (``expression_motion``).
+    model : HeadModel
+        The model it was simulated on (``head_model``).
+    params : WriteExpressionParams
+        What to write: ``frames``, ``render``, ``size_px``, ``view``.
+    out_dir : pathlib.Path
+        The (staging) run folder.
+
+    Returns
+    -------
+    dict
+        ``folder``: the expression folder relative to ``out_dir``; ``files``: the files written,
+        relative to it.
+
+    Examples
+    --------
+    >>> from stages.io.simulation_files import write_expression
+    >>> write_expression(motion, model, out_dir=Path("runs/ct"), render=False)["folder"]  # doctest: +SKIP
+    'simulation/expression-smile'
+    """
     from stages.report.render import render_frames
 
     folder = out_dir / "simulation" / f"expression-{safe_name(motion.name)}"
@@ -208,8 +272,40 @@ def _profile_overlay(model: HeadModel, meshes: dict[str, Mesh], path: Path, size
 def write_surgery(
     meshes: dict[str, Mesh], report: dict[str, Any], model: HeadModel, params: WriteSurgeryParams, out_dir: Path
 ) -> dict[str, Any]:
-    """``simulation/surgery-<name>/``: postop_skin.vtp (displacement_mm), moved bone pieces, landmarks.csv,
-    surgery.json, profile_overlay.png and displacement_map.png."""
+    """Write ``simulation/surgery-<name>/``: the post-operative skin and bones, landmarks and renders.
+
+    The folder holds ``postop_skin.vtp`` (point arrays ``displacement_mm``,
+    ``displacement_magnitude_mm``), each moved bone piece (``postop_<piece>.vtp``) and the other
+    surgery meshes by key, ``landmarks.csv`` (pre- and post-operative positions in LPS mm, the move in
+    the head frame and the soft-to-hard-tissue ratio), ``surgery.json`` (the report) and, with
+    ``render``, ``profile_overlay.png`` (pre- and post-operative mid-sagittal profiles) and
+    ``displacement_map.png``.
+
+    Parameters
+    ----------
+    meshes : dict of str to Mesh
+        The surgery's meshes (``surgery_meshes``): ``postop_skin`` and ``bone:<piece>`` entries.
+    report : dict
+        The surgery report (``surgery_report``): its ``name`` and per-landmark ``landmarks`` rows.
+    model : HeadModel
+        The pre-operative model (``head_model``).
+    params : WriteSurgeryParams
+        ``render`` and ``size_px``.
+    out_dir : pathlib.Path
+        The (staging) run folder.
+
+    Returns
+    -------
+    dict
+        ``folder``: the surgery folder relative to ``out_dir``; ``files``: the files listed as written,
+        relative to it.
+
+    Examples
+    --------
+    >>> from stages.io.simulation_files import write_surgery
+    >>> write_surgery(meshes, report, model, out_dir=Path("runs/ct"))["folder"]  # doctest: +SKIP
+    'simulation/surgery-setback'
+    """
     folder = out_dir / "simulation" / f"surgery-{safe_name(str(report['name']))}"
     folder.mkdir(parents=True, exist_ok=True)
     files = []

@@ -62,15 +62,54 @@ DIRECT_MAX_DOF = 6_000
 
 
 def tet_volumes_mm3(nodes_mm: np.ndarray, tets: np.ndarray) -> np.ndarray:
-    """Signed volumes (T,) in mm³; positive for positively oriented tets."""
+    """Signed volumes of the tets; positive for positively oriented tets.
+
+    Parameters
+    ----------
+    nodes_mm : (N, 3) float ndarray
+        Node positions (mm).
+    tets : (T, 4) int ndarray
+        Node indices.
+
+    Returns
+    -------
+    (T,) float64 ndarray
+        Volumes (mm³).
+
+    Examples
+    --------
+    >>> nodes = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    >>> tets = np.array([[0, 1, 2, 3]])
+    >>> tet_volumes_mm3(nodes, tets)
+    array([0.16666667])
+    """
     p = nodes_mm[tets]
     return np.einsum("ij,ij->i", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), p[:, 3] - p[:, 0]) / 6.0
 
 
 def tet_quality(nodes_mm: np.ndarray, tets: np.ndarray) -> np.ndarray:
-    """Mean-ratio quality (T,): 1 for a regular tet, → 0 for a sliver, negative when inverted.
+    """Mean-ratio quality: 1 for a regular tet, → 0 for a sliver, negative when inverted.
 
     q = 12 (3|V|)^(2/3) / Σ l² (Liu & Joe 1994), signed by the volume.
+
+    Parameters
+    ----------
+    nodes_mm : (N, 3) float ndarray
+        Node positions (mm).
+    tets : (T, 4) int ndarray
+        Node indices.
+
+    Returns
+    -------
+    (T,) float64 ndarray
+        The quality of each tet.
+
+    Examples
+    --------
+    >>> nodes = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    >>> tets = np.array([[0, 1, 2, 3]])
+    >>> tet_quality(nodes, tets).round(4)
+    array([0.8399])
     """
     p = nodes_mm[tets]
     v = tet_volumes_mm3(nodes_mm, tets)
@@ -80,7 +119,27 @@ def tet_quality(nodes_mm: np.ndarray, tets: np.ndarray) -> np.ndarray:
 
 
 def shape_gradients(nodes_mm: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(∇φ (T, 4, 3) of the four barycentric functions in 1/mm, volumes (T,) mm³)."""
+    """Gradients of the four barycentric functions of every tet, and the volumes.
+
+    Parameters
+    ----------
+    nodes_mm : (N, 3) float ndarray
+        Node positions (mm).
+    tets : (T, 4) int ndarray
+        Positively oriented tets.
+
+    Returns
+    -------
+    gradients : (T, 4, 3) float64 ndarray
+        ∇φ (1/mm).
+    volumes : (T,) float64 ndarray
+        Volumes (mm³).
+
+    Raises
+    ------
+    ValueError
+        A tet has zero or negative volume.
+    """
     p = nodes_mm[tets]
     D = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]], axis=2)  # columns: edges
     vol = np.linalg.det(D) / 6.0
@@ -94,7 +153,33 @@ def shape_gradients(nodes_mm: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray,
 
 
 def lame(youngs_mpa: float, poisson: float) -> tuple[float, float]:
-    """(λ, μ) in N/mm² from E (N/mm²) and ν."""
+    """Lamé's parameters from Young's modulus and Poisson's ratio.
+
+    Parameters
+    ----------
+    youngs_mpa : float
+        E (N/mm² = MPa).
+    poisson : float
+        ν, in [0, 0.5).
+
+    Returns
+    -------
+    lam : float
+        λ (N/mm²).
+    mu : float
+        μ, the shear modulus (N/mm²).
+
+    Raises
+    ------
+    ValueError
+        ν outside [0, 0.5).
+
+    Examples
+    --------
+    >>> lam, mu = lame(1.0, 0.25)
+    >>> round(lam, 6), mu
+    (0.4, 0.4)
+    """
     if not 0.0 <= poisson < 0.5:
         raise ValueError(f"Poisson's ratio {poisson} must be in [0, 0.5)")
     lam = youngs_mpa * poisson / ((1 + poisson) * (1 - 2 * poisson))
@@ -107,11 +192,24 @@ SHAPES_MIN_TETS = 1000
 
 
 def tet_shapes(g: np.ndarray, vol: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """The distinct tet shapes of a mesh, when it has few (a voxel mesh has six: the Kuhn cut of one
-    cube): (the index of one tet of each shape (S,), each tet's shape (T,)), or None.
+    """The distinct tet shapes of a mesh, when it has few (a voxel mesh has six: the Kuhn cut of one cube).
 
     Shapes are equal when their gradients and volumes agree to 1e-9 of the gradients' size; rows are
     grouped by one random projection (a sort of T numbers, not of T rows), then checked exactly.
+    Meshes of at most :data:`SHAPES_MIN_TETS` tets, or with more than a quarter as many shapes as
+    tets, give None.
+
+    Parameters
+    ----------
+    g : (T, 4, 3) float ndarray
+        Shape gradients (:func:`shape_gradients`).
+    vol : (T,) float ndarray
+        Volumes (mm³).
+
+    Returns
+    -------
+    tuple of ((S,) ndarray, (T,) ndarray) or None
+        The index of one tet of each shape, and each tet's shape; None when the mesh has many shapes.
     """
     T = len(vol)
     if T <= SHAPES_MIN_TETS:
@@ -125,10 +223,24 @@ def tet_shapes(g: np.ndarray, vol: np.ndarray) -> tuple[np.ndarray, np.ndarray] 
 
 
 def element_matrices(g: np.ndarray, vol: np.ndarray, lam: float, mu: float) -> np.ndarray:
-    """Element stiffness matrices (T, 12, 12), dof order (node a, axis i) -> 3a + i.
+    """Element stiffness matrices, dof order (node a, axis i) -> 3a + i.
 
     K[a i, b j] = V (λ g_ai g_bj + μ g_aj g_bi + μ δ_ij g_a·g_b). A mesh of few shapes
     (:func:`tet_shapes`) has each distinct one's matrix computed once (312 k tets: 2.4 -> 0.12 s).
+
+    Parameters
+    ----------
+    g : (T, 4, 3) float ndarray
+        Shape gradients (1/mm).
+    vol : (T,) float ndarray
+        Volumes (mm³).
+    lam, mu : float
+        Lamé's parameters (N/mm²).
+
+    Returns
+    -------
+    (T, 12, 12) float64 ndarray
+        The matrices (N/mm).
     """
     shapes = tet_shapes(g, vol)
     if shapes is not None:
@@ -195,7 +307,36 @@ def _assemble(pattern: _Pattern, blocks: np.ndarray, which: np.ndarray | None = 
 
 
 def stiffness_matrix(nodes_mm: np.ndarray, tets: np.ndarray, youngs_mpa: float, poisson: float) -> sp.csr_matrix:
-    """The global linear-elastic stiffness K (3N × 3N) in N/mm, symmetric positive semi-definite."""
+    """The global linear-elastic stiffness K, symmetric positive semi-definite.
+
+    Parameters
+    ----------
+    nodes_mm : (N, 3) float ndarray
+        Node positions (mm).
+    tets : (T, 4) int ndarray
+        Positively oriented tets.
+    youngs_mpa : float
+        E (N/mm²).
+    poisson : float
+        ν.
+
+    Returns
+    -------
+    (3N, 3N) scipy.sparse.csr_matrix
+        K (N/mm), node-major dofs.
+
+    Raises
+    ------
+    ValueError
+        A tet of zero or negative volume, or ν outside [0, 0.5).
+
+    Examples
+    --------
+    >>> nodes = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    >>> tets = np.array([[0, 1, 2, 3]])
+    >>> stiffness_matrix(nodes, tets, 0.003, 0.45).shape
+    (12, 12)
+    """
     g, vol = shape_gradients(nodes_mm, tets)
     lam, mu = lame(youngs_mpa, poisson)
     pattern = _Pattern.of(tets, len(nodes_mm))
@@ -209,7 +350,24 @@ def stiffness_matrix(nodes_mm: np.ndarray, tets: np.ndarray, youngs_mpa: float, 
 def lumped_body_force(
     nodes_mm: np.ndarray, tets: np.ndarray, density_t_mm3: float, accel_mm_s2: np.ndarray
 ) -> np.ndarray:
-    """Nodal forces (N, 3) in N of a uniform body acceleration (gravity), a quarter of each tet's weight per node."""
+    """Nodal forces of a uniform body acceleration (gravity), a quarter of each tet's weight per node.
+
+    Parameters
+    ----------
+    nodes_mm : (N, 3) float ndarray
+        Node positions (mm).
+    tets : (T, 4) int ndarray
+        Tets.
+    density_t_mm3 : float
+        Density (t/mm³; soft tissue ~1.05e-9).
+    accel_mm_s2 : (3,) float array_like
+        The acceleration (mm/s²).
+
+    Returns
+    -------
+    (N, 3) float64 ndarray
+        Forces (N).
+    """
     vol = np.abs(tet_volumes_mm3(nodes_mm, tets))
     w = np.bincount(tets.ravel(), weights=np.repeat(vol / 4.0, 4), minlength=len(nodes_mm))
     return density_t_mm3 * w[:, None] * np.asarray(accel_mm_s2, float)[None, :]
@@ -217,8 +375,11 @@ def lumped_body_force(
 
 @dataclass
 class FemResult:
-    """Displacements (N, 3) mm and what the solve took; ``residual`` is the relative residual of a
-    linear solve, or the last update (mm) of the corotational iterations."""
+    """Displacements (N, 3) mm and what the solve took.
+
+    ``residual`` is the relative residual of a linear solve, or the last update (mm) of the
+    corotational iterations.
+    """
 
     u_mm: np.ndarray
     solver: str
@@ -228,6 +389,14 @@ class FemResult:
     notes: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, object]:
+        """The solve's facts as JSON-ready data.
+
+        Returns
+        -------
+        dict
+            ``solver``, ``iterations``, ``relative_residual`` (or ``last_update_mm`` for the
+            corotational solver), ``wall_s`` and ``notes``.
+        """
         return {
             "solver": self.solver,
             "iterations": self.iterations,
@@ -322,8 +491,23 @@ def _solve_free(
 
 
 def hanging_map(n_nodes: int, hanging: np.ndarray) -> sp.csr_matrix:
-    """T (3N × 3N): u = T u' gives each hanging node (``hanging`` rows (node, a, b)) the mean of a and b
-    and every other node its own value; the hanging nodes' columns are empty."""
+    """The map that gives each hanging node the mean of its edge's ends.
+
+    ``u = T u'`` gives each hanging node (``hanging`` rows (node, a, b)) the mean of a and b and every
+    other node its own value; the hanging nodes' columns are empty.
+
+    Parameters
+    ----------
+    n_nodes : int
+        The number of nodes N.
+    hanging : (H, 3) int ndarray
+        Rows (node, a, b).
+
+    Returns
+    -------
+    (3N, 3N) scipy.sparse.csr_matrix
+        T, node-major dofs.
+    """
     H = np.asarray(hanging, np.int64).reshape(-1, 3)
     free = np.ones(n_nodes, bool)
     free[H[:, 0]] = False
@@ -348,20 +532,55 @@ def solve_linear(
     rtol: float = CG_RTOL,
     hanging: np.ndarray | None = None,
 ) -> FemResult:
-    """Solve K u = f with u prescribed on ``fixed_nodes`` (K, 3) and normal-only on ``slide_nodes``.
+    """Solve K u = f with u prescribed on ``fixed_nodes`` and normal-only on ``slide_nodes``.
+
+    The fixed dofs are eliminated; sliding nodes get a penalty of 1000 times K's largest diagonal
+    term on their normal. The free system is solved by sparse LU up to :data:`DIRECT_MAX_DOF` dofs,
+    else by Jacobi-preconditioned CG.
 
     Parameters
     ----------
-    K : (3N, 3N) stiffness (N/mm).
-    fixed_nodes : (K,) node indices whose displacement is ``fixed_u_mm`` (K, 3).
-    force_n : (N, 3) nodal loads in N (gravity), or None.
-    slide_nodes, slide_normals, slide_u_mm : nodes that follow a surface's normal motion
-        (unit normals (S, 3), the surface's displacement (S, 3)) and slide freely along it.
-    x0 : (N, 3) a starting guess for the iterative solver.
-    rtol : CG's relative residual (``CG_RTOL``; the corotational corrections use ``CORRECTION_RTOL``).
-    hanging : (H, 3) rows (node, a, b) of a locally refined mesh (:class:`pipeline.data.TetMesh`):
+    K : (3N, 3N) scipy.sparse.csr_matrix
+        Stiffness (N/mm).
+    fixed_nodes : (K,) int ndarray
+        Node indices whose displacement is ``fixed_u_mm``.
+    fixed_u_mm : (K, 3) float ndarray
+        Their displacements (mm).
+    force_n : (N, 3) float ndarray, optional
+        Nodal loads in N (gravity), or None.
+    slide_nodes : (S,) int ndarray, optional
+        Nodes that follow a surface's normal motion and slide freely along it.
+    slide_normals : (S, 3) float ndarray, optional
+        The surface's unit normals at them.
+    slide_u_mm : (S, 3) float ndarray, optional
+        The surface's displacement at them (mm).
+    x0 : (N, 3) float ndarray, optional
+        A starting guess for the iterative solver.
+    rtol : float, optional
+        CG's relative residual (``CG_RTOL``; the corotational corrections use ``CORRECTION_RTOL``).
+    hanging : (H, 3) int ndarray, optional
+        Rows (node, a, b) of a locally refined mesh (:class:`pipeline.data.TetMesh`):
         each such node takes the mean of a and b (K and f become Tᵀ K T and Tᵀ f, :func:`hanging_map`);
         a hanging node among ``fixed_nodes`` or ``slide_nodes`` follows its edge instead.
+
+    Returns
+    -------
+    FemResult
+        Displacements (N, 3) mm, the solver used (``superlu`` or ``cg-jacobi``), iterations, the
+        relative residual and the wall time (s).
+
+    Raises
+    ------
+    RuntimeError
+        CG did not reach 100 times ``rtol``.
+
+    Examples
+    --------
+    >>> nodes = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    >>> tets = np.array([[0, 1, 2, 3]])
+    >>> res = solve_linear(stiffness_matrix(nodes, tets, 1.0, 0.3), np.array([0, 1, 2]), np.zeros((3, 3)))
+    >>> res.solver, res.u_mm[3]
+    ('superlu', array([0., 0., 0.]))
     """
     t0 = time.perf_counter()
     n = K.shape[0] // 3
@@ -518,6 +737,44 @@ def solve_corotational(
     to 0.01 mm, whose skin lies within 0.003 mm of the converged one); ``accelerate`` (Anderson
     mixing, :class:`_Anderson`) takes 8 there (131 k tets: 14.8 s against 21.1 s, the corrections solved to
     ``CORRECTION_RTOL``).
+
+    Parameters
+    ----------
+    nodes_mm : (N, 3) float ndarray
+        Rest node positions (mm).
+    tets : (T, 4) int ndarray
+        Positively oriented tets.
+    youngs_mpa : float
+        E (N/mm²).
+    poisson : float
+        ν.
+    fixed_nodes : (K,) int ndarray
+        Nodes with prescribed displacement.
+    fixed_u_mm : (K, 3) float ndarray
+        Their displacements (mm).
+    force_n : (N, 3) float ndarray, optional
+        Nodal loads (N).
+    tol_mm : float, optional
+        Convergence tolerance on the largest update (mm).
+    max_iterations : int, optional
+        At most this many iterations (a note when reached).
+    u_start : (N, 3) float ndarray, optional
+        A starting displacement; default the linear solution.
+    accelerate : bool, optional
+        Anderson mixing of the updates.
+    hanging : (H, 3) int ndarray, optional
+        Hanging nodes (node, a, b) of a locally refined mesh.
+
+    Returns
+    -------
+    FemResult
+        Displacements (N, 3) mm, ``corotational``, the iterations, the last update (mm), the wall
+        time (s) and notes.
+
+    Raises
+    ------
+    ValueError
+        A tet of zero or negative volume, or ν outside [0, 0.5).
     """
     t0 = time.perf_counter()
     n = len(nodes_mm)

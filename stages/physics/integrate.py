@@ -77,6 +77,14 @@ class SolveStats:
     notes: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, object]:
+        """The counters as JSON-ready data.
+
+        Returns
+        -------
+        dict
+            ``steps``, ``linear_solves``, ``cg_iterations``, ``factorisations``, ``newton_iterations``,
+            ``converged``.
+        """
         return {
             "steps": self.steps,
             "linear_solves": self.solves,
@@ -97,6 +105,19 @@ class LinearSolver:
     ``a``, ``b``: the mass and damping coefficients (1/h², 1/h for a step of
     ``h`` written per unit h²; 0, 0 for statics, where a tiny multiple of the
     stiffness diagonal keeps the preconditioner regular).
+
+    Parameters
+    ----------
+    net : Network
+        The network.
+    a : float
+        Mass coefficient (1/s²).
+    b : float
+        Damping coefficient (1/s).
+    stats : SolveStats
+        Counters to update.
+    rtol : float, optional
+        CG's relative residual.
     """
 
     def __init__(self, net: Network, a: float, b: float, stats: SolveStats, rtol: float = CG_RTOL):
@@ -112,6 +133,15 @@ class LinearSolver:
         self.Gft = self.Gf.T.tocsr()
 
     def factorise(self, s: SpringState) -> None:
+        """Factorise the preconditioner: a sparse LU of the springs' tangent plus the mass and damping shift.
+
+        Single precision when ``rtol`` is 1e-6 or looser (the dynamics), else double.
+
+        Parameters
+        ----------
+        s : SpringState
+            The configuration whose tangent is factorised.
+        """
         r = self.rows
         Kff = assemble_tangent(self.Gf, s.u[r], s.k[r], s.geo[r]).tocsc()
         if self.a == 0.0 and self.b == 0.0:
@@ -129,7 +159,26 @@ class LinearSolver:
         self.stats.factorisations += 1
 
     def solve(self, s: SpringState, rhs_f: np.ndarray, x0: np.ndarray | None = None) -> np.ndarray:
-        """Solve for free-node vectors (F, 3) given the right-hand side on the free nodes (F, 3)."""
+        """Solve for free-node vectors given the right-hand side on the free nodes.
+
+        Conjugate gradients on the exact tangent at ``s`` (matrix-free), preconditioned by the last
+        factorisation (made now when there is none); a solve that needs more than
+        :data:`REFRESH_ITERATIONS` iterations drops the factorisation so the next solve refreshes it.
+
+        Parameters
+        ----------
+        s : SpringState
+            The current configuration.
+        rhs_f : (F, 3) float ndarray
+            The right-hand side on the free nodes.
+        x0 : (F, 3) float ndarray, optional
+            A starting guess.
+
+        Returns
+        -------
+        (F, 3) float64 ndarray
+            The solution on the free nodes.
+        """
         if self.lu is None:
             self.factorise(s)
         free = self.free
@@ -174,7 +223,24 @@ class LinearSolver:
 
 
 def energy(net: Network, x: np.ndarray, v: np.ndarray, loads: Loads) -> float:
-    """Kinetic + elastic + gravitational energy, N·mm (mJ)."""
+    """Kinetic + elastic + gravitational energy.
+
+    Parameters
+    ----------
+    net : Network
+        The network.
+    x : (N, 3) float ndarray
+        Positions (LPS mm).
+    v : (N, 3) float ndarray
+        Velocities (mm/s).
+    loads : Loads
+        The loads (contractions and gravity).
+
+    Returns
+    -------
+    float
+        Energy (N·mm = mJ); gravity's relative to the rest positions.
+    """
     s = net.state(x, loads.contractions)
     kinetic = 0.5 * float(np.sum(net.mass_t[:, None] * v**2))
     grav = -float(np.sum(net.mass_t[:, None] * (x - net.x0_mm) * loads.gravity_mm_s2[None]))
@@ -186,7 +252,22 @@ def _forces(net: Network, s: SpringState, loads: Loads) -> np.ndarray:
 
 
 def stable_step_s(net: Network, contractions: np.ndarray, safety: float = 0.9) -> float:
-    """Largest stable explicit step (s): 2/ω_max with ω_max² bounded by Gershgorin on M⁻¹K."""
+    """Largest stable explicit step: 2/ω_max with ω_max² bounded by Gershgorin on M⁻¹K.
+
+    Parameters
+    ----------
+    net : Network
+        The network.
+    contractions : (M,) float ndarray
+        C_r per muscle (the stiffness depends on them).
+    safety : float, optional
+        Factor below the bound.
+
+    Returns
+    -------
+    float
+        The step (s).
+    """
     k = net.stiffness(contractions)
     absG = abs(net.G)
     row = np.asarray(absG.sum(axis=1)).ravel()
@@ -198,7 +279,28 @@ def stable_step_s(net: Network, contractions: np.ndarray, safety: float = 0.9) -
 
 
 def explicit_step(net: Network, x: np.ndarray, v: np.ndarray, loads: Loads, h: float) -> tuple[np.ndarray, np.ndarray]:
-    """One semi-implicit Euler step of length ``h`` (s); loads are those at the step's end."""
+    """One semi-implicit Euler step of length ``h``; loads are those at the step's end.
+
+    Parameters
+    ----------
+    net : Network
+        The network.
+    x : (N, 3) float ndarray
+        Positions (LPS mm).
+    v : (N, 3) float ndarray
+        Velocities (mm/s).
+    loads : Loads
+        The loads at the step's end.
+    h : float
+        The step (s), below :func:`stable_step_s`.
+
+    Returns
+    -------
+    x : (N, 3) float64 ndarray
+        New positions, bone nodes placed by the loads.
+    v : (N, 3) float64 ndarray
+        New velocities (0 on kinematic nodes).
+    """
     free = net.free
     s = net.state(x, loads.contractions)
     f = _forces(net, s, loads)
@@ -218,10 +320,34 @@ def implicit_step(
     solver: LinearSolver,
     newton_iterations: int = 1,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """One backward-Euler step of length ``h`` (s); ``solver`` must be made with a = 1/h², b = 1/h.
+    """One backward-Euler step of length ``h``; ``solver`` must be made with a = 1/h², b = 1/h.
 
     Solves ``M (v⁺ − v) = h [f(x + h v⁺) − R v⁺]`` by Newton iterations on v⁺
     (one iteration is the linearised step).
+
+    Parameters
+    ----------
+    net : Network
+        The network.
+    x : (N, 3) float ndarray
+        Positions (LPS mm).
+    v : (N, 3) float ndarray
+        Velocities (mm/s).
+    loads : Loads
+        The loads at the step's end.
+    h : float
+        The step (s).
+    solver : LinearSolver
+        The step's linear solver (a = 1/h², b = 1/h).
+    newton_iterations : int, optional
+        At most this many Newton iterations (stops early when the position update is below 1 nm).
+
+    Returns
+    -------
+    x : (N, 3) float64 ndarray
+        New positions.
+    v : (N, 3) float64 ndarray
+        New velocities (0 on kinematic nodes).
     """
     free = net.free_index
     x_k = node_positions(net, x, loads)  # bones at the step's end
@@ -264,12 +390,46 @@ def static_equilibrium(
     stats: SolveStats | None = None,
     solver: LinearSolver | None = None,
 ) -> tuple[np.ndarray, SolveStats]:
-    """The static equilibrium under ``loads``, from the start ``x`` (N, 3), by damped Newton.
+    """The static equilibrium under ``loads``, from the start ``x``, by damped Newton.
 
     ``load_steps`` > 1 applies the loads in equal increments (continuation),
     each solved to ``tol_mm``: large jaw motions converge far faster that way.
-    Converged when the largest Newton update is below ``tol_mm``. Returns
-    (positions, stats).
+    Converged when the largest Newton update is below ``tol_mm``; an energy line search damps each
+    update; a solve that stalls in folding modes stops with a note.
+
+    Parameters
+    ----------
+    net : Network
+        The network.
+    x : (N, 3) float ndarray
+        The start (LPS mm).
+    loads : Loads
+        The loads.
+    tol_mm : float, optional
+        Convergence tolerance on the largest update (mm).
+    max_iterations : int, optional
+        Newton iterations per load step.
+    load_steps : int, optional
+        Load increments.
+    stats : SolveStats, optional
+        Counters to add to; new ones by default.
+    solver : LinearSolver, optional
+        A static solver (a = b = 0) to reuse.
+
+    Returns
+    -------
+    x : (N, 3) float64 ndarray
+        The equilibrium positions (mm).
+    stats : SolveStats
+        The counters, with ``converged`` and notes.
+
+    Examples
+    --------
+    >>> from stages.physics.loads import Loads
+    >>> loads = Loads(net.contraction_vector({"zygomaticus_major_L": 1.0}))  # doctest: +SKIP
+    >>> x, stats = static_equilibrium(net, net.x0_mm, loads)  # doctest: +SKIP
+    >>> stats.converged  # doctest: +SKIP
+    True
     """
     stats = stats or SolveStats()
     solver = solver or LinearSolver(net, 0.0, 0.0, stats)
@@ -327,10 +487,41 @@ def run_dynamics(
     newton_iterations: int = 1,
     on_frame: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
 ) -> tuple[np.ndarray, SolveStats, float]:
-    """Integrate from rest at ``x_start`` through ``frame_times_s`` (F,); returns positions (F, N, 3).
+    """Integrate from rest at ``x_start`` through ``frame_times_s``.
 
-    ``dt_s``: the step; default the frame interval for ``implicit`` and the
-    stable step for ``explicit``. Returns (frames, stats, step used).
+    Parameters
+    ----------
+    net : Network
+        The network.
+    loads_at : callable (float) -> Loads
+        The loads at a time (s).
+    frame_times_s : (F,) float ndarray
+        The frames' times (s), increasing.
+    integrator : {'implicit', 'explicit'}, optional
+        Backward or semi-implicit Euler.
+    dt_s : float, optional
+        The step (s); default the frame interval for ``implicit`` and the stable step for
+        ``explicit`` (never more than the frame interval).
+    x_start : (N, 3) float ndarray, optional
+        The start; default the rest positions.
+    newton_iterations : int, optional
+        Newton iterations per implicit step.
+    on_frame : callable (int, ndarray, ndarray) -> None, optional
+        Called with the frame index, positions and velocities at every frame.
+
+    Returns
+    -------
+    frames : (F, N, 3) float64 ndarray
+        Positions at the frames (LPS mm).
+    stats : SolveStats
+        The counters.
+    step : float
+        The step used (s).
+
+    Raises
+    ------
+    ValueError
+        An explicit step above the stable step.
     """
     stats = SolveStats()
     x = net.x0_mm.copy() if x_start is None else x_start.copy()

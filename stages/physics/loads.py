@@ -44,7 +44,20 @@ _DOWN = {"upright": (0.0, 0.0, -1.0), "supine": (0.0, 1.0, 0.0), "prone": (0.0, 
 
 
 def frame_axes(model: HeadModel) -> tuple[np.ndarray, np.ndarray]:
-    """(origin (3,), R (3, 3) with rows the head axes x, y, z in LPS)."""
+    """The model's head frame as an origin and a rotation.
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model; without a frame, LPS itself.
+
+    Returns
+    -------
+    origin : (3,) float64 ndarray
+        The head frame's origin (LPS mm).
+    R : (3, 3) float64 ndarray
+        Rows: the head axes x, y, z in LPS.
+    """
     if model.frame is None:
         return np.zeros(3), np.eye(3)
     f = model.frame
@@ -52,7 +65,26 @@ def frame_axes(model: HeadModel) -> tuple[np.ndarray, np.ndarray]:
 
 
 def apply_rigid(T: np.ndarray, points_mm: np.ndarray) -> np.ndarray:
-    """Points (K, 3) moved by a 4×4 rigid motion, or each by its own motion (K, 4, 4)."""
+    """Points moved by a 4×4 rigid motion, or each by its own motion.
+
+    Parameters
+    ----------
+    T : (4, 4) or (K, 4, 4) float ndarray
+        The motion(s), homogeneous.
+    points_mm : (K, 3) float ndarray
+        Points (mm).
+
+    Returns
+    -------
+    (K, 3) float64 ndarray
+        The moved points (mm).
+
+    Examples
+    --------
+    >>> T = np.eye(4); T[:3, 3] = [0.0, 0.0, 5.0]
+    >>> apply_rigid(T, np.array([[1.0, 2.0, 3.0]]))
+    array([[1., 2., 8.]])
+    """
     p = np.asarray(points_mm, float)
     if T.ndim == 3:
         return np.einsum("kij,kj->ki", T[:, :3, :3], p) + T[:, :3, 3]
@@ -60,18 +92,62 @@ def apply_rigid(T: np.ndarray, points_mm: np.ndarray) -> np.ndarray:
 
 
 def head_coords(model: HeadModel, p_lps: np.ndarray) -> np.ndarray:
-    """LPS points (K, 3) -> head-frame coordinates (x left, y posterior, z up), (K, 3)."""
+    """LPS points -> head-frame coordinates (x left, y posterior, z up).
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model whose frame is used.
+    p_lps : (..., 3) float ndarray
+        Points in LPS (mm).
+
+    Returns
+    -------
+    (..., 3) float64 ndarray
+        The points in the head frame (mm).
+    """
     o, R = frame_axes(model)
     return (np.asarray(p_lps) - o) @ R.T
 
 
 def capture_posture(model: HeadModel) -> str:
-    """The posture the model's shape was captured in: supine for CT, upright otherwise."""
+    """The posture the model's shape was captured in: supine for CT, upright otherwise.
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model (its ``route``).
+
+    Returns
+    -------
+    {'supine', 'upright'}
+        The posture.
+    """
     return "supine" if model.route == "ct" else "upright"
 
 
 def gravity_lps(model: HeadModel, posture: str, reference: str = "auto") -> np.ndarray:
-    """The gravity load (3,) in LPS mm/s²: g(posture) − g(reference posture)."""
+    """The gravity load in LPS: g(posture) − g(reference posture).
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model (its frame, and its route for the capture posture).
+    posture : {'upright', 'supine', 'prone', 'none'}
+        The simulated posture; ``none`` applies no gravity load.
+    reference : str, optional
+        The posture the shape is at rest in; ``auto``: :func:`capture_posture`.
+
+    Returns
+    -------
+    (3,) float64 ndarray
+        Acceleration (mm/s²), LPS.
+
+    Raises
+    ------
+    ValueError
+        An unknown posture.
+    """
     ref = capture_posture(model) if reference == "auto" else reference
     if posture not in _DOWN or ref not in _DOWN:
         raise ValueError(f"posture must be one of {sorted(_DOWN)}")
@@ -89,7 +165,24 @@ def _rotation(axis: np.ndarray, angle_rad: float) -> np.ndarray:
 
 
 def condylar_axis(model: HeadModel) -> tuple[np.ndarray, np.ndarray]:
-    """(midpoint (3,), unit axis toward the left condyle (3,)), LPS; from Co_L/Co_R or the head frame."""
+    """The jaw's opening axis: through the condyles, toward the left one.
+
+    From ``Co_L`` and ``Co_R`` when the model has them; else the top-back of the mandible (its
+    highest 2 % of vertices in the head frame) with the head's x axis; else the head frame's origin
+    and x axis.
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model.
+
+    Returns
+    -------
+    pivot : (3,) float64 ndarray
+        A point on the axis (LPS mm): the condyles' midpoint.
+    axis : (3,) float64 ndarray
+        Unit direction toward the left condyle (LPS).
+    """
     o, R = frame_axes(model)
     if "Co_L" in model.landmarks and "Co_R" in model.landmarks:
         a = np.asarray(model.landmarks["Co_L"].position_mm)
@@ -109,7 +202,29 @@ def jaw_transform(
     rotation_deg: tuple[float, float, float] = (0.0, 0.0, 0.0),
     translation_mm: tuple[float, float, float] = (0.0, 0.0, 0.0),
 ) -> np.ndarray:
-    """The mandible's rigid motion (4, 4) in LPS (see module docstring)."""
+    """The mandible's rigid motion in LPS (see module docstring).
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model (its condyles and head frame).
+    opening_deg : float, optional
+        Rotation about the condylar axis (deg; positive opens the mouth).
+    rotation_deg : tuple of 3 float, optional
+        Extra rotations about the head frame's x, y, z through the condylar midpoint (deg).
+    translation_mm : tuple of 3 float, optional
+        Translation along the head axes x (left), y (posterior), z (up) (mm).
+
+    Returns
+    -------
+    (4, 4) float64 ndarray
+        The homogeneous motion (LPS mm).
+
+    Examples
+    --------
+    >>> T = jaw_transform(model, opening_deg=15.0)  # doctest: +SKIP
+    >>> chin = apply_rigid(T, model.skull["mandible"].vertices_mm)  # doctest: +SKIP
+    """
     _, R = frame_axes(model)
     pivot, axis = condylar_axis(model)
     # positive rotation about the left-pointing axis takes the chin down and back
@@ -132,7 +247,20 @@ class Loads:
     gravity_mm_s2: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     def scaled(self, f: float) -> Loads:
-        """The loads a fraction ``f`` of the way from rest (rotations by angle, translations linearly)."""
+        """The loads a fraction ``f`` of the way from rest (rotations by angle, translations linearly).
+
+        Each motion's rotation keeps its fixed point (the pivot) where it is.
+
+        Parameters
+        ----------
+        f : float
+            The fraction (0: rest, 1: these loads).
+
+        Returns
+        -------
+        Loads
+            Scaled contractions, motions and gravity.
+        """
         motions = {}
         for part, T in self.part_motion.items():
             rv = Rotation.from_matrix(T[:3, :3]).as_rotvec()
@@ -147,7 +275,24 @@ class Loads:
 
 
 def node_positions(net: Network, x: np.ndarray, loads: Loads) -> np.ndarray:
-    """``x`` with every kinematic node placed by its part's motion (a copy)."""
+    """``x`` with every kinematic node placed by its part's motion (a copy).
+
+    Kinematic nodes of a part without a motion are put back at rest.
+
+    Parameters
+    ----------
+    net : Network
+        The network.
+    x : (N, 3) float ndarray
+        Node positions (LPS mm).
+    loads : Loads
+        The loads whose part motions place the bone nodes.
+
+    Returns
+    -------
+    (N, 3) float64 ndarray
+        The positions, free nodes unchanged.
+    """
     x = x.copy()
     kin = ~net.free
     x[kin] = net.x0_mm[kin]

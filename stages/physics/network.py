@@ -124,7 +124,26 @@ class Network:
         return self._cache["gt"]  # type: ignore[return-value]
 
     def contraction_vector(self, contractions: dict[str, float] | np.ndarray | None) -> np.ndarray:
-        """C_r per muscle (M,) from a name -> value map (unknown names are errors) or an array."""
+        """C_r per muscle from a name -> value map or an array.
+
+        Values are clipped to 0..1.
+
+        Parameters
+        ----------
+        contractions : dict of str to float, or (M,) ndarray, or None
+            Muscle name -> C_r (unknown names are errors), an array in :attr:`muscles`' order, or None
+            (all 0).
+
+        Returns
+        -------
+        (M,) float64 ndarray
+            The contractions in :attr:`muscles`' order.
+
+        Raises
+        ------
+        ValueError
+            An unknown muscle name, or an array of the wrong shape.
+        """
         c = np.zeros(len(self.muscles))
         if contractions is None:
             return c
@@ -143,22 +162,69 @@ class Network:
     # ------------------------------------------------------------ spring laws
 
     def stage_blend(self, c_muscle: np.ndarray) -> np.ndarray:
-        """(S,) 0 at stage 1 .. 1 at stage 2, from each spring's driver contraction."""
+        """Each spring's stage: 0 at stage 1 .. 1 at stage 2, from its driver's contraction.
+
+        Parameters
+        ----------
+        c_muscle : (M,) float ndarray
+            C_r per muscle.
+
+        Returns
+        -------
+        (S,) float64 ndarray
+            ``clip((C_driver - switch_cr) / switch_band, 0, 1)``; 0 for springs without a driver.
+        """
         c = np.where(self.driver >= 0, c_muscle[np.maximum(self.driver, 0)], 0.0)
         return np.clip((c - self.switch_cr) / max(self.switch_band, 1e-9), 0.0, 1.0)
 
     def stiffness(self, c_muscle: np.ndarray) -> np.ndarray:
-        """k_ij(C_r) (S,), N/mm."""
+        """k_ij(C_r) of every spring.
+
+        Parameters
+        ----------
+        c_muscle : (M,) float ndarray
+            C_r per muscle.
+
+        Returns
+        -------
+        (S,) float64 ndarray
+            Stiffness (N/mm), blended from ``k1`` to ``k2`` by :meth:`stage_blend`.
+        """
         s = self.stage_blend(c_muscle)
         return self.k1 + s * (self.k2 - self.k1)
 
     def rest_length(self, c_muscle: np.ndarray) -> np.ndarray:
-        """L_r(C_r) (S,), mm: muscles shorten by ``shorten · C_r`` of their rest length."""
+        """L_r(C_r) of every spring: muscles shorten by ``shorten · C_r`` of their rest length.
+
+        Parameters
+        ----------
+        c_muscle : (M,) float ndarray
+            C_r per muscle.
+
+        Returns
+        -------
+        (S,) float64 ndarray
+            Rest lengths (mm).
+        """
         c = np.where(self.driver >= 0, c_muscle[np.maximum(self.driver, 0)], 0.0)
         return self.rest_mm * (1.0 - self.shorten * c)
 
     def state(self, x_mm: np.ndarray, c_muscle: np.ndarray) -> SpringState:
-        """Spring vectors, lengths, tensions at positions ``x_mm`` (N, 3)."""
+        """Spring vectors, lengths, tensions at positions ``x_mm``.
+
+        Parameters
+        ----------
+        x_mm : (N, 3) float ndarray
+            Node positions (LPS mm).
+        c_muscle : (M,) float ndarray
+            C_r per muscle.
+
+        Returns
+        -------
+        SpringState
+            Per spring: vector ``d`` (S, 3) mm, length ``L`` (mm), direction ``u``, tension ``T`` (N),
+            effective stiffness ``k`` (N/mm), geometric stiffness ``geo`` (N/mm), stretch (mm), energy (mJ).
+        """
         d = self.G @ x_mm
         L = np.sqrt(np.einsum("ij,ij->i", d, d))
         Ls = np.maximum(L, 1e-9)
@@ -194,15 +260,50 @@ class Network:
         return SpringState(d, L, u, T, k_eff, geo, stretch, e)
 
     def internal_forces(self, s: SpringState) -> np.ndarray:
-        """Elastic node forces (N, 3), N."""
+        """Elastic node forces, ``−Gᵀ (T u)``.
+
+        Parameters
+        ----------
+        s : SpringState
+            The springs' state (:meth:`state`).
+
+        Returns
+        -------
+        (N, 3) float64 ndarray
+            Forces (N).
+        """
         return -(self.gt_csr @ (s.T[:, None] * s.u))
 
     def elastic_energy(self, s: SpringState) -> float:
-        """Σ of the springs' energies (½ k (L − L_r)² for full springs), N·mm (= mJ)."""
+        """Σ of the springs' energies (½ k (L − L_r)² for full springs).
+
+        Parameters
+        ----------
+        s : SpringState
+            The springs' state.
+
+        Returns
+        -------
+        float
+            Energy (N·mm = mJ).
+        """
         return float(np.sum(s.energy))
 
     def tangent_apply(self, s: SpringState, v: np.ndarray) -> np.ndarray:
-        """K v for node vectors ``v`` (N, 3) (the tangent stiffness, PSD)."""
+        """K v for node vectors ``v`` (the tangent stiffness, PSD), without assembling K.
+
+        Parameters
+        ----------
+        s : SpringState
+            The springs' state.
+        v : (N, 3) float ndarray
+            Node vectors (mm).
+
+        Returns
+        -------
+        (N, 3) float64 ndarray
+            ``Gᵀ B (G v)`` (N).
+        """
         dv = self.G @ v
         a = np.einsum("ij,ij->i", s.u, dv)
         w = (s.k - s.geo)[:, None] * (a[:, None] * s.u) + s.geo[:, None] * dv
@@ -210,7 +311,24 @@ class Network:
 
 
 def assemble_tangent(G: sp.csr_matrix, u: np.ndarray, k: np.ndarray, geo: np.ndarray) -> sp.csr_matrix:
-    """Gᵀ B G for per-spring blocks ``B = (k − geo) u uᵀ + geo I`` (3 × columns of G, node-major)."""
+    """Gᵀ B G for per-spring blocks ``B = (k − geo) u uᵀ + geo I``, as a sparse matrix.
+
+    Parameters
+    ----------
+    G : (S, N) scipy.sparse.csr_matrix
+        The incidence matrix.
+    u : (S, 3) float ndarray
+        Spring directions.
+    k : (S,) float ndarray
+        Axial stiffness (N/mm).
+    geo : (S,) float ndarray
+        Geometric (transverse) stiffness (N/mm).
+
+    Returns
+    -------
+    (3N, 3N) scipy.sparse.csr_matrix
+        The tangent stiffness, node-major (x, y, z of node 0, then node 1, ...).
+    """
     n_s = G.shape[0]
     B = (k - geo)[:, None, None] * (u[:, :, None] * u[:, None, :]) + geo[:, None, None] * np.eye(3)[None]
     ii = np.repeat(np.arange(n_s) * 3, 9).reshape(n_s, 3, 3) + np.arange(3)[None, :, None]
@@ -222,7 +340,27 @@ def assemble_tangent(G: sp.csr_matrix, u: np.ndarray, k: np.ndarray, geo: np.nda
 
 @dataclass(frozen=True)
 class SpringState:
-    """Per-spring quantities at one configuration (S rows)."""
+    """Per-spring quantities at one configuration (S rows).
+
+    Attributes
+    ----------
+    d : (S, 3) ndarray
+        Spring vectors ``G @ x`` (mm).
+    L : (S,) ndarray
+        Lengths (mm).
+    u : (S, 3) ndarray
+        Unit directions.
+    T : (S,) ndarray
+        Tensions (N).
+    k : (S,) ndarray
+        Effective axial stiffness (N/mm).
+    geo : (S,) ndarray
+        Transverse (geometric) stiffness, T / L under tension, k for zero-length springs (N/mm).
+    stretch : (S,) ndarray
+        L − L_r (mm).
+    energy : (S,) ndarray
+        Each spring's energy (mJ).
+    """
 
     d: np.ndarray
     L: np.ndarray

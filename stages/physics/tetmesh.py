@@ -74,9 +74,23 @@ _CORNER = np.array([[c & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)])
 
 
 def inside_mask(surface_h: Mesh, origin: np.ndarray, spacing_mm: float, shape_xyz: tuple[int, int, int]) -> np.ndarray:
-    """Boolean (nx, ny, nz) — indexed (x, y, z) — of voxel centres inside a closed surface (VTK scan conversion).
+    """Voxel centres inside a closed surface (VTK scan conversion), indexed (x, y, z).
 
-    ``surface_h`` is in the grid's frame (here: the head frame); ``origin`` is the first voxel centre.
+    Parameters
+    ----------
+    surface_h : Mesh
+        A closed surface in the grid's frame (here: the head frame), mm.
+    origin : (3,) float ndarray
+        The first voxel centre (mm).
+    spacing_mm : float
+        The voxel size (mm), the same on every axis.
+    shape_xyz : tuple of 3 int
+        Voxels per axis (x, y, z).
+
+    Returns
+    -------
+    (nx, ny, nz) bool ndarray
+        True inside.
     """
     img = vtkImageData()
     img.SetOrigin(*map(float, origin))
@@ -102,8 +116,27 @@ def _to_head(mesh: Mesh, origin: np.ndarray, R: np.ndarray) -> Mesh:
 
 
 def voxel_grid_shape(roi_lo_h: np.ndarray, roi_hi_h: np.ndarray, spacing_mm: float) -> tuple[int, int, int]:
-    """Voxels per axis (x, y, z) of :func:`voxel_tet_mesh`'s grid: the box [lo, hi] rounded up to whole voxels
-    (the grid ends at ``lo + shape * spacing_mm``, at ``hi`` when the box is a whole number of voxels)."""
+    """Voxels per axis (x, y, z) of :func:`voxel_tet_mesh`'s grid: the box [lo, hi] rounded up to whole voxels.
+
+    The grid ends at ``lo + shape * spacing_mm``, at ``hi`` when the box is a whole number of voxels.
+
+    Parameters
+    ----------
+    roi_lo_h, roi_hi_h : (3,) float ndarray
+        The box's corners in the head frame (mm).
+    spacing_mm : float
+        The voxel size (mm).
+
+    Returns
+    -------
+    tuple of 3 int
+        At least 1 per axis.
+
+    Examples
+    --------
+    >>> voxel_grid_shape(np.array([-50.0, -120.0, -110.0]), np.array([50.0, -20.0, -30.0]), 3.0)
+    (34, 34, 27)
+    """
     n = np.ceil((np.asarray(roi_hi_h, float) - np.asarray(roi_lo_h, float)) / spacing_mm - 1e-9)
     return tuple(int(v) for v in np.maximum(n, 1))
 
@@ -146,8 +179,8 @@ def voxel_tet_mesh(
 ) -> TetMesh:
     """Six tets per tissue voxel inside the head-frame box [roi_lo_h, roi_hi_h] (mm).
 
-    ``frame`` is (origin (3,), R (3, 3) rows = head axes in LPS). The largest
-    connected piece of tissue is kept. Nodes come back in LPS.
+    The largest connected piece of tissue (inside the skin, outside every bone) is kept. Nodes come
+    back in LPS.
 
     ``refine`` (nx, ny, nz) bool over the grid (:func:`voxel_grid_shape`) marks voxels cut into eight
     halves, each kept where its own centre is tissue (the staircase follows the surfaces twice as
@@ -155,6 +188,42 @@ def voxel_tet_mesh(
     diagonal direction), so a half-size node on a whole voxel's face or edge lies in the middle of one
     of its tets' edges: it is returned in ``hanging`` with that edge's ends, and the solver ties its
     displacement to their mean, which keeps the mesh conforming (one level of refinement, 2:1).
+
+    Parameters
+    ----------
+    skin : Mesh
+        The closed skin (LPS mm).
+    bones : dict of str to Mesh
+        The bone surfaces (LPS mm), cavities in the tissue.
+    frame : tuple of ((3,) ndarray, (3, 3) ndarray)
+        The head frame: origin (LPS mm) and R, rows = head axes in LPS.
+    roi_lo_h, roi_hi_h : (3,) float ndarray
+        The region of interest in the head frame (mm).
+    spacing_mm : float
+        The voxel size (mm).
+    refine : (nx, ny, nz) bool ndarray, optional
+        Voxels to halve.
+
+    Returns
+    -------
+    TetMesh
+        Nodes (N, 3) LPS mm, positively oriented tets (T, 4), region 0, no tags, and ``hanging``
+        (H, 3) rows (node, a, b).
+
+    Raises
+    ------
+    ValueError
+        ``refine`` does not have the grid's shape.
+    TetMeshError
+        No soft tissue inside the region of interest.
+
+    Examples
+    --------
+    >>> from stages.physics.loads import frame_axes
+    >>> tm = voxel_tet_mesh(model.skin, model.skull, frame_axes(model), np.array([-60.0, -130.0, -120.0]),
+    ...                     np.array([60.0, -20.0, -30.0]), 3.0)  # doctest: +SKIP
+    >>> mesh_quality(tm)["median_quality"]  # doctest: +SKIP
+    0.7631
     """
     lo = np.asarray(roi_lo_h, float)
     s = float(spacing_mm)
@@ -259,9 +328,43 @@ def tetwild_tet_mesh(
 ) -> TetMesh:
     """fTetWild's mesh of the tissue (see module docstring), cropped to the region of interest.
 
+    The skin and the reversed bones are coarsened, meshed by pytetwild in a child process (in a
+    temporary folder, with a time limit), re-oriented positively and cropped by tet centroid.
+
+    Parameters
+    ----------
+    skin : Mesh
+        The closed skin (LPS mm).
+    bones : dict of str to Mesh
+        The bone surfaces (LPS mm).
+    frame : tuple of ((3,) ndarray, (3, 3) ndarray)
+        The head frame: origin (LPS mm) and R, rows = head axes in LPS.
+    roi_lo_h, roi_hi_h : (3,) float ndarray
+        The region of interest in the head frame (mm).
+    edge_mm : float
+        fTetWild's target edge length (mm).
+    skin_faces : int, optional
+        The skin is coarsened to this many faces first.
+    bone_faces : int, optional
+        The bones together are coarsened to about this many faces (at least 200 each).
+    timeout_s : float, optional
+        The child process's time limit (s).
+    stop_energy : float, optional
+        fTetWild's optimisation target energy.
+    iterations : int, optional
+        fTetWild's optimisation iterations.
+    threads : int, optional
+        fTetWild's threads (0: its default).
+
+    Returns
+    -------
+    TetMesh
+        Nodes (N, 3) LPS mm, tets (T, 4), region 0, no tags.
+
     Raises
     ------
-    TetMeshError : pytetwild is missing, crashed, produced no tets, or took longer than ``timeout_s``.
+    TetMeshError
+        pytetwild is missing, crashed, produced no tets, or took longer than ``timeout_s``.
     """
     o, R = frame
     parts = [_coarsen(skin, skin_faces)]
@@ -304,18 +407,49 @@ def tetwild_tet_mesh(
 
 
 def bone_part_names(bones: dict[str, Mesh]) -> list[str]:
-    """The non-empty bone parts in the order the ``bone_part`` tag's codes index."""
+    """The non-empty bone parts in the order the ``bone_part`` tag's codes index.
+
+    Parameters
+    ----------
+    bones : dict of str to Mesh
+        The bone surfaces.
+
+    Returns
+    -------
+    list of str
+        The names of those with vertices, sorted.
+    """
     return sorted(k for k, m in bones.items() if m.n_vertices)
 
 
 def boundary_faces(tets: np.ndarray, hanging: np.ndarray | None = None) -> np.ndarray:
-    """(B, 3) faces that belong to one tet only, oriented outward.
+    """Faces that belong to one tet only, oriented outward.
 
     With ``hanging`` ((H, 3) node, edge ends: a locally refined mesh), the faces between a whole voxel
     and its neighbour's halves are inside, not boundary: of a large face whose three edge midpoints are
     nodes, the small faces (corners and midpoints) that the halves cover are dropped with it, and those
     they leave open take its place (same orientation); a large face with a midpoint missing stays, less
     the small faces that cover it.
+
+    Parameters
+    ----------
+    tets : (T, 4) int ndarray
+        Positively oriented tets.
+    hanging : (H, 3) int ndarray, optional
+        Hanging nodes (node, a, b).
+
+    Returns
+    -------
+    (B, 3) int ndarray
+        The boundary faces.
+
+    Examples
+    --------
+    >>> boundary_faces(np.array([[0, 1, 2, 3]]))
+    array([[0, 2, 1],
+           [0, 1, 3],
+           [0, 3, 2],
+           [1, 2, 3]])
     """
     f = np.concatenate([tets[:, [1, 2, 3]], tets[:, [0, 3, 2]], tets[:, [0, 1, 3]], tets[:, [0, 2, 1]]])
     n = int(max(tets.max(initial=0), 0 if hanging is None or not len(hanging) else hanging.max())) + 1
@@ -368,9 +502,33 @@ def classify_boundary(
     roi_hi_h: np.ndarray,
     crop_tol_mm: float,
 ) -> TetMesh:
-    """Tag the boundary nodes: ``crop`` (on a cut face of the region box), ``bone`` (nearer a bone than
-    the skin) or ``skin``; ``surface_tags['bone_part']`` gives each ``bone`` node's part as an index into
-    :func:`bone_part_names`."""
+    """Tag the boundary nodes: ``crop``, ``bone`` or ``skin``.
+
+    ``crop``: on a cut face of the region box and farther than ``crop_tol_mm`` from the skin;
+    ``bone``: nearer a bone than the skin (off the box faces); ``skin``: the rest.
+    ``surface_tags['bone_part']`` gives each ``bone`` node's part as an index into
+    :func:`bone_part_names`.
+
+    Parameters
+    ----------
+    tm : TetMesh
+        The mesh (LPS mm).
+    skin : Mesh
+        The skin (LPS mm).
+    bones : dict of str to Mesh
+        The bone surfaces (LPS mm).
+    frame : tuple of ((3,) ndarray, (3, 3) ndarray)
+        The head frame: origin (LPS mm) and R, rows = head axes in LPS.
+    roi_lo_h, roi_hi_h : (3,) float ndarray
+        The region box in the head frame (mm).
+    crop_tol_mm : float
+        How close to a box face a node is on it (mm).
+
+    Returns
+    -------
+    TetMesh
+        The same mesh with tags ``skin``, ``bone``, ``bone_part`` and ``crop``.
+    """
     o, R = frame
     faces = boundary_faces(tm.tets, tm.hanging)
     bnd = np.unique(faces)
@@ -398,12 +556,27 @@ def classify_boundary(
 
 
 def split_mouth(tm: TetMesh, zone: np.ndarray, upper_tet: np.ndarray) -> tuple[TetMesh, np.ndarray]:
-    """Cut the mesh between upper and lower tets at the nodes of ``zone`` (N,) bool.
+    """Cut the mesh between upper and lower tets at the nodes of ``zone``.
 
-    Nodes in the zone used by both upper and lower tets (``upper_tet`` (T,)
-    bool) get a copy for the lower tets, so the faces between them open.
-    Returns the new mesh and, for each new node, the node it was copied from
-    (N', ) (identity for the old ones). Tags are carried to the copies.
+    Nodes in the zone used by both upper and lower tets get a copy for the lower tets, so the faces
+    between them open. Tags are carried to the copies (``mouth_cut`` lists both sides' nodes), and
+    hanging nodes of the lower side hang on the lower side's copies.
+
+    Parameters
+    ----------
+    tm : TetMesh
+        The mesh.
+    zone : (N,) bool ndarray
+        The nodes the cut may run through.
+    upper_tet : (T,) bool ndarray
+        The tets above the cut.
+
+    Returns
+    -------
+    mesh : TetMesh
+        The cut mesh (N' nodes).
+    origin : (N',) int ndarray
+        For each node, the node it was copied from (identity for the old ones).
     """
     n = len(tm.nodes_mm)
     used_up = np.zeros(n, bool)
@@ -443,7 +616,19 @@ def split_mouth(tm: TetMesh, zone: np.ndarray, upper_tet: np.ndarray) -> tuple[T
 
 
 def mesh_quality(tm: TetMesh) -> dict[str, float]:
-    """Minimum, 1st percentile and median mean-ratio quality, and counts."""
+    """Minimum, 1st percentile and median mean-ratio quality, and counts.
+
+    Parameters
+    ----------
+    tm : TetMesh
+        The mesh.
+
+    Returns
+    -------
+    dict
+        ``nodes``, ``tets``, ``min_quality``, ``p01_quality``, ``median_quality`` (1 for a regular
+        tet) and ``inverted`` (tets of quality <= 0).
+    """
     q = tet_quality(tm.nodes_mm, tm.tets)
     return {
         "nodes": len(tm.nodes_mm),

@@ -157,8 +157,57 @@ def render_meshes(
 ) -> Path:
     """Render meshes to a PNG from a named view.
 
-    Optional marker spheres at ``points_mm`` (K, 3) and tubes along polylines
-    ``lines`` (each (K, 3), e.g. muscles).
+    Optional marker spheres at ``points_mm`` and tubes along polylines ``lines`` (e.g. muscles).
+    Rendering is off-screen (EGL), translucency by depth peeling; the PNG is written atomically and
+    its folder made if missing.
+
+    Parameters
+    ----------
+    layers : sequence of Layer or Mesh
+        The surfaces; a bare mesh is drawn opaque in its part's colour (:data:`COLORS`).
+    path : str or pathlib.Path
+        The PNG to write.
+    view : str, optional
+        A key of :data:`VIEWS` (head frame: the face looks toward −y, up is +z).
+    size : tuple of 2 int, optional
+        Width and height (px).
+    background : tuple of 3 float, optional
+        RGB 0..1.
+    parallel : bool, optional
+        Parallel (orthographic) projection.
+    zoom : float, optional
+        Camera zoom.
+    points_mm : (K, 3) float ndarray, optional
+        Marker positions (mm, the meshes' frame).
+    point_radius_mm : float, optional
+        Marker radius (mm).
+    point_color : tuple of 3 float, optional
+        Marker colour.
+    lines : sequence of (K, 3) ndarray, optional
+        Polylines drawn as tubes (mm).
+    line_radius_mm : float, optional
+        Tube radius (mm).
+    line_color : tuple of 3 float, optional
+        Tube colour.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
+
+    Raises
+    ------
+    ValueError
+        Every mesh is empty.
+    ToolkitError
+        VTK reported an error while rendering.
+
+    Examples
+    --------
+    >>> from stages.report.render import Layer, render_meshes
+    >>> render_meshes([Layer(model.skull["mandible"]), Layer(model.skin, opacity=0.3)],
+    ...               "out/jaw.png", view="left", size=(600, 600))  # doctest: +SKIP
+    PosixPath('out/jaw.png')
     """
     _setup_offscreen()
     import vtkmodules.vtkRenderingOpenGL2  # noqa: F401  (registers the OpenGL backend)
@@ -265,10 +314,47 @@ def render_frames(
 ) -> list[Path]:
     """Render a moving surface, frame by frame, to ``frame_NNNN.png`` (and an animated GIF).
 
-    faces : (F, 3); frames_mm : (T, N, 3) positions per frame (LPS). The scene
-    is built once and only the points change, so a frame costs one render.
+    The scene is built once and only the points change, so a frame costs one render; the camera
+    frames the face and keeps in view what moves along its whole path.
     ``layers``: static meshes drawn with it (e.g. the skull), or pass moving
-    bones as extra frames yourself. Returns the PNG paths.
+    bones as extra frames yourself.
+
+    Parameters
+    ----------
+    faces : (F, 3) int ndarray
+        The surface's triangles.
+    frames_mm : (T, N, 3) float ndarray
+        Vertex positions per frame (mm, the head frame for the named views).
+    out_dir : str or pathlib.Path
+        The folder for the PNGs (made if missing).
+    layers : sequence of Layer, optional
+        Static meshes drawn with it.
+    view : str, optional
+        A key of :data:`VIEWS`.
+    size : tuple of 2 int, optional
+        Width and height (px).
+    zoom : float, optional
+        Camera zoom.
+    gif : str or None, optional
+        The animated GIF's file name in ``out_dir``; None for none.
+    fps : float, optional
+        The GIF's frame rate.
+    color : tuple of 3 float, optional
+        The surface's colour.
+
+    Returns
+    -------
+    list of pathlib.Path
+        The PNG paths, in frame order.
+
+    Raises
+    ------
+    ToolkitError
+        VTK reported an error while rendering.
+
+    Examples
+    --------
+    >>> pngs = render_frames(motion.skin_faces, skin_head_mm, "out/png", view="front", fps=30)  # doctest: +SKIP
     """
     _setup_offscreen()
     import vtkmodules.vtkRenderingOpenGL2  # noqa: F401
@@ -338,8 +424,33 @@ class RenderParams(Params):
     cache_files=True,
 )
 def render_model(model: HeadModel, params: RenderParams, out_dir: Path) -> dict[str, Any]:
-    """``renders/model.png``: translucent skin over the skull parts with the muscles drawn (the paper's
-    Fig. 1(d)); ``renders/landmarks.png``: the skull and skin with every landmark, front and side."""
+    """Write the model's renders to ``renders/``: the layered model and its landmarks.
+
+    ``renders/model.png``: translucent skin over the skull parts with the muscles drawn (the paper's
+    Fig. 1(d)); ``renders/skin_colour.png`` when the skin carries a scan's ``rgb`` colours;
+    ``renders/landmarks_front.png`` and ``renders/landmarks_left.png``: the skull and skin with every
+    landmark. Everything is drawn in the head frame, so a model in a scanner's frame is upright.
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model (``head_model``).
+    params : RenderParams
+        ``enabled`` and ``size_px``.
+    out_dir : pathlib.Path
+        The (staging) run folder.
+
+    Returns
+    -------
+    dict
+        ``files``: the PNGs written, relative to ``out_dir`` (empty when disabled).
+
+    Examples
+    --------
+    >>> from stages.report.render import render_model
+    >>> render_model(model, out_dir=Path("runs/ct"), size_px=400)["files"]  # doctest: +SKIP
+    ['renders/model.png', 'renders/landmarks_front.png', 'renders/landmarks_left.png']
+    """
     if not params.enabled:
         return {"files": []}
     from stages.physics.loads import frame_axes
@@ -384,12 +495,38 @@ def render_scalar_map(
     size_px: int = 480,
     range_: tuple[float, float] | None = None,
 ) -> Path:
-    """A surface coloured by a point scalar (blue → red), one tile per view side by side, and the
-    colour bar in a strip of its own at the right (so that it hides none of the surface).
+    """A surface coloured by a point scalar (blue → red), one tile per view side by side, and the colour bar.
 
+    The colour bar sits in a strip of its own at the right (so that it hides none of the surface).
     Each tile frames the face (:func:`_aim_at_face`) and keeps in the picture every vertex whose value
     is at least a tenth of the way up the range: what moves (the chin, the skin under it).
-    ``scalars``: (N,) per vertex; ``range_``: the colour range (default: the values').
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The surface (mm, the head frame for the named views).
+    scalars : (N,) float ndarray
+        The value per vertex.
+    path : str or pathlib.Path
+        The PNG to write (atomically; its folder must exist).
+    title : str, optional
+        The colour bar's title.
+    views : sequence of str, optional
+        Keys of :data:`VIEWS`, one tile each.
+    size_px : int, optional
+        Each tile's width and height (px).
+    range_ : tuple of 2 float, optional
+        The colour range; default the values'.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
+
+    Raises
+    ------
+    ToolkitError
+        VTK reported an error while rendering.
     """
     _setup_offscreen()
     import vtkmodules.vtkRenderingOpenGL2  # noqa: F401

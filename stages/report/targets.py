@@ -70,7 +70,26 @@ THICK_SLICES = {
 
 
 def accuracy_targets(preset: str) -> dict[str, dict[str, object]]:
-    """Dice and surface-distance bounds per part for a phantom preset on the bundled grid."""
+    """Dice and surface-distance bounds per part for a phantom preset on the bundled grid.
+
+    Parameters
+    ----------
+    preset : str
+        A phantom preset (``normal``, ``neck``, ``edentulous``, ``edentulous-resorbed``,
+        ``thick-slices``, ...); presets with the neck in view add ``neck_bones``, the thick-slices and
+        resorbed presets have their own bounds.
+
+    Returns
+    -------
+    dict
+        ``dice``: label name -> the least Dice; ``surface``: surface name -> (mean, 95th percentile)
+        bounds in voxels.
+
+    Examples
+    --------
+    >>> accuracy_targets("thick-slices")["dice"]["maxilla"]
+    0.75
+    """
     dice = {
         "soft_tissue": DICE_SOFT_TISSUE,
         "cranium": DICE_BONE_PART,

@@ -103,7 +103,26 @@ def truth_to_model_frame(route: str, truth_dir: Path) -> tuple[Similarity, Simil
     from the two landmark files (``landmarks.csv`` in the CT's frame, ``landmarks_head_frame.csv``),
     a rigid least-squares fit (exact: one is the other rotated).
 
-    Raises :class:`InputError` when a file the route's frame needs is missing.
+    Parameters
+    ----------
+    route : str
+        The model's route (``ct``, ``scan``, ``scan_ceph``, ``ceph_photo``, ``photos``).
+    truth_dir : pathlib.Path
+        The phantom's ``truth/`` folder.
+
+    Returns
+    -------
+    to_model : Similarity
+        Truth (CT LPS mm) -> the model's frame.
+    to_head : Similarity
+        Truth -> the phantom's head frame.
+    how : str
+        Which frame the model's is.
+
+    Raises
+    ------
+    InputError
+        A file the route's frame needs is missing.
     """
     from stages.io.landmark_files import read_landmarks
     from stages.model.register import umeyama
@@ -149,10 +168,42 @@ def truth_to_model_frame(route: str, truth_dir: Path) -> tuple[Similarity, Simil
 def truth_errors(
     model: HeadModel, truth_dir: Path, labels: LabelMap | None = None, route: str | None = None
 ) -> dict[str, Any]:
-    """Per-surface and landmark errors of ``model`` against a phantom's truth folder (mm); with the CT
-    route's ``labels``, the field of view's caps left out and the labels' Dice; on the other routes,
-    above ``CEPH.compare_above_z_mm`` of the head frame, in the model's frame (see module docstring).
-    ``route``: the model's (default ``model.route``)."""
+    """Per-surface and landmark errors of ``model`` against a phantom's truth folder (mm).
+
+    With the CT route's ``labels``, the field of view's caps are left out and the labels' Dice
+    reported; on the other routes, only what lies above ``CEPH.compare_above_z_mm`` of the head frame
+    is compared, in the model's frame (see module docstring).
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model.
+    truth_dir : pathlib.Path
+        The phantom's ``truth/`` folder (``skin.vtp``, the parts' VTPs, ``landmarks.csv``).
+    labels : LabelMap, optional
+        The CT route's label map.
+    route : str, optional
+        The model's route (default ``model.route``).
+
+    Returns
+    -------
+    dict
+        ``surfaces`` (per surface: one-sided ``mean_mm`` and ``p95_mm``, ``symmetric_mean_mm``,
+        ``symmetric_p95_mm``, vertices left out), ``skull_pooled``, ``truth_surfaces``, ``how``,
+        ``route``, ``dice`` and ``voxel_mm`` (CT), ``landmarks`` (name -> error mm) and ``summary``
+        (the cohort table's columns).
+
+    Raises
+    ------
+    InputError
+        Not a phantom truth folder, or a file the route's frame needs is missing.
+
+    Examples
+    --------
+    >>> errors = truth_errors(read_model("runs/ct"), Path("sample_volumes/normal/truth"))  # doctest: +SKIP
+    >>> errors["summary"]  # doctest: +SKIP
+    {'truth_skin_mean_mm': 0.21, 'truth_skull_mean_mm': 0.33, 'truth_landmark_mean_mm': 1.12}
+    """
     from stages.io.landmark_files import read_landmarks
     from stages.io.meshes import read_mesh
     from stages.mesh.distance import point_to_surface_mm
@@ -246,8 +297,41 @@ def truth_errors(
 def compare_truth(
     model: HeadModel, truth: InputPath, params: TruthParams, out_dir: Path, labels: LabelMap | None = None
 ) -> dict[str, Any]:
-    """``truth_errors.json`` in the run folder: the model against the phantom's exact surfaces and landmarks
-    (and, with the CT route's label map, its labels). The truth is put in the model's frame."""
+    """Write ``truth_errors.json`` in the run folder: the model against the phantom's exact surfaces and landmarks.
+
+    With the CT route's label map, its labels are compared too. The truth is put in the model's frame
+    (:func:`truth_to_model_frame`).
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model (``head_model``).
+    truth : InputPath
+        The phantom's ``truth/`` folder (``input.truth``).
+    params : TruthParams
+        No parameters.
+    out_dir : pathlib.Path
+        The (staging) run folder.
+    labels : LabelMap, optional
+        The CT route's label map (``labels``).
+
+    Returns
+    -------
+    dict
+        ``file`` (``truth_errors.json``) and the summary's figures (mm).
+
+    Raises
+    ------
+    InputError
+        Not a phantom truth folder, or a file the route's frame needs is missing.
+
+    Examples
+    --------
+    >>> from stages.report.truth import compare_truth
+    >>> compare_truth(model, InputPath(Path("sample_volumes/normal/truth"), "truth"),
+    ...               out_dir=Path("runs/ct"), labels=labels)  # doctest: +SKIP
+    {'file': 'truth_errors.json', 'truth_skin_mean_mm': 0.21, ...}
+    """
     doc = truth_errors(model, Path(truth.path), labels)
     (out_dir / "truth_errors.json").write_text(json.dumps(doc, indent=1))
     log.info("against the phantom's truth: %s", doc["summary"])

@@ -112,9 +112,27 @@ def _harmonic_extension(faces: np.ndarray, n: int, known: np.ndarray, values: np
 def complete_skin(fitted: Mesh, scan: Mesh, params: ScanFitParams) -> tuple[Mesh, dict[str, Any]]:
     """The fitted template skin, subdivided, moved onto the scan where the scan covers it.
 
-    Returns the closed skin with point arrays ``rgb`` (the nearest scan colour, uint8 (N, 3), when the
-    scan has colour) and ``scanned`` (1 where the vertex lies on the scan), and a report: covered
-    fraction, the move onto the scan (mm) and the distance of the scan to the result (mm).
+    A vertex is covered when its closest scan point is within ``cover_distance_mm``, lies within
+    ``cover_tangential_mm`` of its normal and the normals agree; the moves of the uncovered
+    vertices are the harmonic extension of the covered ones' (no step at the scan's border).
+
+    Parameters
+    ----------
+    fitted : Mesh
+        The template skin fitted to the scan (head frame, mm).
+    scan : Mesh
+        The cropped scan in the same frame, with ``rgb`` when it has colour.
+    params : ScanFitParams
+        ``skin_subdivide`` and the cover limits (mm).
+
+    Returns
+    -------
+    skin : Mesh
+        The closed skin with point arrays ``rgb`` (the nearest scan colour, uint8 (N, 3), when the
+        scan has colour) and ``scanned`` (uint8, 1 where the vertex lies on the scan).
+    report : dict
+        Faces, covered fraction, the mean move onto the scan (mm), the distance of the scan to the
+        result (mean, 95th percentile; mm) and the fraction of scan vertices it explains.
     """
     fine = subdivide(fitted, params.skin_subdivide)
     v = fine.vertices_mm
@@ -258,7 +276,57 @@ def fit_scan_ceph(
     params: ScanFitParams,
     user: InputPath | None = None,
 ) -> tuple[dict[str, Mesh], Landmarks, dict[str, Any]]:
-    """Skin from the scan, skull from the cephalograms, registered to each other (head frame, mm)."""
+    """Skin from the scan, skull from the cephalograms, registered to each other (the scan's frame, mm).
+
+    The skull is fitted to the cephalometric landmarks in the head frame; the scan is brought into
+    that frame from the template's pose in it, refined by the lateral profile and the soft landmarks
+    (:func:`~stages.scan.register.profile_pose`); the skin is the cropped scan completed by the
+    template (:func:`complete_skin`). Soft landmarks are found on the skin, bony ones are the
+    cephalograms' (mirrored partners at confidence 0.4), user landmarks override by name. Everything
+    is returned in the scan's own frame, so the model overlays the scan.
+
+    Parameters
+    ----------
+    scan : Mesh
+        The cleaned scan (``scan_surface``), mm, scanner frame.
+    scan_report : dict
+        The scan reader's report (``report.scan``), with ``template_to_scan``.
+    ceph_landmarks : Landmarks
+        The 3D cephalometric landmarks (``ceph_landmarks``), head frame mm.
+    ceph_report : dict
+        The cephalometry's report (``report.cephalometry``), with ``cephalostat_to_head``.
+    cephalograms : dict of str to Cephalogram
+        The cephalograms (``cephalograms``), for the lateral profile.
+    params : ScanFitParams
+        Subdivision, cover and crop limits (mm), profile registration, skull method.
+    user : InputPath, optional
+        User landmarks in the scan's frame (``input.landmarks``).
+
+    Returns
+    -------
+    surfaces : dict of str to Mesh
+        ``skin`` (with ``rgb`` and ``scanned``) and the skull parts, scanner frame (mm).
+    landmarks : Landmarks
+        The landmarks, scanner frame (mm).
+    report : dict
+        Skull fit, registration (how, ``head_to_scanner``), crop, template fit, skin cover and
+        ``global`` (template -> scanner).
+
+    Raises
+    ------
+    StageError
+        Too few bony cephalometric landmarks to fit the skull.
+    InputError
+        The user's landmark file cannot be read.
+
+    Examples
+    --------
+    >>> from stages.scan.fit import fit_scan_ceph
+    >>> surfaces, lms, report = fit_scan_ceph(scan, scan_report, ceph_lms, ceph_report, cephs,
+    ...                                       neck_margin_mm=40.0)  # doctest: +SKIP
+    >>> report["registration"]["how"]  # doctest: +SKIP
+    'lateral profile (traced on the image, ...), 61 points) + 9 soft landmarks'
+    """
     from stages.ceph.fit import profile_head_mm
     from stages.model.generic import load_generic
 
@@ -321,7 +389,48 @@ def fit_scan_ceph(
 def fit_scan(
     scan: Mesh, scan_report: dict[str, Any], params: ScanFitParams, user: InputPath | None = None
 ) -> tuple[dict[str, Mesh], Landmarks, dict[str, Any]]:
-    """Skin from the scan; skull following it, the mandible placed by soft-tissue depths (template frame, mm)."""
+    """Skin from the scan; skull following it, the mandible placed by soft-tissue depths (the scan's frame, mm).
+
+    The head frame is the template's found pose (rigid, unscaled) with its mid-sagittal plane on the
+    scan's symmetry plane; the skin is the cropped scan completed by the template; the skull follows
+    the skin's fit, and the mandible's landmarks are placed under the scan's soft landmarks by the
+    depth table before the skull is fitted to them. Everything is returned in the scan's own frame.
+
+    Parameters
+    ----------
+    scan : Mesh
+        The cleaned scan (``scan_surface``), mm, scanner frame.
+    scan_report : dict
+        The scan reader's report (``report.scan``), with ``template_to_scan``.
+    params : ScanFitParams
+        Subdivision, cover and crop limits (mm), symmetry registration, ``depth_table``.
+    user : InputPath, optional
+        User landmarks in the scan's frame (``input.landmarks``).
+
+    Returns
+    -------
+    surfaces : dict of str to Mesh
+        ``skin`` and the skull parts, scanner frame (mm).
+    landmarks : Landmarks
+        The landmarks, scanner frame (mm).
+    report : dict
+        Registration, crop, template fit, skin cover, skull fit (with the landmarks placed by depth)
+        and ``global``.
+
+    Raises
+    ------
+    StageError
+        The skull cannot be fitted to the landmarks.
+    InputError
+        The user's landmark file cannot be read.
+
+    Examples
+    --------
+    >>> from stages.io.scan_files import read_scan
+    >>> from stages.scan.fit import fit_scan
+    >>> scan, scan_report = read_scan(InputPath(Path("data/face.ply"), "scan"))  # doctest: +SKIP
+    >>> surfaces, lms, report = fit_scan(scan, scan_report, depth_table="template")  # doctest: +SKIP
+    """
     from stages.model.generic import load_generic
     from stages.photo.fit import _depths
 

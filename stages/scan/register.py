@@ -117,8 +117,32 @@ def explained_fraction(
     tree: cKDTree | None = None,
     normals: np.ndarray | None = None,
 ) -> tuple[float, float]:
-    """(fraction of scan samples within ``reach_mm`` of ``model`` placed by ``T`` with agreeing normals,
-    their mean distance in mm); ``tree``/``normals`` of the unplaced model may be passed to save time."""
+    """How much of the scan a placed model explains.
+
+    Parameters
+    ----------
+    scan_pts : (N, 3) float ndarray
+        Scan samples (mm, scanner frame).
+    scan_n : (N, 3) float ndarray
+        Their unit normals.
+    model : Mesh
+        The model in its own frame (the template skin, mm).
+    reach_mm : float
+        A sample within this of the placed model, with normals agreeing (dot > 0.5), is explained (mm).
+    T : Similarity, optional
+        The model's placement (model -> scanner); default the identity.
+    tree : scipy.spatial.cKDTree, optional
+        A tree of the unplaced model's vertices, to save time.
+    normals : (V, 3) float ndarray, optional
+        The unplaced model's vertex normals, to save time.
+
+    Returns
+    -------
+    fraction : float
+        The fraction of scan samples explained.
+    mean_distance : float
+        Their mean distance to the placed model (mm); infinite when none is explained.
+    """
     T = T or Similarity.identity()
     inv = T.inverse()
     tree = tree or cKDTree(model.vertices_mm)
@@ -155,14 +179,38 @@ def locate_head(
 ) -> dict[str, Any]:
     """The generic head's similarity into the scan (template -> scanner, mm), from any pose.
 
+    Without landmarks, the search of the module docstring: 120 rotations times two placements, a few
+    rigid ICP steps each, scored by how much of the scan the template explains, the best few refined
+    with scale and the best of them refined to convergence. With 3 or more landmarks of the template's
+    vocabulary in the scan's frame, their similarity (:func:`~stages.model.register.umeyama`) is the
+    start instead.
+
+    Parameters
+    ----------
+    scan : Mesh
+        The scan (mm, scanner frame).
+    landmarks : dict of str to (3,) ndarray, optional
+        Landmarks in the scan's frame (mm), by vocabulary name.
+    settings : HeadSearchSettings, optional
+        The search's samplings, reaches and acceptance limits.
+
     Returns
     -------
-    dict : ``Similarity.to_dict()`` plus ``mean_distance_mm`` (scan samples to the placed
+    dict
+        ``Similarity.to_dict()`` plus ``mean_distance_mm`` (scan samples to the placed
         template), ``explained_fraction`` and ``how`` (search or landmarks).
 
     Raises
     ------
-    ValueError : the template explains too little of the scan (not a face), with the figures.
+    ValueError
+        The template explains too little of the scan (not a face), or at an implausible scale, with
+        the figures.
+
+    Examples
+    --------
+    >>> pose = locate_head(scan)  # doctest: +SKIP
+    >>> pose["explained_fraction"], pose["how"]  # doctest: +SKIP
+    (0.93, 'search')
     """
     from stages.model.generic import load_generic
 
@@ -233,7 +281,29 @@ def symmetry_plane(
     The scan is mirrored in the guessed plane and registered back onto itself (the trimmed
     point-to-plane ICP of the template fit, rigid): the composition X(p) = A p + b of the mirror and
     that registration is a reflection, whose plane is the symmetry plane: n is A's eigenvector of
-    eigenvalue -1, d = n·b / 2. Asymmetric parts and one-sided holes are trimmed by the ICP.
+    eigenvalue -1, d = n·b / 2. Asymmetric parts and one-sided holes are trimmed by the ICP. Rounds
+    repeat from the plane found until it turns < 0.05 deg and moves < 0.05 mm; a low matched
+    fraction is a warning.
+
+    Parameters
+    ----------
+    scan : Mesh
+        The scan (mm).
+    normal : (3,) float ndarray
+        The guessed plane's normal.
+    point : (3,) float ndarray
+        A point on the guessed plane (mm).
+    settings : ScanRegistrationSettings, optional
+        Rounds and the matched-fraction warning limit.
+
+    Returns
+    -------
+    normal : (3,) float64 ndarray
+        The plane's unit normal, on the side of ``normal``.
+    offset : float
+        d in n·p = d (mm).
+    report : dict
+        ``mirror_distance_mean_mm``, ``matched_fraction`` and ``rounds``.
     """
     n0 = np.asarray(normal, float) / np.linalg.norm(normal)
     n, d = n0, float(n0 @ point)
@@ -279,8 +349,27 @@ def _rotation_onto(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def plane_aligned(
     scan: Mesh, init: Similarity, settings: ScanRegistrationSettings = DEFAULT_SCAN_REGISTRATION
 ) -> tuple[Similarity, dict[str, Any]]:
-    """``init`` (head -> scanner, rigid) turned and shifted least so that the head's mid-sagittal plane
-    (x = 0) lies on the scan's symmetry plane; and the plane's report."""
+    """``init`` turned and shifted least so that the head's mid-sagittal plane lies on the scan's symmetry plane.
+
+    The head's x axis is turned onto the plane's normal (:func:`symmetry_plane`, started from
+    ``init``'s x = 0 plane) and its origin moved onto the plane.
+
+    Parameters
+    ----------
+    scan : Mesh
+        The scan (mm).
+    init : Similarity
+        Head frame -> scanner, rigid (its scale is not used).
+    settings : ScanRegistrationSettings, optional
+        The symmetry plane's settings.
+
+    Returns
+    -------
+    pose : Similarity
+        Head frame -> scanner, scale 1.
+    report : dict
+        The symmetry plane's report.
+    """
     R0, t0 = init.rotation, init.translation_mm
     n, d, rep = symmetry_plane(scan, R0[:, 0], t0, settings)
     Rb = _rotation_onto(R0[:, 0], n) @ R0  # head x -> the plane's normal, the rest as init's
@@ -302,7 +391,29 @@ def profile_pose(
     the front-back axis. Those three come from the scan's own symmetry plane (:func:`symmetry_plane`,
     started from ``init``'s); the profile and the soft landmarks then fix the other three (up-down,
     front-back, the nod) by a trimmed rigid ICP within the plane. The soft landmarks weigh as much as
-    the whole profile (few, but exact where a trace may wander)."""
+    the whole profile (few, but exact where a trace may wander).
+
+    Parameters
+    ----------
+    profile_head : (K, 3) float ndarray
+        The ceph's soft-tissue profile points (head frame, mm).
+    soft_head : (L, 3) float ndarray
+        The ceph's soft landmarks (head frame, mm); may be empty.
+    scan : Mesh
+        The scan (mm, scanner frame).
+    init : Similarity
+        A first head -> scanner pose.
+    settings : ScanRegistrationSettings, optional
+        Symmetry and profile ICP reaches.
+
+    Returns
+    -------
+    pose : Similarity
+        Head frame -> scanner, rigid.
+    report : dict
+        The symmetry plane's report, the number of points and their residual distances to the scan
+        (mean, median, 95th percentile; mm).
+    """
     base, rep_sym = plane_aligned(scan, init, settings)
     Rb, tb = base.rotation, base.translation_mm
     pts = np.vstack([profile_head, soft_head]) if len(soft_head) else profile_head

@@ -82,7 +82,13 @@ class Camera:
     up: tuple[float, float, float] = (0.0, 0.0, 1.0)
 
     def axes(self) -> np.ndarray:
-        """Rows: image-right, image-down, forward (unit vectors, LPS)."""
+        """The camera's axes.
+
+        Returns
+        -------
+        (3, 3) float64 ndarray
+            Rows: image-right, image-down, forward (unit vectors, LPS).
+        """
         f = np.asarray(self.look_at_mm, float) - np.asarray(self.position_mm, float)
         f /= np.linalg.norm(f)
         r = np.cross(f, np.asarray(self.up, float))
@@ -90,12 +96,40 @@ class Camera:
         return np.array([r, np.cross(f, r), f])
 
     def project(self, p_mm: np.ndarray) -> np.ndarray:
-        """(K, 3) LPS points -> (K, 2) pixels."""
+        """Pinhole projection of points to pixels.
+
+        Parameters
+        ----------
+        p_mm : (K, 3) float ndarray
+            Points (LPS mm), in front of the camera.
+
+        Returns
+        -------
+        (K, 2) float64 ndarray
+            (x right, y down) px.
+
+        Examples
+        --------
+        >>> cam = Camera((0.0, -1000.0, 0.0), (0.0, 0.0, 0.0), 2000.0, (500.0, 500.0))
+        >>> cam.project(np.array([[10.0, 0.0, 0.0]]))
+        array([[520., 500.]])
+        """
         q = (np.asarray(p_mm) - np.asarray(self.position_mm)) @ self.axes().T
         return np.asarray(self.principal_px) + self.focal_px * q[:, :2] / q[:, 2:3]
 
     def project_jacobian(self, p_mm: np.ndarray) -> np.ndarray:
-        """(K, 2, 3) d(pixel)/d(point)."""
+        """The projection's derivative at points.
+
+        Parameters
+        ----------
+        p_mm : (K, 3) float ndarray
+            Points (LPS mm).
+
+        Returns
+        -------
+        (K, 2, 3) float64 ndarray
+            d(pixel)/d(point) (px/mm).
+        """
         A = self.axes()
         q = (np.asarray(p_mm) - np.asarray(self.position_mm)) @ A.T
         z = q[:, 2]
@@ -137,14 +171,43 @@ class EstimateResult:
     fitted_skin_faces: np.ndarray | None = field(default=None, repr=False)
 
     def to_dict(self) -> dict[str, Any]:
+        """The result as JSON-ready data (``estimate.json``), without the fitted skin's arrays.
+
+        Returns
+        -------
+        dict
+            Every field but ``fitted_skin_mm`` and ``fitted_skin_faces``.
+        """
         return {k: v for k, v in self.__dict__.items() if not k.startswith("fitted_")}
 
 
 def read_targets(path: str | Path) -> tuple[dict[str, np.ndarray], str]:
     """Target points from a CSV: ``name,x_mm,y_mm,z_mm`` (3D, LPS) or ``name,u_px,v_px`` (2D).
 
-    Returns (name -> point, "mm" or "px"). Raises :class:`InputError` naming
-    the file and the row when it is malformed.
+    Rows with an empty name are skipped.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The targets CSV.
+
+    Returns
+    -------
+    targets : dict of str to ndarray
+        Name -> (3,) LPS mm or (2,) px.
+    units : {'mm', 'px'}
+        Which kind the header says.
+
+    Raises
+    ------
+    InputError
+        The file is missing, empty, has another header, a malformed row (named) or no points.
+
+    Examples
+    --------
+    >>> targets, units = read_targets("configs/expression_targets_smile.csv")  # doctest: +SKIP
+    >>> units, sorted(targets)[:3]  # doctest: +SKIP
+    ('mm', ['Ch_L', 'Ch_R', 'Li'])
     """
     p = Path(path)
     if not p.is_file():
@@ -178,7 +241,28 @@ def read_targets(path: str | Path) -> tuple[dict[str, np.ndarray], str]:
 
 
 class Forward:
-    """The forward model p -> observed point positions, with its exact Jacobian (module docstring)."""
+    """The forward model p -> observed point positions, with its exact Jacobian (module docstring).
+
+    ``p`` holds the estimated muscles' C_r, then the jaw parameters (:data:`JAW_PARAMETERS`' units:
+    deg, mm). Each solve is warm-started from the previous equilibrium.
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model.
+    sim : SimModel
+        Its whole network and node maps (:func:`stages.physics.build.build_network`).
+    net : Network
+        The network solved (the whole one, or its active part).
+    node_map : (N',) int ndarray
+        ``net``'s nodes as nodes of ``sim``'s network.
+    muscles : list of str
+        The muscles estimated.
+    jaw_params : list of str
+        The jaw parameters estimated.
+    obs_nodes : (K,) int ndarray
+        The observed points' nodes in ``sim``'s network.
+    """
 
     def __init__(
         self,
@@ -207,6 +291,18 @@ class Forward:
         return len(self.muscles) + len(self.jaw_params)
 
     def loads(self, p: np.ndarray) -> Loads:
+        """The loads of parameters ``p``: the muscles' contractions and the jaw's motion.
+
+        Parameters
+        ----------
+        p : (P,) float ndarray
+            C_r of the estimated muscles, then the jaw parameters.
+
+        Returns
+        -------
+        Loads
+            Contractions (M,) and, when a jaw parameter is non-zero, the mandible's and lower teeth's motion.
+        """
         c = np.zeros(len(self.net.muscles))
         c[self.m_index] = p[: len(self.muscles)]
         jp = dict(zip(self.jaw_params, p[len(self.muscles) :], strict=True))
@@ -220,20 +316,57 @@ class Forward:
         return Loads(c, motion)
 
     def solve(self, p: np.ndarray) -> np.ndarray:
-        """Equilibrium positions of the observed points (K, 3) for parameters ``p``."""
+        """Equilibrium positions of the observed points for parameters ``p``.
+
+        Parameters
+        ----------
+        p : (P,) float ndarray
+            The parameters.
+
+        Returns
+        -------
+        (K, 3) float64 ndarray
+            The observed points (LPS mm); those outside the solved network stay at rest.
+        """
         self.x, _ = static_equilibrium(self.net, self.x, self.loads(p), stats=self.stats)
         self.n_solves += 1
         self.last_p = np.array(p, float)
         return self.observed(self.x)
 
     def observed(self, x: np.ndarray) -> np.ndarray:
+        """The observed points in positions ``x`` of the solved network.
+
+        Parameters
+        ----------
+        x : (N', 3) float ndarray
+            Node positions of ``net`` (LPS mm).
+
+        Returns
+        -------
+        (K, 3) float64 ndarray
+            The observed points (those outside ``net`` at rest).
+        """
         out = self.obs_fixed.copy()
         ok = self.obs >= 0
         out[ok] = x[self.obs[ok]]
         return out
 
     def jacobian(self, p: np.ndarray) -> np.ndarray:
-        """(K, 3, n_params) d(observed)/dp at the equilibrium of the last :meth:`solve` (of ``p``)."""
+        """d(observed)/dp at the equilibrium of the last :meth:`solve` (of ``p``; solved again otherwise).
+
+        Muscle columns are analytic (rest length and stage stiffness); jaw columns come through the
+        springs tied to the moving bone (its motion differentiated centrally).
+
+        Parameters
+        ----------
+        p : (P,) float ndarray
+            The parameters.
+
+        Returns
+        -------
+        (K, 3, P) float64 ndarray
+            mm per unit of each parameter (0 for observed points outside the solved network).
+        """
         if self.last_p is None or not np.array_equal(self.last_p, p):
             self.solve(p)  # least squares may ask at a point other than its last trial
         net = self.net
@@ -312,9 +445,41 @@ def estimate_contractions(
 ) -> EstimateResult:
     """Estimate C_r per muscle and the jaw from target points (module docstring).
 
-    targets : name -> (3,) LPS mm, or (2,) pixels with ``camera``; muscles :
-    the muscles to estimate (default all); jaw : jaw parameters to estimate
-    (``JAW_PARAMETERS``).
+    Parameters
+    ----------
+    model : HeadModel
+        The model, with muscles.
+    targets : dict of str to ndarray
+        Skin landmark name or ``vertex:<i>`` -> (3,) LPS mm, or (2,) pixels with ``camera``.
+    camera : Camera, optional
+        The pinhole camera of 2D targets.
+    muscles : list of str, optional
+        The muscles to estimate (default all).
+    jaw : list of str, optional
+        Jaw parameters to estimate (``JAW_PARAMETERS``).
+    params : EstimateParams, optional
+        Noise level, iterations, active margin and the network's parameters.
+
+    Returns
+    -------
+    EstimateResult
+        Contractions and jaw, standard errors, residual per target (mm or px), RMS residual, the
+        Jacobian's condition number, iterations, wall time (s), the poorly determined muscles (standard
+        error > 0.1), notes and the fitted skin.
+
+    Raises
+    ------
+    ConfigError
+        An unknown muscle, jaw parameter or target name, or 2D targets without a camera (3D with one).
+
+    Examples
+    --------
+    >>> from stages.simulate.estimate import estimate_contractions, read_targets
+    >>> targets, _ = read_targets("configs/expression_targets_smile.csv")  # doctest: +SKIP
+    >>> res = estimate_contractions(model, targets,
+    ...                             muscles=["zygomaticus_major_L", "zygomaticus_major_R"])  # doctest: +SKIP
+    >>> res.contractions, res.rms_residual  # doctest: +SKIP
+    ({'zygomaticus_major_L': 0.79, 'zygomaticus_major_R': 0.81}, 0.21)
     """
     t0 = time.perf_counter()
     params = params or EstimateParams()
@@ -424,13 +589,77 @@ def estimate_contractions(
 def estimate_expression(
     model: HeadModel, spec: dict[str, Any], params: EstimateParams, out_dir: Path
 ) -> dict[str, Any]:
-    """``simulation/estimate-<name>/``: the estimated contractions and jaw (``estimate.json``), the residual
-    per target (``residuals.csv``) and the model's face at the estimate (``fitted_skin.vtp``)."""
+    """Write ``simulation/estimate-<name>/``: the estimated contractions and jaw, residuals and fitted face.
+
+    The folder holds ``estimate.json`` (the estimate, the targets' SHA-256 and the folder's
+    manifest), ``residuals.csv`` (the residual per target) and ``fitted_skin.vtp`` (the model's face
+    at the estimate), written by :func:`write_estimate`.
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model (``head_model``).
+    spec : dict
+        The run file's ``simulate.estimate`` (``plan.estimate``): ``targets``, ``camera``,
+        ``muscles``, ``jaw``, ``name``.
+    params : EstimateParams
+        Noise level, iterations, active margin and the network's parameters.
+    out_dir : pathlib.Path
+        The (staging) run folder.
+
+    Returns
+    -------
+    dict
+        ``folder`` (the estimate folder's path), ``files``, ``rms_residual`` and ``units``.
+
+    Raises
+    ------
+    InputError
+        The targets cannot be read, name no skin landmark, disagree with the camera, or the estimate's
+        folder cannot be replaced or written.
+    ConfigError
+        An unknown muscle or jaw parameter.
+
+    Examples
+    --------
+    >>> from stages.simulate.estimate import estimate_expression
+    >>> spec = {"targets": "configs/expression_targets_smile.csv", "name": "observed"}
+    >>> estimate_expression(model, spec, out_dir=Path("runs/ct"), noise_mm=1.0)["files"]  # doctest: +SKIP
+    ['estimate.json', 'residuals.csv', 'fitted_skin.vtp']
+    """
     return write_estimate(model, spec, params, out_dir / "simulation")
 
 
 def write_estimate(model: HeadModel, spec: dict[str, Any], params: EstimateParams, folder_root: Path) -> dict[str, Any]:
-    """Read an ``Estimate`` spec's (dict) targets, estimate, write ``estimate-<name>/`` under ``folder_root``."""
+    """Read an ``Estimate`` spec's (dict) targets, estimate, write ``estimate-<name>/`` under ``folder_root``.
+
+    The folder is staged and replaces an earlier estimate of the same name only when that holds
+    nothing but what its estimate wrote.
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model.
+    spec : dict
+        ``targets`` (CSV path), ``camera`` (for pixel targets), ``muscles``, ``jaw``, ``name``.
+    params : EstimateParams
+        The estimate's parameters.
+    folder_root : pathlib.Path
+        The folder to write ``estimate-<name>/`` into (a run's ``simulation/``).
+
+    Returns
+    -------
+    dict
+        ``folder`` (the estimate folder's path), ``files``, ``rms_residual`` and ``units``.
+
+    Raises
+    ------
+    InputError
+        The targets cannot be read, name no skin landmark, disagree with the camera, or the destination
+        holds files the estimate did not write or cannot be written.
+    ConfigError
+        An unknown muscle or jaw parameter.
+    """
     from pipeline.data import Mesh
     from stages.io.meshes import write_mesh
     from stages.io.simulation_files import safe_name

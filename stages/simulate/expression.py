@@ -89,7 +89,23 @@ class ExpressionParams(Params):
 
 
 def smoothstep(t: np.ndarray | float) -> np.ndarray | float:
-    """0 → 1 with zero slope at both ends (3t² − 2t³), t clipped to [0, 1]."""
+    """0 → 1 with zero slope at both ends (3t² − 2t³), t clipped to [0, 1].
+
+    Parameters
+    ----------
+    t : float or ndarray
+        The ramp's parameter (time over ramp duration).
+
+    Returns
+    -------
+    float or ndarray
+        The eased value, same shape.
+
+    Examples
+    --------
+    >>> float(smoothstep(0.5)), float(smoothstep(2.0))
+    (0.5, 1.0)
+    """
     t = np.clip(t, 0.0, 1.0)
     return t * t * (3.0 - 2.0 * t)
 
@@ -99,12 +115,39 @@ def _kind(name: str) -> str:
 
 
 def resolve_contractions(model: HeadModel, expression: dict[str, Any]) -> tuple[dict[str, float], dict[str, Any]]:
-    """Muscle name -> C_r for an expression spec, and the jaw (opening_deg, rotation_deg, translation_mm).
+    """Muscle name -> C_r for an expression spec, and the jaw.
+
+    The preset's contractions come first (a muscle kind means both sides; the preset's jaw opening
+    unless the spec gives one), then action units (AU26 and AU27 open the jaw by 12 and 25 deg at
+    full intensity; other AUs contract the muscles that serve them), then named contractions, each
+    overriding the one before. A preset some of whose muscles the model lacks is a warning.
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model (its muscles and their action units).
+    expression : dict
+        The run file's ``simulate.expression`` as data: ``preset``, ``action_units``,
+        ``contractions``, ``jaw``.
+
+    Returns
+    -------
+    contractions : dict of str to float
+        Muscle name -> C_r in 0..1, only those above 0.
+    jaw : dict
+        ``opening_deg`` (deg), ``rotation_deg`` (3, deg) and ``translation_mm`` (3, mm, head frame).
 
     Raises
     ------
-    ConfigError : a contraction names no muscle of the model, or an action
-        unit no muscle serves.
+    ConfigError
+        A contraction names no muscle of the model, an action unit no muscle serves, or the model has
+        none of the preset's muscles.
+
+    Examples
+    --------
+    >>> c, jaw = resolve_contractions(model, {"preset": "smile", "contractions": {"risorius": 0.2}})  # doctest: +SKIP
+    >>> c["zygomaticus_major_L"], jaw["opening_deg"]  # doctest: +SKIP
+    (0.8, 0.0)
     """
     names = [m.name for m in model.muscles]
     kinds: dict[str, list[str]] = {}
@@ -227,7 +270,44 @@ def _folded_report(faces: np.ndarray, skin_mm: np.ndarray, model: HeadModel) -> 
     produces=("expression_motion",),
 )
 def simulate_expression(model: HeadModel, expression: dict[str, Any], params: ExpressionParams) -> Trajectory:
-    """Integrate eq. (1) for an expression: contractions and jaw ramped in, the skin's motion out."""
+    """Integrate eq. (1) for an expression: contractions and jaw ramped in, the skin's motion out.
+
+    The model becomes a mass-spring network; with a posture other than the capture one, the face
+    first settles under the gravity difference (a static solve, frame 0); the network is restricted
+    to the skin near what moves (``active_margin_mm``); the contractions and the jaw are eased in by
+    :func:`smoothstep` over ``ramp_fraction`` of the duration and integrated frame by frame. Skin
+    faces turned over by the motion are reported (a warning above 1 % of the skin).
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model (``head_model``), with muscles.
+    expression : dict
+        The run file's ``simulate.expression`` (``plan.expression``): preset, action units,
+        contractions, jaw, ``duration_s`` (s), ``fps``, ``name``.
+    params : ExpressionParams
+        Integrator, step (s), posture, ramp, active margin (mm) and the network's parameters.
+
+    Returns
+    -------
+    Trajectory
+        Times (T,) s, skin node positions (T, N, 3) LPS mm with the opened skin's faces, the mandible's
+        and lower teeth's motion (T, 4, 4) when the jaw moves, skin landmark nodes and ``info``
+        (contractions, jaw, solver figures, energies, maximal displacement, folded faces, wall times).
+
+    Raises
+    ------
+    ConfigError
+        The model has no muscles, or the expression names muscles or action units it lacks.
+
+    Examples
+    --------
+    >>> from stages.simulate.expression import simulate_expression
+    >>> motion = simulate_expression(model, {"preset": "smile", "duration_s": 1.0, "fps": 10},
+    ...                              posture="upright")  # doctest: +SKIP
+    >>> motion.skin_mm.shape[0], motion.info["max_displacement_mm"]  # doctest: +SKIP
+    (11, 9.84)
+    """
     t0 = time.perf_counter()
     if not model.muscles:
         raise ConfigError([ConfigProblem("simulate.expression", "the model has no muscles (see model.json 'missing')")])

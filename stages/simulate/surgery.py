@@ -293,8 +293,38 @@ def _mouth_zone(model: HeadModel, tm: TetMesh) -> tuple[np.ndarray, np.ndarray] 
 def mesh_soft_tissue(
     model: HeadModel, solver: str | None, surgery: dict[str, Any] | None, params: MeshParams
 ) -> TetMesh | None:
-    """The tet mesh of the lower face's soft tissue (FEM surgery only; None for the mass-spring solver),
-    refined near the plan's osteotomies."""
+    """The tet mesh of the lower face's soft tissue, refined near the plan's osteotomies (FEM surgery only).
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model (``head_model``).
+    solver : str or None
+        The plan's surgery solver (``plan.surgery_solver``): ``fem``, ``both`` or ``mass-spring``.
+    surgery : dict or None
+        The run file's ``simulate.surgery`` (``plan.surgery``), whose moves place the refinement.
+    params : MeshParams
+        Mesher, voxel size (mm), region of interest, refinement and mouth cut.
+
+    Returns
+    -------
+    TetMesh or None
+        The tagged, mouth-cut mesh (:func:`tissue_mesh`); None for the mass-spring solver.
+
+    Raises
+    ------
+    StageError
+        ``mesher: tetwild`` and fTetWild failed.
+    ConfigError
+        The plan does not fit the model.
+
+    Examples
+    --------
+    >>> from stages.simulate.surgery import mesh_soft_tissue
+    >>> tm = mesh_soft_tissue(model, "fem", {"procedure": "bsso", "setback_mm": 6.0}, voxel_mm=3.0)  # doctest: +SKIP
+    >>> sorted(tm.surface_tags)  # doctest: +SKIP
+    ['bone', 'bone_part', 'crop', 'mouth_cut', 'skin']
+    """
     if solver not in ("fem", "both"):
         return None
     plan = resolve_plan(model, surgery) if surgery else None
@@ -302,8 +332,35 @@ def mesh_soft_tissue(
 
 
 def tissue_mesh(model: HeadModel, params: MeshParams, plan: SurgicalPlan | None = None) -> TetMesh:
-    """The tagged, mouth-cut tet mesh of a model (the function behind ``mesh_soft_tissue``); with a
-    ``plan``, the voxel mesh is refined near its osteotomies (``refine_osteotomy_mm``)."""
+    """The tagged, mouth-cut tet mesh of a model (the function behind ``mesh_soft_tissue``).
+
+    fTetWild first when asked (``auto`` falls back to the voxel mesher with a warning), else the voxel
+    mesher on a grid with a node layer at the oral fissure's height; with a ``plan``, voxels near its
+    osteotomies (``refine_osteotomy_mm``) and near the mouth corners are halved. The boundary is
+    tagged (:func:`~stages.physics.tetmesh.classify_boundary`) and the mesh cut along the fissure.
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model.
+    params : MeshParams
+        The mesher's parameters.
+    plan : SurgicalPlan, optional
+        The resolved plan, for the refinement.
+
+    Returns
+    -------
+    TetMesh
+        Nodes LPS mm, tets, tags ``skin``, ``bone``, ``bone_part``, ``crop`` and ``mouth_cut``, and
+        hanging nodes where refined.
+
+    Raises
+    ------
+    StageError
+        ``mesher: tetwild`` and fTetWild failed.
+    TetMeshError
+        No soft tissue inside the region of interest.
+    """
     t0 = time.perf_counter()
     frame = frame_axes(model)
     bones = {k: m for k, m in model.skull.items() if m.n_vertices}
@@ -369,7 +426,7 @@ def tissue_mesh(model: HeadModel, params: MeshParams, plan: SurgicalPlan | None 
 def locate(
     tm: TetMesh, points_mm: np.ndarray, frame: tuple[np.ndarray, np.ndarray] | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(node indices (P, 4), barycentric weights (P, 4)) of each skin point in the tet mesh.
+    """Node indices and barycentric weights of each skin point in the tet mesh.
 
     A point outside the mesh (the voxel mesh's staircase lies up to half a
     voxel inside the skin) takes the closest point of the mesh's boundary faces
@@ -379,6 +436,22 @@ def locate(
     With the head ``frame`` (origin, rows = axes), a point beyond the mesh's
     head-frame box by more than one element (skin outside the region of
     interest) gets all weights 0: it stays, as the crop it lies beyond does.
+
+    Parameters
+    ----------
+    tm : TetMesh
+        The mesh (LPS mm).
+    points_mm : (P, 3) float ndarray
+        Points (LPS mm).
+    frame : tuple of ((3,) ndarray, (3, 3) ndarray), optional
+        The head frame.
+
+    Returns
+    -------
+    nodes : (P, 4) int64 ndarray
+        The nodes each point is interpolated from.
+    weights : (P, 4) float64 ndarray
+        Their weights (summing to 1, or all 0 beyond the box).
     """
     from vtkmodules.util import numpy_support as ns
     from vtkmodules.vtkCommonCore import mutable, vtkPoints
@@ -472,13 +545,27 @@ def _beyond_box_mm(tm: TetMesh, frame: tuple[np.ndarray, np.ndarray], points_mm:
 
 
 def skin_weights(model: HeadModel, tm: TetMesh) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`locate` for the model's skin vertices (those outside the mesh by :func:`_smooth_outside`),
-    the lips' fissure on the upper lip's side.
+    """:func:`locate` for the model's skin vertices, the lips' fissure on the upper lip's side.
 
+    Skin vertices outside the mesh get the moving least-squares weights of :func:`_smooth_outside`.
     The skin's fissure vertices (Ch_R -> Sto -> Ch_L) lie on the mouth cut, where the mesh has two
     sides: which one a vertex falls on changed with the voxel size (a 2.7 mm difference between the
     2 and 4 mm meshes at a mouth corner). They follow the upper lip, as in the mass-spring model,
     whose opened fissure gives the lower lip the copies.
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model (its skin, landmarks and frame).
+    tm : TetMesh
+        The tissue mesh.
+
+    Returns
+    -------
+    nodes : (V, k) int64 ndarray
+        Per skin vertex, the nodes it is interpolated from (k = 4, or :data:`SMOOTH_NEIGHBOURS`).
+    weights : (V, k) float64 ndarray
+        Their weights.
     """
     frame = frame_axes(model)
     skin = model.skin
@@ -583,9 +670,30 @@ def _motion_groups(
 def near_osteotomy(
     model: HeadModel, plan: SurgicalPlan, labels: dict[str, np.ndarray], points_mm: np.ndarray, radius_mm: float
 ) -> np.ndarray:
-    """(P,) True for points within ``radius_mm`` of bone that lies within ``radius_mm`` of bone moving
-    differently under the plan (the osteotomies' edges, the opposing teeth): where the release's edge
-    lies, whose place the mesh resolves only to its element size."""
+    """Points near the osteotomies' edges: where the release's edge lies.
+
+    True for points within ``radius_mm`` of bone that lies within ``radius_mm`` of bone moving
+    differently under the plan (the osteotomies' edges, the opposing teeth): the mesh resolves the
+    release's edge only to its element size there.
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model.
+    plan : SurgicalPlan
+        The resolved plan.
+    labels : dict of str to ndarray
+        Piece labels per part.
+    points_mm : (P, 3) float ndarray
+        Points (LPS mm).
+    radius_mm : float
+        The distance (mm); 0 or less: none.
+
+    Returns
+    -------
+    (P,) bool ndarray
+        True near an osteotomy.
+    """
     if radius_mm <= 0 or not len(points_mm):
         return np.zeros(len(points_mm), bool)
     verts, vkey, _ = _motion_groups(model, plan, labels)
@@ -642,8 +750,21 @@ def _node_motion(
 
 @dataclasses.dataclass(frozen=True)
 class FemBoundary:
-    """The FEM's boundary conditions: held nodes (K,) and their displacement (K, 3); sliding nodes with
-    their surface normals and displacement (S,), (S, 3), (S, 3); counts for the report."""
+    """The FEM's boundary conditions.
+
+    Attributes
+    ----------
+    fixed : (K,) int ndarray
+        Held nodes.
+    u_fixed_mm : (K, 3) float ndarray
+        Their displacements (mm).
+    slide : dict of str to ndarray
+        Sliding nodes (``slide_nodes`` (S,)), their surface normals (``slide_normals`` (S, 3)) and the
+        surface's displacement (``slide_u_mm`` (S, 3)), as :func:`~stages.physics.fem.solve_linear`
+        takes them; empty without sliding.
+    counts : dict of str to float
+        Node counts and the release distance (mm), for the report.
+    """
 
     fixed: np.ndarray
     u_fixed_mm: np.ndarray
@@ -660,11 +781,36 @@ def fem_boundary(
     widen_mm: float = 0.0,
     motion: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> FemBoundary:
-    """Nodes on moved bone follow their piece, on fixed bone and crop faces stay, near differently moving
+    """The FEM's boundary conditions for a plan.
+
+    Nodes on moved bone follow their piece, on fixed bone and crop faces stay, near differently moving
     bone are released: within ``osteotomy_release_mm``, or ``osteotomy_release_per_mm`` times the largest
     move when that is more, plus ``widen_mm`` (when widened); with ``sliding='teeth'`` nodes on the teeth
-    keep only the teeth's normal motion. ``motion``: :func:`_node_motion` of the bone nodes, when known
-    (the widenings reuse it)."""
+    keep only the teeth's normal motion.
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model.
+    tm : TetMesh
+        The tagged tissue mesh.
+    plan : SurgicalPlan
+        The resolved plan.
+    labels : dict of str to ndarray
+        Piece labels per part.
+    params : FemParams
+        Release distances (mm) and sliding.
+    widen_mm : float, optional
+        Extra release (mm).
+    motion : tuple of 3 ndarray, optional
+        The bone nodes' displacement, pieces and distance to differently moving bone, when known (the
+        widenings reuse it).
+
+    Returns
+    -------
+    FemBoundary
+        Held and sliding nodes with their displacements, and counts.
+    """
     bone = tm.surface_tags["bone"]
     part_code = tm.surface_tags["bone_part"]
     crop = np.setdiff1d(tm.surface_tags.get("crop", np.zeros(0, np.int64)), bone)
@@ -714,7 +860,43 @@ def solve_fem(
     gravity_mm_s2: np.ndarray | None = None,
     density_g_cm3: float = 1.05,
 ) -> tuple[np.ndarray, dict[str, Any]]:
-    """The post-operative skin (V, 3) of the model's skin vertices by FEM on ``tm``, and solver facts."""
+    """The post-operative skin of the model's skin vertices by FEM on ``tm``, and solver facts.
+
+    Linear (or corotational) elasticity with the boundary of :func:`fem_boundary`; when tets invert or
+    flatten, the osteotomy's release is widened (up to ``release_widenings`` times) and the problem
+    solved again, screened first by a loose solve. The skin's displacement is interpolated from the
+    tets (:func:`skin_weights`).
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model.
+    tm : TetMesh
+        The tagged tissue mesh.
+    plan : SurgicalPlan
+        The resolved plan.
+    labels : dict of str to ndarray
+        Piece labels per part.
+    params : FemParams
+        Material (kPa, ν), model, release and sliding.
+    gravity_mm_s2 : (3,) float ndarray, optional
+        A gravity load (LPS mm/s²).
+    density_g_cm3 : float, optional
+        The tissue's density (g/cm³), for gravity.
+
+    Returns
+    -------
+    skin : (V, 3) float64 ndarray
+        The skin vertices after the surgery (LPS mm).
+    info : dict
+        Mesh quality before and after, inverted tets, release and its widening (mm), boundary counts,
+        the solve's facts, wall times (s) and the material.
+
+    Raises
+    ------
+    RuntimeError
+        CG did not converge.
+    """
     t0 = time.perf_counter()
     force = None
     if gravity_mm_s2 is not None and np.any(gravity_mm_s2):
@@ -804,7 +986,35 @@ def solve_mass_spring(
     tol_mm: float = 0.01,
     load_steps: int = 3,
 ) -> tuple[np.ndarray, dict[str, Any]]:
-    """The post-operative skin (V, 3) by the mass-spring model's static equilibrium, and solver facts."""
+    """The post-operative skin by the mass-spring model's static equilibrium, and solver facts.
+
+    The model's network (mouth opened), its bone nodes re-assigned to the plan's pieces, each piece's
+    nodes moved by its motion; the equilibrium is solved in ``load_steps`` increments.
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model.
+    plan : SurgicalPlan
+        The resolved plan.
+    labels : dict of str to ndarray
+        Piece labels per part.
+    physics : PhysicsParams
+        The network's parameters.
+    gravity_mm_s2 : (3,) float ndarray, optional
+        A gravity load (LPS mm/s²).
+    tol_mm : float, optional
+        The static solve's tolerance (mm).
+    load_steps : int, optional
+        Load increments.
+
+    Returns
+    -------
+    skin : (V, 3) float64 ndarray
+        The skin vertices after the surgery (LPS mm).
+    info : dict
+        The network's report, the solver's counters and wall times (s).
+    """
     t0 = time.perf_counter()
     sim = build_network(model, physics, jaw_moves=True)
     net = sim.network
@@ -843,7 +1053,25 @@ def landmark_table(
 
     The ratio of a soft landmark is its movement along its hard partner's
     movement over that movement's length (d_soft · d_hard / |d_hard|²): for a
-    pure setback, the soft tissue's setback over the bone's.
+    pure setback, the soft tissue's setback over the bone's. The partner is the first of
+    :data:`SOFT_HARD_PAIRS` that moves at least :data:`RATIO_MIN_MOVE_MM`.
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model.
+    plan : SurgicalPlan
+        The resolved plan.
+    labels : dict of str to ndarray
+        Piece labels per part.
+    post_skin_mm : (V, 3) float ndarray
+        The skin vertices after the surgery (LPS mm).
+
+    Returns
+    -------
+    list of dict
+        Per landmark: ``name``, ``kind`` (soft or hard), ``pre_mm`` and ``post_mm`` (3,) LPS,
+        ``move_head_mm`` (3,) head frame, ``ratio_to`` and ``ratio`` (None without a moving partner).
     """
     _, R = frame_axes(model)
     rows: dict[str, dict[str, Any]] = {}
@@ -904,7 +1132,49 @@ def _skin_in_bone(
 def simulate_surgery(
     model: HeadModel, surgery: dict[str, Any], tets: TetMesh | None, params: SurgeryParams
 ) -> tuple[dict[str, Mesh], dict[str, Any]]:
-    """Plan, collision check, soft-tissue solve: the post-operative skin and bones (module docstring)."""
+    """Plan, collision check, soft-tissue solve: the post-operative skin and bones.
+
+    The plan is resolved and checked for collisions (an error or a warning, ``on_collision``); moves
+    beyond ``large_move_mm`` are a warning; the soft tissue is solved by FEM on the tet mesh, by the
+    mass-spring model, or both (FEM's answer kept, their agreement reported).
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model (``head_model``).
+    surgery : dict
+        The run file's ``simulate.surgery`` (``plan.surgery``): ``name``, ``procedure``,
+        ``setback_mm``, ``moves``, ``solver``.
+    tets : TetMesh or None
+        The tissue mesh (``tet_mesh``); needed by the FEM.
+    params : SurgeryParams
+        Collision limits (mm), posture, FEM and network parameters, static tolerance.
+
+    Returns
+    -------
+    meshes : dict of str to Mesh
+        ``postop_skin`` (point arrays ``displacement_mm`` (V, 3), ``displacement_magnitude_mm``),
+        ``postop_skin_mass_spring`` with ``both``, and ``bone:<piece>`` for the bone pieces (LPS mm).
+    report : dict
+        Plan, collisions, warnings, skin vertices inside bone before and after, maximal displacement
+        (mm), the landmark table, each solver's facts, wall times (s) and, with ``both``, the solvers'
+        agreement (mm).
+
+    Raises
+    ------
+    ConfigError
+        The plan does not fit the model, or a moved piece collides with ``on_collision: error``.
+    StageError
+        The FEM solver without a tissue mesh.
+
+    Examples
+    --------
+    >>> from stages.simulate.surgery import mesh_soft_tissue, simulate_surgery
+    >>> plan = {"name": "setback", "procedure": "mandibular_setback", "setback_mm": 6.0, "solver": "fem"}
+    >>> meshes, report = simulate_surgery(model, plan, mesh_soft_tissue(model, "fem", plan))  # doctest: +SKIP
+    >>> report["max_displacement_mm"]  # doctest: +SKIP
+    5.71
+    """
     t0 = time.perf_counter()
     plan = resolve_plan(model, surgery)
     labels = segment_labels(model)

@@ -57,11 +57,22 @@ def _h(model: HeadModel, name: str) -> np.ndarray | None:
 
 
 def segment_labels(model: HeadModel) -> dict[str, np.ndarray]:
-    """Part name -> (V,) array of piece names per vertex (``mandible_distal``, ``chin``, …, or the part).
+    """Part name -> array of piece names per vertex (``mandible_distal``, ``chin``, …, or the part).
 
     Pieces: the mandible is ``mandible_proximal`` / ``mandible_distal`` /
     ``chin`` (the chin lies inside the distal segment), the maxilla
-    ``maxilla_upper`` / ``maxilla_lefort``; teeth are one piece each.
+    ``maxilla_upper`` / ``maxilla_lefort``; teeth are one piece each. The cuts are those of the
+    module docstring; without lower teeth the BSSO cut lies halfway between gonion and B.
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model (its skull parts, landmarks and head frame).
+
+    Returns
+    -------
+    dict of str to (V,) object ndarray
+        Part name -> the piece of each of its vertices.
     """
     out: dict[str, np.ndarray] = {}
     for part, mesh in model.skull.items():
@@ -112,7 +123,18 @@ class SurgicalPlan:
     moves: list[dict[str, object]]
 
     def vertex_motion(self, labels: np.ndarray) -> np.ndarray:
-        """(V, 4, 4) the motion of each vertex of a part, from its piece labels."""
+        """The motion of each vertex of a part, from its piece labels.
+
+        Parameters
+        ----------
+        labels : (V,) object ndarray
+            The part's piece per vertex (:func:`segment_labels`).
+
+        Returns
+        -------
+        (V, 4, 4) float64 ndarray
+            Each vertex's rigid motion (LPS mm); the identity for pieces that do not move.
+        """
         out = np.broadcast_to(np.eye(4), (len(labels), 4, 4)).copy()
         for piece, T in self.piece_motion.items():
             out[labels == piece] = T
@@ -129,7 +151,23 @@ CREST_STAND_IN = {"LIT": "Id", "UIT": "Pr"}
 
 
 def with_crest_stand_ins(names: tuple[str, ...]) -> tuple[str, ...]:
-    """``names`` with each incisor tip followed by its crest stand-in (:data:`CREST_STAND_IN`)."""
+    """``names`` with each incisor tip followed by its crest stand-in (:data:`CREST_STAND_IN`).
+
+    Parameters
+    ----------
+    names : tuple of str
+        Landmark names.
+
+    Returns
+    -------
+    tuple of str
+        The names, stand-ins inserted.
+
+    Examples
+    --------
+    >>> with_crest_stand_ins(("LIT", "Pog"))
+    ('LIT', 'Id', 'Pog')
+    """
     return tuple(m for n in names for m in (n, CREST_STAND_IN.get(n)) if m is not None)
 
 
@@ -166,10 +204,37 @@ def _motion(model: HeadModel, rotation_deg: tuple, translation_mm: tuple, pivot_
 def resolve_plan(model: HeadModel, surgery: dict) -> SurgicalPlan:
     """The plan (``simulate.surgery`` as a dict) in LPS motions, checked against the model.
 
+    ``setback_mm`` becomes a move of the distal segment along the head's y axis (posterior
+    positive). Each move's rotation (deg, head axes x, y, z) about its pivot (``condyles``, the
+    segment's ``centroid``, its ``incisors`` or a head-frame point) and translation (mm, head
+    axes) become a 4×4 LPS motion; a chin's motion is composed with that of the mandible segment it
+    sits on.
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model.
+    surgery : dict
+        ``name``, ``procedure``, ``setback_mm`` and ``moves`` (``segment``, ``rotation_deg``,
+        ``translation_mm``, ``pivot``).
+
+    Returns
+    -------
+    SurgicalPlan
+        Segment and piece motions (4×4 LPS) and the resolved moves (with their pivots in LPS mm).
+
     Raises
     ------
-    ConfigError : a segment the model lacks, a segment moved twice, a
-        procedure without the move it implies.
+    ConfigError
+        A segment the model lacks, a segment moved twice, the whole mandible and its distal segment
+        both moved, ``setback_mm`` beside a mandible move, a procedure without the move it implies, or
+        an ``incisors`` pivot without the landmark.
+
+    Examples
+    --------
+    >>> plan = resolve_plan(model, {"procedure": "mandibular_setback", "setback_mm": 6.0})  # doctest: +SKIP
+    >>> plan.moving_pieces  # doctest: +SKIP
+    ('chin', 'mandible_distal', 'teeth_lower')
     """
     labels = segment_labels(model)
     moves = [dict(m) for m in surgery.get("moves") or []]
@@ -238,7 +303,22 @@ def resolve_plan(model: HeadModel, surgery: dict) -> SurgicalPlan:
 
 
 def moved_parts(model: HeadModel, plan: SurgicalPlan, labels: dict[str, np.ndarray]) -> dict[str, Mesh]:
-    """Every skull part after the move (vertex by vertex: a split part stretches across its cut)."""
+    """Every skull part after the move (vertex by vertex: a split part stretches across its cut).
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model.
+    plan : SurgicalPlan
+        The resolved plan.
+    labels : dict of str to ndarray
+        Piece labels per part (:func:`segment_labels`).
+
+    Returns
+    -------
+    dict of str to Mesh
+        Part name -> the moved mesh (LPS mm), same faces.
+    """
     out = {}
     for part, mesh in model.skull.items():
         out[part] = Mesh(apply_rigid(plan.vertex_motion(labels[part]), mesh.vertices_mm), mesh.faces, name=part)
@@ -248,7 +328,7 @@ def moved_parts(model: HeadModel, plan: SurgicalPlan, labels: dict[str, np.ndarr
 def depth_inside_moved_mm(
     points_mm: np.ndarray, model: HeadModel, plan: SurgicalPlan, labels: dict[str, np.ndarray], part: str
 ) -> np.ndarray:
-    """How deep (mm) each point (N, 3) lies inside ``part`` after the move; 0 outside.
+    """How deep each point lies inside ``part`` after the move; 0 outside.
 
     Piece by piece: a point is inside a piece when, moved back by the piece's motion, it lies inside the
     part's own (closed) mesh nearest a vertex of that piece. The moved mesh of a split part
@@ -256,6 +336,24 @@ def depth_inside_moved_mm(
     overlaps itself, so a ray-casting inside test on it is wrong at random: on the prognathic phantom it
     finds the maxilla or the cranium "11-31 mm inside" the mandible at setbacks of 6.8, 6.9 and 7.5 mm
     and refuses the plan, while 6.75, 7 and 9 mm pass.
+
+    Parameters
+    ----------
+    points_mm : (N, 3) float ndarray
+        Points (LPS mm).
+    model : HeadModel
+        The model.
+    plan : SurgicalPlan
+        The resolved plan.
+    labels : dict of str to ndarray
+        Piece labels per part.
+    part : str
+        The skull part tested.
+
+    Returns
+    -------
+    (N,) float64 ndarray
+        Depth inside the moved part (mm), 0 outside.
     """
     from scipy.spatial import cKDTree
 
@@ -278,7 +376,26 @@ def depth_inside_moved_mm(
 
 
 def piece_meshes(model: HeadModel, plan: SurgicalPlan, labels: dict[str, np.ndarray]) -> dict[str, Mesh]:
-    """The moved pieces as separate meshes (faces by the majority label of their vertices), named by piece."""
+    """The moved pieces as separate meshes, named by piece.
+
+    A face belongs to the piece of at least two of its vertices. Parts none of whose pieces move are
+    left out (they are the model's own meshes).
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model.
+    plan : SurgicalPlan
+        The resolved plan.
+    labels : dict of str to ndarray
+        Piece labels per part.
+
+    Returns
+    -------
+    dict of str to Mesh
+        Piece name (``mandible_distal``, ``chin``, ``teeth_lower``, ``mandible_proximal``, ...) -> its
+        mesh after the move (LPS mm); pieces that stay are included at rest.
+    """
     from stages.mesh.topology import compact
 
     out = {}
@@ -310,10 +427,36 @@ def check_collisions(
 ) -> list[dict[str, object]]:
     """Pairs of parts where a moved piece enters another part deeper than before the move.
 
-    Returns one record per pair checked (part, into, depth before/after in
-    mm, allowed, collision: bool), the colliding ones first. Pieces of one
-    part (the two sides of an osteotomy) are not checked against each other:
-    they slide along the cut.
+    Every ordered pair of different parts of which one moves is checked: the deepest vertex of the
+    first inside the second, before and after the move; a pair is a collision when the depth grows by
+    more than the allowed contact (teeth against teeth, or bone). Pieces of one part (the two sides of
+    an osteotomy) are not checked against each other: they slide along the cut.
+
+    Parameters
+    ----------
+    model : HeadModel
+        The model.
+    plan : SurgicalPlan
+        The resolved plan.
+    labels : dict of str to ndarray
+        Piece labels per part.
+    teeth_contact_mm : float
+        Allowed new depth between teeth (mm).
+    bone_contact_mm : float
+        Allowed new depth otherwise (mm).
+
+    Returns
+    -------
+    list of dict
+        One record per pair (``part``, ``into``, ``depth_before_mm``, ``depth_after_mm``,
+        ``allowed_mm``, ``collision``), the colliding ones first, then by depth after the move.
+
+    Examples
+    --------
+    >>> labels = segment_labels(model)  # doctest: +SKIP
+    >>> rec = check_collisions(model, plan, labels, teeth_contact_mm=1.0, bone_contact_mm=0.5)  # doctest: +SKIP
+    >>> [r for r in rec if r["collision"]]  # doctest: +SKIP
+    []
     """
     post = moved_parts(model, plan, labels)
     pre = dict(model.skull)
