@@ -17,7 +17,8 @@ refuses, such as multi-frame enhanced DICOM): SimpleITK reads it (LPS, as
 ITK does for every format), only its voxels and geometry are kept (no
 header field: NRRD and NIfTI headers can carry free text), and it must hold
 air at about -1000 HU (a cone-beam CT's uncalibrated grey values would
-otherwise segment as a head of bone).
+otherwise segment as a head of bone). An InVesalius project (``.inv3``) is read
+the same way, its CT only (``stages.io.inv3``).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from pydantic import Field
 from pipeline.data import InputPath, SeriesInfo, Volume, image_view_zyx
 from pipeline.errors import InputError
 from pipeline.stage import Params, stage
+from stages.io.inv3 import INV3_SUFFIX, read_inv3
 
 log = logging.getLogger("headmodel.stages.io.dicom")
 
@@ -462,7 +464,7 @@ def read_dicom(ct: InputPath, params: ReadDicomParams) -> Volume:
 
 
 #: volume files inputs.ct may name instead of a DICOM folder (SimpleITK reads them)
-VOLUME_SUFFIXES = (".nrrd", ".nhdr", ".nii", ".nii.gz", ".mha", ".mhd")
+VOLUME_SUFFIXES = (".nrrd", ".nhdr", ".nii", ".nii.gz", ".mha", ".mhd", INV3_SUFFIX)
 #: a head CT in HU has air (the room, the airway) at about -1000 HU: at least this fraction of
 #: voxels below -900 HU (the bundled phantom: 40 %; a CT cropped to the skull still has its airway
 #: and the air between the skin and the crop's corners, > 1 %)
@@ -486,7 +488,7 @@ def _thick_slices(slab_mm: float) -> list[str]:
 def _read_volume_file(path: Path) -> Volume:
     """A CT volume file (``VOLUME_SUFFIXES``) in HU as a Volume: voxels and geometry only."""
     try:
-        src = sitk.ReadImage(str(path))
+        src = read_inv3(path) if path.name.lower().endswith(INV3_SUFFIX) else sitk.ReadImage(str(path))
     except RuntimeError:
         raise InputError(
             path,
