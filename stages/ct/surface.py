@@ -258,7 +258,7 @@ def extract_surfaces(volume: Volume, labels: LabelMap, params: ExtractParams) ->
     stats.Execute(labels.image)
     boxes = {v: index_box(stats.GetBoundingBox(v), 2 * pool + 1, lab.shape) for v in stats.GetLabels()}
     if not boxes:
-        raise StageError("extract_surfaces", "labels", "the label map is empty: nothing to contour")
+        raise StageError("extract_surfaces", None, "the label map is empty: nothing to contour")
     ub = tuple(slice(min(b[i].start for b in boxes.values()), max(b[i].stop for b in boxes.values())) for i in range(3))
     skin = isosurface(hu[ub], lab[ub] > 0, skin_thr, volume.image, "skin", pool=pool, offset_zyx=_start(ub))
     skin, dropped = keep_large_pieces(skin, min_faces=params.min_piece_faces)

@@ -337,7 +337,11 @@ def read_image_points(
             if len(r) < 3:
                 raise InputError(p, f"row {r} has fewer than 3 columns.", fix)
             if r[0].startswith("contour:"):
-                contours.setdefault(r[0][len("contour:") :], []).append((float(r[1]), float(r[2])))
+                try:
+                    xy = (float(r[1]), float(r[2]))
+                except ValueError:
+                    raise InputError(p, f"contour row {r} has a coordinate that is not a number.", fix) from None
+                contours.setdefault(r[0][len("contour:") :], []).append(xy)
             else:
                 _add(points, unknown, r[0], r[1:3], p, names)
     if not points:

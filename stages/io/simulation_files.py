@@ -223,7 +223,7 @@ def _profile(mesh: Mesh, model: HeadModel) -> list[np.ndarray]:
     return [p[:, 1:] for p in MeshQuery(h).section("x", 0.0, lo, hi)]
 
 
-def _profile_overlay(model: HeadModel, meshes: dict[str, Mesh], path: Path, size_px: int) -> None:
+def _profile_overlay(model: HeadModel, meshes: dict[str, Mesh], path: Path, size_px: int) -> bool:
     """Pre (black) and post-operative (red) mid-sagittal profiles of skin and moved bone (the paper's Fig. 17)."""
     from PIL import Image, ImageDraw
 
@@ -236,8 +236,8 @@ def _profile_overlay(model: HeadModel, meshes: dict[str, Mesh], path: Path, size
         (post_bone, (40, 90, 220), 1),
     ]
     lines = [(poly, col, w) for ms, col, w in groups for m in ms for poly in _profile(m, model) if len(poly) > 1]
-    if not lines:
-        return
+    if not lines:  # no profile crosses the mid-sagittal plane: no overlay
+        return False
     # frame the lower face: from the nose down, front half of the head
     allp = np.vstack([p for p, _, _ in lines])
     skin_p = np.vstack([p for p, c, _ in lines if c == (0, 0, 0)])
@@ -258,11 +258,12 @@ def _profile_overlay(model: HeadModel, meshes: dict[str, Mesh], path: Path, size
         d.line(px(poly), fill=col, width=w)
     d.text((10, 10), "pre-op skin (black), post-op skin (red), bone pre (grey) / post (blue)", fill=(0, 0, 0))
     img.save(path)
+    return True
 
 
 @stage(
     name="write_surgery",
-    version="4",
+    version="5",
     params=WriteSurgeryParams,
     consumes={"meshes": "surgery_meshes", "report": "surgery_report", "model": "head_model"},
     produces=("written.surgery",),
@@ -337,7 +338,8 @@ def write_surgery(
             skin_h, np.asarray(skin.point_arrays["displacement_magnitude_mm"]), folder / "displacement_map.png",
             size_px=params.size_px, views=("front", "left", "oblique"),
         )  # fmt: skip
-        _profile_overlay(model, meshes, folder / "profile_overlay.png", params.size_px)
-        files += ["displacement_map.png", "profile_overlay.png"]
+        files.append("displacement_map.png")
+        if _profile_overlay(model, meshes, folder / "profile_overlay.png", params.size_px):
+            files.append("profile_overlay.png")
     log.info("surgery %s written to %s", report["name"], folder)
     return {"folder": str(folder.relative_to(out_dir)), "files": files}

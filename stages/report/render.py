@@ -410,7 +410,11 @@ def render_frames(
 class RenderParams(Params):
     """Which model renders to write to ``renders/``."""
 
-    enabled: bool = Field(True, description="Write renders/model.png and renders/landmarks.png.")
+    enabled: bool = Field(
+        True,
+        description="Write renders/model.png, renders/landmarks_front.png, renders/landmarks_left.png and, for a "
+        "coloured scan, renders/skin_colour.png.",
+    )
     size_px: int = Field(700, ge=200, le=4000, description="Width and height of each render.")
 
 

@@ -580,7 +580,7 @@ def estimate_contractions(
 
 @stage(
     name="estimate_expression",
-    version="1",
+    version="2",
     params=EstimateParams,
     consumes={"model": "head_model", "spec": "plan.estimate"},
     produces=("written.estimate",),
@@ -610,7 +610,8 @@ def estimate_expression(
     Returns
     -------
     dict
-        ``folder`` (the estimate folder's path), ``files``, ``rms_residual`` and ``units``.
+        ``folder`` (the estimate folder, relative to the run folder), ``files``, ``rms_residual`` and
+        ``units``.
 
     Raises
     ------
@@ -627,7 +628,9 @@ def estimate_expression(
     >>> estimate_expression(model, spec, out_dir=Path("runs/ct"), noise_mm=1.0)["files"]  # doctest: +SKIP
     ['estimate.json', 'residuals.csv', 'fitted_skin.vtp']
     """
-    return write_estimate(model, spec, params, out_dir / "simulation")
+    out = write_estimate(model, spec, params, out_dir / "simulation")
+    # relative to the run folder, as the other writers' (the staging folder's absolute path is no output)
+    return {**out, "folder": Path(out["folder"]).relative_to(out_dir).as_posix()}
 
 
 def write_estimate(model: HeadModel, spec: dict[str, Any], params: EstimateParams, folder_root: Path) -> dict[str, Any]:

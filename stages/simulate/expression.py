@@ -183,7 +183,11 @@ def resolve_contractions(model: HeadModel, expression: dict[str, Any]) -> tuple[
         if not jaw["opening_deg"]:
             jaw["opening_deg"] = float(spec.get("jaw_opening_deg", 0.0))  # type: ignore[arg-type]
     for au, c in (expression.get("action_units") or {}).items():
-        num = int(str(au).upper().removeprefix("AU"))
+        digits = str(au).upper().removeprefix("AU")
+        if not digits.isdigit():
+            problems.append(ConfigProblem(f"simulate.expression.action_units.{au}", "not an action unit (AU<n>)"))
+            continue
+        num = int(digits)
         served = [m.name for m in model.muscles if num in m.action_units]
         if num == 26 or num == 27:  # jaw drop / mouth stretch: the jaw, not a facial muscle
             jaw["opening_deg"] = max(float(jaw["opening_deg"]), float(c) * (12.0 if num == 26 else 25.0))
