@@ -1,6 +1,6 @@
 """Photo route figures (on demand): profile landmarks, and the fitting choices side by side.
 
-    python tests/bench/bench_photo.py [--variants prognathic scaled-up asymmetric thick-soft-tissue]
+    python tests/bench/bench_photo.py [--variants prognathic scaled-up asymmetric thick-soft-tissue] [--markdown]
 
 For each phantom variant: the frontal and profile photos of ``headmodel phantom`` (perspective
 renders at 1 m, 85 mm lens) with the exact 63 frontal points; the profile landmarks traced by
@@ -21,10 +21,13 @@ from types import SimpleNamespace
 
 import numpy as np
 
+VARIANTS = ["prognathic", "scaled-up", "asymmetric", "thick-soft-tissue"]
+
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--variants", nargs="+", default=["prognathic", "scaled-up", "asymmetric", "thick-soft-tissue"])
+    ap.add_argument("--variants", nargs="+", default=VARIANTS)
+    ap.add_argument("--markdown", action="store_true", help="also print the tables in Markdown (docs/validation.md)")
     a = ap.parse_args()
     import json
 
@@ -51,6 +54,7 @@ def main() -> None:
         return np.concatenate([point_to_surface_mm(m.vertices_mm[ka], t), point_to_surface_mm(t.vertices_mm[kb], m)])
 
     parts = SKULL_PART_NAMES
+    result: dict[str, dict] = {}
     for variant in a.variants:
         t0 = time.perf_counter()
         an = build_anatomy(preset_params(variant).anatomy_shape())
@@ -61,6 +65,7 @@ def main() -> None:
         ph = tmp / "photos"
         side = json.loads((ph / "profile.json").read_text())
         run = {}
+        fits = {}
         eyes_y = np.mean([lms[n].position_mm[1] for n in ("En_R", "En_L", "Ex_R", "Ex_L")])
         fscale = PhotoScale(camera_distance_mm=eyes_y + 1000.0, focal_length_mm=85.0)
         pscale = PhotoScale(camera_distance_mm=1000.0, focal_length_mm=85.0)
@@ -98,9 +103,56 @@ def main() -> None:
             scale = "camera" if fr.camera else "population IPD"
             key = f"skin {skin_m:6s} skull {skull_m:7s} {table if skull_m == 'depths' else '':8s} scale {scale}"
             run[key] = (ds.mean(), np.percentile(ds, 95), dk.mean(), np.percentile(dk, 95), rep["fusion"]["scale"])
+            fits[(skin_m, skull_m, table, scale)] = tuple(float(v) for v in run[key][:4])
         for k, (sm, sp, km, kp, sc) in run.items():
             print(f"  {k}: skin {sm:.2f} / {sp:.2f} mm, skull {km:.2f} / {kp:.2f} mm (mean / p95), scale {sc}")
         print(f"  ({time.perf_counter() - t0:.0f} s)")
+        result[variant] = {"profile_mm": err, "fits": fits}
+    if a.markdown:
+        print("\n" + markdown(result, a))
+
+
+#: the fitted-model table's columns as docs/validation.md shows them: heading, the fit (skin method,
+#: skull method, depth table, scale) and the surface whose mean / p95 it gives
+FIT_COLUMNS = (
+    ("skin `linear`", ("linear", "depths", "t-table", "camera"), "skin"),
+    ("skin `rbf`", ("rbf", "depths", "t-table", "camera"), "skin"),
+    ("skull `depths` T-Table", ("linear", "depths", "t-table", "camera"), "skull"),
+    ("skull `depths` template", ("linear", "depths", "template", "camera"), "skull"),
+    ("skull `scaling`", ("linear", "scaling", "t-table", "camera"), "skull"),
+)
+POPULATION_FIT = ("linear", "depths", "t-table", "population IPD")
+
+
+def markdown(result: dict[str, dict], args: argparse.Namespace) -> str:
+    """The bench's tables for docs/validation.md: each variant's profile landmark errors, then its
+    fitted model per skin and skull method (mean / p95 mm), headed by the command, machine, day and commit.
+
+    ``result`` maps each variant to ``profile_mm`` (landmark -> mm) and ``fits`` ((skin method,
+    skull method, depth table, scale) -> (skin mean, skin p95, skull mean, skull p95), mm).
+    """
+    from stages.report.markdown import markdown_table
+    from stages.report.targets import CEPH
+
+    command = "python tests/bench/bench_photo.py"
+    if args.variants != VARIANTS:
+        command += " --variants " + " ".join(args.variants)
+    names = list(dict.fromkeys(n for r in result.values() for n in r["profile_mm"]))
+    rows = [(v, *(r["profile_mm"].get(n) for n in names)) for v, r in result.items()]
+    text = markdown_table(("variant", *names), rows, command=command, digits=2)
+    text += "\nThe profile landmarks traced on the profile photo, error against the truth (mm at the midline).\n"
+
+    def cell(fits: dict, fit: tuple, i: int, j: int) -> str | None:
+        return f"{fits[fit][i]:.2f} / {fits[fit][j]:.2f}" if fit in fits else None
+
+    rows = []
+    for v, r in result.items():
+        cells = [cell(r["fits"], fit, *((0, 1) if part == "skin" else (2, 3))) for _h, fit, part in FIT_COLUMNS]
+        rows.append((v, *cells, cell(r["fits"], POPULATION_FIT, 0, 2)))
+    header = ("variant", *(h for h, _f, _p in FIT_COLUMNS), "population IPD scale (skin / skull mean)")
+    text += (f"\nThe fitted model against the exact surfaces above z = {CEPH.compare_above_z_mm:g} mm, mean / p95 mm "
+             "(skull parts pooled):\n\n")  # fmt: skip
+    return text + markdown_table(header, rows)
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@
 
 Run on demand (not part of the test suite)::
 
-    python tests/bench/bench_physics.py [--model DIR]
+    python tests/bench/bench_physics.py [--model DIR] [--markdown]
 
 ``--model`` is a built model folder (``<run>/model``); by default the CT route
 runs on the bundled phantom with ``decimate.target_faces=10000`` (cached).
@@ -49,6 +49,7 @@ def _model(path: Path | None):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", type=Path)
+    ap.add_argument("--markdown", action="store_true", help="also print the tables in Markdown (docs/validation.md)")
     args = ap.parse_args()
     from stages.io.simulation_files import WriteExpressionParams, write_expression
     from stages.physics.build import build_network
@@ -61,6 +62,7 @@ def main() -> None:
     smile = {"preset": "smile", "duration_s": 2.0, "fps": 30}
     frame = 1 / 30
     print(f"model: skin {model.skin.n_vertices} vertices, {len(model.muscles)} muscles")
+    result: dict = {"skin_vertices": model.skin.n_vertices, "muscles": len(model.muscles), "frame_s": frame}
 
     rows = []
     for label, margin in (("implicit, region of interest (30 mm)", 30.0), ("implicit, whole skin", None)):
@@ -87,9 +89,12 @@ def main() -> None:
     print(f"{label:40s} free nodes {int(net.free.sum()):5d}  {per_exp * 1000:6.1f} ms per 1/30 s"
           f"  ratio to real time {per_exp / frame:.2f}  ({frame / h:.0f} steps per frame)")  # fmt: skip
     best = min(rows, key=lambda r: r[2])
+    roi_off_mm = float(np.abs(rows[0][3].skin_mm[-1] - rows[1][3].skin_mm[-1]).max())
     print(f"fastest: {best[0]}, {per_exp / best[2]:.0f}x faster than explicit; ROI vs whole skin "
           f"{rows[1][2] / rows[0][2]:.2f}x; ROI final face differs from whole skin by "
-          f"{np.abs(rows[0][3].skin_mm[-1] - rows[1][3].skin_mm[-1]).max():.2f} mm at most")  # fmt: skip
+          f"{roi_off_mm:.2f} mm at most")  # fmt: skip
+    result.update(implicit=[r[:3] for r in rows], roi_off_mm=roi_off_mm,
+                  explicit={"free_nodes": int(net.free.sum()), "step_s": h, "per_frame_s": per_exp})  # fmt: skip
 
     # the sequence, frames written
     with tempfile.TemporaryDirectory() as d:
@@ -104,6 +109,7 @@ def main() -> None:
         t_all = time.perf_counter() - t0
     print(f"2 s smile at 30 fps: simulate {t_sim:.1f} s + 61 VTP frames {t_vtp:.1f} s = {t_sim + t_vtp:.1f} s "
           f"(target 10 s: {'met' if t_sim + t_vtp <= 10 else 'NOT met'}); with PNG frames + GIF {t_sim + t_all:.1f} s")  # fmt: skip
+    result["sequence"] = {"simulate_s": t_sim, "vtp_s": t_vtp, "with_renders_s": t_all}
 
     # one inverse estimation
     from stages.simulate.estimate import estimate_contractions
@@ -120,10 +126,57 @@ def main() -> None:
     res = estimate_contractions(model, noisy, muscles=muscles, jaw=["opening_deg"])
     t_inv = time.perf_counter() - t0
     est = np.array([res.contractions[m] for m in muscles])
-    print(f"inverse: {len(marker_names(model, muscles))} points, {len(muscles)} muscles + jaw: {t_inv:.1f} s "
+    n_points, c_rms = len(marker_names(model, muscles)), float(np.sqrt(np.mean((est - truth) ** 2)))
+    print(f"inverse: {n_points} points, {len(muscles)} muscles + jaw: {t_inv:.1f} s "
           f"({res.iterations} Jacobians; one forward solve {t_fwd:.1f} s, ratio {t_inv / t_fwd:.1f}); "
-          f"C_r RMS error {np.sqrt(np.mean((est - truth) ** 2)):.3f}, jaw {res.jaw['opening_deg']:.2f} vs {jaw:.2f} deg, "
+          f"C_r RMS error {c_rms:.3f}, jaw {res.jaw['opening_deg']:.2f} vs {jaw:.2f} deg, "
           f"target 30 s: {'met' if t_inv <= 30 else 'NOT met'}")  # fmt: skip
+    result["inverse"] = {"points": n_points, "muscles": len(muscles), "wall_s": t_inv, "jacobians": res.iterations,
+                         "forward_s": t_fwd, "c_rms": c_rms, "jaw_deg": float(res.jaw["opening_deg"]),
+                         "jaw_truth_deg": jaw}  # fmt: skip
+    if args.markdown:
+        print("\n" + markdown(result, args))
+
+
+def _wall(s: float) -> str:
+    """A wall time as users read it: ms below a second, else s."""
+    return f"{s * 1000:.1f} ms" if s < 1 else f"{s:.2f} s"
+
+
+def markdown(result: dict, args: argparse.Namespace) -> str:
+    """The bench's table for docs/validation.md: wall time per frame of each integrator against real
+    time, the smile sequence and one inverse estimation, headed by the command, machine, day and commit.
+
+    ``result`` holds ``implicit`` ((label, free nodes, wall s per frame) per run), ``explicit``
+    (``free_nodes``, ``step_s``, ``per_frame_s``), ``frame_s``, ``roi_off_mm``, ``sequence``
+    (``simulate_s``, ``vtp_s``, ``with_renders_s``), ``inverse`` and the model's ``skin_vertices``
+    and ``muscles``.
+    """
+    from stages.report.markdown import markdown_table
+
+    command = "python tests/bench/bench_physics.py" + (" --model MODEL" if args.model is not None else "")
+    frame = result["frame_s"]
+    rows = [(f"{label}, per 1/30 s of a smile", free, _wall(per), f"{per / frame:.2f} × real time")
+            for label, free, per in result["implicit"]]  # fmt: skip
+    ex, best = result["explicit"], min(per for _l, _f, per in result["implicit"])
+    rows.append((f"explicit at its stable step ({ex['step_s']:.2e} s, {frame / ex['step_s']:.0f} steps per frame)",
+                 ex["free_nodes"], _wall(ex["per_frame_s"]),
+                 f"{ex['per_frame_s'] / frame:.0f} × real time (the fastest implicit is "
+                 f"{ex['per_frame_s'] / best:.0f} × faster)"))  # fmt: skip
+    sq = result["sequence"]
+    seq = sq["simulate_s"] + sq["vtp_s"]
+    rows += [("2 s smile at 30 fps, simulated + 61 VTP frames written", None, _wall(seq),
+              f"target ≤ 10 s: {'met' if seq <= 10 else 'not met'}"),
+             ("... with the PNG frames and the GIF", None, _wall(sq["simulate_s"] + sq["with_renders_s"]), None)]  # fmt: skip
+    inv = result["inverse"]
+    rows.append((f"one estimation, {inv['muscles']} muscles + jaw from {inv['points']} noisy points (σ 0.5 mm)",
+                 None, _wall(inv["wall_s"]),
+                 f"{inv['wall_s'] / inv['forward_s']:.1f} forward solves; C_r RMS error {inv['c_rms']:.3f}; "
+                 f"jaw {inv['jaw_deg']:.2f}° against {inv['jaw_truth_deg']:.2f}°; "
+                 f"target ≤ 30 s: {'met' if inv['wall_s'] <= 30 else 'not met'}"))  # fmt: skip
+    text = markdown_table(("", "free nodes", "wall", "ratio"), rows, command=command)
+    return text + (f"\nModel: skin {result['skin_vertices']} vertices, {result['muscles']} muscles. The region of "
+                   f"interest's last frame is within {result['roi_off_mm']:.2f} mm of the whole skin's.\n")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Scan-route figures and the four routes side by side (on demand).
 
-    python tests/bench/bench_routes.py [--variants prognathic asymmetric ...] [--routes-on prognathic]
+    python tests/bench/bench_routes.py [--variants prognathic asymmetric ...] [--routes-on prognathic] [--markdown]
 
 For each variant (none is the template, the normal head): the phantom of ``headmodel phantom``
 (CT at 1.6 × 1.6 × 2 mm, its DRR cephalograms at 0.5 mm film pixels with the exact landmark files,
@@ -90,10 +90,15 @@ def run(folder: Path, yaml_name: str, overrides: list[str], cache: Path) -> tupl
     return res.output, time.perf_counter() - t0
 
 
+VARIANTS = ["prognathic", "retrognathic", "asymmetric", "scaled-up"]
+ROUTES_ON = "prognathic"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--variants", nargs="+", default=["prognathic", "retrognathic", "asymmetric", "scaled-up"])
-    ap.add_argument("--routes-on", default="prognathic")
+    ap.add_argument("--variants", nargs="+", default=VARIANTS)
+    ap.add_argument("--routes-on", default=ROUTES_ON)
+    ap.add_argument("--markdown", action="store_true", help="also print the tables in Markdown (docs/validation.md)")
     a = ap.parse_args()
     root = Path(tempfile.mkdtemp(prefix="bench-routes-"))
     cache = root / "cache"
@@ -154,11 +159,59 @@ def main() -> None:
         print(f"{route:<12}{cls:<13}{f['skin_mean_mm']:>7.2f}{f['skin_p95_mm']:>7.2f}{f['skull_mean_mm']:>7.2f}"
               f"{f['skull_p95_mm']:>7.2f}{f['landmark_mean_mm']:>7.2f}{f['landmark_soft_mean_mm']:>7.2f}"
               f"{f['landmark_bony_mean_mm']:>7.2f}{wall:>6.0f}")  # fmt: skip
+    order = []
     for key in ("skin_mean_mm", "skin_p95_mm", "skull_mean_mm", "skull_p95_mm", "landmark_mean_mm"):
         col = [f[key] for _r, _c, f, _w in table]
         ends = col[0] == min(col) and col[-1] == max(col)
+        order.append((key, ends, col == sorted(col)))
         print(f"{key:<18} CT best, photos worst: {'yes' if ends else 'NO'}; "
               f"the four in Table 1's order: {'yes' if col == sorted(col) else 'no'}")  # fmt: skip
+    if a.markdown:
+        print("\n" + markdown({"scan": rows, "routes_on": v, "routes": table, "order": order}, a))
+
+
+def markdown(result: dict, args: argparse.Namespace) -> str:
+    """The bench's tables for docs/validation.md: the scan routes per variant, the four routes on one
+    phantom, and whether they order as Table 1 does, headed by the command, machine, day and commit.
+
+    ``result`` holds ``scan`` ((variant, route label, figures) per run), ``routes_on`` (the variant
+    of the four routes), ``routes`` ((route, accuracy class, figures, wall s) per route) and
+    ``order`` ((figure, CT best and photos worst, the four in Table 1's order) per figure); the
+    figures are :func:`tests.route_truth.model_figures`' (mm) with ``scan_to_skin_mm`` and
+    ``wall_s`` for the scan runs.
+    """
+    from stages.report.markdown import markdown_table
+
+    command = "python tests/bench/bench_routes.py"
+    if args.variants != VARIANTS:
+        command += " --variants " + " ".join(args.variants)
+    if args.routes_on != ROUTES_ON:
+        command += f" --routes-on {args.routes_on}"
+
+    def pair(f: dict, a: str, b: str) -> str:
+        return f"{f[a]:.2f} / {f[b]:.2f}"
+
+    def landmarks(f: dict) -> str:
+        return f"{f['landmark_mean_mm']:.2f} ({f['landmark_soft_mean_mm']:.2f}, {f['landmark_bony_mean_mm']:.2f})"
+
+    rows, last = [], None
+    for v, label, f in result["scan"]:
+        rows.append(("" if v == last else v, label, f["scan_to_skin_mm"], f["skin_mean_mm"],
+                     pair(f, "skull_mean_mm", "skull_p95_mm"), f["mandible_mean_mm"], landmarks(f),
+                     f"{f['wall_s']:.0f}"))  # fmt: skip
+        last = v
+    header = ("variant", "route", "scan → skin", "skin", "skull mean / p95", "mandible", "landmarks (soft, bony)",
+              "run (s)")  # fmt: skip
+    text = markdown_table(header, rows, command=command, digits=2)
+    text += "\nThe scan routes, mm, in the scan's frame.\n"
+    rows = [(f"`{route}`", cls, pair(f, "skin_mean_mm", "skin_p95_mm"), pair(f, "skull_mean_mm", "skull_p95_mm"),
+             landmarks(f), f"{wall:.0f}") for route, cls, f, wall in result["routes"]]  # fmt: skip
+    text += f"\nThe four routes on the {result['routes_on']} phantom (`run_all.yaml`, each route forced), mm:\n\n"
+    header = ("route", "class", "skin mean / p95", "skull mean / p95", "landmarks (soft, bony)", "run (s)")
+    text += markdown_table(header, rows)
+    text += "\n" + markdown_table(("figure", "CT best, photos worst", "the four in Table 1's order"),
+                                   [(f"`{k}`", ends, ordered) for k, ends, ordered in result["order"]])  # fmt: skip
+    return text
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """X-ray route figures (on demand): 3D cephalometry and template fitting, both methods side by side.
 
-    python tests/bench/bench_xray.py [--variants prognathic scaled-up asymmetric] [--trials 5]
+    python tests/bench/bench_xray.py [--variants prognathic scaled-up asymmetric] [--trials 5] [--markdown]
 
 For each phantom variant: its exact landmarks are projected through the phantom's cephalostat
 (``sample_volumes/ceph.py``; PA rotated 5°) with σ = 0.5 mm 2D noise; the 3D landmarks are
@@ -17,17 +17,21 @@ import time
 
 import numpy as np
 
+VARIANTS = ["prognathic", "scaled-up", "asymmetric"]
+TRIALS = 5
+
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--variants", nargs="+", default=["prognathic", "scaled-up", "asymmetric"])
-    ap.add_argument("--trials", type=int, default=5)
+    ap.add_argument("--variants", nargs="+", default=VARIANTS)
+    ap.add_argument("--trials", type=int, default=TRIALS)
     from stages.ceph.fit import CephFitParams
 
     default_smoothing = CephFitParams().tps_smoothing  # the route's own (a fixed value here would measure another fit)
     ap.add_argument(
         "--smoothing", type=float, nargs="+", default=[default_smoothing], help="TPS smoothing values to compare"
     )
+    ap.add_argument("--markdown", action="store_true", help="also print the tables in Markdown (docs/validation.md)")
     a = ap.parse_args()
     from pipeline.data import Mesh
     from sample_volumes.anatomy import build_anatomy
@@ -50,6 +54,7 @@ def main() -> None:
         ka, kb = m.vertices_mm[:, 2] > z, t.vertices_mm[:, 2] > z
         return np.concatenate([point_to_surface_mm(m.vertices_mm[ka], t), point_to_surface_mm(t.vertices_mm[kb], m)])
 
+    result: dict[str, dict] = {}
     for variant in a.variants:
         t0 = time.perf_counter()
         an = build_anatomy(preset_params(variant).anatomy_shape())
@@ -74,15 +79,18 @@ def main() -> None:
                 rms[method].append(float(np.sqrt((e[two] ** 2).sum(1).mean())))
                 rms1[method].append(float(np.sqrt((e[~two] ** 2).sum(1).mean())))
                 last = r if method == "least_squares" else last
+        rms_mean = {m: float(np.mean(v)) for m, v in rms.items()}
+        rms1_mean = {m: float(np.mean(v)) for m, v in rms1.items()}
         print(
             f"{variant}: 3D landmark RMS (mm), the {len(PA_VISIBLE)} seen on both views: paper "
-            f"{np.mean(rms['paper']):.3f}, least squares {np.mean(rms['least_squares']):.3f}; the others "
-            f"(lateral only, population depth): paper {np.mean(rms1['paper']):.3f}, "
-            f"least squares {np.mean(rms1['least_squares']):.3f}"
+            f"{rms_mean['paper']:.3f}, least squares {rms_mean['least_squares']:.3f}; the others "
+            f"(lateral only, population depth): paper {rms1_mean['paper']:.3f}, "
+            f"least squares {rms1_mean['least_squares']:.3f}"
         )
         meas = last.points_mm
         bony, _ = symmetric_completion({n: p for n, p in meas.items() if tl[n][0] != "skin"})
         soft = [n for n in meas if tl[n][0] == "skin"]
+        fits = []
         for method, sm in [("tps", v) for v in a.smoothing] + [("piecewise", 0.0)]:
             sk = fit_skull(g.surfaces, tl, bony, method, smoothing=sm)
             d_skull = np.concatenate([dist(m, truth[p]) for p, m in sk.surfaces.items()])
@@ -91,11 +99,62 @@ def main() -> None:
             T = SkinTargets.empty().extend(np.array([meas[n] for n in soft]), at, True, "soft landmarks")
             skin, _, _ = correct_skin(skin0, T)
             d_skin = dist(skin, truth["skin"])
+            fig = (float(d_skull.mean()), float(np.percentile(d_skull, 95)),
+                   float(d_skin.mean()), float(np.percentile(d_skin, 95)))  # fmt: skip
+            fits.append((method, sm, *fig))
             print(
-                f"  {method:9s}{f' (smoothing {sm:g})' if method == 'tps' else ''}: skull {d_skull.mean():.2f} / {np.percentile(d_skull, 95):.2f} mm, "
-                f"skin {d_skin.mean():.2f} / {np.percentile(d_skin, 95):.2f} mm (mean / p95)"
+                f"  {method:9s}{f' (smoothing {sm:g})' if method == 'tps' else ''}: skull {fig[0]:.2f} / {fig[1]:.2f} mm, "
+                f"skin {fig[2]:.2f} / {fig[3]:.2f} mm (mean / p95)"
             )
         print(f"  ({time.perf_counter() - t0:.0f} s)")
+        result[variant] = {"pa_points": len(PA_VISIBLE), "rms_two_views": rms_mean, "rms_lateral_only": rms1_mean,
+                           "fits": fits}  # fmt: skip
+    if a.markdown:
+        print("\n" + markdown(result, a))
+
+
+def markdown(result: dict[str, dict], args: argparse.Namespace) -> str:
+    """The bench's tables for docs/validation.md: each variant's 3D landmark RMS error per reconstruction
+    method, then its fitted skull and skin per fitting method (mean / p95 mm), headed by the command,
+    machine, day and commit.
+
+    ``result`` maps each variant to ``pa_points`` (how many landmarks both views see),
+    ``rms_two_views`` and ``rms_lateral_only`` (method -> RMS mm over the trials) and ``fits``
+    ((method, TPS smoothing, skull mean, skull p95, skin mean, skin p95) per fit, mm).
+    """
+    from stages.ceph.fit import CephFitParams
+    from stages.report.markdown import markdown_table
+    from stages.report.targets import CEPH
+
+    command = "python tests/bench/bench_xray.py"
+    if args.variants != VARIANTS:
+        command += " --variants " + " ".join(args.variants)
+    if args.trials != TRIALS:
+        command += f" --trials {args.trials}"
+    if args.smoothing != [CephFitParams().tps_smoothing]:
+        command += " --smoothing " + " ".join(f"{v:g}" for v in args.smoothing)
+    n_pa = next(iter(result.values()))["pa_points"] if result else 0
+    header = ("variant", f"both views ({n_pa} points): paper", "both views: least squares",
+              "lateral only: paper", "lateral only: least squares")  # fmt: skip
+    rows = [(v, r["rms_two_views"]["paper"], r["rms_two_views"]["least_squares"], r["rms_lateral_only"]["paper"],
+             r["rms_lateral_only"]["least_squares"]) for v, r in result.items()]  # fmt: skip
+    text = markdown_table(header, rows, command=command, digits=2)
+    trials = f"{args.trials} trial" + ("s" if args.trials != 1 else "")
+    text += f"\n3D landmark RMS error (mm), mean over {trials}, σ = 0.5 mm at the film.\n"
+
+    def name(method: str, sm: float) -> str:
+        return f"TPS (smoothing {sm:g})" if method == "tps" else method
+
+    fits = [name(m, sm) for m, sm, *_ in next(iter(result.values()))["fits"]] if result else []
+    header = ("variant", *(f"{f} {part}" for f in fits for part in ("skull", "skin")))
+    rows = []
+    for v, r in result.items():
+        cells = {name(m, sm): (f"{km:.2f} / {kp:.2f}", f"{sk:.2f} / {sp:.2f}") for m, sm, km, kp, sk, sp in r["fits"]}
+        rows.append((v, *(c for f in fits for c in cells.get(f, (None, None)))))
+    text += (f"\nThe template fitted to the last trial's least-squares landmarks against the exact surfaces above "
+             f"z = {CEPH.compare_above_z_mm:g} mm, mean / p95 mm (skull parts pooled; skin from the soft "
+             "landmarks only):\n\n")  # fmt: skip
+    return text + markdown_table(header, rows)
 
 
 if __name__ == "__main__":
