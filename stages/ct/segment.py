@@ -1,7 +1,10 @@
 """Segmentation of a head CT into tissues and skull parts (the paper's CT route).
 
-Labels (``pipeline.data.TISSUE_LABELS``): 1 soft tissue, 2 cranium,
-3 maxilla, 4 mandible, 5 upper teeth, 6 lower teeth, 7 internal air, 8 metal.
+Labels (``pipeline.data.TISSUE_LABELS``): 0 ``background``, 1 ``soft_tissue``,
+2 ``cranium``, 3 ``maxilla``, 4 ``mandible``, 5 ``teeth_upper``,
+6 ``teeth_lower``, 7 ``air_cavity``, 8 ``metal``, 9 ``bone`` (the skull
+undivided, with ``split_parts`` off), 10 ``neck_bones`` (the cervical
+vertebrae and the hyoid, when found).
 
 Thresholds and where they come from
 -----------------------------------
@@ -21,9 +24,10 @@ Adaptivity and artefacts
   thresholding, so that noise neither punches holes in the skin nor sprinkles
   bone.
 * The CT table, head-rest and noise islands: only the largest body component
-  is kept; internal air (airway, sinuses, mouth) is filled in 3D and slice by
-  slice so that the skin is the outer envelope, and labelled 7.
-* Metal: voxels ≥ ``metal_min_hu`` are labelled 8; within
+  is kept; internal air (airway, sinuses, mouth) is filled in 3D, the field of
+  view's end slices closed so that the airway leaving at the neck is filled
+  too, so that the skin is the outer envelope, and labelled 7 (``air_cavity``).
+* Metal: voxels ≥ ``metal_min_hu`` are labelled 8 (``metal``); within
   ``metal_streak_radius_mm`` of metal, in the slices that hold it, bone needs
   ``metal_bone_min_hu`` (streaks of ±several hundred HU would otherwise make
   bone of soft tissue); small marrow holes in bone are filled.
@@ -74,7 +78,13 @@ from stages.ct.arrays import (
 
 log = logging.getLogger("headmodel.stages.ct.segment")
 
-SOFT, CRANIUM, MAXILLA, MANDIBLE, TEETH_UP, TEETH_LOW, AIR, METAL, NECK = 1, 2, 3, 4, 5, 6, 7, 8, 10
+#: the label values this stage writes, looked up by name in the label table (pipeline.data.TISSUE_LABELS)
+_VALUE_OF = {name: value for value, name in TISSUE_LABELS.items()}
+SOFT, AIR, METAL = _VALUE_OF["soft_tissue"], _VALUE_OF["air_cavity"], _VALUE_OF["metal"]
+CRANIUM, MAXILLA, MANDIBLE = _VALUE_OF["cranium"], _VALUE_OF["maxilla"], _VALUE_OF["mandible"]
+TEETH_UP, TEETH_LOW = _VALUE_OF["teeth_upper"], _VALUE_OF["teeth_lower"]
+#: the skull undivided (``split_parts`` off), and the cervical vertebrae and the hyoid
+BONE, NECK = _VALUE_OF["bone"], _VALUE_OF["neck_bones"]
 
 
 class SegmentParams(Params):
@@ -336,20 +346,46 @@ def _metal_zone(metal: np.ndarray, img: sitk.Image, radius_mm: float) -> np.ndar
     return zone
 
 
+#: HU of enamel (2500-3000 HU: its lower end) and of soft tissue (muscle, skin: ~40 HU); a tooth's
+#: rim voxel facing soft tissue is tooth when it reaches their mid-point (the 50 % rule)
+ENAMEL_HU = 2500
+SOFT_TISSUE_HU = 40
+ENAMEL_SOFT_MID_HU = 0.5 * (ENAMEL_HU + SOFT_TISSUE_HU)
+#: voxels of margin round the boxes the work is cropped to (the head, its bone, the teeth): background
+#: all round, so that the filters see a mask's border as they would on the full grid
+BOX_MARGIN_VOXELS = 2
+
+
 def _teeth_mask(a: np.ndarray, bone: np.ndarray, p: SegmentParams) -> np.ndarray:
     """Teeth by the 50 % rule: enamel cores (≥ ``enamel_min_hu``, near the enamel/cortex mid-point)
-    plus their rim voxels that reach the enamel/soft-tissue mid-point where they face soft tissue."""
+    plus their rim voxels that reach the enamel/soft-tissue mid-point where they face soft tissue.
+
+    Parameters
+    ----------
+    a : (z, y, x) int ndarray
+        The CT in HU (the head's box).
+    bone : (z, y, x) bool ndarray
+        The bone mask on the same grid.
+    p : SegmentParams
+        ``enamel_min_hu``: the cores; ``bone_min_hu``: a neighbour below it is soft tissue.
+
+    Returns
+    -------
+    (z, y, x) bool ndarray
+        The teeth, upper and lower together.
+    """
     from scipy.ndimage import binary_dilation, minimum_filter
 
     out = np.zeros(bone.shape, bone.dtype)
-    box = bounding_box((a >= p.enamel_min_hu) & bone, margin=2)
+    box = bounding_box((a >= p.enamel_min_hu) & bone, margin=BOX_MARGIN_VOXELS)
     if box is None:
         return out
     ab, bb = a[box], bone[box]
     core = (ab >= p.enamel_min_hu) & bb
     rim = binary_dilation(core, iterations=1) & ~core & bb
+    # facing soft tissue: the voxel or one of its 26 neighbours is below the bone threshold
     faces_soft = minimum_filter(ab, size=3) < p.bone_min_hu
-    rim &= faces_soft & (ab >= 0.5 * (2500 + 40))
+    rim &= faces_soft & (ab >= ENAMEL_SOFT_MID_HU)
     out[box] = core | rim
     return out
 
@@ -406,28 +442,127 @@ def _split_arches(teeth: np.ndarray, a: np.ndarray, img: sitk.Image) -> tuple[np
     return up, low
 
 
-def _separate_mandible(
-    hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low: np.ndarray, *, toothless: bool = False
-) -> tuple[np.ndarray, int]:
-    """Mandible mask: the large bone piece below the skull once thin bridges are opened.
+#: with teeth, the lower skull the mandible is looked for in reaches this far above the crowns: the
+#: condyles and their joint spaces lie within it
+MANDIBLE_REACH_ABOVE_TEETH_MM = 65.0
+#: without teeth, the mandible is looked for up to this far above the lowest large bone (its lower
+#: border): menton to the top of the glenoid fossa is ~95 mm on the phantom, ~105 mm scaled by 1.1
+TOOTHLESS_REACH_MM = 120.0
+#: voxels of margin round the lower skull's bone: background all round the working cells' bone
+MANDIBLE_BOX_MARGIN_VOXELS = 3
+#: the side of the working cells the mandible is separated on (mm); a cell is bone when at least half
+#: its voxels are
+MANDIBLE_CELL_MM = 1.0
+#: the erosion radii tried, in working cells, smallest first: they open the 1-3 mm joint spaces and
+#: occlusal contacts; the first radius at which a mandible separates is used
+MANDIBLE_EROSION_RADII = (1, 2, 3)
+#: of the eroded pieces, the largest is the skull; the next this many, each of at least
+#: MANDIBLE_MIN_PIECE_FRACTION of the skull's cells, may be the mandible
+MANDIBLE_MAX_CANDIDATES = 5
+MANDIBLE_MIN_PIECE_FRACTION = 0.02
+#: a mandible's core is wider than this from left to right (its arch spans its angles, ~90 mm);
+#: narrower loose pieces (bits of the skull base, noise) are not
+MANDIBLE_MIN_WIDTH_MM = 50.0
+#: a candidate's shape (without teeth, :func:`_mandible_shaped`) is judged on up to about this many of
+#: its cells' centres
+MANDIBLE_SHAPE_POINTS = 20000
+#: the watershed floods only through working cells within this many cells of bone (the joint spaces
+#: and the contacts between teeth); those farther away are a marker of their own
+WATERSHED_BONE_REACH_CELLS = 2
+#: the watershed's markers: the skull's side, the mandible's side, the cells far from bone
+_SEED_SKULL, _SEED_MANDIBLE, _SEED_FAR = 1, 2, 3
+#: the eroded pieces are numbered by size: the largest, the skull, is 1
+_SKULL_PIECE = 1
 
-    Works on the lower part of the skull (up to 65 mm above the teeth) at
-    ~1 mm: the bone mask (teeth removed) is eroded with a growing radius until a
-    piece wider than 50 mm separates below the skull; every bone voxel then goes
-    to the nearer of the two cores (the lower teeth count as mandible, the
-    upper as skull), so the cut runs through the middle of the joint space.
-    ``toothless`` (no dentition): up to ``TOOTHLESS_REACH_MM`` above the lowest
-    large bone, and the piece must also be shaped as a mandible
-    (:func:`_mandible_shaped`): without teeth nothing else tells it from a piece
-    of the vault.
-    Returns the mask and the erosion radius in working voxels (0: none separated).
+
+def _z_sign(img: sitk.Image) -> float:
+    """+1 when the slice index grows toward the patient's head (LPS +z), -1 when it grows toward the feet."""
+    return np.sign(np.array(img.GetDirection()).reshape(3, 3)[2, 2]) or 1.0
+
+
+class _Cells:
+    """The working grid of about ``cell_mm`` cells over a (z, y, x) box of voxels.
+
+    Parameters
+    ----------
+    shape : tuple of 3 int
+        The box's shape in voxels, (z, y, x).
+    spacing_zyx_mm : sequence of 3 float
+        The voxel spacing (mm), (z, y, x) order.
+    cell_mm : float
+        The cells' side (mm); each holds whole voxels (:func:`stages.ct.arrays.cell_factors`).
+
+    Attributes
+    ----------
+    f : list of 3 int
+        Voxels per cell, (z, y, x).
+    voxels : int
+        Voxels per cell.
+    shape : tuple of 3 int
+        The grid's shape in cells, (z, y, x); the box's trailing voxels are in cells of their own,
+        padded.
+    spacing_mm : (3,) float ndarray
+        The cells' side per axis (mm), (z, y, x).
     """
-    from scipy.ndimage import binary_erosion
 
-    out = np.zeros(bone.shape, bone.dtype)
-    sign = np.sign(np.array(hu.GetDirection()).reshape(3, 3)[2, 2]) or 1.0
-    if not bone.any():
-        return out, 0
+    def __init__(self, shape: tuple[int, ...], spacing_zyx_mm: tuple[float, ...], cell_mm: float) -> None:
+        self.fine_shape = tuple(shape)
+        self.f = cell_factors(spacing_zyx_mm, cell_mm)
+        self.voxels = int(np.prod(self.f))
+        self.shape = tuple(-(-n // k) for n, k in zip(shape, self.f, strict=True))
+        self._pad = [(0, s * k - n) for s, k, n in zip(self.shape, self.f, shape, strict=True)]
+        self.spacing_mm = np.array(spacing_zyx_mm) * self.f
+
+    def pooled(self, a: np.ndarray, mode: str = "constant") -> np.ndarray:
+        """Integer sums of a (z, y, x) box array over each cell (a float mean costs 3x more); the last
+        cells padded by ``mode`` (``np.pad``: zeros, or ``"edge"``)."""
+        padded = np.pad(a, self._pad, mode=mode) if any(p for _, p in self._pad) else a
+        return block_sums(padded, self.f)
+
+    def touched(self, mask: np.ndarray) -> np.ndarray:
+        """Cells holding any voxel of a small (z, y, x) box mask (teeth), from its voxels' indices."""
+        hit = np.zeros(self.shape, bool)
+        hit[tuple(i // k for i, k in zip(np.nonzero(mask), self.f, strict=True))] = True
+        return hit
+
+    def to_voxels(self, cells: np.ndarray) -> np.ndarray:
+        """A cell mask back on the box's voxels: each voxel takes its cell's value (one gather)."""
+        return cells[np.ix_(*(np.arange(n) // k for n, k in zip(self.fine_shape, self.f, strict=True)))]
+
+    def lps(
+        self, img: sitk.Image, box: tuple[slice, ...], cells_zyx: tuple[np.ndarray, ...], *, centre: bool = False
+    ) -> np.ndarray:
+        """LPS points (mm, (N, 3) in (x, y, z) order) of cells given by their (z, y, x) indices: their
+        first voxel's, or with ``centre`` their middle voxel's, on ``img``'s grid (``box`` places them)."""
+        return index_to_lps_axes(
+            img,
+            *(w * k + b.start + (k // 2 if centre else 0) for w, k, b in zip(cells_zyx, self.f, box, strict=True)),
+        )
+
+
+def _mandible_slab(
+    hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low: np.ndarray, sign: float, toothless: bool
+) -> slice | None:
+    """The slices of the lower skull, where the mandible is looked for.
+
+    Parameters
+    ----------
+    hu : sitk.Image
+        The CT (the head's box): its spacing and slice direction.
+    bone, t_up, t_low : (z, y, x) bool ndarray
+        Bone, upper and lower teeth.
+    sign : float
+        :func:`_z_sign` of ``hu``.
+    toothless : bool
+        No dentition: the slab reaches ``TOOTHLESS_REACH_MM`` above the lowest large bone, else
+        ``MANDIBLE_REACH_ABOVE_TEETH_MM`` above the teeth.
+
+    Returns
+    -------
+    slice or None
+        Slice indices (z) from the bottom of the grid up to the slab's top; None with teeth expected
+        and none found.
+    """
     if toothless:
         z_low = _lowest_large_bone(bone, sign)
         reach = int(np.ceil(TOOTHLESS_REACH_MM / hu.GetSpacing()[2]))
@@ -435,114 +570,247 @@ def _separate_mandible(
     else:
         z_teeth = np.nonzero(t_up.any(axis=(1, 2)) | t_low.any(axis=(1, 2)))[0]
         if not len(z_teeth):  # the caller has a dentition (segment_ct's min_teeth_mm3)
-            return out, 0
-        reach = int(np.ceil(65.0 / hu.GetSpacing()[2]))
+            return None
+        reach = int(np.ceil(MANDIBLE_REACH_ABOVE_TEETH_MM / hu.GetSpacing()[2]))
         z_top = z_teeth.max() + reach if sign > 0 else z_teeth.min() - reach
-    zsel = slice(0, min(len(bone), z_top + 1)) if sign > 0 else slice(max(0, z_top), len(bone))
+    return slice(0, min(len(bone), z_top + 1)) if sign > 0 else slice(max(0, z_top), len(bone))
+
+
+def _lower_skull_box(
+    bone: np.ndarray, t_up: np.ndarray, t_low: np.ndarray, zsel: slice
+) -> tuple[slice, slice, slice] | None:
+    """The (z, y, x) index box of the bone without its teeth in the slices ``zsel``, grown by
+    ``MANDIBLE_BOX_MARGIN_VOXELS`` within those slices; None without such bone.
+
+    Parameters
+    ----------
+    bone, t_up, t_low : (z, y, x) bool ndarray
+        Bone, upper and lower teeth.
+    zsel : slice
+        The lower skull's slices (:func:`_mandible_slab`).
+
+    Returns
+    -------
+    tuple of 3 slice or None
+        The box, (z, y, x).
+    """
     outer = bounding_box(bone[zsel], margin=0)
     if outer is None:
-        return out, 0
+        return None
     outer = (slice(outer[0].start + zsel.start, outer[0].stop + zsel.start), outer[1], outer[2])
     inner = bounding_box(bone[outer] & ~t_up[outer] & ~t_low[outer], margin=0)  # the skull without its teeth
     if inner is None:
-        return out, 0
+        return None
+    m = MANDIBLE_BOX_MARGIN_VOXELS
     lim = ((zsel.start, zsel.stop), (0, bone.shape[1]), (0, bone.shape[2]))
-    box = tuple(
-        slice(max(lo, o.start + i.start - 3), min(hi, o.start + i.stop + 3))
+    return tuple(
+        slice(max(lo, o.start + i.start - m), min(hi, o.start + i.stop + m))
         for o, i, (lo, hi) in zip(outer, inner, lim, strict=True)
     )
+
+
+def _eroded_pieces(half_bone: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The working cells' bone eroded by ``radius`` cells, and its face-connected pieces.
+
+    Parameters
+    ----------
+    half_bone : (z, y, x) bool ndarray
+        The working cells at least half bone.
+    radius : int
+        Erosion radius (cells; scipy's cross iterated).
+
+    Returns
+    -------
+    eroded : (z, y, x) bool ndarray
+        The eroded cells.
+    pieces : (z, y, x) int ndarray
+        Their pieces numbered by size (1: the largest; 0: not bone).
+    sizes : (n,) int ndarray
+        The pieces' sizes in cells, largest first.
+    """
+    from scipy.ndimage import binary_erosion
+
+    eroded = binary_erosion(half_bone, iterations=radius)
+    # numbered by size with their sizes in one C++ pass (scipy's label and a bincount of its labels
+    # took 3x longer)
+    rc = sitk.RelabelComponentImageFilter()
+    pieces = sitk.GetArrayFromImage(
+        rc.Execute(sitk.ConnectedComponent(sitk.GetImageFromArray(eroded.view(np.uint8)), False))
+    )
+    return eroded, pieces, np.array(rc.GetSizeOfObjectsInPixels())
+
+
+def _mandible_piece(
+    eroded: np.ndarray,
+    pieces: np.ndarray,
+    sizes: np.ndarray,
+    cells: _Cells,
+    hu: sitk.Image,
+    box: tuple[slice, ...],
+    sign: float,
+    toothless: bool,
+) -> int | None:
+    """Which eroded piece is the mandible's core: the largest of the candidates (the largest pieces
+    after the skull, see ``MANDIBLE_MAX_CANDIDATES``) wider than ``MANDIBLE_MIN_WIDTH_MM`` whose mean
+    height is at most the eroded bone's median (it hangs low); ``toothless``, it must also be shaped
+    as a mandible (:func:`_mandible_shaped`).
+
+    Parameters
+    ----------
+    eroded, pieces, sizes
+        :func:`_eroded_pieces`' result, on ``cells``.
+    cells : _Cells
+        The working grid over ``box``.
+    hu : sitk.Image
+        The CT (the head's box): the geometry of ``box``.
+    box : tuple of 3 slice
+        The lower skull's (z, y, x) box of ``hu``'s voxels.
+    sign : float
+        :func:`_z_sign` of ``hu``.
+    toothless : bool
+        No dentition: the shape decides too.
+
+    Returns
+    -------
+    int or None
+        The piece's number in ``pieces``; None when no piece qualifies.
+    """
+    z_median = np.median(np.nonzero(eroded)[0]) * sign
+    skull_bottom_z: float | None = None  # the skull piece's lowest point (LPS z, mm), for a toothless test
+    cand = []
+    for c in range(_SKULL_PIECE + 1, min(len(sizes), _SKULL_PIECE + MANDIBLE_MAX_CANDIDATES) + 1):
+        if sizes[c - 1] < MANDIBLE_MIN_PIECE_FRACTION * sizes[_SKULL_PIECE - 1]:
+            break
+        where = np.nonzero(pieces == c)
+        width_mm = (where[2].max() - where[2].min()) * cells.spacing_mm[2]
+        if width_mm <= MANDIBLE_MIN_WIDTH_MM or where[0].mean() * sign > z_median:
+            continue
+        if toothless:
+            if skull_bottom_z is None:
+                skull_bottom_z = float(cells.lps(hu, box, np.nonzero(pieces == _SKULL_PIECE))[:, 2].min())
+            step = max(1, len(where[0]) // MANDIBLE_SHAPE_POINTS)
+            if not _mandible_shaped(cells.lps(hu, box, tuple(w[::step] for w in where), centre=True), skull_bottom_z):
+                continue
+        cand.append((sizes[c - 1], c))
+    return max(cand)[1] if cand else None
+
+
+def _mandible_side(
+    hu: sitk.Image,
+    box: tuple[slice, ...],
+    cells: _Cells,
+    pieces: np.ndarray,
+    mand: int,
+    bone_count: np.ndarray,
+    t_up: np.ndarray,
+    t_low: np.ndarray,
+) -> np.ndarray:
+    """The working cells on the mandible's side of the cut: a marker watershed on -HU from the mandible's
+    core with the lower teeth against the rest of the skull with the upper teeth, so the cut runs
+    through the middle of the joint spaces and the contacts.
+
+    Parameters
+    ----------
+    hu : sitk.Image
+        The CT (the head's box), in HU.
+    box : tuple of 3 slice
+        The lower skull's (z, y, x) box of ``hu``'s voxels.
+    cells : _Cells
+        The working grid over ``box``.
+    pieces : (z, y, x) int ndarray
+        The eroded pieces (:func:`_eroded_pieces`), on ``cells``.
+    mand : int
+        The mandible's core among them.
+    bone_count : (z, y, x) int ndarray
+        Bone voxels per cell.
+    t_up, t_low : (z, y, x) bool ndarray
+        The upper and lower teeth in ``box``.
+
+    Returns
+    -------
+    (z, y, x) bool ndarray
+        On ``cells``: the mandible's side.
+    """
+    upt, lowt = cells.touched(t_up), cells.touched(t_low)
+    seeds = np.zeros(pieces.shape, np.uint8)
+    seeds[(pieces > 0) & (pieces != mand)] = _SEED_SKULL  # small pieces (hyoid, vertebrae) with it
+    seeds[upt] = _SEED_SKULL
+    seeds[pieces == mand] = _SEED_MANDIBLE
+    seeds[lowt] = _SEED_MANDIBLE
+    # pieces the erosion cut off (a condyle whose neck eroded away) are not seeds: the watershed gives
+    # them to the side they are joined to through bone (the neck) rather than through the joint space,
+    # whose HU is lower
+    small_pieces = (pieces > 0) & (pieces != mand) & (pieces != _SKULL_PIECE)
+    seeds[small_pieces & ~upt] = 0
+    # cells far from bone are a marker of their own, so the flood runs only through bone and the
+    # spaces between (joints, contacts): ~3x faster, the same split
+    near = sitk.BinaryDilate(
+        sitk.GetImageFromArray((bone_count > 0).astype(np.uint8)), [WATERSHED_BONE_REACH_CELLS] * 3
+    )
+    seeds[(image_view_zyx(near) == 0) & (seeds == 0)] = _SEED_FAR
+    hu_cells = cells.pooled(image_view_zyx(hu)[box], "edge").astype(np.float32) / float(cells.voxels)
+    feature = sitk.GetImageFromArray(-hu_cells)
+    markers = sitk.GetImageFromArray(seeds)
+    ws = sitk.MorphologicalWatershedFromMarkers(feature, markers, markWatershedLine=False, fullyConnected=False)
+    return sitk.GetArrayFromImage(ws) == _SEED_MANDIBLE
+
+
+def _separate_mandible(
+    hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low: np.ndarray, *, toothless: bool = False
+) -> tuple[np.ndarray, int]:
+    """Mandible mask: the large bone piece below the skull once thin bridges are opened.
+
+    Works on the lower part of the skull (up to ``MANDIBLE_REACH_ABOVE_TEETH_MM`` above the teeth) on
+    cells of ~``MANDIBLE_CELL_MM``: the bone mask (teeth removed) is eroded with a growing radius
+    (``MANDIBLE_EROSION_RADII``) until a piece wider than ``MANDIBLE_MIN_WIDTH_MM`` separates below
+    the skull; every bone voxel then goes to the nearer of the two cores (the lower teeth count as
+    mandible, the upper as skull), so the cut runs through the middle of the joint space.
+    ``toothless`` (no dentition): up to ``TOOTHLESS_REACH_MM`` above the lowest large bone, and the
+    piece must also be shaped as a mandible (:func:`_mandible_shaped`): without teeth nothing else
+    tells it from a piece of the vault.
+
+    Parameters
+    ----------
+    hu : sitk.Image
+        The CT in HU (the head's box; denoised if the scan was), LPS mm.
+    bone : (z, y, x) bool ndarray
+        The bone mask on ``hu``'s grid.
+    t_up, t_low : (z, y, x) bool ndarray
+        The upper and lower teeth (empty without a dentition).
+    toothless : bool, optional
+        No dentition: find the mandible by its shape.
+
+    Returns
+    -------
+    mandible : (z, y, x) bool ndarray
+        On ``hu``'s grid; empty when none separated.
+    radius : int
+        The erosion radius in working cells (0: none separated).
+    """
+    out = np.zeros(bone.shape, bone.dtype)
+    if not bone.any():
+        return out, 0
+    sign = _z_sign(hu)
+    zsel = _mandible_slab(hu, bone, t_up, t_low, sign, toothless)
+    box = None if zsel is None else _lower_skull_box(bone, t_up, t_low, zsel)
+    if box is None:
+        return out, 0
     sub = bone[box] & ~t_up[box] & ~t_low[box]
-    f = cell_factors(hu.GetSpacing()[::-1], 1.0)  # (z, y, x) to ~1 mm
-    shape_s = tuple(-(-n // k) for n, k in zip(sub.shape, f, strict=True))
-    pad = [(0, s * k - n) for s, k, n in zip(shape_s, f, sub.shape, strict=True)]
-
-    def pooled(a: np.ndarray, mode: str = "constant") -> np.ndarray:
-        # integer sums over each working voxel's cell (a float mean costs 3x more)
-        return block_sums(np.pad(a, pad, mode=mode) if any(p for _, p in pad) else a, f)
-
-    def touched(a: np.ndarray) -> np.ndarray:
-        # working voxels holding any voxel of a small mask (teeth): from its voxels' indices
-        hit = np.zeros(shape_s, bool)
-        hit[tuple(i // k for i, k in zip(np.nonzero(a), f, strict=True))] = True
-        return hit
-
-    bone_count = pooled(sub)
-    small = 2 * bone_count >= int(np.prod(f))
-    lowt, upt = touched(t_low[box]), touched(t_up[box])
-    spacing_s = np.array(hu.GetSpacing())[::-1] * f
-    for r in (1, 2, 3):
-        er = binary_erosion(small, iterations=r)
-        # face-connected pieces numbered by size (1: the largest) with their sizes, in one C++ pass
-        # (scipy's label and a bincount of its labels took 3x longer)
-        rc = sitk.RelabelComponentImageFilter()
-        lab = sitk.GetArrayFromImage(
-            rc.Execute(sitk.ConnectedComponent(sitk.GetImageFromArray(er.view(np.uint8)), False))
-        )
-        n = rc.GetNumberOfObjects()
-        if n < 2:
+    cells = _Cells(sub.shape, hu.GetSpacing()[::-1], MANDIBLE_CELL_MM)
+    bone_count = cells.pooled(sub)
+    half_bone = 2 * bone_count >= cells.voxels  # at least half bone
+    for r in MANDIBLE_EROSION_RADII:
+        eroded, pieces, sizes = _eroded_pieces(half_bone, r)
+        if len(sizes) < 2:
             continue
-        sizes = np.array(rc.GetSizeOfObjectsInPixels())
-        order = np.arange(1, n + 1)
-        skull = order[0]
-        skull_bottom_z: float | None = None  # the skull piece's lowest point (LPS z), for a toothless test
-        cand = []
-        for c in order[1:6]:
-            if sizes[c - 1] < 0.02 * sizes[skull - 1]:
-                break
-            where = np.nonzero(lab == c)
-            width_mm = (where[2].max() - where[2].min()) * spacing_s[2]
-            zc = where[0].mean() * sign
-            if width_mm > 50 and zc <= np.median(np.nonzero(er)[0]) * sign:
-                if toothless:
-                    lps = index_to_lps_axes(
-                        hu,
-                        *(
-                            w[:: max(1, len(w) // 20000)] * k + b.start + k // 2
-                            for w, k, b in zip(where, f, box, strict=True)
-                        ),
-                    )
-                    if skull_bottom_z is None:
-                        skull_bottom_z = float(
-                            index_to_lps_axes(
-                                hu,
-                                *(w * k + b.start for w, k, b in zip(np.nonzero(lab == skull), f, box, strict=True)),
-                            )[:, 2].min()
-                        )
-                    if not _mandible_shaped(lps, skull_bottom_z):
-                        continue
-                cand.append((sizes[c - 1], c))
-        if not cand:
+        mand = _mandible_piece(eroded, pieces, sizes, cells, hu, box, sign, toothless)
+        if mand is None:
             continue
-        mand = max(cand)[1]
-        seeds = np.zeros(lab.shape, np.uint8)
-        seeds[(lab > 0) & (lab != mand)] = 1  # skull, and small pieces (hyoid, vertebrae) with it
-        seeds[upt] = 1
-        seeds[lab == mand] = 2
-        seeds[lowt] = 2
-        # pieces the erosion cut off (a condyle whose neck eroded away) are not seeds: the
-        # marker watershed on -HU gives them to the side they are joined to through bone (the
-        # neck) rather than through the joint space, whose HU is lower
-        small_pieces = (lab > 0) & (lab != mand) & (lab != skull)
-        seeds[small_pieces & ~upt] = 0
-        # working voxels farther than 2 from any bone are a third marker, so the flood runs only
-        # through bone and the spaces between (joints, contacts): ~3x faster, the same split
-        near = sitk.BinaryDilate(sitk.GetImageFromArray((bone_count > 0).astype(np.uint8)), [2, 2, 2])
-        seeds[(image_view_zyx(near) == 0) & (seeds == 0)] = 3
-        hu_s = pooled(image_view_zyx(hu)[box], "edge").astype(np.float32) / float(np.prod(f))
-        feature = sitk.GetImageFromArray(-hu_s)
-        markers = sitk.GetImageFromArray(seeds)
-        ws = sitk.MorphologicalWatershedFromMarkers(feature, markers, markWatershedLine=False, fullyConnected=False)
-        nearest = sitk.GetArrayFromImage(ws)
-        # back to full resolution: each voxel takes its working voxel's side (one gather)
-        full = (nearest == 2)[np.ix_(*(np.arange(n) // k for n, k in zip(sub.shape, f, strict=True)))]
+        side = _mandible_side(hu, box, cells, pieces, mand, bone_count, t_up[box], t_low[box])
+        full = cells.to_voxels(side)
         out[box] = np.logical_and(full, sub, out=full)
         return out, r
     return out, 0
-
-
-#: without teeth, the mandible is looked for up to this far above the lowest large bone (its lower
-#: border): menton to the top of the glenoid fossa is ~95 mm on the phantom, ~105 mm scaled by 1.1
-TOOTHLESS_REACH_MM = 120.0
 
 
 def _lowest_large_bone(bone: np.ndarray, sign: float) -> int:
@@ -713,6 +981,353 @@ def _split_maxilla(skull: np.ndarray, reach: Reach | None, img: sitk.Image) -> n
     return out
 
 
+#: the Gaussian's σ, in voxels along each axis, that smooths a noisy (low-dose) CT before thresholding
+DENOISE_SIGMA_VOXELS = 0.6
+#: the body threshold's upper bound, the largest int16 HU: every voxel above the skin threshold is body
+HU_CEILING = 32767
+
+
+def _denoised(img: sitk.Image, params: SegmentParams) -> sitk.Image:
+    """The image the thresholds read: the CT itself, or smoothed when it is as noisy as a low-dose scan.
+
+    Parameters
+    ----------
+    img : sitk.Image
+        The CT in HU, on its grid (LPS, mm).
+    params : SegmentParams
+        ``denoise_above_hu``: the noise σ (HU, in the air around the head) above which it is smoothed.
+
+    Returns
+    -------
+    sitk.Image
+        ``img`` itself (the same object), or an int16 copy smoothed by a Gaussian of
+        ``DENOISE_SIGMA_VOXELS`` on the same grid.
+    """
+    sigma = noise_sigma_hu(img)
+    if sigma <= params.denoise_above_hu:
+        return img
+    log.info("noise sigma %.0f HU in air: smoothing before thresholding", sigma)
+    smooth = sitk.SmoothingRecursiveGaussian(
+        sitk.Cast(img, sitk.sitkFloat32), [DENOISE_SIGMA_VOXELS * s for s in img.GetSpacing()]
+    )
+    return sitk.Cast(smooth, sitk.sitkInt16)
+
+
+def _body_outline(work: sitk.Image, params: SegmentParams) -> sitk.Image:
+    """The body: voxels above the skin threshold, cut from what hangs on it by thin bridges (table,
+    head-rest; ``bridge_cut_mm``).
+
+    Parameters
+    ----------
+    work : sitk.Image
+        The CT in HU (:func:`_denoised`), LPS mm.
+    params : SegmentParams
+        ``skin_min_hu``, ``bridge_cut_mm``.
+
+    Returns
+    -------
+    sitk.Image
+        A 0/1 uint8 mask on ``work``'s grid.
+
+    Raises
+    ------
+    InputError
+        No voxel is above the skin threshold.
+    """
+    body = sitk.BinaryThreshold(work, params.skin_min_hu + 1, HU_CEILING, 1, 0)
+    if not np.any(image_view_zyx(body)):
+        raise InputError(
+            None,
+            f"no voxel of the CT is above {params.skin_min_hu} HU: it is empty, not in Hounsfield units, or not a CT.",
+            "Check the series (a localizer or a blank series?) or stages.segment_ct.skin_min_hu.",
+        )
+    return _cut_thin_bridges(body, params.bridge_cut_mm)
+
+
+def _crop_to_head(
+    body: sitk.Image, img: sitk.Image, work: sitk.Image
+) -> tuple[sitk.Image, sitk.Image, sitk.Image, tuple[slice, slice, slice]]:
+    """The head: the body's largest piece, and the images cut to its box.
+
+    The table and the air around the head are most of a field of view: the rest runs in the head's box,
+    with the same result, every filter on a third to a half of the voxels.
+
+    Parameters
+    ----------
+    body : sitk.Image
+        The body mask (:func:`_body_outline`), on the CT's grid.
+    img, work : sitk.Image
+        The CT and the image the thresholds read (:func:`_denoised`; may be ``img`` itself).
+
+    Returns
+    -------
+    body, img, work : sitk.Image
+        Cut to the box, in place in physical space (``work`` is ``img`` when it was).
+    box : tuple of 3 slice
+        The head's (z, y, x) index box on the CT's grid, grown by ``BOX_MARGIN_VOXELS``.
+    """
+    body, box, n_body = _largest_component(body, margin=BOX_MARGIN_VOXELS)
+    if n_body > 1:
+        log.info("soft tissue: kept the largest of %d pieces (table, head-rest, noise dropped)", n_body)
+    same = work is img
+    img = _roi(img, box)
+    work = img if same else _roi(work, box)
+    return body, img, work, box
+
+
+def _metal(a: np.ndarray, tissue: np.ndarray, params: SegmentParams) -> np.ndarray:
+    """Metal: body voxels at or above ``metal_min_hu``; (z, y, x) HU ``a`` and body ``tissue`` in, bool out."""
+    return (a >= params.metal_min_hu) & tissue
+
+
+def _bone_threshold(
+    a: np.ndarray, tissue: np.ndarray, metal: np.ndarray, img: sitk.Image, params: SegmentParams
+) -> np.ndarray:
+    """Bone by its threshold: body voxels at or above ``bone_min_hu``, at or above ``metal_bone_min_hu``
+    where metal's streaks fall (:func:`_metal_zone`), and not metal.
+
+    Parameters
+    ----------
+    a : (z, y, x) int ndarray
+        The CT in HU (the head's box).
+    tissue, metal : (z, y, x) bool ndarray
+        The body and the metal.
+    img : sitk.Image
+        The head's box: its spacing (mm).
+    params : SegmentParams
+        ``bone_min_hu``, ``metal_bone_min_hu``, ``metal_streak_radius_mm``.
+
+    Returns
+    -------
+    (z, y, x) bool ndarray
+    """
+    bone = a >= params.bone_min_hu
+    if metal.any():
+        zone = _metal_zone(metal, img, params.metal_streak_radius_mm)
+        bone[zone] &= a[zone] >= params.metal_bone_min_hu
+        log.info(
+            "metal: %d voxels; bone needs %d HU within %.0f mm of it",
+            int(metal.sum()),
+            params.metal_bone_min_hu,
+            params.metal_streak_radius_mm,
+        )
+    bone &= tissue & ~metal
+    return bone
+
+
+def _bone_surface_rule(bone: np.ndarray, a: np.ndarray, bone_surface_hu: int) -> np.ndarray:
+    """The 50 % rule at the bone's boundary: a rim voxel of the (z, y, x) bone mask is bone only when it
+    holds at least half bone (HU ``a`` at least ``bone_surface_hu``, the soft/cortical mid-point);
+    interior voxels (marrow, diploe) are bone whatever their HU."""
+    rim = _np(sitk.BinaryContour(sitk.GetImageFromArray(bone.astype(np.uint8)), fullyConnected=False)).astype(bool)
+    return bone & ~(rim & (a < bone_surface_hu))
+
+
+def _clean_bone(
+    bone: np.ndarray, a: np.ndarray, metal: np.ndarray, img: sitk.Image, params: SegmentParams
+) -> tuple[np.ndarray, int]:
+    """The bone cleaned up: marrow holes filled, the 50 % rule at its surface, small pieces dropped.
+
+    Runs in the bone's box (the same result, on about half of the head's box).
+
+    Parameters
+    ----------
+    bone : (z, y, x) bool ndarray
+        Bone by its threshold (:func:`_bone_threshold`); not modified.
+    a : (z, y, x) int ndarray
+        The CT in HU.
+    metal : (z, y, x) bool ndarray
+        The metal, which stays out of the bone.
+    img : sitk.Image
+        The head's box: its spacing (mm).
+    params : SegmentParams
+        ``max_marrow_hole_mm3``, ``max_marrow_width_mm``, ``bone_surface_hu``, ``min_bone_piece_fraction``.
+
+    Returns
+    -------
+    bone : (z, y, x) bool ndarray
+    pieces : int
+        How many bone pieces were kept.
+
+    Raises
+    ------
+    InputError
+        No bone is left.
+    """
+    bb = bounding_box(bone, margin=BOX_MARGIN_VOXELS)
+    if bb is None:
+        raise _no_bone(params)
+    b, ab = bone[bb], a[bb]
+    # marrow spaces first: enclosed holes (cancellous bone below the threshold) are bone, so that
+    # the rim below is the bone's outer surface only (with the holes still open, the cancellous
+    # walls of every marrow space would be rim below bone_surface_hu and be peeled off: a trabecular
+    # phantom's cranium would lose 8 % of its voxels, its maxilla 22 %)
+    b = fill_small_holes(
+        b,
+        float(np.prod(img.GetSpacing())),
+        params.max_marrow_hole_mm3,
+        spacing_zyx_mm=img.GetSpacing()[::-1],
+        max_width_mm=params.max_marrow_width_mm,
+    )
+    b = _bone_surface_rule(b, ab, params.bone_surface_hu)
+    if not b.any():
+        raise _no_bone(params)
+    b, kept, dropped = keep_pieces(b, params.min_bone_piece_fraction)
+    log.info("bone: kept %d piece(s), dropped %d small piece(s)", kept, dropped)
+    out = np.zeros(a.shape, bool)
+    out[bb] = b & ~metal[bb]
+    return out, kept
+
+
+def _body_labels(filled_img: sitk.Image, tissue: np.ndarray, bone: np.ndarray) -> np.ndarray:
+    """The labels of the body: ``SOFT`` inside the head's outline, ``AIR`` where it holds no tissue or bone.
+
+    Parameters
+    ----------
+    filled_img : sitk.Image
+        The body with its internal air filled (:func:`fill_body`), 0/1, the head's box.
+    tissue, bone : (z, y, x) bool ndarray
+        The body (above the skin threshold) and the bone.
+
+    Returns
+    -------
+    (z, y, x) uint8 ndarray
+        0 outside, ``SOFT`` or ``AIR`` inside.
+    """
+    filled = image_view_zyx(filled_img).view(bool)  # 0/1: a view of filled_img
+    # labels by arithmetic on the masks, not masked assignments (each of which costs ~3x a pass)
+    labels = np.multiply(filled, SOFT, dtype=np.uint8)
+    air = np.greater(filled, tissue)  # filled and not tissue (bool > bool): no temporaries
+    labels[np.greater(air, bone, out=air)] = AIR
+    return labels
+
+
+def _dentition(
+    a: np.ndarray, bone: np.ndarray, img: sitk.Image, params: SegmentParams
+) -> tuple[np.ndarray, np.ndarray, float, bool]:
+    """The teeth (:func:`_teeth_mask`), split into upper and lower (:func:`_split_arches`), when there are
+    at least ``min_teeth_mm3`` of them.
+
+    Parameters
+    ----------
+    a : (z, y, x) int ndarray
+        The CT in HU (the head's box).
+    bone : (z, y, x) bool ndarray
+        The bone.
+    img : sitk.Image
+        The head's box: its spacing (mm) and slice direction.
+    params : SegmentParams
+        ``enamel_min_hu``, ``bone_min_hu``, ``min_teeth_mm3``.
+
+    Returns
+    -------
+    t_up, t_low : (z, y, x) bool ndarray
+        The upper and lower teeth; both empty without a dentition.
+    teeth_mm3 : float
+        The teeth's volume (mm3), a dentition or not.
+    dentition : bool
+        Whether they make one (at least ``min_teeth_mm3``).
+    """
+    teeth = _teeth_mask(a, bone, params)
+    teeth_mm3 = float(np.count_nonzero(teeth)) * float(np.prod(img.GetSpacing()))
+    dentition = teeth_mm3 >= params.min_teeth_mm3
+    if not dentition:
+        teeth[:] = False
+    t_up, t_low = _split_arches(teeth, a, img)
+    return t_up, t_low, teeth_mm3, dentition
+
+
+def _log_no_dentition(teeth_mm3: float, mandible_found: bool, params: SegmentParams) -> None:
+    """Warn that no dentition was found, and what the parts were made of without it."""
+    log.warning(
+        "no dentition found (%.0f mm3 at >= %d HU, under min_teeth_mm3 %.0f): %s", teeth_mm3,
+        params.enamel_min_hu, params.min_teeth_mm3,
+        "the mandible was found by its shape (an edentulous patient), the maxilla's cut measured from "
+        "the upper alveolar ridge" if mandible_found else
+        "the jaws are not in the field of view (or the mandible could not be told from the skull "
+        "without teeth); the skull is one part, 'cranium' (no maxilla, mandible or teeth)",
+    )  # fmt: skip
+
+
+def _one_piece(mand: np.ndarray) -> np.ndarray:
+    """The largest face-connected piece of a (z, y, x) bool mask (as the surface sees it): the mandible
+    is one bone, and islands the split handed it (bits of the skull base near the condyles, noise) go
+    back to the skull."""
+    if not mand.any():
+        return mand
+    mb = bounding_box(mand, margin=1)
+    cc = sitk.RelabelComponent(
+        sitk.ConnectedComponent(sitk.GetImageFromArray(mand[mb].astype(np.uint8)), False), sortByObjectSize=True
+    )
+    out = np.zeros(mand.shape, mand.dtype)
+    out[mb] = _np(cc) == 1
+    return out
+
+
+def _skull_parts(
+    a: np.ndarray, bone: np.ndarray, work: sitk.Image, img: sitk.Image, params: SegmentParams, *, pieces: int
+) -> dict[int, np.ndarray]:
+    """The skull's parts: teeth, mandible, neck bones, maxilla and cranium (see module docstring).
+
+    Parameters
+    ----------
+    a : (z, y, x) int ndarray
+        The CT in HU (the head's box), as the thresholds read it.
+    bone : (z, y, x) bool ndarray
+        The cleaned-up bone (:func:`_clean_bone`).
+    work : sitk.Image
+        The image of ``a`` (the HU the mandible's cut follows).
+    img : sitk.Image
+        The head's box of the CT: its geometry (LPS mm).
+    params : SegmentParams
+        The thresholds, ``min_teeth_mm3``.
+    pieces : int
+        How many bone pieces there are: with one, no neck bones are looked for.
+
+    Returns
+    -------
+    dict of int to (z, y, x) bool ndarray
+        The parts' masks by label value, in the order they are written (later wins where they
+        overlap): ``CRANIUM``, ``NECK`` (only when found), ``MAXILLA``, ``MANDIBLE``, ``TEETH_UP``,
+        ``TEETH_LOW``; empty masks for parts not found.
+    """
+    t_up, t_low, teeth_mm3, dentition = _dentition(a, bone, img, params)
+    # the mandible is found from the lower teeth up; without them by its shape (a horseshoe hanging
+    # below the skull: an edentulous patient), which a brain-only CT's vault does not have, and the
+    # maxilla then from the upper ridge
+    mand, radius = _separate_mandible(work, bone, t_up, t_low, toothless=not dentition)
+    if not dentition:
+        _log_no_dentition(teeth_mm3, mand.any(), params)
+    mand = _one_piece(mand)
+    if dentition and not mand.any():
+        log.warning("the mandible could not be separated from the skull (no gap found): it stays in 'cranium'")
+    log.info("parts: mandible separated at erosion radius %d voxel(s)", radius)
+    skull = bone & ~(t_up | t_low) & ~mand
+    # the neck bones and the maxilla are told by the upper teeth's reach; without a dentition by the
+    # upper ridge's above the mandible
+    reach = _upper_teeth_reach(t_up, img)
+    if reach is None and not dentition and mand.any():
+        reach = _upper_ridge_reach(skull, mand, img)
+    # separate bone pieces are what the neck's bones are: with one piece, none to look for
+    neck = _neck_bones(skull, mand, reach, img) if pieces > 1 else np.zeros(skull.shape, bool)
+    skull &= ~neck
+    parts = {CRANIUM: skull}
+    if neck.any():
+        parts[NECK] = neck
+    parts.update({MAXILLA: _split_maxilla(skull, reach, img), MANDIBLE: mand, TEETH_UP: t_up, TEETH_LOW: t_low})
+    return parts
+
+
+def _min_hu(params: SegmentParams) -> dict[str, int]:
+    """The thresholds a label map records (``LabelMap.min_hu``): the HU a voxel needs, by tissue."""
+    return {
+        "soft_tissue": params.skin_min_hu + 1,
+        "bone": params.bone_min_hu,
+        "bone_surface": params.bone_surface_hu,
+        "enamel": params.enamel_min_hu,
+    }
+
+
 @stage(
     name="segment_ct",
     version="7",
@@ -725,169 +1340,52 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
 
     Parameters
     ----------
-    volume : CT in HU.
-    params : :class:`SegmentParams`.
+    volume : Volume
+        The CT in HU, LPS mm.
+    params : SegmentParams
+        The thresholds and clean-up sizes.
 
     Returns
     -------
-    LabelMap : on the CT grid; ``min_hu`` records the thresholds used.
+    LabelMap
+        On the CT's grid, with the values of ``pipeline.data.TISSUE_LABELS`` it uses; ``min_hu``
+        records the thresholds used.
 
     Raises
     ------
-    InputError : nothing in the volume is above the skin threshold, or no
-        bone inside the head (not a head CT, or not in HU).
+    InputError
+        Nothing in the volume is above the skin threshold, or no bone inside the head (not a head
+        CT, or not in HU).
     """
     img = volume.image
-    sigma = noise_sigma_hu(img)
-    work = img
-    if sigma > params.denoise_above_hu:
-        work = sitk.Cast(
-            sitk.SmoothingRecursiveGaussian(sitk.Cast(img, sitk.sitkFloat32), [0.6 * s for s in img.GetSpacing()]),
-            sitk.sitkInt16,
-        )
-        log.info("noise sigma %.0f HU in air: smoothing before thresholding", sigma)
-    body = sitk.BinaryThreshold(work, params.skin_min_hu + 1, 32767, 1, 0)
-    if not np.any(image_view_zyx(body)):
-        raise InputError(
-            None,
-            f"no voxel of the CT is above {params.skin_min_hu} HU: it is empty, not in Hounsfield units, or not a CT.",
-            "Check the series (a localizer or a blank series?) or stages.segment_ct.skin_min_hu.",
-        )
-    body = _cut_thin_bridges(body, params.bridge_cut_mm)
-    # the rest runs in the head's box (the table and the air around the head are most of a field
-    # of view): the same result, every filter on a third to a half of the voxels
+    work = _denoised(img, params)
+    body = _body_outline(work, params)
     full_shape = image_view_zyx(body).shape
-    body, box, n_body = _largest_component(body, margin=2)
-    if n_body > 1:
-        log.info("soft tissue: kept the largest of %d pieces (table, head-rest, noise dropped)", n_body)
-    same = work is img
-    img = _roi(img, box)
-    work = img if same else _roi(work, box)
-    # views, not copies (GetArrayFromImage copies, then astype again); each holds its image
-    # (image_view_zyx); `a` is only read
+    body, img, work, box = _crop_to_head(body, img, work)
     # the hole filling (one ITK thread) runs beside the thresholds and the bone's clean-up, which need
     # only the body: bone and metal are above the skin threshold, so inside the filled body only where
     # they are body
     filled_result = in_background(fill_body, body)
     tissue = image_view_zyx(body).astype(bool)
-    a = image_view_zyx(work)
-    metal = a >= params.metal_min_hu
-    bone = a >= params.bone_min_hu
-    metal &= tissue
-    if metal.any():
-        zone = _metal_zone(metal, img, params.metal_streak_radius_mm)
-        bone[zone] &= a[zone] >= params.metal_bone_min_hu
-        log.info(
-            "metal: %d voxels; bone needs %d HU within %.0f mm of it",
-            int(metal.sum()),
-            params.metal_bone_min_hu,
-            params.metal_streak_radius_mm,
-        )
-    bone &= tissue & ~metal
-    # the bone's clean-up in the bone's box (the same result, on about half of the head's box)
-    bb = bounding_box(bone, margin=2)
-    if bb is None:
-        raise _no_bone(params)
-    b, ab = bone[bb], a[bb]
-    # marrow spaces first: enclosed holes (cancellous bone below the threshold) are bone, so that
-    # the rim below is the bone's outer surface only (with the holes still open, the cancellous
-    # walls of every marrow space would be rim below 700 HU and be peeled off: a trabecular
-    # phantom's cranium would lose 8 % of its voxels, its maxilla 22 %)
-    voxel_mm3 = float(np.prod(img.GetSpacing()))
-    b = fill_small_holes(
-        b,
-        voxel_mm3,
-        params.max_marrow_hole_mm3,
-        spacing_zyx_mm=img.GetSpacing()[::-1],
-        max_width_mm=params.max_marrow_width_mm,
-    )
-    # 50 % rule at the boundary: a rim voxel of the bone mask is bone only when it holds at
-    # least half bone (HU at least the soft/cortical mid-point); interior voxels (marrow,
-    # diploe) are bone whatever their HU
-    rim = _np(sitk.BinaryContour(sitk.GetImageFromArray(b.astype(np.uint8)), fullyConnected=False)).astype(bool)
-    b &= ~(rim & (ab < params.bone_surface_hu))
-    if not b.any():
-        raise _no_bone(params)
-    b, kept, dropped = keep_pieces(b, params.min_bone_piece_fraction)
-    log.info("bone: kept %d piece(s), dropped %d small piece(s)", kept, dropped)
-    bone = np.zeros(a.shape, bool)
-    bone[bb] = b & ~metal[bb]
-    filled_img = filled_result()
-    filled = image_view_zyx(filled_img).view(bool)  # 0/1: a view of filled_img
-    # labels by arithmetic on the masks, not masked assignments (each of which costs ~3x a pass)
-    labels = np.multiply(filled, SOFT, dtype=np.uint8)
-    air = np.greater(filled, tissue)  # filled and not tissue (bool > bool): no temporaries
-    del filled, filled_img
-    labels[np.greater(air, bone, out=air)] = AIR
+    a = image_view_zyx(work)  # a view that holds its image; only read
+    metal = _metal(a, tissue, params)
+    bone = _bone_threshold(a, tissue, metal, img, params)
+    bone, pieces = _clean_bone(bone, a, metal, img, params)
+    labels = _body_labels(filled_result(), tissue, bone)
     table = {0: TISSUE_LABELS[0], SOFT: TISSUE_LABELS[SOFT], AIR: TISSUE_LABELS[AIR]}
     if params.split_parts:
-        teeth = _teeth_mask(a, bone, params)
-        teeth_mm3 = float(np.count_nonzero(teeth)) * voxel_mm3
-        dentition = teeth_mm3 >= params.min_teeth_mm3
-        if not dentition:
-            teeth[:] = False
-        t_up, t_low = _split_arches(teeth, a, img)
-        # the mandible is found from the lower teeth up; without them by its shape (a horseshoe hanging
-        # below the skull: an edentulous patient), which a brain-only CT's vault does not have, and the
-        # maxilla then from the upper ridge
-        mand, radius = _separate_mandible(work, bone, t_up, t_low, toothless=not dentition)
-        if not dentition:
-            log.warning(
-                "no dentition found (%.0f mm3 at >= %d HU, under min_teeth_mm3 %.0f): %s", teeth_mm3,
-                params.enamel_min_hu, params.min_teeth_mm3,
-                "the mandible was found by its shape (an edentulous patient), the maxilla's cut measured from "
-                "the upper alveolar ridge" if mand.any() else
-                "the jaws are not in the field of view (or the mandible could not be told from the skull "
-                "without teeth); the skull is one part, 'cranium' (no maxilla, mandible or teeth)",
-            )  # fmt: skip
-        if mand.any():
-            # the mandible is one bone: islands the split handed it (bits of the skull base
-            # near the condyles, noise) go back to the skull
-            # face connectivity, as the surface sees it
-            mb = bounding_box(mand, margin=1)
-            cc = sitk.RelabelComponent(
-                sitk.ConnectedComponent(sitk.GetImageFromArray(mand[mb].astype(np.uint8)), False), sortByObjectSize=True
-            )
-            mand = np.zeros(mand.shape, mand.dtype)
-            mand[mb] = _np(cc) == 1
-        if dentition and not mand.any():
-            log.warning("the mandible could not be separated from the skull (no gap found): it stays in 'cranium'")
-        skull = bone & ~teeth & ~mand
-        # the neck bones and the maxilla are told by the upper teeth's reach; without a dentition by the
-        # upper ridge's above the mandible
-        reach = _upper_teeth_reach(t_up, img)
-        if reach is None and not dentition and mand.any():
-            reach = _upper_ridge_reach(skull, mand, img)
-        # separate bone pieces are what the neck's bones are: with one piece, none to look for
-        neck = _neck_bones(skull, mand, reach, img) if kept > 1 else np.zeros(skull.shape, bool)
-        skull &= ~neck
-        maxilla = _split_maxilla(skull, reach, img)
-        labels[skull] = CRANIUM
-        if neck.any():
-            labels[neck] = NECK
+        parts = _skull_parts(a, bone, work, img, params, pieces=pieces)
+        for value, mask in parts.items():
+            labels[mask] = value
+        if NECK in parts:
             table[NECK] = TISSUE_LABELS[NECK]
-        labels[maxilla] = MAXILLA
-        labels[mand] = MANDIBLE
-        labels[t_up] = TEETH_UP
-        labels[t_low] = TEETH_LOW
         table.update({v: TISSUE_LABELS[v] for v in (CRANIUM, MAXILLA, MANDIBLE, TEETH_UP, TEETH_LOW)})
-        log.info("parts: mandible separated at erosion radius %d voxel(s)", radius)
     else:
-        labels[bone] = 9
-        table[9] = TISSUE_LABELS[9]
+        labels[bone] = BONE
+        table[BONE] = TISSUE_LABELS[BONE]
     if metal.any():
         labels[metal] = METAL
         table[METAL] = TISSUE_LABELS[METAL]
     labels_full = np.zeros(full_shape, np.uint8)
     labels_full[box] = labels
-    out = _img(labels_full, volume.image)
-    return LabelMap(
-        out,
-        table,
-        min_hu={
-            "soft_tissue": params.skin_min_hu + 1,
-            "bone": params.bone_min_hu,
-            "bone_surface": params.bone_surface_hu,
-            "enamel": params.enamel_min_hu,
-        },
-    )
+    return LabelMap(_img(labels_full, volume.image), table, min_hu=_min_hu(params))
