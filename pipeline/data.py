@@ -50,7 +50,9 @@ __all__ = [
 
 # The tissue label table every route and the phantom share (LabelMap.labels
 # holds the subset a label map uses). "bone" is the undivided skeleton, before
-# the parts are separated.
+# the parts are separated. The docs list it value by value (docs/design.md,
+# docs/routes/ct.md, sample_volumes/README.md, stages/ct/segment.py's module
+# docstring); tests/test_label_table.py checks those lists against it.
 TISSUE_LABELS: dict[int, str] = {
     0: "background",
     1: "soft_tissue",
