@@ -40,7 +40,7 @@ def measured_on(command: str) -> str:
     Returns
     -------
     str
-        e.g. ``Measured by `python tests/bench/bench_ct.py` on 2 cores (x86_64, Linux), 2026-12-22,
+        e.g. ``Measured by `python tests/bench/bench_ct.py` on 2 cores (x86_64, Linux), YYYY-MM-DD,
         commit 1a5d64a.``
 
     Examples
