@@ -153,10 +153,17 @@ def test_a_damaged_cache_entry_is_dropped_and_recomputed(
     for stage in ("segment_ct", "smooth_surfaces", "fit_template"):
         assert rec[stage]["cache"] == "miss" and any("damaged" in w for w in rec[stage]["warnings"]), rec[stage]
     assert rec["read_dicom"]["cache"] == "hit"
-    # recomputed, the results are the same as the shared CT run's (deterministic), and so are their hashes
+    # recomputed, the results are the shared CT run's: the labels exactly (integers); the meshes to the
+    # last bits of the floating point (the template fit's sums follow BLAS's thread count, which other
+    # tests of this worker may have set otherwise: 1e-6 mm is far below any figure the model reports)
     first = {s["stage"]: s for s in json.loads((ct_run.output / "run.json").read_text())["stages"]}
-    for stage in ("segment_ct", "smooth_surfaces", "fit_template"):
-        assert rec[stage]["outputs"] == first[stage]["outputs"]
+    assert rec["segment_ct"]["outputs"] == first["segment_ct"]["outputs"]
+    from stages.io.meshes import read_mesh
+
+    for name in ("skin.vtp", "skull_mandible.vtp", "skull_cranium.vtp"):
+        mine, theirs = read_mesh(out / "model" / name), read_mesh(ct_run.output / "model" / name)
+        np.testing.assert_array_equal(mine.faces, theirs.faces)
+        np.testing.assert_allclose(mine.vertices_mm, theirs.vertices_mm, rtol=0, atol=1e-6)
     lab = sitk.GetArrayFromImage(sitk.ReadImage(str(out / "model" / "labels.nrrd")))
     assert 99 not in lab  # the overwritten bytes reached no output
     np.testing.assert_array_equal(
