@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline import __version__
-from pipeline.errors import HeadmodelError, interrupt_exit_code, signals_as_interrupts
+from pipeline.errors import QC_FAILED_EXIT, HeadmodelError, interrupt_exit_code, signals_as_interrupts
 from pipeline.planner import ROUTES
 
 __all__ = ["main"]
@@ -226,11 +226,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
                     "seconds": round(result.seconds, 3),
                     "cached": result.cached_stages,
                     "executed": result.executed_stages,
+                    "qc": result.qc,
                 }
             )
             + "\n"
         )
-    return 0
+    return QC_FAILED_EXIT if result.qc_failed else 0
 
 
 def _cmd_plan(args: argparse.Namespace) -> int:

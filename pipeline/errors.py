@@ -27,6 +27,7 @@ from pathlib import Path
 from types import FrameType
 
 __all__ = [
+    "QC_FAILED_EXIT",
     "ConfigError",
     "ConfigProblem",
     "HeadmodelError",
@@ -37,6 +38,10 @@ __all__ = [
     "ToolkitError",
     "signals_as_interrupts",
 ]
+
+
+#: the exit code of a run whose model was written but failed its checks (``model.json``'s ``qc``)
+QC_FAILED_EXIT = 6
 
 
 class HeadmodelError(Exception):

@@ -162,7 +162,14 @@ class Progress:
             self._print(f"[{index}/{total}] {stage:<22} {mark} ({how})")
 
     def finished(
-        self, output: str, seconds: float, ok: bool, message: str = "", cached: int = 0, stages: int = 0
+        self,
+        output: str,
+        seconds: float,
+        ok: bool,
+        message: str = "",
+        cached: int = 0,
+        stages: int = 0,
+        qc: dict[str, Any] | None = None,
     ) -> None:
         """The run's end; the last line names the report, the page to open first.
 
@@ -181,10 +188,22 @@ class Progress:
             How many of the stages were served from the cache.
         stages : int, optional
             The number of stages.
+        qc : dict, optional
+            The model's checks in short (``status``, ``accuracy_class``, ``failed``, ``warned``): a model
+            that failed them is named so on the last lines.
         """
         if self.mode == "json":
-            self._emit_json("finished", ok=ok, output=output, seconds=seconds, message=message)
+            self._emit_json("finished", ok=ok, output=output, seconds=seconds, message=message, qc=qc)
         elif self.mode != "quiet" and ok:  # failures are printed by the CLI as one paragraph
             note = f" ({cached} of {stages} stages from the cache)" if cached else ""
             self._print(f"headmodel: done in {seconds:.1f} s{note} -> {output}")
-            self._print(f"headmodel: open {output}/report.html")
+            if qc is not None and qc["status"] == "fail":
+                self._print(
+                    f"headmodel: the model FAILED its checks ({', '.join(qc['failed'])}): it is written to be "
+                    f"inspected, not used; accuracy class {qc['accuracy_class']}"
+                )
+                self._print(f"headmodel: open {output}/report.html (its checks come first)")
+            else:
+                if qc is not None and qc["warned"]:
+                    self._print(f"headmodel: model checks: {qc['status']} (warned: {', '.join(qc['warned'])})")
+                self._print(f"headmodel: open {output}/report.html")

@@ -47,7 +47,7 @@ h3 { font-size: 16px; margin: 20px 0 8px; }
 .fact { background: #eef2f8; border-radius: 6px; padding: 8px 14px; }
 .fact b { display: block; font-size: 12px; color: #5a6272; font-weight: 600; text-transform: uppercase; }
 .fact span { font-size: 17px; font-weight: 600; }
-.ok { color: #17723a; } .failed { color: #b3261e; }
+.ok, .pass { color: #17723a; } .failed, .fail { color: #b3261e; } .warn { color: #8a4b08; }
 table { border-collapse: collapse; margin: 6px 0 12px; font-size: 13px; }
 th, td { border: 1px solid #d9dee7; padding: 4px 9px; text-align: left; vertical-align: top; }
 th { background: #eef2f8; }
@@ -58,6 +58,10 @@ tr.chosen td { background: #e3f4e8; font-weight: 600; }
 .failure { border: 3px solid #b3261e; background: #fdecea; border-radius: 8px; padding: 10px 18px; margin: 16px 0; }
 .failure h2 { border: 0; margin: 4px 0 8px; color: #b3261e; } .failure .msg { white-space: pre-wrap; }
 .warnings li { margin: 3px 0; }
+.qc { border-radius: 8px; padding: 10px 18px; margin: 16px 0; border: 3px solid #17723a; background: #eef8f1; }
+.qc.warn { border-color: #d9822b; background: #fff4e5; } .qc.fail { border-color: #b3261e; background: #fdecea; }
+.qc h2 { border: 0; margin: 4px 0 8px; }
+tr.fail td { background: #fbd9d5; } tr.warn td { background: #ffe9cc; } tr.skip td { color: #5a6272; }
 .none { color: #5a6272; font-style: italic; }
 .gallery { display: flex; flex-wrap: wrap; gap: 14px; }
 figure { margin: 0; background: #fafbfc; border: 1px solid #d9dee7; border-radius: 6px; padding: 6px; }
@@ -208,10 +212,15 @@ def _header(run_doc: dict[str, Any]) -> str:
     wall = run_doc.get("wall_s")
     wall_txt = f"{float(wall):.1f} s" if _is_num(wall) else "–"
     kinds = ", ".join(sorted(plan.get("inputs") or {})) or "–"
+    qc_status = str((run_doc.get("qc") or {}).get("status", "–"))
     facts = [
         ("status", f'<span class="{"ok" if status == "ok" else "failed"}">{_e(status)}</span>'),
         ("route", f"<span>{_e(plan.get('route', '–'))}</span>"),
-        ("accuracy class", f"<span>{_e(plan.get('accuracy_class', '–'))}</span>"),
+        (
+            "accuracy class",
+            f"<span>{_e((run_doc.get('qc') or {}).get('accuracy_class', plan.get('accuracy_class', '–')))}</span>",
+        ),
+        ("model checks", f'<span class="{_e(qc_status)}">{_e(qc_status)}</span>'),
         ("total wall time", f"<span>{_e(wall_txt)}</span>"),
         ("inputs", f"<span>{_e(kinds)}</span>"),
     ]
@@ -219,6 +228,36 @@ def _header(run_doc: dict[str, Any]) -> str:
         "<h1>headmodel run report</h1>"
         f'<p class="sub">Route <b>{_e(plan.get("route", "–"))}</b> — {_e(plan.get("route_title", ""))}</p>'
         '<div class="facts">' + "".join(f'<div class="fact"><b>{_e(k)}</b>{v}</div>' for k, v in facts) + "</div>"
+    )
+
+
+QC_HEADLINES = {
+    "pass": "The model passed its checks",
+    "warn": "The model passed its checks, with warnings",
+    "fail": "The model FAILED its checks: it is written to be inspected, not used",
+}
+
+
+def _qc(run_dir: Path, red: Any) -> str:
+    """The model's checks (``model.json``'s ``qc``) as the report's first table, worst first."""
+    doc = _read_json(run_dir / "model" / "model.json")
+    qc = (doc or {}).get("qc")
+    if not qc:
+        return ""
+    status = str(qc.get("status", "pass"))
+    order = {"fail": 0, "warn": 1, "pass": 2, "skip": 3}
+    checks = sorted(qc.get("checks", []), key=lambda c: order.get(str(c.get("status")), 4))
+    rows = [(c.get("status"), c.get("name"), c.get("value"), c.get("limit"), c.get("why")) for c in checks]
+    lowered = qc.get("accuracy_class") != qc.get("route_accuracy_class")
+    note = (f" The route's accuracy class {_e(qc.get('route_accuracy_class'))} is lowered to "
+            f"<b>{_e(qc.get('accuracy_class'))}</b> by the failed checks." if lowered else "")  # fmt: skip
+    return (
+        f'<section class="qc {_e(status)}" id="checks"><h2>{_e(QC_HEADLINES.get(status, status))}</h2>'
+        f"<p>{sum(c.get('status') == 'fail' for c in checks)} failed, "
+        f"{sum(c.get('status') == 'warn' for c in checks)} warned, "
+        f"{sum(c.get('status') == 'pass' for c in checks)} passed.{note}</p>"
+        + _table(("status", "check", "value", "limit", "why"), rows, [str(r[0]) for r in rows], red=red)
+        + "</section>"
     )
 
 
@@ -419,6 +458,7 @@ def render_report(run_dir: Path, run_doc: dict[str, Any]) -> str:
     body = "".join(
         [
             _header(run_doc),
+            _qc(run_dir, red),
             _failure(run_doc, red),
             _fallback(run_doc, red),
             _route(run_doc, red),

@@ -323,6 +323,13 @@ class RunResult:
     plan: Plan
     provenance: list[dict[str, Any]] = field(default_factory=list)
     seconds: float = 0.0
+    #: the model's checks in short (status, accuracy class, failed and warned names), when the route checks
+    qc: dict[str, Any] | None = None
+
+    @property
+    def qc_failed(self) -> bool:
+        """Whether the model was written but failed its checks (the CLI exits with 6)."""
+        return self.qc is not None and self.qc["status"] == "fail"
 
     @property
     def cached_stages(self) -> list[str]:
@@ -661,6 +668,9 @@ def _execute_locked(
                     log.error("run failed:\n%s", traceback.format_exc(), extra=FILE_ONLY)
                     raise
             result.seconds = time.perf_counter() - t_start
+            result.qc = _qc_summary(store)
+            if result.qc is not None:
+                run_doc["qc"] = result.qc
             run_doc["status"] = "ok"
             run_doc["wall_s"] = round(result.seconds, 3)
             log.info("run finished in %.2f s", result.seconds)
@@ -689,9 +699,24 @@ def _execute_locked(
             raise err from exc
         raise
     progress.finished(
-        str(output), result.seconds, ok=True, cached=len(result.cached_stages), stages=len(result.provenance)
-    )
+        str(output), result.seconds, ok=True, cached=len(result.cached_stages), stages=len(result.provenance),
+        qc=result.qc,
+    )  # fmt: skip
     return result
+
+
+def _qc_summary(store: dict[str, _Entry]) -> dict[str, Any] | None:
+    """The model's checks in short (``run.json``'s ``qc``): status, accuracy class, the checks not passed."""
+    entry = store.get("report.qc")
+    if entry is None:
+        return None
+    qc = entry.get()
+    return {
+        "status": qc["status"],
+        "accuracy_class": qc["accuracy_class"],
+        "failed": [c["name"] for c in qc["checks"] if c["status"] == "fail"],
+        "warned": [c["name"] for c in qc["checks"] if c["status"] == "warn"],
+    }
 
 
 #: what each error class means, in a failed run's record and report

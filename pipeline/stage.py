@@ -412,6 +412,7 @@ BUILTIN_STAGE_MODULES = (
     "stages.scan.fit",
     "stages.model.fit",
     "stages.model.assemble",
+    "stages.model.qc",
     "stages.simulate.expression",
     "stages.simulate.estimate",
     "stages.simulate.surgery",

@@ -315,6 +315,25 @@ def test_ct_route_on_a_real_brain_only_ct(real_data, tmp_path, session_cache) ->
     run = json.loads((out / "run.json").read_text())
     dec = next(s for s in run["stages"] if s["stage"] == "decimate")["summary"]["report.decimation"]
     assert dec["cranium"]["topology_fallback"]["backend"] == "pymeshlab", dec["cranium"]
+    # the head-holder's side plates (plastic, 300-380 HU, against the ears at the skull base's level) are
+    # not the patient: not in the labels, while the ear beside them is
+    import SimpleITK as sitk
+
+    from pipeline.data import InputPath
+    from stages.io.dicom import read_dicom
+
+    a = sitk.GetArrayFromImage(read_dicom(InputPath(real_data / "ge_tilted_head_ct", "ct")).image)
+    lab = sitk.GetArrayFromImage(sitk.ReadImage(str(out / "model" / "labels.nrrd")))
+    for z in (2, 8, 12):
+        row = a[z, 380, :100]
+        plate = np.flatnonzero(row > 250)
+        assert len(plate) >= 3 and (lab[z, 380, plate] == 0).all(), z
+        assert (lab[z, 380, plate.max() + 3 : 100] > 0).any(), z  # the ear or the scalp beside it
+    # a model that checks itself: on the midline within 3 mm, no failed check, no mandible expected
+    qc = {c["name"]: c for c in meta["qc"]["checks"]}
+    assert meta["qc"]["status"] != "fail", [c for c in qc.values() if c["status"] == "fail"]
+    assert qc["midline, upper face"]["value"]["max_mm"] <= 3.0
+    assert qc["mandible found"]["status"] in ("pass", "skip")
 
 
 @pytest.mark.xdist_group("normal")  # on the worker that has the normal case already

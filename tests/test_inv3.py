@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import io
+import json
 import tarfile
 from pathlib import Path
 
@@ -72,3 +73,67 @@ def test_a_damaged_project_is_a_clear_input_error(tmp_path: Path) -> None:
         read_inv3(short)
     with pytest.raises(InputError):
         read_dicom(InputPath(short, "ct"))
+
+
+@pytest.fixture(scope="module")
+def cranium_run(tmp_path_factory: pytest.TempPathFactory, session_cache: Path) -> Path:
+    """The CT route on the real project, once per worker."""
+    if not CRANIUM.is_file():
+        pytest.skip("Debian's invesalius-examples is not installed (.ci/run installs it where apt-get runs)")
+    from pipeline.config import load_run_file
+    from pipeline.runner import StageCache, execute
+    from tests.conftest import CONFIGS
+
+    out = tmp_path_factory.mktemp("cranium") / "run"
+    execute(
+        load_run_file(CONFIGS / "ct.yaml", [f"inputs.ct={CRANIUM}", f"output={out}"]), cache=StageCache(session_cache)
+    )
+    return out
+
+
+def test_the_route_keeps_the_patient_and_drops_the_head_holder(cranium_run: Path) -> None:
+    """The head-holder's arc behind the head (plastic, ~160 HU, joined to the scalp by partial volume) is not
+    the patient; the forehead in front of the frontal sinus, the ears and the nose tip, which an opened mask
+    also cuts off, are."""
+    img = read_inv3(CRANIUM)
+    a = sitk.GetArrayFromImage(img)  # (z, y, x); y grows toward the face
+    lab = sitk.GetArrayFromImage(sitk.ReadImage(str(cranium_run / "model" / "labels.nrrd")))
+    from scipy import ndimage
+
+    # the holder: the large dense pieces apart from the skeleton (its two halves, ~55 cm3 each)
+    pieces, n = ndimage.label(a > 100)
+    sizes = np.bincount(pieces.ravel(), minlength=n + 1)
+    sizes[0] = 0
+    holder = [k for k in np.argsort(sizes)[::-1][1:4] if sizes[k] > 20_000]
+    assert len(holder) == 2, sorted(sizes)[-4:]
+    for k in holder:
+        assert np.mean(lab[pieces == k] == 0) > 0.99
+    x = 128  # the midline
+    # the forehead: the most anterior body voxel on the midline at the frontal sinus's level is the skin's
+    for z in (50, 55, 60):
+        skin_y = np.flatnonzero(a[z, :, x] > -500).max()
+        assert np.flatnonzero(lab[z, :, x] > 0).max() >= skin_y - 1, z
+    # the ears: the lateral-most tissue at the ear canal's level (the holder and its rim apart) is labelled
+    rim = ndimage.binary_dilation(np.isin(pieces[21], holder), iterations=3)
+    for side in (slice(0, 128), slice(128, 256)):
+        tissue = np.argwhere(((a[21] > -500) & ~rim)[:, side])
+        labelled = np.argwhere(lab[21, :, side] > 0)
+        extreme = (lambda p: p[:, 1].min()) if side.start == 0 else (lambda p: p[:, 1].max())
+        assert abs(extreme(tissue) - extreme(labelled)) <= 1
+
+
+def test_the_model_of_the_real_ct_is_never_called_good_without_its_mandible(cranium_run: Path) -> None:
+    """Its rami are in the field of view: a model without a mandible fails its checks (exit 6), one with it
+    passes them; either way sella is in the pituitary fossa (not the sphenoid sinus) and the soft landmarks
+    on the skin."""
+    index = json.loads((cranium_run / "model" / "model.json").read_text())
+    qc = {c["name"]: c for c in index["qc"]["checks"]}
+    if "mandible" in index["meshes"]:
+        assert index["qc"]["status"] != "fail", [c for c in qc.values() if c["status"] == "fail"]
+    else:
+        assert qc["mandible found"]["status"] == "fail" and index["qc"]["status"] == "fail"
+        assert index["accuracy_class"] != "high"
+    assert qc["landmarks on bone"]["status"] == "pass", qc["landmarks on bone"]
+    assert qc["landmarks on skin"]["status"] == "pass", qc["landmarks on skin"]
+    assert qc["midline, upper face"]["value"]["max_mm"] <= 3.0
+    assert qc["skin pieces"]["status"] == "pass" and qc["head scale"]["status"] == "pass"

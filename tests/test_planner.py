@@ -26,6 +26,7 @@ def test_ct_config_plans_the_ct_route_in_dependency_order() -> None:
         "locate_landmarks",
         "decimate",
         "assemble_model",
+        "check_model",
         "write_model",
         "export_meshes",
         "render_model",

@@ -133,7 +133,9 @@ def test_changing_a_decimation_parameter_reruns_only_decimation_onward(tmp_path:
     again = execute(_config(tmp_path / "a", "stages.decimate.target_faces=20000"), cache=cache)
     upstream = ["read_dicom", "segment_ct", "extract_surfaces", "smooth_surfaces", "fit_template", "locate_landmarks"]
     assert again.cached_stages == upstream
-    assert again.executed_stages == ["decimate", "assemble_model", "write_model", "export_meshes", "render_model"]
+    assert again.executed_stages == [
+        "decimate", "assemble_model", "check_model", "write_model", "export_meshes", "render_model"
+    ]  # fmt: skip
     skin = read_mesh(tmp_path / "a" / "model" / "skin.vtp")
     assert abs(skin.n_faces - 20000) <= 0.05 * 20000
     # and changing segmentation re-runs segmentation onward but not the reader
@@ -152,7 +154,7 @@ def test_failed_run_keeps_the_last_good_output_and_leaves_no_half_model(
 
     spec = get_stage("write_model")
 
-    def exploding(model, labels, params, out_dir, assembly=None):
+    def exploding(model, labels, params, out_dir, assembly=None, qc=None):
         (out_dir / "model").mkdir(exist_ok=True)
         (out_dir / "model" / "skin.vtp").write_bytes(b"half")
         raise RuntimeError("disk on fire")

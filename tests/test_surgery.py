@@ -12,7 +12,7 @@ import json
 import numpy as np
 import pytest
 
-from pipeline.errors import ConfigError
+from pipeline.errors import ConfigError, StageError
 from stages.report.targets import SURGERY
 from stages.simulate.surgery import FLAT_TET_QUALITY
 from tests.conftest import CONFIGS, ct_case
@@ -224,6 +224,27 @@ def test_whole_mandible_setback_collides_with_the_skull(model):
     plan = {"name": "whole", "moves": [{"segment": "mandible", "translation_mm": (0.0, 6.0, 0.0)}], "solver": "fem"}
     with pytest.raises(ConfigError, match="mandible enters cranium"):
         simulate_surgery(model, plan, None, params=SurgeryParams())
+
+
+def test_a_plan_that_moves_no_bone_of_the_model_is_an_error(model):
+    """Wrong parts (a mandible cut as a slab above the osteotomy, no lower teeth apart): the setback's moving
+    piece holds no vertex, and zeros everywhere would be reported as a prediction. It is an error naming
+    the pieces and the parts; a zero move is still zeros."""
+    from dataclasses import replace
+
+    from pipeline.data import Mesh
+    from stages.simulate.surgery import SurgeryParams, simulate_surgery
+
+    co = np.asarray(model.landmarks["Co_L"].position_mm)
+    c = np.array([[x, y, z] for x in (-2, 2) for y in (-2, 2) for z in (-2, 2)], float) + co
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    box = Mesh(c, np.array([t for a, b, cc, d in quads for t in ((a, b, cc), (a, cc, d))]), name="mandible")
+    skull = {k: m for k, m in model.skull.items() if k != "teeth_lower"}
+    skull["mandible"] = box
+    wrong = replace(model, skull=skull, springs=None, muscles=())
+    plan = {"name": "setback", "procedure": "mandibular_setback", "setback_mm": 6.0, "solver": "mass-spring"}
+    with pytest.raises(StageError, match="no bone of the model moves"):
+        simulate_surgery(wrong, plan, None, params=SurgeryParams(on_collision="warn"))
 
 
 def test_setbacks_in_small_steps_pass_the_collision_check(model):

@@ -154,13 +154,156 @@ def _largest_component(mask: sitk.Image, margin: int) -> tuple[sitk.Image, tuple
     return sitk.Equal(_roi(cc, box), big), box, len(labels)
 
 
-def _cut_thin_bridges(mask: sitk.Image, cut_mm: float) -> sitk.Image:
+#: a piece cut off the body that holds at least this fraction of bone (bone_surface_hu up to metal) is the
+#: patient's: the forehead in front of a frontal sinus, the nasal bones (a head-rest, a table top or a
+#: stereotactic insert of plastic or carbon fibre reads 100-400 HU, below cortical bone)
+PATIENT_BONE_FRACTION = 0.02
+#: a cut-off piece without bone is the patient's when its mean is soft tissue (fat -100 to muscle +50;
+#: the plastics of holders and inserts read above) ...
+SOFT_TISSUE_MAX_HU = 100.0
+#: ... and it is no larger than an ear or a nose tip (an ear is 5-10 cm3; a head-rest or a table is far
+#: larger)
+BODY_APPENDAGE_MAX_MM3 = 30_000.0
+
+
+def _patient_pieces(cut_off: sitk.Image, hu: sitk.Image, bone_min_hu: int, metal_min_hu: int) -> sitk.Image:
+    """Of the pieces a bridge cut took off the body, those that are the patient (0/1 mask).
+
+    A piece is the patient's when it holds bone (:data:`PATIENT_BONE_FRACTION`), or when it reads as soft
+    tissue (:data:`SOFT_TISSUE_MAX_HU`) and is no larger than an ear (:data:`BODY_APPENDAGE_MAX_MM3`):
+    ears, a nose tip and a forehead hang on the head by thin bridges in an opened mask too. What is not
+    (head-rests, table tops, inserts: larger, denser than soft tissue, no bone) stays cut off.
+    """
+    cc = sitk.ConnectedComponent(cut_off, True)
+    n = int(sitk.GetArrayViewFromImage(cc).max())
+    if n == 0:
+        return cut_off
+    lab = image_view_zyx(cc).reshape(-1)
+    a = image_view_zyx(hu).reshape(-1)
+    voxel_mm3 = float(np.prod(hu.GetSpacing()))
+    sel = lab > 0
+    lab_s, a_s = lab[sel], a[sel].astype(np.float64)
+    count = np.bincount(lab_s, minlength=n + 1)
+    mean_hu = np.bincount(lab_s, weights=a_s, minlength=n + 1) / np.maximum(count, 1)
+    bone = np.bincount(lab_s, weights=((a_s >= bone_min_hu) & (a_s < metal_min_hu)), minlength=n + 1)
+    keep = (bone >= PATIENT_BONE_FRACTION * count) | (
+        (mean_hu <= SOFT_TISSUE_MAX_HU) & (count * voxel_mm3 <= BODY_APPENDAGE_MAX_MM3)
+    )
+    keep[0] = False
+    dropped = ~keep & (count > 0)
+    dropped[0] = False
+    if dropped.any():
+        log.info(
+            "soft tissue: cut off %d object(s) that are not the patient (%s)",
+            int(dropped.sum()),
+            ", ".join(
+                f"{count[i] * voxel_mm3 / 1000:.0f} cm3 at {mean_hu[i]:.0f} HU" for i in np.flatnonzero(dropped)[:5]
+            ),
+        )
+    kept = keep[image_view_zyx(cc)]
+    out = sitk.GetImageFromArray(kept.view(np.uint8))
+    out.CopyInformation(cut_off)
+    return out
+
+
+#: objects that are not the patient and lie against the skin (a head-holder's side plates, a table top) are
+#: plastic or carbon fibre with a core denser than any soft tissue: at or above this (holders read 300-400
+#: HU; muscle ~50, the ear's cartilage and skin 150-200 in real scans)
+DEVICE_MIN_HU = 250
+#: ... they are no bone: less than this fraction of their core reads as cortical bone (bone_surface_hu),
+#: where every bone of the patient has its cortex (a tooth its enamel)
+DEVICE_MAX_CORTEX_FRACTION = 0.02
+#: ... they are at least this large (smaller dense bits are calcifications or noise)
+DEVICE_MIN_MM3 = 500.0
+#: ... and they lie outside the skeleton, beyond the skin over it: half of their core is at least this far
+#: from the skeleton (the scalp is 5-7 mm thick; a thin bone near the skeleton is nearer)
+DEVICE_MIN_DISTANCE_MM = 5.0
+#: the partial-volume rim of a removed object (about two voxels at 0.5 mm) goes with it
+DEVICE_RIM_MM = 1.0
+#: the distance to the skeleton is measured on up to this many of an object's voxels
+DEVICE_DISTANCE_SAMPLES = 2000
+
+
+def _far_from(points_zyx: np.ndarray, other: np.ndarray, spacing_zyx: np.ndarray, reach_mm: float) -> float:
+    """The median distance (mm) of ``points_zyx`` (N, 3) to the True voxels of ``other`` (z, y, x),
+    looked for within ``reach_mm`` of the points' box (farther counts as ``reach_mm``)."""
+    from scipy.spatial import cKDTree
+
+    pad = np.ceil(reach_mm / spacing_zyx).astype(int)
+    lo = np.maximum(points_zyx.min(axis=0) - pad, 0)
+    hi = np.minimum(points_zyx.max(axis=0) + pad + 1, other.shape)
+    near = np.argwhere(other[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]])
+    if not len(near):
+        return reach_mm
+    d = cKDTree((near + lo) * spacing_zyx).query(points_zyx * spacing_zyx, distance_upper_bound=reach_mm)[0]
+    return float(np.median(np.minimum(d, reach_mm)))
+
+
+def _devices(body: sitk.Image, hu: sitk.Image, bone_surface_hu: int) -> sitk.Image | None:
+    """The objects that are not the patient lying against the skin, as a 0/1 mask on ``body``'s grid
+    (None when there is none).
+
+    Every dense piece (:data:`DEVICE_MIN_HU`) of the body other than the skeleton (the largest) that
+    touches the air around the body, holds no cortical bone (:data:`DEVICE_MAX_CORTEX_FRACTION`), is
+    larger than :data:`DEVICE_MIN_MM3` and lies away from the skeleton (:data:`DEVICE_MIN_DISTANCE_MM`):
+    the patient's dense tissue is bone, under skin, with its cortex; a holder's plate against an ear or a
+    table top under the occiput is plastic at the body's surface. Their rim (:data:`DEVICE_RIM_MM`) goes
+    with them.
+    """
+    dense = sitk.And(sitk.BinaryThreshold(hu, DEVICE_MIN_HU, HU_CEILING, 1, 0), sitk.Cast(body, sitk.sitkUInt8))
+    cc = sitk.RelabelComponent(sitk.ConnectedComponent(dense, True), sortByObjectSize=True)
+    stats = sitk.LabelShapeStatisticsImageFilter()
+    stats.SetComputePerimeter(False)
+    stats.Execute(cc)
+    voxel_mm3 = float(np.prod(hu.GetSpacing()))
+    lab = image_view_zyx(cc)
+    a = image_view_zyx(hu)
+    inside = image_view_zyx(body)
+    skeleton = lab == 1
+    spacing = np.array(hu.GetSpacing())[::-1]
+    found = []
+    for c in stats.GetLabels():
+        n = stats.GetNumberOfPixels(c)
+        if c == 1 or n * voxel_mm3 < DEVICE_MIN_MM3:
+            continue
+        x0, y0, z0, sx, sy, sz = stats.GetBoundingBox(c)
+        box = (slice(z0, z0 + sz), slice(y0, y0 + sy), slice(x0, x0 + sx))
+        own = lab[box] == c
+        if np.count_nonzero(a[box][own] >= bone_surface_hu) >= DEVICE_MAX_CORTEX_FRACTION * n:
+            continue
+        grown = tuple(slice(max(b.start - 1, 0), b.stop + 1) for b in box)
+        if inside[grown].all():  # no air around it: inside the body
+            continue
+        pts = np.argwhere(own)[:: max(1, n // DEVICE_DISTANCE_SAMPLES)] + [b.start for b in box]
+        if _far_from(pts, skeleton, spacing, 2 * DEVICE_MIN_DISTANCE_MM) < DEVICE_MIN_DISTANCE_MM:
+            continue
+        found.append((c, box))
+    if not found:
+        return None
+    log.info(
+        "soft tissue: removed %d object(s) at the skin that are not the patient (%s)",
+        len(found),
+        ", ".join(f"{stats.GetNumberOfPixels(c) * voxel_mm3 / 1000:.1f} cm3" for c, _ in found[:5]),
+    )
+    mask = np.zeros(lab.shape, np.uint8)
+    for c, box in found:
+        mask[box] |= (lab[box] == c).view(np.uint8)
+    out = sitk.GetImageFromArray(mask)
+    out.CopyInformation(body)
+    return sitk.BinaryDilate(out, [max(1, round(DEVICE_RIM_MM / s)) for s in body.GetSpacing()])
+
+
+def _cut_thin_bridges(
+    mask: sitk.Image, cut_mm: float, hu: sitk.Image | None = None, bone_min_hu: int = 700, metal_min_hu: int = 3000
+) -> sitk.Image:
     """Remove what hangs on the body only by bridges thinner than ~2 × ``cut_mm`` (table, head-rest).
 
     Partial volume fills narrow air gaps (a head-rest a few mm from the skin)
     just enough to join them to the body. The mask is opened at ~1.5 mm
     resolution: eroded by ``cut_mm``, the largest piece kept and grown back by
     twice that, and the full-resolution mask is cut to it. Cheap at any grid size.
+    Given the CT (``hu``), the pieces cut off that are the patient (ears, a nose tip, a forehead
+    in front of its sinus) are given back (:func:`_patient_pieces`).
     """
     if cut_mm <= 0:
         return mask
@@ -191,7 +334,11 @@ def _cut_thin_bridges(mask: sitk.Image, cut_mm: float) -> sitk.Image:
     allowed_img = sitk.GetImageFromArray(allowed.astype(np.uint8))
     allowed_img.CopyInformation(small)
     allowed_img = sitk.Resample(allowed_img, mask, sitk.Transform(), sitk.sitkNearestNeighbor, 0, sitk.sitkUInt8)
-    return sitk.And(sitk.Cast(mask, sitk.sitkUInt8), allowed_img)
+    m8 = sitk.Cast(mask, sitk.sitkUInt8)
+    cut = sitk.And(m8, allowed_img)
+    if hu is None:
+        return cut
+    return sitk.Or(cut, _patient_pieces(sitk.And(m8, sitk.Not(cut)), hu, bone_min_hu, metal_min_hu))
 
 
 def _roi(image: sitk.Image, box: tuple[slice, slice, slice]) -> sitk.Image:
@@ -742,6 +889,34 @@ def _mandible_side(
     # whose HU is lower
     small_pieces = (pieces > 0) & (pieces != mand) & (pieces != _SKULL_PIECE)
     seeds[small_pieces & ~upt] = 0
+    return _flooded_side(hu, box, cells, seeds, bone_count)
+
+
+def _flooded_side(
+    hu: sitk.Image, box: tuple[slice, ...], cells: _Cells, seeds: np.ndarray, bone_count: np.ndarray
+) -> np.ndarray:
+    """The working cells the mandible's seeds win: a marker watershed on -HU from the seeds
+    (``_SEED_SKULL``, ``_SEED_MANDIBLE``; 0 elsewhere, changed in place), so the cut between them runs
+    through the lowest HU, the middle of the joint spaces and the contacts.
+
+    Parameters
+    ----------
+    hu : sitk.Image
+        The CT (the head's box), in HU.
+    box : tuple of 3 slice
+        The lower skull's (z, y, x) box of ``hu``'s voxels.
+    cells : _Cells
+        The working grid over ``box``.
+    seeds : (z, y, x) uint8 ndarray
+        The markers on ``cells``.
+    bone_count : (z, y, x) int ndarray
+        Bone voxels per cell.
+
+    Returns
+    -------
+    (z, y, x) bool ndarray
+        On ``cells``: the mandible's side.
+    """
     # cells far from bone are a marker of their own, so the flood runs only through bone and the
     # spaces between (joints, contacts): ~3x faster, the same split
     near = sitk.BinaryDilate(
@@ -811,6 +986,98 @@ def _separate_mandible(
         out[box] = np.logical_and(full, sub, out=full)
         return out, r
     return out, 0
+
+
+#: when the field of view cuts the mandible's body, its two rami reach the lowest slices: the bone there
+#: within this of the field of view's edge (mm) is looked at
+RAMI_CUT_SLAB_MM = 6.0
+#: a ramus lies at least this far from the midline (mm; the dental arch, the palate and the spine lie
+#: within ~30 mm of it, the rami at 40-50 mm)
+RAMI_MIN_LATERAL_MM = 33.0
+#: the two rami mirror each other: their centres differ by at most this front-to-back (mm)
+RAMI_MAX_ASYMMETRY_MM = 15.0
+#: and each holds at least this much bone in the slab (mm3; a styloid process or a bone fragment less)
+RAMI_MIN_MM3 = 150.0
+#: the skull's seeds: the lower box's slices above this fraction of its height (the skull base)
+SKULL_BASE_FRACTION = 0.6
+
+
+def _rami_at_the_cut(
+    hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low: np.ndarray, toothless: bool
+) -> np.ndarray:
+    """The mandible of a field of view that cuts it below the teeth: its two rami where they leave the
+    field of view seed the mandible, the skull base, the upper teeth and the bone by the midline there
+    (the palate, the spine) the skull, and the marker watershed on -HU (:func:`_flooded_side`) cuts
+    between them where the image shows it (the joint spaces, the coronoid's gap under the zygomatic arch).
+
+    Parameters
+    ----------
+    hu : sitk.Image
+        The CT in HU (the head's box), LPS mm.
+    bone, t_up, t_low : (z, y, x) bool ndarray
+        Bone and the upper and lower teeth on ``hu``'s grid.
+    toothless : bool
+        No dentition (the lower skull's reach, :func:`_mandible_slab`).
+
+    Returns
+    -------
+    (z, y, x) bool ndarray
+        The mandible on ``hu``'s grid; empty when the lowest slices hold no pair of rami.
+    """
+    out = np.zeros(bone.shape, bool)
+    sign = _z_sign(hu)
+    zsel = _mandible_slab(hu, bone, t_up, t_low, sign, toothless)
+    box = None if zsel is None else _lower_skull_box(bone, t_up, t_low, zsel)
+    if box is None:
+        return out
+    sub = bone[box] & ~t_up[box] & ~t_low[box]
+    cells = _Cells(sub.shape, hu.GetSpacing()[::-1], MANDIBLE_CELL_MM)
+    bone_count = cells.pooled(sub)
+    half_bone = 2 * bone_count >= cells.voxels
+    n_slab = max(1, round(RAMI_CUT_SLAB_MM / cells.spacing_mm[0]))
+    bottom = slice(0, n_slab) if sign > 0 else slice(half_bone.shape[0] - n_slab, half_bone.shape[0])
+    edge = 0 if sign > 0 else len(bone) - 1
+    if not bone[edge].any() or (box[0].start > 0 if sign > 0 else box[0].stop < len(bone)):
+        return out  # the bone does not leave the field of view at the bottom
+    slab = np.zeros_like(half_bone)
+    slab[bottom] = half_bone[bottom]
+    rc = sitk.RelabelComponentImageFilter()
+    pieces = sitk.GetArrayFromImage(
+        rc.Execute(sitk.ConnectedComponent(sitk.GetImageFromArray(slab.view(np.uint8)), True))
+    )
+    sizes_mm3 = np.array(rc.GetSizeOfObjectsInPixels(), float) * float(np.prod(cells.spacing_mm))
+    if not len(sizes_mm3):
+        return out
+    # the midline: the middle of the skull's extent across, above the slab (the vault, the face)
+    xs = np.nonzero(half_bone.any(axis=(0, 1)))[0]
+    mid_x = 0.5 * (xs.min() + xs.max())
+    lps_mid = cells.lps(hu, box, (np.array([0]), np.array([0]), np.array([round(mid_x)])), centre=True)[0]
+    sides: dict[int, tuple[float, int, np.ndarray]] = {}
+    medial = np.zeros_like(slab)
+    for k, size in enumerate(sizes_mm3, start=1):
+        where = np.nonzero(pieces == k)
+        c = cells.lps(hu, box, tuple(np.array([round(float(w.mean()))]) for w in where), centre=True)[0]
+        lateral = float(c[0] - lps_mid[0])  # LPS x: the patient's left
+        if abs(lateral) < RAMI_MIN_LATERAL_MM:
+            medial |= pieces == k
+            continue
+        side = 1 if lateral > 0 else -1
+        if size >= RAMI_MIN_MM3 and (side not in sides or size > sides[side][0]):
+            sides[side] = (float(size), k, c)
+    if len(sides) < 2 or abs(sides[1][2][1] - sides[-1][2][1]) > RAMI_MAX_ASYMMETRY_MM:
+        return out
+    seeds = np.zeros(bone_count.shape, np.uint8)
+    n_base = round(SKULL_BASE_FRACTION * seeds.shape[0])
+    top = slice(n_base, None) if sign > 0 else slice(0, seeds.shape[0] - n_base)
+    seeds[top][half_bone[top]] = _SEED_SKULL
+    seeds[medial] = _SEED_SKULL
+    seeds[cells.touched(t_up[box])] = _SEED_SKULL
+    seeds[(pieces == sides[1][1]) | (pieces == sides[-1][1])] = _SEED_MANDIBLE
+    seeds[cells.touched(t_low[box])] = _SEED_MANDIBLE
+    side = _flooded_side(hu, box, cells, seeds, bone_count)
+    full = cells.to_voxels(side)
+    out[box] = np.logical_and(full, sub, out=full)
+    return out
 
 
 def _lowest_large_bone(bone: np.ndarray, sign: float) -> int:
@@ -1041,7 +1308,11 @@ def _body_outline(work: sitk.Image, params: SegmentParams) -> sitk.Image:
             f"no voxel of the CT is above {params.skin_min_hu} HU: it is empty, not in Hounsfield units, or not a CT.",
             "Check the series (a localizer or a blank series?) or stages.segment_ct.skin_min_hu.",
         )
-    return _cut_thin_bridges(body, params.bridge_cut_mm)
+    body = _cut_thin_bridges(body, params.bridge_cut_mm, work, params.bone_surface_hu, params.metal_min_hu)
+    devices = _devices(body, work, params.bone_surface_hu) if params.bridge_cut_mm > 0 else None
+    if devices is not None:
+        body = sitk.And(sitk.Cast(body, sitk.sitkUInt8), sitk.Not(devices))
+    return body
 
 
 def _crop_to_head(
@@ -1249,23 +1520,60 @@ def _log_no_dentition(teeth_mm3: float, mandible_found: bool, params: SegmentPar
     )  # fmt: skip
 
 
+#: a second piece of the mandible at least this fraction of the largest is its other ramus (a field of view
+#: that cuts the body of the mandible leaves the two rami apart); smaller ones are islands
+RAMUS_PIECE_FRACTION = 0.25
+
+
 def _one_piece(mand: np.ndarray) -> np.ndarray:
-    """The largest face-connected piece of a (z, y, x) bool mask (as the surface sees it): the mandible
-    is one bone, and islands the split handed it (bits of the skull base near the condyles, noise) go
-    back to the skull."""
+    """The largest face-connected piece of a (z, y, x) bool mask (as the surface sees it), and the second
+    when it is as large as a ramus (:data:`RAMUS_PIECE_FRACTION`): the mandible is one bone (two rami when
+    the field of view cuts its body), and islands the split handed it (bits of the skull base near the
+    condyles, noise) go back to the skull."""
     if not mand.any():
         return mand
     mb = bounding_box(mand, margin=1)
-    cc = sitk.RelabelComponent(
-        sitk.ConnectedComponent(sitk.GetImageFromArray(mand[mb].astype(np.uint8)), False), sortByObjectSize=True
-    )
+    relabel = sitk.RelabelComponentImageFilter()
+    relabel.SortByObjectSizeOn()
+    cc = relabel.Execute(sitk.ConnectedComponent(sitk.GetImageFromArray(mand[mb].astype(np.uint8)), False))
+    sizes = relabel.GetSizeOfObjectsInPixels()
+    keep = 2 if len(sizes) > 1 and sizes[1] >= RAMUS_PIECE_FRACTION * sizes[0] else 1
     out = np.zeros(mand.shape, mand.dtype)
-    out[mb] = _np(cc) == 1
+    out[mb] = (_np(cc) >= 1) & (_np(cc) <= keep)
     return out
 
 
+def _jaw(
+    work: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low: np.ndarray, dentition: bool
+) -> tuple[np.ndarray, str]:
+    """The mandible: by the joint spaces the erosion opens (:func:`_separate_mandible`), else, when the
+    field of view cuts it below the teeth, from its two rami at the cut (:func:`_rami_at_the_cut`).
+    Returns the mask and how it was found (``erosion``, ``rami``, ``none``); the model's checks
+    (``check_model``) hold either against the template and adult anatomy."""
+    mand, radius = _separate_mandible(work, bone, t_up, t_low, toothless=not dentition)
+    mand = _one_piece(mand)
+    if mand.any():
+        log.info("parts: mandible separated at erosion radius %d voxel(s)", radius)
+        return mand, "erosion"
+    if not dentition:
+        return mand, "none"
+    rami = _one_piece(_rami_at_the_cut(work, bone, t_up, t_low, not dentition))
+    if rami.any():
+        mm3 = float(np.count_nonzero(rami)) * float(np.prod(work.GetSpacing()))
+        log.info("parts: mandible from its two rami at the field of view's edge (%.0f cm3)", mm3 / 1000)
+        return rami, "rami"
+    log.warning("the mandible could not be separated from the skull (no gap found): it stays in 'cranium'")
+    return mand, "none"
+
+
 def _skull_parts(
-    a: np.ndarray, bone: np.ndarray, work: sitk.Image, img: sitk.Image, params: SegmentParams, *, pieces: int
+    a: np.ndarray,
+    bone: np.ndarray,
+    work: sitk.Image,
+    img: sitk.Image,
+    params: SegmentParams,
+    *,
+    pieces: int,
 ) -> dict[int, np.ndarray]:
     """The skull's parts: teeth, mandible, neck bones, maxilla and cranium (see module docstring).
 
@@ -1295,13 +1603,9 @@ def _skull_parts(
     # the mandible is found from the lower teeth up; without them by its shape (a horseshoe hanging
     # below the skull: an edentulous patient), which a brain-only CT's vault does not have, and the
     # maxilla then from the upper ridge
-    mand, radius = _separate_mandible(work, bone, t_up, t_low, toothless=not dentition)
+    mand, _how = _jaw(work, bone, t_up, t_low, dentition)
     if not dentition:
         _log_no_dentition(teeth_mm3, mand.any(), params)
-    mand = _one_piece(mand)
-    if dentition and not mand.any():
-        log.warning("the mandible could not be separated from the skull (no gap found): it stays in 'cranium'")
-    log.info("parts: mandible separated at erosion radius %d voxel(s)", radius)
     skull = bone & ~(t_up | t_low) & ~mand
     # the neck bones and the maxilla are told by the upper teeth's reach; without a dentition by the
     # upper ridge's above the mandible
@@ -1330,7 +1634,7 @@ def _min_hu(params: SegmentParams) -> dict[str, int]:
 
 @stage(
     name="segment_ct",
-    version="7",
+    version="10",
     params=SegmentParams,
     consumes={"volume": "ct_volume"},
     produces=("labels",),

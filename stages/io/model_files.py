@@ -78,9 +78,9 @@ class WriteModelParams(Params):
 
 @stage(
     name="write_model",
-    version="2",
+    version="3",
     params=WriteModelParams,
-    consumes={"model": "head_model", "labels": "labels?", "assembly": "report.assembly?"},
+    consumes={"model": "head_model", "labels": "labels?", "assembly": "report.assembly?", "qc": "report.qc?"},
     produces=("written.model",),
     sink=True,
 )
@@ -90,6 +90,7 @@ def write_model(
     params: WriteModelParams,
     out_dir: Path,
     assembly: dict[str, Any] | None = None,
+    qc: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Write the run's ``model/`` folder: surfaces, muscles, landmarks, label map and index.
 
@@ -110,6 +111,9 @@ def write_model(
         The (staging) run folder.
     assembly : dict, optional
         The assembly's checks (``report.assembly``), recorded in ``model.json``'s ``checks``.
+    qc : dict, optional
+        The model's checks (``report.qc``, :func:`stages.model.qc.check_model`), recorded as
+        ``model.json``'s ``qc``; its accuracy class (lowered by failed checks) is the model's.
 
     Returns
     -------
@@ -175,6 +179,9 @@ def write_model(
         "labels": "labels.nrrd" if labels is not None else None,
         "checks": assembly or {},
     }
+    if qc is not None:
+        index["qc"] = qc
+        index["accuracy_class"] = qc["accuracy_class"]
     write_text_atomic(mdir / "model.json", json.dumps(index, indent=1))
     files.append("model/model.json")
     return {"files": files, "meshes": meshes}

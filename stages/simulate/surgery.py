@@ -1122,9 +1122,44 @@ def _skin_in_bone(
     return out
 
 
+#: a plan whose motions move a bone by at least this (mm) must move some bone vertex by this much too
+MOVES_NOTHING_MM = 0.05
+
+
+def _check_something_moves(model: HeadModel, plan: Any, bones_post: dict[str, Mesh]) -> None:
+    """A plan that asks for a move but moves no bone of the model is an error, not a result of zeros.
+
+    It happens when the model's parts are wrong (a mandible not separated from the cranium, or a slab cut
+    at the bite above the osteotomy): the moving pieces hold no vertex.
+    """
+    probe = np.vstack([m.vertices_mm for m in model.skull.values()])
+    asked = 0.0
+    for T in plan.piece_motion.values():
+        moved = probe @ np.asarray(T)[:3, :3].T + np.asarray(T)[:3, 3]
+        asked = max(asked, float(np.linalg.norm(moved - probe, axis=1).max()))
+    if asked < MOVES_NOTHING_MM:
+        return  # a zero move: zeros are its answer
+    done = max(
+        (
+            float(np.linalg.norm(m.vertices_mm - model.skull[k].vertices_mm, axis=1).max())
+            for k, m in bones_post.items()
+        ),
+        default=0.0,
+    )
+    if done < MOVES_NOTHING_MM:
+        raise StageError(
+            "simulate_surgery",
+            None,
+            f"the plan moves up to {asked:.1f} mm but no bone of the model moves: its moving pieces "
+            f"({', '.join(plan.moving_pieces)}) hold no vertex of the model's parts ({', '.join(model.skull)}). "
+            "The model's parts are likely wrong (a mandible not separated from the cranium, or cut at the "
+            "bite): check model.json's qc and the renders before planning on this model",
+        )
+
+
 @stage(
     name="simulate_surgery",
-    version="16",
+    version="17",
     params=SurgeryParams,
     consumes={"model": "head_model", "surgery": "plan.surgery", "tets": "tet_mesh"},
     produces=("surgery_meshes", "surgery_report"),
@@ -1194,6 +1229,7 @@ def simulate_surgery(
             )  # fmt: skip
         log.warning("collision: %s", msg)
     bones_post = moved_parts(model, plan, labels)
+    _check_something_moves(model, plan, bones_post)
     warnings = []
     for part, m in bones_post.items():
         moved_mm = float(np.linalg.norm(m.vertices_mm - model.skull[part].vertices_mm, axis=1).max())
