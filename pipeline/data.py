@@ -172,7 +172,8 @@ class SeriesInfo:
 
     Only what the pipeline needs crosses the reader: no names, IDs, dates or
     UIDs. ``notes`` records what the reader had to do to the geometry
-    (resampling over uneven spacing, undoing gantry tilt, ...).
+    (resampling over uneven spacing, undoing gantry tilt, ...); ``selection`` which series of the
+    folder was read, why, and why not the others.
     """
 
     modality: str = "CT"
@@ -185,16 +186,20 @@ class SeriesInfo:
     n_files: int = 0
     gantry_tilt_deg: float = 0.0
     notes: tuple[str, ...] = ()
+    #: which series of the folder was read and why, and why not each other one
+    selection: tuple[str, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["notes"] = list(self.notes)
+        d["selection"] = list(self.selection)
         return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> SeriesInfo:
         d = dict(d)
         d["notes"] = tuple(d.get("notes", ()))
+        d["selection"] = tuple(d.get("selection", ()))
         return cls(**d)
 
 

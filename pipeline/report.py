@@ -336,7 +336,18 @@ def _route(run_doc: dict[str, Any], red: Any) -> str:
         )
     else:
         out.append('<p class="none">The run document has no route table.</p>')
+    out.append(_series(run_doc, red))
     return "".join(out)
+
+
+def _series(run_doc: dict[str, Any], red: Any) -> str:
+    """Which series of the CT folder was read and why, and why not the others (``read_dicom``'s summary)."""
+    for st in run_doc.get("stages") or []:
+        lines = ((st.get("summary") or {}).get("ct_volume") or {}).get("series")
+        if lines:
+            items = "".join(f"<li>{_e(red(str(x)))}</li>" for x in lines)
+            return f"<h3>The CT series</h3><ul>{items}</ul>"
+    return ""
 
 
 def _warnings(run_doc: dict[str, Any], red: Any) -> str:

@@ -543,6 +543,8 @@ def _summary(outputs: dict[str, Any]) -> dict[str, Any]:
             out[name] = {"vertices": obj.n_vertices, "faces": obj.n_faces}
         elif isinstance(obj, Volume | LabelMap):
             out[name] = {"size_xyz": list(obj.image.GetSize()), "spacing_mm": list(obj.image.GetSpacing())}
+            if isinstance(obj, Volume) and obj.info.selection:
+                out[name]["series"] = list(obj.info.selection)
         elif isinstance(obj, dict) and obj and all(isinstance(v, Mesh) for v in obj.values()):
             out[name] = {k: {"vertices": v.n_vertices, "faces": v.n_faces} for k, v in obj.items()}
         elif isinstance(obj, dict) and name.startswith(("report.", "written.")):

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import SimpleITK as sitk
 
-__all__ = ["write_ct_series"]
+__all__ = ["write_ct_series", "write_study"]
 
 CT_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.2"
 
@@ -169,3 +169,122 @@ def _encapsulate_with_gdcm(ds, pixels: np.ndarray, syntax: str) -> None:
     ds.PixelData = enc.PixelData
     ds["PixelData"].is_undefined_length = True
     ds["PixelData"].VR = "OB"
+
+
+#: Secondary Capture Image Storage: screenshots and summaries a scanner adds to a study
+SECONDARY_CAPTURE = "1.2.840.10008.5.1.4.1.1.7"
+
+
+def write_study(
+    image: sitk.Image,
+    folder: str | Path,
+    *,
+    seed: int = 0,
+    name: str = "study",
+    layout: str = "flat",
+    thick_mm: float = 5.0,
+    identity: dict[str, str] | None = None,
+) -> dict[str, list[Path]]:
+    """Write ``image`` as a scanner's whole study: what a real export folder holds.
+
+    The study has a localizer (one scout image), a thick series (``thick_mm`` slabs averaged from the
+    image), two thin series of the same slices reconstructed with a standard and a bone kernel (``STD``
+    and ``BONE``), and two secondary captures (a dose summary and a screenshot: no slice geometry).
+    ``layout="flat"`` writes them into one folder as ``<series>_slice_NNNN.dcm``; ``layout="dicomdir"``
+    as a PACS or a CD does: a ``DICOMDIR`` index and files without extension in nested folders
+    (``PT000000/ST000000/SE00000n/IM00000k``, pydicom's :class:`~pydicom.fileset.FileSet`).
+
+    Parameters
+    ----------
+    image : SimpleITK.Image
+        The CT (int16 HU), the thin series' geometry.
+    folder : str or Path
+        Where the study goes (created).
+    seed, name : int, str
+        Make the UIDs (deterministic).
+    layout : {"flat", "dicomdir"}
+        The folder's layout.
+    thick_mm : float
+        The thick series' slab (mm).
+    identity : dict, optional
+        Fake patient tags for every file (privacy tests).
+
+    Returns
+    -------
+    dict of str to list of Path
+        Series name (``localizer``, ``thick``, ``std``, ``bone``, ``secondary``) -> its files.
+
+    Examples
+    --------
+    >>> files = write_study(phantom_ct, "study", layout="dicomdir")  # doctest: +SKIP
+    >>> sorted(files)  # doctest: +SKIP
+    ['bone', 'localizer', 'secondary', 'std', 'thick']
+    """
+    import tempfile
+
+    import pydicom
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix=".study-", dir=folder)) if layout == "dicomdir" else folder
+    if layout == "dicomdir" and not (identity or {}).get("PatientID"):
+        # a DICOMDIR's patient and study records need an ID, a date and a time; these name no one
+        identity = {"PatientID": "PHANTOM", "StudyDate": "20000101", "StudyTime": "000000", "StudyID": "1",
+                    **(identity or {})}  # fmt: skip
+    common = {"seed": seed, "name": name, "identity": identity}
+    out: dict[str, list[Path]] = {}
+    out["std"] = write_ct_series(image, work / "std", series_number=2, series_description="STD 1mm", kernel="STANDARD",
+                                 image_type=("ORIGINAL", "PRIMARY", "AXIAL"), **common)  # fmt: skip
+    out["bone"] = write_ct_series(image, work / "bone", series_number=3, series_description="BONE 1mm", kernel="BONE",
+                                  image_type=("ORIGINAL", "PRIMARY", "AXIAL"), **common)  # fmt: skip
+    k = max(1, round(thick_mm / image.GetSpacing()[2]))
+    thick = sitk.BinShrink(image, [1, 1, k])
+    out["thick"] = write_ct_series(sitk.Cast(thick, sitk.sitkInt16), work / "thick", series_number=4,
+                                   series_description=f"{thick_mm:g} mm", kernel="STANDARD", **common)  # fmt: skip
+    mid = image.GetSize()[2] // 2
+    scout = image[:, :, mid : mid + 1]
+    out["localizer"] = write_ct_series(scout, work / "localizer", series_number=1, series_description="Scout",
+                                       image_type=("ORIGINAL", "PRIMARY", "LOCALIZER"), **common)  # fmt: skip
+    sc = []
+    for i, what in enumerate(("Dose Report", "Screen Save")):
+        ds = pydicom.dcmread(out["std"][0])
+        uid = pydicom.uid.generate_uid(entropy_srcs=[str(seed), name, "sc", str(i)])
+        ds.file_meta.MediaStorageSOPClassUID = ds.SOPClassUID = SECONDARY_CAPTURE
+        ds.file_meta.MediaStorageSOPInstanceUID = ds.SOPInstanceUID = uid
+        ds.SeriesInstanceUID = pydicom.uid.generate_uid(entropy_srcs=[str(seed), name, "sc-series", str(i)])
+        ds.SeriesDescription, ds.SeriesNumber, ds.ImageType = what, 900 + i, ["DERIVED", "SECONDARY", "SCREEN SAVE"]
+        for tag in ("ImagePositionPatient", "ImageOrientationPatient", "PixelSpacing", "SliceLocation"):
+            delattr(ds, tag)
+        p = work / "secondary" / f"sc_{i}.dcm"
+        p.parent.mkdir(parents=True, exist_ok=True)
+        pydicom.dcmwrite(p, ds, enforce_file_format=True)
+        sc.append(p)
+    out["secondary"] = sc
+    if layout == "flat":
+        flat: dict[str, list[Path]] = {}
+        for series, files in out.items():
+            flat[series] = []
+            for f in files:
+                dest = folder / f"{series}_{f.name}"
+                f.rename(dest)
+                flat[series].append(dest)
+            (folder / series).rmdir()
+        return flat
+    if layout != "dicomdir":
+        raise ValueError(f"unknown layout {layout}")
+    import shutil
+
+    from pydicom.fileset import FileSet
+
+    series_of = {}
+    fs = FileSet()
+    for series, files in out.items():
+        for f in files:
+            series_of[str(pydicom.dcmread(f, stop_before_pixels=True).SOPInstanceUID)] = series
+            fs.add(f)
+    fs.write(folder)
+    placed: dict[str, list[Path]] = {s: [] for s in out}
+    for inst in fs:
+        placed[series_of[str(inst.SOPInstanceUID)]].append(Path(inst.path))
+    shutil.rmtree(work)
+    return placed

@@ -66,13 +66,15 @@ def test_several_series_picks_the_ct_with_most_slices_and_logs_the_others(tmp_pa
         _read(folder, series="nothing")
 
 
-def test_non_dicom_files_are_skipped_with_a_warning_naming_them(tmp_path: Path, caplog) -> None:
+def test_non_dicom_files_are_skipped_quietly_and_named_in_the_log(tmp_path: Path, caplog) -> None:
+    """A folder's bookkeeping (a README, a DICOMDIR) is no warning on the console; the log names it."""
     folder = _small_series(tmp_path, "s")
     (folder / "README.txt").write_text("hello")
-    with caplog.at_level(logging.WARNING):
+    with caplog.at_level(logging.INFO):
         vol = _read(folder)
     assert vol.image.GetSize()[2] == 6
-    assert "README.txt" in caplog.text and "not a DICOM file" in caplog.text
+    said = [r for r in caplog.records if "README.txt" in r.getMessage()]
+    assert said and all(r.levelno == logging.INFO for r in said) and "not a DICOM file" in said[0].getMessage()
 
 
 def test_non_ct_modality_is_refused(tmp_path: Path) -> None:

@@ -49,7 +49,12 @@ THICK_SLICE_WARN_MM = 2.5
 _HEADER_TAGS = [
     "SOPClassUID",
     "Modality",
+    "StudyInstanceUID",
     "SeriesInstanceUID",
+    # compared between files (a slice of another patient's series) and never kept: only whether they
+    # agree leaves the reader
+    "PatientID",
+    "PatientName",
     "SeriesDescription",
     "SeriesNumber",
     "ImageType",
@@ -111,6 +116,10 @@ class ReadDicomParams(Params):
 class _Header:
     path: Path
     modality: str
+    study_uid: str
+    #: whose the file is, as a comparison key only (PatientID and PatientName, never written anywhere)
+    patient_key: str
+    sop_class: str
     series_uid: str
     description: str
     image_type: tuple[str, ...]
@@ -127,6 +136,38 @@ class _Header:
     ds: Any
 
 
+#: why a file is skipped; files that are not DICOM or hold no image (DICOMDIR, reports) are a folder's
+#: bookkeeping and are skipped quietly (the log names them); a damaged DICOM file is a warning
+NOT_DICOM = "not a DICOM file"
+BOOKKEEPING = "DICOM without image data (a DICOMDIR, a report or a presentation state)"
+DAMAGED = "a damaged or truncated DICOM file (its header cannot be read)"
+TOO_SHORT = "too short for a DICOM file (a truncated copy?)"
+#: every DICOM file starts with a 128-byte preamble and "DICM"
+DICOM_PREAMBLE_BYTES = 132
+QUIET_SKIPS = (NOT_DICOM, BOOKKEEPING)
+#: the SOP classes of stored images (CT, MR, secondary captures, ...); a DICOMDIR's is 1.2.840.10008.1.3.10
+IMAGE_STORAGE_PREFIX = "1.2.840.10008.5.1.4.1.1."
+#: secondary captures (screenshots, dose summaries, reformatted pictures): images without geometry
+SECONDARY_CAPTURE_PREFIX = "1.2.840.10008.5.1.4.1.1.7"
+#: a volume needs at least this many slices (a single picture is a localizer or a reformat)
+MIN_SERIES_SLICES = 2
+#: reconstruction kernels that sharpen edges (bone, lung, detail): noisier soft tissue and skin, so on
+#: a tie the smoother series is read (GE's BONE, LUNG, EDGE and DETAIL, any vendor's "sharp"; Siemens's
+#: B/H/I/J/Br kernels of 60 and above)
+SHARP_KERNEL_WORDS = ("BONE", "LUNG", "EDGE", "SHARP", "DETAIL")
+_SHARP_SIEMENS = ("B6", "B7", "B8", "B9", "H6", "H7", "H8", "H9", "I6", "I7", "I8", "J6", "J7", "J8", "BR6", "BR7",
+                  "BR8")  # fmt: skip
+
+
+def _has_dicom_preamble(path: Path) -> bool:
+    try:
+        with open(path, "rb") as f:
+            head = f.read(DICOM_PREAMBLE_BYTES)
+    except OSError:
+        return False
+    return len(head) == DICOM_PREAMBLE_BYTES and head[128:132] == b"DICM"
+
+
 def _read_header(path: Path) -> _Header | str:
     """A header, or the reason the file is skipped."""
     import pydicom
@@ -135,11 +176,19 @@ def _read_header(path: Path) -> _Header | str:
     try:
         ds = pydicom.dcmread(path, stop_before_pixels=True, specific_tags=_HEADER_TAGS)
     except InvalidDicomError:
-        return "not a DICOM file"
+        if _has_dicom_preamble(path):
+            return DAMAGED
+        size = path.stat().st_size if path.is_file() else 0
+        if size < DICOM_PREAMBLE_BYTES and path.suffix.lower() in (".dcm", ".dicom", ""):
+            return f"{TOO_SHORT}: {size} bytes"
+        return NOT_DICOM
     except (OSError, EOFError, ValueError, TypeError, AttributeError, KeyError) as exc:
-        return f"unreadable DICOM ({type(exc).__name__})"
+        return f"{DAMAGED} ({type(exc).__name__})"
     if "Rows" not in ds or "SOPClassUID" not in ds:
-        return "DICOM without image data (e.g. DICOMDIR or report)"
+        media = str(getattr(getattr(ds, "file_meta", None), "MediaStorageSOPClassUID", ""))
+        # an image's file (its meta header says so) without its image tags, or a file whose meta header
+        # lacks the class every DICOM file names, is cut short
+        return DAMAGED if not media or media.startswith(IMAGE_STORAGE_PREFIX) else BOOKKEEPING
 
     def vec(name: str, n: int) -> np.ndarray | None:
         v = ds.get(name)
@@ -155,6 +204,9 @@ def _read_header(path: Path) -> _Header | str:
     return _Header(
         path=path,
         modality=str(ds.get("Modality", "")).upper(),
+        study_uid=str(ds.get("StudyInstanceUID", "")),
+        patient_key=f"{ds.get('PatientID', '')}\x00{ds.get('PatientName', '')}",
+        sop_class=str(ds.get("SOPClassUID", "")),
         series_uid=str(ds.get("SeriesInstanceUID", "")),
         description=str(ds.get("SeriesDescription", "") or ""),
         image_type=tuple(str(x).upper() for x in (ds.get("ImageType") or ())),
@@ -200,46 +252,168 @@ def _scan_folder(folder: Path) -> tuple[list[_Header], list[tuple[Path, str]], l
     return headers, skipped, truncated
 
 
-def _choose_series(folder: Path, headers: list[_Header], wanted: str | None) -> list[_Header]:
-    groups: dict[str, list[_Header]] = {}
+def _sharp(kernel: str) -> bool:
+    k = kernel.upper().replace(" ", "")
+    return any(w in k for w in SHARP_KERNEL_WORDS) or k.startswith(_SHARP_SIEMENS)
+
+
+@dataclass
+class _Candidate:
+    uid: str
+    files: list[_Header]
+
+    @property
+    def first(self) -> _Header:
+        return self.files[0]
+
+    @property
+    def slices(self) -> list[_Header]:
+        return [h for h in self.files if "LOCALIZER" not in h.image_type]
+
+    @property
+    def thickness_mm(self) -> float:
+        t = self.first.ds.get("SliceThickness")
+        try:
+            return float(t)
+        except (TypeError, ValueError):
+            return float("inf")
+
+    @property
+    def kernel(self) -> str:
+        return str(self.first.ds.get("ConvolutionKernel", "") or "")
+
+    def label(self) -> str:
+        desc = self.first.description or "no description"
+        t = f", {self.thickness_mm:g} mm" if np.isfinite(self.thickness_mm) else ""
+        k = f", kernel {self.kernel}" if self.kernel else ""
+        return f"{self.first.modality} '{desc}' ({len(self.files)} files{t}{k})"
+
+    def unusable(self) -> str | None:
+        """Why this series is no CT volume (None when it is one)."""
+        if self.first.modality != "CT":
+            return f"modality {self.first.modality or 'unknown'}, not CT"
+        if all(h.sop_class.startswith(SECONDARY_CAPTURE_PREFIX) for h in self.files):
+            return "secondary captures (screenshots or summaries, no slice geometry)"
+        if not self.slices:
+            return "a localizer (scout) only"
+        if len(self.slices) < MIN_SERIES_SLICES:
+            return "a single slice: not a volume"
+        return None
+
+
+def _choose_series(folder: Path, headers: list[_Header], wanted: str | None) -> tuple[list[_Header], list[str]]:
+    """The series to read and the lines that say which, why, and why not the others.
+
+    Among the CT volumes (not secondary captures, not localizers, at least ``MIN_SERIES_SLICES``
+    slices): the most slices, then the thinnest, then the smoother kernel (:data:`SHARP_KERNEL_WORDS`).
+    A tie, several studies and files of another patient are warnings.
+    """
+    groups: dict[str, _Candidate] = {}
     for h in headers:
-        groups.setdefault(h.series_uid, []).append(h)
-
-    def label(uid: str) -> str:
-        g = groups[uid]
-        desc = g[0].description or "no description"
-        return f"{g[0].modality} '{desc}' ({len(g)} files)"
-
+        groups.setdefault(h.series_uid, _Candidate(h.series_uid, [])).files.append(h)
+    cands = list(groups.values())
     if wanted is not None:
-        pick = [u for u in groups if u == wanted or groups[u][0].description == wanted]
+        pick = [c for c in cands if c.uid == wanted or c.first.description == wanted]
         if not pick:
-            listing = "; ".join(label(u) for u in groups)
+            listing = "; ".join(c.label() for c in cands)
             raise InputError(
                 folder,
                 f"no series matches stages.read_dicom.series = '{wanted}'. Series here: {listing}.",
                 "Give the SeriesInstanceUID or the exact SeriesDescription of one of them.",
             )
         chosen = pick[0]
-    else:
-        ct = [u for u in groups if groups[u][0].modality == "CT"]
-        if not ct:
-            mods = ", ".join(sorted({groups[u][0].modality or "unknown" for u in groups}))
+        if chosen.first.modality != "CT":
             raise InputError(
-                folder,
-                f"the folder holds no CT series (modalities found: {mods}).",
-                "Point inputs.ct at a CT series; MR and other modalities are not supported by the CT route.",
+                folder, f"the chosen series is {chosen.first.modality}, not CT.", "Point inputs.ct at a CT series."
             )
-        chosen = max(ct, key=lambda u: len([h for h in groups[u] if "LOCALIZER" not in h.image_type]))
-    for u in groups:
-        if u != chosen:
-            log.info("other series in the folder, not used: %s", label(u))
-    if groups[chosen][0].modality != "CT":
-        raise InputError(
+        why = "named by stages.read_dicom.series"
+    else:
+        usable = [c for c in cands if c.unusable() is None]
+        if not usable:
+            raise _no_volume(folder, cands)
+
+        def rank(c: _Candidate) -> tuple[int, float, bool]:
+            return (-len(c.slices), c.thickness_mm, _sharp(c.kernel))
+
+        usable.sort(key=rank)
+        chosen = usable[0]
+        why = f"the CT volume with the most slices ({len(chosen.slices)})"
+        if len(usable) > 1 and len(usable[1].slices) == len(chosen.slices):
+            if usable[1].thickness_mm > chosen.thickness_mm:
+                why += f", the thinnest ({chosen.thickness_mm:g} mm)"
+            else:
+                why += (
+                    ", the smoother kernel of a tie"
+                    if _sharp(usable[1].kernel) != _sharp(chosen.kernel)
+                    else ", first of a tie"
+                )
+                log.warning(
+                    "two CT series tie (%d slices of %g mm): %s and %s; reading the first (%s). To read the other, "
+                    "set stages.read_dicom.series to its SeriesDescription",
+                    len(chosen.slices), chosen.thickness_mm, chosen.label(), usable[1].label(),
+                    "its kernel is smoother: less noise in the skin" if "smoother" in why else "no kernel is sharper",
+                )  # fmt: skip
+    lines = [f"read: {chosen.label()}: {why}"]
+    for c in cands:
+        if c is not chosen:
+            lines.append(f"not read: {c.label()}: {c.unusable() or _why_not(c, chosen, wanted)}")
+    for line in lines[1:]:
+        log.info("other series in the folder, %s", line)
+    if len(cands) > 1:
+        log.warning("the folder holds %d series; %s", len(cands), lines[0])
+    studies = {c.first.study_uid for c in cands if c.unusable() is None or c is chosen}
+    if len(studies) > 1:
+        log.warning(
+            "the folder mixes %d studies (several examinations); the series read is from one of them. Give the "
+            "folder of one study, or name the series (stages.read_dicom.series)", len(studies),
+        )  # fmt: skip
+    files = chosen.files
+    owners: dict[str, int] = {}
+    for h in files:
+        owners[h.patient_key] = owners.get(h.patient_key, 0) + 1
+    if len(owners) > 1:
+        main = max(owners, key=owners.get)  # type: ignore[arg-type]
+        foreign = [h for h in files if h.patient_key != main]
+        log.warning(
+            "%d file(s) of the series belong to another patient (their patient tags differ from the other %d "
+            "slices): skipped, and their gaps interpolated. Check the export", len(foreign), len(files) - len(foreign),
+        )  # fmt: skip
+        files = [h for h in files if h.patient_key == main]
+        lines.append(f"skipped: {len(foreign)} file(s) of another patient in the series")
+    return files, lines
+
+
+def _why_not(c: _Candidate, chosen: _Candidate, wanted: str | None) -> str:
+    """Why a CT volume is not the one read."""
+    if wanted is not None:
+        return "not the series named"
+    if len(c.slices) < len(chosen.slices):
+        return f"fewer slices ({len(c.slices)} against {len(chosen.slices)})"
+    if c.thickness_mm > chosen.thickness_mm:
+        return f"thicker slices ({c.thickness_mm:g} against {chosen.thickness_mm:g} mm)"
+    if _sharp(c.kernel) and not _sharp(chosen.kernel):
+        return "a sharper kernel (noisier skin) in a tie"
+    return "second in a tie"
+
+
+def _no_volume(folder: Path, cands: list[_Candidate]) -> InputError:
+    """The error for a folder without a CT volume, saying what it holds instead."""
+    kinds = {c.unusable() for c in cands}
+    if all(c.first.modality != "CT" for c in cands):
+        mods = ", ".join(sorted({c.first.modality or "unknown" for c in cands}))
+        return InputError(
             folder,
-            f"the chosen series is {groups[chosen][0].modality}, not CT.",
-            "Point inputs.ct at a CT series.",
+            f"the folder holds no CT series (modalities found: {mods}).",
+            "Point inputs.ct at a CT series; MR and other modalities are not supported by the CT route.",
         )
-    return groups[chosen]
+    listing = "; ".join(f"{c.label()}: {c.unusable()}" for c in cands)
+    if kinds == {"secondary captures (screenshots or summaries, no slice geometry)"}:
+        problem = f"the folder holds only secondary captures (screenshots or summaries), no CT slices: {listing}."
+    elif kinds == {"a localizer (scout) only"}:
+        problem = f"the folder holds only a localizer (scout) image, no CT volume: {listing}."
+    else:
+        problem = f"the folder holds no CT volume: {listing}."
+    return InputError(folder, problem, "Export the CT series itself (its axial slices) from the scanner or PACS.")
 
 
 def _slice_geometry(folder: Path, hs: list[_Header], params: ReadDicomParams) -> tuple[list[_Header], dict[str, Any]]:
@@ -316,7 +490,7 @@ def _slice_geometry(folder: Path, hs: list[_Header], params: ReadDicomParams) ->
 
 @stage(
     name="read_dicom",
-    version="2",
+    version="3",
     params=ReadDicomParams,
     consumes={"ct": "input.ct"},
     produces=("ct_volume",),
@@ -376,14 +550,22 @@ def read_dicom(ct: InputPath, params: ReadDicomParams) -> Volume:
         )
     headers, skipped, truncated = _scan_folder(folder)
     for f, why in skipped:
-        log.warning("skipping %s: %s", f.relative_to(folder), why)
+        (log.info if why in QUIET_SKIPS else log.warning)("skipping %s: %s", f.relative_to(folder), why)
     if not headers:
         n = len(skipped) + len(truncated)
         what = "is empty" if n == 0 else f"holds {n} file(s) but none is a readable DICOM image"
+        reasons: dict[str, int] = {}
+        for _f, why in skipped:
+            key = why.split(":")[0]
+            reasons[key] = reasons.get(key, 0) + 1
+        if truncated:
+            reasons["truncated (shorter than their pixel data)"] = len(truncated)
+        if reasons:
+            what += " (" + "; ".join(f"{k}: {v}" for k, v in reasons.items()) + ")"
         raise InputError(
             folder, f"the CT folder {what}.", "Point inputs.ct at the folder that holds the CT series (.dcm files)."
         )
-    series = _choose_series(folder, headers, params.series)
+    series, selection = _choose_series(folder, headers, params.series)
     uid = series[0].series_uid
     bad = [h for h in truncated if h.series_uid == uid]
     if bad and params.truncated == "refuse":
@@ -448,6 +630,7 @@ def read_dicom(ct: InputPath, params: ReadDicomParams) -> Volume:
         n_files=len(hs),
         gantry_tilt_deg=geo["tilt_tag_deg"],
         notes=tuple(notes),
+        selection=tuple(selection),
     )
     a = image_view_zyx(img)
     log.info(
