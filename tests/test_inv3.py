@@ -122,18 +122,24 @@ def test_the_route_keeps_the_patient_and_drops_the_head_holder(cranium_run: Path
         assert abs(extreme(tissue) - extreme(labelled)) <= 1
 
 
-def test_the_model_of_the_real_ct_is_never_called_good_without_its_mandible(cranium_run: Path) -> None:
-    """Its rami are in the field of view: a model without a mandible fails its checks (exit 6), one with it
-    passes them; either way sella is in the pituitary fossa (not the sphenoid sinus) and the soft landmarks
-    on the skin."""
+def test_the_real_ct_has_its_mandible_apart_and_passes_its_checks(cranium_run: Path) -> None:
+    """Its field of view cuts the mandible below the teeth: the two rami are found at the cut and split from
+    the skull base at the joint spaces; the model passes its checks (none fails): the mandible on both
+    sides of the midline, its top at the template's condyles, no face shared with the maxilla; sella in
+    the pituitary fossa (not the sphenoid sinus), the soft landmarks on the skin."""
     index = json.loads((cranium_run / "model" / "model.json").read_text())
+    assert {"skin", "cranium", "maxilla", "mandible"} <= set(index["meshes"])
     qc = {c["name"]: c for c in index["qc"]["checks"]}
-    if "mandible" in index["meshes"]:
-        assert index["qc"]["status"] != "fail", [c for c in qc.values() if c["status"] == "fail"]
-    else:
-        assert qc["mandible found"]["status"] == "fail" and index["qc"]["status"] == "fail"
-        assert index["accuracy_class"] != "high"
-    assert qc["landmarks on bone"]["status"] == "pass", qc["landmarks on bone"]
+    assert index["qc"]["status"] != "fail", [c for c in qc.values() if c["status"] == "fail"]
+    assert qc["mandible pieces"]["value"] == 2 and qc["mandible pieces"]["status"] == "pass"  # the two rami
+    assert min(qc["mandible rami"]["value"]) >= 0.3
+    assert qc["mandible condyles"]["value"] <= 6.0
+    assert qc["mandible apart from the skull"]["value"] <= 0.05
+    # the mandible's volume: two rami with their condyles and coronoids, no maxilla (~11 cm3 measured)
+    mand = index["meshes"]["mandible"]["volume_mm3"]
+    assert 6_000 <= mand <= 20_000, mand
+    bone = qc["landmarks on bone"]["value"]
+    assert bone["in air"] == [] and len(bone["off bone"]) <= 1, bone  # the left coronoid tip, 72 HU
     assert qc["landmarks on skin"]["status"] == "pass", qc["landmarks on skin"]
     assert qc["midline, upper face"]["value"]["max_mm"] <= 3.0
     assert qc["skin pieces"]["status"] == "pass" and qc["head scale"]["status"] == "pass"
