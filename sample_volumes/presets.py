@@ -24,6 +24,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     "table": {"table": True},
     "no-vault": {"z_to_mm": 70.0},
     "no-chin": {"z_from_mm": -80.0},
+    # the field of view cut below the teeth: the mandible's body out of view, its two rami cut (as a
+    # head CT for the skull base or the sinuses often is)
+    "jaw-cut": {"z_from_mm": -60.0},
     "low-dose": {"noise_hu": 60.0},
     # cancellous bone with marrow spaces (a real CT's diploe and jaws; thresholded, a sponge)
     "trabecular": {"trabecular_hu": 250.0},

@@ -126,6 +126,23 @@ def test_a_ct_without_the_jaws_gives_one_skull_part(caplog: pytest.LogCaptureFix
     assert "no dentition found" in caplog.text
 
 
+@pytest.mark.xdist_group("normal")  # the normal anatomy, its field of view cut
+def test_a_mandible_cut_below_the_teeth_is_found_from_its_two_rami() -> None:
+    """``jaw-cut``: the field of view ends 60 mm below the Frankfort plane, below the teeth: the mandible's
+    body is out of view and its two rami are apart. They are found where they leave the field of view and
+    split from the skull base at the joint spaces: the mandible's Dice 0.962 measured (0.93: the 1 mm
+    target of the CT route on real anatomy), both rami, the condyles with them (the cranium's Dice)."""
+    case = ct_case("jaw-cut")
+    a, b = case.labels.array_zyx(), case.phantom.raster.labels_zyx
+    dice = {}
+    for name in ("mandible", "cranium", "maxilla"):
+        x, y = a == LABELS[name], b == LABELS[name]
+        dice[name] = 2 * (x & y).sum() / (x.sum() + y.sum())
+    assert dice["mandible"] >= 0.93 and dice["cranium"] >= 0.95 and dice["maxilla"] >= 0.9, dice
+    rep = mesh_report(case.smooth["mandible"])
+    assert rep.n_components == 2 and rep.ok, rep  # the two rami, each closed at the cut
+
+
 @pytest.mark.xdist_group("edentulous-resorbed")
 def test_resorbed_edentulous_ridges_keep_the_mandible_and_the_maxillas_cut() -> None:
     """``edentulous-resorbed`` (the ridges 8 mm lower in the mandible, 4.8 mm higher in the maxilla's front,

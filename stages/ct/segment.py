@@ -998,8 +998,10 @@ RAMI_MIN_LATERAL_MM = 33.0
 RAMI_MAX_ASYMMETRY_MM = 15.0
 #: and each holds at least this much bone in the slab (mm3; a styloid process or a bone fragment less)
 RAMI_MIN_MM3 = 150.0
-#: the skull's seeds: the lower box's slices above this fraction of its height (the skull base)
-SKULL_BASE_FRACTION = 0.6
+#: the skull's seeds: the lower box's slices above this fraction of its height (the box reaches 65 mm
+#: above the teeth, the condyles ~45 mm: its top 15 % is skull); the watershed gives the rest to the side
+#: it floods from through bone, so the cut falls at the lowest HU between, the joint spaces
+SKULL_BASE_FRACTION = 0.85
 
 
 def _rami_at_the_cut(
@@ -1634,7 +1636,7 @@ def _min_hu(params: SegmentParams) -> dict[str, int]:
 
 @stage(
     name="segment_ct",
-    version="10",
+    version="11",
     params=SegmentParams,
     consumes={"volume": "ct_volume"},
     produces=("labels",),
