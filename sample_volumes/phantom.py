@@ -58,6 +58,9 @@ class PhantomParams(BaseModel):
     )
     streak_hu: float = Field(450.0, ge=0, description="amplitude of the metal streaks")
     table: bool = Field(False, description="a CT head-rest (300 HU) under the occiput, 3 mm from the skin")
+    holder: bool = Field(
+        False, description="a head-holder's two side plates (300 HU, 3 mm thick) pressed against the temples"
+    )
     neck_bones: bool = Field(False, description="cervical vertebrae C1-C6 and the hyoid (truth label 10)")
     edentulous: bool = Field(False, description="no teeth (no crowns, no sockets; the jaws where they were)")
     ridge_resorption_mm: float = Field(
@@ -235,6 +238,25 @@ def head_rest(anatomy: Anatomy) -> SDF:
     return Subtraction(cradle, Ellipsoid((0, -60, 0), (400, 140, 400)), k=0)
 
 
+#: the head-holder's side plates: half-thickness, half-height and half-depth (mm), and where on the head
+#: they press (head frame: the temple, in front of and above the ear canal)
+HOLDER_PLATE_MM = (1.5, 30.0, 35.0)
+HOLDER_AT_YZ_MM = (0.0, 5.0)
+
+
+def side_plates(anatomy: Anatomy) -> SDF:
+    """A head-holder's two side plates (flat discs, plastic) pressed against the temples: each touches the
+    skin, so that partial volume joins it to the head as a real holder's plates do."""
+    skin = anatomy.sdf("skin")
+    y, z = HOLDER_AT_YZ_MM
+    xs = np.linspace(0.0, 150.0, 1501)
+    d = skin(np.column_stack([xs, np.full_like(xs, y), np.full_like(xs, z)]))
+    x_skin = float(xs[np.nonzero(d < 0)[0].max()])  # the skin's lateral surface there
+    t, h, w = HOLDER_PLATE_MM
+    plates = [Ellipsoid((side * (x_skin + t - 0.5), y, z), (t, w, h)) for side in (-1.0, 1.0)]
+    return Union(plates, k=0)
+
+
 def metal_streaks(raster: Raster, amplitude_hu: float) -> np.ndarray:
     """Streak artefacts radiating in-plane from metal (a common CT look-alike, not a reconstruction).
 
@@ -302,8 +324,9 @@ def make_phantom(params: PhantomParams | None = None) -> Phantom:
     metal = ([metal_fillings(anatomy)] if params.metal else []) + ([braces(anatomy)] if params.braces else [])
     if metal:
         extra["metal"] = metal[0] if len(metal) == 1 else Union(metal, k=0)
-    if params.table:
-        extra["table"] = head_rest(anatomy)
+    devices = ([head_rest(anatomy)] if params.table else []) + ([side_plates(anatomy)] if params.holder else [])
+    if devices:  # objects that are not the patient, at the head-rest's HU
+        extra["table"] = devices[0] if len(devices) == 1 else Union(devices, k=0)
     if params.neck_bones:
         extra["neck_bones"] = neck_bones(anatomy)
     raster = rasterize(anatomy, params.grid(), to_head=to_scan, supersample=params.supersample, extra_parts=extra)

@@ -22,6 +22,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     "rotated": {"pose_deg": (4.0, -3.0, 5.0)},
     "metal": {"metal": True},
     "table": {"table": True},
+    # a head-holder's side plates pressed against the temples (joined to the skin by partial volume)
+    "holder": {"holder": True},
     "no-vault": {"z_to_mm": 70.0},
     "no-chin": {"z_from_mm": -80.0},
     # the field of view cut below the teeth: the mandible's body out of view, its two rami cut (as a

@@ -174,7 +174,8 @@ _CASES: dict[str, CtCase] = {}
 # presets with the "normal" anatomy that differ from it only in imaging: one xdist worker makes them
 # all, so that they share the anatomy's rasterised parts (on the bundled grid), its exact surfaces and
 # its truth landmarks (sample_volumes.raster, build_anatomy) instead of making each ~30 s again
-NORMAL_ANATOMY = ("normal", "metal", "braces", "table", "low-dose", "trabecular", "neck", "thick-slices", "jaw-cut")
+NORMAL_ANATOMY = ("normal", "metal", "braces", "table", "low-dose", "trabecular", "neck", "thick-slices", "jaw-cut",
+                 "holder")  # fmt: skip
 
 
 def preset_group(preset: str) -> str:

@@ -126,6 +126,20 @@ def test_a_ct_without_the_jaws_gives_one_skull_part(caplog: pytest.LogCaptureFix
     assert "no dentition found" in caplog.text
 
 
+@pytest.mark.xdist_group("normal")  # the normal anatomy with a head-holder
+def test_a_head_holders_side_plates_against_the_temples_are_not_the_patient() -> None:
+    """``holder``: two 3 mm plastic plates (300 HU) pressed against the temples, joined to the skin by
+    partial volume (no thin bridge to cut): removed as dense objects at the skin, beyond the scalp,
+    without cortex; the head's labels as good as without them (soft tissue Dice 0.991 on both)."""
+    case = ct_case("holder")
+    a, b, hu = case.labels.array_zyx(), case.phantom.raster.labels_zyx, case.phantom.ct_hu_zyx
+    plate = (hu > 200) & (b == 0)
+    assert plate.sum() > 500 and np.mean(a[plate] > 0) < 0.01, int((a[plate] > 0).sum())
+    for name, target in (("soft_tissue", 0.98), ("cranium", 0.95)):
+        x, y = a == LABELS[name], b == LABELS[name]
+        assert 2 * (x & y).sum() / (x.sum() + y.sum()) >= target, name
+
+
 @pytest.mark.xdist_group("normal")  # the normal anatomy, its field of view cut
 def test_a_mandible_cut_below_the_teeth_is_found_from_its_two_rami() -> None:
     """``jaw-cut``: the field of view ends 60 mm below the Frankfort plane, below the teeth: the mandible's
