@@ -84,9 +84,10 @@ def _joined(a: Mesh, b: Mesh, name: str) -> Mesh:
 def test_the_phantom_passes_every_check(phantom: dict[str, Any]) -> None:
     checks = _checks(phantom)
     expected = {
-        "skin pieces", "mandible pieces", "head scale", "cranial length", "cranial breadth", "mandible rami",
-        "mandible condyles", "midline, upper face", "midline, lower face", "symmetry, cranial",
-        "symmetry, face and jaw", "landmarks on bone", "landmarks on skin",
+        "skin pieces", "mandible pieces", "mandible apart from the skull", "soft tissue", "head scale",
+        "cranial length", "cranial breadth", "mandible rami", "mandible condyles", "midline, upper face",
+        "midline, lower face", "symmetry, cranial", "symmetry, face and jaw", "landmarks on bone",
+        "landmarks on skin",
         *(f"fit {p}" for p in ("skin", "cranium", "maxilla", "mandible", "teeth_upper", "teeth_lower")),
     }  # fmt: skip
     assert expected <= set(checks)
@@ -106,6 +107,14 @@ def test_the_shared_run_records_its_checks(ct_run) -> None:
     assert run["qc"] == {"status": "pass", "accuracy_class": "high", "failed": [], "warned": []}
     html = (ct_run.output / "report.html").read_text()
     assert html.index('id="checks"') < html.index("Route and why") and "The model passed its checks" in html
+
+
+def test_a_skull_without_soft_tissue_is_said_to_be_one(phantom: dict[str, Any]) -> None:
+    """A dry skull or a bone phantom: its 'skin' is the bone's surface (the cranium's, here)."""
+    model = phantom["model"]
+    checks = _checks(phantom, replace(model, skin=model.skull["cranium"]))
+    assert checks["soft tissue"]["status"] == "warn" and checks["soft tissue"]["value"] < 1.0
+    assert 5.0 <= _checks(phantom)["soft tissue"]["value"] <= 12.0  # the phantom's own: 8.6 mm measured
 
 
 def test_a_second_object_in_the_skin_fails(phantom: dict[str, Any]) -> None:

@@ -105,6 +105,9 @@ MANDIBLE_BONE_NEAR_MM = 4.0
 #: slab cut out of the maxilla its whole upper face
 MANDIBLE_CONTACT_MM = 2.0
 MANDIBLE_CONTACT_PASS, MANDIBLE_CONTACT_FAIL = 0.1, 0.2
+#: the median skin-to-bone distance below which the model has no soft tissue (mm; adults: scalp 5-7,
+#: face 3-15)
+SOFT_TISSUE_MIN_MM = 2.0
 #: a measurement touching the field of view's border within this many voxels is cut by it
 FOV_MARGIN_VOXELS = 2.0
 
@@ -335,6 +338,30 @@ def _piece_checks(model: HeadModel, fov: _Fov | None) -> list[Check]:
                 )
             )
     return out
+
+
+def _soft_tissue_check(model: HeadModel, fov: _Fov | None) -> list[Check]:
+    """The skin's median distance to the bone: a head has 3-15 mm of soft tissue over its skull; a dry
+    skull or a bone phantom has none, and its 'skin' is the bone's surface."""
+    bone = [m.vertices_mm for k, m in model.skull.items() if k in ("cranium", "maxilla", "mandible", "skull")]
+    if not bone:
+        return []
+    skin = model.skin.vertices_mm
+    if fov is not None:
+        skin = skin[fov.inside(skin, FOV_MARGIN_VOXELS)]  # the caps that close the skin at the cut apart
+    if not len(skin):
+        return []
+    d = float(np.median(cKDTree(np.concatenate(bone)).query(skin)[0]))
+    return [
+        Check(
+            "soft tissue",
+            round(d, 1),
+            f"median skin-to-bone distance ≥ {SOFT_TISSUE_MIN_MM} mm (warns below)",
+            "pass" if d >= SOFT_TISSUE_MIN_MM else "warn",
+            "a head has 3-15 mm of soft tissue over its skull (scalp 5-7 mm); none is a dry skull or a bone "
+            "phantom: its skin is the bone's, and no expression or surgery of the face can be simulated on it",
+        )
+    ]
 
 
 def _scale_check(fit: Similarity, p: CheckParams) -> Check:
@@ -642,7 +669,7 @@ def run_checks(
     """
     fov_img = labels.image if labels is not None else (volume.image if volume is not None else None)
     fov = _Fov(fov_img) if fov_img is not None else None
-    checks = _piece_checks(model, fov)
+    checks = _piece_checks(model, fov) + _soft_tissue_check(model, fov)
     if fit_report is None or "global" not in fit_report:
         return checks
     frame = _Frame(Similarity.from_dict(fit_report["global"]))
@@ -660,7 +687,7 @@ def run_checks(
 
 @stage(
     name="check_model",
-    version="6",
+    version="7",
     params=CheckParams,
     consumes={
         "model": "head_model",
