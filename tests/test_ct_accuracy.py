@@ -126,6 +126,38 @@ def test_a_ct_without_the_jaws_gives_one_skull_part(caplog: pytest.LogCaptureFix
     assert "no dentition found" in caplog.text
 
 
+def test_an_object_larger_than_the_head_is_not_taken_for_it(caplog: pytest.LogCaptureFixture) -> None:
+    """A plastic block (120 HU, 8 L: more than the head) beside the bundled phantom's head, apart from it,
+    as a stereotactic insert or a phantom's base can be: the head is the object with the skull, its labels
+    are the head's alone, and the log says why."""
+    import logging
+
+    import SimpleITK as sitk
+
+    from pipeline.data import InputPath, Volume
+    from stages.ct.segment import segment_ct
+    from stages.io.dicom import read_dicom
+    from tests.conftest import BUNDLED
+
+    vol = read_dicom(InputPath(BUNDLED / "ct", "ct"))
+    a = sitk.GetArrayFromImage(vol.image)
+    pad = 160  # voxels (256 mm) to the patient's right: room for the block
+    big = np.full((a.shape[0], a.shape[1], a.shape[2] + pad), -1000, np.int16)
+    big[:, :, pad:] = a
+    big[5:-5, 10:-10, 10 : pad - 10] = 120  # 140 x 130 voxels x the slices: ~8 L of plastic
+    img = sitk.GetImageFromArray(big)
+    img.SetSpacing(vol.image.GetSpacing())
+    img.SetDirection(vol.image.GetDirection())
+    img.SetOrigin(vol.image.TransformIndexToPhysicalPoint((-pad, 0, 0)))
+    with caplog.at_level(logging.WARNING, logger="headmodel"):
+        labels = segment_ct(Volume(img))
+    got = labels.array_zyx()
+    assert not got[:, :, :pad].any(), "the block was labelled"
+    own = segment_ct(vol).array_zyx()
+    assert (got[:, :, pad:] == own).mean() > 0.999
+    assert "not the one with the skull" in caplog.text
+
+
 @pytest.mark.xdist_group("normal")  # the normal anatomy with a head-holder
 def test_a_head_holders_side_plates_against_the_temples_are_not_the_patient() -> None:
     """``holder``: two 3 mm plastic plates (300 HU) pressed against the temples, joined to the skin by

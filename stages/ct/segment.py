@@ -141,15 +141,36 @@ class SegmentParams(Params):
     )
 
 
-def _largest_component(mask: sitk.Image, margin: int) -> tuple[sitk.Image, tuple[slice, slice, slice], int]:
+def _largest_component(
+    mask: sitk.Image, margin: int, hu: sitk.Image | None = None, bone_hu: int = 700, metal_hu: int = 3000
+) -> tuple[sitk.Image, tuple[slice, slice, slice], int]:
     """The largest (fully connected) piece of a 0/1 mask, cut to its (z, y, x) box grown by ``margin``
-    voxels; the box; and how many pieces there were."""
+    voxels; the box; and how many pieces there were.
+
+    Given the CT (``hu``), the piece with the most bone (voxels from ``bone_hu`` up to ``metal_hu``: a
+    table's metal is no bone) instead: a head is the piece with the skull, whatever else in the field of
+    view is larger (a stereotactic insert, a positioning block, a phantom's plastic base). Without bone
+    anywhere, the largest."""
     cc = sitk.ConnectedComponent(mask, True)
     stats = sitk.LabelShapeStatisticsImageFilter()
     stats.SetComputePerimeter(False)  # on by default: 3x the cost, and unused
     stats.Execute(cc)
     labels = stats.GetLabels()
     big = max(labels, key=stats.GetNumberOfPixels)
+    if hu is not None and len(labels) > 1:
+        cortex = sitk.LabelStatisticsImageFilter()
+        cortex.Execute(sitk.BinaryThreshold(hu, bone_hu, metal_hu - 1, 1, 0), cc)
+        bone = {k: cortex.GetSum(k) for k in labels}
+        boniest = max(labels, key=lambda k: (bone[k], stats.GetNumberOfPixels(k)))
+        if bone[boniest] > 0 and boniest != big:
+            vox_cm3 = float(np.prod(mask.GetSpacing())) / 1000.0
+            log.warning(
+                "the largest object in the field of view (%.0f cm3) is not the one with the skull: the head is taken "
+                "to be the object with the most bone (%.0f cm3, %.0f cm3 of it bone); the other is not the patient",
+                stats.GetNumberOfPixels(big) * vox_cm3, stats.GetNumberOfPixels(boniest) * vox_cm3,
+                bone[boniest] * vox_cm3,
+            )  # fmt: skip
+            big = boniest
     box = index_box(stats.GetBoundingBox(big), margin, mask.GetSize()[::-1])
     return sitk.Equal(_roi(cc, box), big), box, len(labels)
 
@@ -1318,9 +1339,10 @@ def _body_outline(work: sitk.Image, params: SegmentParams) -> sitk.Image:
 
 
 def _crop_to_head(
-    body: sitk.Image, img: sitk.Image, work: sitk.Image
+    body: sitk.Image, img: sitk.Image, work: sitk.Image, bone_hu: int = 700, metal_hu: int = 3000
 ) -> tuple[sitk.Image, sitk.Image, sitk.Image, tuple[slice, slice, slice]]:
-    """The head: the body's largest piece, and the images cut to its box.
+    """The head: the body's piece with the most bone (the largest when none has any,
+    :func:`_largest_component`), and the images cut to its box.
 
     The table and the air around the head are most of a field of view: the rest runs in the head's box,
     with the same result, every filter on a third to a half of the voxels.
@@ -1331,6 +1353,9 @@ def _crop_to_head(
         The body mask (:func:`_body_outline`), on the CT's grid.
     img, work : sitk.Image
         The CT and the image the thresholds read (:func:`_denoised`; may be ``img`` itself).
+    bone_hu, metal_hu : int, optional
+        Cortical bone's HU (``bone_surface_hu``) and metal's (``metal_min_hu``): the head is the piece
+        that holds bone.
 
     Returns
     -------
@@ -1339,9 +1364,9 @@ def _crop_to_head(
     box : tuple of 3 slice
         The head's (z, y, x) index box on the CT's grid, grown by ``BOX_MARGIN_VOXELS``.
     """
-    body, box, n_body = _largest_component(body, margin=BOX_MARGIN_VOXELS)
+    body, box, n_body = _largest_component(body, margin=BOX_MARGIN_VOXELS, hu=work, bone_hu=bone_hu, metal_hu=metal_hu)
     if n_body > 1:
-        log.info("soft tissue: kept the largest of %d pieces (table, head-rest, noise dropped)", n_body)
+        log.info("soft tissue: kept the head of %d pieces (table, head-rest, noise dropped)", n_body)
     same = work is img
     img = _roi(img, box)
     work = img if same else _roi(work, box)
@@ -1636,7 +1661,7 @@ def _min_hu(params: SegmentParams) -> dict[str, int]:
 
 @stage(
     name="segment_ct",
-    version="11",
+    version="12",
     params=SegmentParams,
     consumes={"volume": "ct_volume"},
     produces=("labels",),
@@ -1667,7 +1692,7 @@ def segment_ct(volume: Volume, params: SegmentParams) -> LabelMap:
     work = _denoised(img, params)
     body = _body_outline(work, params)
     full_shape = image_view_zyx(body).shape
-    body, img, work, box = _crop_to_head(body, img, work)
+    body, img, work, box = _crop_to_head(body, img, work, params.bone_surface_hu, params.metal_min_hu)
     # the hole filling (one ITK thread) runs beside the thresholds and the bone's clean-up, which need
     # only the body: bone and metal are above the skin threshold, so inside the filled body only where
     # they are body
