@@ -30,6 +30,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     # head CT for the skull base or the sinuses often is)
     "jaw-cut": {"z_from_mm": -60.0},
     "low-dose": {"noise_hu": 60.0},
+    # a coarse scan of 3.2 mm voxels with the neck in view (a trauma or sinus CT): the joint spaces are
+    # thinner than a voxel
+    "coarse-neck": {"pixel_mm": 3.2, "slice_mm": 3.2, "neck_bones": True},
     # cancellous bone with marrow spaces (a real CT's diploe and jaws; thresholded, a sponge)
     "trabecular": {"trabecular_hu": 250.0},
     # the cervical spine and the hyoid in the field of view, as in nearly every head CT

@@ -127,12 +127,13 @@ def copy_tree(src: Path, dst: Path) -> Path:
 
 
 def bundled_grid_phantom(preset: str):
-    """A preset's phantom on the bundled grid (1.6 x 1.6 x 2.0 mm; its own 5 mm slices for ``thick-slices``)."""
+    """A preset's phantom on the bundled grid (1.6 x 1.6 x 2.0 mm), or on its own when the preset is about its
+    grid (``thick-slices``' 5 mm slices, ``coarse-neck``'s 3.2 mm voxels)."""
     from sample_volumes.phantom import make_phantom
-    from sample_volumes.presets import preset_params
+    from sample_volumes.presets import PRESETS, preset_params
 
-    slice_mm = preset_params(preset).slice_mm if preset == "thick-slices" else 2.0
-    return make_phantom(preset_params(preset, pixel_mm=1.6, slice_mm=slice_mm))
+    own = PRESETS[preset]  # a preset that is about its grid keeps it (thick-slices, coarse-neck)
+    return make_phantom(preset_params(preset, pixel_mm=own.get("pixel_mm", 1.6), slice_mm=own.get("slice_mm", 2.0)))
 
 
 class CtCase:

@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 ROOT = Path(__file__).resolve().parents[2]
 PRESETS = ("normal", "prognathic", "retrognathic", "asymmetric", "thick-slices", "scaled-up", "scaled-down",
            "thick-soft-tissue", "rotated", "metal", "table", "holder", "no-vault", "no-chin", "jaw-cut", "low-dose",
-           "trabecular", "neck", "edentulous", "edentulous-resorbed", "braces")  # fmt: skip
+           "trabecular", "neck", "coarse-neck", "edentulous", "edentulous-resorbed", "braces")  # fmt: skip
 CRANIUM = Path("/usr/share/doc/invesalius-examples/examples/Cranium.inv3")
 REAL_DATA = Path(os.environ.get("HEADMODEL_REAL_DATA", ROOT.parent / "shared" / "real_data"))
 
