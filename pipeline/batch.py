@@ -67,8 +67,8 @@ __all__ = ["Cohort", "SubjectSpec", "load_cohort", "run_batch", "subject_specs"]
 log = logging.getLogger("headmodel.batch")
 
 SUMMARY_FIELDS = (
-    "subject", "status", "skipped", "route", "accuracy_class", "wall_s", "peak_rss_mib", "skin_faces",
-    "skull_faces", "landmarks", "fallback", "error_class", "message", "log",
+    "subject", "status", "skipped", "route", "accuracy_class", "checks", "checks_failed", "wall_s", "peak_rss_mib",
+    "skin_faces", "skull_faces", "landmarks", "fallback", "error_class", "message", "log",
 )  # fmt: skip
 #: memory a subject needs beyond its data (the interpreter, VTK, the template), MiB; and per input MiB
 BASE_MEMORY_MIB = 700.0
@@ -394,9 +394,13 @@ def _row_from_run(out: Path) -> dict[str, Any]:
         return int(n) if n is not None else None
 
     skull = [faces(k) for k in meshes if k != "skin" and k != "muscles"]
+    qc = run.get("qc") or {}
     row: dict[str, Any] = {
         "route": run["plan"]["route"],
-        "accuracy_class": run["plan"]["accuracy_class"],
+        # the class the model may claim: the route's, lowered by its failed checks
+        "accuracy_class": qc.get("accuracy_class", run["plan"]["accuracy_class"]),
+        "checks": qc.get("status"),
+        "checks_failed": ";".join(qc.get("failed", [])) or None,
         "skin_faces": faces("skin"),
         "skull_faces": sum(f for f in skull if f) or None,
         "landmarks": len(model.get("landmarks", {})),
