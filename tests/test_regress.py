@@ -40,6 +40,7 @@ def test_the_ct_route_passes_its_checks_on_the_normal_phantom(regressed) -> None
     stats = ("symmetric_mean_mm", "symmetric_p95_mm")  # the tests' figure, both ways
     assert {f"surface.{k}.{s}" for k in targets["surface"] for s in stats} <= metrics
     assert {"landmarks.mean_mm", "landmarks.max_mm"} <= metrics
+    assert "model_checks.failed" in metrics  # the model passes its own checks (model.json's qc)
     doc = json.loads((out / "regress.json").read_text())
     assert doc["passed"] is True and len(doc["checks"]) == len(checks) and doc["presets"] == ["normal"]
     assert str(CONFIGS) not in json.dumps(doc)  # no path of the user's files (paths name patients)

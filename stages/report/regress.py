@@ -324,6 +324,7 @@ def regress(
             checks.append(Check(p, "run", None, "==", 0.0, False, f"{row['status']}: {msg}"))
             continue
         checks.extend(checks_for(p, json.loads(errors_file.read_text()), route))
+        checks.append(_model_checks(p, out / "runs" / p))
     write_json_atomic(
         out / "regress.json",
         {
@@ -338,6 +339,17 @@ def regress(
         },
     )
     return checks
+
+
+def _model_checks(preset: str, run_dir: Path) -> Check:
+    """The phantom's model passes its own checks (``model.json``'s ``qc``): none of them fails."""
+    index = json.loads((run_dir / "model" / "model.json").read_text())
+    qc = index.get("qc") or {"checks": []}
+    failed = [c["name"] for c in qc["checks"] if c["status"] == "fail"]
+    warned = [c["name"] for c in qc["checks"] if c["status"] == "warn"]
+    note = "; ".join(x for x in (f"failed: {', '.join(failed)}" if failed else "",
+                                 f"warned: {', '.join(warned)}" if warned else "") if x)  # fmt: skip
+    return Check(preset, "model_checks.failed", float(len(failed)), "<=", 0.0, not failed, note)
 
 
 def markdown_checks(checks: Sequence[Check], command: str) -> str:
