@@ -235,3 +235,27 @@ def test_a_run_whose_model_fails_its_checks_is_written_and_exits_6(tmp_path: Pat
     assert run["qc"]["failed"] == ["midline, upper face"] and "midline, lower face" in run["qc"]["warned"]
     html = (out / "report.html").read_text()
     assert "The model FAILED its checks" in html and html.index('id="checks"') < html.index("Route and why")
+
+
+@pytest.mark.xdist_group("coarse-neck")
+def test_a_coarse_ct_whose_jaw_is_split_wrong_is_not_called_good(tmp_path: Path, session_cache) -> None:
+    """``coarse-neck`` (3.2 mm voxels): the joint spaces are thinner than a voxel and the split gives the
+    rami's upper half to the cranium (mandible Dice 0.78 measured). Whatever the split gives, the model
+    is either right (Dice ≥ 0.85, the target at this voxel size) or fails its checks."""
+    from pipeline.config import load_run_file
+    from pipeline.runner import StageCache, execute
+    from sample_volumes.phantom import write_phantom
+    from tests.conftest import bundled_grid_phantom
+
+    ph = tmp_path / "coarse"
+    write_phantom(bundled_grid_phantom("coarse-neck"), ph, nrrd=True, truth=True, modalities=False)
+    out = tmp_path / "run"
+    sets = [f"inputs.ct={ph / 'ct'}", f"inputs.truth={ph / 'truth'}", f"output={out}"]
+    result = execute(load_run_file(CONFIGS / "ct.yaml", sets), cache=StageCache(session_cache))
+    dice = json.loads((out / "truth_errors.json").read_text())["dice"]["mandible"]
+    qc = json.loads((out / "model" / "model.json").read_text())["qc"]
+    if dice < 0.85:
+        failed = [c["name"] for c in qc["checks"] if c["status"] == "fail"]
+        assert qc["status"] == "fail" and result.qc_failed and failed, (dice, failed)
+    else:
+        assert qc["status"] != "fail"
