@@ -189,7 +189,8 @@ def write_study(
 
     The study has a localizer (one scout image), a thick series (``thick_mm`` slabs averaged from the
     image), two thin series of the same slices reconstructed with a standard and a bone kernel (``STD``
-    and ``BONE``, named with their slice spacing: ``STD 1mm``), and two secondary captures (a dose summary and a screenshot: no slice geometry).
+    and ``BONE``, named with their slice spacing: ``STD 1mm``), and two secondary captures (a dose
+    summary and a screenshot: no slice geometry).
     ``layout="flat"`` writes them into one folder as ``<series>_slice_NNNN.dcm``; ``layout="dicomdir"``
     as a PACS or a CD does: a ``DICOMDIR`` index and files without extension in nested folders
     (``PT000000/ST000000/SE00000n/IM00000k``, pydicom's :class:`~pydicom.fileset.FileSet`).
@@ -234,10 +235,11 @@ def write_study(
     common = {"seed": seed, "name": name, "identity": identity}
     out: dict[str, list[Path]] = {}
     thin = f"{image.GetSpacing()[2]:g}mm"
-    out["std"] = write_ct_series(image, work / "std", series_number=2, series_description=f"STD {thin}", kernel="STANDARD",
-                                 image_type=("ORIGINAL", "PRIMARY", "AXIAL"), **common)  # fmt: skip
-    out["bone"] = write_ct_series(image, work / "bone", series_number=3, series_description=f"BONE {thin}", kernel="BONE",
-                                  image_type=("ORIGINAL", "PRIMARY", "AXIAL"), **common)  # fmt: skip
+    axial = ("ORIGINAL", "PRIMARY", "AXIAL")
+    out["std"] = write_ct_series(image, work / "std", series_number=2, series_description=f"STD {thin}",
+                                 kernel="STANDARD", image_type=axial, **common)  # fmt: skip
+    out["bone"] = write_ct_series(image, work / "bone", series_number=3, series_description=f"BONE {thin}",
+                                  kernel="BONE", image_type=axial, **common)  # fmt: skip
     k = max(1, round(thick_mm / image.GetSpacing()[2]))
     thick = sitk.BinShrink(image, [1, 1, k])
     out["thick"] = write_ct_series(sitk.Cast(thick, sitk.sitkInt16), work / "thick", series_number=4,
