@@ -81,6 +81,31 @@ def test_labelme_fixture_names_numbers_isbi_names_and_contours() -> None:
     assert pf.contours_px["soft_profile"].shape == (6, 2)
 
 
+def test_isbi_numbers_with_a_letter_prefix_are_read_and_a_duplicated_label_is_refused(tmp_path: Path) -> None:
+    """Orthodontists' labelme files label the ISBI order ``l1``...``l19``: read as the ISBI numbers. A label
+    given twice (two ``l1``, the second near ANS, turned a real head upside down) is refused, naming both
+    points; a file of unknown labels says which labels are accepted."""
+    shapes = [
+        {"label": f"l{i}", "points": [[100.0 + 10 * i, 200.0 + 5 * i]], "shape_type": "point"} for i in range(1, 20)
+    ]
+    doc = {"shapes": shapes, "imageWidth": 1000, "imageHeight": 1000}
+    ok = tmp_path / "l.json"
+    ok.write_text(json.dumps(doc))
+    pf = read_image_points(ok)
+    assert set(pf.points_px) == set(ISBI_LATERAL.values()) and pf.points_px["S"] == (110.0, 205.0)
+    twice = tmp_path / "twice.json"
+    twice.write_text(json.dumps({**doc, "shapes": [*shapes, {"label": "l1", "points": [[640.0, 480.0]]}]}))
+    with pytest.raises(
+        InputError, match=r"S is given twice \(label 'l1'\): at \(110.0, 205.0\) px and at \(640.0, 480.0\)"
+    ):
+        read_image_points(twice)
+    unknown = tmp_path / "unknown.json"
+    unknown.write_text(json.dumps({"shapes": [{"label": "pt-a", "points": [[1.0, 2.0]]}]}))
+    with pytest.raises(InputError) as ei:
+        read_image_points(unknown)
+    assert "ISBI number 1-19" in str(ei.value) and "l1" in str(ei.value) and "sella" in str(ei.value)
+
+
 def test_isbi_names_cover_the_vocabulary_mapping() -> None:
     for i, name in ISBI_NAMES.items():
         assert vocabulary_name(name) == ISBI_LATERAL[i]

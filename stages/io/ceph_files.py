@@ -77,7 +77,8 @@ _BY_LOWER.update({"a point": "A", "b point": "B", "point a": "A", "point b": "B"
 def vocabulary_name(label: str) -> str | None:
     """Our landmark name for a label (our name, ISBI number or ISBI name), or None.
 
-    ISBI names and a few aliases (``point A``) match ignoring case, ``_`` and ``-``.
+    ISBI numbers may carry a letter prefix (``l1``, ``L1``, ``p1``: labelme annotations of the ISBI
+    order); ISBI names and a few aliases (``point A``) match ignoring case, ``_`` and ``-``.
 
     Parameters
     ----------
@@ -91,14 +92,16 @@ def vocabulary_name(label: str) -> str | None:
 
     Examples
     --------
-    >>> vocabulary_name("1"), vocabulary_name("Soft tissue pogonion"), vocabulary_name("ear")
-    ('S', "Pog'", None)
+    >>> vocabulary_name("1"), vocabulary_name("l1"), vocabulary_name("Soft tissue pogonion"), vocabulary_name("ear")
+    ('S', 'S', "Pog'", None)
     """
     s = label.strip()
     if s in RULES:
         return s
-    if re.fullmatch(r"\d+", s) and int(s) in ISBI_LATERAL:
-        return ISBI_LATERAL[int(s)]
+    # the ISBI number, bare or after a letter prefix as annotation tools write it (l1, L1, p1, lm12)
+    m = re.fullmatch(r"[A-Za-z]{0,3}(\d+)", s)
+    if m and int(m.group(1)) in ISBI_LATERAL:
+        return ISBI_LATERAL[int(m.group(1))]
     return _BY_LOWER.get(s.lower().replace("_", " ").replace("-", " ")) or _BY_LOWER.get(s.lower())
 
 
@@ -235,6 +238,14 @@ def _add(points: dict, unknown: list, label: str, xy: Any, p: Path, names: Calla
         raise InputError(p, f"landmark '{label}' has no valid x, y pixel pair ({xy!r}).", "Fix the file.") from None
     if not (np.isfinite(x) and np.isfinite(y)):
         raise InputError(p, f"landmark '{label}' is not finite.", "Fix the file.")
+    if name in points:
+        x0, y0 = points[name]
+        raise InputError(
+            p,
+            f"landmark {name} is given twice (label '{label}'): at ({x0:.1f}, {y0:.1f}) px and at ({x:.1f}, {y:.1f}) "
+            "px; which one is meant cannot be told.",
+            "Keep one of the two points (in labelme, delete the other) and run again.",
+        )
     points[name] = (x, y)
 
 
@@ -353,7 +364,9 @@ def read_image_points(
 
 _FORMATS_FIX = (
     "Use an ISBI 2015 text file (19 'x,y' lines), labelme JSON (a point shape per landmark) "
-    "or a CSV with header name,x_px,y_px."
+    "or a CSV with header name,x_px,y_px; label the points by our names (S, N, Or, Po, ANS, A, B, Pog, "
+    "Me, Gn, Go, UIT, LIT, Sn, Ls, Li, Pog', ...: docs/model.md), by ISBI number 1-19 (bare or with a "
+    "letter prefix: 1, l1, L1, p1) or by ISBI name (sella, nasion, orbitale, porion, ...)."
 )
 
 
