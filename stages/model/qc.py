@@ -73,7 +73,7 @@ CRANIAL_PASS_SD, CRANIAL_FAIL_SD = 3.0, 6.0
 
 #: midline landmarks of the skull base and upper face (fail when far off the plane) and of the lower face
 #: (a real asymmetry moves them: warn only)
-UPPER_MIDLINE = ("S", "N", "G", "ANS", "PNS", "A", "G'", "N'", "Prn", "Sn", "V'")
+UPPER_MIDLINE = ("S", "N", "G", "Op", "ANS", "PNS", "A", "G'", "N'", "Prn", "Sn", "V'")
 #: bilateral pairs of the cranium, whose asymmetry beyond the limit is an error of the model
 CRANIAL_PAIRS = ("Po", "Or", "Zy")
 #: landmarks whose point is not on bone: sella is the centre of the pituitary fossa
@@ -527,7 +527,7 @@ def _pair_name(name: str) -> tuple[str, str] | None:
 
 
 def _midline_checks(pos: dict[str, np.ndarray], frame: _Frame, p: CheckParams) -> list[Check]:
-    mid = {k: x for k, x in pos.items() if _pair_name(k) is None and k not in ("Op",)}
+    mid = {k: x for k, x in pos.items() if _pair_name(k) is None}
     out = []
     for group, names, fail in (
         ("upper face", [k for k in mid if k in UPPER_MIDLINE], p.midline_fail_mm),
@@ -687,7 +687,7 @@ def run_checks(
 
 @stage(
     name="check_model",
-    version="7",
+    version="8",
     params=CheckParams,
     consumes={
         "model": "head_model",
