@@ -25,6 +25,7 @@ import pytest
 import yaml
 
 from pipeline.batch import run_batch
+from stages.model.qc import lowered_class
 
 pytestmark = pytest.mark.xdist_group("batch")
 
@@ -84,7 +85,12 @@ def test_local_batch_runs_every_subject_and_the_corrupt_one_fails_alone(local_ro
     assert set(rows) == {*VARIANTS, "broken"}
     for v in VARIANTS:
         r = rows[v]
-        assert r["status"] == "ok" and r["route"] == "ct" and r["accuracy_class"] == "high", r
+        assert r["status"] == "ok" and r["route"] == "ct", r
+        # the class the model may claim: the route's, one step lower per failed check (at these 3 mm voxels
+        # the jaw's joint spaces are thinner than a voxel, and a model that split the jaw wrong says so)
+        failed = r["checks_failed"].split(";") if r["checks_failed"] else []
+        assert r["checks"] in ("pass", "warn", "fail") and (r["checks"] == "fail") == bool(failed), r
+        assert r["accuracy_class"] == lowered_class("high", len(failed)), r
         assert 1000 < r["skin_faces"] <= 8000 and r["landmarks"] >= 40 and r["peak_rss_mib"] > 100
         # against the phantom's truth: landmarks within a few voxels (3 mm voxels, coarse rules)
         assert 0.0 < r["truth_landmark_mean_mm"] < 6.0, r
