@@ -57,6 +57,7 @@ brain-only CT) the skull is one part, ``cranium``.
 from __future__ import annotations
 
 import logging
+from typing import NamedTuple
 
 import numpy as np
 import SimpleITK as sitk
@@ -141,16 +142,24 @@ class SegmentParams(Params):
     )
 
 
-def _largest_component(
+def _bone_per_piece(pieces: sitk.Image, hu: sitk.Image, lo_hu: float, hi_hu: float) -> sitk.LabelStatisticsImageFilter:
+    """Per piece of a label image, its voxels (``GetCount``) and how many read from ``lo_hu`` up to (not
+    including) ``hi_hu`` (``GetSum``): the bone in each piece, with ``hi_hu`` at metal."""
+    stats = sitk.LabelStatisticsImageFilter()
+    stats.Execute(sitk.And(hu >= lo_hu, hu < hi_hu), pieces)
+    return stats
+
+
+def _head_piece(
     mask: sitk.Image, margin: int, hu: sitk.Image | None = None, bone_hu: int = 700, metal_hu: int = 3000
 ) -> tuple[sitk.Image, tuple[slice, slice, slice], int]:
-    """The largest (fully connected) piece of a 0/1 mask, cut to its (z, y, x) box grown by ``margin``
-    voxels; the box; and how many pieces there were.
+    """The head: of the (fully connected) pieces of a 0/1 mask, the one with the most bone (voxels from
+    ``bone_hu`` up to ``metal_hu`` of the CT ``hu``: a table's metal is no bone), cut to its (z, y, x) box
+    grown by ``margin`` voxels; the box; and how many pieces there were.
 
-    Given the CT (``hu``), the piece with the most bone (voxels from ``bone_hu`` up to ``metal_hu``: a
-    table's metal is no bone) instead: a head is the piece with the skull, whatever else in the field of
-    view is larger (a stereotactic insert, a positioning block, a phantom's plastic base). Without bone
-    anywhere, the largest."""
+    A head is the piece with the skull, whatever else in the field of view is larger (a stereotactic
+    insert, a positioning block, a phantom's plastic base). Without bone anywhere, or without ``hu``, the
+    largest piece."""
     cc = sitk.ConnectedComponent(mask, True)
     stats = sitk.LabelShapeStatisticsImageFilter()
     stats.SetComputePerimeter(False)  # on by default: 3x the cost, and unused
@@ -158,8 +167,7 @@ def _largest_component(
     labels = stats.GetLabels()
     big = max(labels, key=stats.GetNumberOfPixels)
     if hu is not None and len(labels) > 1:
-        cortex = sitk.LabelStatisticsImageFilter()
-        cortex.Execute(sitk.BinaryThreshold(hu, bone_hu, metal_hu - 1, 1, 0), cc)
+        cortex = _bone_per_piece(cc, hu, bone_hu, metal_hu)
         bone = {k: cortex.GetSum(k) for k in labels}
         boniest = max(labels, key=lambda k: (bone[k], stats.GetNumberOfPixels(k)))
         if bone[boniest] > 0 and boniest != big:
@@ -199,27 +207,24 @@ def _patient_pieces(cut_off: sitk.Image, hu: sitk.Image, bone_min_hu: int, metal
     n = int(sitk.GetArrayViewFromImage(cc).max())
     if n == 0:
         return cut_off
-    lab = image_view_zyx(cc).reshape(-1)
-    a = image_view_zyx(hu).reshape(-1)
     voxel_mm3 = float(np.prod(hu.GetSpacing()))
-    sel = lab > 0
-    lab_s, a_s = lab[sel], a[sel].astype(np.float64)
-    count = np.bincount(lab_s, minlength=n + 1)
-    mean_hu = np.bincount(lab_s, weights=a_s, minlength=n + 1) / np.maximum(count, 1)
-    bone = np.bincount(lab_s, weights=((a_s >= bone_min_hu) & (a_s < metal_min_hu)), minlength=n + 1)
-    keep = (bone >= PATIENT_BONE_FRACTION * count) | (
-        (mean_hu <= SOFT_TISSUE_MAX_HU) & (count * voxel_mm3 <= BODY_APPENDAGE_MAX_MM3)
-    )
-    keep[0] = False
-    dropped = ~keep & (count > 0)
-    dropped[0] = False
-    if dropped.any():
+    bone = _bone_per_piece(cc, hu, bone_min_hu, metal_min_hu)
+    means = sitk.LabelStatisticsImageFilter()
+    means.Execute(hu, cc)
+    keep = np.zeros(n + 1, bool)
+    dropped = []
+    for k in range(1, n + 1):
+        if not bone.HasLabel(k):
+            continue
+        count, mean_hu = bone.GetCount(k), means.GetMean(k)
+        keep[k] = bone.GetSum(k) >= PATIENT_BONE_FRACTION * count or (
+            mean_hu <= SOFT_TISSUE_MAX_HU and count * voxel_mm3 <= BODY_APPENDAGE_MAX_MM3
+        )
+        if not keep[k]:
+            dropped.append(f"{count * voxel_mm3 / 1000:.0f} cm3 at {mean_hu:.0f} HU")
+    if dropped:
         log.info(
-            "soft tissue: cut off %d object(s) that are not the patient (%s)",
-            int(dropped.sum()),
-            ", ".join(
-                f"{count[i] * voxel_mm3 / 1000:.0f} cm3 at {mean_hu[i]:.0f} HU" for i in np.flatnonzero(dropped)[:5]
-            ),
+            "soft tissue: cut off %d object(s) that are not the patient (%s)", len(dropped), ", ".join(dropped[:5])
         )
     kept = keep[image_view_zyx(cc)]
     out = sitk.GetImageFromArray(kept.view(np.uint8))
@@ -277,8 +282,8 @@ def _devices(body: sitk.Image, hu: sitk.Image, bone_surface_hu: int) -> sitk.Ima
     stats.SetComputePerimeter(False)
     stats.Execute(cc)
     voxel_mm3 = float(np.prod(hu.GetSpacing()))
+    cortex = _bone_per_piece(cc, hu, bone_surface_hu, np.inf)  # metal too: a piece with a pin in it is kept
     lab = image_view_zyx(cc)
-    a = image_view_zyx(hu)
     inside = image_view_zyx(body)
     skeleton = lab == 1
     spacing = np.array(hu.GetSpacing())[::-1]
@@ -289,13 +294,12 @@ def _devices(body: sitk.Image, hu: sitk.Image, bone_surface_hu: int) -> sitk.Ima
             continue
         x0, y0, z0, sx, sy, sz = stats.GetBoundingBox(c)
         box = (slice(z0, z0 + sz), slice(y0, y0 + sy), slice(x0, x0 + sx))
-        own = lab[box] == c
-        if np.count_nonzero(a[box][own] >= bone_surface_hu) >= DEVICE_MAX_CORTEX_FRACTION * n:
+        if cortex.GetSum(c) >= DEVICE_MAX_CORTEX_FRACTION * n:
             continue
         grown = tuple(slice(max(b.start - 1, 0), b.stop + 1) for b in box)
         if inside[grown].all():  # no air around it: inside the body
             continue
-        pts = np.argwhere(own)[:: max(1, n // DEVICE_DISTANCE_SAMPLES)] + [b.start for b in box]
+        pts = np.argwhere(lab[box] == c)[:: max(1, n // DEVICE_DISTANCE_SAMPLES)] + [b.start for b in box]
         if _far_from(pts, skeleton, spacing, 2 * DEVICE_MIN_DISTANCE_MM) < DEVICE_MIN_DISTANCE_MM:
             continue
         found.append((c, box))
@@ -951,6 +955,37 @@ def _flooded_side(
     return sitk.GetArrayFromImage(ws) == _SEED_MANDIBLE
 
 
+class _LowerSkull(NamedTuple):
+    """The lower skull, where the mandible is looked for, on working cells of ~``MANDIBLE_CELL_MM``.
+
+    ``sign``: :func:`_z_sign`; ``box``: its (z, y, x) voxel box (:func:`_lower_skull_box`); ``sub``: the
+    bone there without the teeth; ``cells``: the working grid over ``box``; ``bone_count``: bone voxels
+    per cell; ``half_bone``: the cells at least half bone.
+    """
+
+    sign: float
+    box: tuple[slice, ...]
+    sub: np.ndarray
+    cells: _Cells
+    bone_count: np.ndarray
+    half_bone: np.ndarray
+
+    @staticmethod
+    def of(
+        hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low: np.ndarray, toothless: bool
+    ) -> _LowerSkull | None:
+        """The lower skull of a CT (None without bone there); arguments as :func:`_separate_mandible`'s."""
+        sign = _z_sign(hu)
+        zsel = _mandible_slab(hu, bone, t_up, t_low, sign, toothless)
+        box = None if zsel is None else _lower_skull_box(bone, t_up, t_low, zsel)
+        if box is None:
+            return None
+        sub = bone[box] & ~t_up[box] & ~t_low[box]
+        cells = _Cells(sub.shape, hu.GetSpacing()[::-1], MANDIBLE_CELL_MM)
+        bone_count = cells.pooled(sub)
+        return _LowerSkull(sign, box, sub, cells, bone_count, 2 * bone_count >= cells.voxels)
+
+
 def _separate_mandible(
     hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low: np.ndarray, *, toothless: bool = False
 ) -> tuple[np.ndarray, int]:
@@ -986,15 +1021,10 @@ def _separate_mandible(
     out = np.zeros(bone.shape, bone.dtype)
     if not bone.any():
         return out, 0
-    sign = _z_sign(hu)
-    zsel = _mandible_slab(hu, bone, t_up, t_low, sign, toothless)
-    box = None if zsel is None else _lower_skull_box(bone, t_up, t_low, zsel)
-    if box is None:
+    low = _LowerSkull.of(hu, bone, t_up, t_low, toothless)
+    if low is None:
         return out, 0
-    sub = bone[box] & ~t_up[box] & ~t_low[box]
-    cells = _Cells(sub.shape, hu.GetSpacing()[::-1], MANDIBLE_CELL_MM)
-    bone_count = cells.pooled(sub)
-    half_bone = 2 * bone_count >= cells.voxels  # at least half bone
+    sign, box, sub, cells, bone_count, half_bone = low
     for r in MANDIBLE_EROSION_RADII:
         eroded, pieces, sizes = _eroded_pieces(half_bone, r)
         if len(sizes) < 2:
@@ -1025,9 +1055,7 @@ RAMI_MIN_MM3 = 150.0
 SKULL_BASE_FRACTION = 0.85
 
 
-def _rami_at_the_cut(
-    hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low: np.ndarray, toothless: bool
-) -> np.ndarray:
+def _rami_at_the_cut(hu: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low: np.ndarray) -> np.ndarray:
     """The mandible of a field of view that cuts it below the teeth: its two rami where they leave the
     field of view seed the mandible, the skull base, the upper teeth and the bone by the midline there
     (the palate, the spine) the skull, and the marker watershed on -HU (:func:`_flooded_side`) cuts
@@ -1038,9 +1066,7 @@ def _rami_at_the_cut(
     hu : sitk.Image
         The CT in HU (the head's box), LPS mm.
     bone, t_up, t_low : (z, y, x) bool ndarray
-        Bone and the upper and lower teeth on ``hu``'s grid.
-    toothless : bool
-        No dentition (the lower skull's reach, :func:`_mandible_slab`).
+        Bone and the upper and lower teeth on ``hu``'s grid (a dentition: the rule runs with one).
 
     Returns
     -------
@@ -1048,15 +1074,10 @@ def _rami_at_the_cut(
         The mandible on ``hu``'s grid; empty when the lowest slices hold no pair of rami.
     """
     out = np.zeros(bone.shape, bool)
-    sign = _z_sign(hu)
-    zsel = _mandible_slab(hu, bone, t_up, t_low, sign, toothless)
-    box = None if zsel is None else _lower_skull_box(bone, t_up, t_low, zsel)
-    if box is None:
+    low = _LowerSkull.of(hu, bone, t_up, t_low, toothless=False)
+    if low is None:
         return out
-    sub = bone[box] & ~t_up[box] & ~t_low[box]
-    cells = _Cells(sub.shape, hu.GetSpacing()[::-1], MANDIBLE_CELL_MM)
-    bone_count = cells.pooled(sub)
-    half_bone = 2 * bone_count >= cells.voxels
+    sign, box, sub, cells, bone_count, half_bone = low
     n_slab = max(1, round(RAMI_CUT_SLAB_MM / cells.spacing_mm[0]))
     bottom = slice(0, n_slab) if sign > 0 else slice(half_bone.shape[0] - n_slab, half_bone.shape[0])
     edge = 0 if sign > 0 else len(bone) - 1
@@ -1342,7 +1363,7 @@ def _crop_to_head(
     body: sitk.Image, img: sitk.Image, work: sitk.Image, bone_hu: int = 700, metal_hu: int = 3000
 ) -> tuple[sitk.Image, sitk.Image, sitk.Image, tuple[slice, slice, slice]]:
     """The head: the body's piece with the most bone (the largest when none has any,
-    :func:`_largest_component`), and the images cut to its box.
+    :func:`_head_piece`), and the images cut to its box.
 
     The table and the air around the head are most of a field of view: the rest runs in the head's box,
     with the same result, every filter on a third to a half of the voxels.
@@ -1364,7 +1385,7 @@ def _crop_to_head(
     box : tuple of 3 slice
         The head's (z, y, x) index box on the CT's grid, grown by ``BOX_MARGIN_VOXELS``.
     """
-    body, box, n_body = _largest_component(body, margin=BOX_MARGIN_VOXELS, hu=work, bone_hu=bone_hu, metal_hu=metal_hu)
+    body, box, n_body = _head_piece(body, margin=BOX_MARGIN_VOXELS, hu=work, bone_hu=bone_hu, metal_hu=metal_hu)
     if n_body > 1:
         log.info("soft tissue: kept the head of %d pieces (table, head-rest, noise dropped)", n_body)
     same = work is img
@@ -1570,37 +1591,29 @@ def _one_piece(mand: np.ndarray) -> np.ndarray:
     return out
 
 
-def _jaw(
-    work: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low: np.ndarray, dentition: bool
-) -> tuple[np.ndarray, str]:
+def _jaw(work: sitk.Image, bone: np.ndarray, t_up: np.ndarray, t_low: np.ndarray, dentition: bool) -> np.ndarray:
     """The mandible: by the joint spaces the erosion opens (:func:`_separate_mandible`), else, when the
-    field of view cuts it below the teeth, from its two rami at the cut (:func:`_rami_at_the_cut`).
-    Returns the mask and how it was found (``erosion``, ``rami``, ``none``); the model's checks
-    (``check_model``) hold either against the template and adult anatomy."""
+    field of view cuts it below the teeth, from its two rami at the cut (:func:`_rami_at_the_cut`); the
+    log says which. The model's checks (``check_model``) hold either against the template and adult
+    anatomy."""
     mand, radius = _separate_mandible(work, bone, t_up, t_low, toothless=not dentition)
     mand = _one_piece(mand)
     if mand.any():
         log.info("parts: mandible separated at erosion radius %d voxel(s)", radius)
-        return mand, "erosion"
+        return mand
     if not dentition:
-        return mand, "none"
-    rami = _one_piece(_rami_at_the_cut(work, bone, t_up, t_low, not dentition))
+        return mand
+    rami = _one_piece(_rami_at_the_cut(work, bone, t_up, t_low))
     if rami.any():
         mm3 = float(np.count_nonzero(rami)) * float(np.prod(work.GetSpacing()))
         log.info("parts: mandible from its two rami at the field of view's edge (%.0f cm3)", mm3 / 1000)
-        return rami, "rami"
-    log.warning("the mandible could not be separated from the skull (no gap found): it stays in 'cranium'")
-    return mand, "none"
+    else:
+        log.warning("the mandible could not be separated from the skull (no gap found): it stays in 'cranium'")
+    return rami
 
 
 def _skull_parts(
-    a: np.ndarray,
-    bone: np.ndarray,
-    work: sitk.Image,
-    img: sitk.Image,
-    params: SegmentParams,
-    *,
-    pieces: int,
+    a: np.ndarray, bone: np.ndarray, work: sitk.Image, img: sitk.Image, params: SegmentParams, *, pieces: int
 ) -> dict[int, np.ndarray]:
     """The skull's parts: teeth, mandible, neck bones, maxilla and cranium (see module docstring).
 
@@ -1630,7 +1643,7 @@ def _skull_parts(
     # the mandible is found from the lower teeth up; without them by its shape (a horseshoe hanging
     # below the skull: an edentulous patient), which a brain-only CT's vault does not have, and the
     # maxilla then from the upper ridge
-    mand, _how = _jaw(work, bone, t_up, t_low, dentition)
+    mand = _jaw(work, bone, t_up, t_low, dentition)
     if not dentition:
         _log_no_dentition(teeth_mm3, mand.any(), params)
     skull = bone & ~(t_up | t_low) & ~mand
