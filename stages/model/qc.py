@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import asdict, dataclass
+from functools import lru_cache
 from typing import Any, Literal
 
 import numpy as np
@@ -52,6 +53,7 @@ from scipy.spatial import cKDTree
 
 from pipeline.data import HeadModel, LabelMap, Landmarks, Volume, image_view_zyx
 from pipeline.stage import Params, stage
+from stages.ct.arrays import lps_to_index
 from stages.mesh.topology import component_labels
 from stages.model.landmarks import RULES
 from stages.model.register import Similarity
@@ -248,28 +250,21 @@ class _Fov:
     """The CT's field of view: which points lie in it and how near its border."""
 
     def __init__(self, image: sitk.Image):
-        self.origin = np.array(image.GetOrigin())
+        self.image = image
         self.size = np.array(image.GetSize(), float)
-        m = np.array(image.GetDirection()).reshape(3, 3) @ np.diag(image.GetSpacing())
-        self.to_index = np.linalg.inv(m)
-        self.voxel_mm = float(max(image.GetSpacing()))
 
     def index(self, p: np.ndarray) -> np.ndarray:
-        return (np.asarray(p, float).reshape(-1, 3) - self.origin) @ self.to_index.T
+        """Continuous (x, y, z) voxel indices of LPS points (N, 3)."""
+        return lps_to_index(self.image, np.asarray(p, float).reshape(-1, 3))
 
     def inside(self, p: np.ndarray, margin: float = 0.0) -> np.ndarray:
         i = self.index(p)
         return np.all((i >= margin) & (i <= self.size - 1 - margin), axis=1)
 
 
-def _pieces(mesh: Any) -> int:
-    return int(component_labels(mesh.faces, len(mesh.vertices_mm))[0])
-
-
-def _probe(volume: Volume, p_lps: np.ndarray, radius_mm: float) -> tuple[float, float] | None:
-    """Min and max HU within ``radius_mm`` of a point (None outside the volume)."""
+def _probe(volume: Volume, fov: _Fov, p_lps: np.ndarray, radius_mm: float) -> tuple[float, float] | None:
+    """Min and max HU within ``radius_mm`` of a point (None outside the volume; ``fov`` is the volume's)."""
     img = volume.image
-    fov = _Fov(img)
     c = fov.index(p_lps)[0]
     if not fov.inside(p_lps)[0]:
         return None
@@ -299,7 +294,7 @@ def _cut_pieces(mesh: Any, fov: _Fov | None) -> tuple[int, int]:
 
 
 def _piece_checks(model: HeadModel, fov: _Fov | None) -> list[Check]:
-    n = _pieces(model.skin)
+    n = _cut_pieces(model.skin, None)[0]
     out = [
         Check(
             "skin pieces",
@@ -406,9 +401,10 @@ def _cranial_checks(model: HeadModel, frame: _Frame, fov: _Fov | None) -> list[C
     return out
 
 
-def _template_mandible(frame: _Frame) -> tuple[np.ndarray, np.ndarray] | None:
-    """The template's mandible placed by the fit (LPS mm), and which of its vertices lie away from the
-    template's other bones (farther than MANDIBLE_APART_MM): bone found there can only be a mandible."""
+@lru_cache(maxsize=1)
+def _template_jaw() -> tuple[np.ndarray, np.ndarray] | None:
+    """The template's mandible vertices (template frame, mm), and which lie away from its other bones
+    (farther than MANDIBLE_APART_MM): bone found there can only be a mandible."""
     from stages.model.generic import load_generic
 
     g = load_generic()
@@ -419,14 +415,15 @@ def _template_mandible(frame: _Frame) -> tuple[np.ndarray, np.ndarray] | None:
     apart = np.ones(len(m.vertices_mm), bool)
     if others:
         apart = cKDTree(np.concatenate(others)).query(m.vertices_mm)[0] > MANDIBLE_APART_MM
-    return frame.fit.apply(m.vertices_mm), apart
+    return m.vertices_mm, apart
 
 
 def _mandible_checks(model: HeadModel, frame: _Frame, fov: _Fov | None, p: CheckParams) -> list[Check]:
-    placed = _template_mandible(frame)
-    if placed is None:
+    jaw = _template_jaw()
+    if jaw is None:
         return []
-    expected, apart = placed
+    te, apart = jaw  # the template's mandible in its own frame, and where it lies placed by the fit
+    expected = frame.fit.apply(te)
     if "mandible" not in model.skull and model.skull and model.route == "ct":
         # where the template's mandible lies away from its other bones, the image has bone (a mandible left
         # in the cranium) or not (the field of view ends above the jaw)
@@ -458,7 +455,6 @@ def _mandible_checks(model: HeadModel, frame: _Frame, fov: _Fov | None, p: Check
             "lies within it)",
         )
     ]
-    te = frame.to_template(expected)
     drops = []
     for sign in (1.0, -1.0):
         mine = t[sign * t[:, 0] > RAMUS_LATERAL_MM]
@@ -592,12 +588,14 @@ def _positions(model: HeadModel, located: Landmarks | None) -> dict[str, np.ndar
 
 def _tissue_checks(pos: dict[str, np.ndarray], volume: Volume, labels: LabelMap | None, p: CheckParams) -> list[Check]:
     bone_hu = float((labels.min_hu or {}).get("bone", 226)) if labels is not None else 226.0
+    fov = _Fov(volume.image)
+    radius = max(p.probe_mm, float(max(volume.image.GetSpacing())))
     off_bone, in_air, off_skin, probed, n_soft = [], [], [], 0, 0
     for name, x in pos.items():
         rule = RULES.get(name)
         if rule is None:
             continue
-        hu = _probe(volume, x, max(p.probe_mm, float(max(volume.image.GetSpacing()))))
+        hu = _probe(volume, fov, x, radius)
         if hu is None:
             continue
         probed += 1
