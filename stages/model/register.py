@@ -630,73 +630,6 @@ def _plane_distance(x: np.ndarray, tgt: _Target) -> np.ndarray:
     return np.abs(np.einsum("ij,ij->i", x - tgt.points[j], tgt.normals[j]))
 
 
-def place_template(
-    template: dict[str, Mesh],
-    patient: dict[str, Mesh],
-    targets: dict[str, _Target],
-    init: Similarity | None = None,
-    settings: RegistrationSettings = DEFAULT_REGISTRATION,
-) -> tuple[Similarity, float, float]:
-    """The template's global similarity to the patient: the best of several starting poses (a second
-    search around the best when none comes close), refined on every part.
-
-    Parameters
-    ----------
-    template : dict of str to Mesh
-        The template's surfaces (generic frame, mm).
-    patient : dict of str to Mesh
-        The patient's surfaces by the same names (LPS mm), for the starting poses.
-    targets : dict of str to _Target
-        The patient's surfaces sampled for closest-point queries (:meth:`_Target.of`).
-    init : Similarity, optional
-        A known approximate similarity (template -> patient), tried first among the starts.
-    settings : RegistrationSettings, optional
-        The samplings, trims and thresholds.
-
-    Returns
-    -------
-    similarity : Similarity
-        Template -> patient.
-    mean_distance : float
-        The mean pair distance (mm).
-    matched_fraction : float
-        The fraction of template samples that found a partner.
-    """
-    coarse = {k: m for k, m in template.items() if k in ("skin", "cranium", "maxilla", "mandible")}
-    starts = _initial_guesses(template, patient)
-    c = template["skin"].vertices_mm.mean(axis=0) if "skin" in template else np.zeros(3)
-    if init is not None:  # and nods about it: a face-only surface leaves the nod least determined
-        for a in (0.0, -4.0, 4.0, -8.0, 8.0):
-            starts.insert(0, _turned(init, Rotation.from_euler("x", a, degrees=True).as_matrix(), c))
-
-    def search(cands: list[Similarity], best: tuple | None) -> tuple:
-        for g in cands:
-            T, d, frac = similarity_icp(
-                coarse, targets, g, iterations=8, sample_mm=settings.icp_coarse_sample_mm, settings=settings
-            )
-            score = d / max(frac, 1e-3)
-            if best is None or score < best[0]:
-                best = (score, T, d, frac)
-        assert best is not None
-        return best
-
-    best = search(starts, None)
-    log.info("global fit: best of %d starts scores %.2f (mean distance / matched fraction, mm)", len(starts), best[0])
-    if best[0] > settings.retry_start_score:
-        # no start came close (a head turned and nodded together, beyond the single-axis starts): search
-        # again around the best, turned about each axis (a CT at 40 deg nod and 25 deg turn ended 11 deg
-        # off, 2 mm mean distance, without this)
-        around = [
-            _turned(best[1], Rotation.from_euler(ax, a, degrees=True).as_matrix(), c)
-            for ax, angles in (("x", (-25, 25)), ("z", (-25, 25)), ("y", (-20, 20)))
-            for a in angles
-        ]
-        best = search(around, best)
-        log.info("global fit: %d more starts around the best: %.2f", len(around), best[0])
-    T, d, frac = similarity_icp(template, targets, best[1], iterations=25, settings=settings)
-    return T, d, frac
-
-
 def fit_template(
     template: dict[str, Mesh],
     patient: dict[str, Mesh],
@@ -751,7 +684,38 @@ def fit_template(
     if "skin" not in targets:
         raise ValueError("the patient has no skin surface to fit the template to")
     # 1. global similarity, several starts
-    T, d, frac = place_template(template, patient, targets, init=init, settings=settings)
+    coarse = {k: m for k, m in template.items() if k in ("skin", "cranium", "maxilla", "mandible")}
+    starts = _initial_guesses(template, patient)
+    c = template["skin"].vertices_mm.mean(axis=0) if "skin" in template else np.zeros(3)
+    if init is not None:  # and nods about it: a face-only surface leaves the nod least determined
+        for a in (0.0, -4.0, 4.0, -8.0, 8.0):
+            starts.insert(0, _turned(init, Rotation.from_euler("x", a, degrees=True).as_matrix(), c))
+
+    def search(cands: list[Similarity], best: tuple | None) -> tuple:
+        for g in cands:
+            T, d, frac = similarity_icp(
+                coarse, targets, g, iterations=8, sample_mm=settings.icp_coarse_sample_mm, settings=settings
+            )
+            score = d / max(frac, 1e-3)
+            if best is None or score < best[0]:
+                best = (score, T, d, frac)
+        assert best is not None
+        return best
+
+    best = search(starts, None)
+    log.info("global fit: best of %d starts scores %.2f (mean distance / matched fraction, mm)", len(starts), best[0])
+    if best[0] > settings.retry_start_score:
+        # no start came close (a head turned and nodded together, beyond the single-axis starts): search
+        # again around the best, turned about each axis (a CT at 40 deg nod and 25 deg turn ended 11 deg
+        # off, 2 mm mean distance, without this)
+        around = [
+            _turned(best[1], Rotation.from_euler(ax, a, degrees=True).as_matrix(), c)
+            for ax, angles in (("x", (-25, 25)), ("z", (-25, 25)), ("y", (-20, 20)))
+            for a in angles
+        ]
+        best = search(around, best)
+        log.info("global fit: %d more starts around the best: %.2f", len(around), best[0])
+    T, d, frac = similarity_icp(template, targets, best[1], iterations=25, settings=settings)
     report: dict[str, Any] = {
         "global": {**T.to_dict(), "mean_distance_mm": round(d, 3), "matched_fraction": round(frac, 3)}
     }
