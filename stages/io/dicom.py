@@ -24,6 +24,7 @@ the same way, its CT only (``stages.io.inv3``).
 from __future__ import annotations
 
 import logging
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -339,19 +340,17 @@ def _choose_series(folder: Path, headers: list[_Header], wanted: str | None) -> 
         chosen = usable[0]
         why = f"the CT volume with the most slices ({len(chosen.slices)})"
         if len(usable) > 1 and len(usable[1].slices) == len(chosen.slices):
-            if usable[1].thickness_mm > chosen.thickness_mm:
+            runner_up = usable[1]
+            if runner_up.thickness_mm > chosen.thickness_mm:
                 why += f", the thinnest ({chosen.thickness_mm:g} mm)"
             else:
-                why += (
-                    ", the smoother kernel of a tie"
-                    if _sharp(usable[1].kernel) != _sharp(chosen.kernel)
-                    else ", first of a tie"
-                )
+                by_kernel = _sharp(runner_up.kernel) != _sharp(chosen.kernel)
+                why += ", the smoother kernel of a tie" if by_kernel else ", first of a tie"
                 log.warning(
                     "two CT series tie (%d slices of %g mm): %s and %s; reading the first (%s). To read the other, "
                     "set stages.read_dicom.series to its SeriesDescription",
-                    len(chosen.slices), chosen.thickness_mm, chosen.label(), usable[1].label(),
-                    "its kernel is smoother: less noise in the skin" if "smoother" in why else "no kernel is sharper",
+                    len(chosen.slices), chosen.thickness_mm, chosen.label(), runner_up.label(),
+                    "its kernel is smoother: less noise in the skin" if by_kernel else "no kernel is sharper",
                 )  # fmt: skip
     lines = [f"read: {chosen.label()}: {why}"]
     for c in cands:
@@ -368,11 +367,9 @@ def _choose_series(folder: Path, headers: list[_Header], wanted: str | None) -> 
             "folder of one study, or name the series (stages.read_dicom.series)", len(studies),
         )  # fmt: skip
     files = chosen.files
-    owners: dict[str, int] = {}
-    for h in files:
-        owners[h.patient_key] = owners.get(h.patient_key, 0) + 1
+    owners = Counter(h.patient_key for h in files)
     if len(owners) > 1:
-        main = max(owners, key=owners.get)  # type: ignore[arg-type]
+        main = owners.most_common(1)[0][0]
         foreign = [h for h in files if h.patient_key != main]
         log.warning(
             "%d file(s) of the series belong to another patient (their patient tags differ from the other %d "

@@ -342,11 +342,9 @@ def regress(
 
 
 def _model_checks(preset: str, run_dir: Path) -> Check:
-    """The phantom's model passes its own checks (``model.json``'s ``qc``): none of them fails."""
-    index = json.loads((run_dir / "model" / "model.json").read_text())
-    qc = index.get("qc") or {"checks": []}
-    failed = [c["name"] for c in qc["checks"] if c["status"] == "fail"]
-    warned = [c["name"] for c in qc["checks"] if c["status"] == "warn"]
+    """The phantom's model passes its own checks (``run.json``'s ``qc``): none of them fails."""
+    qc = json.loads((run_dir / "run.json").read_text()).get("qc") or {"failed": [], "warned": []}
+    failed, warned = qc["failed"], qc["warned"]
     note = "; ".join(x for x in (f"failed: {', '.join(failed)}" if failed else "",
                                  f"warned: {', '.join(warned)}" if warned else "") if x)  # fmt: skip
     return Check(preset, "model_checks.failed", float(len(failed)), "<=", 0.0, not failed, note)

@@ -1126,8 +1126,9 @@ def _skin_in_bone(
 MOVES_NOTHING_MM = 0.05
 
 
-def _check_something_moves(model: HeadModel, plan: Any, bones_post: dict[str, Mesh]) -> None:
-    """A plan that asks for a move but moves no bone of the model is an error, not a result of zeros.
+def _check_something_moves(model: HeadModel, plan: Any, done_mm: float) -> None:
+    """A plan that asks for a move but moves no bone of the model (``done_mm``: the most any bone vertex
+    moves) is an error, not a result of zeros.
 
     It happens when the model's parts are wrong (a mandible not separated from the cranium, or a slab cut
     at the bite above the osteotomy): the moving pieces hold no vertex.
@@ -1139,14 +1140,7 @@ def _check_something_moves(model: HeadModel, plan: Any, bones_post: dict[str, Me
         asked = max(asked, float(np.linalg.norm(moved - probe, axis=1).max()))
     if asked < MOVES_NOTHING_MM:
         return  # a zero move: zeros are its answer
-    done = max(
-        (
-            float(np.linalg.norm(m.vertices_mm - model.skull[k].vertices_mm, axis=1).max())
-            for k, m in bones_post.items()
-        ),
-        default=0.0,
-    )
-    if done < MOVES_NOTHING_MM:
+    if done_mm < MOVES_NOTHING_MM:
         raise StageError(
             "simulate_surgery",
             None,
@@ -1229,10 +1223,13 @@ def simulate_surgery(
             )  # fmt: skip
         log.warning("collision: %s", msg)
     bones_post = moved_parts(model, plan, labels)
-    _check_something_moves(model, plan, bones_post)
+    moved = {
+        k: float(np.linalg.norm(m.vertices_mm - model.skull[k].vertices_mm, axis=1).max())
+        for k, m in bones_post.items()
+    }
+    _check_something_moves(model, plan, max(moved.values(), default=0.0))
     warnings = []
-    for part, m in bones_post.items():
-        moved_mm = float(np.linalg.norm(m.vertices_mm - model.skull[part].vertices_mm, axis=1).max())
+    for part, moved_mm in moved.items():
         if moved_mm > params.large_move_mm:
             warnings.append(
                 f"{part} moves up to {moved_mm:.1f} mm, beyond large_move_mm ({params.large_move_mm:g} mm): past "
