@@ -142,11 +142,15 @@ class SegmentParams(Params):
     )
 
 
-def _bone_per_piece(pieces: sitk.Image, hu: sitk.Image, lo_hu: float, hi_hu: float) -> sitk.LabelStatisticsImageFilter:
+def _bone_per_piece(
+    pieces: sitk.Image, hu: sitk.Image, lo_hu: float, hi_hu: float | None
+) -> sitk.LabelStatisticsImageFilter:
     """Per piece of a label image, its voxels (``GetCount``) and how many read from ``lo_hu`` up to (not
-    including) ``hi_hu`` (``GetSum``): the bone in each piece, with ``hi_hu`` at metal."""
+    including) ``hi_hu`` (``GetSum``; None: no upper bound): the bone in each piece, with ``hi_hu`` at
+    metal. (The bounds are compared in the image's pixel type: an infinite one would not survive int16.)"""
+    dense = hu >= lo_hu
     stats = sitk.LabelStatisticsImageFilter()
-    stats.Execute(sitk.And(hu >= lo_hu, hu < hi_hu), pieces)
+    stats.Execute(dense if hi_hu is None else sitk.And(dense, hu < hi_hu), pieces)
     return stats
 
 
@@ -282,7 +286,7 @@ def _devices(body: sitk.Image, hu: sitk.Image, bone_surface_hu: int) -> sitk.Ima
     stats.SetComputePerimeter(False)
     stats.Execute(cc)
     voxel_mm3 = float(np.prod(hu.GetSpacing()))
-    cortex = _bone_per_piece(cc, hu, bone_surface_hu, np.inf)  # metal too: a piece with a pin in it is kept
+    cortex = _bone_per_piece(cc, hu, bone_surface_hu, None)  # metal too: a piece with a pin in it is kept
     lab = image_view_zyx(cc)
     inside = image_view_zyx(body)
     skeleton = lab == 1
